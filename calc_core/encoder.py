@@ -1,0 +1,162 @@
+"""Inference API: ``CalcEncoder.pretrained().encode(images) -> (N, 1064) float32, L2-normalised``."""
+from __future__ import annotations
+
+import hashlib
+import io
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .model import DESCRIPTOR_DIM, INPUT_HEIGHT, INPUT_WIDTH, CalcEncoder3, init_weights
+from .preprocess import prepare, to_tensor_batch
+
+BUNDLED_WEIGHTS = Path(__file__).with_name("weights") / "calc_encoder.pt"
+WEIGHTS_FORMAT = "calc-encoder"
+WEIGHTS_VERSION = 1
+
+Precision = Literal["auto", "fp32", "bf16"]
+
+
+class WeightsError(ValueError):
+    """A weights file is missing, not CALC encoder weights, or has wrong tensor shapes."""
+
+
+@lru_cache(maxsize=1)
+def cpu_has_fast_bf16() -> bool:
+    """True where the CPU has native bf16 matmul (AMX or AVX512-BF16); elsewhere bf16 is emulated."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return " amx_bf16" in flags or " avx512_bf16" in flags
+
+
+def _resolve_precision(precision: Precision, device: torch.device) -> str:
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if cpu_has_fast_bf16() else "fp32"
+
+
+def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """L2 normalisation that leaves all-zero rows at zero instead of NaN."""
+    x = np.asarray(x, dtype=np.float32)
+    norm = np.linalg.norm(x, axis=axis, keepdims=True)
+    return x / np.maximum(norm, np.float32(1e-12))
+
+
+class CalcEncoder:
+    """The deployed CALC encoder plus its preprocessing.
+
+    ``equalize`` (histogram equalisation before resizing) is stored with the weights, so an
+    encoder always preprocesses the way it was trained.
+    """
+
+    def __init__(self, net: CalcEncoder3, *, equalize: bool, weights_hash: str,
+                 precision: Precision = "auto", device: str | torch.device | None = None,
+                 meta: dict | None = None):
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.net = net.to(self.device).eval()
+        self.equalize = bool(equalize)
+        self.weights_hash = weights_hash
+        self.precision = _resolve_precision(precision, self.device)
+        self.meta = dict(meta or {})
+        if self.device.type == "cpu":
+            self.net = self.net.to(memory_format=torch.channels_last)
+
+    # -- constructors ---------------------------------------------------------------------------
+    @classmethod
+    def untrained(cls, seed: int = 0, equalize: bool = True, **kw) -> "CalcEncoder":
+        """Randomly initialised encoder: the baseline every trained model must beat."""
+        net = CalcEncoder3()
+        init_weights(net, seed)
+        return cls(net, equalize=equalize, weights_hash=f"untrained-seed{seed}", **kw)
+
+    @classmethod
+    def from_file(cls, path: str | Path, **kw) -> "CalcEncoder":
+        path = Path(path)
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise WeightsError(f"cannot read CALC weights {path}: {exc.strerror or exc}") from None
+        try:
+            blob = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises several types for corrupt/unsafe files
+            raise WeightsError(f"{path}: not a readable CALC weights file ({type(exc).__name__}: {exc})") from None
+        state, equalize, meta = _unpack(blob, path)
+        net = CalcEncoder3()
+        net.load_state_dict(state)
+        digest = hashlib.sha256(raw).hexdigest()[:16]
+        return cls(net, equalize=equalize, weights_hash=digest, meta=meta, **kw)
+
+    @classmethod
+    def pretrained(cls, **kw) -> "CalcEncoder":
+        """The encoder trained here and shipped in the package (see calc_core/MODEL_CARD.md)."""
+        if not BUNDLED_WEIGHTS.exists():
+            raise WeightsError(f"bundled CALC weights missing: {BUNDLED_WEIGHTS}; reinstall the package")
+        return cls.from_file(BUNDLED_WEIGHTS, **kw)
+
+    # -- inference -------------------------------------------------------------------------------
+    def prepare(self, image: np.ndarray, name: str = "image") -> np.ndarray:
+        """Any image -> the 120x160 uint8 network input (gray, optional equalisation, resize)."""
+        return prepare(image, self.equalize, name)
+
+    def encode(self, images: Sequence[np.ndarray] | np.ndarray, batch_size: int = 256) -> np.ndarray:
+        """Descriptors of whole images: (N, 1064) float32, L2-normalised, never NaN."""
+        if isinstance(images, np.ndarray) and images.ndim in (2, 3) and images.dtype != object:
+            if images.ndim == 2 or images.shape[-1] in (1, 3, 4):
+                images = [images]
+        prepared = [self.prepare(img, f"image {i}") for i, img in enumerate(images)]
+        return self.encode_prepared(np.asarray(prepared, dtype=np.uint8).reshape(-1, INPUT_HEIGHT, INPUT_WIDTH),
+                                    batch_size)
+
+    @torch.inference_mode()
+    def encode_prepared(self, batch: np.ndarray, batch_size: int = 256) -> np.ndarray:
+        """Descriptors of already prepared (N, 120, 160) uint8 inputs, one forward per batch."""
+        n = len(batch)
+        out = np.empty((n, DESCRIPTOR_DIM), dtype=np.float32)
+        for start in range(0, n, batch_size):
+            x = torch.from_numpy(to_tensor_batch(batch[start:start + batch_size])).to(self.device)
+            out[start:start + len(x)] = self.forward_raw(x).float().cpu().numpy()
+        return l2_normalize(out)
+
+    def forward_raw(self, x: torch.Tensor) -> torch.Tensor:
+        """Unnormalised descriptors of a (N, 1, 120, 160) float tensor, at this encoder's precision."""
+        if self.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        if self.precision == "bf16":
+            with torch.autocast(self.device.type, dtype=torch.bfloat16):
+                return self.net(x)
+        return self.net(x)
+
+
+def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict) -> dict:
+    """The deploy-only weights blob: encoder tensors plus the preprocessing flag and provenance."""
+    state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
+    return {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "equalize": bool(equalize),
+            "meta": meta, "state_dict": state}
+
+
+def _unpack(blob, path: Path):
+    if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
+        raise WeightsError(f"{path}: not a CALC encoder weights file (missing format tag '{WEIGHTS_FORMAT}')")
+    if blob.get("version") != WEIGHTS_VERSION:
+        raise WeightsError(f"{path}: weights format version {blob.get('version')!r}, this code reads {WEIGHTS_VERSION}")
+    state = blob.get("state_dict")
+    expected = {k: tuple(v.shape) for k, v in CalcEncoder3().state_dict().items()}
+    if not isinstance(state, dict):
+        raise WeightsError(f"{path}: no state_dict")
+    missing = sorted(set(expected) - set(state))
+    extra = sorted(set(state) - set(expected))
+    if missing or extra:
+        raise WeightsError(f"{path}: tensor names differ from the CALC encoder (missing {missing}, unexpected {extra})")
+    for k, shape in expected.items():
+        got = tuple(state[k].shape)
+        if got != shape:
+            raise WeightsError(f"{path}: tensor '{k}' has shape {got}, the CALC encoder needs {shape}")
+    return state, bool(blob.get("equalize", True)), dict(blob.get("meta", {}))

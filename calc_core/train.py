@@ -1,0 +1,220 @@
+"""Unsupervised CALC training (the paper's Algorithm 1) with the recipes compared in MODEL_CARD.md.
+
+Reference recipe: input one view of a random homography pair, regress the HOG of the other view
+through the fc decoder with an L2 (Caffe Euclidean) loss. Options, each a config field so that
+every recipe stays selectable: matched histogram equalisation, standardised HOG targets,
+photometric noise on the input, random crops/flips, and an added contrastive (InfoNCE) term
+between the descriptors of the two views of each pair.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .config import load_toml, to_dict
+from .data import load_gray, sample_batch, split_images
+from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights
+from .model import CalcAutoencoder, init_weights
+from .synthetic import make_synthetic_set, score_matrix
+
+
+@dataclass
+class TrainConfig:
+    data_dir: str = "../shared/data/train_images"
+    out_dir: str = "runs/calc"
+    seed: int = 0
+    held_out_fraction: float = 0.05   # photos never trained on; the synthetic check uses them
+    check_size: int = 200             # places in the synthetic retrieval check
+    max_side: int = 320               # photos are kept at most this large in memory
+    batch_size: int = 64
+    optimizer: Literal["adam", "sgd"] = "adam"
+    lr: float = 1e-3
+    momentum: float = 0.9             # SGD only
+    weight_decay: float = 0.0
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
+    max_steps: int = 100_000
+    max_minutes: float = 60.0         # wall-time budget; training stops at whichever limit comes first
+    equalize: bool = True             # histogram equalisation of both views (and at test time)
+    target_norm: Literal["none", "standard"] = "none"
+    min_scale: float = 1.0            # random crop area fraction; 1.0 = whole photo
+    flip: bool = False
+    photometric: float = 0.0          # strength of the random gamma/contrast/brightness on the input
+    noise_sigma: float = 0.0          # Gaussian pixel noise on the input (0-1 scale)
+    contrastive_weight: float = 0.0   # 0 = the paper's objective only
+    contrastive_temperature: float = 0.1
+    bf16: Literal["auto", "on", "off"] = "auto"
+    log_every: int = 20
+    eval_every: int = 250
+    checkpoint_every: int = 250
+
+    def validate(self) -> None:
+        if not 0 < self.held_out_fraction < 1:
+            raise ValueError("option 'held_out_fraction' must be in (0, 1)")
+        if not 0 < self.min_scale <= 1:
+            raise ValueError("option 'min_scale' must be in (0, 1]")
+        for name in ("batch_size", "max_steps", "check_size", "max_side", "log_every", "eval_every",
+                     "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"option '{name}' must be >= 1")
+        if self.contrastive_weight > 0 and self.batch_size < 2:
+            raise ValueError("option 'contrastive_weight' > 0 needs batch_size >= 2")
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    return load_toml(TrainConfig, path)
+
+
+def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Caffe's EuclideanLoss: half the squared L2 error, summed over dimensions, mean over batch."""
+    return 0.5 * (pred - target).pow(2).sum(dim=1).mean()
+
+
+def info_nce(za: torch.Tensor, zb: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Symmetric InfoNCE: view a of pair i should be nearest to view b of pair i in the batch."""
+    za, zb = F.normalize(za, dim=1), F.normalize(zb, dim=1)
+    logits = za @ zb.T / temperature
+    labels = torch.arange(len(za), device=za.device)
+    return 0.5 * (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels))
+
+
+def target_statistics(images, cfg: TrainConfig, rng: np.random.Generator, n_batches: int = 8):
+    targets = np.concatenate([_batch(images, cfg, rng).targets for _ in range(n_batches)])
+    return targets.mean(0), targets.std(0) + 1e-3
+
+
+def standardise_targets(t: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """Per-dimension z-score squeezed into the sigmoid's (0, 1) range: 0.5 + z/4, clipped."""
+    return np.clip(0.5 + (t - mean) / (4 * std), 0.0, 1.0).astype(np.float32)
+
+
+def _batch(images, cfg: TrainConfig, rng):
+    return sample_batch(images, cfg.batch_size, rng, equalize=cfg.equalize, min_scale=cfg.min_scale,
+                        flip=cfg.flip, photometric=cfg.photometric, noise_sigma=cfg.noise_sigma,
+                        other_photometric=cfg.photometric if cfg.contrastive_weight > 0 else 0.0)
+
+
+def synthetic_check(net, equalize: bool, check) -> dict:
+    from eval.metrics import evaluate_scores  # the project's one implementation of the metrics
+
+    enc = CalcEncoder(net, equalize=equalize, weights_hash="training", precision="fp32")
+    m = evaluate_scores(score_matrix(enc.encode, check), check.ground_truth)
+    net.train()
+    return {"recall_at_1": m.recall_at_1, "auc": m.auc}
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    log_path = out / "train_log.jsonl"
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    use_bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and (device.type == "cuda" or cpu_has_fast_bf16()))
+
+    train_paths, held_paths = split_images(cfg.data_dir, cfg.held_out_fraction)
+    images = load_gray(train_paths, cfg.max_side)
+    check = make_synthetic_set(load_gray(held_paths[: cfg.check_size], cfg.max_side))
+    if not images:
+        raise FileNotFoundError(f"no readable training images under {cfg.data_dir}")
+
+    model = CalcAutoencoder().to(device)
+    init_weights(model, cfg.seed)
+    if cfg.optimizer == "adam":
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    else:
+        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+
+    step, elapsed_before = 0, 0.0
+    stats = target_statistics(images, cfg, rng) if cfg.target_norm == "standard" else None
+    if resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step, elapsed_before = int(ck["step"]), float(ck["elapsed_s"])
+        rng.bit_generator.state = json.loads(ck["rng_state"])
+        if stats is not None:
+            stats = (ck["target_mean"].numpy(), ck["target_std"].numpy())
+        print(f"resumed from {ckpt_path} at step {step} ({elapsed_before / 60:.1f} min)")
+    elif log_path.exists():
+        log_path.unlink()
+
+    def save_checkpoint():
+        blob = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                "elapsed_s": elapsed_before + (time.time() - t0),
+                "rng_state": json.dumps(rng.bit_generator.state), "config": json.dumps(to_dict(cfg))}
+        if stats is not None:
+            blob["target_mean"], blob["target_std"] = torch.from_numpy(stats[0]), torch.from_numpy(stats[1])
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save(blob, tmp)
+        tmp.replace(ckpt_path)
+
+    budget_s = cfg.max_minutes * 60
+    t0 = time.time()
+    log = log_path.open("a")
+    bar = tqdm(total=cfg.max_steps, initial=step, disable=not progress, dynamic_ncols=True)
+    last: dict = {}
+    model.train()
+    while step < cfg.max_steps:
+        elapsed = elapsed_before + time.time() - t0
+        frac = max(step / cfg.max_steps, elapsed / budget_s)
+        if frac >= 1.0:
+            break
+        lr = cfg.lr * (0.5 * (1 + math.cos(math.pi * frac)) if cfg.lr_schedule == "cosine" else 1.0)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        b = _batch(images, cfg, rng)
+        targets = standardise_targets(b.targets, *stats) if stats is not None else b.targets
+        x = torch.from_numpy(b.inputs).to(device)
+        y = torch.from_numpy(targets).to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+            z, pred = model(x)
+            rec = reconstruction_loss(pred.float(), y)
+            loss = rec
+            con = torch.zeros(())
+            if cfg.contrastive_weight > 0:
+                z_other = model.encoder(torch.from_numpy(b.others).to(device))
+                con = info_nce(z.float(), z_other.float(), cfg.contrastive_temperature)
+                loss = rec + cfg.contrastive_weight * con
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == 1:
+            last = {"step": step, "minutes": round((elapsed_before + time.time() - t0) / 60, 2),
+                    "lr": lr, "loss": float(loss), "reconstruction": float(rec), "contrastive": float(con)}
+            bar.set_postfix(loss=f"{float(loss):.4f}", rec=f"{float(rec):.4f}")
+            log.write(json.dumps(last) + "\n")
+            log.flush()
+        if step % cfg.eval_every == 0:
+            ev = synthetic_check(model.encoder, cfg.equalize, check)
+            log.write(json.dumps({"step": step, "check": ev}) + "\n")
+            log.flush()
+            bar.write(f"step {step}: synthetic check recall@1 {ev['recall_at_1']:.3f} AUC {ev['auc']:.3f}")
+        if step % cfg.checkpoint_every == 0:
+            save_checkpoint()
+    bar.close()
+    save_checkpoint()
+    total_s = elapsed_before + time.time() - t0
+    final = synthetic_check(model.encoder, cfg.equalize, check)
+    meta = {"steps": step, "wall_minutes": round(total_s / 60, 1), "batch_size": cfg.batch_size,
+            "final_loss": last.get("loss"), "final_reconstruction": last.get("reconstruction"),
+            "synthetic_check": final, "device": str(device), "bf16": use_bf16,
+            "n_train_images": len(images), "n_check": len(check.queries), "config": to_dict(cfg)}
+    torch.save(pack_weights(model.encoder, cfg.equalize, meta), out / "calc_encoder.pt")
+    (out / "summary.json").write_text(json.dumps(meta, indent=2))
+    log.write(json.dumps({"final": meta}) + "\n")
+    log.close()
+    print(f"done: {step} steps in {total_s / 60:.1f} min; synthetic check {final}; weights {out / 'calc_encoder.pt'}")
+    return meta

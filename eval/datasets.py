@@ -1,0 +1,419 @@
+"""Evaluation datasets: a database and a query image list plus a boolean ground-truth matrix.
+
+Three ways to get one:
+
+* :func:`folders` — any two image folders, with ground truth from an index tolerance (for
+  aligned traversals) or from a CSV of ``query_filename,database_filename`` rows;
+* :func:`gardens_point_mini` — ten day/night pairs kept next to the repository, so that the whole
+  pipeline can be checked offline in seconds;
+* :func:`gardens_point` — the Gardens Point Walking benchmark (3 traversals x 200 images),
+  downloaded once into the data root when it is missing.
+
+``ground_truth[i, j]`` is True when query ``i`` and database image ``j`` show the same place.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from landmarks.download import DownloadError, download, safe_extract
+
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm",
+                            ".webp"})
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ENV_DATA_ROOT = "LANDMARKS_DATA_ROOT"
+ENV_GP_MINI = "LANDMARKS_GP_MINI"
+ENV_NO_DOWNLOAD = "LANDMARKS_NO_DOWNLOAD"  # "1"/"true"/"yes"/"on": never download datasets
+GP_MINI_NAME = "gardens_point_mini"
+
+# Gardens Point Walking (Sünderhauf et al.): the same campus walk three times, 200 frames each,
+# frame i of every traversal showing the same place. Published on Zenodo, record 4590133
+# (https://zenodo.org/records/4590133); the TU Chemnitz copy is the one used by the tutorial code
+# of Schubert et al., "Visual Place Recognition: A Tutorial".
+GP_TRAVERSALS = ("day_left", "day_right", "night_right")
+GP_IMAGES_PER_TRAVERSAL = 200
+GP_URLS = (
+    "https://zenodo.org/records/4590133/files/GardensPointWalking.zip?download=1",
+    "https://www.tu-chemnitz.de/etit/proaut/datasets/GardensPoint_Walking.zip",
+)
+GP_ARCHIVE_NAME = "GardensPoint_Walking.zip"
+GP_EXTRACT_DIR = "GardensPoint"
+# No checksum for the archive could be found published anywhere we could look (neither mirror
+# lists one), so none is checked; instead the extracted layout is verified: the three traversal
+# folders with GP_IMAGES_PER_TRAVERSAL images each. Fill in "sha256:<hex>" once known.
+GP_ARCHIVE_CHECKSUM_UNPUBLISHED: str | None = None
+
+
+@dataclass
+class Dataset:
+    """Database and query images with their ground truth, ready for evaluation."""
+
+    name: str
+    database: list[Path]
+    queries: list[Path]
+    ground_truth: np.ndarray  # (n_queries, n_database) bool
+    pair: str | None = None  # "database:query" traversal names, where that applies
+    tolerance: int | None = None  # index tolerance the ground truth was built with, if any
+
+    def __post_init__(self):
+        self.ground_truth = np.asarray(self.ground_truth, dtype=bool)
+        expected = (len(self.queries), len(self.database))
+        if self.ground_truth.shape != expected:
+            raise ValueError(f"dataset {self.name!r}: ground truth has shape "
+                             f"{self.ground_truth.shape}, expected (queries, database) = "
+                             f"{expected}")
+
+
+# ----------------------------------------------------------------------------------------------
+# small pure helpers
+
+
+def natural_key(name: str | os.PathLike) -> tuple:
+    """Sort key that orders digit runs by value, so "img2" < "img10" (case-insensitive).
+
+    Splitting on digit runs always yields text at even and numbers at odd positions, so keys of
+    different names compare element by element without mixing str and int.
+    """
+    text = str(name)
+    parts = re.split(r"(\d+)", text)
+    return tuple(int(p) if i % 2 else p.casefold() for i, p in enumerate(parts)), text
+
+
+def tolerance_ground_truth(n_queries: int, n_database: int, tolerance: int) -> np.ndarray:
+    """(n_queries, n_database) matrix, True where |query index - database index| <= tolerance.
+
+    For traversals recorded frame-aligned, where query i and database i are the same place and
+    neighbouring frames are a few metres away.
+    """
+    if tolerance < 0:
+        raise ValueError(f"tolerance must be >= 0, got {tolerance}")
+    if n_queries < 0 or n_database < 0:
+        raise ValueError(f"image counts must be >= 0, got {n_queries} and {n_database}")
+    q = np.arange(n_queries)[:, None]
+    d = np.arange(n_database)[None, :]
+    return np.abs(q - d) <= tolerance
+
+
+def _file_names(items: Iterable[str | os.PathLike]) -> list[str]:
+    return [Path(item).name for item in items]
+
+
+def _truthy(value: str | None) -> bool:
+    return (value or "").strip().lower() in {"1", "true", "yes", "on"}
+
+
+# ----------------------------------------------------------------------------------------------
+# CSV ground truth
+
+
+def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
+    """(line number, query filename, database filename) for every data row of a match CSV.
+
+    Blank lines are skipped; a first row ``query,database`` is a header. Anything that is not
+    exactly two non-empty cells is an error naming the file and line.
+    """
+    path = Path(path)
+    rows: list[tuple[int, str, str]] = []
+    header_allowed = True
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.reader(f)
+        for raw in reader:
+            cells = [c.strip() for c in raw]
+            if not any(cells):
+                continue
+            if header_allowed and [c.lower() for c in cells] == ["query", "database"]:
+                header_allowed = False
+                continue
+            header_allowed = False
+            if len(cells) != 2 or not all(cells):
+                raise ValueError(f"{path}, line {reader.line_num}: expected "
+                                 f"'query_filename,database_filename', got {','.join(raw)!r}")
+            rows.append((reader.line_num, cells[0], cells[1]))
+    return rows
+
+
+def csv_ground_truth(path: str | os.PathLike, query_names: Sequence[str | os.PathLike],
+                     db_names: Sequence[str | os.PathLike]) -> np.ndarray:
+    """Ground-truth matrix from a CSV of ``query_filename,database_filename`` rows.
+
+    A query may appear on several rows (several true matches) or on none (no true match, which
+    the metrics count as a query that cannot be answered correctly). Names are file names, so
+    paths may be passed too.
+    """
+    q_index = {name: i for i, name in enumerate(_file_names(query_names))}
+    d_index = {name: j for j, name in enumerate(_file_names(db_names))}
+    gt = np.zeros((len(q_index), len(d_index)), dtype=bool)
+    for line, q_name, d_name in read_match_rows(path):
+        if q_name not in q_index:
+            raise ValueError(f"{path}, line {line}: unknown query filename {q_name!r} "
+                             f"(not among the {len(q_index)} query images)")
+        if d_name not in d_index:
+            raise ValueError(f"{path}, line {line}: unknown database filename {d_name!r} "
+                             f"(not among the {len(d_index)} database images)")
+        gt[q_index[q_name], d_index[d_name]] = True
+    return gt
+
+
+# ----------------------------------------------------------------------------------------------
+# folders
+
+
+def list_images(directory: str | os.PathLike) -> list[Path]:
+    """Image files directly in ``directory``, in natural order ("2.jpg" before "10.jpg").
+
+    Hidden files are skipped: archives made on macOS carry "._name.jpg" metadata files that
+    would otherwise shift every index by one.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        if directory.exists():
+            raise NotADirectoryError(f"expected a folder of images, but {directory} is a file")
+        raise FileNotFoundError(f"image folder {directory} does not exist")
+    images = [p for p in directory.iterdir()
+              if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
+    return sorted(images, key=lambda p: natural_key(p.name))
+
+
+def _non_empty_images(directory: Path, role: str) -> list[Path]:
+    images = list_images(directory)
+    if not images:
+        raise ValueError(f"the {role} folder {directory} holds no images "
+                         f"({', '.join(sorted(IMAGE_SUFFIXES))})")
+    return images
+
+
+def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
+            tolerance: int | None = None, ground_truth_csv: str | os.PathLike | None = None,
+            name: str | None = None) -> Dataset:
+    """A dataset from two image folders; give exactly one of ``tolerance`` or ``ground_truth_csv``.
+
+    ``tolerance`` suits frame-aligned traversals (query i matches database i +- tolerance);
+    the CSV suits everything else.
+    """
+    if (tolerance is None) == (ground_truth_csv is None):
+        raise ValueError("folders() needs exactly one of tolerance= (aligned traversals) or "
+                         "ground_truth_csv= (query_filename,database_filename rows)")
+    database_dir, queries_dir = Path(database_dir), Path(queries_dir)
+    database = _non_empty_images(database_dir, "database")
+    queries = _non_empty_images(queries_dir, "query")
+    if tolerance is not None:
+        gt = tolerance_ground_truth(len(queries), len(database), tolerance)
+    else:
+        gt = csv_ground_truth(ground_truth_csv, queries, database)
+    return Dataset(name=name or f"{database_dir.name}:{queries_dir.name}", database=database,
+                   queries=queries, ground_truth=gt, pair=f"{database_dir.name}:{queries_dir.name}",
+                   tolerance=tolerance)
+
+
+# ----------------------------------------------------------------------------------------------
+# where data lives
+
+
+def data_root(explicit: str | os.PathLike | None = None) -> Path:
+    """Folder that holds downloaded datasets: ``explicit``, else $LANDMARKS_DATA_ROOT, else the
+    user cache (``$XDG_CACHE_HOME/landmarks``, default ``~/.cache/landmarks``). Not created here.
+    """
+    if explicit is not None:
+        return Path(explicit).expanduser()
+    from_env = os.environ.get(ENV_DATA_ROOT, "").strip()
+    if from_env:
+        return Path(from_env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
+    # the XDG spec says relative values are invalid and must be ignored
+    cache = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return cache / "landmarks"
+
+
+_resolve_data_root = data_root  # gardens_point()'s `data_root` argument shadows the function
+
+
+# ----------------------------------------------------------------------------------------------
+# Gardens Point mini (offline)
+
+
+def gp_mini_candidates(root: str | os.PathLike | None = None) -> list[Path]:
+    """Where gardens_point_mini is looked for, in order.
+
+    An explicit argument or $LANDMARKS_GP_MINI is the only candidate: silently using other data
+    than the one asked for would make results misleading.
+    """
+    if root is not None:
+        return [Path(root).expanduser()]
+    from_env = os.environ.get(ENV_GP_MINI, "").strip()
+    if from_env:
+        return [Path(from_env).expanduser()]
+    return [_resolve_data_root() / GP_MINI_NAME,
+            REPO_ROOT.parent / "shared" / "data" / GP_MINI_NAME]
+
+
+def gardens_point_mini(root: str | os.PathLike | None = None) -> Dataset:
+    """Ten Gardens Point places, night (database) against day (queries); query i <-> database i.
+
+    Layout: ``night/0.jpg..9.jpg`` and ``day/0.jpg..9.jpg``. Needs no network.
+    """
+    candidates = gp_mini_candidates(root)
+    found = next((c for c in candidates if (c / "night").is_dir() and (c / "day").is_dir()), None)
+    if found is None:
+        looked = "\n".join(f"  {c}" for c in candidates)
+        raise FileNotFoundError(
+            f"{GP_MINI_NAME} not found (a folder with night/ and day/ image folders). Looked in:\n"
+            f"{looked}\nPass its folder explicitly or set {ENV_GP_MINI}.")
+    database = _non_empty_images(found / "night", "database")
+    queries = _non_empty_images(found / "day", "query")
+    if [p.stem for p in database] != [p.stem for p in queries]:
+        raise ValueError(f"{found}: night/ and day/ must hold the same file names "
+                         f"(query i is matched to database i)")
+    return Dataset(name=GP_MINI_NAME, database=database, queries=queries,
+                   ground_truth=tolerance_ground_truth(len(queries), len(database), 0),
+                   pair="night:day", tolerance=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Gardens Point Walking (downloaded)
+
+
+def parse_gp_pair(pair: str) -> tuple[str, str]:
+    """``"database:query"`` -> (database traversal, query traversal), validated."""
+    accepted = ", ".join(GP_TRAVERSALS)
+    parts = [p.strip() for p in pair.split(":")]
+    if len(parts) != 2 or not all(p in GP_TRAVERSALS for p in parts):
+        raise ValueError(f"Gardens Point pair must be 'database:query' with both names among "
+                         f"{accepted} (e.g. 'day_left:night_right'), got {pair!r}")
+    return parts[0], parts[1]
+
+
+def _looks_like_gp_folder(path: Path) -> bool:
+    return path.is_dir() and path.name.lower().replace("_", "").startswith("gardenspoint")
+
+
+def find_gardens_point_dir(root: Path) -> Path | None:
+    """The folder holding ``day_left/`` etc.: ``root`` itself, a ``GardensPoint*`` folder in it,
+    or a folder directly inside that (archives differ in how they nest their top folder).
+    """
+    if not root.is_dir():
+        return None
+    candidates = [root]
+    for outer in sorted(p for p in root.iterdir() if _looks_like_gp_folder(p)):
+        candidates.append(outer)
+        candidates.extend(sorted(p for p in outer.iterdir() if p.is_dir()))
+    return next((c for c in candidates if (c / GP_TRAVERSALS[0]).is_dir()), None)
+
+
+def gp_layout_problem(gp_dir: Path, expected_count: int | None = None) -> str | None:
+    """Why ``gp_dir`` is not a usable Gardens Point layout, or None when it is.
+
+    The traversals are frame-aligned, so they must hold equally many images; after a download
+    the count must also be the published one, which stands in for the missing checksum.
+    """
+    counts = {}
+    for traversal in GP_TRAVERSALS:
+        folder = gp_dir / traversal
+        if not folder.is_dir():
+            return f"{folder} is missing"
+        counts[traversal] = len(list_images(folder))
+    described = ", ".join(f"{t}: {n}" for t, n in counts.items())
+    if len(set(counts.values())) != 1 or 0 in counts.values():
+        return f"the traversals must hold equally many images (>0), found {described}"
+    if expected_count is not None and counts[GP_TRAVERSALS[0]] != expected_count:
+        return f"expected {expected_count} images per traversal, found {described}"
+    return None
+
+
+def downloads_allowed(download_arg: bool) -> bool:
+    """Downloading needs both the argument and no $LANDMARKS_NO_DOWNLOAD veto."""
+    return download_arg and not _truthy(os.environ.get(ENV_NO_DOWNLOAD))
+
+
+def _gp_unavailable(root: Path, reason: str) -> DownloadError:
+    """The one error a user sees when Gardens Point is neither present nor downloadable."""
+    return DownloadError(
+        what="the Gardens Point Walking dataset", source=" or ".join(GP_URLS),
+        manual_path=root / GP_EXTRACT_DIR, reason=reason,
+        hint=(f"That folder should hold {', '.join(t + '/' for t in GP_TRAVERSALS)} with "
+              f"{GP_IMAGES_PER_TRAVERSAL} ImageNNN.jpg each; the zip placed at "
+              f"{root / GP_ARCHIVE_NAME} works too. To use another data folder, pass --data-root "
+              f"or set {ENV_DATA_ROOT}. The bundled '{GP_MINI_NAME}' dataset runs offline."))
+
+
+def _make_room_for(final: Path) -> None:
+    """Clear the way for the extracted dataset: an empty leftover folder may go, anything else
+    is the user's and stays."""
+    if final.is_dir() and not any(final.iterdir()):
+        final.rmdir()
+    if final.exists():
+        raise FileExistsError(f"{final} exists but does not hold the Gardens Point layout; "
+                              f"move it away so the dataset can be extracted there")
+
+
+def fetch_gardens_point(root: Path) -> Path:
+    """Download (or reuse a hand-placed) archive into ``root``, extract, verify, move into place.
+
+    Extraction goes to a hidden staging folder first and the layout is checked there (with no
+    published checksum, that check is what vouches for the download), so ``root`` only ever
+    gains a complete ``GardensPoint/`` folder. A bad archive is deleted so the next run fetches
+    it again instead of failing on the same file forever; a good one is deleted once moved.
+    """
+    archive = root / GP_ARCHIVE_NAME
+    final = root / GP_EXTRACT_DIR
+    _make_room_for(final)  # before spending minutes on the download
+    try:
+        download(GP_URLS, archive, GP_ARCHIVE_CHECKSUM_UNPUBLISHED)
+    except DownloadError as err:
+        raise _gp_unavailable(root, err.reason) from None
+    staging = Path(tempfile.mkdtemp(prefix=".gardens_point-extracting-", dir=root))
+    try:
+        try:
+            safe_extract(archive, staging)
+        except DownloadError as err:
+            archive.unlink()
+            raise _gp_unavailable(root, f"{err.reason} (the archive was deleted)") from None
+        extracted = find_gardens_point_dir(staging)
+        problem = (gp_layout_problem(extracted, GP_IMAGES_PER_TRAVERSAL) if extracted is not None
+                   else f"no {GP_TRAVERSALS[0]}/ folder in it")
+        if problem:
+            archive.unlink()
+            raise _gp_unavailable(root, f"the archive did not hold the expected layout: {problem} "
+                                        f"(the archive was deleted)")
+        _make_room_for(final)
+        os.replace(extracted, final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    archive.unlink()
+    return final
+
+
+def gardens_point(data_root: str | os.PathLike | None = None, pair: str = "day_left:night_right",
+                  tolerance: int = 2, download: bool = True) -> Dataset:
+    """Gardens Point Walking, one traversal as database and another as queries.
+
+    Looked for under the data root (see :func:`data_root`); when absent it is downloaded there
+    unless ``download=False`` or $LANDMARKS_NO_DOWNLOAD is set (a zip placed by hand at
+    ``<data root>/GardensPoint_Walking.zip`` is unpacked without network). Query i and database
+    j are the same place when |i - j| <= ``tolerance`` (the traversals are frame-aligned).
+    """
+    database_name, query_name = parse_gp_pair(pair)
+    root = _resolve_data_root(data_root)
+    gp_dir = find_gardens_point_dir(root)
+    if gp_dir is None:
+        if not (downloads_allowed(download) or (root / GP_ARCHIVE_NAME).is_file()):
+            raise _gp_unavailable(root, f"it is not under {root} and downloading is disabled "
+                                        f"(download=False or {ENV_NO_DOWNLOAD} is set)")
+        gp_dir = fetch_gardens_point(root)
+    else:
+        problem = gp_layout_problem(gp_dir)
+        if problem:
+            raise ValueError(f"Gardens Point under {gp_dir} is incomplete: {problem}")
+    database = list_images(gp_dir / database_name)
+    queries = list_images(gp_dir / query_name)
+    return Dataset(name="gardens_point", database=database, queries=queries,
+                   ground_truth=tolerance_ground_truth(len(queries), len(database), tolerance),
+                   pair=f"{database_name}:{query_name}", tolerance=tolerance)

@@ -1,0 +1,284 @@
+"""``python -m landmarks eval DATASET``: every method on one dataset, PR metrics, plots, score dumps.
+
+Per method: describe every database and query image (timed, cached on disk), score each query
+against the whole database (timed), then the CALC paper's protocol (see eval/metrics.py).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .metrics import evaluate_scores
+from .methods import ALL_METHODS, OPTIONAL_METHODS, make_method
+
+DATASETS = ("gardens_point", "gardens_point_mini", "folders")
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", choices=DATASETS)
+    p.add_argument("--pair", help="gardens_point traversals database:query (default day_left:night_right)")
+    p.add_argument("--tolerance", type=int, help="frames either side that count as the same place "
+                   "(gardens_point default 2; folders: natural filename order)")
+    p.add_argument("--data-root", help="where datasets live (default $LANDMARKS_DATA_ROOT or ~/.cache/landmarks)")
+    p.add_argument("--no-download", action="store_true", help="never download; fail with instructions instead")
+    p.add_argument("--mini-dir", help="gardens_point_mini folder (default $LANDMARKS_GP_MINI or ../shared/...)")
+    p.add_argument("--database", help="folders: database image folder")
+    p.add_argument("--queries", help="folders: query image folder")
+    p.add_argument("--ground-truth", help="folders: CSV of query_filename,database_filename rows")
+    p.add_argument("--methods", default=",".join(ALL_METHODS),
+                   help=f"comma list from {', '.join(ALL_METHODS + OPTIONAL_METHODS)} (default: {','.join(ALL_METHODS)})")
+    p.add_argument("--config", help="recogniser TOML")
+    p.add_argument("--weights", help="CALC weights file (default: bundled)")
+    p.add_argument("--bing-dir", help="folder holding the BING model files")
+    p.add_argument("--out", help="write results.json, pr_curves.png, matches.png and scores.npz here")
+    p.add_argument("--cache-dir", help="descriptor cache (default <data root>/descriptor_cache)")
+    p.add_argument("--no-cache", action="store_true", help="recompute every descriptor")
+
+
+@dataclass
+class LoadedSet:
+    names: list[str]
+    images: list[np.ndarray]
+    keep: np.ndarray  # indices into the dataset's list that loaded
+
+
+@dataclass
+class MethodResult:
+    name: str
+    scores: np.ndarray
+    metrics: object
+    extract_ms: float
+    query_ms: float
+    extra: dict = field(default_factory=dict)
+
+
+def load_images(paths, skipped: list[str]) -> LoadedSet:
+    """Read every file; unreadable ones are warned about, listed in ``skipped`` and left out."""
+    from landmarks.images import load_image
+    from calc_core import InvalidImageError
+
+    names, images, keep = [], [], []
+    for k, p in enumerate(paths):
+        try:
+            images.append(load_image(p))
+        except InvalidImageError as exc:
+            print(f"warning: skipped {exc}", file=sys.stderr)
+            skipped.append(str(p))
+            continue
+        names.append(Path(p).name)
+        keep.append(k)
+    return LoadedSet(names, images, np.asarray(keep, dtype=np.int64))
+
+
+def build_dataset(args):
+    from . import datasets
+
+    if args.dataset == "gardens_point_mini":
+        return datasets.gardens_point_mini(args.mini_dir)
+    if args.dataset == "gardens_point":
+        return datasets.gardens_point(args.data_root, pair=args.pair or "day_left:night_right",
+                                      tolerance=2 if args.tolerance is None else args.tolerance,
+                                      download=not args.no_download)
+    if not args.database or not args.queries:
+        raise ValueError("eval folders needs --database DIR and --queries DIR")
+    if (args.tolerance is None) == (args.ground_truth is None):
+        raise ValueError("eval folders needs exactly one of --tolerance N or --ground-truth FILE.csv")
+    return datasets.folders(args.database, args.queries, tolerance=args.tolerance, ground_truth_csv=args.ground_truth)
+
+
+# -- descriptor cache -------------------------------------------------------------------------
+def _describe_key(method, recognizer) -> str:
+    if method.name in ("landmarks", "fusion"):
+        cfg = recognizer.config.to_dict()
+        return "landmarks:" + json.dumps([cfg["proposals"], cfg["crops"], recognizer.encoder.weights_hash], sort_keys=True)
+    if method.name == "holistic":
+        return "holistic:" + recognizer.encoder.weights_hash
+    return method.name + ":" + json.dumps(getattr(method, "cache_params", {}), sort_keys=True)
+
+
+def _files_key(paths) -> str:
+    h = hashlib.sha1()
+    for p in paths:
+        st = os.stat(p)
+        h.update(f"{Path(p).resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
+    from landmarks.recognizer import ImageDescription
+
+    if isinstance(descs, np.ndarray):
+        arrays = {"kind": np.array("array"), "desc": descs}
+    elif isinstance(descs, list) and all(isinstance(d, ImageDescription) for d in descs):
+        arrays = {"kind": np.array("descriptions"),
+                  "counts": np.array([d.n_landmarks for d in descs], np.int64),
+                  "boxes": np.concatenate([d.boxes for d in descs]) if descs else np.zeros((0, 4), np.float32),
+                  "landmarks": np.concatenate([d.landmarks for d in descs]) if descs else np.zeros((0, 1064), np.float32),
+                  "holistic": np.stack([d.holistic for d in descs]) if descs else np.zeros((0, 1064), np.float32),
+                  "image_size": np.array([d.image_size for d in descs], np.int64).reshape(-1, 2)}
+    else:
+        return False  # e.g. sparse BoW vectors: cheap enough to recompute
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, extract_ms=np.array(extract_ms), **arrays)
+    tmp.replace(path)
+    return True
+
+
+def _load_descriptors(path: Path):
+    from landmarks.recognizer import ImageDescription
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            kind = str(z["kind"])
+            ms = float(z["extract_ms"])
+            if kind == "array":
+                return z["desc"], ms
+            counts = z["counts"]
+            ends = np.cumsum(counts)
+            starts = ends - counts
+            descs = [ImageDescription(boxes=z["boxes"][s:e], landmarks=z["landmarks"][s:e], holistic=z["holistic"][k],
+                                      image_size=tuple(int(v) for v in z["image_size"][k]))
+                     for k, (s, e) in enumerate(zip(starts, ends))]
+            return descs, ms
+    except Exception:  # a stale or damaged cache entry is simply recomputed
+        return None
+
+
+def describe_cached(method, recognizer, images, paths, dataset_name, split, cache_dir, memo):
+    key = f"{dataset_name}|{split}|{_describe_key(method, recognizer)}|{_files_key(paths)}"
+    if key in memo:
+        return memo[key]
+    digest = hashlib.sha1(key.encode()).hexdigest()[:20]
+    path = Path(cache_dir) / f"{dataset_name}-{split}-{method.name}-{digest}.npz" if cache_dir else None
+    if path is not None and path.exists():
+        loaded = _load_descriptors(path)
+        if loaded is not None:
+            memo[key] = loaded
+            return loaded
+    t0 = time.perf_counter()
+    descs = method.describe(images)
+    ms = (time.perf_counter() - t0) * 1000 / max(len(images), 1)
+    if path is not None:
+        _save_descriptors(path, descs, ms)
+    memo[key] = (descs, ms)
+    return descs, ms
+
+
+# -- the run --------------------------------------------------------------------------------------
+def parse_methods(text: str) -> list[str]:
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    accepted = ALL_METHODS + OPTIONAL_METHODS
+    bad = [m for m in names if m not in accepted]
+    if bad or not names:
+        raise ValueError(f"--methods: unknown {', '.join(bad) or '(empty)'}; accepted: {', '.join(accepted)}")
+    return list(dict.fromkeys(names))
+
+
+def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None) -> dict:
+    skipped: list[str] = []
+    db = load_images(dataset.database, skipped)
+    qs = load_images(dataset.queries, skipped)
+    gt = dataset.ground_truth[np.ix_(qs.keep, db.keep)]
+    memo: dict = {}
+    results: list[MethodResult] = []
+    for name in methods:
+        method = make_method(name, recognizer)
+        db_paths = [dataset.database[i] for i in db.keep]
+        q_paths = [dataset.queries[i] for i in qs.keep]
+        db_desc, db_ms = describe_cached(method, recognizer, db.images, db_paths, dataset.name, "database", cache_dir, memo)
+        q_desc, q_ms = describe_cached(method, recognizer, qs.images, q_paths, dataset.name, "queries", cache_dir, memo)
+        t0 = time.perf_counter()
+        scores = method.score(q_desc, db_desc)
+        query_ms = (time.perf_counter() - t0) * 1000 / max(len(qs.images), 1)
+        n_total = len(db.images) + len(qs.images)
+        extract_ms = (db_ms * len(db.images) + q_ms * len(qs.images)) / max(n_total, 1)
+        extra = {}
+        if hasattr(method, "fallback_rate"):
+            extra["holistic_fallback_rate"] = method.fallback_rate(q_desc)
+        results.append(MethodResult(name, scores, evaluate_scores(scores, gt), extract_ms, query_ms, extra))
+        if name in ("landmarks", "fusion"):
+            memo["_landmark_descs"] = (db_desc, q_desc)
+    return {"db": db, "queries": qs, "ground_truth": gt, "skipped": skipped, "results": results, "memo": memo}
+
+
+def results_json(dataset, recognizer, run: dict) -> dict:
+    out = {"dataset": dataset.name, "pair": dataset.pair, "tolerance": dataset.tolerance,
+           "n_queries": len(run["queries"].images), "n_database": len(run["db"].images),
+           "skipped_files": run["skipped"], "config": recognizer.config.to_dict(),
+           "recall_convention": "recall = correct accepted / queries with a true match (Schubert et al.; not VPR-Bench)",
+           "methods": {}}
+    out["config"]["weights_hash"] = recognizer.encoder.weights_hash
+    for r in run["results"]:
+        m = r.metrics
+        out["methods"][r.name] = {"auc": m.auc, "recall_at_100p": m.recall_at_100p, "recall_at_1": m.recall_at_1,
+                                  "recall_at_5": m.recall_at_5, "recall_at_10": m.recall_at_10,
+                                  "extract_ms_per_image": r.extract_ms, "query_ms": r.query_ms,
+                                  "threshold_at_100p": m.threshold_at_100p, **r.extra}
+    return out
+
+
+def format_table(res: dict) -> str:
+    lines = [f"dataset {res['dataset']}  pair {res['pair']}  tolerance {res['tolerance']}  "
+             f"queries {res['n_queries']}  database {res['n_database']}  skipped {len(res['skipped_files'])}",
+             f"{'method':10s} {'PR-AUC':>7s} {'R@100P':>7s} {'R@1':>6s} {'R@5':>6s} {'R@10':>6s} "
+             f"{'extract ms':>10s} {'query ms':>9s}"]
+    for name, m in res["methods"].items():
+        lines.append(f"{name:10s} {m['auc']:7.3f} {m['recall_at_100p']:7.3f} {m['recall_at_1']:6.3f} "
+                     f"{m['recall_at_5']:6.3f} {m['recall_at_10']:6.3f} {m['extract_ms_per_image']:10.1f} "
+                     f"{m['query_ms']:9.2f}")
+    lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
+    return "\n".join(lines)
+
+
+def write_outputs(out_dir: Path, res: dict, run: dict, dataset, recognizer) -> None:
+    from .plots import plot_matches, plot_pr_curves
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "results.json").write_text(json.dumps(res, indent=2))
+    arrays = {r.name: r.scores for r in run["results"]}
+    np.savez(out_dir / "scores.npz", ground_truth=run["ground_truth"],
+             query_files=np.array(run["queries"].names, dtype=np.str_),
+             database_files=np.array(run["db"].names, dtype=np.str_), **arrays)
+    plot_pr_curves(run["results"], out_dir / "pr_curves.png", title=f"{res['dataset']} ({res['pair'] or ''})")
+    plot_matches(run, recognizer, out_dir / "matches.png")
+
+
+def run_eval_command(args) -> int:
+    from landmarks.config import RecognizerConfig
+    from landmarks.recognizer import PlaceRecognizer
+
+    try:
+        methods = parse_methods(args.methods)
+        dataset = build_dataset(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    cfg = RecognizerConfig.from_toml(args.config) if args.config else RecognizerConfig()
+    if args.weights:
+        cfg.weights = args.weights
+    if args.bing_dir:
+        cfg.proposals.bing_dir = args.bing_dir
+    recognizer = PlaceRecognizer(cfg)
+    cache_dir = None if args.no_cache else (args.cache_dir or str(_default_cache_dir(args)))
+    run = evaluate(dataset, recognizer, methods, cache_dir)
+    res = results_json(dataset, recognizer, run)
+    print(format_table(res))
+    if args.out:
+        write_outputs(Path(args.out), res, run, dataset, recognizer)
+        print(f"wrote {args.out}/results.json, pr_curves.png, matches.png, scores.npz")
+    return 0
+
+
+def _default_cache_dir(args) -> Path:
+    from .datasets import data_root
+
+    return data_root(args.data_root) / "descriptor_cache"

@@ -1,0 +1,91 @@
+"""Typed configuration of the place recogniser; every field is an ablation knob or a user need.
+
+Load from TOML with ``RecognizerConfig.from_toml(path)``; a file sets only what it changes, e.g.
+
+    [proposals]
+    n_landmarks = 100
+    [matching]
+    shape_term = false
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from calc_core.config import ConfigError, from_dict, load_toml, to_dict
+
+__all__ = ["ProposalConfig", "CropConfig", "MatchConfig", "RecognizerConfig", "ConfigError"]
+
+
+@dataclass
+class ProposalConfig:
+    source: Literal["bing", "grid", "random"] = "bing"  # grid/random: does BING matter? (ablation)
+    bing_dir: str | None = None      # folder with ObjNessB2W8*.yml.gz; else LANDMARKS_BING_DIR, cache, download
+    allow_download: bool = True      # fetch the BING model once when found nowhere
+    working_side: int = 320          # BING runs on the image shrunk so its longer side is this (speed)
+    n_landmarks: int = 50            # boxes kept per image, best BING rank first
+    min_side: float = 0.1            # box sides at least this fraction of the image's shorter side
+    max_area: float = 0.8            # boxes covering more of the image are the holistic view, not landmarks
+    max_aspect: float = 4.0          # drop boxes more elongated than this
+    nms_iou: float = 0.5             # non-maximum suppression overlap (IoU) threshold
+    seed: int = 0                    # for source = "random"
+
+    def validate(self) -> None:
+        if self.n_landmarks < 1:
+            raise ValueError("option 'n_landmarks' must be >= 1")
+        if self.working_side < 32:
+            raise ValueError("option 'working_side' must be >= 32")
+        if not 0 <= self.min_side < 1 or not 0 < self.max_area <= 1:
+            raise ValueError("options 'min_side' in [0, 1) and 'max_area' in (0, 1] required")
+        if self.max_aspect < 1:
+            raise ValueError("option 'max_aspect' must be >= 1")
+        if not 0 < self.nms_iou <= 1:
+            raise ValueError("option 'nms_iou' must be in (0, 1]")
+
+
+@dataclass
+class CropConfig:
+    # "stretch": resize the box to 160x120 whatever its shape; "expand": grow the box to 4:3
+    # first (inside the image where possible) so landmarks are not distorted.
+    aspect: Literal["stretch", "expand"] = "stretch"
+    equalize: Literal["encoder", "on", "off"] = "encoder"  # equalise the full image before cropping
+
+    def validate(self) -> None:
+        pass
+
+
+@dataclass
+class MatchConfig:
+    method: Literal["landmarks", "holistic", "fusion"] = "landmarks"
+    cross_check: bool = True         # keep only mutual nearest neighbours
+    shape_term: bool = True          # Sünderhauf's box-shape penalty on the cosine distance
+    normalization: Literal["sqrt", "query", "none"] = "sqrt"  # 1/sqrt(na nb), 1/na, or raw sum
+    fusion_weight: float = 0.5       # method "fusion": w * landmarks + (1 - w) * holistic
+    min_landmarks: int = 5           # fewer proposals than this -> holistic fallback
+
+    def validate(self) -> None:
+        if not 0 <= self.fusion_weight <= 1:
+            raise ValueError("option 'fusion_weight' must be in [0, 1]")
+        if self.min_landmarks < 0:
+            raise ValueError("option 'min_landmarks' must be >= 0")
+
+
+@dataclass
+class RecognizerConfig:
+    weights: str | None = None       # CALC weights file; None = the bundled ones
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    proposals: ProposalConfig = field(default_factory=ProposalConfig)
+    crops: CropConfig = field(default_factory=CropConfig)
+    matching: MatchConfig = field(default_factory=MatchConfig)
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "RecognizerConfig":
+        return load_toml(cls, path)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "config") -> "RecognizerConfig":
+        return from_dict(cls, data, source)
+
+    def to_dict(self) -> dict:
+        return to_dict(self)

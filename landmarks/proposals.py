@@ -1,0 +1,247 @@
+"""Step 1: landmark proposals — boxes (x0, y0, x1, y1) in image pixels, best first.
+
+BING (Cheng et al., CVPR 2014) via opencv-contrib's ``cv2.saliency.ObjectnessBING``. Known traits
+of the binding, handled here: it needs 3-channel input; it printf()s a timing line per colour
+space on every call (silenced at the file-descriptor level); it writes its boxes to a result
+folder that defaults to the filesystem root (pointed at a private temp dir); it returns thousands
+of int32 (minX, minY, maxX, maxY) boxes, 1-based, in rank order; ``getobjectnessValues()`` is not
+a score (opencv_contrib #404), so rank is all we use; with model files missing it silently
+returns no boxes, so the model folder is checked before use.
+
+``grid`` and ``random`` sources exist for the ablation "does BING matter?".
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .config import ProposalConfig
+
+BING_MODEL_FILES = {  # sha256 of the files in opencv_contrib (Apache-2.0)
+    "ObjNessB2W8HSV.idx.yml.gz": "371eca212f3453bea69dd725339d83a733290d081ff1e0a3b127bd41bec40173",
+    "ObjNessB2W8HSV.wS1.yml.gz": "e9c2856a4569400871eac10c4b8f8646221cbcf003e993c3b3f6464ed7f8c5a8",
+    "ObjNessB2W8HSV.wS2.yml.gz": "504b1549771a471c01157a620580855399d13da502e2a847dd31308f03913f82",
+    "ObjNessB2W8I.idx.yml.gz": "20619776b70b102b28dffc8f8a428701199f08382357444939f15bad8a8e188b",
+    "ObjNessB2W8I.wS1.yml.gz": "dfa805f962a921c62278ff214bdf67fa97d41d6c0b87b1243481c8f69b32b57f",
+    "ObjNessB2W8I.wS2.yml.gz": "a235c9c487cf3cfcb0434ab2ee5a747c8656ae2c60ea6a7fc47b089e7e93cf11",
+    "ObjNessB2W8MAXBGR.idx.yml.gz": "c7951b18070a58a34416bb0849735d8bf51562be921b45f343a4e6f9f4250974",
+    "ObjNessB2W8MAXBGR.wS1.yml.gz": "a71b5c719cd32ef8169f790c47153720e3008bdfb2c7405f97b84ab19e48f7d3",
+    "ObjNessB2W8MAXBGR.wS2.yml.gz": "3974d58a5be3df7ae65158be488ca7f87393eaaa045cf4724566d92d1ff30920",
+}
+BING_URL = ("https://raw.githubusercontent.com/opencv/opencv_contrib/4.x/modules/saliency/samples/"
+            "ObjectnessTrainedModel/{name}")
+
+
+class BingModelError(FileNotFoundError):
+    """The BING model files are not where they were looked for and could not be fetched."""
+
+
+def user_cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "landmarks"
+
+
+def _has_models(folder: Path) -> bool:
+    return all((folder / name).is_file() for name in BING_MODEL_FILES)
+
+
+def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> Path:
+    """The BING model folder: explicit path, $LANDMARKS_BING_DIR, the user cache, else a download."""
+    if explicit:
+        folder = Path(explicit).expanduser()
+        if not _has_models(folder):
+            missing = [n for n in BING_MODEL_FILES if not (folder / n).is_file()]
+            raise BingModelError(f"BING model folder {folder} (from the config's proposals.bing_dir) "
+                                 f"lacks {', '.join(missing)}")
+        return folder
+    env = os.environ.get("LANDMARKS_BING_DIR")
+    if env:
+        folder = Path(env).expanduser()
+        if not _has_models(folder):
+            raise BingModelError(f"LANDMARKS_BING_DIR={env} does not hold the BING model files "
+                                 f"({', '.join(BING_MODEL_FILES)})")
+        return folder
+    cache = user_cache_dir() / "bing"
+    if _has_models(cache):
+        return cache
+    if not allow_download:
+        raise BingModelError(_where_to_put(cache))
+    from .download import DownloadError, download
+
+    try:
+        for name, digest in BING_MODEL_FILES.items():
+            if not (cache / name).is_file():
+                download(BING_URL.format(name=name), cache / name, f"sha256:{digest}", progress=False)
+    except DownloadError as exc:
+        raise BingModelError(f"{exc}\n{_where_to_put(cache)}") from None
+    return cache
+
+
+def _where_to_put(cache: Path) -> str:
+    return ("BING model files (ObjNessB2W8{MAXBGR,HSV,I}.{idx,wS1,wS2}.yml.gz from opencv_contrib "
+            "modules/saliency/samples/ObjectnessTrainedModel) not found. Put them in a folder and set "
+            f"LANDMARKS_BING_DIR or [proposals] bing_dir, or copy them to {cache}.")
+
+
+@contextlib.contextmanager
+def _silence_stdout():
+    """Swallow C-level printf output (BING's timing lines) by redirecting fd 1 briefly."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # e.g. pytest capture without a real fd
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+class BingProposer:
+    """One loaded BING model. Calls are serialised: the binding keeps per-call state."""
+
+    _stdout_lock = threading.Lock()
+
+    def __init__(self, model_dir: Path):
+        self.model_dir = Path(model_dir)
+        self._tmp = tempfile.TemporaryDirectory(prefix="landmarks-bing-")
+        self._bing = cv2.saliency.ObjectnessBING_create()
+        self._bing.setTrainingPath(str(self.model_dir))
+        self._bing.setBBResDir(self._tmp.name)
+        self._lock = threading.Lock()
+
+    def raw_boxes(self, bgr: np.ndarray) -> np.ndarray:
+        """All BING boxes for a uint8 BGR image, rank order, as 0-based (x0, y0, x1, y1) int32."""
+        with self._lock, self._stdout_lock, _silence_stdout():
+            ok, boxes = self._bing.computeSaliency(bgr)
+        if not ok or boxes is None or len(boxes) == 0:
+            return np.zeros((0, 4), np.int32)
+        boxes = np.asarray(boxes, dtype=np.int32).reshape(-1, 4).copy()
+        boxes[:, :2] -= 1  # BING's min corner is 1-based; its max corner is then an exclusive bound
+        return boxes
+
+
+def box_sizes(boxes: np.ndarray) -> np.ndarray:
+    """(N, 4) boxes -> (N, 2) widths and heights."""
+    boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 4)
+    return np.stack([boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]], axis=1)
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection over union of every box in a with every box in b."""
+    a = np.asarray(a, np.float32).reshape(-1, 4)
+    b = np.asarray(b, np.float32).reshape(-1, 4)
+    iw = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = iw * ih
+    area_a = np.prod(box_sizes(a), axis=1)
+    area_b = np.prod(box_sizes(b), axis=1)
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+
+
+def non_maximum_suppression(boxes: np.ndarray, iou_threshold: float, max_keep: int) -> np.ndarray:
+    """Indices of boxes kept greedily in the given (rank) order, dropping heavy overlaps.
+
+    At most ``max_keep`` rounds, each one vectorised over the remaining boxes, so thousands of
+    BING boxes cost ~50 array operations, not a Python loop per box.
+    """
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
+    remaining = np.arange(len(boxes))
+    keep: list[int] = []
+    while remaining.size and len(keep) < max_keep:
+        best = remaining[0]
+        keep.append(int(best))
+        overlap = iou_matrix(boxes[best:best + 1], boxes[remaining[1:]])[0]
+        remaining = remaining[1:][overlap <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+def filter_boxes(boxes: np.ndarray, width: int, height: int, cfg: ProposalConfig) -> np.ndarray:
+    """Drop boxes too small, too large or too elongated; keeps rank order. Returns a mask."""
+    wh = box_sizes(boxes)
+    w, h = wh[:, 0], wh[:, 1]
+    short = min(width, height)
+    ok = (w >= cfg.min_side * short) & (h >= cfg.min_side * short) & (w > 0) & (h > 0)
+    ok &= (w * h) <= cfg.max_area * width * height
+    ok &= np.maximum(w, h) <= cfg.max_aspect * np.maximum(np.minimum(w, h), 1e-9)
+    return ok
+
+
+def grid_boxes(width: int, height: int, n: int) -> np.ndarray:
+    """A uniform multi-scale grid of about n boxes (ablation baseline for BING)."""
+    boxes = []
+    for cells in (2, 3, 4, 5, 6, 8):
+        bw, bh = width / cells, height / cells
+        for r in range(cells):
+            for c in range(cells):
+                boxes.append((c * bw, r * bh, (c + 1) * bw, (r + 1) * bh))
+    boxes = np.asarray(boxes, np.float32)
+    if len(boxes) > n:  # evenly thin the list across all scales
+        boxes = boxes[np.linspace(0, len(boxes) - 1, n).round().astype(int)]
+    return boxes
+
+
+def random_boxes(width: int, height: int, n: int, cfg: ProposalConfig, rng: np.random.Generator) -> np.ndarray:
+    """n random boxes obeying the same size/aspect limits as the BING filter (ablation baseline)."""
+    short = min(width, height)
+    lo = max(cfg.min_side * short, 1.0)
+    out = np.zeros((0, 4), np.float32)
+    while len(out) < n:
+        w = rng.uniform(lo, width, 4 * n)
+        h = rng.uniform(lo, height, 4 * n)
+        x0 = rng.uniform(0, 1, 4 * n) * (width - w)
+        y0 = rng.uniform(0, 1, 4 * n) * (height - h)
+        cand = np.stack([x0, y0, x0 + w, y0 + h], 1).astype(np.float32)
+        out = np.concatenate([out, cand[filter_boxes(cand, width, height, cfg)]])
+    return out[:n]
+
+
+def working_image(bgr: np.ndarray, working_side: int) -> tuple[np.ndarray, float]:
+    """The image shrunk (never enlarged) so its longer side is ``working_side``; and the scale used."""
+    h, w = bgr.shape[:2]
+    scale = min(1.0, working_side / max(h, w))
+    if scale < 1.0:
+        bgr = cv2.resize(bgr, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    return bgr, scale
+
+
+def as_bgr(image: np.ndarray) -> np.ndarray:
+    """BING needs 3 channels: gray is replicated, BGRA loses alpha."""
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    return image
+
+
+def propose(image: np.ndarray, cfg: ProposalConfig, bing: BingProposer | None = None) -> np.ndarray:
+    """Up to ``cfg.n_landmarks`` boxes (float32 (N, 4), full-resolution pixels), best first."""
+    h, w = image.shape[:2]
+    if cfg.source == "grid":
+        return grid_boxes(w, h, cfg.n_landmarks)
+    if cfg.source == "random":
+        seed = cfg.seed + (int(np.asarray(image[::17, ::13], np.int64).sum()) % (2**31))  # per image
+        return random_boxes(w, h, cfg.n_landmarks, cfg, np.random.default_rng(seed))
+    if bing is None:
+        raise ValueError("proposals.source = 'bing' needs a BingProposer")
+    small, scale = working_image(as_bgr(image), cfg.working_side)
+    raw = bing.raw_boxes(np.ascontiguousarray(small)).astype(np.float32)
+    if len(raw) == 0:
+        return np.zeros((0, 4), np.float32)
+    sh, sw = small.shape[:2]
+    raw[:, [0, 2]] = np.clip(raw[:, [0, 2]], 0, sw)
+    raw[:, [1, 3]] = np.clip(raw[:, [1, 3]], 0, sh)
+    raw = raw[filter_boxes(raw, sw, sh, cfg)]
+    kept = raw[non_maximum_suppression(raw, cfg.nms_iou, cfg.n_landmarks)]
+    return (kept / scale).astype(np.float32)

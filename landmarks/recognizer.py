@@ -1,0 +1,95 @@
+"""Step 3 (encode) and the recogniser that runs proposals -> crops -> encode on one image."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calc_core import CalcEncoder
+from calc_core.preprocess import InvalidImageError, resize, to_gray, to_uint8
+
+from .config import RecognizerConfig
+from .crops import crop_landmarks
+from .images import load_image
+from .proposals import BingProposer, box_sizes, find_bing_dir, propose
+
+
+@dataclass
+class ImageDescription:
+    """Everything the matcher needs about one image."""
+
+    boxes: np.ndarray       # (N, 4) float32 x0, y0, x1, y1 in image pixels, best proposal first
+    landmarks: np.ndarray   # (N, 1064) float32, L2-normalised CALC descriptors of the crops
+    holistic: np.ndarray    # (1064,) float32, L2-normalised CALC descriptor of the whole image
+    image_size: tuple[int, int]  # (width, height)
+    timings_ms: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.boxes)
+
+    @property
+    def box_sizes(self) -> np.ndarray:
+        return box_sizes(self.boxes)
+
+
+class PlaceRecognizer:
+    """Describes images: BING boxes, one batched CALC forward over all crops, holistic CALC."""
+
+    def __init__(self, config: RecognizerConfig | None = None, encoder: CalcEncoder | None = None):
+        self.config = config or RecognizerConfig()
+        if encoder is None:
+            encoder = (CalcEncoder.from_file(self.config.weights, precision=self.config.precision)
+                       if self.config.weights else CalcEncoder.pretrained(precision=self.config.precision))
+        self.encoder = encoder
+        pc = self.config.proposals
+        self._bing = (BingProposer(find_bing_dir(pc.bing_dir, pc.allow_download))
+                      if pc.source == "bing" else None)
+
+    @property
+    def equalize(self) -> bool:
+        mode = self.config.crops.equalize
+        return self.encoder.equalize if mode == "encoder" else mode == "on"
+
+    def describe(self, image: np.ndarray | str | Path) -> ImageDescription:
+        """Describe an image array (uint8/uint16 gray, BGR or BGRA) or an image file."""
+        name = "image"
+        if isinstance(image, (str, Path)):
+            name = str(image)
+            image = load_image(image)
+        t0 = time.perf_counter()
+        gray = to_gray(image, name)
+        if self.equalize:
+            gray = cv2.equalizeHist(gray)
+        h, w = gray.shape
+        t1 = time.perf_counter()
+        boxes = propose(to_uint8(image, name), self.config.proposals, self._bing)
+        t2 = time.perf_counter()
+        crops = crop_landmarks(gray, boxes, self.config.crops.aspect)
+        # the whole image rides in the same batch as its landmarks: one forward per image
+        batch = np.concatenate([crops, resize(gray)[None]], axis=0)
+        t3 = time.perf_counter()
+        desc = self.encoder.encode_prepared(batch)
+        t4 = time.perf_counter()
+        ms = lambda a, b: round((b - a) * 1000, 2)
+        return ImageDescription(boxes=boxes.astype(np.float32), landmarks=desc[:-1], holistic=desc[-1],
+                                image_size=(w, h),
+                                timings_ms={"preprocess": ms(t0, t1), "proposals": ms(t1, t2),
+                                            "crops": ms(t2, t3), "encode": ms(t3, t4), "total": ms(t0, t4)})
+
+    def describe_many(self, images, on_error=None) -> list[ImageDescription | None]:
+        """Describe a list of arrays or paths; with ``on_error(item, exc)`` a bad file is reported
+        and gets None instead of stopping the batch."""
+        out = []
+        for item in images:
+            try:
+                out.append(self.describe(item))
+            except InvalidImageError as exc:
+                if on_error is None:
+                    raise
+                on_error(item, exc)
+                out.append(None)
+        return out

@@ -1,0 +1,97 @@
+"""Step 5: scores — Sünderhauf et al. (RSS 2015) landmark similarity, and the holistic fallback.
+
+For images a and b with n_a and n_b landmarks:
+
+    S(a, b) = 1/sqrt(n_a n_b) * sum over mutual pairs (i, j) of (1 - d_ij * s_ij)
+
+with d_ij = 1 - cos(x_i, y_j) and s_ij the shape penalty (match.shape_penalty). Each term lies in
+[1 - 2e, 1]; with ReLU descriptors (cosine >= 0) in [1 - e, 1].
+
+``landmark_scores`` scores one query against a whole padded database in a few array operations:
+one similarity matmul over every stored landmark, then per-image maxima along the padded axis.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .config import MatchConfig
+from .match import cosine_similarity, mutual_nearest_neighbours, nearest_neighbours, shape_penalty
+
+
+def normaliser(n_a: np.ndarray | int, n_b: np.ndarray | int, mode: str) -> np.ndarray:
+    """The score's normalisation factor for n_a query and n_b database landmarks (0 where empty)."""
+    n_a = np.asarray(n_a, np.float64)
+    n_b = np.asarray(n_b, np.float64)
+    if mode == "sqrt":
+        denom = np.sqrt(n_a * n_b)
+    elif mode == "query":
+        denom = n_a * np.ones_like(n_b)
+    elif mode == "none":
+        denom = np.where((n_a > 0) & (n_b > 0), 1.0, 0.0)
+    else:
+        raise ValueError(f"unknown normalization {mode!r}; accepted: 'sqrt', 'query', 'none'")
+    return np.where(denom > 0, 1.0 / np.where(denom > 0, denom, 1.0), 0.0)
+
+
+def match_terms(sim: np.ndarray, wh_a: np.ndarray, wh_b: np.ndarray, cfg: MatchConfig):
+    """The matched pairs (i, j) of one image pair and each pair's term 1 - d_ij * s_ij."""
+    if cfg.cross_check:
+        i, j = mutual_nearest_neighbours(sim)
+    else:
+        j = nearest_neighbours(sim)[0]
+        i = np.arange(sim.shape[0]) if sim.shape[1] else np.zeros(0, np.int64)
+        j = j if sim.shape[1] else np.zeros(0, np.int64)
+    d = 1.0 - sim[i, j].astype(np.float64)
+    s = shape_penalty(wh_a[i], wh_b[j]).astype(np.float64) if cfg.shape_term else 1.0
+    return i, j, 1.0 - d * s
+
+
+def pair_score(desc_a: np.ndarray, wh_a: np.ndarray, desc_b: np.ndarray, wh_b: np.ndarray,
+               cfg: MatchConfig) -> tuple[float, int]:
+    """Reference (unvectorised) landmark score of two images and its number of matched pairs."""
+    sim = cosine_similarity(desc_a, desc_b)
+    _, _, terms = match_terms(sim, np.asarray(wh_a, np.float32), np.asarray(wh_b, np.float32), cfg)
+    return float(terms.sum() * normaliser(len(desc_a), len(desc_b), cfg.normalization)), int(len(terms))
+
+
+def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray,
+                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Scores of one query against B database images at once.
+
+    query_desc (n, D), query_wh (n, 2); db_desc (B, P, D) padded to P landmarks per image,
+    db_wh (B, P, 2), db_counts (B,) how many of the P are real. Returns (B,) float64 scores and
+    (B,) int matched-pair counts, equal to ``pair_score`` image by image.
+    """
+    B, P = db_desc.shape[:2]
+    n = len(query_desc)
+    if B == 0 or n == 0:
+        return np.zeros(B), np.zeros(B, np.int64)
+    flat = db_desc.reshape(B * P, -1)
+    sim = (np.asarray(query_desc, np.float32) @ flat.T.astype(np.float32, copy=False)).reshape(n, B, P)
+    valid = np.arange(P)[None, :] < np.asarray(db_counts)[:, None]           # (B, P)
+    sim = np.where(valid[None], sim, -np.inf)
+    best_j = sim.argmax(axis=2)                                                 # (n, B)
+    best_sim = np.take_along_axis(sim, best_j[:, :, None], axis=2)[:, :, 0]     # (n, B)
+    has_any = valid.any(axis=1)[None, :]                                        # (1, B)
+    matched = np.broadcast_to(has_any, (n, B)).copy()
+    if cfg.cross_check:
+        best_i = sim.argmax(axis=0)                                             # (B, P)
+        back = np.take_along_axis(best_i, best_j.T, axis=1).T                   # (n, B)
+        matched &= back == np.arange(n)[:, None]
+    d = 1.0 - np.where(matched, best_sim, 1.0).astype(np.float64)
+    if cfg.shape_term:
+        wh_j = np.take_along_axis(db_wh, best_j.T[:, :, None], axis=1)          # (B, n, 2)
+        s = shape_penalty(np.asarray(query_wh, np.float32)[None], wh_j).T.astype(np.float64)  # (n, B)
+    else:
+        s = 1.0
+    terms = np.where(matched, 1.0 - d * s, 0.0)
+    scores = terms.sum(axis=0) * normaliser(n, db_counts, cfg.normalization)
+    return scores, matched.sum(axis=0).astype(np.int64)
+
+
+def holistic_scores(query_holistic: np.ndarray, db_holistic: np.ndarray) -> np.ndarray:
+    """Cosine similarity of one L2-normalised holistic descriptor to B database ones."""
+    if len(db_holistic) == 0:
+        return np.zeros(0)
+    return (np.asarray(db_holistic, np.float32) @ np.asarray(query_holistic, np.float32)).astype(np.float64)

@@ -1,0 +1,383 @@
+"""Tests for eval.datasets. Nothing here touches the internet: the Gardens Point URLs are pointed
+at a closed local port (or a local file:// archive) for every test."""
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import eval.datasets as ds
+from eval.datasets import (
+    Dataset,
+    csv_ground_truth,
+    data_root,
+    folders,
+    gardens_point,
+    gardens_point_mini,
+    list_images,
+    natural_key,
+    tolerance_ground_truth,
+)
+from landmarks.download import DownloadError
+
+REAL_GP_MINI = Path("/work/shared/data/gardens_point_mini")
+UNREACHABLE = "http://127.0.0.1:9/GardensPoint_Walking.zip"
+
+
+@pytest.fixture(autouse=True)
+def isolated_environment(monkeypatch, tmp_path):
+    """No test may see the user's data settings or reach the real download servers."""
+    for var in (ds.ENV_DATA_ROOT, ds.ENV_GP_MINI, ds.ENV_NO_DOWNLOAD):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg-cache"))
+    monkeypatch.setattr(ds, "GP_URLS", (UNREACHABLE,))
+
+
+def write_image(path: Path, value: int = 128) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), np.full((8, 8, 3), value, dtype=np.uint8))
+    return path
+
+
+def make_gp_layout(base: Path, count: int, counts: dict[str, int] | None = None) -> Path:
+    """A fake Gardens Point tree: base/{day_left,day_right,night_right}/ImageNNN.jpg."""
+    for traversal in ds.GP_TRAVERSALS:
+        for i in range((counts or {}).get(traversal, count)):
+            write_image(base / traversal / f"Image{i:03d}.jpg", value=i)
+    return base
+
+
+# ----------------------------------------------------------------------------------------------
+# pure helpers
+
+
+def test_natural_sort_orders_numbers_by_value():
+    names = ["img10.jpg", "img2.jpg", "img1.jpg", "Img3.jpg", "img20.jpg"]
+    assert sorted(names, key=natural_key) == ["img1.jpg", "img2.jpg", "Img3.jpg", "img10.jpg",
+                                              "img20.jpg"]
+
+
+def test_natural_sort_handles_leading_zeros_and_plain_text():
+    names = ["Image010.jpg", "Image002.jpg", "b.jpg", "a.jpg", "10.jpg", "9.jpg"]
+    assert sorted(names, key=natural_key) == ["9.jpg", "10.jpg", "a.jpg", "b.jpg", "Image002.jpg",
+                                              "Image010.jpg"]
+
+
+def test_tolerance_ground_truth_by_hand():
+    expected = np.array([[1, 1, 0, 0],
+                         [1, 1, 1, 0],
+                         [0, 1, 1, 1]], dtype=bool)
+    got = tolerance_ground_truth(3, 4, 1)
+    assert got.dtype == bool
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_tolerance_zero_is_the_identity():
+    np.testing.assert_array_equal(tolerance_ground_truth(3, 3, 0), np.eye(3, dtype=bool))
+
+
+def test_negative_tolerance_is_rejected():
+    with pytest.raises(ValueError, match="tolerance"):
+        tolerance_ground_truth(2, 2, -1)
+
+
+def test_dataset_checks_ground_truth_shape():
+    with pytest.raises(ValueError, match="shape"):
+        Dataset(name="x", database=[Path("a")], queries=[Path("b"), Path("c")],
+                ground_truth=np.zeros((1, 1), bool), pair=None, tolerance=None)
+
+
+# ----------------------------------------------------------------------------------------------
+# CSV ground truth
+
+QUERIES = ["q1.jpg", "q2.jpg", "q3.jpg"]
+DATABASE = ["d1.jpg", "d2.jpg"]
+
+
+def write_csv(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "gt.csv"
+    path.write_text(text)
+    return path
+
+
+def test_csv_ground_truth_plain_rows(tmp_path: Path):
+    path = write_csv(tmp_path, "q1.jpg,d2.jpg\nq3.jpg,d1.jpg\n")
+    expected = np.array([[0, 1], [0, 0], [1, 0]], dtype=bool)
+    np.testing.assert_array_equal(csv_ground_truth(path, QUERIES, DATABASE), expected)
+
+
+def test_csv_ground_truth_with_header_blank_lines_and_spaces(tmp_path: Path):
+    path = write_csv(tmp_path, "query,database\n\n q2.jpg , d1.jpg \n")
+    expected = np.array([[0, 0], [1, 0], [0, 0]], dtype=bool)
+    np.testing.assert_array_equal(csv_ground_truth(path, QUERIES, DATABASE), expected)
+
+
+def test_csv_ground_truth_several_matches_per_query(tmp_path: Path):
+    path = write_csv(tmp_path, "q1.jpg,d1.jpg\nq1.jpg,d2.jpg\n")
+    gt = csv_ground_truth(path, [Path("/x") / q for q in QUERIES], DATABASE)  # paths work too
+    np.testing.assert_array_equal(gt[0], [True, True])
+    assert not gt[1:].any()
+
+
+def test_csv_unknown_filename_names_file_and_line(tmp_path: Path):
+    path = write_csv(tmp_path, "query,database\nq1.jpg,d1.jpg\nq9.jpg,d1.jpg\n")
+    with pytest.raises(ValueError, match=r"gt\.csv, line 3: unknown query filename 'q9\.jpg'"):
+        csv_ground_truth(path, QUERIES, DATABASE)
+
+
+def test_csv_unknown_database_filename(tmp_path: Path):
+    path = write_csv(tmp_path, "q1.jpg,d7.jpg\n")
+    with pytest.raises(ValueError, match="line 1: unknown database filename 'd7.jpg'"):
+        csv_ground_truth(path, QUERIES, DATABASE)
+
+
+@pytest.mark.parametrize("bad_row", ["q1.jpg", "q1.jpg,d1.jpg,d2.jpg", "q1.jpg,"])
+def test_csv_malformed_row_names_line(tmp_path: Path, bad_row: str):
+    path = write_csv(tmp_path, f"q1.jpg,d1.jpg\n{bad_row}\n")
+    with pytest.raises(ValueError, match="line 2: expected 'query_filename,database_filename'"):
+        csv_ground_truth(path, QUERIES, DATABASE)
+
+
+def test_csv_header_only_allowed_first(tmp_path: Path):
+    path = write_csv(tmp_path, "q1.jpg,d1.jpg\nquery,database\n")
+    with pytest.raises(ValueError, match="line 2"):
+        csv_ground_truth(path, QUERIES, DATABASE)
+
+
+# ----------------------------------------------------------------------------------------------
+# list_images and folders()
+
+
+def test_list_images_filters_and_sorts_naturally(tmp_path: Path):
+    for name in ["10.jpg", "2.PNG", "1.jpeg", "3.tif", "4.webp"]:
+        write_image(tmp_path / name)
+    (tmp_path / "notes.txt").write_text("not an image")
+    (tmp_path / "._2.jpg").write_bytes(b"macOS metadata")
+    (tmp_path / "sub.jpg").mkdir()
+    assert [p.name for p in list_images(tmp_path)] == ["1.jpeg", "2.PNG", "3.tif", "4.webp",
+                                                        "10.jpg"]
+
+
+def test_list_images_missing_folder_names_it(tmp_path: Path):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        list_images(missing)
+
+
+def test_folders_with_tolerance(tmp_path: Path):
+    for i in range(4):
+        write_image(tmp_path / "db" / f"{i}.png", value=10 * i)
+    for i in range(3):
+        write_image(tmp_path / "q" / f"{i}.png", value=10 * i)
+    dataset = folders(tmp_path / "db", tmp_path / "q", tolerance=1)
+    assert [p.name for p in dataset.database] == ["0.png", "1.png", "2.png", "3.png"]
+    assert [p.name for p in dataset.queries] == ["0.png", "1.png", "2.png"]
+    np.testing.assert_array_equal(dataset.ground_truth, tolerance_ground_truth(3, 4, 1))
+    assert dataset.tolerance == 1 and dataset.pair == "db:q"
+
+
+def test_folders_with_csv(tmp_path: Path):
+    write_image(tmp_path / "db" / "a.jpg")
+    write_image(tmp_path / "db" / "b.jpg")
+    write_image(tmp_path / "q" / "x.jpg")
+    csv_path = write_csv(tmp_path, "query,database\nx.jpg,b.jpg\n")
+    dataset = folders(tmp_path / "db", tmp_path / "q", ground_truth_csv=csv_path, name="mine")
+    assert dataset.name == "mine" and dataset.tolerance is None
+    np.testing.assert_array_equal(dataset.ground_truth, [[False, True]])
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"tolerance": 1, "ground_truth_csv": "gt.csv"}])
+def test_folders_needs_exactly_one_ground_truth_source(tmp_path: Path, kwargs):
+    with pytest.raises(ValueError, match="exactly one"):
+        folders(tmp_path, tmp_path, **kwargs)
+
+
+def test_folders_rejects_empty_folder(tmp_path: Path):
+    (tmp_path / "db").mkdir()
+    write_image(tmp_path / "q" / "0.jpg")
+    with pytest.raises(ValueError, match="holds no images"):
+        folders(tmp_path / "db", tmp_path / "q", tolerance=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# data_root
+
+
+def test_data_root_precedence(monkeypatch, tmp_path: Path):
+    assert data_root(tmp_path / "explicit") == tmp_path / "explicit"
+    assert data_root() == tmp_path / "xdg-cache" / "landmarks"
+    monkeypatch.setenv(ds.ENV_DATA_ROOT, str(tmp_path / "from-env"))
+    assert data_root() == tmp_path / "from-env"
+    assert data_root(tmp_path / "explicit") == tmp_path / "explicit"
+
+
+def test_data_root_defaults_to_home_cache(monkeypatch, tmp_path: Path):
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert data_root() == tmp_path / "home" / ".cache" / "landmarks"
+
+
+# ----------------------------------------------------------------------------------------------
+# gardens_point_mini
+
+
+@pytest.mark.skipif(not REAL_GP_MINI.is_dir(),
+                    reason=f"the bundled gardens_point_mini data is not at {REAL_GP_MINI}")
+def test_gardens_point_mini_real_data():
+    dataset = gardens_point_mini()  # found through the repository's sibling shared/ folder
+    assert dataset.name == "gardens_point_mini"
+    assert dataset.tolerance == 0
+    assert [p.name for p in dataset.database] == [f"{i}.jpg" for i in range(10)]
+    assert all(p.parent.name == "night" for p in dataset.database)
+    assert all(p.parent.name == "day" for p in dataset.queries)
+    np.testing.assert_array_equal(dataset.ground_truth, np.eye(10, dtype=bool))
+
+
+def make_mini(root: Path, count: int = 3) -> Path:
+    for i in range(count):
+        write_image(root / "night" / f"{i}.jpg")
+        write_image(root / "day" / f"{i}.jpg")
+    return root
+
+
+def test_gardens_point_mini_from_argument_env_and_data_root(monkeypatch, tmp_path: Path):
+    explicit = make_mini(tmp_path / "explicit", 2)
+    assert len(gardens_point_mini(explicit).queries) == 2
+    monkeypatch.setenv(ds.ENV_GP_MINI, str(make_mini(tmp_path / "env", 3)))
+    assert len(gardens_point_mini().queries) == 3
+    monkeypatch.delenv(ds.ENV_GP_MINI)
+    monkeypatch.setenv(ds.ENV_DATA_ROOT, str(tmp_path / "root"))
+    make_mini(tmp_path / "root" / "gardens_point_mini", 4)
+    assert len(gardens_point_mini().queries) == 4
+
+
+def test_gardens_point_mini_missing_lists_where_it_looked(monkeypatch, tmp_path: Path):
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
+    with pytest.raises(FileNotFoundError) as info:
+        gardens_point_mini()
+    message = str(info.value)
+    assert str(tmp_path / "xdg-cache" / "landmarks" / "gardens_point_mini") in message
+    assert str(tmp_path / "shared" / "data" / "gardens_point_mini") in message
+    assert ds.ENV_GP_MINI in message
+
+
+# ----------------------------------------------------------------------------------------------
+# gardens_point
+
+
+def test_gardens_point_from_local_layout(tmp_path: Path):
+    make_gp_layout(tmp_path / "root" / "GardensPoint", count=5)
+    dataset = gardens_point(tmp_path / "root", download=False)
+    assert dataset.name == "gardens_point"
+    assert dataset.pair == "day_left:night_right" and dataset.tolerance == 2
+    assert all(p.parent.name == "day_left" for p in dataset.database)
+    assert all(p.parent.name == "night_right" for p in dataset.queries)
+    assert [p.name for p in dataset.queries] == [f"Image{i:03d}.jpg" for i in range(5)]
+    np.testing.assert_array_equal(dataset.ground_truth, tolerance_ground_truth(5, 5, 2))
+
+
+def test_gardens_point_folders_directly_under_root_and_other_pair(tmp_path: Path):
+    make_gp_layout(tmp_path / "root", count=3)
+    dataset = gardens_point(tmp_path / "root", pair="night_right:day_right", tolerance=0,
+                            download=False)
+    assert all(p.parent.name == "night_right" for p in dataset.database)
+    assert all(p.parent.name == "day_right" for p in dataset.queries)
+    np.testing.assert_array_equal(dataset.ground_truth, np.eye(3, dtype=bool))
+
+
+def test_gardens_point_nested_archive_folder(tmp_path: Path):
+    make_gp_layout(tmp_path / "root" / "GardensPoint" / "GardensPointWalking", count=2)
+    assert len(gardens_point(tmp_path / "root", download=False).database) == 2
+
+
+def test_gardens_point_unequal_traversals_is_an_error(tmp_path: Path):
+    make_gp_layout(tmp_path / "root", count=3, counts={"night_right": 2})
+    with pytest.raises(ValueError, match="equally many"):
+        gardens_point(tmp_path / "root", download=False)
+
+
+@pytest.mark.parametrize("pair", ["day_left", "day_left:night_left", "a:b:c", "DAY_LEFT:day_right"])
+def test_bad_pair_lists_accepted_values(tmp_path: Path, pair: str):
+    with pytest.raises(ValueError) as info:
+        gardens_point(tmp_path, pair=pair, download=False)
+    for name in ds.GP_TRAVERSALS:
+        assert name in str(info.value)
+
+
+def assert_clear_offline_message(message: str, root: Path):
+    assert str(root / "GardensPoint") in message
+    assert "--data-root" in message and ds.ENV_DATA_ROOT in message
+    assert "gardens_point_mini" in message
+
+
+def test_absent_with_download_false_gives_one_clear_message(tmp_path: Path):
+    root = tmp_path / "empty-root"
+    with pytest.raises(DownloadError) as info:
+        gardens_point(root, download=False)
+    assert_clear_offline_message(str(info.value), root)
+    assert info.value.__cause__ is None and info.value.__context__ is None  # no chained noise
+    assert not root.exists()  # nothing created when nothing can be fetched
+
+
+def test_env_var_vetoes_download(monkeypatch, tmp_path: Path):
+    def fail(*args, **kwargs):
+        raise AssertionError("must not download")
+    monkeypatch.setattr(ds, "download", fail)
+    monkeypatch.setenv(ds.ENV_NO_DOWNLOAD, "1")
+    with pytest.raises(DownloadError, match=ds.ENV_NO_DOWNLOAD):
+        gardens_point(tmp_path / "root")
+
+
+def test_offline_download_failure_gives_one_clear_message(tmp_path: Path):
+    root = tmp_path / "root"
+    with pytest.raises(DownloadError) as info:
+        gardens_point(root)  # GP_URLS points at a closed local port
+    message = str(info.value)
+    assert_clear_offline_message(message, root)
+    assert UNREACHABLE in message and "offline" in message
+    assert info.value.__suppress_context__  # the urllib traceback is summarised, not chained
+    assert not (root / ds.GP_ARCHIVE_NAME).exists()
+
+
+def make_gp_zip(path: Path, count: int, scratch: Path, top: str = "GardensPoint_Walking") -> Path:
+    layout = make_gp_layout(scratch / "layout-src", count)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(path, "w") as zf:
+        for image in sorted(layout.rglob("*.jpg")):
+            zf.write(image, f"{top}/{image.relative_to(layout)}")
+    return path
+
+
+def test_download_extract_and_verify(monkeypatch, tmp_path: Path):
+    archive = make_gp_zip(tmp_path / "src" / "gp.zip", 3, tmp_path)
+    monkeypatch.setattr(ds, "GP_URLS", (UNREACHABLE, archive.as_uri()))
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 3)
+    root = tmp_path / "root"
+    dataset = gardens_point(root)
+    assert (root / "GardensPoint" / "day_left" / "Image000.jpg").is_file()
+    assert dataset.database[0].is_relative_to(root / "GardensPoint")
+    assert len(dataset.queries) == 3
+    assert sorted(p.name for p in root.iterdir()) == ["GardensPoint"]  # archive and staging gone
+    monkeypatch.setattr(ds, "GP_URLS", (UNREACHABLE,))
+    assert len(gardens_point(root, download=False).database) == 3  # second run: offline
+
+
+def test_downloaded_archive_with_wrong_layout_is_rejected_and_deleted(monkeypatch, tmp_path: Path):
+    archive = make_gp_zip(tmp_path / "src" / "gp.zip", 2, tmp_path)
+    monkeypatch.setattr(ds, "GP_URLS", (archive.as_uri(),))  # 2 per traversal, 200 expected
+    root = tmp_path / "root"
+    with pytest.raises(DownloadError, match="expected 200 images per traversal"):
+        gardens_point(root)
+    assert list(root.iterdir()) == []
+
+
+def test_hand_placed_archive_is_used_without_network(tmp_path: Path, monkeypatch):
+    root = tmp_path / "root"
+    root.mkdir()
+    make_gp_zip(root / ds.GP_ARCHIVE_NAME, 2, tmp_path, top="GardensPoint")
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
+    dataset = gardens_point(root, download=False)
+    assert len(dataset.database) == 2

@@ -1,0 +1,325 @@
+"""Tests for landmarks.download: everything is local (file:// URLs, a server on 127.0.0.1)."""
+from __future__ import annotations
+
+import hashlib
+import http.server
+import io
+import stat
+import tarfile
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from landmarks.download import (
+    DownloadError,
+    UnsafeArchiveError,
+    download,
+    partial_path,
+    safe_extract,
+    sha256_file,
+    verify_checksum,
+)
+
+PAYLOAD = b"landmarks test payload\n" * 1000
+UNREACHABLE = "http://127.0.0.1:9/nothing-listens-here.zip"  # port 9 (discard) is closed
+
+
+def sha256_spec(data: bytes) -> str:
+    return "sha256:" + hashlib.sha256(data).hexdigest()
+
+
+def md5_spec(data: bytes) -> str:
+    return "md5:" + hashlib.md5(data).hexdigest()
+
+
+@pytest.fixture
+def source_file(tmp_path: Path) -> Path:
+    src = tmp_path / "served" / "payload.bin"
+    src.parent.mkdir()
+    src.write_bytes(PAYLOAD)
+    return src
+
+
+@pytest.fixture
+def dest(tmp_path: Path) -> Path:
+    return tmp_path / "downloads" / "payload.bin"
+
+
+# ----------------------------------------------------------------------------------------------
+# a tiny HTTP server in a thread
+
+
+class _Handler(http.server.BaseHTTPRequestHandler):
+    def do_GET(self):  # noqa: N802 (http.server's naming)
+        if self.path == "/payload.bin":
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(PAYLOAD)))
+            self.end_headers()
+            self.wfile.write(PAYLOAD)
+        elif self.path == "/truncated.bin":  # promises more bytes than it sends
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(PAYLOAD) * 2))
+            self.end_headers()
+            self.wfile.write(PAYLOAD)
+        else:
+            self.send_error(404, "not here")
+
+    def log_message(self, *args):  # keep the test output quiet
+        pass
+
+
+@pytest.fixture
+def http_url():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05},
+                              daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+# ----------------------------------------------------------------------------------------------
+# checksums
+
+
+def test_sha256_file_matches_hashlib(source_file: Path):
+    assert sha256_file(source_file) == hashlib.sha256(PAYLOAD).hexdigest()
+
+
+def test_verify_checksum_accepts_sha256_and_md5(source_file: Path):
+    verify_checksum(source_file, sha256_spec(PAYLOAD))
+    verify_checksum(source_file, md5_spec(PAYLOAD).upper().replace("MD5", "md5"))
+
+
+def test_verify_checksum_mismatch_names_file_expected_and_actual(source_file: Path):
+    wrong = "0" * 64
+    with pytest.raises(DownloadError) as info:
+        verify_checksum(source_file, "sha256:" + wrong)
+    message = str(info.value)
+    assert str(source_file) in message
+    assert wrong in message
+    assert hashlib.sha256(PAYLOAD).hexdigest() in message
+
+
+@pytest.mark.parametrize("spec", ["abc", "sha1:" + "0" * 40, "sha256:123", "md5:" + "z" * 32])
+def test_malformed_checksum_is_a_value_error(source_file: Path, spec: str):
+    with pytest.raises(ValueError):
+        verify_checksum(source_file, spec)
+
+
+# ----------------------------------------------------------------------------------------------
+# download
+
+
+def test_download_file_url_with_correct_checksum(source_file: Path, dest: Path):
+    result = download(source_file.as_uri(), dest, sha256_spec(PAYLOAD), progress=False)
+    assert result == dest
+    assert dest.read_bytes() == PAYLOAD
+    assert not partial_path(dest).exists()
+
+
+def test_download_with_md5_and_progress_bar(source_file: Path, dest: Path):
+    download(source_file.as_uri(), dest, md5_spec(PAYLOAD), progress=True)
+    assert dest.read_bytes() == PAYLOAD
+
+
+def test_checksum_mismatch_leaves_no_dest_and_no_part(source_file: Path, dest: Path):
+    with pytest.raises(DownloadError) as info:
+        download(source_file.as_uri(), dest, "sha256:" + "0" * 64, progress=False)
+    assert not dest.exists()
+    assert not partial_path(dest).exists()
+    message = str(info.value)
+    assert "checksum mismatch" in message
+    assert str(dest) in message  # where to put the file by hand
+
+
+def test_garbage_part_file_is_not_trusted(source_file: Path, dest: Path):
+    dest.parent.mkdir(parents=True)
+    partial_path(dest).write_bytes(b"garbage from an interrupted run")
+    download(source_file.as_uri(), dest, None, progress=False)
+    assert dest.read_bytes() == PAYLOAD
+    assert not partial_path(dest).exists()
+
+
+def test_part_file_alone_is_never_taken_for_a_complete_download(dest: Path):
+    dest.parent.mkdir(parents=True)
+    partial_path(dest).write_bytes(PAYLOAD)  # even with the right bytes
+    with pytest.raises(DownloadError):
+        download(UNREACHABLE, dest, sha256_spec(PAYLOAD), progress=False, timeout=5)
+    assert not dest.exists()
+    assert not partial_path(dest).exists()
+
+
+def test_existing_dest_with_right_checksum_is_returned_without_network(dest: Path):
+    dest.parent.mkdir(parents=True)
+    dest.write_bytes(PAYLOAD)
+    assert download(UNREACHABLE, dest, sha256_spec(PAYLOAD), progress=False) == dest
+    assert dest.read_bytes() == PAYLOAD
+
+
+def test_existing_dest_with_wrong_checksum_is_fetched_again(source_file: Path, dest: Path):
+    dest.parent.mkdir(parents=True)
+    dest.write_bytes(b"stale")
+    download(source_file.as_uri(), dest, sha256_spec(PAYLOAD), progress=False)
+    assert dest.read_bytes() == PAYLOAD
+
+
+def test_unreachable_url_fails_quickly_with_offline_message(dest: Path):
+    start = time.monotonic()
+    with pytest.raises(DownloadError) as info:
+        download(UNREACHABLE, dest, None, progress=False, timeout=5)
+    assert time.monotonic() - start < 5
+    message = str(info.value)
+    assert UNREACHABLE in message
+    assert "offline" in message
+    assert str(dest) in message
+    assert not dest.exists() and not partial_path(dest).exists()
+
+
+def test_mirrors_are_tried_in_turn(source_file: Path, dest: Path, tmp_path: Path):
+    missing = (tmp_path / "no-such-file.bin").as_uri()
+    download([UNREACHABLE, missing, source_file.as_uri()], dest, sha256_spec(PAYLOAD),
+             progress=False, timeout=5)
+    assert dest.read_bytes() == PAYLOAD
+
+
+def test_all_mirrors_failing_lists_each(dest: Path, tmp_path: Path):
+    missing = (tmp_path / "no-such-file.bin").as_uri()
+    with pytest.raises(DownloadError) as info:
+        download([UNREACHABLE, missing], dest, None, progress=False, timeout=5)
+    assert UNREACHABLE in str(info.value) and missing in str(info.value)
+
+
+def test_download_over_http(http_url: str, dest: Path):
+    download(f"{http_url}/payload.bin", dest, sha256_spec(PAYLOAD), progress=False)
+    assert dest.read_bytes() == PAYLOAD
+
+
+def test_http_404_is_a_download_error(http_url: str, dest: Path):
+    with pytest.raises(DownloadError, match="404"):
+        download(f"{http_url}/missing.bin", dest, None, progress=False)
+    assert not dest.exists() and not partial_path(dest).exists()
+
+
+def test_truncated_http_body_is_a_download_error(http_url: str, dest: Path):
+    with pytest.raises(DownloadError):
+        download(f"{http_url}/truncated.bin", dest, None, progress=False, timeout=5)
+    assert not dest.exists() and not partial_path(dest).exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# safe_extract: archives crafted in tmp_path
+
+
+def make_zip(path: Path, members: dict[str, bytes]) -> Path:
+    with zipfile.ZipFile(path, "w") as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return path
+
+
+def add_tar_file(tf: tarfile.TarFile, name: str, data: bytes) -> None:
+    info = tarfile.TarInfo(name)
+    info.size = len(data)
+    tf.addfile(info, io.BytesIO(data))
+
+
+def add_tar_special(tf: tarfile.TarFile, name: str, kind: bytes, linkname: str = "") -> None:
+    info = tarfile.TarInfo(name)
+    info.type = kind
+    info.linkname = linkname
+    tf.addfile(info)
+
+
+def test_good_zip_is_extracted(tmp_path: Path):
+    archive = make_zip(tmp_path / "good.zip", {"top/a.txt": b"a", "top/sub/b.txt": b"b",
+                                                "c.txt": b"c"})
+    out = tmp_path / "out"
+    files = safe_extract(archive, out)
+    assert sorted(files) == sorted([out / "top" / "a.txt", out / "top" / "sub" / "b.txt",
+                                    out / "c.txt"])
+    assert (out / "top" / "sub" / "b.txt").read_bytes() == b"b"
+    assert sorted(p.name for p in out.iterdir()) == ["c.txt", "top"]  # no staging folder left
+
+
+def test_good_tar_gz_is_extracted(tmp_path: Path):
+    archive = tmp_path / "good.tar.gz"
+    with tarfile.open(archive, "w:gz") as tf:
+        add_tar_file(tf, "./data/x.bin", b"xyz")
+    files = safe_extract(archive, tmp_path / "out")
+    assert files == [tmp_path / "out" / "data" / "x.bin"]
+    assert files[0].read_bytes() == b"xyz"
+
+
+@pytest.mark.parametrize("bad_name", ["../evil.txt", "ok/../../evil.txt", "/abs/evil.txt",
+                                      "..\\evil.txt"])
+def test_zip_escaping_paths_are_rejected(tmp_path: Path, bad_name: str):
+    archive = make_zip(tmp_path / "bad.zip", {"fine.txt": b"fine", bad_name: b"evil"})
+    out = tmp_path / "deep" / "out"
+    with pytest.raises(UnsafeArchiveError) as info:
+        safe_extract(archive, out)
+    assert isinstance(info.value, ValueError) and isinstance(info.value, DownloadError)
+    assert list(out.iterdir()) == []  # not even the good member
+    assert not list(tmp_path.rglob("evil.txt"))
+
+
+def test_zip_symlink_is_rejected(tmp_path: Path):
+    archive = tmp_path / "link.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        info = zipfile.ZipInfo("link")
+        info.external_attr = (stat.S_IFLNK | 0o777) << 16
+        zf.writestr(info, "/etc/passwd")
+    with pytest.raises(UnsafeArchiveError, match="symbolic link"):
+        safe_extract(archive, tmp_path / "out")
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+@pytest.mark.parametrize("kind,linkname,expected", [
+    (tarfile.SYMTYPE, "/etc/passwd", "symbolic link"),
+    (tarfile.LNKTYPE, "data/a.txt", "hard link"),
+    (tarfile.CHRTYPE, "", "device"),
+    (tarfile.FIFOTYPE, "", "FIFO"),
+])
+def test_tar_links_and_devices_are_rejected(tmp_path: Path, kind: bytes, linkname: str,
+                                            expected: str):
+    archive = tmp_path / "bad.tar"
+    with tarfile.open(archive, "w") as tf:
+        add_tar_file(tf, "data/a.txt", b"a")  # a good member first: it must not be extracted
+        add_tar_special(tf, "data/special", kind, linkname)
+    out = tmp_path / "out"
+    with pytest.raises(UnsafeArchiveError, match=expected):
+        safe_extract(archive, out)
+    assert list(out.iterdir()) == []
+
+
+def test_tar_absolute_path_is_rejected(tmp_path: Path):
+    archive = tmp_path / "abs.tar"
+    with tarfile.open(archive, "w") as tf:
+        add_tar_file(tf, "/tmp/evil.txt", b"evil")
+    with pytest.raises(UnsafeArchiveError, match="absolute"):
+        safe_extract(archive, tmp_path / "out")
+
+
+def test_existing_entries_are_not_overwritten(tmp_path: Path):
+    archive = make_zip(tmp_path / "good.zip", {"top/a.txt": b"new"})
+    out = tmp_path / "out"
+    (out / "top").mkdir(parents=True)
+    (out / "top" / "a.txt").write_bytes(b"old")
+    with pytest.raises(DownloadError, match="already exist"):
+        safe_extract(archive, out)
+    assert (out / "top" / "a.txt").read_bytes() == b"old"
+    assert sorted(p.name for p in out.iterdir()) == ["top"]
+
+
+def test_not_an_archive_is_a_download_error(tmp_path: Path):
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"this is an HTML error page, not a zip")
+    with pytest.raises(DownloadError, match="not a zip or tar"):
+        safe_extract(junk, tmp_path / "out")
+    assert list((tmp_path / "out").iterdir()) == []
