@@ -66,6 +66,7 @@ class PixelsMethod:
 
     def __init__(self, width: int = PIXELS_WIDTH, height: int = PIXELS_HEIGHT, patch: int = PIXELS_PATCH):
         self.width, self.height, self.patch = width, height, patch
+        self.cache_params = {"width": width, "height": height, "patch": patch}  # descriptor-cache key
 
     def describe_one(self, image: np.ndarray, name: str = "image") -> np.ndarray:
         gray = to_gray(image, name)
@@ -98,11 +99,17 @@ def _l2_rows(x: np.ndarray) -> np.ndarray:
 
 
 class HogMethod:
-    """calc_core's 3,648-D HOG (same preprocessing as CALC), cosine similarity."""
+    """calc_core's 3,648-D HOG (same preprocessing as CALC), cosine similarity.
+
+    ``name`` is "hog" either way (the method's name in eval.methods); ``cache_params`` tells the
+    equalised and plain variants apart.
+    """
+
+    name = "hog"
 
     def __init__(self, equalize: bool = False):
         self.equalize = bool(equalize)
-        self.name = "hog_eq" if self.equalize else "hog"
+        self.cache_params = {"equalize": self.equalize}
 
     def describe(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """(N, 3648) float32, L2-normalised (an all-zero HOG stays zero)."""
@@ -197,6 +204,7 @@ class BowMethod:
         self.vocabulary = default_vocabulary() if vocabulary is None else vocabulary
         self.nfeatures = int(nfeatures)
         self._orb = make_orb(self.nfeatures)
+        self.cache_params = {"nfeatures": self.nfeatures, "vocabulary": self.vocabulary.fingerprint}
 
     @property
     def n_words(self) -> int:

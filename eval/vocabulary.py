@@ -30,6 +30,7 @@ CLI (the recipe): ``python -m eval.vocabulary [--train-dir DIR] [--out FILE]``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -202,6 +203,14 @@ class Vocabulary:
     @property
     def n_nodes(self) -> int:
         return int(self.centres.shape[0])
+
+    @property
+    def fingerprint(self) -> str:
+        """Short content hash of the tree and weights (e.g. for descriptor-cache keys)."""
+        h = hashlib.sha1()
+        for a in (self.centres, self.children, self.word_of_node, self.idf):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:16]
 
     def transform(self, descriptors: np.ndarray) -> np.ndarray:
         """Word id (int64, (n,)) of each uint8 (n, 32) descriptor: descend to the nearest child per level.

@@ -112,7 +112,7 @@ def test_pixels_self_score_is_row_max():
 @pytest.mark.parametrize("equalize", [False, True])
 def test_hog_cosine_of_identical_images_is_one(equalize):
     m = HogMethod(equalize=equalize)
-    assert m.name == ("hog_eq" if equalize else "hog")
+    assert m.name == "hog" and m.cache_params == {"equalize": equalize}
     imgs = [synthetic_image(s) for s in range(3)]
     desc = m.describe(imgs)
     assert desc.shape == (3, 3648)
@@ -196,6 +196,7 @@ def test_vocabulary_save_load_round_trip(tiny_vocab, tmp_path):
     for f in ("centres", "children", "word_of_node", "idf"):
         np.testing.assert_array_equal(getattr(loaded, f), getattr(tiny_vocab, f))
     assert (loaded.branching, loaded.depth, loaded.params) == (4, 3, tiny_vocab.params)
+    assert loaded.fingerprint == tiny_vocab.fingerprint
     desc = vocab_mod.orb_descriptors(synthetic_image(7))
     np.testing.assert_array_equal(loaded.transform(desc), tiny_vocab.transform(desc))
 

@@ -1,0 +1,109 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from calc_core.config import ConfigError, from_dict
+from calc_core.data import sample_batch, split_images
+from calc_core.model import CalcAutoencoder, init_weights
+from calc_core.train import TrainConfig, info_nce, reconstruction_loss, train
+
+
+def _photos(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        img = np.zeros((240, 320), np.uint8)
+        for _ in range(12):  # a few random rectangles: structure HOG can see
+            x, y = rng.integers(0, 300), rng.integers(0, 220)
+            img[y:y + rng.integers(10, 60), x:x + rng.integers(10, 80)] = rng.integers(50, 255)
+        out.append(img)
+    return out
+
+
+def test_batch_shapes_and_ranges():
+    b = sample_batch(_photos(), 4, np.random.default_rng(0), equalize=True, min_scale=0.5, flip=True,
+                     photometric=0.5, noise_sigma=0.02, other_photometric=0.5)
+    assert b.inputs.shape == (4, 1, 120, 160) and b.others.shape == (4, 1, 120, 160)
+    assert b.targets.shape == (4, 3648) and b.targets.dtype == np.float32
+    assert 0 <= b.inputs.min() and b.inputs.max() <= 1
+
+
+@pytest.mark.parametrize("contrastive", [0.0, 1.0])
+def test_a_few_steps_reduce_the_loss_on_a_fixed_batch(contrastive):
+    torch.manual_seed(0)
+    b = sample_batch(_photos(), 8, np.random.default_rng(0), equalize=True, min_scale=1.0, flip=False,
+                     photometric=0.0, noise_sigma=0.0)
+    model = CalcAutoencoder()
+    init_weights(model, 0)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    x, y, o = map(torch.from_numpy, (b.inputs, b.targets, b.others))
+
+    def loss_fn():
+        z, pred = model(x)
+        loss = reconstruction_loss(pred, y)
+        if contrastive:
+            loss = loss + contrastive * info_nce(z, model.encoder(o), 0.1)
+        return loss
+
+    first = float(loss_fn())
+    for _ in range(15):
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+    assert float(loss_fn()) < 0.8 * first
+
+
+def test_info_nce_is_low_for_matching_views_and_high_for_shuffled():
+    z = torch.nn.functional.normalize(torch.randn(16, 32), dim=1)
+    assert float(info_nce(z, z, 0.1)) < float(info_nce(z, z.roll(1, 0), 0.1))
+
+
+def test_reconstruction_loss_is_half_sum_of_squares():
+    pred, target = torch.zeros(2, 3), torch.tensor([[1.0, 2.0, 0.0], [0.0, 0.0, 2.0]])
+    assert float(reconstruction_loss(pred, target)) == pytest.approx(0.5 * (5 + 4) / 2)
+
+
+def test_held_out_split_is_stable_and_disjoint(tmp_path):
+    import cv2
+    for k in range(40):
+        cv2.imwrite(str(tmp_path / f"{k}.png"), np.zeros((4, 4), np.uint8))
+    train1, held1 = split_images(tmp_path, 0.25)
+    train2, held2 = split_images(tmp_path, 0.25)
+    assert held1 == held2 and not set(train1) & set(held1) and len(train1) + len(held1) == 40
+    assert 0 < len(held1) < 40
+
+
+def test_config_rejects_unknown_and_mistyped_options():
+    with pytest.raises(ConfigError, match="unknown option.*learning_rate"):
+        from_dict(TrainConfig, {"learning_rate": 1e-3})
+    with pytest.raises(ConfigError, match="'optimizer'.*one of 'adam', 'sgd'"):
+        from_dict(TrainConfig, {"optimizer": "rmsprop"})
+    with pytest.raises(ConfigError, match="'batch_size'"):
+        from_dict(TrainConfig, {"batch_size": "big"})
+    with pytest.raises(ConfigError, match="min_scale"):
+        from_dict(TrainConfig, {"min_scale": 0})
+
+
+def test_tiny_training_run_checkpoints_and_resumes(tmp_path):
+    import cv2
+    data = tmp_path / "photos"
+    data.mkdir()
+    for k, img in enumerate(_photos(30, seed=1)):
+        cv2.imwrite(str(data / f"{k}.png"), img)
+    cfg = TrainConfig(data_dir=str(data), out_dir=str(tmp_path / "run"), held_out_fraction=0.2, check_size=5,
+                      batch_size=4, max_steps=3, eval_every=2, checkpoint_every=2, log_every=1,
+                      target_norm="standard", contrastive_weight=0.5, photometric=0.5)
+    meta = train(cfg, progress=False)
+    assert meta["steps"] == 3
+    assert (tmp_path / "run" / "calc_encoder.pt").exists()
+    from dataclasses import replace
+    meta2 = train(replace(cfg, max_steps=5), resume=True, progress=False)
+    assert meta2["steps"] == 5
+    lines = [json.loads(l) for l in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+    assert any("check" in l for l in lines) and lines[-1]["final"]["steps"] == 5
+    from calc_core import CalcEncoder
+    enc = CalcEncoder.from_file(tmp_path / "run" / "calc_encoder.pt")
+    assert enc.meta["steps"] == 5
