@@ -63,12 +63,17 @@ class MatchConfig:
     normalization: Literal["sqrt", "query", "none"] = "sqrt"  # 1/sqrt(na nb), 1/na, or raw sum
     fusion_weight: float = 0.5       # method "fusion": w * landmarks + (1 - w) * holistic
     min_landmarks: int = 5           # fewer proposals than this -> holistic fallback
+    # two-stage query for large maps: landmark-score only the top `shortlist` images by holistic
+    # cosine (0 = always exhaustive). Databases up to this size are scored exhaustively anyway.
+    shortlist: int = 100
 
     def validate(self) -> None:
         if not 0 <= self.fusion_weight <= 1:
             raise ValueError("option 'fusion_weight' must be in [0, 1]")
         if self.min_landmarks < 0:
             raise ValueError("option 'min_landmarks' must be >= 0")
+        if self.shortlist < 0:
+            raise ValueError("option 'shortlist' must be >= 0 (0 = exhaustive)")
 
 
 @dataclass

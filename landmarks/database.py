@@ -73,6 +73,8 @@ class _Snapshot:
     landmarks: np.ndarray
     sizes: np.ndarray
     counts: np.ndarray
+    boxes: np.ndarray        # these two only for save(): taken with the rest, so all arrays agree
+    image_size: np.ndarray
 
 
 class PlaceDatabase:
@@ -154,7 +156,7 @@ class PlaceDatabase:
         with self._lock:
             n = self._n
             return _Snapshot(n, self._keys[:n], self._holistic[:n], self._landmarks[:n], self._sizes[:n],
-                             self._counts[:n])
+                             self._counts[:n], self._boxes[:n], self._image_size[:n])
 
     # -- querying ---------------------------------------------------------------------------
     def scores(self, query: ImageDescription, method: Method | None = None
@@ -175,12 +177,21 @@ class PlaceDatabase:
         n_mutual = np.zeros(snap.n, np.int64)
         if method == "holistic" or query.n_landmarks < max(cfg.min_landmarks, 1) or snap.n == 0:
             return hol, used.astype(str), n_mutual, snap.keys
-        lm, n_mutual = landmark_scores(query.landmarks, query.box_sizes, snap.landmarks, snap.sizes, snap.counts, cfg)
         ok = snap.counts >= max(cfg.min_landmarks, 1)
+        # two-stage for large maps: holistic shortlist, then landmark re-ranking of it only
+        pick = (np.argpartition(-hol, cfg.shortlist - 1)[: cfg.shortlist] if 0 < cfg.shortlist < snap.n
+                else np.arange(snap.n))
+        in_list = np.zeros(snap.n, bool)
+        in_list[pick] = True
+        lm = np.zeros(snap.n)
+        lm[pick], n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, snap.landmarks[pick],
+                                                   snap.sizes[pick], snap.counts[pick], cfg)
         combined = lm if method == "landmarks" else cfg.fusion_weight * lm + (1 - cfg.fusion_weight) * hol
-        scores = np.where(ok, combined, hol)
-        used[ok] = method
-        return scores, used.astype(str), np.where(ok, n_mutual, 0), snap.keys
+        # images outside the shortlist rank below every shortlisted one, in holistic order
+        # (a landmark score is >= 1 - e > -2 and a cosine >= -1, so cosine - 4 is below both)
+        scores = np.where(in_list, np.where(ok, combined, hol), hol - 4.0)
+        used[in_list & ok] = method
+        return scores, used.astype(str), np.where(in_list & ok, n_mutual, 0), snap.keys
 
     def query(self, image, k: int = 5, method: Method | None = None) -> list[Match]:
         """The k best matches, best first. An empty database gives an empty list."""
@@ -212,7 +223,7 @@ class PlaceDatabase:
             "header": np.array(json.dumps(header)),
             "keys": np.array(snap.keys, dtype=np.str_) if n else np.zeros(0, dtype="<U1"),
             "holistic": snap.holistic, "landmarks": snap.landmarks, "sizes": snap.sizes,
-            "boxes": self._boxes[:n], "counts": snap.counts, "image_size": self._image_size[:n],
+            "boxes": snap.boxes, "counts": snap.counts, "image_size": snap.image_size,
         }
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -252,6 +263,8 @@ class PlaceDatabase:
             header = json.loads(str(data["header"]))
         except json.JSONDecodeError:
             raise DatabaseError(f"{path}: corrupt header") from None
+        if not isinstance(header, dict):
+            raise DatabaseError(f"{path}: corrupt header (not a JSON object)")
         if header.get("format") != FORMAT_NAME:
             raise DatabaseError(f"{path}: not a landmarks database (format {header.get('format')!r})")
         if header.get("version") != FORMAT_VERSION:
@@ -260,7 +273,13 @@ class PlaceDatabase:
         if header.get("weights_hash") != recognizer.encoder.weights_hash:
             raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
                                 f"but the recogniser uses {recognizer.encoder.weights_hash}; re-add the images")
-        n = int(header.get("n_images", -1))
+        n = header.get("n_images")
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+            raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
+        kinds = {"keys": "U", "holistic": "f", "landmarks": "f", "sizes": "f", "boxes": "f", "counts": "iu",
+                 "image_size": "iu"}
+        if wrong := [k for k, kind in kinds.items() if data[k].dtype.kind not in kind]:
+            raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong)} (corrupt file)")
         lm = data["landmarks"]
         shapes_ok = (len(data["keys"]) == n and data["holistic"].shape == (n, DESCRIPTOR_DIM)
                      and lm.ndim == 3 and lm.shape[0] == n and lm.shape[2] == DESCRIPTOR_DIM

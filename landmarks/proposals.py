@@ -89,22 +89,36 @@ def _where_to_put(cache: Path) -> str:
             f"LANDMARKS_BING_DIR or [proposals] bing_dir, or copy them to {cache}.")
 
 
+def _c_fflush() -> None:
+    """Flush C stdio buffers, so text printf()ed while fd 1 was redirected goes there, not later."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
+
+
 @contextlib.contextmanager
 def _silence_stdout():
-    """Swallow C-level printf output (BING's timing lines) by redirecting fd 1 briefly."""
+    """Swallow C-level printf output (BING's timing lines) by pointing fd 1 at /dev/null briefly."""
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # e.g. pytest capture without a real fd
+        sys.stdout.flush()
+    except (AttributeError, ValueError):
+        pass
+    _c_fflush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no fd 1 at all (daemonised): nothing to protect
         yield
         return
-    sys.stdout.flush()
-    saved = os.dup(fd)
     try:
         with open(os.devnull, "wb") as devnull:
-            os.dup2(devnull.fileno(), fd)
+            os.dup2(devnull.fileno(), 1)
         yield
     finally:
-        os.dup2(saved, fd)
+        _c_fflush()
+        os.dup2(saved, 1)
         os.close(saved)
 
 

@@ -13,6 +13,7 @@ one similarity matmul over every stored landmark, then per-image maxima along th
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from .config import MatchConfig
 from .match import cosine_similarity, mutual_nearest_neighbours, nearest_neighbours, shape_penalty
@@ -59,35 +60,43 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Scores of one query against B database images at once.
 
-    query_desc (n, D), query_wh (n, 2); db_desc (B, P, D) padded to P landmarks per image,
-    db_wh (B, P, 2), db_counts (B,) how many of the P are real. Returns (B,) float64 scores and
-    (B,) int matched-pair counts, equal to ``pair_score`` image by image.
+    query_desc (n, D), query_wh (n, 2); db_desc (B, P, D) padded to P landmarks per image
+    (float16 or float32), db_wh (B, P, 2), db_counts (B,) how many of the P are real. Returns
+    (B,) float64 scores and (B,) int matched-pair counts, equal to ``pair_score`` image by image.
+
+    The one big product runs in torch at the storage precision (float16 storage stays float16,
+    zero-copy, with float32 accumulation), the per-image maxima in float32 torch ops: numpy would
+    first have to convert the whole float16 database to float32 on every query.
     """
     B, P = db_desc.shape[:2]
     n = len(query_desc)
     if B == 0 or n == 0:
         return np.zeros(B), np.zeros(B, np.int64)
-    flat = db_desc.reshape(B * P, -1)
-    sim = (np.asarray(query_desc, np.float32) @ flat.T.astype(np.float32, copy=False)).reshape(n, B, P)
-    valid = np.arange(P)[None, :] < np.asarray(db_counts)[:, None]           # (B, P)
-    sim = np.where(valid[None], sim, -np.inf)
-    best_j = sim.argmax(axis=2)                                                 # (n, B)
-    best_sim = np.take_along_axis(sim, best_j[:, :, None], axis=2)[:, :, 0]     # (n, B)
-    has_any = valid.any(axis=1)[None, :]                                        # (1, B)
-    matched = np.broadcast_to(has_any, (n, B)).copy()
-    if cfg.cross_check:
-        best_i = sim.argmax(axis=0)                                             # (B, P)
-        back = np.take_along_axis(best_i, best_j.T, axis=1).T                   # (n, B)
-        matched &= back == np.arange(n)[:, None]
-    d = 1.0 - np.where(matched, best_sim, 1.0).astype(np.float64)
-    if cfg.shape_term:
-        wh_j = np.take_along_axis(db_wh, best_j.T[:, :, None], axis=1)          # (B, n, 2)
-        s = shape_penalty(np.asarray(query_wh, np.float32)[None], wh_j).T.astype(np.float64)  # (n, B)
-    else:
-        s = 1.0
-    terms = np.where(matched, 1.0 - d * s, 0.0)
-    scores = terms.sum(axis=0) * normaliser(n, db_counts, cfg.normalization)
-    return scores, matched.sum(axis=0).astype(np.int64)
+    with torch.inference_mode():
+        flat = torch.from_numpy(np.ascontiguousarray(db_desc).reshape(B * P, -1))
+        q = torch.from_numpy(np.asarray(query_desc, np.float32)).to(flat.dtype)
+        sim = (q @ flat.T).float().view(n, B, P)
+        counts = torch.from_numpy(np.asarray(db_counts, np.int64))
+        valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
+        sim = sim.masked_fill(~valid[None], -torch.inf)
+        best_sim, best_j = sim.max(dim=2)                                           # (n, B)
+        matched = (counts > 0)[None, :].expand(n, B).clone()
+        if cfg.cross_check:
+            best_i = sim.argmax(dim=0)                                              # (B, P)
+            back = torch.gather(best_i, 1, best_j.T).T                              # (n, B)
+            matched &= back == torch.arange(n)[:, None]
+        d = 1.0 - torch.where(matched, best_sim, torch.ones(())).double()
+        if cfg.shape_term:
+            wh_db = torch.from_numpy(np.asarray(db_wh, np.float32))                 # (B, P, 2)
+            wh_j = torch.gather(wh_db, 1, best_j.T[:, :, None].expand(B, n, 2))     # (B, n, 2)
+            wh_q = torch.from_numpy(np.asarray(query_wh, np.float32))[None]         # (1, n, 2)
+            rel = (wh_q - wh_j).abs() / torch.maximum(torch.maximum(wh_q, wh_j), torch.tensor(1e-9))
+            s = torch.exp(0.5 * rel.sum(-1)).T.double()                             # (n, B)
+        else:
+            s = 1.0
+        terms = torch.where(matched, 1.0 - d * s, torch.zeros((), dtype=torch.float64))
+        scores = terms.sum(dim=0).numpy() * normaliser(n, db_counts, cfg.normalization)
+        return scores, matched.sum(dim=0).numpy().astype(np.int64)
 
 
 def holistic_scores(query_holistic: np.ndarray, db_holistic: np.ndarray) -> np.ndarray:

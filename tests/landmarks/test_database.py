@@ -1,0 +1,150 @@
+import numpy as np
+import pytest
+
+from calc_core import CalcEncoder
+from landmarks import (DatabaseError, ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig,
+                       calibrate_threshold)
+from landmarks.config import MatchConfig, ProposalConfig
+
+
+def _desc(rng, n, image_size=(640, 480)):
+    lm = rng.random((n, 1064)).astype(np.float32)
+    lm /= np.linalg.norm(lm, axis=1, keepdims=True)
+    x0 = rng.uniform(0, 300, n)
+    y0 = rng.uniform(0, 200, n)
+    boxes = np.stack([x0, y0, x0 + rng.uniform(20, 300, n), y0 + rng.uniform(20, 250, n)], 1).astype(np.float32)
+    h = rng.random(1064).astype(np.float32)
+    return ImageDescription(boxes=boxes, landmarks=lm, holistic=h / np.linalg.norm(h), image_size=image_size)
+
+
+@pytest.fixture
+def recognizer():
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8)),
+                           encoder=CalcEncoder.untrained(0, precision="fp32"))
+
+
+def test_query_ranks_the_same_place_first(recognizer):
+    rng = np.random.default_rng(0)
+    db = PlaceDatabase(recognizer)
+    descs = [_desc(rng, 8) for _ in range(5)]
+    for k, d in enumerate(descs):
+        db.add(f"place{k}", d)
+    assert len(db) == 5 and "place3" in db
+    matches = db.query(descs[3], k=3)
+    assert [m.key for m in matches][0] == "place3"
+    assert matches[0].method == "landmarks" and matches[0].n_mutual == 8
+    assert matches[0].score == pytest.approx(1.0, abs=1e-3)  # float16 storage
+    assert matches[0].score >= matches[1].score >= matches[2].score
+
+
+def test_fallback_to_holistic_when_few_landmarks(recognizer):
+    rng = np.random.default_rng(1)
+    db = PlaceDatabase(recognizer)
+    db.add("rich", _desc(rng, 8))
+    db.add("poor", _desc(rng, 2))
+    q = _desc(rng, 8)
+    used = {m.key: m.method for m in db.query(q, k=2)}
+    assert used == {"rich": "landmarks", "poor": "holistic"}
+    assert all(m.method == "holistic" for m in db.query(_desc(rng, 1), k=2))
+    assert all(m.method == "holistic" for m in db.query(q, k=2, method="holistic"))
+
+
+def test_empty_database_and_duplicate_keys(recognizer):
+    db = PlaceDatabase(recognizer)
+    rng = np.random.default_rng(2)
+    assert db.query(_desc(rng, 5)) == []
+    assert db.relocalise(_desc(rng, 5), 0.0) is None
+    db.add("a", _desc(rng, 5))
+    with pytest.raises(KeyError, match="already"):
+        db.add("a", _desc(rng, 5))
+    with pytest.raises(ValueError, match="k must"):
+        db.query(_desc(rng, 5), k=0)
+
+
+def test_growth_beyond_capacity_and_more_landmarks_than_padding(recognizer):
+    rng = np.random.default_rng(3)
+    db = PlaceDatabase(recognizer)
+    descs = [_desc(rng, 8 if k % 7 else 20) for k in range(40)]
+    for k, d in enumerate(descs):
+        db.add(str(k), d)
+    for k in (0, 7, 39):
+        assert db.query(descs[k], k=1)[0].key == str(k)
+        np.testing.assert_allclose(db.description(str(k)).landmarks, descs[k].landmarks, atol=1e-3)
+
+
+def test_save_load_round_trip(recognizer, tmp_path):
+    rng = np.random.default_rng(4)
+    db = PlaceDatabase(recognizer)
+    descs = [_desc(rng, 3 + k) for k in range(6)]
+    for k, d in enumerate(descs):
+        db.add(f"k{k}", d)
+    db.save(tmp_path / "db.npz")
+    loaded = PlaceDatabase.load(tmp_path / "db.npz", recognizer)
+    assert loaded.keys == db.keys
+    for d in descs:
+        assert [(m.key, m.score, m.method) for m in loaded.query(d, k=6)] == \
+               [(m.key, m.score, m.method) for m in db.query(d, k=6)]
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_load_refuses_other_weights(recognizer, tmp_path):
+    db = PlaceDatabase(recognizer)
+    db.add("a", _desc(np.random.default_rng(5), 4))
+    db.save(tmp_path / "db.npz")
+    other = PlaceRecognizer(recognizer.config, encoder=CalcEncoder.untrained(1))
+    with pytest.raises(DatabaseError, match="db.npz.*weights"):
+        PlaceDatabase.load(tmp_path / "db.npz", other)
+
+
+def test_relocalise_threshold(recognizer):
+    rng = np.random.default_rng(6)
+    db = PlaceDatabase(recognizer)
+    d = _desc(rng, 8)
+    db.add("home", d)
+    assert db.relocalise(d, threshold=0.99).key == "home"
+    assert db.relocalise(_desc(rng, 8), threshold=0.99) is None
+
+
+def test_fusion_mixes_landmark_and_holistic(recognizer):
+    rng = np.random.default_rng(7)
+    db = PlaceDatabase(recognizer)
+    a, q = _desc(rng, 8), _desc(rng, 8)
+    db.add("a", a)
+    lm = db.scores(q, "landmarks")[0][0]
+    hol = db.scores(q, "holistic")[0][0]
+    recognizer.config.matching.fusion_weight = 0.25
+    assert db.scores(q, "fusion")[0][0] == pytest.approx(0.25 * lm + 0.75 * hol)
+    with pytest.raises(ValueError, match="accepted"):
+        db.scores(q, "magic")
+
+
+def test_calibrate_threshold_by_hand():
+    scores = [0.9, 0.8, 0.7, 0.6, 0.5]
+    assert calibrate_threshold(scores, [True, True, False, True, True]) == 0.8
+    assert calibrate_threshold(scores, [True] * 5) == 0.5
+    assert calibrate_threshold(scores, [False, True, True, True, True]) is None
+    # a wrong match tied with a right one at the top: no threshold separates them
+    assert calibrate_threshold([0.9, 0.9, 0.1], [True, False, True]) is None
+    assert calibrate_threshold([], []) is None
+    with pytest.raises(ValueError):
+        calibrate_threshold([0.1, float("nan")], [True, True])
+
+
+def test_two_stage_shortlist_matches_exhaustive_inside_the_list(recognizer):
+    rng = np.random.default_rng(8)
+    db = PlaceDatabase(recognizer)
+    descs = [_desc(rng, 8) for _ in range(30)]
+    for k, d in enumerate(descs):
+        db.add(str(k), d)
+    q = descs[11]
+    recognizer.config.matching.shortlist = 0
+    full = db.scores(q)[0]
+    recognizer.config.matching.shortlist = 5
+    two, used, n_mutual, _ = db.scores(q)
+    hol = db.scores(q, "holistic")[0]
+    listed = np.argsort(-hol)[:5]
+    np.testing.assert_allclose(two[listed], full[listed])
+    others = np.setdiff1d(np.arange(30), listed)
+    assert two[others].max() < two[listed].min()
+    assert (n_mutual[others] == 0).all() and set(used[others]) == {"holistic"}
+    assert db.query(q, k=1)[0].key == "11"

@@ -1,0 +1,98 @@
+import cv2
+import numpy as np
+import pytest
+
+from landmarks.config import ProposalConfig
+from landmarks.crops import crop_landmarks, expand_to_aspect, integer_boxes
+from landmarks.proposals import (BingModelError, BingProposer, filter_boxes, find_bing_dir, grid_boxes, iou_matrix,
+                                 non_maximum_suppression, propose, random_boxes)
+
+
+def test_iou_by_hand():
+    a = np.array([[0, 0, 10, 10]])
+    b = np.array([[5, 0, 15, 10], [20, 20, 30, 30], [0, 0, 10, 10]])
+    np.testing.assert_allclose(iou_matrix(a, b)[0], [50 / 150, 0, 1])
+
+
+def test_nms_keeps_rank_order_and_drops_overlaps():
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [20, 20, 30, 30], [0, 0, 10, 9]], np.float32)
+    assert non_maximum_suppression(boxes, 0.5, 10).tolist() == [0, 2]
+    assert non_maximum_suppression(boxes, 0.5, 1).tolist() == [0]
+    assert non_maximum_suppression(np.zeros((0, 4)), 0.5, 5).tolist() == []
+
+
+def test_filter_boxes_by_size_area_and_aspect():
+    cfg = ProposalConfig(min_side=0.1, max_area=0.5, max_aspect=3)
+    boxes = np.array([[0, 0, 5, 5],        # too small (10 % of 100 = 10 px)
+                      [0, 0, 100, 100],    # too large (area 100 %)
+                      [0, 0, 80, 20],      # aspect 4 > 3
+                      [10, 10, 50, 40]])   # fine
+    assert filter_boxes(boxes, 100, 100, cfg).tolist() == [False, False, False, True]
+
+
+def test_grid_and_random_boxes_stay_inside_and_obey_limits():
+    cfg = ProposalConfig(n_landmarks=30)
+    g = grid_boxes(640, 480, 30)
+    assert len(g) == 30 and (g[:, 2] <= 640).all() and (g[:, 3] <= 480).all()
+    r = random_boxes(640, 480, 30, cfg, np.random.default_rng(0))
+    assert len(r) == 30 and filter_boxes(r, 640, 480, cfg).all()
+    assert (r[:, :2] >= 0).all() and (r[:, 2] <= 640).all() and (r[:, 3] <= 480).all()
+
+
+def test_expand_to_aspect_gives_4_to_3_inside_the_image():
+    out = expand_to_aspect(np.array([[100, 100, 130, 200]]), 640, 480)[0]
+    w, h = out[2] - out[0], out[3] - out[1]
+    assert w / h == pytest.approx(4 / 3) and h == pytest.approx(100)
+    edge = expand_to_aspect(np.array([[0, 0, 10, 90]]), 640, 480)[0]
+    assert edge[0] == 0 and edge[2] == pytest.approx(120)
+
+
+def test_integer_boxes_are_at_least_one_pixel_and_inside():
+    b = integer_boxes(np.array([[-5, -5, 0.2, 0.2], [630, 470, 700, 500]]), 640, 480)
+    assert b.tolist() == [[0, 0, 1, 1], [630, 470, 640, 480]]
+
+
+def test_crops_have_calc_input_shape():
+    gray = np.tile(np.arange(640, dtype=np.uint16) % 256, (480, 1)).astype(np.uint8)
+    crops = crop_landmarks(gray, np.array([[0, 0, 64, 48], [100, 100, 110, 300], [0, 0, 640, 480]]))
+    assert crops.shape == (3, 120, 160) and crops.dtype == np.uint8
+    # a crop of the left edge of a horizontal ramp is darker than the whole image
+    assert crops[0].mean() < crops[2].mean()
+    assert crop_landmarks(gray, np.zeros((0, 4))).shape == (0, 120, 160)
+
+
+def test_bing_on_real_images(bing_dir, mini_dir):
+    bing = BingProposer(bing_dir)
+    img = cv2.imread(str(mini_dir / "day" / "0.jpg"))
+    raw = bing.raw_boxes(img)
+    assert raw.dtype == np.int32 and raw.shape[1] == 4 and len(raw) > 1000  # thousands, rank order
+    cfg = ProposalConfig(n_landmarks=50)
+    boxes = propose(img, cfg, bing)
+    h, w = img.shape[:2]
+    assert 10 <= len(boxes) <= 50
+    assert (boxes[:, 0] >= 0).all() and (boxes[:, 2] <= w + 1e-3).all() and (boxes[:, 3] <= h + 1e-3).all()
+    assert filter_boxes(boxes, w, h, cfg).all()
+    assert iou_matrix(boxes, boxes)[~np.eye(len(boxes), dtype=bool)].max() <= cfg.nms_iou + 1e-6
+    gray = propose(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cfg, bing)  # gray input is made 3-channel
+    assert len(gray) > 0
+
+
+def test_bing_prints_nothing(bing_dir, mini_dir, capfd):
+    bing = BingProposer(bing_dir)
+    bing.raw_boxes(cv2.imread(str(mini_dir / "night" / "0.jpg")))
+    out, _ = capfd.readouterr()
+    assert "Average time" not in out
+
+
+def test_bing_dir_lookup_order(bing_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("LANDMARKS_BING_DIR", str(bing_dir))
+    assert find_bing_dir(None, allow_download=False) == bing_dir
+    with pytest.raises(BingModelError, match="proposals.bing_dir"):
+        find_bing_dir(str(tmp_path), allow_download=False)
+    monkeypatch.setenv("LANDMARKS_BING_DIR", str(tmp_path / "nowhere"))
+    with pytest.raises(BingModelError, match="LANDMARKS_BING_DIR"):
+        find_bing_dir(None, allow_download=False)
+    monkeypatch.delenv("LANDMARKS_BING_DIR")
+    with pytest.raises(BingModelError, match="LANDMARKS_BING_DIR or"):
+        find_bing_dir(None, allow_download=False)

@@ -1,0 +1,784 @@
+"""Fault tests: bad and odd images, zero proposals, safe persistence, concurrency, downloads.
+
+Everything runs on CPU with an untrained encoder (the bundled weights are not needed). Tests that
+run BING skip, saying why, when the model folder is absent.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from calc_core import CalcEncoder
+from landmarks import (DatabaseError, ImageDescription, InvalidImageError, PlaceDatabase, PlaceRecognizer,
+                       ProposalConfig, RecognizerConfig, load_image)
+from landmarks.download import DownloadError, download, partial_path, safe_extract
+from landmarks.images import decode_image
+from landmarks.proposals import BING_MODEL_FILES
+
+REPO = Path(__file__).resolve().parents[2]
+BING_DIR = Path(os.environ.get("LANDMARKS_BING_DIR") or "/work/shared/models/bing")
+HAVE_BING = all((BING_DIR / name).is_file() for name in BING_MODEL_FILES)
+needs_bing = pytest.mark.skipif(not HAVE_BING, reason=f"BING model files not found in {BING_DIR} "
+                                "(set LANDMARKS_BING_DIR to the folder holding ObjNessB2W8*.yml.gz)")
+GP_MINI = Path(os.environ.get("LANDMARKS_GP_MINI") or "/work/shared/data/gardens_point_mini")
+REAL_IMAGE = GP_MINI / "day" / "0.jpg"
+needs_real_image = pytest.mark.skipif(not REAL_IMAGE.is_file(), reason=f"sample image {REAL_IMAGE} not found")
+D = 1064
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers and fixtures
+
+
+@pytest.fixture(scope="module")
+def encoder() -> CalcEncoder:
+    return CalcEncoder.untrained(0)
+
+
+@pytest.fixture(scope="module")
+def bing_rec(encoder) -> PlaceRecognizer:
+    """The real pipeline (BING proposals), kept small so each describe is quick."""
+    if not HAVE_BING:
+        pytest.skip(f"BING model files not found in {BING_DIR}")
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(bing_dir=str(BING_DIR), n_landmarks=10)),
+                           encoder=encoder)
+
+
+@pytest.fixture(scope="module")
+def grid_rec(encoder) -> PlaceRecognizer:
+    """No BING needed: grid proposals. Used where proposals do not matter."""
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=10)),
+                           encoder=encoder)
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float64)
+    return (x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-300)).astype(np.float32)
+
+
+def random_description(rng: np.random.Generator, n: int, size=(640, 480)) -> ImageDescription:
+    xy = rng.uniform(0, 300, (n, 2))
+    wh = rng.uniform(5, 200, (n, 2))
+    return ImageDescription(boxes=np.concatenate([xy, xy + wh], 1).astype(np.float32),
+                            landmarks=unit_rows(np.maximum(rng.normal(size=(n, D)), 0)),
+                            holistic=unit_rows(np.maximum(rng.normal(size=D), 0)), image_size=size)
+
+
+def assert_valid_description(d: ImageDescription, width: int, height: int) -> None:
+    assert d.image_size == (width, height)
+    assert d.landmarks.shape == (d.n_landmarks, D) and d.holistic.shape == (D,)
+    assert np.isfinite(d.landmarks).all() and np.isfinite(d.holistic).all()
+    for norm in [*np.linalg.norm(d.landmarks, axis=1), np.linalg.norm(d.holistic)]:
+        assert norm == pytest.approx(1, abs=1e-4) or norm == 0  # unit, or all zero (never NaN)
+    if d.n_landmarks:
+        b = d.boxes
+        assert (b[:, 0] >= -1e-3).all() and (b[:, 1] >= -1e-3).all()
+        assert (b[:, 2] <= width + 1e-2).all() and (b[:, 3] <= height + 1e-2).all()
+        assert (b[:, 2] > b[:, 0]).all() and (b[:, 3] > b[:, 1]).all()
+
+
+def encoded(ext: str, image: np.ndarray, params=()) -> bytes:
+    ok, buf = cv2.imencode(ext, image, list(params))
+    assert ok
+    return buf.tobytes()
+
+
+def textured(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
+    """A smooth-ish BGR test picture (blurred noise + gradient) that BING finds boxes in."""
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 3)
+    grad = np.linspace(0, 120, w, dtype=np.float32)[None, :, None]
+    return np.clip(noise.astype(np.float32) * 0.8 + grad, 0, 255).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. inputs: unreadable files
+
+
+def _bad_files(tmp: Path) -> dict[str, Path]:
+    jpeg = encoded(".jpg", textured())
+    files = {
+        "text named .jpg": ("notes.jpg", b"these are my holiday notes, not a picture\n"),
+        "JPEG cut in half": ("half.jpg", jpeg[: len(jpeg) // 2]),
+        "JPEG header only": ("header.jpg", jpeg[:20]),
+        "zero bytes": ("empty.png", b""),
+        "random bytes": ("noise.png", bytes(np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8))),
+        "PNG signature then junk": ("junk.png", b"\x89PNG\r\n\x1a\n" + b"\x00" * 64),
+    }
+    out = {}
+    for label, (name, data) in files.items():
+        (tmp / name).write_bytes(data)
+        out[label] = tmp / name
+    (tmp / "folder.jpg").mkdir()
+    out["a directory"] = tmp / "folder.jpg"
+    out["missing file"] = tmp / "does-not-exist.jpg"
+    return out
+
+
+BAD_LABELS = ["text named .jpg", "JPEG cut in half", "JPEG header only", "zero bytes", "random bytes",
+              "PNG signature then junk", "a directory", "missing file"]
+
+
+@pytest.mark.parametrize("label", BAD_LABELS)
+def test_unreadable_file_is_invalid_image_error_naming_the_file(tmp_path: Path, grid_rec, label: str):
+    path = _bad_files(tmp_path)[label]
+    with pytest.raises(InvalidImageError, match=re.escape(str(path))):
+        load_image(path)
+    with pytest.raises(InvalidImageError, match=re.escape(str(path))):
+        grid_rec.describe(path)
+    with pytest.raises(InvalidImageError, match=re.escape(str(path))):
+        grid_rec.describe(str(path))
+
+
+def test_invalid_image_error_is_a_value_error_and_exported():
+    import landmarks
+    from calc_core.preprocess import InvalidImageError as core_error
+
+    assert landmarks.InvalidImageError is core_error and issubclass(core_error, ValueError)
+
+
+def test_describe_many_reports_bad_files_and_keeps_going(tmp_path: Path, grid_rec):
+    bad = _bad_files(tmp_path)
+    good = tmp_path / "good.png"
+    good.write_bytes(encoded(".png", textured(60, 80)))
+    items = [good, bad["JPEG cut in half"], bad["a directory"], good]
+    errors = []
+    out = grid_rec.describe_many(items, on_error=lambda item, exc: errors.append((item, exc)))
+    assert [d is None for d in out] == [False, True, True, False]
+    assert [item for item, _ in errors] == [bad["JPEG cut in half"], bad["a directory"]]
+    assert all(isinstance(exc, InvalidImageError) and str(item) in str(exc) for item, exc in errors)
+    with pytest.raises(InvalidImageError):  # without a handler the first bad file stops the batch
+        grid_rec.describe_many(items)
+
+
+@pytest.mark.parametrize("array,problem", [
+    (np.zeros((0, 10), np.uint8), "empty"),
+    (np.zeros((10, 10, 2), np.uint8), "shape"),
+    (np.zeros((5,), np.uint8), "shape"),
+    (np.zeros((10, 10), np.int32), "dtype"),
+    (np.zeros((10, 10), bool), "dtype"),
+    (np.full((10, 10), np.nan), "NaN"),
+    ([[1, 2], [3, 4]], "numpy array"),
+])
+def test_unusable_arrays_are_invalid_image_errors(grid_rec, array, problem: str):
+    with pytest.raises(InvalidImageError, match=problem):
+        grid_rec.describe(array)
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. inputs: odd but valid images
+
+
+def _palette_png(rgb: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).convert("P", palette=Image.Palette.ADAPTIVE, colors=16).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def _gray_alpha_png(gray: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.dstack([gray, np.full_like(gray, 200)]), mode="LA").save(buf, "PNG")
+    return buf.getvalue()
+
+
+def test_16bit_png_keeps_the_top_8_bits(tmp_path: Path):
+    deep = np.random.default_rng(0).integers(0, 65536, (30, 40, 3), dtype=np.uint16)
+    path = tmp_path / "deep.png"
+    path.write_bytes(encoded(".png", deep))
+    img = load_image(path)
+    assert img.dtype == np.uint8 and img.shape == (30, 40, 3)
+    np.testing.assert_array_equal(img, (deep >> 8).astype(np.uint8))
+
+
+def test_palette_png_arrives_expanded_to_bgr(tmp_path: Path):
+    from PIL import Image
+
+    rgb = cv2.cvtColor(textured(40, 50), cv2.COLOR_BGR2RGB)
+    data = _palette_png(rgb)
+    assert Image.open(io.BytesIO(data)).mode == "P"
+    img = decode_image(data, "palette.png")
+    assert img.dtype == np.uint8 and img.shape == (40, 50, 3)
+    expected = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))[:, :, ::-1]
+    np.testing.assert_array_equal(img, expected)
+
+
+def _odd_images() -> dict[str, tuple[bytes, tuple[int, int]]]:
+    """name -> (encoded file bytes, (width, height))."""
+    base = textured(96, 128)
+    gray = cv2.cvtColor(base, cv2.COLOR_BGR2GRAY)
+    bgra = np.dstack([base, np.full(base.shape[:2], 128, np.uint8)])
+    return {
+        "16bit.png": (encoded(".png", base.astype(np.uint16) * 257), (128, 96)),
+        "16bit-gray.png": (encoded(".png", gray.astype(np.uint16) * 257), (128, 96)),
+        "gray.jpg": (encoded(".jpg", gray), (128, 96)),
+        "gray.png": (encoded(".png", gray), (128, 96)),
+        "bgra.png": (encoded(".png", bgra), (128, 96)),
+        "palette.png": (_palette_png(cv2.cvtColor(base, cv2.COLOR_BGR2RGB)), (128, 96)),
+        "gray-alpha.png": (_gray_alpha_png(gray), (128, 96)),
+        "tiny-8x8.png": (encoded(".png", base[:8, :8]), (8, 8)),
+        "one-pixel.png": (encoded(".png", base[:1, :1]), (1, 1)),
+        "thin-3x400.png": (encoded(".png", base[:3, :]), (128, 3)),
+        "black.png": (encoded(".png", np.zeros_like(base)), (128, 96)),
+        "white.jpg": (encoded(".jpg", np.full_like(base, 255)), (128, 96)),
+    }
+
+
+@needs_bing
+@pytest.mark.parametrize("name", list(_odd_images()))
+def test_odd_valid_images_describe_with_finite_descriptors(tmp_path: Path, bing_rec, name: str):
+    data, (w, h) = _odd_images()[name]
+    path = tmp_path / name
+    path.write_bytes(data)
+    img = load_image(path)
+    assert img.dtype == np.uint8 and img.shape[:2] == (h, w)
+    assert img.ndim == 2 or img.shape[2] in (3, 4)
+    d = bing_rec.describe(path)
+    assert_valid_description(d, w, h)
+    assert d.n_landmarks <= bing_rec.config.proposals.n_landmarks
+
+
+@needs_bing
+def test_saturated_frames_give_finite_scores(bing_rec):
+    """All-black frames encode to all-zero descriptors (ReLU of nothing); scores must stay finite."""
+    black = np.zeros((120, 160, 3), np.uint8)
+    white = np.full((120, 160, 3), 255, np.uint8)
+    d_black, d_white = bing_rec.describe(black), bing_rec.describe(white)
+    for d in (d_black, d_white):
+        assert_valid_description(d, 160, 120)
+    db = PlaceDatabase(bing_rec)
+    db.add("black", d_black)
+    db.add("white", d_white)
+    db.add("texture", bing_rec.describe(textured(120, 160)))
+    for query in (d_black, d_white):
+        for method in ("landmarks", "holistic", "fusion"):
+            scores, used, n_mutual, keys = db.scores(query, method)
+            assert np.isfinite(scores).all(), (method, scores)
+            assert len(db.query(query, k=3, method=method)) == 3
+
+
+@needs_bing
+@needs_real_image
+def test_large_8000x6000_image_describes(tmp_path: Path, bing_rec):
+    big = cv2.resize(cv2.imread(str(REAL_IMAGE)), (8000, 6000), interpolation=cv2.INTER_LINEAR)
+    path = tmp_path / "big.jpg"
+    path.write_bytes(encoded(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 80]))
+    del big
+    d = bing_rec.describe(path)
+    assert_valid_description(d, 8000, 6000)
+    assert d.n_landmarks > 0
+    # boxes come back in full-resolution pixels, not BING's working resolution
+    assert d.boxes[:, 2:].max() > 1000
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. inputs: zero proposals fall back to holistic, empty database
+
+
+def _db_of_textures(rec: PlaceRecognizer, n: int = 3) -> PlaceDatabase:
+    db = PlaceDatabase(rec)
+    for i in range(n):
+        db.add(f"t{i}", rec.describe(textured(120, 160, seed=i)))
+    return db
+
+
+@needs_bing
+@pytest.mark.parametrize("method", ["landmarks", "fusion"])
+def test_query_without_proposals_falls_back_to_holistic(bing_rec, method: str):
+    db = _db_of_textures(bing_rec)
+    tiny = bing_rec.describe(textured(8, 8))
+    assert tiny.n_landmarks == 0
+    matches = db.query(tiny, k=3, method=method)
+    assert len(matches) == 3
+    assert all(m.method == "holistic" and m.n_mutual == 0 and np.isfinite(m.score) for m in matches)
+    # and the fallback score is the holistic cosine itself
+    for m in matches:
+        assert m.score == pytest.approx(float(db.description(m.key).holistic @ tiny.holistic), abs=1e-5)
+
+
+@needs_bing
+@needs_real_image
+def test_min_side_that_rejects_every_box_falls_back_to_holistic(encoder):
+    # sides >= 99 % of the shorter image side, yet at most 30 % of the area: no box can pass
+    cfg = ProposalConfig(bing_dir=str(BING_DIR), min_side=0.99, max_area=0.3)
+    rec = PlaceRecognizer(RecognizerConfig(proposals=cfg), encoder=encoder)
+    d = rec.describe(REAL_IMAGE)
+    assert d.n_landmarks == 0 and d.landmarks.shape == (0, D)
+    db = PlaceDatabase(rec)
+    db.add("self", d)
+    [m] = db.query(d, k=5)
+    assert m.key == "self" and m.method == "holistic" and m.score == pytest.approx(1, abs=1e-4)
+
+
+def test_stored_image_without_landmarks_is_scored_holistically(grid_rec):
+    rng = np.random.default_rng(3)
+    db = PlaceDatabase(grid_rec)
+    db.add("rich", random_description(rng, 20))
+    db.add("bare", random_description(rng, 0))
+    matches = {m.key: m for m in db.query(random_description(rng, 20), k=2)}
+    assert matches["rich"].method == "landmarks" and matches["bare"].method == "holistic"
+
+
+@pytest.mark.parametrize("method", ["landmarks", "holistic", "fusion"])
+def test_empty_database_query_is_empty(grid_rec, method: str):
+    db = PlaceDatabase(grid_rec)
+    q = random_description(np.random.default_rng(0), 10)
+    assert db.query(q, k=5, method=method) == []
+    assert db.relocalise(q, threshold=0.0, method=method) is None
+    scores, used, n_mutual, keys = db.scores(q, method)
+    assert len(scores) == len(used) == len(n_mutual) == len(keys) == 0
+
+
+def test_bad_query_arguments(grid_rec):
+    db = PlaceDatabase(grid_rec)
+    db.add("a", random_description(np.random.default_rng(0), 5))
+    q = random_description(np.random.default_rng(1), 5)
+    with pytest.raises(ValueError, match="k must be"):
+        db.query(q, k=0)
+    with pytest.raises(ValueError, match="unknown method"):
+        db.query(q, method="magic")
+    with pytest.raises(KeyError, match="already"):
+        db.add("a", q)
+    with pytest.raises(ValueError, match="non-empty"):
+        db.add("", q)
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. persistence
+
+
+def _filled_db(rec: PlaceRecognizer, n: int = 8, seed: int = 0) -> PlaceDatabase:
+    rng = np.random.default_rng(seed)
+    db = PlaceDatabase(rec)
+    counts = [0, 1, 7, 10, 3, 10, 5, 2, 9, 4, 6, 8]
+    for i in range(n):
+        db.add(f"place-{i:03d}/ünïcode.jpg", random_description(rng, counts[i % len(counts)]))
+    return db
+
+
+def test_save_load_round_trip(tmp_path: Path, grid_rec):
+    db = _filled_db(grid_rec)
+    path = tmp_path / "sub" / "places.npz"
+    db.save(path)
+    loaded = PlaceDatabase.load(path, grid_rec)
+    assert loaded.keys == db.keys and len(loaded) == len(db)
+    for key in db.keys:
+        a, b = db.description(key), loaded.description(key)
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+        np.testing.assert_array_equal(a.landmarks, b.landmarks)
+        np.testing.assert_array_equal(a.holistic, b.holistic)
+        assert a.image_size == b.image_size
+    rng = np.random.default_rng(99)
+    for q in (random_description(rng, 10), random_description(rng, 0)):
+        for method in ("landmarks", "holistic", "fusion"):
+            s1, u1, n1, k1 = db.scores(q, method)
+            s2, u2, n2, k2 = loaded.scores(q, method)
+            np.testing.assert_array_equal(s1, s2)
+            assert list(u1) == list(u2) and list(n1) == list(n2) and k1 == k2
+            assert db.query(q, k=4, method=method) == loaded.query(q, k=4, method=method)
+    # a loaded database keeps growing, also past its loaded capacity
+    for i in range(20):
+        loaded.add(f"new-{i}", random_description(rng, 12))
+    assert len(loaded) == len(db) + 20
+    assert not [p for p in path.parent.iterdir() if p.name != "places.npz"]  # no temp files left
+
+
+def test_empty_database_round_trip(tmp_path: Path, grid_rec):
+    path = tmp_path / "empty.npz"
+    PlaceDatabase(grid_rec).save(path)
+    loaded = PlaceDatabase.load(path, grid_rec)
+    assert len(loaded) == 0 and loaded.keys == []
+    assert loaded.query(random_description(np.random.default_rng(0), 3)) == []
+
+
+_CHILD_SETUP = """
+import os, sys, time
+import numpy as np
+from calc_core import CalcEncoder
+from landmarks import PlaceDatabase, PlaceRecognizer, RecognizerConfig, ProposalConfig, ImageDescription
+rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=50)),
+                      encoder=CalcEncoder.untrained(0))
+path = sys.argv[1]
+db = PlaceDatabase.load(path, rec)
+rng = np.random.default_rng(0)
+lm = np.full((50, 1064), 1 / np.sqrt(1064), np.float32)
+boxes = np.tile(np.float32([0, 0, 10, 10]), (50, 1))
+for i in range({n_new}):
+    db.add(f"new-{{i}}", ImageDescription(boxes, lm, lm[0], (640, 480)))
+"""
+
+
+def _run_child(code: str, db_path: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.Popen([sys.executable, "-c", code, str(db_path)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+def test_writer_killed_mid_save_leaves_previous_file_intact(tmp_path: Path, grid_rec):
+    """Deterministic crash point: the child has written half a database into its temp file."""
+    path = tmp_path / "places.npz"
+    _filled_db(grid_rec, n=5).save(path)
+    before = path.read_bytes()
+    code = _CHILD_SETUP.format(n_new=20) + textwrap.dedent("""
+        real_savez = np.savez
+        def half_then_hang(f, **arrays):   # write part of the archive, then 'crash' here
+            real_savez(f, **{k: arrays[k] for k in list(arrays)[:3]})
+            f.flush()
+            os.fsync(f.fileno())
+            print("HALF-WRITTEN", flush=True)
+            time.sleep(120)
+        np.savez = half_then_hang
+        db.save(path)
+    """)
+    proc = _run_child(code, path)
+    try:
+        line = proc.stdout.readline()
+        assert line.strip() == "HALF-WRITTEN", proc.stderr.read() if proc.poll() is not None else line
+        temps = [p for p in tmp_path.iterdir() if p.name != "places.npz"]
+        assert temps and temps[0].stat().st_size > 0  # the half-written file is beside, not at, path
+    finally:
+        _kill(proc)
+    assert path.read_bytes() == before
+    loaded = PlaceDatabase.load(path, grid_rec)
+    assert len(loaded) == 5
+    # the leftover temp file does not get in the way of the next save
+    loaded.add("after-crash", random_description(np.random.default_rng(5), 3))
+    loaded.save(path)
+    assert len(PlaceDatabase.load(path, grid_rec)) == 6
+
+
+@pytest.mark.slow
+def test_writer_killed_at_a_random_moment_never_corrupts_the_file(tmp_path: Path, grid_rec):
+    """Real saves (~20 MB each) in a loop; SIGKILL as soon as a temp file is being written."""
+    path = tmp_path / "places.npz"
+    _filled_db(grid_rec, n=5).save(path)
+    code = _CHILD_SETUP.format(n_new=200) + textwrap.dedent("""
+        print("SAVING", flush=True)
+        while True:
+            db.save(path)
+    """)
+    proc = _run_child(code, path)
+    try:
+        assert proc.stdout.readline().strip() == "SAVING", proc.stderr.read()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            temps = [p for p in tmp_path.iterdir() if p.suffix == ".tmp"]
+            if temps and temps[0].exists() and 0 < temps[0].stat().st_size:
+                break
+        else:
+            pytest.fail("the child never started writing")
+    finally:
+        _kill(proc)
+    loaded = PlaceDatabase.load(path, grid_rec)  # whichever complete version won, it loads
+    assert len(loaded) in (5, 205)
+
+
+def _crafted(tmp_path: Path, source: Path, name: str, header_changes=None, array_changes=None) -> Path:
+    with np.load(source, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(str(arrays["header"]))
+    header.update(header_changes or {})
+    arrays["header"] = np.array(json.dumps(header))
+    for k, v in (array_changes or {}).items():
+        if v is None:
+            arrays.pop(k)
+        else:
+            arrays[k] = v
+    out = tmp_path / name
+    with open(out, "wb") as f:
+        np.savez(f, **arrays)
+    return out
+
+
+@pytest.fixture
+def saved_db(tmp_path: Path, grid_rec) -> Path:
+    path = tmp_path / "good.npz"
+    _filled_db(grid_rec, n=6).save(path)
+    return path
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.001, 0.3, 0.5, 0.999])
+def test_load_refuses_truncated_file(tmp_path: Path, grid_rec, saved_db: Path, fraction: float):
+    raw = saved_db.read_bytes()
+    bad = tmp_path / "truncated.npz"
+    bad.write_bytes(raw[: int(len(raw) * fraction)])
+    with pytest.raises(DatabaseError, match=re.escape(str(bad))):
+        PlaceDatabase.load(bad, grid_rec)
+
+
+def test_load_refuses_random_bytes_and_flipped_bits(tmp_path: Path, grid_rec, saved_db: Path):
+    rng = np.random.default_rng(0)
+    bad = tmp_path / "noise.npz"
+    bad.write_bytes(bytes(rng.integers(0, 256, 10_000, dtype=np.uint8)))
+    with pytest.raises(DatabaseError, match=re.escape(str(bad))):
+        PlaceDatabase.load(bad, grid_rec)
+    raw = bytearray(saved_db.read_bytes())
+    for trial in range(20):  # a few flipped bits anywhere: zip CRCs or our checks catch them
+        flipped = bytearray(raw)
+        for pos in rng.integers(0, len(raw), 3):
+            flipped[pos] ^= 1 << int(rng.integers(0, 8))
+        bad.write_bytes(bytes(flipped))
+        try:
+            PlaceDatabase.load(bad, grid_rec)
+        except DatabaseError as exc:
+            assert str(bad) in str(exc)
+        # (a flip inside the zip's slack bytes may leave a loadable file; that is fine)
+
+
+def test_load_refuses_other_format_version(tmp_path: Path, grid_rec, saved_db: Path):
+    for version in (2, 0, "1", None):
+        bad = _crafted(tmp_path, saved_db, f"v{version}.npz", {"version": version})
+        with pytest.raises(DatabaseError, match="version") as info:
+            PlaceDatabase.load(bad, grid_rec)
+        assert str(bad) in str(info.value)
+
+
+def test_load_refuses_other_format_name(tmp_path: Path, grid_rec, saved_db: Path):
+    bad = _crafted(tmp_path, saved_db, "other.npz", {"format": "something-else"})
+    with pytest.raises(DatabaseError, match=re.escape(str(bad))):
+        PlaceDatabase.load(bad, grid_rec)
+
+
+def test_load_refuses_database_of_other_encoder_weights(saved_db: Path, grid_rec):
+    other = PlaceRecognizer(grid_rec.config, encoder=CalcEncoder.untrained(1))
+    assert other.encoder.weights_hash != grid_rec.encoder.weights_hash
+    with pytest.raises(DatabaseError, match="weights") as info:
+        PlaceDatabase.load(saved_db, other)
+    message = str(info.value)
+    assert str(saved_db) in message
+    assert grid_rec.encoder.weights_hash in message and other.encoder.weights_hash in message
+
+
+def test_load_refuses_missing_file_and_directory(tmp_path: Path, grid_rec):
+    for bad in (tmp_path / "nothing-here.npz", tmp_path):
+        with pytest.raises(DatabaseError, match=re.escape(str(bad))):
+            PlaceDatabase.load(bad, grid_rec)
+
+
+def test_load_refuses_inconsistent_contents(tmp_path: Path, grid_rec, saved_db: Path):
+    with np.load(saved_db, allow_pickle=False) as z:
+        good = {k: z[k] for k in z.files}
+    nan_landmarks = good["landmarks"].copy()
+    nan_landmarks[1, 0, 0] = np.nan
+    too_many = good["counts"].copy()
+    too_many[0] = good["landmarks"].shape[1] + 1
+    cases = {
+        "missing-array": ({}, {"holistic": None}),
+        "n-images-lies": ({"n_images": 99}, {}),
+        "n-images-not-a-number": ({"n_images": "six"}, {}),
+        "nan": ({}, {"landmarks": nan_landmarks}),
+        "counts-too-large": ({}, {"counts": too_many}),
+        "duplicate-keys": ({}, {"keys": np.array(["same"] * len(good["keys"]))}),
+        "short-sizes": ({}, {"sizes": good["sizes"][:, :1]}),
+        "counts-as-text": ({}, {"counts": good["counts"].astype(str)}),
+        "counts-as-fractions": ({}, {"counts": good["counts"] + 0.5}),
+        "landmarks-as-text": ({}, {"landmarks": good["landmarks"].astype("U3")}),
+    }
+    for name, (header, arrays) in cases.items():
+        bad = _crafted(tmp_path, saved_db, f"{name}.npz", header, arrays)
+        with pytest.raises(DatabaseError, match=re.escape(str(bad))):
+            PlaceDatabase.load(bad, grid_rec)
+
+
+@pytest.mark.parametrize("header_text", ["[1, 2, 3]", "\"just a string\"", "{not json", "42"])
+def test_load_refuses_header_that_is_not_a_json_object(tmp_path: Path, grid_rec, saved_db: Path,
+                                                       header_text: str):
+    with np.load(saved_db, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["header"] = np.array(header_text)
+    bad = tmp_path / "header.npz"
+    with open(bad, "wb") as f:
+        np.savez(f, **arrays)
+    with pytest.raises(DatabaseError, match=re.escape(str(bad))):
+        PlaceDatabase.load(bad, grid_rec)
+
+
+def test_load_refuses_pickled_arrays(tmp_path: Path, grid_rec, saved_db: Path):
+    """An object array inside the npz would need pickle to read: refused, never unpickled."""
+    with np.load(saved_db, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["keys"] = np.array([f"k{i}" for i in range(len(arrays["keys"]))], dtype=object)
+    bad = tmp_path / "pickled.npz"
+    with open(bad, "wb") as f:
+        np.savez(f, **arrays)  # numpy pickles object arrays when writing
+    with pytest.raises(DatabaseError, match=re.escape(str(bad))):
+        PlaceDatabase.load(bad, grid_rec)
+
+
+def test_no_unsafe_deserialisation_anywhere_in_the_repository():
+    """Loading a file must never run code: no pickles for numpy, weights-only for torch."""
+    forbidden = [re.compile(r"allow_pickle\s*=\s*True"), re.compile(r"weights_only\s*=\s*False"),
+                 re.compile(r"\bpickle\.loads?\("), re.compile(r"\bdill\b|\bcloudpickle\b")]
+    offenders = []
+    torch_loads = 0
+    for folder in ("calc_core", "landmarks", "eval", "tests", "scripts"):
+        for py in (REPO / folder).rglob("*.py") if (REPO / folder).is_dir() else []:
+            text = py.read_text(encoding="utf-8")
+            for pattern in forbidden:
+                for m in pattern.finditer(text):
+                    if py.resolve() != Path(__file__).resolve():
+                        offenders.append(f"{py.relative_to(REPO)}: {m.group(0)}")
+            for call in re.finditer(r"torch\.load\((.*)", text):  # each call fits on its line here
+                torch_loads += 1
+                if "weights_only=True" not in call.group(1):
+                    offenders.append(f"{py.relative_to(REPO)}: torch.load without weights_only=True")
+    assert not offenders, offenders
+    assert torch_loads >= 1  # the scan does see the weight loaders
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. concurrency
+
+
+def test_adding_while_querying_and_saving_from_other_threads(tmp_path: Path, grid_rec):
+    rng = np.random.default_rng(0)
+    n_total = 120
+    # counts up to 30 > the configured 10 landmarks: the padded storage must grow mid-run
+    items = [(f"img-{i:04d}", random_description(rng, int(rng.integers(0, 30)))) for i in range(n_total)]
+    valid = {k for k, _ in items}
+    queries = [random_description(rng, int(n)) for n in (0, 3, 10, 40)]
+    db = PlaceDatabase(grid_rec)
+    done = threading.Event()
+    errors: list[BaseException] = []
+    seen_sizes: list[int] = []
+    saved: list[Path] = []
+
+    def writer():
+        try:
+            for key, desc in items:
+                db.add(key, desc)
+                time.sleep(0)  # let the readers in
+        except BaseException as exc:  # noqa: BLE001 (reported below)
+            errors.append(exc)
+        finally:
+            done.set()
+
+    def reader(t: int):
+        try:
+            i = 0
+            while not done.is_set() or i < 3:
+                q = queries[(i + t) % len(queries)]
+                method = ("landmarks", "holistic", "fusion")[i % 3]
+                matches = db.query(q, k=5, method=method)
+                keys = [m.key for m in matches]
+                assert set(keys) <= valid and len(set(keys)) == len(keys)
+                assert all(np.isfinite(m.score) for m in matches)
+                assert [m.score for m in matches] == sorted((m.score for m in matches), reverse=True)
+                assert all(m.method in ("landmarks", "holistic", "fusion") for m in matches)
+                seen_sizes.append(len(matches))
+                i += 1
+        except BaseException as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    def saver():
+        try:
+            for j in range(8):
+                if done.is_set():
+                    break
+                p = tmp_path / f"snap-{j}.npz"
+                db.save(p)
+                saved.append(p)
+                time.sleep(0.005)
+        except BaseException as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer)] + [threading.Thread(target=reader, args=(t,)) for t in range(3)]
+    threads.append(threading.Thread(target=saver))
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=120)
+    assert not any(th.is_alive() for th in threads)
+    assert not errors, errors
+    assert len(db) == n_total and db.keys == [k for k, _ in items]
+    assert max(seen_sizes) == 5
+    for key, desc in items[::17]:
+        np.testing.assert_array_equal(db.description(key).boxes, desc.boxes)
+    assert saved
+    for p in saved:  # every snapshot taken mid-add is a consistent, loadable database
+        snap = PlaceDatabase.load(p, grid_rec)
+        assert snap.keys == [k for k, _ in items[: len(snap)]]
+        for key in snap.keys[-2:]:
+            np.testing.assert_array_equal(snap.description(key).boxes, db.description(key).boxes)
+
+
+def test_save_racing_a_growing_add_writes_a_consistent_file(tmp_path: Path, grid_rec):
+    """Deterministic replay of one interleaving: another thread's ``add`` regrows the padded
+    storage (more landmarks than fit) right after ``save`` took its snapshot."""
+    rng = np.random.default_rng(4)
+    db = PlaceDatabase(grid_rec)
+    for i in range(3):
+        db.add(f"a{i}", random_description(rng, 4))
+    pad = db._landmarks.shape[1]
+    real_snapshot = db._snapshot
+
+    def snapshot_then_grow():
+        snap = real_snapshot()
+        db.add("wide", random_description(rng, pad + 7))  # as if from another thread, just now
+        return snap
+
+    db._snapshot = snapshot_then_grow
+    path = tmp_path / "race.npz"
+    db.save(path)
+    loaded = PlaceDatabase.load(path, grid_rec)
+    assert loaded.keys == ["a0", "a1", "a2"]
+    for key in loaded.keys:
+        np.testing.assert_array_equal(loaded.description(key).boxes, db.description(key).boxes)
+
+
+# ----------------------------------------------------------------------------------------------
+# downloads: cases beyond tests/landmarks/test_download.py
+
+
+def test_mirror_serving_wrong_bytes_is_skipped_before_use(tmp_path: Path):
+    import hashlib
+
+    good, evil = tmp_path / "good.bin", tmp_path / "evil.bin"
+    good.write_bytes(b"the real model" * 100)
+    evil.write_bytes(b"a tampered model" * 100)
+    dest = tmp_path / "out" / "model.bin"
+    spec = "sha256:" + hashlib.sha256(good.read_bytes()).hexdigest()
+    download([evil.as_uri(), good.as_uri()], dest, spec, progress=False)
+    assert dest.read_bytes() == good.read_bytes()
+    with pytest.raises(DownloadError, match="checksum mismatch"):
+        download([evil.as_uri()], tmp_path / "out" / "other.bin", spec, progress=False)
+    assert not (tmp_path / "out" / "other.bin").exists()
+    assert not partial_path(tmp_path / "out" / "other.bin").exists()
+
+
+def test_zip_with_corrupt_member_extracts_nothing(tmp_path: Path):
+    archive = tmp_path / "crc.zip"
+    with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_STORED) as zf:
+        zf.writestr("a.txt", b"first file")
+        zf.writestr("b.txt", b"B" * 1000)
+    raw = bytearray(archive.read_bytes())
+    pos = raw.find(b"B" * 1000)
+    raw[pos + 500] ^= 0xFF  # damage b.txt's bytes: its CRC no longer matches
+    archive.write_bytes(bytes(raw))
+    out = tmp_path / "out"
+    with pytest.raises(DownloadError, match="corrupt archive"):
+        safe_extract(archive, out)
+    assert list(out.iterdir()) == []

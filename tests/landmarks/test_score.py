@@ -1,0 +1,110 @@
+import math
+
+import numpy as np
+import pytest
+
+from landmarks.config import MatchConfig
+from landmarks.score import holistic_scores, landmark_scores, normaliser, pair_score
+
+
+def _unit(v):
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def test_score_by_hand():
+    # a0 matches b0 exactly (same box); a1 matches b1 at cosine 0.6 with boxes of different width
+    a = _unit([[1, 0, 0], [0, 1, 0]])
+    b = _unit([[1, 0, 0], [0, 0.6, 0.8]])
+    wh_a = np.array([[10, 10], [10, 10]], np.float32)
+    wh_b = np.array([[10, 10], [20, 10]], np.float32)
+    s, n = pair_score(a, wh_a, b, wh_b, MatchConfig())
+    term1 = 1.0
+    term2 = 1 - (1 - 0.6) * math.exp(0.5 * 0.5)
+    assert n == 2
+    assert s == pytest.approx((term1 + term2) / math.sqrt(4), rel=1e-5)
+    s_noshape, _ = pair_score(a, wh_a, b, wh_b, MatchConfig(shape_term=False))
+    assert s_noshape == pytest.approx((1 + 0.6) / 2, rel=1e-5)
+    s_none, _ = pair_score(a, wh_a, b, wh_b, MatchConfig(normalization="none"))
+    assert s_none == pytest.approx(term1 + term2, rel=1e-5)
+
+
+def test_cross_check_off_counts_every_query_landmark():
+    a = _unit([[1, 0], [0.9, 0.1]])   # both prefer b0; only a0 is mutual
+    b = _unit([[1, 0], [0, 1]])
+    wh = np.ones((2, 2), np.float32)
+    _, n_on = pair_score(a, wh, b, wh, MatchConfig(cross_check=True))
+    _, n_off = pair_score(a, wh, b, wh, MatchConfig(cross_check=False))
+    assert (n_on, n_off) == (1, 2)
+
+
+def test_identical_images_score_one():
+    rng = np.random.default_rng(0)
+    d = _unit(rng.random((7, 16)))
+    wh = rng.uniform(5, 50, (7, 2)).astype(np.float32)
+    s, n = pair_score(d, wh, d, wh, MatchConfig())
+    assert n == 7 and s == pytest.approx(1.0, abs=1e-5)
+
+
+def test_empty_sides_score_zero():
+    d = _unit(np.ones((3, 4)))
+    wh = np.ones((3, 2), np.float32)
+    e, ewh = np.zeros((0, 4), np.float32), np.zeros((0, 2), np.float32)
+    assert pair_score(d, wh, e, ewh, MatchConfig()) == (0.0, 0)
+    assert pair_score(e, ewh, d, wh, MatchConfig()) == (0.0, 0)
+    assert pair_score(e, ewh, e, ewh, MatchConfig(normalization="none")) == (0.0, 0)
+
+
+def test_symmetry():
+    rng = np.random.default_rng(1)
+    a, b = _unit(rng.random((5, 8))), _unit(rng.random((9, 8)))
+    wa, wb = rng.uniform(1, 9, (5, 2)), rng.uniform(1, 9, (9, 2))
+    assert pair_score(a, wa, b, wb, MatchConfig())[0] == pytest.approx(pair_score(b, wb, a, wa, MatchConfig())[0])
+
+
+@pytest.mark.parametrize("cfg", [MatchConfig(), MatchConfig(cross_check=False), MatchConfig(shape_term=False),
+                                 MatchConfig(normalization="query"), MatchConfig(normalization="none")])
+def test_vectorised_database_scores_equal_the_pairwise_reference(cfg):
+    rng = np.random.default_rng(2)
+    P, D = 6, 12
+    counts = np.array([6, 3, 0, 1, 5])
+    db = np.zeros((len(counts), P, D), np.float32)
+    wh = np.zeros((len(counts), P, 2), np.float32)
+    for b, c in enumerate(counts):
+        db[b, :c] = _unit(rng.random((c, D))) if c else 0
+        wh[b, :c] = rng.uniform(1, 30, (c, 2))
+    q, qwh = _unit(rng.random((4, D))), rng.uniform(1, 30, (4, 2)).astype(np.float32)
+    scores, n_mutual = landmark_scores(q, qwh, db.astype(np.float16), wh, counts, cfg)
+    for b, c in enumerate(counts):
+        ref, n = pair_score(q, qwh, db[b, :c].astype(np.float16).astype(np.float32), wh[b, :c], cfg)
+        # float16 storage: the product runs in float16 (query rounded too), float32 accumulation
+        assert scores[b] == pytest.approx(ref, abs=1e-3)
+        assert n_mutual[b] == n
+    assert scores.dtype == np.float64 and n_mutual.dtype == np.int64
+    exact, _ = landmark_scores(q, qwh, db, wh, counts, cfg)  # float32 storage: float32 product
+    for b, c in enumerate(counts):
+        assert exact[b] == pytest.approx(pair_score(q, qwh, db[b, :c], wh[b, :c], cfg)[0], abs=1e-5)
+
+
+def test_landmark_scores_on_empty_database_and_query():
+    cfg = MatchConfig()
+    s, n = landmark_scores(np.zeros((3, 4), np.float32), np.ones((3, 2)), np.zeros((0, 5, 4)), np.zeros((0, 5, 2)),
+                           np.zeros(0, int), cfg)
+    assert s.shape == (0,) and n.shape == (0,)
+    s, n = landmark_scores(np.zeros((0, 4), np.float32), np.ones((0, 2)), np.zeros((2, 5, 4)), np.zeros((2, 5, 2)),
+                           np.array([5, 5]), cfg)
+    assert s.tolist() == [0, 0]
+
+
+def test_normaliser_values():
+    np.testing.assert_allclose(normaliser(4, np.array([9, 0]), "sqrt"), [1 / 6, 0])
+    np.testing.assert_allclose(normaliser(4, np.array([9]), "query"), [0.25])
+    np.testing.assert_allclose(normaliser(0, np.array([9]), "none"), [0])
+    with pytest.raises(ValueError, match="accepted"):
+        normaliser(1, 1, "max")
+
+
+def test_holistic_scores_are_cosines():
+    db = _unit([[1, 0], [0, 1], [1, 1]])
+    np.testing.assert_allclose(holistic_scores(_unit([1, 0]), db), [1, 0, math.sqrt(0.5)], atol=1e-6)
+    assert holistic_scores(_unit([1, 0]), np.zeros((0, 2))).shape == (0,)
