@@ -87,7 +87,9 @@ class CalcEncoder:
         try:
             blob = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises several types for corrupt/unsafe files
-            raise WeightsError(f"{path}: not a readable CALC weights file ({type(exc).__name__}: {exc})") from None
+            # torch's own message runs to many lines and suggests turning the safe loader off: say ours
+            raise WeightsError(f"{path}: not a readable CALC weights file (corrupt, not a torch file, or it holds "
+                               f"objects other than tensors; {type(exc).__name__})") from None
         state, equalize, meta = _unpack(blob, path)
         net = CalcEncoder3()
         net.load_state_dict(state)

@@ -48,10 +48,13 @@ def run_evaluate(args) -> list[dict]:
 
     weights = [Path(w) for w in args.weights] or [BUNDLED_WEIGHTS]
     encoders = [(str(w), CalcEncoder.from_file(w, precision="fp32")) for w in weights]
-    eq = encoders[0][1].equalize
     rows_spec = [(name, enc.encode) for name, enc in encoders]
-    rows_spec.append((f"untrained (seed 0, equalize={eq})", CalcEncoder.untrained(0, equalize=eq, precision="fp32").encode))
-    rows_spec.append((f"HOG 3648-D (equalize={eq})", lambda ims: np.stack([hog_descriptor(i, equalize=eq) for i in ims])))
+    # baselines with the same preprocessing as each evaluated encoder (equalisation on or off)
+    for eq in sorted({enc.equalize for _, enc in encoders}, reverse=True):
+        untrained = CalcEncoder.untrained(0, equalize=eq, precision="fp32")
+        rows_spec.append((f"untrained (seed 0, equalize={eq})", untrained.encode))
+        rows_spec.append((f"HOG 3648-D (equalize={eq})",
+                          lambda ims, eq=eq: np.stack([hog_descriptor(i, equalize=eq) for i in ims])))
 
     rows = []
     for name, describe in rows_spec:

@@ -114,3 +114,23 @@ def init_weights(module: nn.Module, seed: int) -> None:
             with torch.no_grad():
                 m.weight.copy_(torch.rand(m.weight.shape, generator=gen) * 2 * bound - bound)
                 m.bias.zero_()
+
+
+@torch.no_grad()
+def data_dependent_init(encoder: CalcEncoder3, x: torch.Tensor) -> None:
+    """Centre each conv layer's pre-activations on real inputs (bias = minus the channel median).
+
+    The network's inputs are non-negative (pixels, then ReLU + LRN outputs), so with zero-mean
+    random weights each channel's response is dominated by a fixed-sign term: a channel is then
+    always on (linear) or always off (dead). For conv3, with only 4 channels, that leaves one or
+    two of the four alive at initialisation and training rarely revives them. Centring makes every
+    channel fire on about half the inputs, layer by layer, before training starts.
+    """
+    x = x.float()
+    for conv, rest in ((encoder.conv1, lambda h: encoder.norm1(encoder.pool1(F.relu(h)))),
+                       (encoder.conv2, lambda h: encoder.norm2(encoder.pool2(F.relu(h)))),
+                       (encoder.conv3, None)):
+        pre = conv(x)
+        conv.bias -= pre.transpose(0, 1).flatten(1).median(dim=1).values
+        if rest is not None:
+            x = rest(conv(x))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -22,7 +22,7 @@ from torch.nn import functional as F
 from .config import load_toml, to_dict
 from .data import load_gray, sample_batch, split_images
 from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights
-from .model import CalcAutoencoder, init_weights
+from .model import CalcAutoencoder, data_dependent_init, init_weights
 from .synthetic import make_synthetic_set, score_matrix
 
 
@@ -51,6 +51,8 @@ class TrainConfig:
     contrastive_weight: float = 0.0   # 0 = the paper's objective only
     contrastive_temperature: float = 0.1
     bf16: Literal["auto", "on", "off"] = "auto"
+    threads: int = 0                  # torch CPU threads; 0 = torch's default (all cores)
+    data_init: bool = False           # centre each conv's pre-activations on real inputs before training
     log_every: int = 20
     eval_every: int = 250
     checkpoint_every: int = 250
@@ -118,6 +120,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     ckpt_path = out / "checkpoint.pt"
     log_path = out / "train_log.jsonl"
     torch.manual_seed(cfg.seed)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     use_bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and (device.type == "cuda" or cpu_has_fast_bf16()))
@@ -130,6 +134,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
 
     model = CalcAutoencoder()
     init_weights(model, cfg.seed)
+    if cfg.data_init:
+        data_dependent_init(model.encoder, torch.from_numpy(_batch(images, replace(cfg, batch_size=256), rng).inputs))
     # channels_last lets oneDNN pick its fast (bf16/AMX) convolution kernels on CPU: ~20 % per step here
     model = model.to(device, memory_format=torch.channels_last)
     if cfg.optimizer == "adam":
@@ -167,6 +173,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     bar = tqdm(total=cfg.max_steps, initial=step, disable=not progress, dynamic_ncols=True)
     last: dict = {}
     model.train()
+    if step == 0:  # where training starts from, for the log and the model card
+        log.write(json.dumps({"step": 0, "check": synthetic_check(model.encoder, cfg.equalize, check)}) + "\n")
     while step < cfg.max_steps:
         elapsed = elapsed_before + time.time() - t0
         frac = max(step / cfg.max_steps, elapsed / budget_s)

@@ -341,7 +341,7 @@ def _gp_unavailable(root: Path, reason: str) -> DownloadError:
         hint=(f"That folder should hold {', '.join(t + '/' for t in GP_TRAVERSALS)} with "
               f"{GP_IMAGES_PER_TRAVERSAL} ImageNNN.jpg each; the zip placed at "
               f"{root / GP_ARCHIVE_NAME} works too. To use another data folder, pass --data-root "
-              f"or set {ENV_DATA_ROOT}. The bundled '{GP_MINI_NAME}' dataset runs offline."))
+              f"or set {ENV_DATA_ROOT}. Offline, 'python -m landmarks eval {GP_MINI_NAME}' runs on the 10 local image pairs."))
 
 
 def _make_room_for(final: Path) -> None:

@@ -158,7 +158,9 @@ def describe_cached(method, recognizer, images, paths, dataset_name, split, cach
     if key in memo:
         return memo[key]
     digest = hashlib.sha1(key.encode()).hexdigest()[:20]
-    path = Path(cache_dir) / f"{dataset_name}-{split}-{method.name}-{digest}.npz" if cache_dir else None
+    # named by what is described, not by the method: landmarks and fusion share one file
+    kind = _describe_key(method, recognizer).split(":", 1)[0]
+    path = Path(cache_dir) / f"{dataset_name}-{split}-{kind}-{digest}.npz" if cache_dir else None
     if path is not None and path.exists():
         loaded = _load_descriptors(path)
         if loaded is not None:

@@ -68,8 +68,12 @@ def cmd_match(args) -> int:
           f"holistic cosine {holistic:.4f}")
     if args.out:
         pic = draw_matches(a, b, da, db, cfg, title=f"score {score:.3f}, {n} pairs, holistic {holistic:.3f}")
-        if not cv2.imwrite(args.out, pic):
-            raise OSError(f"cannot write {args.out}")
+        try:
+            written = cv2.imwrite(args.out, pic)
+        except cv2.error:  # OpenCV raises for an extension it has no writer for
+            written = False
+        if not written:
+            raise OSError(f"cannot write {args.out} (does its folder exist? use a .png or .jpg name)")
         print(f"wrote {args.out}")
     return 0
 
@@ -178,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from .config import ConfigError
     from .database import DatabaseError
+    from .download import DownloadError
     from .proposals import BingModelError
 
     parser = build_parser()
@@ -190,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             return handlers[args.command](args)
-    except (ConfigError, InvalidImageError, DatabaseError, WeightsError, BingModelError, FileNotFoundError) as exc:
+    except (ConfigError, InvalidImageError, DatabaseError, WeightsError, BingModelError, DownloadError,
+            OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -56,7 +56,7 @@ def pair_score(desc_a: np.ndarray, wh_a: np.ndarray, desc_b: np.ndarray, wh_b: n
 
 
 def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray,
-                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig
+                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 256
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Scores of one query against B database images at once.
 
@@ -64,18 +64,22 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
     (float16 or float32), db_wh (B, P, 2), db_counts (B,) how many of the P are real. Returns
     (B,) float64 scores and (B,) int matched-pair counts, equal to ``pair_score`` image by image.
 
-    The one big product runs in torch at the storage precision (float16 storage stays float16,
-    zero-copy, with float32 accumulation), the per-image maxima in float32 torch ops: numpy would
-    first have to convert the whole float16 database to float32 on every query.
+    Similarities are computed in float32 whatever the storage: a float16 product rounds cosines
+    to ~5e-4 steps, enough to flip mutual-nearest-neighbour choices (measured by eval.bench).
+    float16 storage is widened block by block (``chunk`` images at a time) so the float32 copy
+    never exists for the whole database at once.
     """
     B, P = db_desc.shape[:2]
     n = len(query_desc)
-    if B == 0 or n == 0:
+    if B == 0 or n == 0 or P == 0:
         return np.zeros(B), np.zeros(B, np.int64)
     with torch.inference_mode():
-        flat = torch.from_numpy(np.ascontiguousarray(db_desc).reshape(B * P, -1))
-        q = torch.from_numpy(np.asarray(query_desc, np.float32)).to(flat.dtype)
-        sim = (q @ flat.T).float().view(n, B, P)
+        q = torch.from_numpy(np.asarray(query_desc, np.float32))
+        db = torch.from_numpy(np.ascontiguousarray(db_desc))
+        sim = torch.empty((n, B, P), dtype=torch.float32)
+        for start in range(0, B, chunk):  # one matmul per block of images, widened to float32
+            block = db[start:start + chunk].reshape(-1, db.shape[-1]).float()
+            sim[:, start:start + chunk] = (q @ block.T).view(n, -1, P)
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
         sim = sim.masked_fill(~valid[None], -torch.inf)

@@ -62,3 +62,21 @@ def test_init_is_deterministic_per_seed():
     init_weights(a, 3), init_weights(b, 3), init_weights(c, 4)
     assert torch.equal(a.conv2.weight, b.conv2.weight)
     assert not torch.equal(a.conv2.weight, c.conv2.weight)
+
+
+def test_data_dependent_init_wakes_every_conv3_channel():
+    from calc_core.model import data_dependent_init
+    net = CalcEncoder3()
+    init_weights(net, 0)
+    x = torch.rand(32, 1, 120, 160)
+
+    def alive(n):
+        with torch.no_grad():
+            h = n.norm2(n.pool2(torch.relu(n.conv2(n.norm1(n.pool1(torch.relu(n.conv1(x))))))))
+            return (n.conv3(h) > 0).float().mean(dim=(0, 2, 3))
+
+    before = alive(net)
+    assert (before < 0.05).any() or (before > 0.95).any()  # non-negative inputs: fixed-sign channels
+    data_dependent_init(net, x)
+    after = alive(net)
+    assert ((after > 0.3) & (after < 0.7)).all()

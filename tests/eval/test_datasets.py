@@ -23,7 +23,8 @@ from eval.datasets import (
 )
 from landmarks.download import DownloadError
 
-REAL_GP_MINI = Path("/work/shared/data/gardens_point_mini")
+_SHARED = Path(__file__).resolve().parents[2].parent / "shared"  # ../shared beside the repo
+REAL_GP_MINI = _SHARED / "data" / "gardens_point_mini"
 UNREACHABLE = "http://127.0.0.1:9/GardensPoint_Walking.zip"
 
 

@@ -30,11 +30,12 @@ from landmarks.images import decode_image
 from landmarks.proposals import BING_MODEL_FILES
 
 REPO = Path(__file__).resolve().parents[2]
-BING_DIR = Path(os.environ.get("LANDMARKS_BING_DIR") or "/work/shared/models/bing")
+_SHARED = Path(__file__).resolve().parents[2].parent / "shared"  # ../shared beside the repo
+BING_DIR = Path(os.environ.get("LANDMARKS_BING_DIR") or _SHARED / "models" / "bing")
 HAVE_BING = all((BING_DIR / name).is_file() for name in BING_MODEL_FILES)
 needs_bing = pytest.mark.skipif(not HAVE_BING, reason=f"BING model files not found in {BING_DIR} "
                                 "(set LANDMARKS_BING_DIR to the folder holding ObjNessB2W8*.yml.gz)")
-GP_MINI = Path(os.environ.get("LANDMARKS_GP_MINI") or "/work/shared/data/gardens_point_mini")
+GP_MINI = Path(os.environ.get("LANDMARKS_GP_MINI") or _SHARED / "data" / "gardens_point_mini")
 REAL_IMAGE = GP_MINI / "day" / "0.jpg"
 needs_real_image = pytest.mark.skipif(not REAL_IMAGE.is_file(), reason=f"sample image {REAL_IMAGE} not found")
 D = 1064
@@ -235,7 +236,7 @@ def _odd_images() -> dict[str, tuple[bytes, tuple[int, int]]]:
         "gray-alpha.png": (_gray_alpha_png(gray), (128, 96)),
         "tiny-8x8.png": (encoded(".png", base[:8, :8]), (8, 8)),
         "one-pixel.png": (encoded(".png", base[:1, :1]), (1, 1)),
-        "thin-3x400.png": (encoded(".png", base[:3, :]), (128, 3)),
+        "thin-3x128.png": (encoded(".png", base[:3, :]), (128, 3)),
         "black.png": (encoded(".png", np.zeros_like(base)), (128, 96)),
         "white.jpg": (encoded(".jpg", np.full_like(base, 255)), (128, 96)),
     }
@@ -485,9 +486,11 @@ def test_writer_killed_at_a_random_moment_never_corrupts_the_file(tmp_path: Path
         assert proc.stdout.readline().strip() == "SAVING", proc.stderr.read()
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            temps = [p for p in tmp_path.iterdir() if p.suffix == ".tmp"]
-            if temps and temps[0].exists() and 0 < temps[0].stat().st_size:
-                break
+            try:
+                if any(p.suffix == ".tmp" and p.stat().st_size > 0 for p in tmp_path.iterdir()):
+                    break  # mid-write
+            except FileNotFoundError:  # renamed between listing and stat: try again
+                pass
         else:
             pytest.fail("the child never started writing")
     finally:

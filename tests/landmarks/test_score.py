@@ -77,8 +77,8 @@ def test_vectorised_database_scores_equal_the_pairwise_reference(cfg):
     scores, n_mutual = landmark_scores(q, qwh, db.astype(np.float16), wh, counts, cfg)
     for b, c in enumerate(counts):
         ref, n = pair_score(q, qwh, db[b, :c].astype(np.float16).astype(np.float32), wh[b, :c], cfg)
-        # float16 storage: the product runs in float16 (query rounded too), float32 accumulation
-        assert scores[b] == pytest.approx(ref, abs=1e-3)
+        # float16 storage is widened to float32 before the product: same numbers as the reference
+        assert scores[b] == pytest.approx(ref, abs=1e-5)
         assert n_mutual[b] == n
     assert scores.dtype == np.float64 and n_mutual.dtype == np.int64
     exact, _ = landmark_scores(q, qwh, db, wh, counts, cfg)  # float32 storage: float32 product

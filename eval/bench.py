@@ -1,0 +1,582 @@
+"""Speed, memory and accuracy-cost benchmark of the recogniser, on this machine, in one table.
+
+    python -m eval.bench [--quick] [--json FILE] [--threads N]
+
+Every number is measured next to its baseline in the same process, so a busy machine slows both
+alike and the ratios stay meaningful:
+
+1. encoder throughput (crops/s) of the deployed ``CalcEncoder`` (precision "auto": bf16 autocast,
+   channels_last and the convolution LRN where the CPU has native bf16) against the plain fp32
+   port (``CalcEncoder3(fast_lrn=False)``, NCHW, same weights) on the same batch of real crops
+   cut at BING boxes of gardens_point_mini, plus the lowest cosine between the two descriptors;
+2. ``PlaceRecognizer.describe`` of a 640x480 real image (50 landmarks), total and per stage;
+3. query time against databases of 100 / 1k / 10k / 30k images, exhaustive and two-stage
+   (holistic shortlist of 100, then landmark re-ranking), the databases made of real
+   descriptions replicated with small perturbations;
+4. recall@1 lost by the two-stage query: gardens_point_mini day queries against their night
+   images hidden among perturbed real distractors;
+5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1.
+
+``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from calc_core import CalcEncoder, WeightsError, l2_normalize
+from calc_core.encoder import BUNDLED_WEIGHTS, cpu_has_fast_bf16
+from calc_core.model import CalcEncoder3
+from calc_core.preprocess import resize, to_gray, to_tensor_batch
+from eval.datasets import REPO_ROOT, gardens_point_mini, list_images
+from eval.metrics import recall_at_k
+from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig
+from landmarks.config import ProposalConfig
+from landmarks.crops import crop_landmarks
+from landmarks.images import load_image
+from landmarks.score import landmark_scores
+
+SHARED = REPO_ROOT.parent / "shared"
+DEFAULT_BING_DIR = SHARED / "models" / "bing"
+DEFAULT_TRAIN_IMAGES = SHARED / "data" / "train_images"
+
+
+@dataclass
+class BenchParams:
+    """Sizes and repeat counts; ``full()`` and ``quick()`` are the two presets."""
+
+    encoder_batches: tuple[int, ...] = (256, 51)   # the first is the headline batch
+    encoder_warmup: int = 2
+    encoder_repeats: int = 5
+    describe_warmup: int = 2
+    describe_runs: int = 15
+    n_pairs: int = 10                               # gardens_point_mini day/night pairs used
+    n_train_images: int = 36                        # extra real images (variety of the databases)
+    db_sizes: tuple[int, ...] = (100, 1_000, 10_000, 30_000)
+    exhaustive_max: int = 10_000                    # exhaustive query timed up to this size
+    shortlist: int = 100
+    query_warmup: int = 1
+    query_repeats: int = 5
+    n_distractors: int = 1_000                      # recall test: perturbed real distractors
+    descriptor_noise: float = 0.01                  # per-element sd before ReLU + renormalising
+    box_jitter: float = 0.03                        # sd of box-corner jitter, fraction of box side
+    seed: int = 0
+
+    @classmethod
+    def full(cls) -> "BenchParams":
+        return cls()
+
+    @classmethod
+    def quick(cls) -> "BenchParams":
+        # batch 51 only: the plain fp32 port needs ~10 s per batch of 256 on a busy 2-core box
+        # describe needs no warm-up there: 20+ images have been described before it is timed
+        return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=2, describe_warmup=0,
+                   describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
+                   query_repeats=3, n_distractors=300)
+
+
+# ----------------------------------------------------------------------------------------------
+# set-up
+
+
+def machine_info(encoder: CalcEncoder) -> dict:
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        cpuinfo = ""
+    model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")),
+                 platform.processor() or "unknown CPU")
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    return {"cpu": model, "logical_cpus": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "amx_bf16": " amx_bf16" in cpuinfo,
+            "cpu_has_fast_bf16": cpu_has_fast_bf16(), "bf16_used": encoder.precision == "bf16",
+            "precision": encoder.precision, "load_avg_1_5_15min": load, "python": platform.python_version()}
+
+
+def load_encoder() -> tuple[CalcEncoder, str]:
+    """The bundled encoder, else the untrained seed-0 one (said in the table)."""
+    try:
+        enc = CalcEncoder.pretrained(precision="auto")
+        return enc, f"bundled ({enc.weights_hash})"
+    except WeightsError:
+        return CalcEncoder.untrained(0, precision="auto"), \
+            f"untrained(0): bundled weights missing ({BUNDLED_WEIGHTS.name})"
+
+
+def proposal_config(bing_dir: str | Path | None = None) -> ProposalConfig:
+    """BING from ``bing_dir``, else $LANDMARKS_BING_DIR, else ../shared/models/bing where it exists."""
+    if bing_dir is not None:
+        return ProposalConfig(bing_dir=str(bing_dir), allow_download=False)
+    if not os.environ.get("LANDMARKS_BING_DIR") and DEFAULT_BING_DIR.is_dir():
+        return ProposalConfig(bing_dir=str(DEFAULT_BING_DIR), allow_download=False)
+    return ProposalConfig(allow_download=False)
+
+
+def make_recognizer(encoder: CalcEncoder, bing_dir: str | Path | None = None) -> PlaceRecognizer:
+    return PlaceRecognizer(RecognizerConfig(proposals=proposal_config(bing_dir)), encoder=encoder)
+
+
+def train_image_sample(n: int, root: Path = DEFAULT_TRAIN_IMAGES) -> list[Path]:
+    """n images spread evenly over the sub-folders of the training set (deterministic)."""
+    if n <= 0 or not root.is_dir():
+        return []
+    groups = [list_images(d) for d in sorted(p for p in root.iterdir() if p.is_dir())] or [list_images(root)]
+    groups = [g for g in groups if g]
+    out: list[Path] = []
+    for k in range(n):
+        g = groups[k % len(groups)]
+        r = k // len(groups)
+        per_group = -(-n // len(groups))
+        out.append(g[(r * len(g)) // per_group])
+    return out
+
+
+@contextlib.contextmanager
+def shortlist_of(db: PlaceDatabase, value: int):
+    """Query ``db`` with matching.shortlist = value (0 = exhaustive), restored afterwards."""
+    cfg = db.recognizer.config.matching
+    old = cfg.shortlist
+    cfg.shortlist = value
+    try:
+        yield
+    finally:
+        cfg.shortlist = old
+
+
+def _median_ms(fn: Callable[[], object], warmup: int, repeats: int) -> tuple[float, object]:
+    """Median wall-clock ms of ``repeats`` calls after ``warmup`` calls, and the last result."""
+    for _ in range(warmup):
+        fn()
+    times, out = [], None
+    for _ in range(max(repeats, 1)):
+        t = time.perf_counter()
+        out = fn()
+        times.append((time.perf_counter() - t) * 1000)
+    return statistics.median(times), out
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. encoder throughput
+
+
+def plain_fp32_twin(encoder: CalcEncoder) -> CalcEncoder3:
+    """The straight port (nn.LocalResponseNorm, NCHW, fp32) carrying the same weights."""
+    net = CalcEncoder3(fast_lrn=False)
+    net.load_state_dict(encoder.net.state_dict())
+    return net.eval()
+
+
+@torch.inference_mode()
+def plain_encode(net: CalcEncoder3, batch: np.ndarray) -> np.ndarray:
+    """What encode_prepared does, with the plain network and no precision/layout tricks."""
+    x = torch.from_numpy(to_tensor_batch(batch))
+    return l2_normalize(net(x).numpy())
+
+
+def real_crops(recognizer: PlaceRecognizer, images: Sequence[np.ndarray],
+               descriptions: Sequence[ImageDescription]) -> list[np.ndarray]:
+    """Per image: its landmark crops plus the whole image, exactly the batch describe() encodes."""
+    out = []
+    for image, desc in zip(images, descriptions):
+        gray = to_gray(image)
+        if recognizer.equalize:
+            gray = cv2.equalizeHist(gray)
+        crops = crop_landmarks(gray, desc.boxes, recognizer.config.crops.aspect)
+        out.append(np.concatenate([crops, resize(gray)[None]], axis=0))
+    return out
+
+
+def min_cosine(a: np.ndarray, b: np.ndarray) -> float:
+    """Lowest row-wise cosine of two descriptor sets (two all-zero rows count as identical)."""
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    both_zero = (na == 0) & (nb == 0)
+    cos = np.einsum("ij,ij->i", a, b) / np.maximum(na * nb, 1e-12)
+    return float(np.where(both_zero, 1.0, cos).min())
+
+
+def bench_encoder(encoder: CalcEncoder, per_image_batches: Sequence[np.ndarray], batches: Sequence[int],
+                  warmup: int, repeats: int) -> dict:
+    """crops/s of the optimised vs the plain encoder at each batch size, same crops for both.
+
+    Batch 51 (50 landmarks + the whole image) is one image's batch as describe() runs it; other
+    sizes take crops in order across images.
+    """
+    plain = plain_fp32_twin(encoder)
+    pool = np.concatenate(per_image_batches, axis=0)
+    by_batch = {}
+    for bs in batches:
+        one_image = [b for b in per_image_batches if len(b) == bs]
+        batch = one_image[0] if one_image else pool[np.arange(bs) % len(pool)]
+        opt_ms, opt_desc = _median_ms(lambda: encoder.encode_prepared(batch, batch_size=len(batch)), warmup, repeats)
+        plain_ms, plain_desc = _median_ms(lambda: plain_encode(plain, batch), warmup, repeats)
+        cos = min_cosine(opt_desc, plain_desc)
+        by_batch[bs] = {"crops_per_s": len(batch) / opt_ms * 1000, "crops_per_s_fp32": len(batch) / plain_ms * 1000,
+                        "ms": opt_ms, "ms_fp32": plain_ms, "speedup_vs_fp32": plain_ms / opt_ms,
+                        "min_cosine": cos}
+    head = by_batch[batches[0]]
+    return {"encoder_batch": batches[0], "encoder_crops_per_s": head["crops_per_s"],
+            "encoder_crops_per_s_fp32": head["crops_per_s_fp32"],
+            "encoder_speedup_vs_fp32": head["speedup_vs_fp32"],
+            "encoder_min_cosine": min(v["min_cosine"] for v in by_batch.values()),
+            "encoder_by_batch": by_batch}
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. per-image description
+
+
+def bench_describe(recognizer: PlaceRecognizer, image: np.ndarray, warmup: int, runs: int) -> dict:
+    for _ in range(warmup):
+        recognizer.describe(image)
+    timings = [recognizer.describe(image).timings_ms for _ in range(max(runs, 1))]
+    stages = [k for k in timings[0] if k != "total"]
+    return {"describe_ms_median": statistics.median(t["total"] for t in timings),
+            "describe_ms_by_stage": {k: statistics.median(t[k] for t in timings) for k in stages},
+            "describe_image_size": [int(image.shape[1]), int(image.shape[0])],
+            "describe_n_landmarks": recognizer.config.proposals.n_landmarks, "describe_runs": len(timings)}
+
+
+# ----------------------------------------------------------------------------------------------
+# databases of perturbed real descriptions
+
+
+class PerturbedStream:
+    """Endless perturbed copies of real descriptions, taking the bases in turn.
+
+    Descriptors get Gaussian noise, are clipped at 0 (CALC outputs are ReLU outputs) and
+    renormalised; boxes get their corners jittered and stay inside the image. The noise comes
+    from a fixed bank of rows drawn per landmark at random, so every copy differs cheaply.
+    """
+
+    def __init__(self, bases: Sequence[ImageDescription], rng: np.random.Generator, noise: float = 0.01,
+                 jitter: float = 0.03, bank_rows: int = 8192):
+        if not bases:
+            raise ValueError("PerturbedStream needs at least one base description")
+        self.bases = list(bases)
+        self.rng = rng
+        self.jitter = jitter
+        dim = self.bases[0].holistic.shape[-1]
+        self.bank = rng.standard_normal((bank_rows, dim), dtype=np.float32) * np.float32(noise)
+        self.count = 0
+
+    def _noisy(self, x: np.ndarray) -> np.ndarray:
+        rows = self.rng.integers(0, len(self.bank), size=x.shape[:-1])
+        return l2_normalize(np.maximum(x + self.bank[rows], 0))
+
+    def next(self) -> ImageDescription:
+        base = self.bases[self.count % len(self.bases)]
+        self.count += 1
+        w, h = base.image_size
+        b = base.boxes.astype(np.float32)
+        side = np.tile(b[:, 2:] - b[:, :2], 2)
+        b = b + self.rng.standard_normal(b.shape, dtype=np.float32) * np.float32(self.jitter) * side
+        b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, w)
+        b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, h)
+        b[:, :2] = np.minimum(b[:, :2], np.float32([w - 1, h - 1]))
+        b[:, 2:] = np.maximum(b[:, 2:], b[:, :2] + 1)
+        return ImageDescription(boxes=b, landmarks=self._noisy(base.landmarks), holistic=self._noisy(base.holistic),
+                                image_size=(w, h))
+
+    def fill(self, db: PlaceDatabase, n: int, prefix: str = "d") -> None:
+        """Add perturbed copies to ``db`` until it holds ``n`` images."""
+        while len(db) < n:
+            db.add(f"{prefix}{self.count}", self.next())
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. query time at scale
+
+
+def time_queries(db: PlaceDatabase, queries: Sequence[ImageDescription], shortlist: int,
+                 warmup: int, repeats: int) -> float:
+    """Median ms of db.query(q, k=5) over ``repeats`` real queries (cycled), after a warm-up."""
+    it = iter(range(10 ** 9))
+    with shortlist_of(db, shortlist):
+        ms, _ = _median_ms(lambda: db.query(queries[next(it) % len(queries)], k=5), warmup, repeats)
+    return ms
+
+
+def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription],
+                  queries: Sequence[ImageDescription], p: BenchParams) -> tuple[dict, PlaceDatabase]:
+    """One database grown to each size in turn (the largest built once); both query modes timed."""
+    db = PlaceDatabase(recognizer)
+    stream = PerturbedStream(bases, np.random.default_rng(p.seed + 1), p.descriptor_noise, p.box_jitter)
+    exhaustive, two_stage, build_s = {}, {}, 0.0
+    for n in sorted(p.db_sizes):
+        t = time.perf_counter()
+        stream.fill(db, n)
+        build_s += time.perf_counter() - t
+        if n <= p.exhaustive_max:
+            exhaustive[n] = time_queries(db, queries, 0, p.query_warmup, p.query_repeats)
+        two_stage[n] = time_queries(db, queries, p.shortlist, p.query_warmup, p.query_repeats)
+    headline = {n: (exhaustive[n] if n <= 1_000 and n in exhaustive else two_stage[n]) for n in two_stage}
+    return {"query_ms": headline, "query_ms_exhaustive": exhaustive, "query_ms_two_stage": two_stage,
+            "query_shortlist": p.shortlist, "query_db_build_s": build_s}, db
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. recall lost by the two-stage query
+
+
+def recall_at_1(db: PlaceDatabase, queries: Sequence[ImageDescription], true_index: Sequence[int],
+                shortlist: int) -> float:
+    with shortlist_of(db, shortlist):
+        scores = np.stack([db.scores(q)[0] for q in queries])
+    gt = np.zeros(scores.shape, bool)
+    gt[np.arange(len(queries)), list(true_index)] = True
+    return recall_at_k(scores, gt, 1)
+
+
+def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[ImageDescription],
+                           queries: Sequence[ImageDescription], distractor_bases: Sequence[ImageDescription],
+                           p: BenchParams) -> dict:
+    """Query i's true match is database[i]; distractors are perturbed copies of other images."""
+    db = PlaceDatabase(recognizer)
+    for i, d in enumerate(database):
+        db.add(f"true{i}", d)
+    if distractor_bases and p.n_distractors:
+        PerturbedStream(distractor_bases, np.random.default_rng(p.seed + 2), p.descriptor_noise,
+                        p.box_jitter).fill(db, len(database) + p.n_distractors)
+    r_exh = recall_at_1(db, queries, range(len(queries)), 0)
+    r_two = recall_at_1(db, queries, range(len(queries)), p.shortlist)
+    # how often the true match survives the holistic shortlist at all (the two-stage ceiling)
+    hol = np.stack([db.scores(q, method="holistic")[0] for q in queries])
+    gt = np.zeros(hol.shape, bool)
+    gt[np.arange(len(queries)), np.arange(len(queries))] = True
+    return {"recall_at_1_exhaustive": r_exh, "recall_at_1_two_stage": r_two,
+            "shortlist_hit_rate": recall_at_k(hol, gt, p.shortlist),
+            "two_stage_recall_drop": (r_exh - r_two) * 100, "recall_db_size": len(db),
+            "recall_n_queries": len(queries)}
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. memory and the cost of float16 storage
+
+
+def storage_bytes_per_image(db: PlaceDatabase) -> dict:
+    """Bytes per stored image from the database's own arrays (filled rows, and as allocated)."""
+    snap = db._snapshot()
+    n = max(snap.n, 1)
+    parts = {name: getattr(snap, name).nbytes / n
+             for name in ("landmarks", "sizes", "boxes", "counts", "holistic", "image_size")}
+    allocated = sum(getattr(db, f"_{name}").nbytes for name in parts) / n
+    return {"bytes_per_image": sum(parts.values()), "bytes_per_image_by_array": parts,
+            "bytes_per_image_allocated": allocated, "bytes_db_images": snap.n,
+            "bytes_db_padding": int(snap.landmarks.shape[1])}
+
+
+def padded(descs: Sequence[ImageDescription], dtype) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, P, D) descriptors, (B, P, 2) box sizes and (B,) counts, as the database stores them."""
+    pad = max(d.n_landmarks for d in descs)
+    dim = descs[0].landmarks.shape[1]
+    lm = np.zeros((len(descs), pad, dim), dtype)
+    wh = np.zeros((len(descs), pad, 2), np.float32)
+    counts = np.array([d.n_landmarks for d in descs], np.int64)
+    for i, d in enumerate(descs):
+        lm[i, :d.n_landmarks] = d.landmarks
+        wh[i, :d.n_landmarks] = d.box_sizes
+    return lm, wh, counts
+
+
+def bench_float16(recognizer: PlaceRecognizer, database: Sequence[ImageDescription],
+                  queries: Sequence[ImageDescription]) -> dict:
+    """Landmark scores with float16 storage (what the database keeps) vs float32 storage.
+
+    The float16 path is landmark_scores as the database calls it (float16 matmul); scoring the
+    float16-rounded descriptors in float32 as well separates storage rounding from compute.
+    """
+    cfg = recognizer.config.matching
+    lm32, wh, counts = padded(database, np.float32)
+    lm16 = lm32.astype(np.float16)
+
+    def score_all(lm: np.ndarray) -> np.ndarray:
+        return np.stack([landmark_scores(q.landmarks, q.box_sizes, lm, wh, counts, cfg)[0] for q in queries])
+
+    s32, s16, s16_in32 = score_all(lm32), score_all(lm16), score_all(lm16.astype(np.float32))
+    gt = np.eye(len(queries), len(database), dtype=bool)
+    r32, r16 = recall_at_k(s32, gt, 1), recall_at_k(s16, gt, 1)
+    diff = np.abs(s32 - s16)
+    return {"fp16_max_abs_score_diff": float(diff.max()),
+            "fp16_scores_changed_fraction": float((diff > 1e-4).mean()),
+            "fp16_storage_only_max_abs_score_diff": float(np.abs(s32 - s16_in32).max()),
+            "fp16_storage_only_scores_changed_fraction": float((np.abs(s32 - s16_in32) > 1e-4).mean()),
+            "fp16_score_range": [float(s32.min()), float(s32.max())],
+            "recall_at_1_fp32_storage": r32, "recall_at_1_fp16_storage": r16,
+            "recall_at_1_fp16_storage_fp32_compute": recall_at_k(s16_in32, gt, 1),
+            "fp16_recall_at_1_diff": (r32 - r16) * 100, "fp16_n_pairs": len(queries)}
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+# ----------------------------------------------------------------------------------------------
+# the whole run
+
+
+def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = DEFAULT_TRAIN_IMAGES,
+        bing_dir: str | Path | None = None, log: Callable[[str], None] = lambda s: None) -> dict:
+    """Every measurement of the table as one dict (the keys ``--json`` writes)."""
+    t_start = time.perf_counter()
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_start = ru.ru_utime + ru.ru_stime
+    _log = log
+    log = lambda s: _log(f"[{time.perf_counter() - t_start:6.1f} s] {s}")  # noqa: E731
+    encoder, weights = load_encoder()
+    recognizer = make_recognizer(encoder, bing_dir)
+    res: dict = {"params": asdict(p), "weights": weights, "machine": machine_info(encoder)}
+
+    ds = gardens_point_mini(mini_root)
+    night_paths, day_paths = ds.database[:p.n_pairs], ds.queries[:p.n_pairs]
+    log(f"describing {2 * len(day_paths)} gardens_point_mini images ...")
+    night_img = [load_image(x) for x in night_paths]
+    day_img = [load_image(x) for x in day_paths]
+    night = [recognizer.describe(x) for x in night_img]
+    day = [recognizer.describe(x) for x in day_img]
+    train_paths = train_image_sample(p.n_train_images, train_root)
+    log(f"describing {len(train_paths)} training images ...")
+    train = [recognizer.describe(x) for x in train_paths]
+
+    log("encoder throughput ...")
+    batches = real_crops(recognizer, night_img + day_img, night + day)
+    res.update(bench_encoder(encoder, batches, p.encoder_batches, p.encoder_warmup, p.encoder_repeats))
+    res["encoder_crops_available"] = int(sum(len(b) for b in batches))
+
+    log("describe 640x480 ...")
+    img640 = cv2.resize(day_img[0], (640, 480), interpolation=cv2.INTER_AREA)
+    res.update(bench_describe(recognizer, img640, p.describe_warmup, p.describe_runs))
+
+    log(f"query time at {', '.join(map(str, p.db_sizes))} images ...")
+    q_res, big_db = bench_queries(recognizer, night + day + train, day, p)
+    res.update(q_res)
+    res.update(storage_bytes_per_image(big_db))
+    del big_db
+
+    log("two-stage recall ...")
+    res.update(bench_two_stage_recall(recognizer, night, day, train, p))
+    res.update(bench_float16(recognizer, night, day))
+    log("done")
+    res["peak_rss_mb"] = peak_rss_mb()
+    res["n_base_descriptions"] = len(night) + len(day) + len(train)
+    res["runtime_s"] = time.perf_counter() - t_start
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    res["cpu_s"] = ru.ru_utime + ru.ru_stime - cpu_start
+    # below ~1 per thread means other processes held the cores: wall-clock times are inflated
+    res["cpu_per_wall"] = res["cpu_s"] / res["runtime_s"]
+    return res
+
+
+# ----------------------------------------------------------------------------------------------
+# output
+
+
+def _fmt_size(n: int) -> str:
+    return f"{n // 1000}k" if n >= 1000 and n % 1000 == 0 else str(n)
+
+
+def format_table(r: dict) -> str:
+    m = r["machine"]
+    rows: list[tuple[str, str, str]] = []
+
+    def row(what: str, value: str, note: str = ""):
+        rows.append((what, value, note))
+
+    for bs, e in r["encoder_by_batch"].items():
+        row(f"encoder, batch {bs}: optimised ({r['machine']['precision']})", f"{e['crops_per_s']:.1f} crops/s",
+            f"plain fp32 NCHW port {e['crops_per_s_fp32']:.1f} crops/s -> x{e['speedup_vs_fp32']:.2f}")
+    row("encoder: min cosine optimised vs fp32", f"{r['encoder_min_cosine']:.5f}", "target >= 0.99")
+    w, h = r["describe_image_size"]
+    row(f"describe {w}x{h}, {r['describe_n_landmarks']} landmarks: total", f"{r['describe_ms_median']:.1f} ms",
+        f"median of {r['describe_runs']}")
+    for k, v in r["describe_ms_by_stage"].items():
+        row(f"  stage {k}", f"{v:.1f} ms", "median per stage")
+    sl = r["query_shortlist"]
+    for n in r["query_ms_two_stage"]:
+        exh = r["query_ms_exhaustive"].get(n)
+        head = "exhaustive" if n <= 1_000 and exh is not None else f"two-stage ({sl})"
+        note = (f"exhaustive {exh:.1f} ms" if exh is not None else "exhaustive not timed") + \
+            f", two-stage {r['query_ms_two_stage'][n]:.1f} ms" + \
+            (" (shortlist >= size: also exhaustive)" if n <= sl else "")
+        row(f"query, {_fmt_size(n)} images [{head}]", f"{r['query_ms'][n]:.1f} ms", note)
+    row(f"recall@1 exhaustive / two-stage ({sl})",
+        f"{r['recall_at_1_exhaustive'] * 100:.0f}% / {r['recall_at_1_two_stage'] * 100:.0f}%",
+        f"{r['recall_n_queries']} day queries vs {r['recall_db_size']} images (night + distractors); "
+        f"true match in the holistic top {sl}: {r['shortlist_hit_rate'] * 100:.0f}%")
+    row("two-stage recall@1 drop", f"{r['two_stage_recall_drop']:.1f} points", "exhaustive minus two-stage, % points")
+    parts = r["bytes_per_image_by_array"]
+    row("storage per image", f"{r['bytes_per_image'] / 1024:.1f} KiB",
+        f"landmarks {parts['landmarks'] / 1024:.1f} KiB (fp16, P={r['bytes_db_padding']}), "
+        f"holistic {parts['holistic'] / 1024:.1f} KiB, rest {sum(v for k, v in parts.items() if k not in ('landmarks', 'holistic')):.0f} B; "
+        f"allocated {r['bytes_per_image_allocated'] / 1024:.1f} KiB")
+    row("peak RSS", f"{r['peak_rss_mb']:.0f} MiB", f"largest db {_fmt_size(max(r['query_ms_two_stage']))} images")
+    k = r["fp16_n_pairs"]
+    lo, hi = r["fp16_score_range"]
+    row("fp16 vs fp32 storage: max |score diff|", f"{r['fp16_max_abs_score_diff']:.2e}",
+        f"{r['fp16_scores_changed_fraction'] * 100:.0f}% of {k}x{k} scores changed (range {lo:.3f}..{hi:.3f}); "
+        f"fp16-rounded storage scored in fp32: {r['fp16_storage_only_max_abs_score_diff']:.2e}, "
+        f"{r['fp16_storage_only_scores_changed_fraction'] * 100:.0f}% changed")
+    row("fp16 storage recall@1 drop", f"{r['fp16_recall_at_1_diff']:.1f} points",
+        f"fp32 {r['recall_at_1_fp32_storage'] * 100:.0f}% -> fp16 {r['recall_at_1_fp16_storage'] * 100:.0f}% "
+        f"(fp16 storage + fp32 compute {r['recall_at_1_fp16_storage_fp32_compute'] * 100:.0f}%); fp32 minus fp16, % points")
+
+    header = (f"landmarks benchmark{' (--quick)' if r.get('quick') else ''} | {m['cpu']}, "
+              f"{m['logical_cpus']} logical CPUs, load {m['load_avg_1_5_15min']} | torch {m['torch']}, "
+              f"{m['torch_threads']} threads | bf16 {'used' if m['bf16_used'] else 'not used'} "
+              f"(AMX-BF16 {'yes' if m['amx_bf16'] else 'no'}) | weights {r['weights']}")
+    w1 = max(len(x[0]) for x in rows + [("measurement", "", "")])
+    w2 = max(len(x[1]) for x in rows + [("", "value", "")])
+    lines = [header, "-" * min(len(header), 140), f"{'measurement':<{w1}}  {'value':>{w2}}  baseline / notes"]
+    lines.append("-" * (w1 + w2 + 20))
+    lines += [f"{a:<{w1}}  {b:>{w2}}  {c}" for a, b, c in rows]
+    lines.append(f"total benchmark time {r['runtime_s']:.1f} s wall, {r['cpu_s']:.1f} s CPU "
+                 f"({r['cpu_per_wall']:.2f} CPU-s per wall-s with {m['torch_threads']} torch threads; much below "
+                 f"that = other processes held the cores); all timings are wall-clock medians on this machine")
+    return "\n".join(lines)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return x
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes, few repeats (about a minute)")
+    ap.add_argument("--json", metavar="FILE", help="also write every measurement to FILE as JSON")
+    ap.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's own choice)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    p = BenchParams.quick() if args.quick else BenchParams.full()
+    res = run(p, log=lambda s: print(s, file=sys.stderr, flush=True))
+    res["quick"] = bool(args.quick)
+    print(format_table(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(_jsonable(res), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""Ablation runner: file parsing and validation, grid expansion, result reuse, one tiny real run."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from calc_core.config import ConfigError
+from eval import ablate
+from eval.ablate import Ablation, expand_grid, load_ablation, parse_ablation
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def write(tmp_path: Path, text: str, name: str = "abl.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_parse_and_expand_in_row_major_order(tmp_path):
+    path = write(tmp_path, """
+description = "two knobs"
+methods = ["landmarks", "fusion"]
+[base]
+matching.shortlist = 0
+[base.proposals]
+source = "grid"
+[grid]
+"proposals.n_landmarks" = [10, 20]
+crops.aspect = ["stretch", "expand"]
+""", name="knobs.toml")
+    ab = load_ablation(path)
+    assert ab.name == "knobs"  # default: the file's stem
+    assert ab.description == "two knobs"
+    assert ab.methods == ["landmarks", "fusion"]
+    assert ab.base == {"matching.shortlist": 0, "proposals.source": "grid"}
+    assert ab.params == ["proposals.n_landmarks", "crops.aspect"]  # file order; bare dotted keys too
+    assert ab.points() == [
+        {"proposals.n_landmarks": 10, "crops.aspect": "stretch"},
+        {"proposals.n_landmarks": 10, "crops.aspect": "expand"},
+        {"proposals.n_landmarks": 20, "crops.aspect": "stretch"},
+        {"proposals.n_landmarks": 20, "crops.aspect": "expand"},
+    ]
+    cfg = ab.config(ab.points()[3], weights="w.pt")
+    assert (cfg.proposals.n_landmarks, cfg.crops.aspect, cfg.proposals.source) == (20, "expand", "grid")
+    assert cfg.matching.shortlist == 0 and cfg.weights == "w.pt"
+    assert cfg.matching.cross_check is True  # untouched options keep their defaults
+
+
+def test_expand_grid_three_keys_and_empty():
+    grid = {"a": [1, 2], "b": [True, False], "c": ["x"]}
+    assert [tuple(p.values()) for p in expand_grid(grid)] == [
+        (1, True, "x"), (1, False, "x"), (2, True, "x"), (2, False, "x")]
+    assert expand_grid({}) == [{}]  # no grid: a single point (base only)
+    ab = parse_ablation({"base": {"matching": {"shortlist": 0}}}, "x.toml", "solo")
+    assert ab.points() == [{}] and ab.methods == ["landmarks"] and ab.name == "solo"
+
+
+def test_weights_grid_wins_over_command_line():
+    ab = parse_ablation({"grid": {"weights": ["a.pt", "b.pt"]}}, "w.toml")
+    assert [c.weights for c in ab.configs(weights="cli.pt")] == ["a.pt", "b.pt"]
+    ab = parse_ablation({"base": {"weights": "base.pt"}}, "w.toml")
+    assert ab.configs(weights="cli.pt")[0].weights == "cli.pt"
+    assert ab.configs()[0].weights == "base.pt"
+
+
+@pytest.mark.parametrize("text, expected", [
+    ('[grid]\n"proposals.n_landmark" = [10]', ["proposals.n_landmark", "n_landmarks"]),
+    ('[grid]\n"match.cross_check" = [true]', ["match.cross_check", "matching"]),
+    ('[base]\nmatching.shape_terms = false', ["[base]", "matching.shape_terms"]),
+    ('[grid]\n"proposals.n_landmarks" = ["many"]', ["proposals.n_landmarks", "'many'", "int"]),
+    ('[grid]\n"proposals.n_landmarks" = [0]', ["proposals.n_landmarks", ">= 1"]),
+    ('[grid]\n"crops.aspect" = ["squash"]', ["crops.aspect", "'squash'", "'stretch'"]),
+    ('[grid]\n"matching.cross_check" = true', ["matching.cross_check", "list"]),
+    ('[grid]\n"matching.cross_check" = []', ["matching.cross_check", "non-empty"]),
+    ('[grid]\n"matching.cross_check" = [true, true]', ["matching.cross_check", "twice"]),
+    ('[grid]\n"proposals" = [1]', ["'proposals' is a section"]),
+    ('[grid]\n"matching.method" = ["fusion"]', ["matching.method", "methods"]),
+    ('methods = ["landmark"]', ["methods", "'landmark'"]),
+    ('grid_ = 1', ["unknown key", "grid_"]),
+    ('[base]\nproposals.seed = 1\n[grid]\n"proposals.seed" = [1, 2]', ["proposals.seed", "both"]),
+    ('name = "a/b"', ["'name'"]),
+])
+def test_bad_files_name_file_and_option(tmp_path, text, expected):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_ablation(path)
+    msg = str(info.value)
+    assert str(path) in msg
+    for part in expected:
+        assert part in msg, msg
+
+
+def test_command_line_error_exits_2_without_traceback(tmp_path, capsys):
+    path = write(tmp_path, '[grid]\n"proposals.n_landmark" = [10, 25]')
+    rc = ablate.main([str(path), "--dataset", "gardens_point_mini", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "proposals.n_landmark" in err and str(path) in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+    rc = ablate.main([str(tmp_path / "missing.toml"), "--dataset", "gardens_point_mini", "--out", str(tmp_path)])
+    assert rc == 2 and "not found" in capsys.readouterr().err
+
+
+def test_shipped_ablations_parse_and_are_exhaustive():
+    files = sorted((REPO / "configs" / "ablations").glob("*.toml"))
+    names = {f.stem for f in files}
+    assert {"n_landmarks", "cross_check", "shape_term", "proposals", "crops", "method"} <= names
+    for f in files:
+        ab = load_ablation(f)
+        assert ab.name == f.stem
+        assert all(c.matching.shortlist == 0 for c in ab.configs())
+
+
+def test_result_reuse_keys():
+    from landmarks.config import RecognizerConfig
+
+    def key(method, **matching):
+        return ablate._result_key(method, RecognizerConfig.from_dict({"matching": matching}), "h")
+
+    assert key("holistic", cross_check=True) == key("holistic", cross_check=False)
+    assert key("hog", shape_term=True) == key("hog", shape_term=False)
+    assert key("landmarks", fusion_weight=0.25) == key("landmarks", fusion_weight=0.75)
+    assert key("fusion", fusion_weight=0.25) != key("fusion", fusion_weight=0.75)
+    assert key("landmarks", cross_check=True) != key("landmarks", cross_check=False)
+    cfg = RecognizerConfig.from_dict({"proposals": {"n_landmarks": 10}})
+    assert ablate._result_key("landmarks", cfg, "h") != key("landmarks")
+    assert ablate._result_key("holistic", cfg, "h") == key("holistic")
+    assert ablate._result_key("holistic", cfg, "other") != key("holistic")
+
+
+@pytest.fixture
+def untrained_weights(tmp_path) -> Path:
+    import torch
+
+    from calc_core import CalcEncoder
+    from calc_core.encoder import pack_weights
+
+    path = tmp_path / "untrained.pt"
+    torch.save(pack_weights(CalcEncoder.untrained(0).net, True, {}), path)
+    return path
+
+
+def test_end_to_end_on_gardens_point_mini(tmp_path, mini_dir, untrained_weights, capsys):
+    """Two points differing only in a matching option: the images are described once."""
+    path = write(tmp_path, """
+name = "tiny"
+description = "cross-check, grid boxes"
+methods = ["landmarks", "holistic"]
+[base]
+proposals.source = "grid"
+proposals.n_landmarks = 6
+matching.shortlist = 0
+[grid]
+"matching.cross_check" = [true, false]
+""")
+    small = tmp_path / "mini4"  # four of the ten places keep the test short on a busy machine
+    for split in ("night", "day"):
+        (small / split).mkdir(parents=True)
+        for f in sorted((mini_dir / split).iterdir(), key=lambda f: f.name)[:4]:
+            (small / split / f.name).symlink_to(f.resolve())
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    rc = ablate.main([str(path), "--dataset", "gardens_point_mini", "--mini-dir", str(small),
+                      "--weights", str(untrained_weights), "--out", str(out), "--cache-dir", str(cache)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "cross_check" in captured.out and "holistic*" in captured.out
+
+    with (out / "tiny.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["point", "matching.cross_check", "method", "auc", "recall_at_100p", "recall_at_1",
+                             "recall_at_5", "recall_at_10", "extract_ms_per_image", "query_ms",
+                             "holistic_fallback_rate", "reused"]
+    assert [(r["point"], r["matching.cross_check"], r["method"], r["reused"]) for r in rows] == [
+        ("0", "true", "landmarks", "false"), ("0", "true", "holistic", "false"),
+        ("1", "false", "landmarks", "false"), ("1", "false", "holistic", "true")]
+    for r in rows:
+        for k in ("auc", "recall_at_100p", "recall_at_1", "recall_at_5", "recall_at_10"):
+            assert 0.0 <= float(r[k]) <= 1.0
+        assert float(r["recall_at_1"]) <= float(r["recall_at_5"]) <= float(r["recall_at_10"])
+    assert rows[1]["auc"] == rows[3]["auc"]
+    assert (out / "tiny.png").stat().st_size > 5000
+    meta = json.loads((out / "tiny.json").read_text())
+    assert meta["n_queries"] == 4 and meta["n_database"] == 4 and len(meta["rows"]) == 4
+    assert meta["rows"][2]["config"]["matching"]["cross_check"] is False
+    # one cached file per split for landmarks and for holistic: the second point described nothing
+    assert len(list(cache.glob("*.npz"))) == 4
+
+
+def test_landmarks_and_fusion_share_one_cache_file(tmp_path):
+    """A grid point that evaluates only fusion finds the descriptions an earlier point's
+    landmarks method wrote (the ablation runner relies on it across evaluate() calls)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from eval.run import describe_cached
+    from landmarks.config import RecognizerConfig
+
+    recognizer = SimpleNamespace(config=RecognizerConfig(), encoder=SimpleNamespace(weights_hash="h"))
+    image = tmp_path / "0.png"
+    image.write_bytes(b"x")
+    calls = []
+
+    def method(name):
+        def describe(images):
+            calls.append(name)
+            return np.ones((len(images), 3), np.float32)
+        return SimpleNamespace(name=name, describe=describe)
+
+    first, _ = describe_cached(method("landmarks"), recognizer, [None], [image], "d", "queries", tmp_path, {})
+    again, _ = describe_cached(method("fusion"), recognizer, [None], [image], "d", "queries", tmp_path, {})
+    assert calls == ["landmarks"] and np.array_equal(first, again)

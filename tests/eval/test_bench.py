@@ -1,0 +1,134 @@
+"""Smoke test of eval.bench: every piece at tiny sizes (no timing assertions)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calc_core import CalcEncoder
+from eval import bench
+from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig
+from landmarks.config import ProposalConfig
+
+D = 1064
+
+
+def sparse_descriptors(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Non-negative, mostly zero, unit rows: the shape of CALC's ReLU outputs."""
+    x = np.maximum(rng.standard_normal((n, D), dtype=np.float32) - 0.7, 0)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def description(seed: int, n: int = 12, size=(320, 240)) -> ImageDescription:
+    rng = np.random.default_rng(seed)
+    w, h = size
+    x0 = rng.uniform(0, w * 0.6, n)
+    y0 = rng.uniform(0, h * 0.6, n)
+    boxes = np.stack([x0, y0, x0 + rng.uniform(20, w * 0.4, n), y0 + rng.uniform(20, h * 0.4, n)], 1)
+    return ImageDescription(boxes=boxes.astype(np.float32), landmarks=sparse_descriptors(rng, n),
+                            holistic=sparse_descriptors(rng, 1)[0], image_size=(w, h))
+
+
+@pytest.fixture(scope="module")
+def grid_recognizer():
+    """A recogniser that needs no BING files (the descriptions here are made directly)."""
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=12)),
+                           encoder=CalcEncoder.untrained(0))
+
+
+def test_perturbed_stream_keeps_descriptions_valid(grid_recognizer):
+    bases = [description(0), description(1, n=7)]
+    stream = bench.PerturbedStream(bases, np.random.default_rng(0), noise=0.01, jitter=0.03, bank_rows=64)
+    copies = [stream.next() for _ in range(6)]
+    for k, c in enumerate(copies):
+        base = bases[k % 2]
+        assert c.landmarks.shape == base.landmarks.shape and c.boxes.shape == base.boxes.shape
+        assert (c.landmarks >= 0).all() and (c.holistic >= 0).all()
+        np.testing.assert_allclose(np.linalg.norm(c.landmarks, axis=1), 1, atol=1e-5)
+        assert np.einsum("ij,ij->i", c.landmarks, base.landmarks).min() > 0.8   # a small perturbation
+        w, h = c.image_size
+        assert (c.boxes[:, :2] >= 0).all() and (c.boxes[:, 2] <= w).all() and (c.boxes[:, 3] <= h).all()
+        assert (c.boxes[:, 2:] > c.boxes[:, :2]).all()
+    assert not np.array_equal(copies[0].landmarks, copies[2].landmarks)   # copies differ
+    db = PlaceDatabase(grid_recognizer)
+    stream.fill(db, 9)
+    assert len(db) == 9
+
+
+def test_encoder_benchmark_tiny():
+    enc = CalcEncoder.untrained(0)
+    rng = np.random.default_rng(0)
+    per_image = [rng.integers(0, 256, (5, 120, 160), dtype=np.uint8) for _ in range(2)]
+    r = bench.bench_encoder(enc, per_image, (5, 8), warmup=0, repeats=1)
+    assert r["encoder_batch"] == 5 and set(r["encoder_by_batch"]) == {5, 8}
+    assert r["encoder_crops_per_s"] > 0 and r["encoder_speedup_vs_fp32"] > 0
+    assert r["encoder_min_cosine"] >= 0.99
+
+
+def test_plain_twin_is_the_same_network():
+    enc = CalcEncoder.untrained(3, precision="fp32")
+    x = np.random.default_rng(1).integers(0, 256, (3, 120, 160), dtype=np.uint8)
+    np.testing.assert_allclose(bench.plain_encode(bench.plain_fp32_twin(enc), x), enc.encode_prepared(x), atol=1e-4)
+
+
+def test_min_cosine_counts_zero_rows_as_equal():
+    a = np.array([[1.0, 0.0], [0.0, 0.0]], np.float32)
+    assert bench.min_cosine(a, a) == pytest.approx(1.0)
+    assert bench.min_cosine(a, np.array([[0.0, 1.0], [0.0, 0.0]], np.float32)) == pytest.approx(0.0)
+
+
+def test_queries_recall_storage_and_float16_tiny(grid_recognizer):
+    bases = [description(s) for s in range(4)]
+    queries = [description(s + 100) for s in range(2)]
+    p = bench.BenchParams(db_sizes=(5, 20), exhaustive_max=20, shortlist=4, query_warmup=0, query_repeats=1,
+                          n_distractors=10)
+    q, db = bench.bench_queries(grid_recognizer, bases, queries, p)
+    assert set(q["query_ms_exhaustive"]) == {5, 20} and set(q["query_ms_two_stage"]) == {5, 20}
+    assert q["query_ms"][5] == q["query_ms_exhaustive"][5]
+    assert grid_recognizer.config.matching.shortlist == 100   # restored after timing
+    mem = bench.storage_bytes_per_image(db)
+    pad = 12
+    assert mem["bytes_per_image"] == pad * D * 2 + pad * 2 * 4 + pad * 4 * 4 + 4 + D * 4 + 2 * 4
+    assert mem["bytes_per_image_allocated"] >= mem["bytes_per_image"]
+
+    # true matches: slightly perturbed copies of the queries, hidden among distractors
+    near = bench.PerturbedStream(queries, np.random.default_rng(5), noise=0.002)
+    truth = [near.next() for _ in queries]
+    r = bench.bench_two_stage_recall(grid_recognizer, truth, queries, bases, p)
+    assert r["recall_db_size"] == len(truth) + 10
+    assert r["recall_at_1_exhaustive"] == 1.0
+    assert r["two_stage_recall_drop"] == pytest.approx((r["recall_at_1_exhaustive"] - r["recall_at_1_two_stage"]) * 100)
+
+    f = bench.bench_float16(grid_recognizer, truth, queries)
+    assert 0 <= f["fp16_max_abs_score_diff"] < 0.1 and f["fp16_n_pairs"] == 2
+    assert bench.peak_rss_mb() > 0
+
+
+def test_train_image_sample_spreads_over_folders(tmp_path):
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        for i in range(5):
+            (tmp_path / folder / f"{i}.jpg").write_bytes(b"x")
+    picked = bench.train_image_sample(4, tmp_path)
+    assert len(picked) == 4 and len(set(picked)) == 4
+    assert {p.parent.name for p in picked} == {"a", "b"}
+    assert bench.train_image_sample(0, tmp_path) == []
+
+
+def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
+    p = bench.BenchParams(encoder_batches=(8,), encoder_warmup=0, encoder_repeats=1, describe_warmup=0,
+                          describe_runs=1, n_pairs=1, n_train_images=1, db_sizes=(10, 30), exhaustive_max=10,
+                          shortlist=5, query_warmup=0, query_repeats=1, n_distractors=10)
+    res = bench.run(p, mini_root=mini_dir, train_root=train_dir, bing_dir=bing_dir)
+    for key in ("encoder_crops_per_s", "encoder_speedup_vs_fp32", "encoder_min_cosine", "describe_ms_median",
+                "describe_ms_by_stage", "query_ms", "query_ms_exhaustive", "query_ms_two_stage",
+                "two_stage_recall_drop", "bytes_per_image", "peak_rss_mb", "fp16_max_abs_score_diff",
+                "fp16_recall_at_1_diff", "machine"):
+        assert key in res, key
+    assert res["describe_image_size"] == [640, 480]
+    assert set(res["describe_ms_by_stage"]) >= {"proposals", "crops", "encode"}
+    assert set(res["query_ms"]) == {10, 30} and 30 not in res["query_ms_exhaustive"]
+    table = bench.format_table(res)
+    assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
+    assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}

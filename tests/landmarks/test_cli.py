@@ -1,0 +1,275 @@
+"""CLI fault tests: bad arguments, configs and files exit with code 2 and one clear line, never a
+traceback; ``db add`` skips and lists corrupt files.
+
+A few run ``python -m landmarks`` in a subprocess (the real entry point; each costs a few seconds
+of importing torch); the rest call ``landmarks.cli.main`` in-process, which is the same code.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from calc_core import CalcEncoder
+from calc_core.encoder import pack_weights
+from landmarks import PlaceDatabase, PlaceRecognizer, ProposalConfig, RecognizerConfig
+from landmarks.cli import main
+from landmarks.proposals import BING_MODEL_FILES
+
+REPO = Path(__file__).resolve().parents[2]
+_SHARED = Path(__file__).resolve().parents[2].parent / "shared"  # ../shared beside the repo
+BING_DIR = Path(os.environ.get("LANDMARKS_BING_DIR") or _SHARED / "models" / "bing")
+HAVE_BING = all((BING_DIR / name).is_file() for name in BING_MODEL_FILES)
+needs_bing = pytest.mark.skipif(not HAVE_BING, reason=f"BING model files not found in {BING_DIR} "
+                                "(set LANDMARKS_BING_DIR to the folder holding ObjNessB2W8*.yml.gz)")
+
+
+def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    env = {**os.environ, "LANDMARKS_BING_DIR": str(BING_DIR),
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "landmarks", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def assert_clean_failure(rc: int, stderr: str, *mentions: str) -> None:
+    """Exit code 2, no traceback, and one line starting with 'error:' (ours) or argparse's usage
+    message whose error line names the culprit."""
+    assert rc == 2, stderr
+    assert "Traceback" not in stderr, stderr
+    error_lines = [line for line in stderr.splitlines() if "error:" in line]
+    assert len(error_lines) == 1, stderr
+    line = error_lines[0]
+    assert line.startswith("error:") or stderr.startswith("usage:"), stderr
+    if line.startswith("error:"):
+        assert len(stderr.strip().splitlines()) == 1, stderr  # our errors are a single line
+    for m in mentions:
+        assert m in line, (m, stderr)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("cli")
+    weights = root / "untrained.pt"
+    torch.save(pack_weights(CalcEncoder.untrained(0).net, True, {}), weights)
+    rng = np.random.default_rng(0)
+    images = root / "images"
+    images.mkdir()
+    for i in range(3):
+        pic = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (0, 0), 2)
+        cv2.imwrite(str(images / f"place{i}.png"), pic)
+    ok, jpeg = cv2.imencode(".jpg", pic)
+    (images / "corrupt.jpg").write_bytes(jpeg.tobytes()[: len(jpeg) // 2])  # cut in half
+    (images / "notes.txt").write_text("not an image; not even looked at")
+    configs = {
+        "unknown_key": "[proposals]\nn_landmarkz = 10\n",
+        "wrong_type": "[proposals]\nn_landmarks = \"many\"\n",
+        "bad_value": "[matching]\nfusion_weight = 3.0\n",
+        "not_toml": "[proposals\nn_landmarks = 10\n",
+        "small": "[proposals]\nn_landmarks = 8\n",
+    }
+    out = {"root": root, "weights": weights, "images": images, "image": images / "place0.png",
+           "corrupt": images / "corrupt.jpg"}
+    for name, text in configs.items():
+        (root / f"{name}.toml").write_text(text)
+        out[name] = root / f"{name}.toml"
+    return out
+
+
+def in_process(capsys, monkeypatch, *args: str) -> tuple[int, str, str]:
+    monkeypatch.setenv("LANDMARKS_BING_DIR", str(BING_DIR))
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+# ----------------------------------------------------------------------------------------------
+# subprocesses: the real entry point
+
+
+def test_k_zero_is_a_usage_error(files):
+    r = run_cli("db", "query", str(files["root"] / "db.npz"), str(files["image"]), "-k", "0")
+    assert_clean_failure(r.returncode, r.stderr, "-k")
+
+
+def test_config_with_unknown_key_names_it(files):
+    r = run_cli("describe", str(files["image"]), "--weights", str(files["weights"]),
+                "--config", str(files["unknown_key"]))
+    assert_clean_failure(r.returncode, r.stderr, "n_landmarkz", str(files["unknown_key"]))
+    assert "n_landmarks" in r.stderr  # it lists what is accepted
+
+
+@needs_bing
+def test_missing_image_file_names_it(files):
+    missing = files["root"] / "no-such-picture.jpg"
+    r = run_cli("describe", str(missing), "--weights", str(files["weights"]))
+    assert_clean_failure(r.returncode, r.stderr, str(missing))
+
+
+@needs_bing
+def test_db_add_skips_warns_counts_and_lists_a_corrupt_file(files, tmp_path: Path):
+    db_path = tmp_path / "places.npz"
+    r = run_cli("db", "add", str(db_path), str(files["images"]), "--weights", str(files["weights"]),
+                "--config", str(files["small"]))
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr
+    warnings = [line for line in r.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and str(files["corrupt"]) in warnings[0], r.stderr
+    assert "added 3 images, skipped 1" in r.stdout
+    assert f"skipped: {files['corrupt']}" in r.stdout
+    cfg = RecognizerConfig.from_toml(files["small"])
+    cfg.proposals.bing_dir = str(BING_DIR)
+    rec = PlaceRecognizer(cfg, encoder=CalcEncoder.from_file(files["weights"]))
+    db = PlaceDatabase.load(db_path, rec)
+    assert sorted(db.keys) == ["place0.png", "place1.png", "place2.png"]
+
+
+# ----------------------------------------------------------------------------------------------
+# in-process: the same main(), many more cases for the price of one import
+
+
+@pytest.mark.parametrize("args,mention", [
+    (["db", "query", "DB", "IMG", "--method", "magic"], "--method"),
+    (["db", "query", "DB", "IMG", "-k", "-3"], "-k"),
+    (["db", "query", "DB", "IMG", "-k", "two"], "-k"),
+    (["relocalise", "DB", "IMG"], "--threshold"),
+    (["relocalise", "DB", "IMG", "--threshold", "high"], "--threshold"),
+    (["db", "add", "DB"], "images"),
+    (["db", "add", "DB", "IMG", "--key", "colour"], "--key"),
+    (["teleport"], "teleport"),
+])
+def test_bad_arguments_are_usage_errors(capsys, monkeypatch, files, args, mention):
+    args = [str(files["root"] / "db.npz") if a == "DB" else str(files["image"]) if a == "IMG" else a
+            for a in args]
+    rc, out, err = in_process(capsys, monkeypatch, *args)
+    assert_clean_failure(rc, err, mention)
+
+
+@pytest.mark.parametrize("config,mentions", [
+    ("wrong_type", ["n_landmarks", "'many'", "int"]),
+    ("bad_value", ["fusion_weight"]),
+    ("not_toml", ["not valid TOML"]),
+])
+def test_bad_config_files(capsys, monkeypatch, files, config, mentions):
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"],
+                              "--config", files[config])
+    assert_clean_failure(rc, err, str(files[config]), *mentions)
+
+
+def test_missing_config_file(capsys, monkeypatch, files):
+    missing = files["root"] / "nope.toml"
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--config", missing)
+    assert_clean_failure(rc, err, str(missing))
+
+
+def test_missing_weights_file(capsys, monkeypatch, files, tmp_path: Path):
+    absent = tmp_path / "absent.pt"
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", absent)
+    assert_clean_failure(rc, err, str(absent))
+
+
+def test_junk_weights_file_fails_cleanly(capsys, monkeypatch, files, tmp_path: Path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"certainly not a torch file")
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", junk)
+    assert rc == 2 and "Traceback" not in err
+    assert err.startswith("error: ") and str(junk) in err.splitlines()[0]
+
+
+def test_junk_weights_file_error_is_one_line(capsys, monkeypatch, files, tmp_path: Path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"certainly not a torch file")
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", junk)
+    assert_clean_failure(rc, err, str(junk))
+    assert "weights_only" not in err
+
+
+@needs_bing
+def test_unwritable_database_path(capsys, monkeypatch, files, tmp_path: Path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("a file where a folder should be")
+    target = blocker / "db.npz"
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", target, files["image"],
+                              "--weights", files["weights"], "--config", files["small"])
+    assert_clean_failure(rc, err, str(blocker))
+
+
+def test_bad_bing_dir(capsys, monkeypatch, files, tmp_path: Path):
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"],
+                              "--bing-dir", tmp_path)
+    assert rc == 2 and "Traceback" not in err and str(tmp_path) in err
+
+
+@needs_bing
+def test_corrupt_image_for_describe_and_query(capsys, monkeypatch, files, tmp_path: Path):
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["corrupt"], "--weights", files["weights"])
+    assert_clean_failure(rc, err, str(files["corrupt"]))
+    db_path = tmp_path / "db.npz"
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["image"],
+                              "--weights", files["weights"], "--config", files["small"])
+    assert rc == 0, err
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["corrupt"],
+                              "--weights", files["weights"], "--config", files["small"])
+    assert_clean_failure(rc, err, str(files["corrupt"]))
+
+
+@needs_bing
+def test_missing_corrupt_and_foreign_databases(capsys, monkeypatch, files, tmp_path: Path):
+    missing = tmp_path / "none.npz"
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"PK\x03\x04 truncated zip")
+    foreign = tmp_path / "foreign.npz"  # made with other encoder weights
+    rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid")),
+                          encoder=CalcEncoder.untrained(1))
+    PlaceDatabase(rec).save(foreign)
+    for db_path, mention in ((missing, "no such"), (junk, "corrupt"), (foreign, "weights")):
+        for cmd in (["db", "query", db_path, files["image"]], ["db", "info", db_path],
+                    ["relocalise", db_path, files["image"], "--threshold", "0.5"]):
+            rc, out, err = in_process(capsys, monkeypatch, *cmd, "--weights", files["weights"])
+            assert_clean_failure(rc, err, str(db_path), mention)
+    # db add onto a corrupt file refuses too, and leaves it alone
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", junk, files["image"], "--weights", files["weights"])
+    assert_clean_failure(rc, err, str(junk))
+    assert junk.read_bytes() == b"PK\x03\x04 truncated zip"
+
+
+@needs_bing
+@pytest.mark.parametrize("out_name", ["no-such-folder/match.png", "match.unknown-extension"])
+def test_match_out_that_cannot_be_written(capsys, monkeypatch, files, tmp_path: Path, out_name: str):
+    out_path = tmp_path / out_name
+    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
+                              "--weights", files["weights"], "--config", files["small"])
+    assert_clean_failure(rc, err, str(out_path))
+
+
+@needs_bing
+def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: Path):
+    db_path = tmp_path / "db.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"], *common)
+    assert rc == 0 and "added 3 images, skipped 1" in out
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["image"], *common)
+    assert rc == 0 and "already in the database" in err and "added 0 images, skipped 1" in out
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "2", *common)
+    assert rc == 0 and out.splitlines()[0].split()[1] == "place0.png" and len(out.splitlines()) == 2
+    rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
+    assert rc == 0 and '"n_images": 3' in out
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
+                              *common)
+    assert rc == 0 and out.startswith("place0.png")
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "99",
+                              *common)
+    assert rc == 1 and "no match" in out
+    empty = tmp_path / "empty.npz"
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", empty, files["corrupt"], *common)
+    assert rc == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", empty, files["image"], *common)
+    assert rc == 0 and "database is empty" in out
