@@ -92,16 +92,24 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config") -> T:
     return obj
 
 
-def load_toml(cls: type[T], path: str | Path, table: str | None = None) -> T:
-    """Load dataclass ``cls`` from a TOML file (optionally from one of its tables)."""
+def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
+    """The parsed TOML file; a missing file, a folder or bad TOML raises ConfigError naming it."""
     path = Path(path)
     try:
         with path.open("rb") as f:
-            data = tomllib.load(f)
+            return tomllib.load(f)
     except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}") from None
+        raise ConfigError(f"{what} file not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{what} file {path} is a folder") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def load_toml(cls: type[T], path: str | Path, table: str | None = None) -> T:
+    """Load dataclass ``cls`` from a TOML file (optionally from one of its tables)."""
+    path = Path(path)
+    data = read_toml(path)
     if table is not None:
         data = data.get(table, {})
     return from_dict(cls, data, str(path) if table is None else f"{path} [{table}]")

@@ -71,10 +71,20 @@ class CalcEncoder3(nn.Module):
         self.conv3 = nn.Conv2d(128, 4, kernel_size=3, stride=1, padding=0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.norm1(self.pool1(F.relu(self.conv1(x))))
-        x = self.norm2(self.pool2(F.relu(self.conv2(x))))
+        # max-pooling commutes with ReLU (both monotone), so ReLU runs on the 4x smaller pooled
+        # tensor: the same numbers as conv -> ReLU -> pool, and the ReLU was a third of CPU time
+        x = self.norm1(F.relu(self.pool1(self.conv1(x))))
+        x = self.norm2(F.relu(self.pool2(self.conv2(x))))
         x = F.relu(self.conv3(x))
         return x.flatten(1)
+
+
+def paper_forward(net: CalcEncoder3, x: torch.Tensor) -> torch.Tensor:
+    """The layers in the paper's literal order (conv -> ReLU -> pool -> LRN): the reference that
+    the faster ``CalcEncoder3.forward`` must equal, and the plain port the benchmark times."""
+    x = net.norm1(net.pool1(F.relu(net.conv1(x))))
+    x = net.norm2(net.pool2(F.relu(net.conv2(x))))
+    return F.relu(net.conv3(x)).flatten(1)
 
 
 class CalcDecoder(nn.Module):

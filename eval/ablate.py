@@ -55,17 +55,16 @@ import re
 import sys
 import tempfile
 import time
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calc_core.config import ConfigError
+from calc_core.config import ConfigError, read_toml
 from landmarks.config import RecognizerConfig
 
 from .methods import ALL_METHODS, OPTIONAL_METHODS
-from .run import DATASETS, build_dataset, evaluate
+from .run import DATASETS, add_dataset_options, build_dataset, evaluate
 
 TOP_LEVEL_KEYS = ("name", "description", "methods", "base", "grid")
 METRICS = ("auc", "recall_at_100p", "recall_at_1", "recall_at_5", "recall_at_10")
@@ -241,15 +240,7 @@ def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ab
 
 def load_ablation(path: str | Path) -> Ablation:
     path = Path(path)
-    try:
-        with path.open("rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"ablation file not found: {path}") from None
-    except IsADirectoryError:
-        raise ConfigError(f"ablation file {path} is a folder") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, "ablation")
     return parse_ablation(data, source=str(path), default_name=path.stem)
 
 
@@ -464,14 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="Run an ablation grid (see the module docstring for the file format).")
     p.add_argument("ablation", help="ablation TOML, e.g. configs/ablations/n_landmarks.toml")
     p.add_argument("--dataset", required=True, choices=DATASETS)
-    p.add_argument("--pair", help="gardens_point traversals database:query (default day_left:night_right)")
-    p.add_argument("--tolerance", type=int, help="frames either side that count as the same place")
-    p.add_argument("--data-root", help="where datasets live (default $LANDMARKS_DATA_ROOT or ~/.cache/landmarks)")
-    p.add_argument("--no-download", action="store_true", help="never download a dataset")
-    p.add_argument("--mini-dir", help="gardens_point_mini folder")
-    p.add_argument("--database", help="folders: database image folder")
-    p.add_argument("--queries", help="folders: query image folder")
-    p.add_argument("--ground-truth", help="folders: CSV of query_filename,database_filename rows")
+    add_dataset_options(p)
     p.add_argument("--out", required=True, help="write <name>.csv, <name>.png and <name>.json here")
     p.add_argument("--weights", help="CALC weights file for every point (default: [base] weights, else bundled)")
     p.add_argument("--bing-dir", help="folder holding the BING model files (else $LANDMARKS_BING_DIR, cache)")

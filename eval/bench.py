@@ -40,7 +40,7 @@ import torch
 
 from calc_core import CalcEncoder, WeightsError, l2_normalize
 from calc_core.encoder import BUNDLED_WEIGHTS, cpu_has_fast_bf16
-from calc_core.model import CalcEncoder3
+from calc_core.model import CalcEncoder3, paper_forward
 from calc_core.preprocess import resize, to_gray, to_tensor_batch
 from eval.datasets import REPO_ROOT, gardens_point_mini, list_images
 from eval.metrics import recall_at_k
@@ -187,7 +187,7 @@ def plain_fp32_twin(encoder: CalcEncoder) -> CalcEncoder3:
 def plain_encode(net: CalcEncoder3, batch: np.ndarray) -> np.ndarray:
     """What encode_prepared does, with the plain network and no precision/layout tricks."""
     x = torch.from_numpy(to_tensor_batch(batch))
-    return l2_normalize(net(x).numpy())
+    return l2_normalize(paper_forward(net, x).numpy())
 
 
 def real_crops(recognizer: PlaceRecognizer, images: Sequence[np.ndarray],

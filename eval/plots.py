@@ -40,6 +40,7 @@ def plot_matches(run: dict, recognizer, path: Path, n_queries: int = 4) -> None:
     """A few evenly spaced queries beside their best landmark match, mutual matches drawn."""
     import cv2
 
+    from landmarks.recognizer import ImageDescription
     from landmarks.viz import draw_matches
 
     results = {r.name: r for r in run["results"]}
@@ -56,12 +57,12 @@ def plot_matches(run: dict, recognizer, path: Path, n_queries: int = 4) -> None:
         label = f"query {qs.names[qi]} -> {db.names[di]}  {chosen.name} {chosen.scores[qi, di]:.3f}  " + \
                 ("correct" if ok else "WRONG")
         if descs is not None:
-            db_desc, q_desc = descs
-            pic = draw_matches(qs.images[qi], db.images[di], q_desc[qi], db_desc[di], recognizer.config.matching,
-                               height=240, title=label)
-        else:
-            pic = draw_matches(qs.images[qi], db.images[di], recognizer.describe(qs.images[qi]),
-                               recognizer.describe(db.images[di]), recognizer.config.matching, height=240, title=label)
+            q_d, db_d = descs[1][qi], descs[0][di]
+        else:  # no landmark method in this run: show the pair without boxes rather than run BING
+            q_d = db_d = ImageDescription(np.zeros((0, 4), np.float32), np.zeros((0, 1064), np.float32),
+                                          np.zeros(1064, np.float32), (0, 0))
+        pic = draw_matches(qs.images[qi], db.images[di], q_d, db_d, recognizer.config.matching, height=240,
+                           title=label)
         rows.append(pic)
     if not rows:
         canvas = np.zeros((60, 400, 3), np.uint8)

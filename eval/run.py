@@ -22,8 +22,8 @@ from .methods import ALL_METHODS, OPTIONAL_METHODS, make_method
 DATASETS = ("gardens_point", "gardens_point_mini", "folders")
 
 
-def add_eval_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", choices=DATASETS)
+def add_dataset_options(p: argparse.ArgumentParser) -> None:
+    """Where the evaluation data is and how its ground truth is defined (eval and ablate share these)."""
     p.add_argument("--pair", help="gardens_point traversals database:query (default day_left:night_right)")
     p.add_argument("--tolerance", type=int, help="frames either side that count as the same place "
                    "(gardens_point default 2; folders: natural filename order)")
@@ -33,6 +33,11 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--database", help="folders: database image folder")
     p.add_argument("--queries", help="folders: query image folder")
     p.add_argument("--ground-truth", help="folders: CSV of query_filename,database_filename rows")
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", choices=DATASETS)
+    add_dataset_options(p)
     p.add_argument("--methods", default=",".join(ALL_METHODS),
                    help=f"comma list from {', '.join(ALL_METHODS + OPTIONAL_METHODS)} (default: {','.join(ALL_METHODS)})")
     p.add_argument("--config", help="recogniser TOML")

@@ -433,6 +433,10 @@ def cache_file_name(branching: int = DEFAULT_BRANCHING, depth: int = DEFAULT_DEP
             f"_m{max_descriptors}_it{max_iter}_s{seed}.npz")
 
 
+# `python -m eval.vocabulary --out eval/data/<cache file name>` rebuilt the shipped file (0.9 MB)
+BUNDLED_DIR = Path(__file__).with_name("data")
+
+
 def default_vocabulary(train_dir: str | os.PathLike | None = None,
                        cache_dir: str | os.PathLike | None = None, *,
                        branching: int = DEFAULT_BRANCHING, depth: int = DEFAULT_DEPTH,
@@ -445,9 +449,12 @@ def default_vocabulary(train_dir: str | os.PathLike | None = None,
     the file's params but a cached file is reused even if ``train_dir`` differs.
     """
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = cache / cache_file_name(branching, depth, nfeatures, per_image, max_descriptors, seed, max_iter)
+    name = cache_file_name(branching, depth, nfeatures, per_image, max_descriptors, seed, max_iter)
+    path = cache / name
     if path.is_file():
         return Vocabulary.load(path)
+    if (BUNDLED_DIR / name).is_file():  # the default vocabulary ships with the package (built by main())
+        return Vocabulary.load(BUNDLED_DIR / name)
     train_dir = Path(train_dir) if train_dir is not None else default_train_dir()
     images = list_images(train_dir) if train_dir.is_dir() else []
     if not images:

@@ -1,6 +1,7 @@
 """Step 3 (encode) and the recogniser that runs proposals -> crops -> encode on one image."""
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,9 +46,19 @@ class PlaceRecognizer:
             encoder = (CalcEncoder.from_file(self.config.weights, precision=self.config.precision)
                        if self.config.weights else CalcEncoder.pretrained(precision=self.config.precision))
         self.encoder = encoder
+        self._bing: BingProposer | None = None
+        self._bing_lock = threading.Lock()
+
+    def bing(self) -> BingProposer | None:
+        """The BING model, loaded (and if need be fetched) on first use: a recogniser used only
+        for holistic descriptors never needs the model files."""
         pc = self.config.proposals
-        self._bing = (BingProposer(find_bing_dir(pc.bing_dir, pc.allow_download))
-                      if pc.source == "bing" else None)
+        if pc.source != "bing":
+            return None
+        with self._bing_lock:
+            if self._bing is None:
+                self._bing = BingProposer(find_bing_dir(pc.bing_dir, pc.allow_download))
+        return self._bing
 
     @property
     def equalize(self) -> bool:
@@ -66,7 +77,7 @@ class PlaceRecognizer:
             gray = cv2.equalizeHist(gray)
         h, w = gray.shape
         t1 = time.perf_counter()
-        boxes = propose(to_uint8(image, name), self.config.proposals, self._bing)
+        boxes = propose(to_uint8(image, name), self.config.proposals, self.bing())
         t2 = time.perf_counter()
         crops = crop_landmarks(gray, boxes, self.config.crops.aspect)
         # the whole image rides in the same batch as its landmarks: one forward per image

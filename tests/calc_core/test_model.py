@@ -4,7 +4,7 @@ import torch
 from torch import nn
 
 from calc_core.model import (DESCRIPTOR_DIM, HOG_DIM, CalcAutoencoder, CalcEncoder3, ChannelWindowLRN,
-                             init_weights)
+                             init_weights, paper_forward)
 
 
 def test_descriptor_is_1064_for_120x160():
@@ -80,3 +80,16 @@ def test_data_dependent_init_wakes_every_conv3_channel():
     data_dependent_init(net, x)
     after = alive(net)
     assert ((after > 0.3) & (after < 0.7)).all()
+
+
+def test_forward_equals_the_paper_layer_order():
+    """ReLU is applied after pooling for speed; check it equals conv -> ReLU -> pool -> LRN."""
+    net = CalcEncoder3(fast_lrn=False)
+    init_weights(net, 1)
+    x = torch.rand(3, 1, 120, 160)
+    with torch.no_grad():
+        ref = paper_forward(net, x)
+        assert torch.allclose(net(x), ref, atol=1e-6)
+        fast = CalcEncoder3(fast_lrn=True)
+        fast.load_state_dict(net.state_dict())
+        assert torch.allclose(fast(x), ref, rtol=1e-4, atol=1e-6)

@@ -225,7 +225,13 @@ def test_default_vocabulary_trains_once_then_loads_cache(synthetic_dir, tmp_path
     again = default_vocabulary(train_dir=tmp_path / "nowhere", cache_dir=tmp_path, **kw)
     np.testing.assert_array_equal(again.centres, v.centres)
     with pytest.raises(FileNotFoundError, match="LANDMARKS_TRAIN_DIR"):
-        default_vocabulary(train_dir=tmp_path / "nowhere", cache_dir=tmp_path / "empty")
+        default_vocabulary(train_dir=tmp_path / "nowhere", cache_dir=tmp_path / "empty", **kw)
+
+
+def test_default_parameters_load_the_shipped_vocabulary(tmp_path, monkeypatch):
+    monkeypatch.setattr(vocab_mod, "train_vocabulary", lambda *a, **k: pytest.fail("retrained"))
+    v = default_vocabulary(train_dir=tmp_path / "nowhere", cache_dir=tmp_path / "empty")
+    assert v.branching == 10 and v.depth == 4 and 5000 < v.n_words <= 10_000
 
 
 def test_default_dirs_follow_environment(monkeypatch, tmp_path):

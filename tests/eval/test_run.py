@@ -1,0 +1,94 @@
+"""`python -m landmarks eval` end to end on real images (gardens_point_mini) and on user folders."""
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from calc_core import CalcEncoder
+from calc_core.encoder import BUNDLED_WEIGHTS, pack_weights
+from eval.run import parse_methods
+from landmarks.cli import main
+
+METRIC_KEYS = {"auc", "recall_at_100p", "recall_at_1", "recall_at_5", "recall_at_10", "extract_ms_per_image",
+               "query_ms", "threshold_at_100p"}
+
+
+@pytest.fixture(scope="module")
+def untrained_weights(tmp_path_factory):
+    path = tmp_path_factory.mktemp("w") / "untrained.pt"
+    torch.save(pack_weights(CalcEncoder.untrained(0).net, True, {}), path)
+    return path
+
+
+@pytest.mark.skipif(not BUNDLED_WEIGHTS.exists(), reason="bundled weights not built yet")
+def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir),
+               "--out", str(out), "--cache-dir", str(tmp_path / "cache")])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "landmarks" in table and "bow" in table and "tolerance 0" in table
+    res = json.loads((out / "results.json").read_text())
+    assert res["dataset"] == "gardens_point_mini" and res["n_queries"] == 10 and res["n_database"] == 10
+    assert res["tolerance"] == 0 and res["skipped_files"] == [] and isinstance(res["config"], dict)
+    assert set(res["methods"]) == {"landmarks", "holistic", "hog", "pixels", "bow"}
+    for m in res["methods"].values():
+        assert METRIC_KEYS <= set(m)
+        assert 0 <= m["auc"] <= 1 and 0 <= m["recall_at_1"] <= m["recall_at_5"] <= m["recall_at_10"] <= 1
+        assert m["recall_at_10"] == 1.0  # 10 database images: the true match is always in the top 10
+    for png in ("pr_curves.png", "matches.png"):
+        img = cv2.imread(str(out / png))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    with np.load(out / "scores.npz", allow_pickle=False) as z:
+        assert z["ground_truth"].shape == (10, 10) and z["ground_truth"].dtype == bool
+        assert np.array_equal(z["ground_truth"], np.eye(10, dtype=bool))
+        assert z["landmarks"].shape == (10, 10) and list(z["query_files"])[:2] == ["0.jpg", "1.jpg"]
+        # the stored matrix reproduces the reported recall@1
+        gt = z["ground_truth"]
+        r1 = gt[np.arange(10), z["holistic"].argmax(1)].mean()
+        assert r1 == pytest.approx(res["methods"]["holistic"]["recall_at_1"])
+    # a second run reads the descriptor cache and gives the same numbers
+    rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir),
+               "--methods", "landmarks,holistic", "--out", str(tmp_path / "again"), "--cache-dir", str(tmp_path / "cache")])
+    again = json.loads((tmp_path / "again" / "results.json").read_text())
+    assert rc == 0 and again["methods"]["landmarks"]["auc"] == res["methods"]["landmarks"]["auc"]
+
+
+def test_eval_folders_with_csv_ground_truth_skips_bad_files(mini_dir, tmp_path, untrained_weights, capsys):
+    db, q = tmp_path / "db", tmp_path / "q"
+    db.mkdir(), q.mkdir()
+    for i in range(4):
+        shutil.copy(mini_dir / "night" / f"{i}.jpg", db / f"place{i}.jpg")
+        shutil.copy(mini_dir / "day" / f"{i}.jpg", q / f"frame{i}.jpg")
+    (q / "frame9.jpg").write_bytes(b"not a jpeg")
+    csv = tmp_path / "gt.csv"
+    csv.write_text("query,database\n" + "".join(f"frame{i}.jpg,place{i}.jpg\n" for i in range(4)) +
+                   "frame9.jpg,place0.jpg\n")
+    rc = main(["eval", "folders", "--database", str(db), "--queries", str(q), "--ground-truth", str(csv),
+               "--methods", "holistic,pixels", "--weights", str(untrained_weights), "--out", str(tmp_path / "o"),
+               "--no-cache"])
+    captured = capsys.readouterr()
+    assert rc == 0 and "frame9.jpg" in captured.err
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert res["n_queries"] == 4 and len(res["skipped_files"]) == 1 and res["skipped_files"][0].endswith("frame9.jpg")
+    assert res["tolerance"] is None
+
+
+def test_eval_argument_errors_exit_2(tmp_path, capsys):
+    assert main(["eval", "folders", "--database", str(tmp_path)]) == 2
+    assert "--queries" in capsys.readouterr().err
+    assert main(["eval", "gardens_point_mini", "--methods", "landmarks,sift"]) == 2
+    assert "sift" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "imagenet"])
+    assert e.value.code == 2
+
+
+def test_parse_methods():
+    assert parse_methods("holistic, landmarks,holistic") == ["holistic", "landmarks"]
+    with pytest.raises(ValueError, match="accepted"):
+        parse_methods("")
