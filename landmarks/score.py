@@ -56,7 +56,7 @@ def pair_score(desc_a: np.ndarray, wh_a: np.ndarray, desc_b: np.ndarray, wh_b: n
 
 
 def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray,
-                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 256
+                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 64
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Scores of one query against B database images at once.
 
@@ -77,9 +77,16 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         q = torch.from_numpy(np.asarray(query_desc, np.float32))
         db = torch.from_numpy(np.ascontiguousarray(db_desc))
         sim = torch.empty((n, B, P), dtype=torch.float32)
-        for start in range(0, B, chunk):  # one matmul per block of images, widened to float32
-            block = db[start:start + chunk].reshape(-1, db.shape[-1]).float()
-            sim[:, start:start + chunk] = (q @ block.T).view(n, -1, P)
+        if db.dtype == torch.float32:
+            torch.matmul(q, db.reshape(B * P, -1).T, out=sim.view(n, B * P))
+        else:
+            # one matmul per block of images, widened into a reused float32 buffer (a fresh
+            # allocation per block costs 4x the copy itself in page faults)
+            buf = torch.empty((min(chunk, B) * P, db.shape[-1]), dtype=torch.float32)
+            for start in range(0, B, chunk):
+                rows = min(chunk, B - start) * P
+                buf[:rows].copy_(db[start:start + chunk].reshape(rows, -1))
+                torch.matmul(q, buf[:rows].T, out=sim[:, start:start + chunk].reshape(n, rows))
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
         sim = sim.masked_fill(~valid[None], -torch.inf)

@@ -81,6 +81,9 @@ def test_vectorised_database_scores_equal_the_pairwise_reference(cfg):
         assert scores[b] == pytest.approx(ref, abs=1e-5)
         assert n_mutual[b] == n
     assert scores.dtype == np.float64 and n_mutual.dtype == np.int64
+    chunked, chunked_n = landmark_scores(q, qwh, db.astype(np.float16), wh, counts, cfg, chunk=2)  # 2+2+1 images
+    np.testing.assert_allclose(chunked, scores, atol=1e-6)
+    np.testing.assert_array_equal(chunked_n, n_mutual)
     exact, _ = landmark_scores(q, qwh, db, wh, counts, cfg)  # float32 storage: float32 product
     for b, c in enumerate(counts):
         assert exact[b] == pytest.approx(pair_score(q, qwh, db[b, :c], wh[b, :c], cfg)[0], abs=1e-5)
