@@ -179,8 +179,10 @@ class PlaceDatabase:
             return hol, used.astype(str), n_mutual, snap.keys
         ok = snap.counts >= max(cfg.min_landmarks, 1)
         # two-stage for large maps: holistic shortlist, then landmark re-ranking of it only
-        pick = (np.argpartition(-hol, cfg.shortlist - 1)[: cfg.shortlist] if 0 < cfg.shortlist < snap.n
-                else np.arange(snap.n))
+        if 0 < cfg.shortlist < snap.n:
+            pick = np.argpartition(-hol, cfg.shortlist - 1)[: cfg.shortlist]
+        else:
+            pick = slice(None)  # exhaustive: a view, not a fancy-indexed copy of the whole store
         in_list = np.zeros(snap.n, bool)
         in_list[pick] = True
         lm = np.zeros(snap.n)
