@@ -1,16 +1,11 @@
 """Shared fixtures: real data from ../shared (tests skip with a reason where it is absent)."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("LANDMARKS_SHARED", REPO.parent / "shared"))
-MINI = SHARED / "data" / "gardens_point_mini"
-BING_DIR = SHARED / "models" / "bing"
-TRAIN_IMAGES = SHARED / "data" / "train_images"
+from shared_data import BING_DIR, GP_MINI as MINI, TRAIN_IMAGES
 
 
 @pytest.fixture(scope="session")

@@ -22,12 +22,7 @@ from landmarks import PlaceDatabase, PlaceRecognizer, ProposalConfig, Recognizer
 from landmarks.cli import main
 from landmarks.proposals import BING_MODEL_FILES
 
-REPO = Path(__file__).resolve().parents[2]
-_SHARED = Path(__file__).resolve().parents[2].parent / "shared"  # ../shared beside the repo
-BING_DIR = Path(os.environ.get("LANDMARKS_BING_DIR") or _SHARED / "models" / "bing")
-HAVE_BING = all((BING_DIR / name).is_file() for name in BING_MODEL_FILES)
-needs_bing = pytest.mark.skipif(not HAVE_BING, reason=f"BING model files not found in {BING_DIR} "
-                                "(set LANDMARKS_BING_DIR to the folder holding ObjNessB2W8*.yml.gz)")
+from shared_data import BING_DIR, GP_MINI, HAVE_BING, REPO, needs_bing  # noqa: E402
 
 
 def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:

@@ -29,13 +29,7 @@ from landmarks.download import DownloadError, download, partial_path, safe_extra
 from landmarks.images import decode_image
 from landmarks.proposals import BING_MODEL_FILES
 
-REPO = Path(__file__).resolve().parents[2]
-_SHARED = Path(__file__).resolve().parents[2].parent / "shared"  # ../shared beside the repo
-BING_DIR = Path(os.environ.get("LANDMARKS_BING_DIR") or _SHARED / "models" / "bing")
-HAVE_BING = all((BING_DIR / name).is_file() for name in BING_MODEL_FILES)
-needs_bing = pytest.mark.skipif(not HAVE_BING, reason=f"BING model files not found in {BING_DIR} "
-                                "(set LANDMARKS_BING_DIR to the folder holding ObjNessB2W8*.yml.gz)")
-GP_MINI = Path(os.environ.get("LANDMARKS_GP_MINI") or _SHARED / "data" / "gardens_point_mini")
+from shared_data import BING_DIR, GP_MINI, HAVE_BING, REPO, needs_bing  # noqa: E402
 REAL_IMAGE = GP_MINI / "day" / "0.jpg"
 needs_real_image = pytest.mark.skipif(not REAL_IMAGE.is_file(), reason=f"sample image {REAL_IMAGE} not found")
 D = 1064
