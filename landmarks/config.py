@@ -62,6 +62,9 @@ class MatchConfig:
     shape_term: bool = True          # Sünderhauf's box-shape penalty on the cosine distance
     normalization: Literal["sqrt", "query", "none"] = "sqrt"  # 1/sqrt(na nb), 1/na, or raw sum
     fusion_weight: float = 0.5       # method "fusion": w * landmarks + (1 - w) * holistic
+    # per-query normalisation, so that thresholds mean the same for every query: "zscore" turns
+    # a query's scores into standard deviations above its mean over the database
+    query_norm: Literal["none", "zscore"] = "none"
     min_landmarks: int = 5           # fewer proposals than this -> holistic fallback
     # two-stage query for large maps: landmark-score only the top `shortlist` images by holistic
     # cosine (0 = always exhaustive). Databases up to this size are scored exhaustively anyway.

@@ -65,6 +65,12 @@ def calibrate_threshold(scores, correct) -> float | None:
     return tau
 
 
+def zscore(scores: np.ndarray) -> np.ndarray:
+    """(s - mean) / std over one query's database scores; a constant row becomes zeros."""
+    std = scores.std()
+    return (scores - scores.mean()) / std if std > 0 else np.zeros_like(scores)
+
+
 @dataclass(frozen=True)
 class _Snapshot:
     n: int
@@ -176,7 +182,7 @@ class PlaceDatabase:
         used = np.full(snap.n, "holistic", dtype=object)
         n_mutual = np.zeros(snap.n, np.int64)
         if method == "holistic" or query.n_landmarks < max(cfg.min_landmarks, 1) or snap.n == 0:
-            return hol, used.astype(str), n_mutual, snap.keys
+            return (zscore(hol) if cfg.query_norm == "zscore" else hol), used.astype(str), n_mutual, snap.keys
         ok = snap.counts >= max(cfg.min_landmarks, 1)
         # two-stage for large maps: holistic shortlist, then landmark re-ranking of it only
         if 0 < cfg.shortlist < snap.n:
@@ -192,6 +198,8 @@ class PlaceDatabase:
         # images outside the shortlist rank below every shortlisted one, in holistic order
         # (a landmark score is >= 1 - e > -2 and a cosine >= -1, so cosine - 4 is below both)
         scores = np.where(in_list, np.where(ok, combined, hol), hol - 4.0)
+        if cfg.query_norm == "zscore":
+            scores = zscore(scores)
         used[in_list & ok] = method
         return scores, used.astype(str), np.where(in_list & ok, n_mutual, 0), snap.keys
 

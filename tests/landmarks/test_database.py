@@ -148,3 +148,22 @@ def test_two_stage_shortlist_matches_exhaustive_inside_the_list(recognizer):
     assert two[others].max() < two[listed].min()
     assert (n_mutual[others] == 0).all() and set(used[others]) == {"holistic"}
     assert db.query(q, k=1)[0].key == "11"
+
+
+def test_zscore_query_normalisation(recognizer):
+    rng = np.random.default_rng(9)
+    db = PlaceDatabase(recognizer)
+    descs = [_desc(rng, 8) for _ in range(6)]
+    for k, d in enumerate(descs):
+        db.add(str(k), d)
+    raw = db.scores(descs[2])[0]
+    recognizer.config.matching.query_norm = "zscore"
+    z = db.scores(descs[2])[0]
+    np.testing.assert_allclose(z, (raw - raw.mean()) / raw.std())
+    assert z.mean() == pytest.approx(0, abs=1e-12) and z.std() == pytest.approx(1)
+    assert db.query(descs[2], k=1)[0].key == "2"  # ranking unchanged
+    hol = db.scores(descs[2], "holistic")[0]
+    assert hol.mean() == pytest.approx(0, abs=1e-12)
+    one = PlaceDatabase(recognizer)
+    one.add("only", descs[0])
+    assert one.scores(descs[0])[0].tolist() == [0.0]  # a constant row: zeros, not NaN
