@@ -159,12 +159,13 @@ def _load_descriptors(path: Path):
 
 
 def describe_cached(method, recognizer, images, paths, dataset_name, split, cache_dir, memo):
-    key = f"{dataset_name}|{split}|{_describe_key(method, recognizer)}|{_files_key(paths)}"
+    describe_key = _describe_key(method, recognizer)
+    key = f"{dataset_name}|{split}|{describe_key}|{_files_key(paths)}"
     if key in memo:
         return memo[key]
     digest = hashlib.sha1(key.encode()).hexdigest()[:20]
     # named by what is described, not by the method: landmarks and fusion share one file
-    kind = _describe_key(method, recognizer).split(":", 1)[0]
+    kind = describe_key.split(":", 1)[0]
     path = Path(cache_dir) / f"{dataset_name}-{split}-{kind}-{digest}.npz" if cache_dir else None
     if path is not None and path.exists():
         loaded = _load_descriptors(path)

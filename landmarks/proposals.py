@@ -13,6 +13,7 @@ returns no boxes, so the model folder is checked before use.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 import tempfile
@@ -89,14 +90,22 @@ def _where_to_put(cache: Path) -> str:
             f"LANDMARKS_BING_DIR or [proposals] bing_dir, or copy them to {cache}.")
 
 
-def _c_fflush() -> None:
-    """Flush C stdio buffers, so text printf()ed while fd 1 was redirected goes there, not later."""
+@functools.lru_cache(maxsize=1)
+def _libc():
+    """The C library of this process (loaded once: the flush runs twice per described image)."""
     try:
         import ctypes
 
-        ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):
-        pass
+        return ctypes.CDLL(None)
+    except OSError:
+        return None
+
+
+def _c_fflush() -> None:
+    """Flush C stdio buffers, so text printf()ed while fd 1 was redirected goes there, not later."""
+    libc = _libc()
+    if libc is not None and hasattr(libc, "fflush"):
+        libc.fflush(None)
 
 
 @contextlib.contextmanager

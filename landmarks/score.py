@@ -38,10 +38,10 @@ def match_terms(sim: np.ndarray, wh_a: np.ndarray, wh_b: np.ndarray, cfg: MatchC
     """The matched pairs (i, j) of one image pair and each pair's term 1 - d_ij * s_ij."""
     if cfg.cross_check:
         i, j = mutual_nearest_neighbours(sim)
-    else:
-        j = nearest_neighbours(sim)[0]
-        i = np.arange(sim.shape[0]) if sim.shape[1] else np.zeros(0, np.int64)
-        j = j if sim.shape[1] else np.zeros(0, np.int64)
+    elif sim.shape[1]:
+        i, j = np.arange(sim.shape[0]), nearest_neighbours(sim)[0]
+    else:  # nothing on side b to match
+        i = j = np.zeros(0, np.int64)
     d = 1.0 - sim[i, j].astype(np.float64)
     s = shape_penalty(wh_a[i], wh_b[j]).astype(np.float64) if cfg.shape_term else 1.0
     return i, j, 1.0 - d * s

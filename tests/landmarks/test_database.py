@@ -17,6 +17,14 @@ def _desc(rng, n, image_size=(640, 480)):
     return ImageDescription(boxes=boxes, landmarks=lm, holistic=h / np.linalg.norm(h), image_size=image_size)
 
 
+def _database(recognizer, descs):
+    """A database holding ``descs`` under the keys "0", "1", ..."""
+    db = PlaceDatabase(recognizer)
+    for k, d in enumerate(descs):
+        db.add(str(k), d)
+    return db
+
+
 @pytest.fixture
 def recognizer():
     return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8)),
@@ -63,10 +71,8 @@ def test_empty_database_and_duplicate_keys(recognizer):
 
 def test_growth_beyond_capacity_and_more_landmarks_than_padding(recognizer):
     rng = np.random.default_rng(3)
-    db = PlaceDatabase(recognizer)
     descs = [_desc(rng, 8 if k % 7 else 20) for k in range(40)]
-    for k, d in enumerate(descs):
-        db.add(str(k), d)
+    db = _database(recognizer, descs)
     for k in (0, 7, 39):
         assert db.query(descs[k], k=1)[0].key == str(k)
         np.testing.assert_allclose(db.description(str(k)).landmarks, descs[k].landmarks, atol=1e-3)
@@ -132,10 +138,8 @@ def test_calibrate_threshold_by_hand():
 
 def test_two_stage_shortlist_matches_exhaustive_inside_the_list(recognizer):
     rng = np.random.default_rng(8)
-    db = PlaceDatabase(recognizer)
     descs = [_desc(rng, 8) for _ in range(30)]
-    for k, d in enumerate(descs):
-        db.add(str(k), d)
+    db = _database(recognizer, descs)
     q = descs[11]
     recognizer.config.matching.shortlist = 0
     full = db.scores(q)[0]
@@ -152,10 +156,8 @@ def test_two_stage_shortlist_matches_exhaustive_inside_the_list(recognizer):
 
 def test_zscore_query_normalisation(recognizer):
     rng = np.random.default_rng(9)
-    db = PlaceDatabase(recognizer)
     descs = [_desc(rng, 8) for _ in range(6)]
-    for k, d in enumerate(descs):
-        db.add(str(k), d)
+    db = _database(recognizer, descs)
     raw = db.scores(descs[2])[0]
     recognizer.config.matching.query_norm = "zscore"
     z = db.scores(descs[2])[0]
