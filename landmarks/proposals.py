@@ -1,28 +1,24 @@
 """Step 1: landmark proposals — boxes (x0, y0, x1, y1) in image pixels, best first.
 
-BING (Cheng et al., CVPR 2014) via opencv-contrib's ``cv2.saliency.ObjectnessBING``. Known traits
-of the binding, handled here: it needs 3-channel input; it printf()s a timing line per colour
-space on every call (silenced at the file-descriptor level); it writes its boxes to a result
-folder that defaults to the filesystem root (pointed at a private temp dir); it returns thousands
-of int32 (minX, minY, maxX, maxY) boxes, 1-based, in rank order; ``getobjectnessValues()`` is not
-a score (opencv_contrib #404), so rank is all we use; with model files missing it silently
-returns no boxes, so the model folder is checked before use.
+BING (Cheng et al., CVPR 2014) computed by ``landmarks.bing`` from OpenCV's trained model files;
+it returns exactly the boxes, in exactly the order, of opencv-contrib's
+``cv2.saliency.ObjectnessBING`` (tested), at a fraction of its cost. As that binding does, the
+colour-space models are taken in turn (MAXBGR, HSV, gray), each ranked most object-like first;
+here the next one is computed only while fewer than ``n_landmarks`` boxes survive filtering and
+non-maximum suppression, which is rarely (each gives ~2,000 windows).
 
 ``grid`` and ``random`` sources exist for the ablation "does BING matter?".
 """
 from __future__ import annotations
 
-import contextlib
-import functools
 import os
-import sys
-import tempfile
 import threading
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from .bing import COLOUR_SPACES, BingModel, bing_boxes, load_model
 from .config import ProposalConfig
 
 BING_MODEL_FILES = {  # sha256 of the files in opencv_contrib (Apache-2.0)
@@ -90,69 +86,24 @@ def _where_to_put(cache: Path) -> str:
             f"LANDMARKS_BING_DIR or [proposals] bing_dir, or copy them to {cache}.")
 
 
-@functools.lru_cache(maxsize=1)
-def _libc():
-    """The C library of this process (loaded once: the flush runs twice per described image)."""
-    try:
-        import ctypes
-
-        return ctypes.CDLL(None)
-    except OSError:
-        return None
-
-
-def _c_fflush() -> None:
-    """Flush C stdio buffers, so text printf()ed while fd 1 was redirected goes there, not later."""
-    libc = _libc()
-    if libc is not None and hasattr(libc, "fflush"):
-        libc.fflush(None)
-
-
-@contextlib.contextmanager
-def _silence_stdout():
-    """Swallow C-level printf output (BING's timing lines) by pointing fd 1 at /dev/null briefly."""
-    try:
-        sys.stdout.flush()
-    except (AttributeError, ValueError):
-        pass
-    _c_fflush()
-    try:
-        saved = os.dup(1)
-    except OSError:  # no fd 1 at all (daemonised): nothing to protect
-        yield
-        return
-    try:
-        with open(os.devnull, "wb") as devnull:
-            os.dup2(devnull.fileno(), 1)
-        yield
-    finally:
-        _c_fflush()
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 class BingProposer:
-    """One loaded BING model. Calls are serialised: the binding keeps per-call state."""
-
-    _stdout_lock = threading.Lock()
+    """BING's models from one folder, each loaded on first use; safe to share between threads."""
 
     def __init__(self, model_dir: Path):
         self.model_dir = Path(model_dir)
-        self._tmp = tempfile.TemporaryDirectory(prefix="landmarks-bing-")
-        self._bing = cv2.saliency.ObjectnessBING_create()
-        self._bing.setTrainingPath(str(self.model_dir))
-        self._bing.setBBResDir(self._tmp.name)
+        self._models: dict[str, BingModel] = {}
         self._lock = threading.Lock()
 
-    def raw_boxes(self, bgr: np.ndarray) -> np.ndarray:
-        """All BING boxes for a uint8 BGR image, rank order, as 0-based (x0, y0, x1, y1) int32."""
-        with self._lock, self._stdout_lock, _silence_stdout():
-            ok, boxes = self._bing.computeSaliency(bgr)
-        if not ok or boxes is None or len(boxes) == 0:
-            return np.zeros((0, 4), np.int32)
-        boxes = np.asarray(boxes, dtype=np.int32).reshape(-1, 4).copy()
-        boxes[:, :2] -= 1  # BING's min corner is 1-based; its max corner is then an exclusive bound
-        return boxes
+    def model(self, colour_space: str) -> BingModel:
+        with self._lock:
+            if colour_space not in self._models:
+                self._models[colour_space] = load_model(self.model_dir, colour_space)
+            return self._models[colour_space]
+
+    def ranked_boxes(self, bgr: np.ndarray, colour_space: str = "MAXBGR", min_side: float = 0) -> np.ndarray:
+        """BING boxes of a uint8 BGR image, best first, 0-based int32 (x0, y0, x1, y1), x1/y1
+        exclusive; window sizes with a side under ``min_side`` pixels are not computed."""
+        return bing_boxes(bgr, self.model(colour_space), min_side)
 
 
 def box_sizes(boxes: np.ndarray) -> np.ndarray:
@@ -259,12 +210,18 @@ def propose(image: np.ndarray, cfg: ProposalConfig, bing: BingProposer | None = 
     if bing is None:
         raise ValueError("proposals.source = 'bing' needs a BingProposer")
     small, scale = working_image(as_bgr(image), cfg.working_side)
-    raw = bing.raw_boxes(np.ascontiguousarray(small)).astype(np.float32)
-    if len(raw) == 0:
-        return np.zeros((0, 4), np.float32)
+    small = np.ascontiguousarray(small)
     sh, sw = small.shape[:2]
-    raw[:, [0, 2]] = np.clip(raw[:, [0, 2]], 0, sw)
-    raw[:, [1, 3]] = np.clip(raw[:, [1, 3]], 0, sh)
-    raw = raw[filter_boxes(raw, sw, sh, cfg)]
-    kept = raw[non_maximum_suppression(raw, cfg.nms_iou, cfg.n_landmarks)]
+    candidates = np.zeros((0, 4), np.float32)
+    kept = candidates
+    for colour_space in COLOUR_SPACES:
+        # sizes filter_boxes would reject whole are not computed (the same boxes survive)
+        raw = bing.ranked_boxes(small, colour_space, cfg.min_side * min(sh, sw)).astype(np.float32)
+        raw[:, [0, 2]] = np.clip(raw[:, [0, 2]], 0, sw)
+        raw[:, [1, 3]] = np.clip(raw[:, [1, 3]], 0, sh)
+        # greedy NMS of a longer list keeps what it kept of the shorter one: just rerun it
+        candidates = np.concatenate([candidates, raw[filter_boxes(raw, sw, sh, cfg)]])
+        kept = candidates[non_maximum_suppression(candidates, cfg.nms_iou, cfg.n_landmarks)]
+        if len(kept) >= cfg.n_landmarks:
+            break
     return (kept / scale).astype(np.float32)

@@ -2,10 +2,11 @@ import cv2
 import numpy as np
 import pytest
 
+from landmarks.bing import COLOUR_SPACES
 from landmarks.config import ProposalConfig
 from landmarks.crops import crop_landmarks, expand_to_aspect, integer_boxes
 from landmarks.proposals import (BingModelError, BingProposer, filter_boxes, find_bing_dir, grid_boxes, iou_matrix,
-                                 non_maximum_suppression, propose, random_boxes)
+                                 non_maximum_suppression, propose, random_boxes, working_image)
 
 
 def test_iou_by_hand():
@@ -64,7 +65,7 @@ def test_crops_have_calc_input_shape():
 def test_bing_on_real_images(bing_dir, mini_dir):
     bing = BingProposer(bing_dir)
     img = cv2.imread(str(mini_dir / "day" / "0.jpg"))
-    raw = bing.raw_boxes(img)
+    raw = bing.ranked_boxes(img)
     assert raw.dtype == np.int32 and raw.shape[1] == 4 and len(raw) > 1000  # thousands, rank order
     cfg = ProposalConfig(n_landmarks=50)
     boxes = propose(img, cfg, bing)
@@ -77,11 +78,19 @@ def test_bing_on_real_images(bing_dir, mini_dir):
     assert len(gray) > 0
 
 
-def test_bing_prints_nothing(bing_dir, mini_dir, capfd):
+def test_propose_equals_nms_over_all_colour_spaces(bing_dir, mini_dir):
+    """Computing the colour spaces lazily (and skipping too-small sizes) changes nothing."""
     bing = BingProposer(bing_dir)
-    bing.raw_boxes(cv2.imread(str(mini_dir / "night" / "0.jpg")))
-    out, _ = capfd.readouterr()
-    assert "Average time" not in out
+    cfg = ProposalConfig(n_landmarks=50)
+    for n_landmarks in (50, 2000):     # 2000: more than MAXBGR alone gives, so HSV and I are used
+        cfg = ProposalConfig(n_landmarks=n_landmarks)
+        img = cv2.imread(str(mini_dir / "night" / "0.jpg"))
+        small, scale = working_image(img, cfg.working_side)
+        sh, sw = small.shape[:2]
+        raw = np.concatenate([bing.ranked_boxes(small, c) for c in COLOUR_SPACES]).astype(np.float32)
+        raw = raw[filter_boxes(raw, sw, sh, cfg)]
+        expected = raw[non_maximum_suppression(raw, cfg.nms_iou, cfg.n_landmarks)] / scale
+        np.testing.assert_array_equal(propose(img, cfg, bing), expected.astype(np.float32))
 
 
 def test_bing_dir_lookup_order(bing_dir, tmp_path, monkeypatch):
