@@ -20,6 +20,12 @@ WEIGHTS_VERSION = 1
 
 Precision = Literal["auto", "fp32", "bf16"]
 
+# Crops per forward pass on the CPU. A larger pass makes activations over 32 MB (conv1's output
+# is 0.65 MB per crop in bf16), which glibc maps fresh from the kernel on every call and frees
+# back: the page faults cost more than the convolutions (batch 51 in one pass was ~30 % slower
+# than in passes of 16 here). Under that size freed buffers are reused.
+CPU_PASS = 16
+
 
 class WeightsError(ValueError):
     """A weights file is missing, not CALC encoder weights, or has wrong tensor shapes."""
@@ -119,8 +125,11 @@ class CalcEncoder:
 
     @torch.inference_mode()
     def encode_prepared(self, batch: np.ndarray, batch_size: int = 256) -> np.ndarray:
-        """Descriptors of already prepared (N, 120, 160) uint8 inputs, one forward per batch."""
+        """Descriptors of already prepared (N, 120, 160) uint8 inputs, one forward per
+        ``batch_size`` inputs (at most CPU_PASS on the CPU)."""
         n = len(batch)
+        if self.device.type == "cpu":
+            batch_size = min(batch_size, CPU_PASS)
         out = np.empty((n, DESCRIPTOR_DIM), dtype=np.float32)
         for start in range(0, n, batch_size):
             x = torch.from_numpy(to_tensor_batch(batch[start:start + batch_size])).to(self.device)

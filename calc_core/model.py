@@ -25,9 +25,10 @@ LRN_SIZE, LRN_ALPHA, LRN_BETA, LRN_K = 5, 1e-4, 0.75, 1.0
 class ChannelWindowLRN(nn.Module):
     """Cross-channel LRN, b = a / (k + alpha/n * sum_window a^2)^beta, as Caffe defines it.
 
-    Same maths as ``nn.LocalResponseNorm`` but the windowed sum of squares is one 1x1
-    convolution with a fixed banded C x C matrix, which oneDNN runs (in bf16 on AMX CPUs)
-    far faster than PyTorch's generic pad + avg_pool3d formulation.
+    Same maths as ``nn.LocalResponseNorm`` but the whole denominator k + alpha/n * (windowed sum
+    of squares) is one 1x1 convolution: weights a fixed banded C x C matrix times alpha/n, bias
+    k. oneDNN runs that (in bf16 on AMX CPUs) far faster than PyTorch's generic pad + avg_pool3d
+    formulation, and folding the scale and k into it saves two passes over the activations.
     """
 
     def __init__(self, channels: int, size: int = LRN_SIZE, alpha: float = LRN_ALPHA,
@@ -36,18 +37,17 @@ class ChannelWindowLRN(nn.Module):
         idx = torch.arange(channels)
         # PyTorch/Caffe window for size n: channels c - n//2 .. c + (n-1)//2
         offset = idx[None, :] - idx[:, None]
-        band = ((offset >= -(size // 2)) & (offset <= (size - 1) // 2)).float()
+        band = ((offset >= -(size // 2)) & (offset <= (size - 1) // 2)).float() * (alpha / size)
         self.register_buffer("band", band.view(channels, channels, 1, 1), persistent=False)
-        self.scale = alpha / size
+        self.register_buffer("k", torch.full((channels,), float(k)), persistent=False)
         self.beta = beta
-        self.k = k
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        window_sum = F.conv2d(x * x, self.band.to(x.dtype))
-        denom = self.k + self.scale * window_sum
+        denom = F.conv2d(x * x, self.band.to(x.dtype), self.k.to(x.dtype))
         if self.beta == 0.75:
-            # t^-0.75 = rsqrt(t) * rsqrt(sqrt(t)): two cheap ops instead of a general pow
-            return x * torch.rsqrt(denom) * torch.rsqrt(torch.sqrt(denom))
+            # t^-0.75 = r * sqrt(r) with r = rsqrt(t): two cheap ops instead of a general pow
+            r = torch.rsqrt(denom)
+            return x * r * torch.sqrt(r)
         return x * denom.pow(-self.beta)
 
 

@@ -93,3 +93,14 @@ def test_pretrained_loads_and_differs_from_untrained():
     assert enc.meta.get("steps", 0) > 0
     img = [np.random.default_rng(3).integers(0, 255, (120, 160), dtype=np.uint8)]
     assert float((enc.encode(img) * CalcEncoder.untrained(0, precision="fp32").encode(img)).sum()) < 0.999
+
+
+def test_split_into_cpu_passes_changes_nothing():
+    from calc_core.encoder import CPU_PASS
+
+    enc = CalcEncoder.untrained(0, precision="fp32")
+    batch = np.random.default_rng(5).integers(0, 255, (2 * CPU_PASS + 3, 120, 160), dtype=np.uint8)
+    together = enc.encode_prepared(batch, batch_size=1000)
+    one_by_one = np.concatenate([enc.encode_prepared(batch[i:i + 1]) for i in range(len(batch))])
+    assert together.shape == (2 * CPU_PASS + 3, 1064)
+    np.testing.assert_allclose(together, one_by_one, atol=1e-5)
