@@ -15,7 +15,9 @@ alike and the ratios stay meaningful:
    descriptions replicated with small perturbations;
 4. recall@1 lost by the two-stage query: gardens_point_mini day queries against their night
    images hidden among perturbed real distractors;
-5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1.
+5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
+6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
+   ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16.
 
 ``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine).
 """
@@ -294,10 +296,13 @@ class PerturbedStream:
         return ImageDescription(boxes=b, landmarks=self._noisy(base.landmarks), holistic=self._noisy(base.holistic),
                                 image_size=(w, h))
 
-    def fill(self, db: PlaceDatabase, n: int, prefix: str = "d") -> None:
-        """Add perturbed copies to ``db`` until it holds ``n`` images."""
-        while len(db) < n:
-            db.add(f"{prefix}{self.count}", self.next())
+    def fill(self, db: PlaceDatabase | Sequence[PlaceDatabase], n: int, prefix: str = "d") -> None:
+        """Add perturbed copies to ``db`` (or to each of several, the same copies) until it holds ``n`` images."""
+        dbs = [db] if isinstance(db, PlaceDatabase) else list(db)
+        while len(dbs[0]) < n:
+            key, desc = f"{prefix}{self.count}", self.next()
+            for d in dbs:
+                d.add(key, desc)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -315,19 +320,28 @@ def time_queries(db: PlaceDatabase, queries: Sequence[ImageDescription], shortli
 
 def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription],
                   queries: Sequence[ImageDescription], p: BenchParams) -> tuple[dict, PlaceDatabase]:
-    """One database grown to each size in turn (the largest built once); both query modes timed."""
-    db = PlaceDatabase(recognizer)
+    """One database grown to each size in turn (the largest built once); both query modes timed.
+
+    An int8-storage twin holding the same images is timed beside it up to ``exhaustive_max``.
+    """
+    db = PlaceDatabase(recognizer, storage="float16")
+    db8 = PlaceDatabase(recognizer, storage="int8")
     stream = PerturbedStream(bases, np.random.default_rng(p.seed + 1), p.descriptor_noise, p.box_jitter)
-    exhaustive, two_stage, build_s = {}, {}, 0.0
+    exhaustive, two_stage, exhaustive8, two_stage8, build_s = {}, {}, {}, {}, 0.0
     for n in sorted(p.db_sizes):
         t = time.perf_counter()
-        stream.fill(db, n)
+        stream.fill([db, db8] if n <= p.exhaustive_max else db, n)
         build_s += time.perf_counter() - t
         if n <= p.exhaustive_max:
             exhaustive[n] = time_queries(db, queries, 0, p.query_warmup, p.query_repeats)
+            exhaustive8[n] = time_queries(db8, queries, 0, p.query_warmup, p.query_repeats)
+            two_stage8[n] = time_queries(db8, queries, p.shortlist, p.query_warmup, p.query_repeats)
         two_stage[n] = time_queries(db, queries, p.shortlist, p.query_warmup, p.query_repeats)
     headline = {n: (exhaustive[n] if n <= 1_000 and n in exhaustive else two_stage[n]) for n in two_stage}
+    bytes8 = storage_bytes_per_image(db8)
     return {"query_ms": headline, "query_ms_exhaustive": exhaustive, "query_ms_two_stage": two_stage,
+            "query_ms_exhaustive_int8": exhaustive8, "query_ms_two_stage_int8": two_stage8,
+            "bytes_per_image_int8": bytes8["bytes_per_image"],
             "query_shortlist": p.shortlist, "query_db_build_s": build_s}, db
 
 
@@ -348,14 +362,20 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
                            queries: Sequence[ImageDescription], distractor_bases: Sequence[ImageDescription],
                            p: BenchParams) -> dict:
     """Query i's true match is database[i]; distractors are perturbed copies of other images."""
-    db = PlaceDatabase(recognizer)
+    db = PlaceDatabase(recognizer, storage="float16")
+    db8 = PlaceDatabase(recognizer, storage="int8")
     for i, d in enumerate(database):
         db.add(f"true{i}", d)
+        db8.add(f"true{i}", d)
     if distractor_bases and p.n_distractors:
         PerturbedStream(distractor_bases, np.random.default_rng(p.seed + 2), p.descriptor_noise,
-                        p.box_jitter).fill(db, len(database) + p.n_distractors)
+                        p.box_jitter).fill([db, db8], len(database) + p.n_distractors)
     r_exh = recall_at_1(db, queries, range(len(queries)), 0)
     r_two = recall_at_1(db, queries, range(len(queries)), p.shortlist)
+    r_exh8 = recall_at_1(db8, queries, range(len(queries)), 0)
+    with shortlist_of(db, 0), shortlist_of(db8, 0):
+        s16 = np.stack([db.scores(q)[0] for q in queries])
+        s8 = np.stack([db8.scores(q)[0] for q in queries])
     # how often the true match survives the holistic shortlist at all (the two-stage ceiling)
     hol = np.stack([db.scores(q, method="holistic")[0] for q in queries])
     gt = np.zeros(hol.shape, bool)
@@ -363,7 +383,13 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
     return {"recall_at_1_exhaustive": r_exh, "recall_at_1_two_stage": r_two,
             "shortlist_hit_rate": recall_at_k(hol, gt, p.shortlist),
             "two_stage_recall_drop": (r_exh - r_two) * 100, "recall_db_size": len(db),
-            "recall_n_queries": len(queries)}
+            "recall_n_queries": len(queries),
+            # int8 storage: its exhaustive recall, and how far its scores move from float16 storage
+            "recall_at_1_exhaustive_int8": r_exh8, "int8_recall_at_1_drop": (r_exh - r_exh8) * 100,
+            "int8_max_abs_score_diff": float(np.abs(s16 - s8).max()),
+            "int8_median_abs_score_diff": float(np.median(np.abs(s16 - s8))),
+            "int8_scores_changed_fraction": float((np.abs(s16 - s8) > 1e-3).mean()),
+            "int8_top1_agreement": float((s16.argmax(1) == s8.argmax(1)).mean())}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -399,8 +425,9 @@ def bench_float16(recognizer: PlaceRecognizer, database: Sequence[ImageDescripti
                   queries: Sequence[ImageDescription]) -> dict:
     """Landmark scores with float16 storage (what the database keeps) vs float32 storage.
 
-    The float16 path is landmark_scores as the database calls it (float16 matmul); scoring the
-    float16-rounded descriptors in float32 as well separates storage rounding from compute.
+    The float16 path is landmark_scores as the database calls it (float16 storage widened to
+    float32 block by block); scoring the float16-rounded descriptors given as float32 as well
+    separates storage rounding from compute.
     """
     cfg = recognizer.config.matching
     lm32, wh, counts = padded(database, np.float32)
@@ -514,6 +541,9 @@ def format_table(r: dict) -> str:
         note = (f"exhaustive {exh:.1f} ms" if exh is not None else "exhaustive not timed") + \
             f", two-stage {r['query_ms_two_stage'][n]:.1f} ms" + \
             (" (shortlist >= size: also exhaustive)" if n <= sl else "")
+        if n in r.get("query_ms_exhaustive_int8", {}):
+            note += (f"; int8 storage: exhaustive {r['query_ms_exhaustive_int8'][n]:.1f} ms, "
+                     f"two-stage {r['query_ms_two_stage_int8'][n]:.1f} ms")
         row(f"query, {_fmt_size(n)} images [{head}]", f"{r['query_ms'][n]:.1f} ms", note)
     row(f"recall@1 exhaustive / two-stage ({sl})",
         f"{r['recall_at_1_exhaustive'] * 100:.0f}% / {r['recall_at_1_two_stage'] * 100:.0f}%",
@@ -525,6 +555,13 @@ def format_table(r: dict) -> str:
         f"landmarks {parts['landmarks'] / 1024:.1f} KiB (fp16, P={r['bytes_db_padding']}), "
         f"holistic {parts['holistic'] / 1024:.1f} KiB, rest {sum(v for k, v in parts.items() if k not in ('landmarks', 'holistic')):.0f} B; "
         f"allocated {r['bytes_per_image_allocated'] / 1024:.1f} KiB")
+    row("int8 storage per image", f"{r['bytes_per_image_int8'] / 1024:.1f} KiB",
+        "landmarks int8 + one float32 scale each (matching.storage = \"int8\")")
+    row("int8 vs float16 storage: recall@1 drop", f"{r['int8_recall_at_1_drop']:.1f} points",
+        f"exhaustive, same {r['recall_db_size']} images: float16 {r['recall_at_1_exhaustive'] * 100:.0f}% -> int8 "
+        f"{r['recall_at_1_exhaustive_int8'] * 100:.0f}%; top-1 agrees for {r['int8_top1_agreement'] * 100:.0f}% "
+        f"of queries; |score diff| median {r['int8_median_abs_score_diff']:.1e}, max "
+        f"{r['int8_max_abs_score_diff']:.1e}, {r['int8_scores_changed_fraction'] * 100:.1f}% moved > 1e-3")
     row("peak RSS", f"{r['peak_rss_mb']:.0f} MiB", f"largest db {_fmt_size(max(r['query_ms_two_stage']))} images")
     k = r["fp16_n_pairs"]
     lo, hi = r["fp16_score_range"]

@@ -69,6 +69,10 @@ class MatchConfig:
     # two-stage query for large maps: landmark-score only the top `shortlist` images by holistic
     # cosine (0 = always exhaustive). Databases up to this size are scored exhaustively anyway.
     shortlist: int = 100
+    # how the database stores landmark descriptors: "float16" (scored in float32: exact) or
+    # "int8" with one scale per descriptor (half the memory and a faster integer product; the
+    # quantisation changes scores slightly, measured by eval.bench)
+    storage: Literal["float16", "int8"] = "float16"
 
     def validate(self) -> None:
         if not 0 <= self.fusion_weight <= 1:

@@ -1,8 +1,9 @@
 """The place database: add, query, relocalise, save and load.
 
 Storage is padded and contiguous so a query is a handful of array operations over every stored
-landmark (see score.landmark_scores): landmark descriptors (B, P, 1064) in float16, box sizes
-(B, P, 2), real counts (B,), holistic descriptors (B, 1064) float32.
+landmark (see score.landmark_scores): landmark descriptors (B, P, 1064) in float16 (or int8 plus
+per-descriptor scales (B, P), ``matching.storage``), box sizes (B, P, 2), real counts (B,),
+holistic descriptors (B, 1064) float32.
 
 Concurrency: ``add`` writes only into rows past the current length and swaps in grown arrays
 under a lock, while ``query`` takes a consistent snapshot under the same lock and computes
@@ -25,10 +26,14 @@ import numpy as np
 from calc_core import DESCRIPTOR_DIM
 
 from .recognizer import ImageDescription, PlaceRecognizer
-from .score import holistic_scores, landmark_scores
+from .score import holistic_scores, landmark_scores, quantize_int8
 
 FORMAT_NAME = "landmarks-place-database"
+# version 1: float16 landmark storage; version 2 adds int8 storage (landmarks int8 + "scales").
+# float16 databases are still written as version 1, so older readers keep reading them.
 FORMAT_VERSION = 1
+FORMAT_VERSION_INT8 = 2
+STORAGE_DTYPES = {"float16": np.float16, "int8": np.int8}
 
 Method = Literal["landmarks", "holistic", "fusion"]
 
@@ -79,13 +84,19 @@ class _Snapshot:
     landmarks: np.ndarray
     sizes: np.ndarray
     counts: np.ndarray
+    scales: np.ndarray | None   # int8 storage only: landmarks ~ int8 * scale
     boxes: np.ndarray        # these two only for save(): taken with the rest, so all arrays agree
     image_size: np.ndarray
 
 
 class PlaceDatabase:
-    def __init__(self, recognizer: PlaceRecognizer):
+    def __init__(self, recognizer: PlaceRecognizer, storage: str | None = None):
+        """An empty database; ``storage`` (default: the config's ``matching.storage``) is
+        "float16" or "int8"."""
         self.recognizer = recognizer
+        self.storage = storage or recognizer.config.matching.storage
+        if self.storage not in STORAGE_DTYPES:
+            raise ValueError(f"unknown landmark storage {self.storage!r}; accepted: {', '.join(STORAGE_DTYPES)}")
         self._lock = threading.Lock()
         self._keys: list[str] = []
         self._index: dict[str, int] = {}
@@ -97,7 +108,8 @@ class PlaceDatabase:
         old_n = self._n
         new = {
             "holistic": np.zeros((capacity, DESCRIPTOR_DIM), np.float32),
-            "landmarks": np.zeros((capacity, pad, DESCRIPTOR_DIM), np.float16),
+            "landmarks": np.zeros((capacity, pad, DESCRIPTOR_DIM), STORAGE_DTYPES[self.storage]),
+            "scales": np.zeros((capacity, pad if self.storage == "int8" else 0), np.float32),
             "sizes": np.zeros((capacity, pad, 2), np.float32),
             "boxes": np.zeros((capacity, pad, 4), np.float32),
             "counts": np.zeros(capacity, np.int32),
@@ -107,12 +119,14 @@ class PlaceDatabase:
             p = min(pad, self._landmarks.shape[1])
             new["holistic"][:old_n] = self._holistic[:old_n]
             new["landmarks"][:old_n, :p] = self._landmarks[:old_n, :p]
+            new["scales"][:old_n, :self._scales.shape[1]] = self._scales[:old_n]
             new["sizes"][:old_n, :p] = self._sizes[:old_n, :p]
             new["boxes"][:old_n, :p] = self._boxes[:old_n, :p]
             new["counts"][:old_n] = self._counts[:old_n]
             new["image_size"][:old_n] = self._image_size[:old_n]
-        (self._holistic, self._landmarks, self._sizes, self._boxes, self._counts,
-         self._image_size) = (new[k] for k in ("holistic", "landmarks", "sizes", "boxes", "counts", "image_size"))
+        (self._holistic, self._landmarks, self._scales, self._sizes, self._boxes, self._counts,
+         self._image_size) = (new[k] for k in ("holistic", "landmarks", "scales", "sizes", "boxes", "counts",
+                                               "image_size"))
 
     def __len__(self) -> int:
         return self._n
@@ -129,7 +143,10 @@ class PlaceDatabase:
         i = self._index[key]
         n = int(self._counts[i])
         w, h = self._image_size[i]
-        return ImageDescription(boxes=self._boxes[i, :n].copy(), landmarks=self._landmarks[i, :n].astype(np.float32),
+        landmarks = self._landmarks[i, :n].astype(np.float32)
+        if self.storage == "int8":
+            landmarks *= self._scales[i, :n, None]
+        return ImageDescription(boxes=self._boxes[i, :n].copy(), landmarks=landmarks,
                                 holistic=self._holistic[i].copy(), image_size=(int(w), int(h)))
 
     def add(self, key: str, item) -> ImageDescription:
@@ -147,7 +164,11 @@ class PlaceDatabase:
                             max(pad, n_lm))
             i = self._n
             self._holistic[i] = desc.holistic
-            self._landmarks[i, :n_lm] = desc.landmarks
+            if self.storage == "int8":
+                self._landmarks[i, :n_lm], self._scales[i, :n_lm] = quantize_int8(desc.landmarks)
+                self._scales[i, n_lm:] = 0
+            else:
+                self._landmarks[i, :n_lm] = desc.landmarks
             self._landmarks[i, n_lm:] = 0
             self._sizes[i, :n_lm] = desc.box_sizes
             self._boxes[i, :n_lm] = desc.boxes
@@ -162,7 +183,8 @@ class PlaceDatabase:
         with self._lock:
             n = self._n
             return _Snapshot(n, self._keys[:n], self._holistic[:n], self._landmarks[:n], self._sizes[:n],
-                             self._counts[:n], self._boxes[:n], self._image_size[:n])
+                             self._counts[:n], self._scales[:n] if self.storage == "int8" else None,
+                             self._boxes[:n], self._image_size[:n])
 
     # -- querying ---------------------------------------------------------------------------
     def scores(self, query: ImageDescription, method: Method | None = None
@@ -192,8 +214,9 @@ class PlaceDatabase:
         in_list = np.zeros(snap.n, bool)
         in_list[pick] = True
         lm = np.zeros(snap.n)
-        lm[pick], n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, snap.landmarks[pick],
-                                                   snap.sizes[pick], snap.counts[pick], cfg)
+        lm[pick], n_mutual[pick] = landmark_scores(
+            query.landmarks, query.box_sizes, snap.landmarks[pick], snap.sizes[pick], snap.counts[pick], cfg,
+            db_scales=None if snap.scales is None else snap.scales[pick])
         combined = lm if method == "landmarks" else cfg.fusion_weight * lm + (1 - cfg.fusion_weight) * hol
         # images outside the shortlist rank below every shortlisted one, in holistic order
         # (a landmark score is >= 1 - e > -2 and a cosine >= -1, so cosine - 4 is below both)
@@ -226,8 +249,8 @@ class PlaceDatabase:
         path = Path(path)
         snap = self._snapshot()
         n = snap.n
-        header = {"format": FORMAT_NAME, "version": FORMAT_VERSION,
-                  "weights_hash": self.recognizer.encoder.weights_hash, "n_images": n,
+        header = {"format": FORMAT_NAME, "version": FORMAT_VERSION_INT8 if self.storage == "int8" else FORMAT_VERSION,
+                  "storage": self.storage, "weights_hash": self.recognizer.encoder.weights_hash, "n_images": n,
                   "config": self.recognizer.config.to_dict()}
         arrays = {
             "header": np.array(json.dumps(header)),
@@ -235,6 +258,8 @@ class PlaceDatabase:
             "holistic": snap.holistic, "landmarks": snap.landmarks, "sizes": snap.sizes,
             "boxes": snap.boxes, "counts": snap.counts, "image_size": snap.image_size,
         }
+        if snap.scales is not None:
+            arrays["scales"] = snap.scales
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
@@ -277,17 +302,25 @@ class PlaceDatabase:
             raise DatabaseError(f"{path}: corrupt header (not a JSON object)")
         if header.get("format") != FORMAT_NAME:
             raise DatabaseError(f"{path}: not a landmarks database (format {header.get('format')!r})")
-        if header.get("version") != FORMAT_VERSION:
-            raise DatabaseError(f"{path}: database format version {header.get('version')!r}; "
-                                f"this version of landmarks reads version {FORMAT_VERSION}")
+        version = header.get("version")
+        if version not in (FORMAT_VERSION, FORMAT_VERSION_INT8) or isinstance(version, bool):
+            raise DatabaseError(f"{path}: database format version {version!r}; "
+                                f"this version of landmarks reads versions {FORMAT_VERSION} and {FORMAT_VERSION_INT8}")
+        storage = header.get("storage", "float16")
+        if storage != ("int8" if version == FORMAT_VERSION_INT8 else "float16"):
+            raise DatabaseError(f"{path}: corrupt header (storage {storage!r} in a version {version} file)")
+        if storage == "int8" and "scales" not in data:
+            raise DatabaseError(f"{path}: not a landmarks database (missing scales)")
         if header.get("weights_hash") != recognizer.encoder.weights_hash:
             raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
                                 f"but the recogniser uses {recognizer.encoder.weights_hash}; re-add the images")
         n = header.get("n_images")
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
-        kinds = {"keys": "U", "holistic": "f", "landmarks": "f", "sizes": "f", "boxes": "f", "counts": "iu",
-                 "image_size": "iu"}
+        kinds = {"keys": "U", "holistic": "f", "landmarks": "i" if storage == "int8" else "f", "sizes": "f",
+                 "boxes": "f", "counts": "iu", "image_size": "iu"}
+        if storage == "int8":
+            kinds["scales"] = "f"
         if wrong := [k for k, kind in kinds.items() if data[k].dtype.kind not in kind]:
             raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong)} (corrupt file)")
         lm = data["landmarks"]
@@ -295,19 +328,23 @@ class PlaceDatabase:
                      and lm.ndim == 3 and lm.shape[0] == n and lm.shape[2] == DESCRIPTOR_DIM
                      and data["sizes"].shape == lm.shape[:2] + (2,) and data["boxes"].shape == lm.shape[:2] + (4,)
                      and data["counts"].shape == (n,) and data["image_size"].shape == (n, 2))
+        if storage == "int8":
+            shapes_ok = shapes_ok and data["scales"].shape == lm.shape[:2] and lm.dtype == np.int8
         if not shapes_ok or (n and (data["counts"].min() < 0 or data["counts"].max() > lm.shape[1])):
             raise DatabaseError(f"{path}: inconsistent array shapes (corrupt file)")
-        for name in ("holistic", "landmarks", "sizes"):
+        for name in ("holistic", "landmarks", "sizes") + (("scales",) if storage == "int8" else ()):
             if not np.isfinite(data[name]).all():
                 raise DatabaseError(f"{path}: {name} contain NaN or infinity (corrupt file)")
         keys = [str(k) for k in data["keys"]]
         if len(set(keys)) != n:
             raise DatabaseError(f"{path}: duplicate keys (corrupt file)")
-        db = cls(recognizer)
+        db = cls(recognizer, storage=storage)   # the file's storage, whatever the config says
         db._alloc(capacity=max(n, 16), pad=max(lm.shape[1], recognizer.config.proposals.n_landmarks))
         p = lm.shape[1]
         db._holistic[:n] = data["holistic"]
         db._landmarks[:n, :p] = lm
+        if storage == "int8":
+            db._scales[:n, :p] = data["scales"]
         db._sizes[:n, :p] = data["sizes"]
         db._boxes[:n, :p] = data["boxes"]
         db._counts[:n] = data["counts"]

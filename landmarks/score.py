@@ -7,8 +7,9 @@ For images a and b with n_a and n_b landmarks:
 with d_ij = 1 - cos(x_i, y_j) and s_ij the shape penalty (match.shape_penalty). Each term lies in
 [1 - 2e, 1]; with ReLU descriptors (cosine >= 0) in [1 - e, 1].
 
-``landmark_scores`` scores one query against a whole padded database in a few array operations:
-one similarity matmul over every stored landmark, then per-image maxima along the padded axis.
+``landmark_scores`` scores one query against a whole padded database in a few array operations
+per block of images: one similarity matmul over the block's stored landmarks, then per-image
+maxima along the padded axis.
 """
 from __future__ import annotations
 
@@ -55,45 +56,111 @@ def pair_score(desc_a: np.ndarray, wh_a: np.ndarray, desc_b: np.ndarray, wh_b: n
     return float(terms.sum() * normaliser(len(desc_a), len(desc_b), cfg.normalization)), int(len(terms))
 
 
+def quantize_int8(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric int8 quantisation per descriptor: x ~ q * scale, q in [-127, 127].
+
+    Returns (q int8, same shape as x) and (scale float32, x.shape[:-1]); an all-zero descriptor
+    gets scale 0. CALC descriptors are non-negative, so q uses 0..127.
+    """
+    x = np.asarray(x, np.float32)
+    scale = np.abs(x).max(axis=-1, initial=0.0) / np.float32(127)
+    q = np.rint(x / np.where(scale > 0, scale, 1)[..., None])
+    return np.clip(q, -127, 127).astype(np.int8), scale.astype(np.float32)
+
+
+def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int) -> torch.Tensor:
+    """argmax of ``x`` along ``dim`` (the first index on ties) given its max ``x_max`` (keepdim).
+
+    PyTorch's index reductions (argmax, max with indices) are unvectorised on the CPU, ~50x
+    slower here than ``amax``; weighting the positions of the maximum by (size - index) and
+    taking ``amax`` finds the first of them with vectorised ops only.
+    """
+    size = x.shape[dim]
+    shape = [1] * x.ndim
+    shape[dim] = size
+    weight = torch.arange(size, 0, -1, dtype=torch.float32).view(shape)    # size, ..., 1
+    return (size - ((x == x_max) * weight).amax(dim=dim)).to(torch.int64)
+
+
+class _BlockSimilarity:
+    """Cosines of the query landmarks with database images [start, stop), as (n, b, P) float32.
+
+    float32 storage: one matmul. float16: the block widened into a reused float32 buffer, then
+    a float32 matmul (exact: a float16 product would round cosines to ~5e-4 steps, enough to flip
+    mutual-nearest-neighbour choices). int8 (with per-descriptor scales): the query is quantised
+    too and the integer product is exact, so the only error is the quantisation's (eval.bench
+    reports what it changes); it reads half the bytes of float16 and runs on int8 units.
+    """
+
+    def __init__(self, query_desc: np.ndarray, db_desc: np.ndarray, db_scales: np.ndarray | None, chunk: int):
+        self.db = torch.from_numpy(np.ascontiguousarray(db_desc))
+        self.B, self.P, dim = db_desc.shape
+        n = len(query_desc)
+        if self.db.dtype == torch.int8:
+            if db_scales is None or db_scales.shape != db_desc.shape[:2]:
+                raise ValueError("int8 landmark storage needs db_scales of shape (B, P)")
+            q, q_scale = quantize_int8(query_desc)
+            self.q = torch.from_numpy(q)
+            self.q_scale = torch.from_numpy(q_scale)[:, None]
+            self.db_scales = torch.from_numpy(np.ascontiguousarray(db_scales, np.float32)).reshape(-1)
+        else:
+            self.q = torch.from_numpy(np.asarray(query_desc, np.float32))
+        # reused buffers: a fresh allocation per block costs more in page faults than the copy
+        rows = min(chunk, self.B) * self.P
+        self.out = torch.empty((n, rows), dtype=torch.float32)
+        self.wide = torch.empty((rows, dim), dtype=torch.float32) if self.db.dtype == torch.float16 else None
+
+    def __call__(self, start: int, stop: int) -> torch.Tensor:
+        rows = (stop - start) * self.P
+        block = self.db[start:stop].reshape(rows, -1)
+        out = self.out[:, :rows]
+        if self.db.dtype == torch.int8:
+            torch.mul(torch._int_mm(self.q, block.T), self.q_scale, out=out)
+            out.mul_(self.db_scales[start * self.P:stop * self.P])
+        elif self.db.dtype == torch.float16:
+            self.wide[:rows].copy_(block)
+            torch.matmul(self.q, self.wide[:rows].T, out=out)
+        else:
+            torch.matmul(self.q, block.T, out=out)
+        return out.view(len(self.q), stop - start, self.P)
+
+
 def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray,
-                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 64
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig,
+                    db_scales: np.ndarray | None = None, chunk: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """Scores of one query against B database images at once.
 
     query_desc (n, D), query_wh (n, 2); db_desc (B, P, D) padded to P landmarks per image
-    (float16 or float32), db_wh (B, P, 2), db_counts (B,) how many of the P are real. Returns
-    (B,) float64 scores and (B,) int matched-pair counts, equal to ``pair_score`` image by image.
+    (float32, float16, or int8 with ``db_scales`` (B, P)), db_wh (B, P, 2), db_counts (B,) how
+    many of the P are real. Returns (B,) float64 scores and (B,) int matched-pair counts, equal
+    to ``pair_score`` image by image for float storage.
 
-    Similarities are computed in float32 whatever the storage: a float16 product rounds cosines
-    to ~5e-4 steps, enough to flip mutual-nearest-neighbour choices (measured by eval.bench).
-    float16 storage is widened block by block (``chunk`` images at a time) so the float32 copy
-    never exists for the whole database at once.
+    Blocks of ``chunk`` images are scored in turn, each reduced (best database landmark per
+    query landmark, best query landmark per database landmark) while it is in cache.
     """
     B, P = db_desc.shape[:2]
     n = len(query_desc)
     if B == 0 or n == 0 or P == 0:
         return np.zeros(B), np.zeros(B, np.int64)
     with torch.inference_mode():
-        q = torch.from_numpy(np.asarray(query_desc, np.float32))
-        db = torch.from_numpy(np.ascontiguousarray(db_desc))
-        sim = torch.empty((n, B, P), dtype=torch.float32)
-        if db.dtype == torch.float32:
-            torch.matmul(q, db.reshape(B * P, -1).T, out=sim.view(n, B * P))
-        else:
-            # one matmul per block of images, widened into a reused float32 buffer (a fresh
-            # allocation per block costs 4x the copy itself in page faults)
-            buf = torch.empty((min(chunk, B) * P, db.shape[-1]), dtype=torch.float32)
-            for start in range(0, B, chunk):
-                rows = min(chunk, B - start) * P
-                buf[:rows].copy_(db[start:start + chunk].reshape(rows, -1))
-                torch.matmul(q, buf[:rows].T, out=sim[:, start:start + chunk].reshape(n, rows))
+        similarity = _BlockSimilarity(query_desc, db_desc, db_scales, chunk)
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
-        sim = sim.masked_fill(~valid[None], -torch.inf)
-        best_sim, best_j = sim.max(dim=2)                                           # (n, B)
+        padded = (counts < P).numpy()
+        best_sim = torch.empty((n, B), dtype=torch.float32)
+        best_j = torch.empty((n, B), dtype=torch.int64)
+        best_i = torch.empty((B, P), dtype=torch.int64)
+        for start in range(0, B, chunk):
+            stop = min(start + chunk, B)
+            sim = similarity(start, stop)                                          # (n, b, P)
+            if padded[start:stop].any():       # padding rows must never be anyone's match
+                sim.masked_fill_(~valid[None, start:stop], -torch.inf)
+            best_sim[:, start:stop] = row_max = sim.amax(dim=2)
+            best_j[:, start:stop] = first_index_of_max(sim, row_max[:, :, None], dim=2)
+            if cfg.cross_check:
+                best_i[start:stop] = first_index_of_max(sim, sim.amax(dim=0, keepdim=True), dim=0)
         matched = (counts > 0)[None, :].expand(n, B).clone()
         if cfg.cross_check:
-            best_i = sim.argmax(dim=0)                                              # (B, P)
             back = torch.gather(best_i, 1, best_j.T).T                              # (n, B)
             matched &= back == torch.arange(n)[:, None]
         d = 1.0 - torch.where(matched, best_sim, torch.ones(())).double()
@@ -114,4 +181,8 @@ def holistic_scores(query_holistic: np.ndarray, db_holistic: np.ndarray) -> np.n
     """Cosine similarity of one L2-normalised holistic descriptor to B database ones."""
     if len(db_holistic) == 0:
         return np.zeros(0)
-    return (np.asarray(db_holistic, np.float32) @ np.asarray(query_holistic, np.float32)).astype(np.float64)
+    # in torch, not numpy: numpy's BLAS keeps its own threads spinning for a while after a call,
+    # which took the cores from torch's threads in the landmark scoring that follows (2-3x slower)
+    with torch.inference_mode():
+        db = torch.from_numpy(np.ascontiguousarray(db_holistic, np.float32))
+        return (db @ torch.from_numpy(np.asarray(query_holistic, np.float32))).double().numpy()

@@ -169,3 +169,47 @@ def test_zscore_query_normalisation(recognizer):
     one = PlaceDatabase(recognizer)
     one.add("only", descs[0])
     assert one.scores(descs[0])[0].tolist() == [0.0]  # a constant row: zeros, not NaN
+
+
+def test_int8_storage_add_query_save_load(recognizer, tmp_path):
+    rng = np.random.default_rng(7)
+    descs = [_desc(rng, 8) for _ in range(6)] + [_desc(rng, 3)]
+    db = PlaceDatabase(recognizer, storage="int8")
+    for k, d in enumerate(descs):
+        db.add(str(k), d)
+    assert db._landmarks.dtype == np.int8
+    # stored descriptors come back within half a quantisation step
+    back = db.description("2").landmarks
+    step = descs[2].landmarks.max(axis=1, keepdims=True) / 127
+    assert np.all(np.abs(back - descs[2].landmarks) <= step / 2 + 1e-7)
+    ref = _database(recognizer, descs)                      # float16 storage
+    for k in (0, 4):
+        got, want = db.scores(descs[k])[0], ref.scores(descs[k])[0]
+        assert np.argmax(got) == np.argmax(want) == k
+        # these random descriptors all lie at cosine ~0.75 from each other, so quantisation
+        # noise (~5e-4) can flip a nearest neighbour: a score then moves by one matched term
+        # (1/8 here); the others move by the noise only
+        diff = np.abs(got - want)
+        assert np.median(diff) < 1e-3 and diff.max() <= 1 / 8 + 2e-3
+    db.save(tmp_path / "db8.npz")
+    loaded = PlaceDatabase.load(tmp_path / "db8.npz", recognizer)   # config says float16: the file wins
+    assert loaded.storage == "int8" and loaded.keys == db.keys
+    np.testing.assert_array_equal(loaded.scores(descs[1])[0], db.scores(descs[1])[0])
+    with np.load(tmp_path / "db8.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "scales"}
+    np.savez(tmp_path / "noscales.npz", **arrays)
+    with pytest.raises(DatabaseError, match="missing scales"):
+        PlaceDatabase.load(tmp_path / "noscales.npz", recognizer)
+    with pytest.raises(ValueError, match="unknown landmark storage"):
+        PlaceDatabase(recognizer, storage="int4")
+
+
+def test_float16_databases_are_still_written_as_version_1(recognizer, tmp_path):
+    import json
+
+    db = _database(recognizer, [_desc(np.random.default_rng(8), 8)])
+    db.save(tmp_path / "db.npz")
+    with np.load(tmp_path / "db.npz", allow_pickle=False) as z:
+        header = json.loads(str(z["header"]))
+        assert "scales" not in z.files
+    assert header["version"] == 1 and header["storage"] == "float16"

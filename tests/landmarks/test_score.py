@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from landmarks.config import MatchConfig
-from landmarks.score import holistic_scores, landmark_scores, normaliser, pair_score
+import torch
+
+from landmarks.score import first_index_of_max, holistic_scores, landmark_scores, normaliser, pair_score, quantize_int8
 
 
 def _unit(v):
@@ -111,3 +113,49 @@ def test_holistic_scores_are_cosines():
     db = _unit([[1, 0], [0, 1], [1, 1]])
     np.testing.assert_allclose(holistic_scores(_unit([1, 0]), db), [1, 0, math.sqrt(0.5)], atol=1e-6)
     assert holistic_scores(_unit([1, 0]), np.zeros((0, 2))).shape == (0,)
+
+
+def test_first_index_of_max_takes_the_first_of_ties():
+    x = torch.tensor([[[1.0, 3.0, 3.0], [2.0, 2.0, 0.0]], [[3.0, 3.0, 1.0], [2.0, -1.0, 5.0]]])   # (2, 2, 3)
+    assert first_index_of_max(x, x.amax(dim=2, keepdim=True), dim=2).tolist() == [[1, 0], [0, 2]]
+    assert first_index_of_max(x, x.amax(dim=0, keepdim=True), dim=0).tolist() == [[1, 0, 0], [0, 0, 1]]
+    rng = np.random.default_rng(0)
+    y = torch.from_numpy(rng.integers(0, 4, (7, 5, 9)).astype(np.float32))    # many ties
+    for dim in (0, 1, 2):
+        expected = np.argmax(y.numpy(), axis=dim)                               # numpy: first of ties
+        assert first_index_of_max(y, y.amax(dim=dim, keepdim=True), dim).numpy().tolist() == expected.tolist()
+    neg = torch.tensor([[-torch.inf, -torch.inf], [-2.0, -torch.inf]])
+    assert first_index_of_max(neg, neg.amax(dim=1, keepdim=True), 1).tolist() == [0, 0]
+
+
+def test_quantize_int8_by_hand():
+    q, scale = quantize_int8(np.array([[0.0, 0.5, 1.0], [0.0, 0.0, 0.0], [-2.0, 1.0, 0.0]], np.float32))
+    assert q.dtype == np.int8 and scale.dtype == np.float32
+    np.testing.assert_allclose(scale, [1 / 127, 0, 2 / 127], rtol=1e-6)
+    assert q.tolist() == [[0, 64, 127], [0, 0, 0], [-127, 64, 0]]       # 63.5 rounds to even
+    q3, s3 = quantize_int8(np.zeros((2, 4, 8), np.float32))
+    assert q3.shape == (2, 4, 8) and s3.shape == (2, 4)
+
+
+def test_int8_storage_scores_equal_float_when_quantisation_is_exact():
+    """Descriptors whose entries are integer multiples of max/127 quantise without error, so the
+    integer product gives the float scores (up to float rounding)."""
+    rng = np.random.default_rng(3)
+    def exact(shape):
+        v = rng.integers(0, 60, shape).astype(np.float32)
+        v[..., 0] = 127
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    db = exact((6, 5, 32))
+    counts = np.array([5, 5, 3, 0, 5, 1])
+    db[np.arange(5)[None, :] >= counts[:, None]] = 0
+    wh = rng.uniform(10, 50, (6, 5, 2)).astype(np.float32)
+    q = np.concatenate([db[1, :4], exact((2, 32))])
+    q_wh = rng.uniform(10, 50, (6, 2)).astype(np.float32)
+    db8, scales = quantize_int8(db)
+    for cfg in (MatchConfig(), MatchConfig(cross_check=False), MatchConfig(shape_term=False)):
+        s_ref, n_ref = landmark_scores(q, q_wh, db, wh, counts, cfg)
+        s8, n8 = landmark_scores(q, q_wh, db8, wh, counts, cfg, db_scales=scales)
+        np.testing.assert_allclose(s8, s_ref, atol=1e-5)
+        assert n8.tolist() == n_ref.tolist()
+    with pytest.raises(ValueError, match="db_scales"):
+        landmark_scores(q, q_wh, db8, wh, counts, MatchConfig())
