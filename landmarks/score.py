@@ -72,14 +72,15 @@ def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int) -> torch.
     """argmax of ``x`` along ``dim`` (the first index on ties) given its max ``x_max`` (keepdim).
 
     PyTorch's index reductions (argmax, max with indices) are unvectorised on the CPU, ~50x
-    slower here than ``amax``; weighting the positions of the maximum by (size - index) and
+    slower here than ``amax``; giving the positions of the maximum the weight (size - index) and
     taking ``amax`` finds the first of them with vectorised ops only.
     """
     size = x.shape[dim]
     shape = [1] * x.ndim
     shape[dim] = size
-    weight = torch.arange(size, 0, -1, dtype=torch.float32).view(shape)    # size, ..., 1
-    return (size - ((x == x_max) * weight).amax(dim=dim)).to(torch.int64)
+    weight = torch.arange(size, 0, -1, dtype=x.dtype).view(shape)            # size, ..., 1
+    first = torch.where(x == x_max, weight, torch.zeros((), dtype=x.dtype)).amax(dim=dim)
+    return (size - first).to(torch.int64)
 
 
 class _BlockSimilarity:
