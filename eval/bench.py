@@ -86,7 +86,7 @@ class BenchParams:
     def quick(cls) -> "BenchParams":
         # batch 51 only: the plain fp32 port needs ~10 s per batch of 256 on a busy 2-core box
         # describe needs no warm-up there: 20+ images have been described before it is timed
-        return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=2, describe_warmup=0,
+        return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
                    query_repeats=3, n_distractors=300)
 
@@ -174,6 +174,23 @@ def _median_ms(fn: Callable[[], object], warmup: int, repeats: int) -> tuple[flo
     return statistics.median(times), out
 
 
+def _interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, repeats: int
+                           ) -> list[tuple[float, object]]:
+    """Like _median_ms for several functions called in turn, round after round, so a machine
+    that speeds up or slows down during the measurement affects them alike."""
+    for _ in range(warmup):
+        for fn in fns:
+            fn()
+    times: list[list[float]] = [[] for _ in fns]
+    outs: list[object] = [None] * len(fns)
+    for _ in range(max(repeats, 1)):
+        for k, fn in enumerate(fns):
+            t = time.perf_counter()
+            outs[k] = fn()
+            times[k].append((time.perf_counter() - t) * 1000)
+    return [(statistics.median(t), o) for t, o in zip(times, outs)]
+
+
 # ----------------------------------------------------------------------------------------------
 # 1. encoder throughput
 
@@ -226,8 +243,9 @@ def bench_encoder(encoder: CalcEncoder, per_image_batches: Sequence[np.ndarray],
     for bs in batches:
         one_image = [b for b in per_image_batches if len(b) == bs]
         batch = one_image[0] if one_image else pool[np.arange(bs) % len(pool)]
-        opt_ms, opt_desc = _median_ms(lambda: encoder.encode_prepared(batch, batch_size=len(batch)), warmup, repeats)
-        plain_ms, plain_desc = _median_ms(lambda: plain_encode(plain, batch), warmup, repeats)
+        (opt_ms, opt_desc), (plain_ms, plain_desc) = _interleaved_median_ms(
+            [lambda: encoder.encode_prepared(batch, batch_size=len(batch)), lambda: plain_encode(plain, batch)],
+            warmup, repeats)
         cos = min_cosine(opt_desc, plain_desc)
         by_batch[bs] = {"crops_per_s": len(batch) / opt_ms * 1000, "crops_per_s_fp32": len(batch) / plain_ms * 1000,
                         "ms": opt_ms, "ms_fp32": plain_ms, "speedup_vs_fp32": plain_ms / opt_ms,
