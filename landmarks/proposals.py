@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .bing import COLOUR_SPACES, BingModel, bing_boxes, load_model
+from .bing import COLOUR_SPACES, BingModel, BingModelFileError, bing_boxes, load_model
 from .config import ProposalConfig
 
 BING_MODEL_FILES = {  # sha256 of the files in opencv_contrib (Apache-2.0)
@@ -97,7 +97,10 @@ class BingProposer:
     def model(self, colour_space: str) -> BingModel:
         with self._lock:
             if colour_space not in self._models:
-                self._models[colour_space] = load_model(self.model_dir, colour_space)
+                try:
+                    self._models[colour_space] = load_model(self.model_dir, colour_space)
+                except BingModelFileError as exc:   # one error type for "the BING model is unusable"
+                    raise BingModelError(str(exc)) from None
             return self._models[colour_space]
 
     def ranked_boxes(self, bgr: np.ndarray, colour_space: str = "MAXBGR", min_side: float = 0) -> np.ndarray:

@@ -204,6 +204,19 @@ def test_bad_bing_dir(capsys, monkeypatch, files, tmp_path: Path):
 
 
 @needs_bing
+def test_corrupt_bing_model_file(capsys, monkeypatch, files, tmp_path: Path):
+    import shutil
+
+    for f in BING_DIR.glob("ObjNessB2W8*.yml.gz"):
+        shutil.copy(f, tmp_path)
+    bad = tmp_path / "ObjNessB2W8MAXBGR.wS1.yml.gz"
+    bad.write_bytes(b"\x1f\x8b garbage")
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"],
+                              "--bing-dir", tmp_path)
+    assert_clean_failure(rc, err, str(bad))
+
+
+@needs_bing
 def test_corrupt_image_for_describe_and_query(capsys, monkeypatch, files, tmp_path: Path):
     rc, out, err = in_process(capsys, monkeypatch, "describe", files["corrupt"], "--weights", files["weights"])
     assert_clean_failure(rc, err, str(files["corrupt"]))
