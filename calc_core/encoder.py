@@ -128,8 +128,9 @@ class CalcEncoder:
         """Descriptors of already prepared (N, 120, 160) uint8 inputs, one forward per
         ``batch_size`` inputs (at most CPU_PASS on the CPU)."""
         n = len(batch)
-        if self.device.type == "cpu":
-            batch_size = min(batch_size, CPU_PASS)
+        if self.device.type == "cpu" and batch_size > CPU_PASS:
+            passes = -(-n // CPU_PASS)
+            batch_size = max(1, -(-n // passes))   # equal passes: 51 crops -> 13+13+13+12, no 3-crop tail
         out = np.empty((n, DESCRIPTOR_DIM), dtype=np.float32)
         for start in range(0, n, batch_size):
             x = torch.from_numpy(to_tensor_batch(batch[start:start + batch_size])).to(self.device)

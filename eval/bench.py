@@ -418,8 +418,8 @@ def storage_bytes_per_image(db: PlaceDatabase) -> dict:
     """Bytes per stored image from the database's own arrays (filled rows, and as allocated)."""
     snap = db._snapshot()
     n = max(snap.n, 1)
-    parts = {name: getattr(snap, name).nbytes / n
-             for name in ("landmarks", "sizes", "boxes", "counts", "holistic", "image_size")}
+    names = ("landmarks", "scales", "code_sums", "sizes", "boxes", "counts", "holistic", "image_size")
+    parts = {name: getattr(snap, name).nbytes / n for name in names if getattr(snap, name) is not None}
     allocated = sum(getattr(db, f"_{name}").nbytes for name in parts) / n
     return {"bytes_per_image": sum(parts.values()), "bytes_per_image_by_array": parts,
             "bytes_per_image_allocated": allocated, "bytes_db_images": snap.n,
@@ -574,7 +574,7 @@ def format_table(r: dict) -> str:
         f"holistic {parts['holistic'] / 1024:.1f} KiB, rest {sum(v for k, v in parts.items() if k not in ('landmarks', 'holistic')):.0f} B; "
         f"allocated {r['bytes_per_image_allocated'] / 1024:.1f} KiB")
     row("int8 storage per image", f"{r['bytes_per_image_int8'] / 1024:.1f} KiB",
-        "landmarks int8 + one float32 scale each (matching.storage = \"int8\")")
+        "8-bit codes + a float32 scale and an int32 code sum each (matching.storage = \"int8\")")
     row("int8 vs float16 storage: recall@1 drop", f"{r['int8_recall_at_1_drop']:.1f} points",
         f"exhaustive, same {r['recall_db_size']} images: float16 {r['recall_at_1_exhaustive'] * 100:.0f}% -> int8 "
         f"{r['recall_at_1_exhaustive_int8'] * 100:.0f}%; top-1 agrees for {r['int8_top1_agreement'] * 100:.0f}% "

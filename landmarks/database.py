@@ -2,7 +2,7 @@
 
 Storage is padded and contiguous so a query is a handful of array operations over every stored
 landmark (see score.landmark_scores): landmark descriptors (B, P, 1064) in float16 (or int8 plus
-per-descriptor scales (B, P), ``matching.storage``), box sizes (B, P, 2), real counts (B,),
+8-bit codes with per-descriptor scales and code sums (B, P), ``matching.storage``), box sizes (B, P, 2), real counts (B,),
 holistic descriptors (B, 1064) float32.
 
 Concurrency: ``add`` writes only into rows past the current length and swaps in grown arrays
@@ -26,10 +26,11 @@ import numpy as np
 from calc_core import DESCRIPTOR_DIM
 
 from .recognizer import ImageDescription, PlaceRecognizer
-from .score import holistic_scores, landmark_scores, quantize_int8
+from .score import Quantized, code_sums, holistic_scores, landmark_scores, quantize_8bit
 
 FORMAT_NAME = "landmarks-place-database"
-# version 1: float16 landmark storage; version 2 adds int8 storage (landmarks int8 + "scales").
+# version 1: float16 landmark storage; version 2 adds 8-bit storage ("int8": landmarks hold the
+# int8 codes, plus "scales"; the code sums are recomputed on load, see score.Quantized).
 # float16 databases are still written as version 1, so older readers keep reading them.
 FORMAT_VERSION = 1
 FORMAT_VERSION_INT8 = 2
@@ -84,7 +85,8 @@ class _Snapshot:
     landmarks: np.ndarray
     sizes: np.ndarray
     counts: np.ndarray
-    scales: np.ndarray | None   # int8 storage only: landmarks ~ int8 * scale
+    scales: np.ndarray | None   # int8 storage only (see score.Quantized)
+    code_sums: np.ndarray | None
     boxes: np.ndarray        # these two only for save(): taken with the rest, so all arrays agree
     image_size: np.ndarray
 
@@ -110,6 +112,7 @@ class PlaceDatabase:
             "holistic": np.zeros((capacity, DESCRIPTOR_DIM), np.float32),
             "landmarks": np.zeros((capacity, pad, DESCRIPTOR_DIM), STORAGE_DTYPES[self.storage]),
             "scales": np.zeros((capacity, pad if self.storage == "int8" else 0), np.float32),
+            "code_sums": np.zeros((capacity, pad if self.storage == "int8" else 0), np.int32),
             "sizes": np.zeros((capacity, pad, 2), np.float32),
             "boxes": np.zeros((capacity, pad, 4), np.float32),
             "counts": np.zeros(capacity, np.int32),
@@ -120,13 +123,14 @@ class PlaceDatabase:
             new["holistic"][:old_n] = self._holistic[:old_n]
             new["landmarks"][:old_n, :p] = self._landmarks[:old_n, :p]
             new["scales"][:old_n, :self._scales.shape[1]] = self._scales[:old_n]
+            new["code_sums"][:old_n, :self._code_sums.shape[1]] = self._code_sums[:old_n]
             new["sizes"][:old_n, :p] = self._sizes[:old_n, :p]
             new["boxes"][:old_n, :p] = self._boxes[:old_n, :p]
             new["counts"][:old_n] = self._counts[:old_n]
             new["image_size"][:old_n] = self._image_size[:old_n]
-        (self._holistic, self._landmarks, self._scales, self._sizes, self._boxes, self._counts,
-         self._image_size) = (new[k] for k in ("holistic", "landmarks", "scales", "sizes", "boxes", "counts",
-                                               "image_size"))
+        (self._holistic, self._landmarks, self._scales, self._code_sums, self._sizes, self._boxes, self._counts,
+         self._image_size) = (new[k] for k in ("holistic", "landmarks", "scales", "code_sums", "sizes", "boxes",
+                                               "counts", "image_size"))
 
     def __len__(self) -> int:
         return self._n
@@ -143,9 +147,10 @@ class PlaceDatabase:
         i = self._index[key]
         n = int(self._counts[i])
         w, h = self._image_size[i]
-        landmarks = self._landmarks[i, :n].astype(np.float32)
         if self.storage == "int8":
-            landmarks *= self._scales[i, :n, None]
+            landmarks = Quantized(self._landmarks[i, :n], self._scales[i, :n], self._code_sums[i, :n]).dequantize()
+        else:
+            landmarks = self._landmarks[i, :n].astype(np.float32)
         return ImageDescription(boxes=self._boxes[i, :n].copy(), landmarks=landmarks,
                                 holistic=self._holistic[i].copy(), image_size=(int(w), int(h)))
 
@@ -155,6 +160,7 @@ class PlaceDatabase:
             raise ValueError("database keys must be non-empty strings")
         desc = item if isinstance(item, ImageDescription) else self.recognizer.describe(item)
         n_lm = desc.n_landmarks
+        quantized = quantize_8bit(desc.landmarks) if self.storage == "int8" else None  # may refuse: before any write
         with self._lock:
             if key in self._index:
                 raise KeyError(f"key {key!r} is already in the database")
@@ -164,9 +170,10 @@ class PlaceDatabase:
                             max(pad, n_lm))
             i = self._n
             self._holistic[i] = desc.holistic
-            if self.storage == "int8":
-                self._landmarks[i, :n_lm], self._scales[i, :n_lm] = quantize_int8(desc.landmarks)
-                self._scales[i, n_lm:] = 0
+            if quantized is not None:
+                self._landmarks[i, :n_lm] = quantized.codes
+                self._scales[i, :n_lm], self._scales[i, n_lm:] = quantized.scale, 0
+                self._code_sums[i, :n_lm], self._code_sums[i, n_lm:] = quantized.code_sum, 0
             else:
                 self._landmarks[i, :n_lm] = desc.landmarks
             self._landmarks[i, n_lm:] = 0
@@ -184,6 +191,7 @@ class PlaceDatabase:
             n = self._n
             return _Snapshot(n, self._keys[:n], self._holistic[:n], self._landmarks[:n], self._sizes[:n],
                              self._counts[:n], self._scales[:n] if self.storage == "int8" else None,
+                             self._code_sums[:n] if self.storage == "int8" else None,
                              self._boxes[:n], self._image_size[:n])
 
     # -- querying ---------------------------------------------------------------------------
@@ -214,9 +222,9 @@ class PlaceDatabase:
         in_list = np.zeros(snap.n, bool)
         in_list[pick] = True
         lm = np.zeros(snap.n)
-        lm[pick], n_mutual[pick] = landmark_scores(
-            query.landmarks, query.box_sizes, snap.landmarks[pick], snap.sizes[pick], snap.counts[pick], cfg,
-            db_scales=None if snap.scales is None else snap.scales[pick])
+        stored = snap.landmarks if snap.scales is None else Quantized(snap.landmarks, snap.scales, snap.code_sums)
+        lm[pick], n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, stored[pick],
+                                                   snap.sizes[pick], snap.counts[pick], cfg)
         combined = lm if method == "landmarks" else cfg.fusion_weight * lm + (1 - cfg.fusion_weight) * hol
         # images outside the shortlist rank below every shortlisted one, in holistic order
         # (a landmark score is >= 1 - e > -2 and a cosine >= -1, so cosine - 4 is below both)
@@ -345,6 +353,7 @@ class PlaceDatabase:
         db._landmarks[:n, :p] = lm
         if storage == "int8":
             db._scales[:n, :p] = data["scales"]
+            db._code_sums[:n, :p] = code_sums(lm)
         db._sizes[:n, :p] = data["sizes"]
         db._boxes[:n, :p] = data["boxes"]
         db._counts[:n] = data["counts"]

@@ -13,6 +13,8 @@ maxima along the padded axis.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -56,16 +58,43 @@ def pair_score(desc_a: np.ndarray, wh_a: np.ndarray, desc_b: np.ndarray, wh_b: n
     return float(terms.sum() * normaliser(len(desc_a), len(desc_b), cfg.normalization)), int(len(terms))
 
 
-def quantize_int8(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric int8 quantisation per descriptor: x ~ q * scale, q in [-127, 127].
+@dataclass(frozen=True)
+class Quantized:
+    """8-bit descriptors: x ~ scale * u with codes u in 0..255, stored as the int8 ``codes`` = u - 128
+    (torch's integer matmul takes int8 only), plus each descriptor's scale and code sum."""
 
-    Returns (q int8, same shape as x) and (scale float32, x.shape[:-1]); an all-zero descriptor
-    gets scale 0. CALC descriptors are non-negative, so q uses 0..127.
+    codes: np.ndarray      # (..., D) int8
+    scale: np.ndarray      # (...) float32; 0 for an all-zero descriptor
+    code_sum: np.ndarray   # (...) int32, sum of u
+
+    def __getitem__(self, index) -> "Quantized":
+        return Quantized(self.codes[index], self.scale[index], self.code_sum[index])
+
+    def dequantize(self) -> np.ndarray:
+        return (self.codes.astype(np.float32) + 128) * self.scale[..., None]
+
+
+def code_sums(codes: np.ndarray, rows_per_step: int = 256) -> np.ndarray:
+    """sum of u = codes + 128 over the last axis, int32, a few rows at a time (no int32 copy of all)."""
+    flat = codes.reshape(-1, codes.shape[-1])
+    out = np.empty(len(flat), np.int32)
+    for start in range(0, len(flat), rows_per_step):
+        out[start:start + rows_per_step] = flat[start:start + rows_per_step].sum(axis=-1, dtype=np.int32)
+    return (out + 128 * codes.shape[-1]).reshape(codes.shape[:-1])
+
+
+def quantize_8bit(x: np.ndarray) -> Quantized:
+    """Quantise non-negative descriptors (CALC's are ReLU outputs) to 8 bits each, scale max/255.
+
+    The product of two such descriptors is recovered exactly in integers from the int8 codes:
+    sum(u v) = sum((u - 128)(v - 128)) + 128 (sum u + sum v) - 128^2 D.
     """
     x = np.asarray(x, np.float32)
-    scale = np.abs(x).max(axis=-1, initial=0.0) / np.float32(127)
-    q = np.rint(x / np.where(scale > 0, scale, 1)[..., None])
-    return np.clip(q, -127, 127).astype(np.int8), scale.astype(np.float32)
+    if x.size and x.min() < 0:
+        raise ValueError("8-bit landmark storage needs non-negative descriptors (CALC's are ReLU outputs)")
+    scale = x.max(axis=-1, initial=0.0) / np.float32(255)
+    u = np.clip(np.rint(x / np.where(scale > 0, scale, 1)[..., None]), 0, 255)
+    return Quantized((u - 128).astype(np.int8), scale.astype(np.float32), u.sum(axis=-1).astype(np.int32))
 
 
 def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int) -> torch.Tensor:
@@ -88,22 +117,25 @@ class _BlockSimilarity:
 
     float32 storage: one matmul. float16: the block widened into a reused float32 buffer, then
     a float32 matmul (exact: a float16 product would round cosines to ~5e-4 steps, enough to flip
-    mutual-nearest-neighbour choices). int8 (with per-descriptor scales): the query is quantised
-    too and the integer product is exact, so the only error is the quantisation's (eval.bench
-    reports what it changes); it reads half the bytes of float16 and runs on int8 units.
+    mutual-nearest-neighbour choices). 8-bit (``Quantized``): the query is quantised too and the
+    integer product is exact, so the only error is the quantisation's (eval.bench reports what it
+    changes); it reads half the bytes of float16 and runs on int8 units.
     """
 
-    def __init__(self, query_desc: np.ndarray, db_desc: np.ndarray, db_scales: np.ndarray | None, chunk: int):
-        self.db = torch.from_numpy(np.ascontiguousarray(db_desc))
-        self.B, self.P, dim = db_desc.shape
+    def __init__(self, query_desc: np.ndarray, db_desc: np.ndarray | Quantized, chunk: int):
+        self.quantized = isinstance(db_desc, Quantized)
+        codes = db_desc.codes if self.quantized else db_desc
+        self.db = torch.from_numpy(np.ascontiguousarray(codes))
+        self.B, self.P, dim = codes.shape
         n = len(query_desc)
-        if self.db.dtype == torch.int8:
-            if db_scales is None or db_scales.shape != db_desc.shape[:2]:
-                raise ValueError("int8 landmark storage needs db_scales of shape (B, P)")
-            q, q_scale = quantize_int8(query_desc)
-            self.q = torch.from_numpy(q)
-            self.q_scale = torch.from_numpy(q_scale)[:, None]
-            self.db_scales = torch.from_numpy(np.ascontiguousarray(db_scales, np.float32)).reshape(-1)
+        if self.quantized:
+            q = quantize_8bit(query_desc)
+            self.q = torch.from_numpy(q.codes)
+            self.q_scale = torch.from_numpy(q.scale)[:, None]
+            # the integer terms that turn sum((u-128)(v-128)) into sum(u v), per query / database row
+            self.q_offset = torch.from_numpy(128 * q.code_sum.astype(np.int32) - 128 * 128 * dim)[:, None]
+            self.db_offset = torch.from_numpy(128 * np.ascontiguousarray(db_desc.code_sum, np.int32)).reshape(-1)
+            self.db_scale = torch.from_numpy(np.ascontiguousarray(db_desc.scale, np.float32)).reshape(-1)
         else:
             self.q = torch.from_numpy(np.asarray(query_desc, np.float32))
         # reused buffers: a fresh allocation per block costs more in page faults than the copy
@@ -115,9 +147,12 @@ class _BlockSimilarity:
         rows = (stop - start) * self.P
         block = self.db[start:stop].reshape(rows, -1)
         out = self.out[:, :rows]
-        if self.db.dtype == torch.int8:
-            torch.mul(torch._int_mm(self.q, block.T), self.q_scale, out=out)
-            out.mul_(self.db_scales[start * self.P:stop * self.P])
+        if self.quantized:
+            uv = torch._int_mm(self.q, block.T)                 # int32, exact
+            uv += self.q_offset
+            uv += self.db_offset[start * self.P:stop * self.P]
+            torch.mul(uv, self.q_scale, out=out)
+            out.mul_(self.db_scale[start * self.P:stop * self.P])
         elif self.db.dtype == torch.float16:
             self.wide[:rows].copy_(block)
             torch.matmul(self.q, self.wide[:rows].T, out=out)
@@ -126,25 +161,25 @@ class _BlockSimilarity:
         return out.view(len(self.q), stop - start, self.P)
 
 
-def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray,
-                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig,
-                    db_scales: np.ndarray | None = None, chunk: int = 64) -> tuple[np.ndarray, np.ndarray]:
+def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray | Quantized,
+                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 64
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Scores of one query against B database images at once.
 
     query_desc (n, D), query_wh (n, 2); db_desc (B, P, D) padded to P landmarks per image
-    (float32, float16, or int8 with ``db_scales`` (B, P)), db_wh (B, P, 2), db_counts (B,) how
+    (float32, float16, or 8-bit ``Quantized``), db_wh (B, P, 2), db_counts (B,) how
     many of the P are real. Returns (B,) float64 scores and (B,) int matched-pair counts, equal
     to ``pair_score`` image by image for float storage.
 
     Blocks of ``chunk`` images are scored in turn, each reduced (best database landmark per
     query landmark, best query landmark per database landmark) while it is in cache.
     """
-    B, P = db_desc.shape[:2]
+    B, P = (db_desc.codes if isinstance(db_desc, Quantized) else db_desc).shape[:2]
     n = len(query_desc)
     if B == 0 or n == 0 or P == 0:
         return np.zeros(B), np.zeros(B, np.int64)
     with torch.inference_mode():
-        similarity = _BlockSimilarity(query_desc, db_desc, db_scales, chunk)
+        similarity = _BlockSimilarity(query_desc, db_desc, chunk)
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
         padded = (counts < P).numpy()

@@ -91,6 +91,9 @@ def test_queries_recall_storage_and_float16_tiny(grid_recognizer):
     pad = 12
     assert mem["bytes_per_image"] == pad * D * 2 + pad * 2 * 4 + pad * 4 * 4 + 4 + D * 4 + 2 * 4
     assert mem["bytes_per_image_allocated"] >= mem["bytes_per_image"]
+    # int8 twin: 1-byte codes plus a float32 scale and an int32 code sum per landmark
+    assert q["bytes_per_image_int8"] == pad * D + pad * 4 + pad * 4 + pad * 2 * 4 + pad * 4 * 4 + 4 + D * 4 + 2 * 4
+    assert set(q["query_ms_exhaustive_int8"]) == {5, 20}
 
     # true matches: slightly perturbed copies of the queries, hidden among distractors
     near = bench.PerturbedStream(queries, np.random.default_rng(5), noise=0.002)

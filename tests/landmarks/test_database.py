@@ -180,17 +180,17 @@ def test_int8_storage_add_query_save_load(recognizer, tmp_path):
     assert db._landmarks.dtype == np.int8
     # stored descriptors come back within half a quantisation step
     back = db.description("2").landmarks
-    step = descs[2].landmarks.max(axis=1, keepdims=True) / 127
+    step = descs[2].landmarks.max(axis=1, keepdims=True) / 255
     assert np.all(np.abs(back - descs[2].landmarks) <= step / 2 + 1e-7)
     ref = _database(recognizer, descs)                      # float16 storage
     for k in (0, 4):
         got, want = db.scores(descs[k])[0], ref.scores(descs[k])[0]
         assert np.argmax(got) == np.argmax(want) == k
         # these random descriptors all lie at cosine ~0.75 from each other, so quantisation
-        # noise (~5e-4) can flip a nearest neighbour: a score then moves by one matched term
-        # (1/8 here); the others move by the noise only
+        # noise (~2e-4) can flip a nearest neighbour: a score then moves by a matched term or
+        # two (1/8 each here); the others move by the noise only
         diff = np.abs(got - want)
-        assert np.median(diff) < 1e-3 and diff.max() <= 1 / 8 + 2e-3
+        assert np.median(diff) < 1e-3 and diff.max() <= 2 / 8
     db.save(tmp_path / "db8.npz")
     loaded = PlaceDatabase.load(tmp_path / "db8.npz", recognizer)   # config says float16: the file wins
     assert loaded.storage == "int8" and loaded.keys == db.keys
@@ -202,6 +202,15 @@ def test_int8_storage_add_query_save_load(recognizer, tmp_path):
         PlaceDatabase.load(tmp_path / "noscales.npz", recognizer)
     with pytest.raises(ValueError, match="unknown landmark storage"):
         PlaceDatabase(recognizer, storage="int4")
+    negative = _desc(rng, 8)
+    negative.landmarks[0, 0] = -0.1
+    with pytest.raises(ValueError, match="non-negative"):
+        db.add("neg", negative)
+    assert "neg" not in db and len(db) == 7               # refused before anything was written
+    # padding grows after 8-bit rows were stored: their scores do not change
+    before = db.scores(descs[0])[0]
+    db.add("wide", _desc(rng, 12))
+    np.testing.assert_array_equal(db.scores(descs[0])[0][:7], before)
 
 
 def test_float16_databases_are_still_written_as_version_1(recognizer, tmp_path):

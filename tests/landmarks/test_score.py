@@ -6,7 +6,8 @@ import pytest
 from landmarks.config import MatchConfig
 import torch
 
-from landmarks.score import first_index_of_max, holistic_scores, landmark_scores, normaliser, pair_score, quantize_int8
+from landmarks.score import (Quantized, code_sums, first_index_of_max, holistic_scores, landmark_scores, normaliser,
+                             pair_score, quantize_8bit)
 
 
 def _unit(v):
@@ -128,34 +129,40 @@ def test_first_index_of_max_takes_the_first_of_ties():
     assert first_index_of_max(neg, neg.amax(dim=1, keepdim=True), 1).tolist() == [0, 0]
 
 
-def test_quantize_int8_by_hand():
-    q, scale = quantize_int8(np.array([[0.0, 0.5, 1.0], [0.0, 0.0, 0.0], [-2.0, 1.0, 0.0]], np.float32))
-    assert q.dtype == np.int8 and scale.dtype == np.float32
-    np.testing.assert_allclose(scale, [1 / 127, 0, 2 / 127], rtol=1e-6)
-    assert q.tolist() == [[0, 64, 127], [0, 0, 0], [-127, 64, 0]]       # 63.5 rounds to even
-    q3, s3 = quantize_int8(np.zeros((2, 4, 8), np.float32))
-    assert q3.shape == (2, 4, 8) and s3.shape == (2, 4)
+def test_quantize_8bit_by_hand():
+    q = quantize_8bit(np.array([[0.0, 0.25, 1.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.05]], np.float32))
+    assert q.codes.dtype == np.int8 and q.scale.dtype == np.float32 and q.code_sum.dtype == np.int32
+    np.testing.assert_allclose(q.scale, [1 / 255, 0, 0.2 / 255], rtol=1e-6)
+    u = q.codes.astype(int) + 128
+    assert u.tolist() == [[0, 64, 255], [0, 0, 0], [255, 0, 64]]       # 63.75 -> 64
+    assert q.code_sum.tolist() == [319, 0, 319] == code_sums(q.codes).tolist()
+    np.testing.assert_allclose(q.dequantize(), [[0, 64 / 255, 1], [0, 0, 0], [0.2, 0, 0.2 * 64 / 255]], atol=1e-7)
+    assert quantize_8bit(np.zeros((2, 4, 8), np.float32)).scale.shape == (2, 4)
+    with pytest.raises(ValueError, match="non-negative"):
+        quantize_8bit(np.array([[0.5, -0.1]], np.float32))
 
 
-def test_int8_storage_scores_equal_float_when_quantisation_is_exact():
-    """Descriptors whose entries are integer multiples of max/127 quantise without error, so the
-    integer product gives the float scores (up to float rounding)."""
+def test_8bit_storage_scores_equal_float_when_quantisation_is_exact():
+    """Descriptors whose entries are integer multiples of max/255 quantise without error, so the
+    integer product (with its offset terms) gives the float scores up to float rounding."""
     rng = np.random.default_rng(3)
+
     def exact(shape):
-        v = rng.integers(0, 60, shape).astype(np.float32)
-        v[..., 0] = 127
+        v = rng.integers(0, 200, shape).astype(np.float32)
+        v[..., 0] = 255
         return v / np.linalg.norm(v, axis=-1, keepdims=True)
-    db = exact((6, 5, 32))
-    counts = np.array([5, 5, 3, 0, 5, 1])
+    db = exact((70, 5, 32))                   # 70 images: more than one 64-image block
+    counts = rng.integers(0, 6, 70)
+    counts[:3] = [5, 3, 0]
     db[np.arange(5)[None, :] >= counts[:, None]] = 0
-    wh = rng.uniform(10, 50, (6, 5, 2)).astype(np.float32)
-    q = np.concatenate([db[1, :4], exact((2, 32))])
+    wh = rng.uniform(10, 50, (70, 5, 2)).astype(np.float32)
+    q = np.concatenate([db[0, :4], exact((2, 32))])
     q_wh = rng.uniform(10, 50, (6, 2)).astype(np.float32)
-    db8, scales = quantize_int8(db)
+    db8 = quantize_8bit(db)
+    np.testing.assert_allclose(db8.dequantize(), db, atol=1e-6)
     for cfg in (MatchConfig(), MatchConfig(cross_check=False), MatchConfig(shape_term=False)):
         s_ref, n_ref = landmark_scores(q, q_wh, db, wh, counts, cfg)
-        s8, n8 = landmark_scores(q, q_wh, db8, wh, counts, cfg, db_scales=scales)
+        s8, n8 = landmark_scores(q, q_wh, db8, wh, counts, cfg)
         np.testing.assert_allclose(s8, s_ref, atol=1e-5)
         assert n8.tolist() == n_ref.tolist()
-    with pytest.raises(ValueError, match="db_scales"):
-        landmark_scores(q, q_wh, db8, wh, counts, MatchConfig())
+        assert isinstance(db8[2:9], Quantized) and landmark_scores(q, q_wh, db8[2:9], wh[2:9], counts[2:9], cfg)[1].tolist() == n_ref[2:9].tolist()
