@@ -128,7 +128,7 @@ class CalcEncoder:
         """Descriptors of already prepared (N, 120, 160) uint8 inputs, one forward per
         ``batch_size`` inputs (at most CPU_PASS on the CPU)."""
         n = len(batch)
-        if self.device.type == "cpu" and batch_size > CPU_PASS:
+        if self.device.type == "cpu" and batch_size > CPU_PASS and n:
             passes = -(-n // CPU_PASS)
             batch_size = max(1, -(-n // passes))   # equal passes: 51 crops -> 13+13+13+12, no 3-crop tail
         out = np.empty((n, DESCRIPTOR_DIM), dtype=np.float32)

@@ -420,7 +420,7 @@ def storage_bytes_per_image(db: PlaceDatabase) -> dict:
     n = max(snap.n, 1)
     names = ("landmarks", "scales", "code_sums", "sizes", "boxes", "counts", "holistic", "image_size")
     parts = {name: getattr(snap, name).nbytes / n for name in names if getattr(snap, name) is not None}
-    allocated = sum(getattr(db, f"_{name}").nbytes for name in parts) / n
+    allocated = sum(db._arrays[name].nbytes for name in parts) / n
     return {"bytes_per_image": sum(parts.values()), "bytes_per_image_by_array": parts,
             "bytes_per_image_allocated": allocated, "bytes_db_images": snap.n,
             "bytes_db_padding": int(snap.landmarks.shape[1])}

@@ -2,10 +2,9 @@
 
 Why not ``cv2.saliency.ObjectnessBING``: on every call it re-reads its nine gzipped model files,
 runs all three colour-space models, walks pixels through ``Mat::at``, printf()s and writes a text
-file (~100 ms for a 320x240 image here); and it returns its boxes in *ascending* calibrated
-objectness, all of one colour space before the next, so taking its first boxes takes the least
-object-like windows. This module computes the same windows and scores (tests/landmarks/test_bing.py
-checks them against the binding) in a few milliseconds and ranks them most object-like first.
+file (~100 ms for a 320x240 image here). This module computes the same windows, scores and order
+(most object-like first within each colour space; tests/landmarks/test_bing.py checks them bit for
+bit against the binding) in a few milliseconds, one colour space at a time.
 
 The algorithm, per window size (w, h) the model was trained for:
 
@@ -91,12 +90,15 @@ def load_model(folder: str | Path, colour_space: str = "MAXBGR") -> BingModel:
     name = f"ObjNessB2W8{colour_space}"
     folder = Path(folder)
     filt = _read_mat(folder / f"{name}.wS1.yml.gz", name)
-    idx = _read_mat(folder / f"{name}.idx.yml.gz", name).reshape(-1).astype(np.int64)
+    raw_idx = _read_mat(folder / f"{name}.idx.yml.gz", name).reshape(-1)
+    idx = raw_idx.astype(np.int64)
     calib = _read_mat(folder / f"{name}.wS2.yml.gz", name).astype(np.float32)
     if filt.shape != (WINDOW, WINDOW) or calib.shape != (len(idx), 2) or len(idx) == 0 \
-            or idx.min() < 0 or idx.max() >= _NUM_T * _NUM_T:
-        raise BingModelFileError(f"BING model {folder / name}.*: unexpected shapes filter {filt.shape}, "
-                                 f"sizes {idx.shape}, calibration {calib.shape}")
+            or idx.min() < 0 or idx.max() >= _NUM_T * _NUM_T or not np.array_equal(raw_idx, idx) \
+            or not np.isfinite(filt).all() or not np.isfinite(calib).all():
+        raise BingModelFileError(f"BING model {folder / name}.*: not a trained BING model (filter {filt.shape}, "
+                                 f"sizes {idx.shape}, calibration {calib.shape}, non-integer sizes or "
+                                 f"non-finite weights)")
     sizes = np.stack([2.0 ** (idx % _NUM_T + _MIN_T), 2.0 ** (idx // _NUM_T + _MIN_T)], 1).round().astype(np.int64)
     signs, coeffs = binary_approximation(filt)
     return BingModel(colour_space, sizes, calib, signs, coeffs)

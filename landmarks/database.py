@@ -77,6 +77,29 @@ def zscore(scores: np.ndarray) -> np.ndarray:
     return (scores - scores.mean()) / std if std > 0 else np.zeros_like(scores)
 
 
+def _layout(storage: str, pad: int) -> dict[str, tuple[tuple[int, ...], type]]:
+    """Every stored array: its shape after the image axis, and its dtype. The per-landmark arrays
+    (second axis = ``pad``) come first; 8-bit storage adds a scale and a code sum per landmark
+    (score.Quantized; the code sums are derived from the codes, so never saved)."""
+    per_landmark = {"landmarks": ((pad, DESCRIPTOR_DIM), STORAGE_DTYPES[storage]),
+                    "sizes": ((pad, 2), np.float32), "boxes": ((pad, 4), np.float32)}
+    if storage == "int8":
+        per_landmark.update(scales=((pad,), np.float32), code_sums=((pad,), np.int32))
+    return {**per_landmark, "holistic": ((DESCRIPTOR_DIM,), np.float32), "counts": ((), np.int32),
+            "image_size": ((2,), np.int32)}
+
+
+PER_LANDMARK = ("landmarks", "sizes", "boxes", "scales", "code_sums")
+
+
+def _dtype_ok(got: np.dtype, want: np.dtype) -> bool:
+    """A saved array's dtype is usable: 8-bit codes exactly int8; otherwise the same kind
+    (any float for floats, any integer for integers)."""
+    if want == np.int8:
+        return got == np.int8
+    return got.kind == want.kind or (want.kind in "iu" and got.kind in "iu")
+
+
 @dataclass(frozen=True)
 class _Snapshot:
     n: int
@@ -85,10 +108,15 @@ class _Snapshot:
     landmarks: np.ndarray
     sizes: np.ndarray
     counts: np.ndarray
-    scales: np.ndarray | None   # int8 storage only (see score.Quantized)
-    code_sums: np.ndarray | None
     boxes: np.ndarray        # these two only for save(): taken with the rest, so all arrays agree
     image_size: np.ndarray
+    scales: np.ndarray | None = None      # 8-bit storage only
+    code_sums: np.ndarray | None = None
+
+    @property
+    def stored_landmarks(self) -> np.ndarray | Quantized:
+        """What landmark_scores takes: the float16 array, or the 8-bit codes with their scales."""
+        return self.landmarks if self.scales is None else Quantized(self.landmarks, self.scales, self.code_sums)
 
 
 class PlaceDatabase:
@@ -108,29 +136,16 @@ class PlaceDatabase:
     # -- storage ----------------------------------------------------------------------------
     def _alloc(self, capacity: int, pad: int) -> None:
         old_n = self._n
-        new = {
-            "holistic": np.zeros((capacity, DESCRIPTOR_DIM), np.float32),
-            "landmarks": np.zeros((capacity, pad, DESCRIPTOR_DIM), STORAGE_DTYPES[self.storage]),
-            "scales": np.zeros((capacity, pad if self.storage == "int8" else 0), np.float32),
-            "code_sums": np.zeros((capacity, pad if self.storage == "int8" else 0), np.int32),
-            "sizes": np.zeros((capacity, pad, 2), np.float32),
-            "boxes": np.zeros((capacity, pad, 4), np.float32),
-            "counts": np.zeros(capacity, np.int32),
-            "image_size": np.zeros((capacity, 2), np.int32),
-        }
+        new = {name: np.zeros((capacity, *tail), dtype) for name, (tail, dtype) in _layout(self.storage, pad).items()}
         if old_n:
-            p = min(pad, self._landmarks.shape[1])
-            new["holistic"][:old_n] = self._holistic[:old_n]
-            new["landmarks"][:old_n, :p] = self._landmarks[:old_n, :p]
-            new["scales"][:old_n, :self._scales.shape[1]] = self._scales[:old_n]
-            new["code_sums"][:old_n, :self._code_sums.shape[1]] = self._code_sums[:old_n]
-            new["sizes"][:old_n, :p] = self._sizes[:old_n, :p]
-            new["boxes"][:old_n, :p] = self._boxes[:old_n, :p]
-            new["counts"][:old_n] = self._counts[:old_n]
-            new["image_size"][:old_n] = self._image_size[:old_n]
-        (self._holistic, self._landmarks, self._scales, self._code_sums, self._sizes, self._boxes, self._counts,
-         self._image_size) = (new[k] for k in ("holistic", "landmarks", "scales", "code_sums", "sizes", "boxes",
-                                               "counts", "image_size"))
+            p = min(pad, self._arrays["landmarks"].shape[1])
+            for name, array in new.items():
+                old = self._arrays[name][:old_n]
+                if name in PER_LANDMARK:
+                    array[:old_n, :p] = old[:, :p]
+                else:
+                    array[:old_n] = old
+        self._arrays = new
 
     def __len__(self) -> int:
         return self._n
@@ -145,14 +160,13 @@ class PlaceDatabase:
     def description(self, key: str) -> ImageDescription:
         """The stored description of ``key`` (landmarks come back as float32)."""
         i = self._index[key]
-        n = int(self._counts[i])
-        w, h = self._image_size[i]
-        if self.storage == "int8":
-            landmarks = Quantized(self._landmarks[i, :n], self._scales[i, :n], self._code_sums[i, :n]).dequantize()
-        else:
-            landmarks = self._landmarks[i, :n].astype(np.float32)
-        return ImageDescription(boxes=self._boxes[i, :n].copy(), landmarks=landmarks,
-                                holistic=self._holistic[i].copy(), image_size=(int(w), int(h)))
+        a = self._arrays
+        n = int(a["counts"][i])
+        w, h = a["image_size"][i]
+        stored = _Snapshot(1, [key], **{name: array[i:i + 1, ...] for name, array in a.items()}).stored_landmarks
+        landmarks = stored[0, :n].dequantize() if isinstance(stored, Quantized) else stored[0, :n].astype(np.float32)
+        return ImageDescription(boxes=a["boxes"][i, :n].copy(), landmarks=landmarks,
+                                holistic=a["holistic"][i].copy(), image_size=(int(w), int(h)))
 
     def add(self, key: str, item) -> ImageDescription:
         """Add an image (array or file path) or a ready ImageDescription under a unique key."""
@@ -160,27 +174,24 @@ class PlaceDatabase:
             raise ValueError("database keys must be non-empty strings")
         desc = item if isinstance(item, ImageDescription) else self.recognizer.describe(item)
         n_lm = desc.n_landmarks
-        quantized = quantize_8bit(desc.landmarks) if self.storage == "int8" else None  # may refuse: before any write
+        row = {"landmarks": desc.landmarks, "sizes": desc.box_sizes, "boxes": desc.boxes}
+        if self.storage == "int8":      # quantised before any write: it refuses negative descriptors
+            q = quantize_8bit(desc.landmarks)
+            row.update(landmarks=q.codes, scales=q.scale, code_sums=q.code_sum)
         with self._lock:
             if key in self._index:
                 raise KeyError(f"key {key!r} is already in the database")
-            pad = self._landmarks.shape[1]
-            if self._n == len(self._holistic) or n_lm > pad:
-                self._alloc(max(2 * len(self._holistic), 16) if self._n == len(self._holistic) else len(self._holistic),
-                            max(pad, n_lm))
+            capacity, pad = self._arrays["landmarks"].shape[:2]
+            if self._n == capacity or n_lm > pad:
+                self._alloc(max(2 * capacity, 16) if self._n == capacity else capacity, max(pad, n_lm))
             i = self._n
-            self._holistic[i] = desc.holistic
-            if quantized is not None:
-                self._landmarks[i, :n_lm] = quantized.codes
-                self._scales[i, :n_lm], self._scales[i, n_lm:] = quantized.scale, 0
-                self._code_sums[i, :n_lm], self._code_sums[i, n_lm:] = quantized.code_sum, 0
-            else:
-                self._landmarks[i, :n_lm] = desc.landmarks
-            self._landmarks[i, n_lm:] = 0
-            self._sizes[i, :n_lm] = desc.box_sizes
-            self._boxes[i, :n_lm] = desc.boxes
-            self._counts[i] = n_lm
-            self._image_size[i] = desc.image_size
+            a = self._arrays
+            for name, values in row.items():
+                a[name][i, :n_lm] = values
+                a[name][i, n_lm:] = 0
+            a["holistic"][i] = desc.holistic
+            a["counts"][i] = n_lm
+            a["image_size"][i] = desc.image_size
             self._keys.append(key)
             self._index[key] = i
             self._n = i + 1  # published last: a concurrent snapshot never sees a half-written row
@@ -189,10 +200,7 @@ class PlaceDatabase:
     def _snapshot(self) -> _Snapshot:
         with self._lock:
             n = self._n
-            return _Snapshot(n, self._keys[:n], self._holistic[:n], self._landmarks[:n], self._sizes[:n],
-                             self._counts[:n], self._scales[:n] if self.storage == "int8" else None,
-                             self._code_sums[:n] if self.storage == "int8" else None,
-                             self._boxes[:n], self._image_size[:n])
+            return _Snapshot(n, self._keys[:n], **{name: array[:n] for name, array in self._arrays.items()})
 
     # -- querying ---------------------------------------------------------------------------
     def scores(self, query: ImageDescription, method: Method | None = None
@@ -222,8 +230,7 @@ class PlaceDatabase:
         in_list = np.zeros(snap.n, bool)
         in_list[pick] = True
         lm = np.zeros(snap.n)
-        stored = snap.landmarks if snap.scales is None else Quantized(snap.landmarks, snap.scales, snap.code_sums)
-        lm[pick], n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, stored[pick],
+        lm[pick], n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, snap.stored_landmarks[pick],
                                                    snap.sizes[pick], snap.counts[pick], cfg)
         combined = lm if method == "landmarks" else cfg.fusion_weight * lm + (1 - cfg.fusion_weight) * hol
         # images outside the shortlist rank below every shortlisted one, in holistic order
@@ -257,17 +264,14 @@ class PlaceDatabase:
         path = Path(path)
         snap = self._snapshot()
         n = snap.n
+        config = self.recognizer.config.to_dict()
+        config["matching"]["storage"] = self.storage      # what this file holds, whatever the recogniser says
         header = {"format": FORMAT_NAME, "version": FORMAT_VERSION_INT8 if self.storage == "int8" else FORMAT_VERSION,
                   "storage": self.storage, "weights_hash": self.recognizer.encoder.weights_hash, "n_images": n,
-                  "config": self.recognizer.config.to_dict()}
-        arrays = {
-            "header": np.array(json.dumps(header)),
-            "keys": np.array(snap.keys, dtype=np.str_) if n else np.zeros(0, dtype="<U1"),
-            "holistic": snap.holistic, "landmarks": snap.landmarks, "sizes": snap.sizes,
-            "boxes": snap.boxes, "counts": snap.counts, "image_size": snap.image_size,
-        }
-        if snap.scales is not None:
-            arrays["scales"] = snap.scales
+                  "config": config}
+        arrays = {"header": np.array(json.dumps(header)),
+                  "keys": np.array(snap.keys, dtype=np.str_) if n else np.zeros(0, dtype="<U1"),
+                  **{name: getattr(snap, name) for name in _layout(self.storage, 0) if name != "code_sums"}}
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
@@ -299,9 +303,8 @@ class PlaceDatabase:
             raise DatabaseError(f"{path}: no such database file") from None
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
             raise DatabaseError(f"{path}: not a readable database file (truncated or corrupt: {exc})") from None
-        required = {"header", "keys", "holistic", "landmarks", "sizes", "boxes", "counts", "image_size"}
-        if missing := required - set(data):
-            raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
+        if "header" not in data:
+            raise DatabaseError(f"{path}: not a landmarks database (missing header)")
         try:
             header = json.loads(str(data["header"]))
         except json.JSONDecodeError:
@@ -317,47 +320,41 @@ class PlaceDatabase:
         storage = header.get("storage", "float16")
         if storage != ("int8" if version == FORMAT_VERSION_INT8 else "float16"):
             raise DatabaseError(f"{path}: corrupt header (storage {storage!r} in a version {version} file)")
-        if storage == "int8" and "scales" not in data:
-            raise DatabaseError(f"{path}: not a landmarks database (missing scales)")
+        lm = data.get("landmarks")
+        pad = lm.shape[1] if lm is not None and lm.ndim == 3 else 0     # a wrong ndim fails the shape check
+        layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
+        if missing := ({"keys"} | set(layout)) - set(data):
+            raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
         if header.get("weights_hash") != recognizer.encoder.weights_hash:
             raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
                                 f"but the recogniser uses {recognizer.encoder.weights_hash}; re-add the images")
         n = header.get("n_images")
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
-        kinds = {"keys": "U", "holistic": "f", "landmarks": "i" if storage == "int8" else "f", "sizes": "f",
-                 "boxes": "f", "counts": "iu", "image_size": "iu"}
-        if storage == "int8":
-            kinds["scales"] = "f"
-        if wrong := [k for k, kind in kinds.items() if data[k].dtype.kind not in kind]:
-            raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong)} (corrupt file)")
-        lm = data["landmarks"]
-        shapes_ok = (len(data["keys"]) == n and data["holistic"].shape == (n, DESCRIPTOR_DIM)
-                     and lm.ndim == 3 and lm.shape[0] == n and lm.shape[2] == DESCRIPTOR_DIM
-                     and data["sizes"].shape == lm.shape[:2] + (2,) and data["boxes"].shape == lm.shape[:2] + (4,)
-                     and data["counts"].shape == (n,) and data["image_size"].shape == (n, 2))
-        if storage == "int8":
-            shapes_ok = shapes_ok and data["scales"].shape == lm.shape[:2] and lm.dtype == np.int8
-        if not shapes_ok or (n and (data["counts"].min() < 0 or data["counts"].max() > lm.shape[1])):
+        wrong = [name for name, (_, dtype) in layout.items() if not _dtype_ok(data[name].dtype, np.dtype(dtype))]
+        if wrong or data["keys"].dtype.kind != "U":
+            raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong or ['keys'])} (corrupt file)")
+        shapes_ok = len(data["keys"]) == n and all(data[name].shape == (n, *tail) for name, (tail, _) in layout.items())
+        if not shapes_ok or (n and (data["counts"].min() < 0 or data["counts"].max() > pad)):
             raise DatabaseError(f"{path}: inconsistent array shapes (corrupt file)")
-        for name in ("holistic", "landmarks", "sizes") + (("scales",) if storage == "int8" else ()):
+        for name in (name for name in layout if data[name].dtype.kind == "f"):
             if not np.isfinite(data[name]).all():
                 raise DatabaseError(f"{path}: {name} contain NaN or infinity (corrupt file)")
+        # a scale is max/255 of a descriptor: negative or huge ones are corruption, not data
+        if storage == "int8" and n and not (0 <= data["scales"].min() and data["scales"].max() <= 1):
+            raise DatabaseError(f"{path}: scales outside [0, 1] (corrupt file)")
         keys = [str(k) for k in data["keys"]]
         if len(set(keys)) != n:
             raise DatabaseError(f"{path}: duplicate keys (corrupt file)")
         db = cls(recognizer, storage=storage)   # the file's storage, whatever the config says
-        db._alloc(capacity=max(n, 16), pad=max(lm.shape[1], recognizer.config.proposals.n_landmarks))
-        p = lm.shape[1]
-        db._holistic[:n] = data["holistic"]
-        db._landmarks[:n, :p] = lm
+        db._alloc(capacity=max(n, 16), pad=max(pad, recognizer.config.proposals.n_landmarks))
+        for name in layout:
+            if name in PER_LANDMARK:
+                db._arrays[name][:n, :pad] = data[name]
+            else:
+                db._arrays[name][:n] = data[name]
         if storage == "int8":
-            db._scales[:n, :p] = data["scales"]
-            db._code_sums[:n, :p] = code_sums(lm)
-        db._sizes[:n, :p] = data["sizes"]
-        db._boxes[:n, :p] = data["boxes"]
-        db._counts[:n] = data["counts"]
-        db._image_size[:n] = data["image_size"]
+            db._arrays["code_sums"][:n, :pad] = code_sums(lm)
         db._keys = keys
         db._index = {k: i for i, k in enumerate(keys)}
         db._n = n

@@ -12,7 +12,6 @@ non-maximum suppression, which is rarely (each gives ~2,000 windows).
 from __future__ import annotations
 
 import os
-import threading
 from pathlib import Path
 
 import cv2
@@ -87,21 +86,19 @@ def _where_to_put(cache: Path) -> str:
 
 
 class BingProposer:
-    """BING's models from one folder, each loaded on first use; safe to share between threads."""
+    """BING's three colour-space models from one folder, all loaded (and so checked) at once:
+    a bad HSV or gray file fails here, not on the rare image that needs it. Read-only after
+    construction, so safe to share between threads."""
 
     def __init__(self, model_dir: Path):
         self.model_dir = Path(model_dir)
-        self._models: dict[str, BingModel] = {}
-        self._lock = threading.Lock()
+        try:
+            self._models = {c: load_model(self.model_dir, c) for c in COLOUR_SPACES}
+        except BingModelFileError as exc:   # one error type for "the BING model is unusable"
+            raise BingModelError(str(exc)) from None
 
     def model(self, colour_space: str) -> BingModel:
-        with self._lock:
-            if colour_space not in self._models:
-                try:
-                    self._models[colour_space] = load_model(self.model_dir, colour_space)
-                except BingModelFileError as exc:   # one error type for "the BING model is unusable"
-                    raise BingModelError(str(exc)) from None
-            return self._models[colour_space]
+        return self._models[colour_space]
 
     def ranked_boxes(self, bgr: np.ndarray, colour_space: str = "MAXBGR", min_side: float = 0) -> np.ndarray:
         """BING boxes of a uint8 BGR image, best first, 0-based int32 (x0, y0, x1, y1), x1/y1

@@ -124,7 +124,9 @@ class _BlockSimilarity:
 
     def __init__(self, query_desc: np.ndarray, db_desc: np.ndarray | Quantized, chunk: int):
         self.quantized = isinstance(db_desc, Quantized)
-        codes = db_desc.codes if self.quantized else db_desc
+        codes = db_desc.codes if self.quantized else np.asarray(db_desc)
+        if not self.quantized and not np.issubdtype(codes.dtype, np.floating):
+            raise TypeError(f"database descriptors must be floating point or Quantized, got {codes.dtype}")
         self.db = torch.from_numpy(np.ascontiguousarray(codes))
         self.B, self.P, dim = codes.shape
         n = len(query_desc)
@@ -137,11 +139,12 @@ class _BlockSimilarity:
             self.db_offset = torch.from_numpy(128 * np.ascontiguousarray(db_desc.code_sum, np.int32)).reshape(-1)
             self.db_scale = torch.from_numpy(np.ascontiguousarray(db_desc.scale, np.float32)).reshape(-1)
         else:
-            self.q = torch.from_numpy(np.asarray(query_desc, np.float32))
+            self.q = torch.from_numpy(np.ascontiguousarray(query_desc, np.float32))
         # reused buffers: a fresh allocation per block costs more in page faults than the copy
         rows = min(chunk, self.B) * self.P
         self.out = torch.empty((n, rows), dtype=torch.float32)
-        self.wide = torch.empty((rows, dim), dtype=torch.float32) if self.db.dtype == torch.float16 else None
+        self.widen = not self.quantized and self.db.dtype != torch.float32   # float16 (or float64) storage
+        self.wide = torch.empty((rows, dim), dtype=torch.float32) if self.widen else None
 
     def __call__(self, start: int, stop: int) -> torch.Tensor:
         rows = (stop - start) * self.P
@@ -153,7 +156,7 @@ class _BlockSimilarity:
             uv += self.db_offset[start * self.P:stop * self.P]
             torch.mul(uv, self.q_scale, out=out)
             out.mul_(self.db_scale[start * self.P:stop * self.P])
-        elif self.db.dtype == torch.float16:
+        elif self.widen:
             self.wide[:rows].copy_(block)
             torch.matmul(self.q, self.wide[:rows].T, out=out)
         else:
@@ -174,12 +177,14 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
     Blocks of ``chunk`` images are scored in turn, each reduced (best database landmark per
     query landmark, best query landmark per database landmark) while it is in cache.
     """
-    B, P = (db_desc.codes if isinstance(db_desc, Quantized) else db_desc).shape[:2]
     n = len(query_desc)
-    if B == 0 or n == 0 or P == 0:
-        return np.zeros(B), np.zeros(B, np.int64)
+    if n and not np.isfinite(query_desc).all():
+        raise ValueError("query landmark descriptors contain NaN or infinity")
     with torch.inference_mode():
         similarity = _BlockSimilarity(query_desc, db_desc, chunk)
+        B, P = similarity.B, similarity.P
+        if B == 0 or n == 0 or P == 0:
+            return np.zeros(B), np.zeros(B, np.int64)
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
         padded = (counts < P).numpy()
@@ -221,4 +226,4 @@ def holistic_scores(query_holistic: np.ndarray, db_holistic: np.ndarray) -> np.n
     # which took the cores from torch's threads in the landmark scoring that follows (2-3x slower)
     with torch.inference_mode():
         db = torch.from_numpy(np.ascontiguousarray(db_holistic, np.float32))
-        return (db @ torch.from_numpy(np.asarray(query_holistic, np.float32))).double().numpy()
+        return (db @ torch.from_numpy(np.ascontiguousarray(query_holistic, np.float32))).double().numpy()

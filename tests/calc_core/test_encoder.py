@@ -104,3 +104,4 @@ def test_split_into_cpu_passes_changes_nothing():
     one_by_one = np.concatenate([enc.encode_prepared(batch[i:i + 1]) for i in range(len(batch))])
     assert together.shape == (2 * CPU_PASS + 3, 1064)
     np.testing.assert_allclose(together, one_by_one, atol=1e-5)
+    assert enc.encode_prepared(batch[:0]).shape == (0, 1064)

@@ -1,4 +1,5 @@
 """landmarks.bing: hand-made inputs with known answers, and bit-for-bit parity with OpenCV's binding."""
+import dataclasses
 import shutil
 
 import cv2
@@ -114,12 +115,13 @@ def test_boxes_are_in_the_image_and_ranked(bing_dir, mini_dir):
     assert (boxes[:, 2:] > boxes[:, :2]).all()
     ranked = bing_boxes(small, model)
     assert sorted(map(tuple, ranked)) == sorted(map(tuple, boxes))
-    # skipping small window sizes drops exactly the boxes with a side below the limit
+    # skipping small window sizes = a model trained without them: the same boxes, same order
     skipped = bing_boxes(small, model, min_side=40)
-    sides = ranked[:, 2:] - ranked[:, :2]
-    nominal_small = [tuple(b) for b, s in zip(ranked, sides) if s.min() >= 40]
-    assert set(nominal_small) <= set(map(tuple, skipped))
-    assert ((skipped[:, 2:] - skipped[:, :2]).min() > 0) and len(skipped) < len(ranked)
+    keep = np.minimum(model.sizes, [w, h]).min(axis=1) >= 40
+    assert 0 < keep.sum() < len(keep)
+    without = dataclasses.replace(model, sizes=model.sizes[keep], calibration=model.calibration[keep])
+    np.testing.assert_array_equal(skipped, bing_boxes(small, without))
+    assert len(skipped) < len(ranked)
 
 
 @pytest.mark.parametrize("which", ["day/0.jpg", "night/3.jpg"])

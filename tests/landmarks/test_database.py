@@ -177,7 +177,7 @@ def test_int8_storage_add_query_save_load(recognizer, tmp_path):
     db = PlaceDatabase(recognizer, storage="int8")
     for k, d in enumerate(descs):
         db.add(str(k), d)
-    assert db._landmarks.dtype == np.int8
+    assert db._arrays["landmarks"].dtype == np.int8
     # stored descriptors come back within half a quantisation step
     back = db.description("2").landmarks
     step = descs[2].landmarks.max(axis=1, keepdims=True) / 255

@@ -125,7 +125,9 @@ def test_pair_score_is_symmetric_with_sqrt_normalisation(seed, na, nb, dim, sign
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**32 - 1), na=st.integers(0, 12), nb=st.integers(0, 12), dim=GENERIC_DIMS,
+# not D = 2: unsigned 2-D descriptors tie exactly often enough, and the first of tied neighbours
+# wins, so there the order may legitimately change a match
+@given(seed=st.integers(0, 2**32 - 1), na=st.integers(0, 12), nb=st.integers(0, 12), dim=st.sampled_from([3, 16]),
        signed=st.booleans(), cfg=CONFIGS, order=st.randoms(use_true_random=False))
 def test_pair_score_ignores_landmark_order(seed, na, nb, dim, signed, cfg, order):
     a, wa = generic(seed, na, dim, signed)

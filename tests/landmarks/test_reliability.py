@@ -359,9 +359,9 @@ def test_bad_query_arguments(grid_rec):
 # 2. persistence
 
 
-def _filled_db(rec: PlaceRecognizer, n: int = 8, seed: int = 0) -> PlaceDatabase:
+def _filled_db(rec: PlaceRecognizer, n: int = 8, seed: int = 0, storage: str = "float16") -> PlaceDatabase:
     rng = np.random.default_rng(seed)
-    db = PlaceDatabase(rec)
+    db = PlaceDatabase(rec, storage=storage)
     counts = [0, 1, 7, 10, 3, 10, 5, 2, 9, 4, 6, 8]
     for i in range(n):
         db.add(f"place-{i:03d}/ünïcode.jpg", random_description(rng, counts[i % len(counts)]))
@@ -575,6 +575,36 @@ def test_load_refuses_missing_file_and_directory(tmp_path: Path, grid_rec):
             PlaceDatabase.load(bad, grid_rec)
 
 
+def test_load_refuses_inconsistent_8bit_files(tmp_path: Path, grid_rec):
+    good_path = tmp_path / "good8.npz"
+    db = _filled_db(grid_rec, n=6, storage="int8")
+    db.save(good_path)
+    loaded = PlaceDatabase.load(good_path, grid_rec)
+    assert loaded.storage == "int8" and loaded.keys == db.keys
+    q = random_description(np.random.default_rng(9), 7)
+    np.testing.assert_array_equal(loaded.scores(q)[0], db.scores(q)[0])
+    with np.load(good_path, allow_pickle=False) as z:
+        good = {k: z[k] for k in z.files}
+    negative = good["scales"].copy()
+    negative[1, 0] = -0.01
+    cases = {
+        "v1-with-8bit-arrays": ({"version": 1}, {}, "storage"),
+        "v2-without-storage": ({"storage": None}, {}, "storage"),
+        "missing-scales": ({}, {"scales": None}, "missing scales"),
+        "int16-codes": ({}, {"landmarks": good["landmarks"].astype(np.int16)}, "data type of landmarks"),
+        "float-codes": ({}, {"landmarks": good["landmarks"].astype(np.float16)}, "data type of landmarks"),
+        "short-scales": ({}, {"scales": good["scales"][:, :1]}, "shapes"),
+        "negative-scales": ({}, {"scales": negative}, "scales outside"),
+        "huge-scales": ({}, {"scales": good["scales"] * 1e30}, "scales outside"),
+        "nan-scales": ({}, {"scales": good["scales"] * np.nan}, "NaN"),
+    }
+    for name, (header, arrays, what) in cases.items():
+        bad = _crafted(tmp_path, good_path, f"{name}.npz", header, arrays)
+        with pytest.raises(DatabaseError, match=re.escape(str(bad))) as info:
+            PlaceDatabase.load(bad, grid_rec)
+        assert what in str(info.value), (name, str(info.value))
+
+
 def test_load_refuses_inconsistent_contents(tmp_path: Path, grid_rec, saved_db: Path):
     with np.load(saved_db, allow_pickle=False) as z:
         good = {k: z[k] for k in z.files}
@@ -729,7 +759,7 @@ def test_save_racing_a_growing_add_writes_a_consistent_file(tmp_path: Path, grid
     db = PlaceDatabase(grid_rec)
     for i in range(3):
         db.add(f"a{i}", random_description(rng, 4))
-    pad = db._landmarks.shape[1]
+    pad = db._arrays["landmarks"].shape[1]
     real_snapshot = db._snapshot
 
     def snapshot_then_grow():

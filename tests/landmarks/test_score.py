@@ -166,3 +166,22 @@ def test_8bit_storage_scores_equal_float_when_quantisation_is_exact():
         np.testing.assert_allclose(s8, s_ref, atol=1e-5)
         assert n8.tolist() == n_ref.tolist()
         assert isinstance(db8[2:9], Quantized) and landmark_scores(q, q_wh, db8[2:9], wh[2:9], counts[2:9], cfg)[1].tolist() == n_ref[2:9].tolist()
+
+
+def test_landmark_scores_input_checks():
+    rng = np.random.default_rng(4)
+    db = _unit(rng.random((3, 4, 8)))
+    wh = np.full((3, 4, 2), 10, np.float32)
+    q = _unit(rng.random((5, 8)))
+    q_wh = np.full((5, 2), 10, np.float32)
+    counts = np.array([4, 2, 0])
+    ref = landmark_scores(q, q_wh, db, wh, counts, MatchConfig())
+    wide = landmark_scores(q[::-1].copy()[::-1], q_wh, db.astype(np.float64), wh, counts, MatchConfig())
+    np.testing.assert_allclose(wide[0], ref[0], atol=1e-6)        # float64 storage, strided query
+    bad = q.copy()
+    bad[2, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        landmark_scores(bad, q_wh, db, wh, counts, MatchConfig())
+    with pytest.raises(TypeError, match="Quantized"):
+        landmark_scores(q, q_wh, (db * 100).astype(np.int8), wh, counts, MatchConfig())
+    np.testing.assert_allclose(holistic_scores(q[0][::-1], q[:, ::-1]), q @ q[0], atol=1e-6)
