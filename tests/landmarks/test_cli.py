@@ -269,7 +269,7 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "2", *common)
     assert rc == 0 and out.splitlines()[0].split()[1] == "place0.png" and len(out.splitlines()) == 2
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
-    assert rc == 0 and '"n_images": 3' in out
+    assert rc == 0 and '"n_images": 3' in out and '"storage": "float16"' in out
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
                               *common)
     assert rc == 0 and out.startswith("place0.png")
@@ -281,3 +281,19 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     assert rc == 0
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", empty, files["image"], *common)
     assert rc == 0 and "database is empty" in out
+
+
+@needs_bing
+def test_int8_storage_from_the_config(capsys, monkeypatch, files, tmp_path: Path):
+    config = tmp_path / "int8.toml"
+    config.write_text('[proposals]\nn_landmarks = 8\n[matching]\nstorage = "int8"\n')
+    db_path = tmp_path / "db8.npz"
+    common = ["--weights", files["weights"], "--config", config]
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"], *common)
+    assert rc == 0 and "added 3 images" in out
+    rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
+    assert rc == 0 and '"storage": "int8"' in out
+    # the file keeps its storage even when read with the default (float16) config
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "1",
+                              "--weights", files["weights"], "--config", files["small"])
+    assert rc == 0 and out.split()[1] == "place0.png"
