@@ -21,6 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--mini-dir", help="gardens_point_mini folder (default: LANDMARKS_GP_MINI or ../shared/...)")
     e.add_argument("--markdown", action="store_true", help="print a Markdown table for the model card")
     args = parser.parse_args(argv)
+    from .runtime import retain_freed_memory
+
+    retain_freed_memory()   # process-wide malloc policy for this application (see runtime.py)
     try:
         if args.command == "train":
             from dataclasses import replace

@@ -477,12 +477,13 @@ def preflight(configs: list[RecognizerConfig]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from calc_core import WeightsError
+    from calc_core import WeightsError, retain_freed_memory
     from landmarks.download import DownloadError
 
     from .run import _default_cache_dir
 
     args = build_parser().parse_args(argv)
+    retain_freed_memory()   # process-wide malloc policy, as the CLI sets it (calc_core/runtime.py)
     try:
         ablation = load_ablation(args.ablation)
         preflight(ablation.configs(args.weights, args.bing_dir))

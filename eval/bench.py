@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 import torch
 
-from calc_core import CalcEncoder, WeightsError, l2_normalize
+from calc_core import CalcEncoder, WeightsError, l2_normalize, retain_freed_memory
 from calc_core.encoder import BUNDLED_WEIGHTS, cpu_has_fast_bf16
 from calc_core.model import CalcEncoder3, paper_forward
 from calc_core.preprocess import resize, to_gray, to_tensor_batch
@@ -76,6 +76,7 @@ class BenchParams:
     n_distractors: int = 1_000                      # recall test: perturbed real distractors
     descriptor_noise: float = 0.01                  # per-element sd before ReLU + renormalising
     box_jitter: float = 0.03                        # sd of box-corner jitter, fraction of box side
+    fresh_process_rounds: int = 2                   # encoder in fresh processes, malloc policy A/B (0: skip)
     seed: int = 0
 
     @classmethod
@@ -88,7 +89,7 @@ class BenchParams:
         # describe needs no warm-up there: 20+ images have been described before it is timed
         return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
-                   query_repeats=3, n_distractors=300)
+                   query_repeats=3, n_distractors=300, fresh_process_rounds=1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,6 +257,43 @@ def bench_encoder(encoder: CalcEncoder, per_image_batches: Sequence[np.ndarray],
             "encoder_speedup_vs_fp32": head["speedup_vs_fp32"],
             "encoder_min_cosine": min(v["min_cosine"] for v in by_batch.values()),
             "encoder_by_batch": by_batch}
+
+
+_FRESH_PROCESS_ENCODE = """
+import json, statistics, sys, time
+import numpy as np
+from calc_core import CalcEncoder, retain_freed_memory
+retained = retain_freed_memory() if sys.argv[1] == "retain" else False
+enc = CalcEncoder.pretrained(precision="auto")
+batch = np.random.default_rng(0).integers(0, 256, (int(sys.argv[2]), 120, 160), dtype=np.uint8)
+times = []
+for k in range(int(sys.argv[3]) + 2):
+    t = time.perf_counter()
+    enc.encode_prepared(batch)
+    times.append((time.perf_counter() - t) * 1000)
+print(json.dumps({"retained": retained, "ms": statistics.median(times[2:])}))
+"""
+
+
+def bench_fresh_process_malloc(batch: int = 51, repeats: int = 9, rounds: int = 2) -> dict:
+    """Encoder ms per batch in fresh processes, with calc_core.retain_freed_memory and without.
+
+    In a fresh process glibc's adaptive malloc thresholds are still low, so freed activations go
+    back to the kernel and are faulted in again on the next pass (a long-running process that has
+    freed big blocks before has raised them itself, which is why the in-process figures above
+    hardly differ). Processes alternate, ``rounds`` of each; medians of their medians.
+    """
+    import subprocess
+
+    ms: dict[str, list[float]] = {"retain": [], "default": []}
+    for _ in range(rounds):
+        for mode in ms:
+            out = subprocess.run([sys.executable, "-c", _FRESH_PROCESS_ENCODE, mode, str(batch), str(repeats)],
+                                 capture_output=True, text=True, check=True, cwd=REPO_ROOT)
+            ms[mode].append(json.loads(out.stdout.strip().splitlines()[-1])["ms"])
+    retained, default = statistics.median(ms["retain"]), statistics.median(ms["default"])
+    return {"fresh_process_encode_ms_retained": retained, "fresh_process_encode_ms_default": default,
+            "fresh_process_retain_speedup": default / retained, "fresh_process_batch": batch}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -504,6 +542,10 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     res.update(bench_encoder(encoder, batches, p.encoder_batches, p.encoder_warmup, p.encoder_repeats))
     res["encoder_crops_available"] = int(sum(len(b) for b in batches))
 
+    if p.fresh_process_rounds:
+        log("encoder in fresh processes, freed memory retained or not ...")
+        res.update(bench_fresh_process_malloc(repeats=p.encoder_repeats + 4, rounds=p.fresh_process_rounds))
+
     log("describe 640x480 ...")
     img640 = cv2.resize(day_img[0], (640, 480), interpolation=cv2.INTER_AREA)
     res.update(bench_describe(recognizer, img640, p.describe_warmup, p.describe_runs))
@@ -547,6 +589,12 @@ def format_table(r: dict) -> str:
         row(f"encoder, batch {bs}: optimised ({r['machine']['precision']})", f"{e['crops_per_s']:.1f} crops/s",
             f"plain fp32 NCHW port {e['crops_per_s_fp32']:.1f} crops/s -> x{e['speedup_vs_fp32']:.2f}")
     row("encoder: min cosine optimised vs fp32", f"{r['encoder_min_cosine']:.5f}", "target >= 0.99")
+    if "fresh_process_encode_ms_retained" in r:
+        b = r["fresh_process_batch"]
+        row(f"encoder, fresh process, batch {b}: freed memory retained",
+            f"{b / r['fresh_process_encode_ms_retained'] * 1000:.1f} crops/s",
+            f"glibc default {b / r['fresh_process_encode_ms_default'] * 1000:.1f} crops/s -> "
+            f"x{r['fresh_process_retain_speedup']:.2f} (calc_core.retain_freed_memory, which the CLI calls)")
     w, h = r["describe_image_size"]
     row(f"describe {w}x{h}, {r['describe_n_landmarks']} landmarks: total", f"{r['describe_ms_median']:.1f} ms",
         f"median of {r['describe_runs']}")
@@ -594,7 +642,8 @@ def format_table(r: dict) -> str:
     header = (f"landmarks benchmark{' (--quick)' if r.get('quick') else ''} | {m['cpu']}, "
               f"{m['logical_cpus']} logical CPUs, load {m['load_avg_1_5_15min']} | torch {m['torch']}, "
               f"{m['torch_threads']} threads | bf16 {'used' if m['bf16_used'] else 'not used'} "
-              f"(AMX-BF16 {'yes' if m['amx_bf16'] else 'no'}) | weights {r['weights']}")
+              f"(AMX-BF16 {'yes' if m['amx_bf16'] else 'no'}) | freed memory "
+              f"{'retained' if m.get('freed_memory_retained') else 'returned (glibc default)'} | weights {r['weights']}")
     w1 = max(len(x[0]) for x in rows + [("measurement", "", "")])
     w2 = max(len(x[1]) for x in rows + [("", "value", "")])
     lines = [header, "-" * min(len(header), 140), f"{'measurement':<{w1}}  {'value':>{w2}}  baseline / notes"]
@@ -621,12 +670,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes, few repeats (about a minute)")
     ap.add_argument("--json", metavar="FILE", help="also write every measurement to FILE as JSON")
     ap.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's own choice)")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="leave glibc's malloc thresholds alone (default: retain freed memory, as the CLI does)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    retained = False if args.default_malloc else retain_freed_memory()
     p = BenchParams.quick() if args.quick else BenchParams.full()
     res = run(p, log=lambda s: print(s, file=sys.stderr, flush=True))
     res["quick"] = bool(args.quick)
+    res["machine"]["freed_memory_retained"] = retained
     print(format_table(res))
     if args.json:
         Path(args.json).write_text(json.dumps(_jsonable(res), indent=2))

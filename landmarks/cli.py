@@ -177,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from calc_core import InvalidImageError, WeightsError
+    from calc_core import InvalidImageError, WeightsError, retain_freed_memory
     from eval.run import run_eval_command
 
     from .config import ConfigError
@@ -189,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "db" and args.db_command == "query" and args.k < 1:
         parser.error(f"argument -k: must be >= 1, got {args.k}")
+    retain_freed_memory()   # an application may set process-wide malloc policy (calc_core/runtime.py)
     handlers = {"eval": run_eval_command, "describe": cmd_describe, "match": cmd_match, "db": cmd_db,
                 "relocalise": cmd_relocalise}
     try:

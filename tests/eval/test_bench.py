@@ -122,7 +122,7 @@ def test_train_image_sample_spreads_over_folders(tmp_path):
 def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     p = bench.BenchParams(encoder_batches=(8,), encoder_warmup=0, encoder_repeats=1, describe_warmup=0,
                           describe_runs=1, n_pairs=1, n_train_images=1, db_sizes=(10, 30), exhaustive_max=10,
-                          shortlist=5, query_warmup=0, query_repeats=1, n_distractors=10)
+                          shortlist=5, query_warmup=0, query_repeats=1, n_distractors=10, fresh_process_rounds=0)
     res = bench.run(p, mini_root=mini_dir, train_root=train_dir, bing_dir=bing_dir)
     for key in ("encoder_crops_per_s", "encoder_speedup_vs_fp32", "encoder_min_cosine", "describe_ms_median",
                 "describe_ms_by_stage", "query_ms", "query_ms_exhaustive", "query_ms_two_stage",
@@ -135,3 +135,10 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     table = bench.format_table(res)
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
+
+
+def test_fresh_process_malloc_comparison_runs():
+    r = bench.bench_fresh_process_malloc(batch=2, repeats=1, rounds=1)
+    assert r["fresh_process_encode_ms_retained"] > 0 and r["fresh_process_encode_ms_default"] > 0
+    assert r["fresh_process_retain_speedup"] == pytest.approx(
+        r["fresh_process_encode_ms_default"] / r["fresh_process_encode_ms_retained"])

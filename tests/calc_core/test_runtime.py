@@ -1,0 +1,14 @@
+import ctypes
+
+from calc_core.runtime import MMAP_THRESHOLD_MAX_MB, retain_freed_memory
+
+
+def test_retain_freed_memory_applies_on_glibc_and_refuses_bad_values():
+    libc = ctypes.CDLL(None)
+    if not hasattr(libc, "mallopt"):        # not glibc: nothing to tune, and it says so
+        assert retain_freed_memory() is False
+        return
+    assert retain_freed_memory() is True
+    assert retain_freed_memory(mmap_mb=MMAP_THRESHOLD_MAX_MB + 1) is False   # glibc's 64-bit limit
+    assert retain_freed_memory(trim_mb=1, mmap_mb=16) is False               # trim below mmap: pointless
+    assert retain_freed_memory(mmap_mb=0) is False
