@@ -2,9 +2,10 @@
 
 ``retain_freed_memory``: a forward pass allocates and frees tens of MB of activations. With
 glibc's default, adaptive thresholds, freed memory at the top of the heap is handed back to the
-kernel and large blocks are mmap()ed afresh, so every pass faults the same pages in again — here
-~30 % of the encoder's time (measured with eval.bench). Raising the thresholds keeps freed memory
-for reuse, at the price of a process that holds on to up to ``trim_mb`` of free heap.
+kernel and large blocks are mmap()ed afresh, so a pass can fault the same pages in again. That
+matters most in a young process, before glibc has raised its thresholds itself; eval.bench's
+"fresh process" row measures the difference. Raising the thresholds keeps freed memory for reuse,
+at the price of a process that holds on to up to ``trim_mb`` of free heap.
 """
 from __future__ import annotations
 

@@ -262,9 +262,14 @@ def bench_encoder(encoder: CalcEncoder, per_image_batches: Sequence[np.ndarray],
 _FRESH_PROCESS_ENCODE = """
 import json, statistics, sys, time
 import numpy as np
-from calc_core import CalcEncoder, retain_freed_memory
+import torch
+from calc_core import CalcEncoder, WeightsError, retain_freed_memory
 retained = retain_freed_memory() if sys.argv[1] == "retain" else False
-enc = CalcEncoder.pretrained(precision="auto")
+torch.set_num_threads(int(sys.argv[4]))
+try:
+    enc = CalcEncoder.pretrained(precision="auto")
+except WeightsError:
+    enc = CalcEncoder.untrained(0, precision="auto")
 batch = np.random.default_rng(0).integers(0, 256, (int(sys.argv[2]), 120, 160), dtype=np.uint8)
 times = []
 for k in range(int(sys.argv[3]) + 2):
@@ -280,16 +285,17 @@ def bench_fresh_process_malloc(batch: int = 51, repeats: int = 9, rounds: int = 
 
     In a fresh process glibc's adaptive malloc thresholds are still low, so freed activations go
     back to the kernel and are faulted in again on the next pass (a long-running process that has
-    freed big blocks before has raised them itself, which is why the in-process figures above
-    hardly differ). Processes alternate, ``rounds`` of each; medians of their medians.
+    freed big blocks before has usually raised them itself). Same torch thread count as this
+    process. Processes alternate, ``rounds`` of each; medians of their medians.
     """
     import subprocess
 
     ms: dict[str, list[float]] = {"retain": [], "default": []}
     for _ in range(rounds):
         for mode in ms:
-            out = subprocess.run([sys.executable, "-c", _FRESH_PROCESS_ENCODE, mode, str(batch), str(repeats)],
-                                 capture_output=True, text=True, check=True, cwd=REPO_ROOT)
+            argv = [sys.executable, "-c", _FRESH_PROCESS_ENCODE, mode, str(batch), str(repeats),
+                    str(torch.get_num_threads())]
+            out = subprocess.run(argv, capture_output=True, text=True, check=True, cwd=REPO_ROOT)
             ms[mode].append(json.loads(out.stdout.strip().splitlines()[-1])["ms"])
     retained, default = statistics.median(ms["retain"]), statistics.median(ms["default"])
     return {"fresh_process_encode_ms_retained": retained, "fresh_process_encode_ms_default": default,
