@@ -77,6 +77,7 @@ class BenchParams:
     descriptor_noise: float = 0.01                  # per-element sd before ReLU + renormalising
     box_jitter: float = 0.03                        # sd of box-corner jitter, fraction of box side
     fresh_process_rounds: int = 2                   # encoder in fresh processes, malloc policy A/B (0: skip)
+    shortlist_sweep: tuple[int, ...] = (300, 1_000)  # other shortlist sizes: recall and largest-db query time
     seed: int = 0
 
     @classmethod
@@ -89,7 +90,7 @@ class BenchParams:
         # describe needs no warm-up there: 20+ images have been described before it is timed
         return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
-                   query_repeats=3, n_distractors=300, fresh_process_rounds=1)
+                   query_repeats=3, n_distractors=300, fresh_process_rounds=1, shortlist_sweep=(200,))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -399,11 +400,15 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
             exhaustive8[n] = time_queries(db8, queries, 0, p.query_warmup, p.query_repeats)
             two_stage8[n] = time_queries(db8, queries, p.shortlist, p.query_warmup, p.query_repeats)
         two_stage[n] = time_queries(db, queries, p.shortlist, p.query_warmup, p.query_repeats)
+    # the shortlist size trades time for recall: other sizes timed on the largest database
+    largest = max(p.db_sizes)
+    sweep_ms = {k: time_queries(db, queries, k, p.query_warmup, p.query_repeats)
+                for k in p.shortlist_sweep if k < largest}
     headline = {n: (exhaustive[n] if n <= 1_000 and n in exhaustive else two_stage[n]) for n in two_stage}
     bytes8 = storage_bytes_per_image(db8)
     return {"query_ms": headline, "query_ms_exhaustive": exhaustive, "query_ms_two_stage": two_stage,
             "query_ms_exhaustive_int8": exhaustive8, "query_ms_two_stage_int8": two_stage8,
-            "bytes_per_image_int8": bytes8["bytes_per_image"],
+            "bytes_per_image_int8": bytes8["bytes_per_image"], "query_ms_largest_by_shortlist": sweep_ms,
             "query_shortlist": p.shortlist, "query_db_build_s": build_s}, db
 
 
@@ -442,8 +447,11 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
     hol = np.stack([db.scores(q, method="holistic")[0] for q in queries])
     gt = np.zeros(hol.shape, bool)
     gt[np.arange(len(queries)), np.arange(len(queries))] = True
+    sweep = {k: {"recall_at_1": recall_at_1(db, queries, range(len(queries)), k),
+                 "shortlist_hit_rate": recall_at_k(hol, gt, k)}
+             for k in p.shortlist_sweep if k < len(db)}
     return {"recall_at_1_exhaustive": r_exh, "recall_at_1_two_stage": r_two,
-            "shortlist_hit_rate": recall_at_k(hol, gt, p.shortlist),
+            "shortlist_hit_rate": recall_at_k(hol, gt, p.shortlist), "two_stage_by_shortlist": sweep,
             "two_stage_recall_drop": (r_exh - r_two) * 100, "recall_db_size": len(db),
             "recall_n_queries": len(queries),
             # int8 storage: its exhaustive recall, and how far its scores move from float16 storage
@@ -622,6 +630,12 @@ def format_table(r: dict) -> str:
         f"{r['recall_n_queries']} day queries vs {r['recall_db_size']} images (night + distractors); "
         f"true match in the holistic top {sl}: {r['shortlist_hit_rate'] * 100:.0f}%")
     row("two-stage recall@1 drop", f"{r['two_stage_recall_drop']:.1f} points", "exhaustive minus two-stage, % points")
+    largest = max(r["query_ms_two_stage"])
+    for k, v in r.get("two_stage_by_shortlist", {}).items():
+        ms = r.get("query_ms_largest_by_shortlist", {}).get(k)
+        row(f"  shortlist {k}: recall@1 two-stage", f"{v['recall_at_1'] * 100:.0f}%",
+            f"true match in the holistic top {k}: {v['shortlist_hit_rate'] * 100:.0f}%"
+            + (f"; query at {_fmt_size(largest)} images {ms:.1f} ms" if ms is not None else ""))
     parts = r["bytes_per_image_by_array"]
     row("storage per image", f"{r['bytes_per_image'] / 1024:.1f} KiB",
         f"landmarks {parts['landmarks'] / 1024:.1f} KiB (fp16, P={r['bytes_db_padding']}), "

@@ -122,7 +122,8 @@ def test_train_image_sample_spreads_over_folders(tmp_path):
 def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     p = bench.BenchParams(encoder_batches=(8,), encoder_warmup=0, encoder_repeats=1, describe_warmup=0,
                           describe_runs=1, n_pairs=1, n_train_images=1, db_sizes=(10, 30), exhaustive_max=10,
-                          shortlist=5, query_warmup=0, query_repeats=1, n_distractors=10, fresh_process_rounds=0)
+                          shortlist=5, query_warmup=0, query_repeats=1, n_distractors=10, fresh_process_rounds=0,
+                          shortlist_sweep=(8,))
     res = bench.run(p, mini_root=mini_dir, train_root=train_dir, bing_dir=bing_dir)
     for key in ("encoder_crops_per_s", "encoder_speedup_vs_fp32", "encoder_min_cosine", "describe_ms_median",
                 "describe_ms_by_stage", "query_ms", "query_ms_exhaustive", "query_ms_two_stage",
@@ -132,7 +133,10 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert res["describe_image_size"] == [640, 480]
     assert set(res["describe_ms_by_stage"]) >= {"proposals", "crops", "encode"}
     assert set(res["query_ms"]) == {10, 30} and 30 not in res["query_ms_exhaustive"]
+    assert set(res["two_stage_by_shortlist"]) == {8} and set(res["query_ms_largest_by_shortlist"]) == {8}
+    assert 0 <= res["two_stage_by_shortlist"][8]["shortlist_hit_rate"] <= 1
     table = bench.format_table(res)
+    assert "shortlist 8: recall@1 two-stage" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
 
