@@ -470,8 +470,7 @@ def storage_bytes_per_image(db: PlaceDatabase) -> dict:
     """Bytes per stored image from the database's own arrays (filled rows, and as allocated)."""
     snap = db._snapshot()
     n = max(snap.n, 1)
-    names = ("landmarks", "scales", "code_sums", "sizes", "boxes", "counts", "holistic", "image_size")
-    parts = {name: getattr(snap, name).nbytes / n for name in names if getattr(snap, name) is not None}
+    parts = {name: getattr(snap, name).nbytes / n for name in db._arrays}   # every array of its storage
     allocated = sum(db._arrays[name].nbytes for name in parts) / n
     return {"bytes_per_image": sum(parts.values()), "bytes_per_image_by_array": parts,
             "bytes_per_image_allocated": allocated, "bytes_db_images": snap.n,

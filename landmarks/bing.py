@@ -106,24 +106,12 @@ def load_model(folder: str | Path, colour_space: str = "MAXBGR") -> BingModel:
 
 def _central_difference(channels: np.ndarray, axis: int) -> np.ndarray:
     """|I(x+1) - I(x-1)| per channel along ``axis``; at the borders 2 |one-sided difference|."""
-    c = channels.astype(np.int16)
+    c = np.moveaxis(channels.astype(np.int16), axis, 0)
     d = np.empty_like(c)
-    lo = [slice(None)] * c.ndim
-    hi = [slice(None)] * c.ndim
-    mid = [slice(None)] * c.ndim
-    lo[axis], hi[axis], mid[axis] = slice(None, -2), slice(2, None), slice(1, -1)
-    d[tuple(mid)] = np.abs(c[tuple(hi)] - c[tuple(lo)])
-    first = [slice(None)] * c.ndim
-    first[axis] = 0
-    nxt = [slice(None)] * c.ndim
-    nxt[axis] = 1
-    last = [slice(None)] * c.ndim
-    last[axis] = -1
-    prev = [slice(None)] * c.ndim
-    prev[axis] = -2
-    d[tuple(first)] = 2 * np.abs(c[tuple(nxt)] - c[tuple(first)])
-    d[tuple(last)] = 2 * np.abs(c[tuple(last)] - c[tuple(prev)])
-    return d
+    d[1:-1] = np.abs(c[2:] - c[:-2])
+    d[0] = 2 * np.abs(c[1] - c[0])
+    d[-1] = 2 * np.abs(c[-1] - c[-2])
+    return np.moveaxis(d, 0, axis)
 
 
 def gradient_magnitude(bgr: np.ndarray, colour_space: str = "MAXBGR") -> np.ndarray:

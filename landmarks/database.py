@@ -100,6 +100,12 @@ def _dtype_ok(got: np.dtype, want: np.dtype) -> bool:
     return got.kind == want.kind or (want.kind in "iu" and got.kind in "iu")
 
 
+def _stored_landmarks(landmarks: np.ndarray, scales: np.ndarray | None, sums: np.ndarray | None
+                      ) -> np.ndarray | Quantized:
+    """What landmark_scores takes: the float16 array, or the 8-bit codes with their scales."""
+    return landmarks if scales is None else Quantized(landmarks, scales, sums)
+
+
 @dataclass(frozen=True)
 class _Snapshot:
     n: int
@@ -115,8 +121,7 @@ class _Snapshot:
 
     @property
     def stored_landmarks(self) -> np.ndarray | Quantized:
-        """What landmark_scores takes: the float16 array, or the 8-bit codes with their scales."""
-        return self.landmarks if self.scales is None else Quantized(self.landmarks, self.scales, self.code_sums)
+        return _stored_landmarks(self.landmarks, self.scales, self.code_sums)
 
 
 class PlaceDatabase:
@@ -163,8 +168,8 @@ class PlaceDatabase:
         a = self._arrays
         n = int(a["counts"][i])
         w, h = a["image_size"][i]
-        stored = _Snapshot(1, [key], **{name: array[i:i + 1, ...] for name, array in a.items()}).stored_landmarks
-        landmarks = stored[0, :n].dequantize() if isinstance(stored, Quantized) else stored[0, :n].astype(np.float32)
+        stored = _stored_landmarks(a["landmarks"], a.get("scales"), a.get("code_sums"))[i, :n]
+        landmarks = stored.dequantize() if isinstance(stored, Quantized) else stored.astype(np.float32)
         return ImageDescription(boxes=a["boxes"][i, :n].copy(), landmarks=landmarks,
                                 holistic=a["holistic"][i].copy(), image_size=(int(w), int(h)))
 

@@ -94,7 +94,8 @@ def quantize_8bit(x: np.ndarray) -> Quantized:
         raise ValueError("8-bit landmark storage needs non-negative descriptors (CALC's are ReLU outputs)")
     scale = x.max(axis=-1, initial=0.0) / np.float32(255)
     u = np.clip(np.rint(x / np.where(scale > 0, scale, 1)[..., None]), 0, 255)
-    return Quantized((u - 128).astype(np.int8), scale.astype(np.float32), u.sum(axis=-1).astype(np.int32))
+    codes = (u - 128).astype(np.int8)
+    return Quantized(codes, scale.astype(np.float32), code_sums(codes))
 
 
 def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int) -> torch.Tensor:
