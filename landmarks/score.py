@@ -13,6 +13,7 @@ maxima along the padded axis.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,18 +99,28 @@ def quantize_8bit(x: np.ndarray) -> Quantized:
     return Quantized(codes, scale.astype(np.float32), code_sums(codes))
 
 
-def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int) -> torch.Tensor:
+def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int, scratch: torch.Tensor | None = None
+                       ) -> torch.Tensor:
     """argmax of ``x`` along ``dim`` (the first index on ties) given its max ``x_max`` (keepdim).
 
-    PyTorch's index reductions (argmax, max with indices) are unvectorised on the CPU, ~50x
-    slower here than ``amax``; giving the positions of the maximum the weight (size - index) and
-    taking ``amax`` finds the first of them with vectorised ops only.
+    PyTorch's CPU argmax along an outer axis is unvectorised (~40x slower here than ``amax``), and
+    so are its comparisons (a bool result costs ~7x an arithmetic op). So the maxima are found
+    with arithmetic only: d = x - x_max is <= 0 and exactly 0 at the maxima (IEEE subtraction of
+    unequal floats is never 0, subnormals included); d * 2^254 (float32) is then 0 there and
+    below -2^105 everywhere else, so amax of (size - index) + d * 2^254 is the weight of the first maximum.
+    ``scratch`` (x's shape and dtype) saves an allocation.
     """
+    if x.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"first_index_of_max takes float32 or float64, got {x.dtype}")
     size = x.shape[dim]
     shape = [1] * x.ndim
     shape[dim] = size
     weight = torch.arange(size, 0, -1, dtype=x.dtype).view(shape)            # size, ..., 1
-    first = torch.where(x == x_max, weight, torch.zeros((), dtype=x.dtype)).amax(dim=dim)
+    d = torch.sub(x, x_max, out=scratch) if scratch is not None else x - x_max
+    d.nan_to_num_(nan=0.0, posinf=torch.inf, neginf=-torch.inf)   # inf - inf: an infinite maximum
+    big = 2.0 ** (math.frexp(torch.finfo(x.dtype).max)[1] - 1)   # 2^127 for float32: big^2 overflows
+    d.mul_(big)
+    first = torch.add(weight, d, alpha=big, out=d).amax(dim=dim)
     return (size - first).to(torch.int64)
 
 
@@ -192,15 +203,17 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         best_sim = torch.empty((n, B), dtype=torch.float32)
         best_j = torch.empty((n, B), dtype=torch.int64)
         best_i = torch.empty((B, P), dtype=torch.int64)
+        scratch = torch.empty((n, min(chunk, B), P), dtype=torch.float32)
         for start in range(0, B, chunk):
             stop = min(start + chunk, B)
             sim = similarity(start, stop)                                          # (n, b, P)
             if padded[start:stop].any():       # padding rows must never be anyone's match
                 sim.masked_fill_(~valid[None, start:stop], -torch.inf)
-            best_sim[:, start:stop] = row_max = sim.amax(dim=2)
-            best_j[:, start:stop] = first_index_of_max(sim, row_max[:, :, None], dim=2)
+            # along the contiguous axis torch's max (first index on ties) is the fast one
+            best_sim[:, start:stop], best_j[:, start:stop] = sim.max(dim=2)
             if cfg.cross_check:
-                best_i[start:stop] = first_index_of_max(sim, sim.amax(dim=0, keepdim=True), dim=0)
+                best_i[start:stop] = first_index_of_max(sim, sim.amax(dim=0, keepdim=True), dim=0,
+                                                        scratch=scratch[:, :stop - start])
         matched = (counts > 0)[None, :].expand(n, B).clone()
         if cfg.cross_check:
             back = torch.gather(best_i, 1, best_j.T).T                              # (n, B)

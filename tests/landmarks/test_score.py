@@ -127,6 +127,17 @@ def test_first_index_of_max_takes_the_first_of_ties():
         assert first_index_of_max(y, y.amax(dim=dim, keepdim=True), dim).numpy().tolist() == expected.tolist()
     neg = torch.tensor([[-torch.inf, -torch.inf], [-2.0, -torch.inf]])
     assert first_index_of_max(neg, neg.amax(dim=1, keepdim=True), 1).tolist() == [0, 0]
+    # the arithmetic test for "equals the max" must tell apart neighbours one subnormal apart
+    sub = float(np.finfo(np.float32).smallest_subnormal)
+    tiny = torch.tensor([[0.0, sub, sub, 0.0], [sub, 0.0, 2 * sub, 2 * sub]])
+    assert first_index_of_max(tiny, tiny.amax(dim=1, keepdim=True), 1).tolist() == [1, 2]
+    one = torch.tensor([[np.nextafter(np.float32(1), np.float32(0)), 1.0, 1.0]])
+    scratch = torch.empty_like(one)
+    assert first_index_of_max(one, one.amax(dim=1, keepdim=True), 1, scratch=scratch).tolist() == [1]
+    wide = torch.tensor([[1e-320, 0.0, 1e-320], [0.5, 0.5, 1.0]], dtype=torch.float64)
+    assert first_index_of_max(wide, wide.amax(dim=1, keepdim=True), 1).tolist() == [0, 2]
+    with pytest.raises(TypeError, match="float16"):
+        first_index_of_max(one.half(), one.half().amax(dim=1, keepdim=True), 1)
 
 
 def test_quantize_8bit_by_hand():
