@@ -13,11 +13,15 @@ alike and the ratios stay meaningful:
 3. query time against databases of 100 / 1k / 10k / 30k images, exhaustive and two-stage
    (holistic shortlist of 100, then landmark re-ranking), the databases made of real
    descriptions replicated with small perturbations;
-4. recall@1 lost by the two-stage query: gardens_point_mini day queries against their night
-   images hidden among perturbed real distractors;
+4. recall@1 lost by the two-stage query on two sets: gardens_point_mini day queries against
+   their night images hidden among perturbed real distractors (real day->night change, but only
+   10 queries), and the model card's held-back synthetic check (200 photos never trained on, each
+   queried by a homography-warped, tone-changed copy) among 300 distinct real photos, which has
+   the queries to resolve a 1-point change and is the headline ``two_stage_recall_drop``;
 5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
-   ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16.
+   ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
+   both recall sets.
 
 ``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine).
 """
@@ -34,16 +38,19 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
 import torch
 
 from calc_core import CalcEncoder, WeightsError, l2_normalize, retain_freed_memory
+from calc_core.data import load_gray, split_images
 from calc_core.encoder import BUNDLED_WEIGHTS, cpu_has_fast_bf16
 from calc_core.model import CalcEncoder3, paper_forward
 from calc_core.preprocess import resize, to_gray, to_tensor_batch
+from calc_core.synthetic import make_synthetic_set
+from calc_core.train import TrainConfig
 from eval.datasets import REPO_ROOT, gardens_point_mini, list_images
 from eval.metrics import recall_at_k
 from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig
@@ -78,6 +85,9 @@ class BenchParams:
     box_jitter: float = 0.03                        # sd of box-corner jitter, fraction of box side
     fresh_process_rounds: int = 2                   # encoder in fresh processes, malloc policy A/B (0: skip)
     shortlist_sweep: tuple[int, ...] = (300, 1_000)  # other shortlist sizes: recall and largest-db query time
+    heldout_places: int = 200                       # recall test 2: the model card's held-back check photos
+    heldout_distractors: int = 300                  # ... among this many distinct real photos
+    heldout_shortlist_sweep: tuple[int, ...] = (10, 25)
     seed: int = 0
 
     @classmethod
@@ -90,7 +100,8 @@ class BenchParams:
         # describe needs no warm-up there: 20+ images have been described before it is timed
         return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
-                   query_repeats=3, n_distractors=300, fresh_process_rounds=1, shortlist_sweep=(200,))
+                   query_repeats=3, n_distractors=300, fresh_process_rounds=1, shortlist_sweep=(200,),
+                   heldout_places=30, heldout_distractors=30, heldout_shortlist_sweep=(5,))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -426,20 +437,23 @@ def recall_at_1(db: PlaceDatabase, queries: Sequence[ImageDescription], true_ind
 
 
 def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[ImageDescription],
-                           queries: Sequence[ImageDescription], distractor_bases: Sequence[ImageDescription],
-                           p: BenchParams) -> dict:
-    """Query i's true match is database[i]; distractors are perturbed copies of other images."""
+                           queries: Sequence[ImageDescription], distractors: Iterable[ImageDescription],
+                           shortlist: int, sweep: Sequence[int] = ()) -> dict:
+    """Query i's true match is database[i], hidden among ``distractors``; two-stage (holistic
+    shortlist of ``shortlist``, and of each size in ``sweep``) against exhaustive recall@1, for
+    float16 storage, plus what int8 storage changes against float16 on the same images."""
     db = PlaceDatabase(recognizer, storage="float16")
     db8 = PlaceDatabase(recognizer, storage="int8")
     for i, d in enumerate(database):
         db.add(f"true{i}", d)
         db8.add(f"true{i}", d)
-    if distractor_bases and p.n_distractors:
-        PerturbedStream(distractor_bases, np.random.default_rng(p.seed + 2), p.descriptor_noise,
-                        p.box_jitter).fill([db, db8], len(database) + p.n_distractors)
-    r_exh = recall_at_1(db, queries, range(len(queries)), 0)
-    r_two = recall_at_1(db, queries, range(len(queries)), p.shortlist)
-    r_exh8 = recall_at_1(db8, queries, range(len(queries)), 0)
+    for i, d in enumerate(distractors):
+        db.add(f"d{i}", d)
+        db8.add(f"d{i}", d)
+    true_index = range(len(queries))
+    r_exh = recall_at_1(db, queries, true_index, 0)
+    r_two = recall_at_1(db, queries, true_index, shortlist)
+    r_exh8 = recall_at_1(db8, queries, true_index, 0)
     with shortlist_of(db, 0), shortlist_of(db8, 0):
         s16 = np.stack([db.scores(q)[0] for q in queries])
         s8 = np.stack([db8.scores(q)[0] for q in queries])
@@ -447,19 +461,64 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
     hol = np.stack([db.scores(q, method="holistic")[0] for q in queries])
     gt = np.zeros(hol.shape, bool)
     gt[np.arange(len(queries)), np.arange(len(queries))] = True
-    sweep = {k: {"recall_at_1": recall_at_1(db, queries, range(len(queries)), k),
-                 "shortlist_hit_rate": recall_at_k(hol, gt, k)}
-             for k in p.shortlist_sweep if k < len(db)}
-    return {"recall_at_1_exhaustive": r_exh, "recall_at_1_two_stage": r_two,
-            "shortlist_hit_rate": recall_at_k(hol, gt, p.shortlist), "two_stage_by_shortlist": sweep,
+    by_shortlist = {k: {"recall_at_1": recall_at_1(db, queries, true_index, k),
+                        "shortlist_hit_rate": recall_at_k(hol, gt, k)}
+                    for k in sweep if k < len(db)}
+    return {"recall_at_1_exhaustive": r_exh, "recall_at_1_two_stage": r_two, "shortlist": shortlist,
+            "shortlist_hit_rate": recall_at_k(hol, gt, shortlist), "two_stage_by_shortlist": by_shortlist,
             "two_stage_recall_drop": (r_exh - r_two) * 100, "recall_db_size": len(db),
-            "recall_n_queries": len(queries),
+            "recall_n_queries": len(queries), "recall_at_1_holistic": recall_at_k(hol, gt, 1),
             # int8 storage: its exhaustive recall, and how far its scores move from float16 storage
             "recall_at_1_exhaustive_int8": r_exh8, "int8_recall_at_1_drop": (r_exh - r_exh8) * 100,
             "int8_max_abs_score_diff": float(np.abs(s16 - s8).max()),
             "int8_median_abs_score_diff": float(np.median(np.abs(s16 - s8))),
             "int8_scores_changed_fraction": float((np.abs(s16 - s8) > 1e-3).mean()),
             "int8_top1_agreement": float((s16.argmax(1) == s8.argmax(1)).mean())}
+
+
+def heldout_paths(root: Path, n_places: int, n_distractors: int) -> tuple[list[Path], list[Path]]:
+    """The model card's synthetic check photos and distinct distractor photos.
+
+    Places: the first ``n_places`` photos of calc_core's held-back split (never trained on).
+    Distractors: ``n_distractors`` photos spread evenly over the training split (other scenes;
+    none of them is a place).
+    """
+    train, held = split_images(root, TrainConfig().held_out_fraction)
+    if n_distractors > len(train):
+        raise ValueError(f"{root}: {n_distractors} distractors asked for, {len(train)} training photos there")
+    return held[:n_places], [train[(i * len(train)) // n_distractors] for i in range(n_distractors)]
+
+
+def recall_sets(recognizer: PlaceRecognizer, night: Sequence[ImageDescription], day: Sequence[ImageDescription],
+                train: Sequence[ImageDescription], p: BenchParams, train_root: Path,
+                log: Callable[[str], None] = lambda s: None) -> dict:
+    """Two-stage vs exhaustive recall@1 on the two sets, by name.
+
+    ``gardens_point_mini``: the day queries against their night images among perturbed copies
+    of ``train`` (real day->night change, but 10 queries: one query is 10 points).
+    ``heldout_synthetic``: the model card's check, a held-back photo per place queried by its
+    homography-warped, tone-changed copy (calc_core.synthetic, fixed seed), among distinct real
+    photos; enough queries to resolve the 1-point target. Skipped when the photos are absent.
+    """
+    out = {}
+    if p.n_distractors and train:
+        stream = PerturbedStream(train, np.random.default_rng(p.seed + 2), p.descriptor_noise, p.box_jitter)
+        mini_distractors = (stream.next() for _ in range(p.n_distractors))
+    else:
+        mini_distractors = iter(())
+    out["gardens_point_mini"] = bench_two_stage_recall(recognizer, night, day, mini_distractors, p.shortlist,
+                                                       p.shortlist_sweep)
+    if p.heldout_places and train_root.is_dir():
+        place_paths, other_paths = heldout_paths(train_root, p.heldout_places, p.heldout_distractors)
+        # gray and at most 320 px, as calc_core's check loads them
+        places, others = (load_gray(x, TrainConfig().max_side) for x in (place_paths, other_paths))
+        log(f"describing {2 * len(places) + len(others)} held-out synthetic images ...")
+        check = make_synthetic_set(places)
+        out["heldout_synthetic"] = bench_two_stage_recall(
+            recognizer, [recognizer.describe(x) for x in check.database],
+            [recognizer.describe(x) for x in check.queries], (recognizer.describe(x) for x in others),
+            p.shortlist, p.heldout_shortlist_sweep)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -570,7 +629,12 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     del big_db
 
     log("two-stage recall ...")
-    res.update(bench_two_stage_recall(recognizer, night, day, train, p))
+    res["recall_sets"] = sets = recall_sets(recognizer, night, day, train, p, train_root, log)
+    # the headline: the set with enough queries to resolve a point, where it could be built
+    headline = sets.get("heldout_synthetic", sets["gardens_point_mini"])
+    res["recall_headline_set"] = "heldout_synthetic" if "heldout_synthetic" in sets else "gardens_point_mini"
+    res.update(headline)
+    res["two_stage_recall_drop_by_set"] = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
     res.update(bench_float16(recognizer, night, day))
     log("done")
     res["peak_rss_mb"] = peak_rss_mb()
@@ -624,17 +688,28 @@ def format_table(r: dict) -> str:
             note += (f"; int8 storage: exhaustive {r['query_ms_exhaustive_int8'][n]:.1f} ms, "
                      f"two-stage {r['query_ms_two_stage_int8'][n]:.1f} ms")
         row(f"query, {_fmt_size(n)} images [{head}]", f"{r['query_ms'][n]:.1f} ms", note)
-    row(f"recall@1 exhaustive / two-stage ({sl})",
-        f"{r['recall_at_1_exhaustive'] * 100:.0f}% / {r['recall_at_1_two_stage'] * 100:.0f}%",
-        f"{r['recall_n_queries']} day queries vs {r['recall_db_size']} images (night + distractors); "
-        f"true match in the holistic top {sl}: {r['shortlist_hit_rate'] * 100:.0f}%")
-    row("two-stage recall@1 drop", f"{r['two_stage_recall_drop']:.1f} points", "exhaustive minus two-stage, % points")
     largest = max(r["query_ms_two_stage"])
-    for k, v in r.get("two_stage_by_shortlist", {}).items():
-        ms = r.get("query_ms_largest_by_shortlist", {}).get(k)
-        row(f"  shortlist {k}: recall@1 two-stage", f"{v['recall_at_1'] * 100:.0f}%",
-            f"true match in the holistic top {k}: {v['shortlist_hit_rate'] * 100:.0f}%"
-            + (f"; query at {_fmt_size(largest)} images {ms:.1f} ms" if ms is not None else ""))
+    for name, rs in r["recall_sets"].items():
+        what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night + perturbed distractors)"
+                if name == "gardens_point_mini" else
+                f"{rs['recall_n_queries']} warped, tone-changed queries vs {rs['recall_db_size']} images "
+                f"(held-back originals + distinct photos)")
+        row(f"[{name}] recall@1 exhaustive / two-stage ({rs['shortlist']})",
+            f"{rs['recall_at_1_exhaustive'] * 100:.1f}% / {rs['recall_at_1_two_stage'] * 100:.1f}%",
+            f"{what}; holistic alone {rs['recall_at_1_holistic'] * 100:.1f}%; true match in the holistic top "
+            f"{rs['shortlist']}: {rs['shortlist_hit_rate'] * 100:.1f}%")
+        row(f"[{name}] two-stage recall@1 drop", f"{rs['two_stage_recall_drop']:.1f} points",
+            "exhaustive minus two-stage, % points" + (" (the headline set)" if name == r["recall_headline_set"] else ""))
+        for k, v in rs["two_stage_by_shortlist"].items():
+            ms = r.get("query_ms_largest_by_shortlist", {}).get(k) if name == "gardens_point_mini" else None
+            row(f"  shortlist {k}: recall@1 two-stage", f"{v['recall_at_1'] * 100:.1f}%",
+                f"true match in the holistic top {k}: {v['shortlist_hit_rate'] * 100:.1f}%"
+                + (f"; query at {_fmt_size(largest)} images {ms:.1f} ms" if ms is not None else ""))
+        row(f"[{name}] int8 vs float16 storage: recall@1 drop", f"{rs['int8_recall_at_1_drop']:.1f} points",
+            f"exhaustive, same images: float16 {rs['recall_at_1_exhaustive'] * 100:.1f}% -> int8 "
+            f"{rs['recall_at_1_exhaustive_int8'] * 100:.1f}%; top-1 agrees for {rs['int8_top1_agreement'] * 100:.1f}% "
+            f"of queries; |score diff| median {rs['int8_median_abs_score_diff']:.1e}, max "
+            f"{rs['int8_max_abs_score_diff']:.1e}, {rs['int8_scores_changed_fraction'] * 100:.1f}% moved > 1e-3")
     parts = r["bytes_per_image_by_array"]
     row("storage per image", f"{r['bytes_per_image'] / 1024:.1f} KiB",
         f"landmarks {parts['landmarks'] / 1024:.1f} KiB (fp16, P={r['bytes_db_padding']}), "
@@ -642,11 +717,6 @@ def format_table(r: dict) -> str:
         f"allocated {r['bytes_per_image_allocated'] / 1024:.1f} KiB")
     row("int8 storage per image", f"{r['bytes_per_image_int8'] / 1024:.1f} KiB",
         "8-bit codes + a float32 scale and an int32 code sum each (matching.storage = \"int8\")")
-    row("int8 vs float16 storage: recall@1 drop", f"{r['int8_recall_at_1_drop']:.1f} points",
-        f"exhaustive, same {r['recall_db_size']} images: float16 {r['recall_at_1_exhaustive'] * 100:.0f}% -> int8 "
-        f"{r['recall_at_1_exhaustive_int8'] * 100:.0f}%; top-1 agrees for {r['int8_top1_agreement'] * 100:.0f}% "
-        f"of queries; |score diff| median {r['int8_median_abs_score_diff']:.1e}, max "
-        f"{r['int8_max_abs_score_diff']:.1e}, {r['int8_scores_changed_fraction'] * 100:.1f}% moved > 1e-3")
     row("peak RSS", f"{r['peak_rss_mb']:.0f} MiB", f"largest db {_fmt_size(max(r['query_ms_two_stage']))} images")
     k = r["fp16_n_pairs"]
     lo, hi = r["fp16_score_range"]

@@ -98,10 +98,16 @@ def test_queries_recall_storage_and_float16_tiny(grid_recognizer):
     # true matches: slightly perturbed copies of the queries, hidden among distractors
     near = bench.PerturbedStream(queries, np.random.default_rng(5), noise=0.002)
     truth = [near.next() for _ in queries]
-    r = bench.bench_two_stage_recall(grid_recognizer, truth, queries, bases, p)
-    assert r["recall_db_size"] == len(truth) + 10
-    assert r["recall_at_1_exhaustive"] == 1.0
+    others = bench.PerturbedStream(bases, np.random.default_rng(6))
+    r = bench.bench_two_stage_recall(grid_recognizer, truth, queries, (others.next() for _ in range(10)), 4, (2, 50))
+    assert r["recall_db_size"] == len(truth) + 10 and r["recall_n_queries"] == 2 and r["shortlist"] == 4
+    assert r["recall_at_1_exhaustive"] == 1.0 == r["recall_at_1_exhaustive_int8"]
     assert r["two_stage_recall_drop"] == pytest.approx((r["recall_at_1_exhaustive"] - r["recall_at_1_two_stage"]) * 100)
+    assert set(r["two_stage_by_shortlist"]) == {2}            # 50 >= the database: not a shortlist
+    assert 0 <= r["two_stage_by_shortlist"][2]["shortlist_hit_rate"] <= r["shortlist_hit_rate"] <= 1
+    # a shortlist of 1 holds exactly the holistic best, so two-stage recall@1 is holistic recall@1
+    r1 = bench.bench_two_stage_recall(grid_recognizer, truth, queries, (others.next() for _ in range(10)), 1)
+    assert r1["recall_at_1_two_stage"] == r1["recall_at_1_holistic"] == r1["shortlist_hit_rate"]
 
     f = bench.bench_float16(grid_recognizer, truth, queries)
     assert 0 <= f["fp16_max_abs_score_diff"] < 0.1 and f["fp16_n_pairs"] == 2
@@ -123,7 +129,7 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     p = bench.BenchParams(encoder_batches=(8,), encoder_warmup=0, encoder_repeats=1, describe_warmup=0,
                           describe_runs=1, n_pairs=1, n_train_images=1, db_sizes=(10, 30), exhaustive_max=10,
                           shortlist=5, query_warmup=0, query_repeats=1, n_distractors=10, fresh_process_rounds=0,
-                          shortlist_sweep=(8,))
+                          shortlist_sweep=(8,), heldout_places=3, heldout_distractors=4, heldout_shortlist_sweep=(2,))
     res = bench.run(p, mini_root=mini_dir, train_root=train_dir, bing_dir=bing_dir)
     for key in ("encoder_crops_per_s", "encoder_speedup_vs_fp32", "encoder_min_cosine", "describe_ms_median",
                 "describe_ms_by_stage", "query_ms", "query_ms_exhaustive", "query_ms_two_stage",
@@ -133,12 +139,30 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert res["describe_image_size"] == [640, 480]
     assert set(res["describe_ms_by_stage"]) >= {"proposals", "crops", "encode"}
     assert set(res["query_ms"]) == {10, 30} and 30 not in res["query_ms_exhaustive"]
-    assert set(res["two_stage_by_shortlist"]) == {8} and set(res["query_ms_largest_by_shortlist"]) == {8}
-    assert 0 <= res["two_stage_by_shortlist"][8]["shortlist_hit_rate"] <= 1
+    sets = res["recall_sets"]
+    assert set(sets) == {"gardens_point_mini", "heldout_synthetic"} and res["recall_headline_set"] == "heldout_synthetic"
+    assert sets["gardens_point_mini"]["recall_n_queries"] == 1 and sets["gardens_point_mini"]["recall_db_size"] == 11
+    assert set(sets["gardens_point_mini"]["two_stage_by_shortlist"]) == {8} and set(res["query_ms_largest_by_shortlist"]) == {8}
+    held = sets["heldout_synthetic"]
+    assert held["recall_n_queries"] == 3 and held["recall_db_size"] == 7 and set(held["two_stage_by_shortlist"]) == {2}
+    assert res["two_stage_recall_drop"] == held["two_stage_recall_drop"]
+    assert res["two_stage_recall_drop_by_set"].keys() == sets.keys()
     table = bench.format_table(res)
-    assert "shortlist 8: recall@1 two-stage" in table
+    assert "shortlist 8: recall@1 two-stage" in table and "[heldout_synthetic] two-stage recall@1 drop" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
+
+
+def test_heldout_places_are_the_held_back_split_and_distractors_are_not(train_dir):
+    from calc_core.data import split_images
+
+    places, others = bench.heldout_paths(train_dir, 3, 5)
+    train, held = split_images(train_dir, 0.05)
+    assert places == held[:3]                            # the model card's check photos, in its order
+    assert len(others) == len(set(others)) == 5 and set(others) <= set(train) and not set(others) & set(held)
+    assert bench.heldout_paths(train_dir, 2, 0) == (held[:2], [])
+    with pytest.raises(ValueError, match="distractors asked for"):
+        bench.heldout_paths(train_dir, 1, len(train) + 1)
 
 
 def test_fresh_process_malloc_comparison_runs():
