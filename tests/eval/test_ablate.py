@@ -108,11 +108,15 @@ def test_command_line_error_exits_2_without_traceback(tmp_path, capsys):
 def test_shipped_ablations_parse_and_are_exhaustive():
     files = sorted((REPO / "configs" / "ablations").glob("*.toml"))
     names = {f.stem for f in files}
-    assert {"n_landmarks", "cross_check", "shape_term", "proposals", "crops", "method"} <= names
+    assert {"n_landmarks", "cross_check", "shape_term", "proposals", "crops", "method", "shortlist"} <= names
     for f in files:
         ab = load_ablation(f)
         assert ab.name == f.stem
-        assert all(c.matching.shortlist == 0 for c in ab.configs())
+        shortlists = [c.matching.shortlist for c in ab.configs()]
+        if ab.name == "shortlist":     # the one that varies it, against exhaustive (0) as its baseline
+            assert shortlists[0] == 0 and shortlists == sorted(set(shortlists)) and len(shortlists) > 2
+        else:
+            assert set(shortlists) == {0}
 
 
 def test_result_reuse_keys():
