@@ -16,8 +16,9 @@ alike and the ratios stay meaningful:
 4. recall@1 lost by the two-stage query on two sets: gardens_point_mini day queries against
    their night images hidden among perturbed real distractors (real day->night change, but only
    10 queries), and the model card's held-back synthetic check (200 photos never trained on, each
-   queried by a homography-warped, tone-changed copy) among 300 distinct real photos, which has
-   the queries to resolve a 1-point change and is the headline ``two_stage_recall_drop``;
+   queried by a homography-warped, tone-changed copy: the changes CALC is trained to ignore)
+   among 300 distinct real photos, with 0.5-point steps; ``two_stage_recall_drop`` is the larger
+   of the two drops, and the queries each loses and gains are counted;
 5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
    ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
@@ -427,13 +428,12 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
 # 4. recall lost by the two-stage query
 
 
-def recall_at_1(db: PlaceDatabase, queries: Sequence[ImageDescription], true_index: Sequence[int],
-                shortlist: int) -> float:
+def top1_hits(db: PlaceDatabase, queries: Sequence[ImageDescription], shortlist: int) -> np.ndarray:
+    """Per query: is its true match (the database's i-th image for query i) ranked first?"""
     with shortlist_of(db, shortlist):
         scores = np.stack([db.scores(q)[0] for q in queries])
-    gt = np.zeros(scores.shape, bool)
-    gt[np.arange(len(queries)), list(true_index)] = True
-    return recall_at_k(scores, gt, 1)
+    gt = np.eye(len(queries), len(db), dtype=bool)
+    return np.array([recall_at_k(s[None], g[None], 1) == 1.0 for s, g in zip(scores, gt)])
 
 
 def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[ImageDescription],
@@ -450,10 +450,8 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
     for i, d in enumerate(distractors):
         db.add(f"d{i}", d)
         db8.add(f"d{i}", d)
-    true_index = range(len(queries))
-    r_exh = recall_at_1(db, queries, true_index, 0)
-    r_two = recall_at_1(db, queries, true_index, shortlist)
-    r_exh8 = recall_at_1(db8, queries, true_index, 0)
+    exh, two = top1_hits(db, queries, 0), top1_hits(db, queries, shortlist)
+    r_exh, r_two, r_exh8 = exh.mean(), two.mean(), top1_hits(db8, queries, 0).mean()
     with shortlist_of(db, 0), shortlist_of(db8, 0):
         s16 = np.stack([db.scores(q)[0] for q in queries])
         s8 = np.stack([db8.scores(q)[0] for q in queries])
@@ -461,12 +459,14 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
     hol = np.stack([db.scores(q, method="holistic")[0] for q in queries])
     gt = np.zeros(hol.shape, bool)
     gt[np.arange(len(queries)), np.arange(len(queries))] = True
-    by_shortlist = {k: {"recall_at_1": recall_at_1(db, queries, true_index, k),
+    by_shortlist = {k: {"recall_at_1": top1_hits(db, queries, k).mean(),
                         "shortlist_hit_rate": recall_at_k(hol, gt, k)}
                     for k in sweep if k < len(db)}
     return {"recall_at_1_exhaustive": r_exh, "recall_at_1_two_stage": r_two, "shortlist": shortlist,
             "shortlist_hit_rate": recall_at_k(hol, gt, shortlist), "two_stage_by_shortlist": by_shortlist,
             "two_stage_recall_drop": (r_exh - r_two) * 100, "recall_db_size": len(db),
+            # paired: queries exhaustive gets right and two-stage wrong, and the other way round
+            "two_stage_lost": int((exh & ~two).sum()), "two_stage_gained": int((two & ~exh).sum()),
             "recall_n_queries": len(queries), "recall_at_1_holistic": recall_at_k(hol, gt, 1),
             # int8 storage: its exhaustive recall, and how far its scores move from float16 storage
             "recall_at_1_exhaustive_int8": r_exh8, "int8_recall_at_1_drop": (r_exh - r_exh8) * 100,
@@ -498,7 +498,9 @@ def recall_sets(recognizer: PlaceRecognizer, night: Sequence[ImageDescription], 
     of ``train`` (real day->night change, but 10 queries: one query is 10 points).
     ``heldout_synthetic``: the model card's check, a held-back photo per place queried by its
     homography-warped, tone-changed copy (calc_core.synthetic, fixed seed), among distinct real
-    photos; enough queries to resolve the 1-point target. Skipped when the photos are absent.
+    photos: 200 queries (0.5-point steps), but its changes are the ones CALC was trained to
+    ignore, which favours the holistic shortlist. Skipped, with a log line, when its photos are
+    missing or too few.
     """
     out = {}
     if p.n_distractors and train:
@@ -508,16 +510,23 @@ def recall_sets(recognizer: PlaceRecognizer, night: Sequence[ImageDescription], 
         mini_distractors = iter(())
     out["gardens_point_mini"] = bench_two_stage_recall(recognizer, night, day, mini_distractors, p.shortlist,
                                                        p.shortlist_sweep)
-    if p.heldout_places and train_root.is_dir():
-        place_paths, other_paths = heldout_paths(train_root, p.heldout_places, p.heldout_distractors)
-        # gray and at most 320 px, as calc_core's check loads them
-        places, others = (load_gray(x, TrainConfig().max_side) for x in (place_paths, other_paths))
-        log(f"describing {2 * len(places) + len(others)} held-out synthetic images ...")
-        check = make_synthetic_set(places)
-        out["heldout_synthetic"] = bench_two_stage_recall(
-            recognizer, [recognizer.describe(x) for x in check.database],
-            [recognizer.describe(x) for x in check.queries], (recognizer.describe(x) for x in others),
-            p.shortlist, p.heldout_shortlist_sweep)
+    if p.heldout_places:
+        try:
+            place_paths, other_paths = heldout_paths(train_root, p.heldout_places, p.heldout_distractors)
+            # gray and at most 320 px, as calc_core's check loads them (unreadable photos are left out)
+            places, others = (load_gray(x, TrainConfig().max_side) for x in (place_paths, other_paths))
+            skipped = None if places else f"no readable held-back photos in {train_root}"
+        except (FileNotFoundError, ValueError) as exc:
+            skipped = str(exc)
+        if skipped:
+            log(f"held-out synthetic recall set skipped: {skipped}")
+        else:
+            log(f"describing {2 * len(places) + len(others)} held-out synthetic images ...")
+            check = make_synthetic_set(places)
+            out["heldout_synthetic"] = bench_two_stage_recall(
+                recognizer, [recognizer.describe(x) for x in check.database],
+                [recognizer.describe(x) for x in check.queries], (recognizer.describe(x) for x in others),
+                p.shortlist, p.heldout_shortlist_sweep)
     return out
 
 
@@ -630,11 +639,10 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
 
     log("two-stage recall ...")
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, train, p, train_root, log)
-    # the headline: the set with enough queries to resolve a point, where it could be built
-    headline = sets.get("heldout_synthetic", sets["gardens_point_mini"])
-    res["recall_headline_set"] = "heldout_synthetic" if "heldout_synthetic" in sets else "gardens_point_mini"
-    res.update(headline)
-    res["two_stage_recall_drop_by_set"] = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
+    # the headline is the worst set: neither is the real traversal the target is about
+    res["two_stage_recall_drop_by_set"] = drops = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
+    res["recall_headline_set"] = max(drops, key=drops.get)
+    res["two_stage_recall_drop"] = drops[res["recall_headline_set"]]
     res.update(bench_float16(recognizer, night, day))
     log("done")
     res["peak_rss_mb"] = peak_rss_mb()
@@ -699,7 +707,8 @@ def format_table(r: dict) -> str:
             f"{what}; holistic alone {rs['recall_at_1_holistic'] * 100:.1f}%; true match in the holistic top "
             f"{rs['shortlist']}: {rs['shortlist_hit_rate'] * 100:.1f}%")
         row(f"[{name}] two-stage recall@1 drop", f"{rs['two_stage_recall_drop']:.1f} points",
-            "exhaustive minus two-stage, % points" + (" (the headline set)" if name == r["recall_headline_set"] else ""))
+            f"exhaustive minus two-stage, % points; {rs['two_stage_lost']} queries lost, {rs['two_stage_gained']} gained"
+            + (" (the headline: the larger drop)" if name == r["recall_headline_set"] else ""))
         for k, v in rs["two_stage_by_shortlist"].items():
             ms = r.get("query_ms_largest_by_shortlist", {}).get(k) if name == "gardens_point_mini" else None
             row(f"  shortlist {k}: recall@1 two-stage", f"{v['recall_at_1'] * 100:.1f}%",

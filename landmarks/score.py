@@ -106,9 +106,12 @@ def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int, scratch: 
     PyTorch's CPU argmax along an outer axis is unvectorised (~40x slower here than ``amax``), and
     so are its comparisons (a bool result costs ~7x an arithmetic op). So the maxima are found
     with arithmetic only: d = x - x_max is <= 0 and exactly 0 at the maxima (IEEE subtraction of
-    unequal floats is never 0, subnormals included); d * 2^254 (float32) is then 0 there and
-    below -2^105 everywhere else, so amax of (size - index) + d * 2^254 is the weight of the first maximum.
-    ``scratch`` (x's shape and dtype) saves an allocation.
+    unequal floats is never 0 while subnormals are kept, PyTorch's default); d * big^2 is then 0
+    there and at most -2^105 elsewhere (big = 2^127 for float32, the smallest gap being 2^-149;
+    2^1023 and 2^-1074 for float64), so amax of (size - index) + d * big^2 is the weight of the
+    first maximum. inf - inf counts as a tie (an infinite maximum). x must not hold NaN (the
+    database never stores any, and queries are checked). ``scratch`` (x's shape and dtype)
+    saves an allocation.
     """
     if x.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"first_index_of_max takes float32 or float64, got {x.dtype}")
@@ -116,6 +119,8 @@ def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int, scratch: 
     shape = [1] * x.ndim
     shape[dim] = size
     weight = torch.arange(size, 0, -1, dtype=x.dtype).view(shape)            # size, ..., 1
+    if scratch is not None and (scratch.shape != x.shape or scratch.dtype != x.dtype):
+        raise ValueError(f"scratch must match x: {tuple(scratch.shape)} {scratch.dtype} vs {tuple(x.shape)} {x.dtype}")
     d = torch.sub(x, x_max, out=scratch) if scratch is not None else x - x_max
     d.nan_to_num_(nan=0.0, posinf=torch.inf, neginf=-torch.inf)   # inf - inf: an infinite maximum
     big = 2.0 ** (math.frexp(torch.finfo(x.dtype).max)[1] - 1)   # 2^127 for float32: big^2 overflows
@@ -203,7 +208,7 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         best_sim = torch.empty((n, B), dtype=torch.float32)
         best_j = torch.empty((n, B), dtype=torch.int64)
         best_i = torch.empty((B, P), dtype=torch.int64)
-        scratch = torch.empty((n, min(chunk, B), P), dtype=torch.float32)
+        scratch = torch.empty((n, min(chunk, B), P), dtype=torch.float32) if cfg.cross_check else None
         for start in range(0, B, chunk):
             stop = min(start + chunk, B)
             sim = similarity(start, stop)                                          # (n, b, P)

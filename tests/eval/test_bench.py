@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -104,6 +105,8 @@ def test_queries_recall_storage_and_float16_tiny(grid_recognizer):
     assert r["recall_at_1_exhaustive"] == 1.0 == r["recall_at_1_exhaustive_int8"]
     assert r["two_stage_recall_drop"] == pytest.approx((r["recall_at_1_exhaustive"] - r["recall_at_1_two_stage"]) * 100)
     assert set(r["two_stage_by_shortlist"]) == {2}            # 50 >= the database: not a shortlist
+    # paired counts: the recall difference is exactly the lost minus the gained queries
+    assert r["two_stage_lost"] - r["two_stage_gained"] == round(r["two_stage_recall_drop"] / 100 * 2)
     assert 0 <= r["two_stage_by_shortlist"][2]["shortlist_hit_rate"] <= r["shortlist_hit_rate"] <= 1
     # a shortlist of 1 holds exactly the holistic best, so two-stage recall@1 is holistic recall@1
     r1 = bench.bench_two_stage_recall(grid_recognizer, truth, queries, (others.next() for _ in range(10)), 1)
@@ -140,13 +143,14 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert set(res["describe_ms_by_stage"]) >= {"proposals", "crops", "encode"}
     assert set(res["query_ms"]) == {10, 30} and 30 not in res["query_ms_exhaustive"]
     sets = res["recall_sets"]
-    assert set(sets) == {"gardens_point_mini", "heldout_synthetic"} and res["recall_headline_set"] == "heldout_synthetic"
+    assert set(sets) == {"gardens_point_mini", "heldout_synthetic"}
     assert sets["gardens_point_mini"]["recall_n_queries"] == 1 and sets["gardens_point_mini"]["recall_db_size"] == 11
     assert set(sets["gardens_point_mini"]["two_stage_by_shortlist"]) == {8} and set(res["query_ms_largest_by_shortlist"]) == {8}
     held = sets["heldout_synthetic"]
     assert held["recall_n_queries"] == 3 and held["recall_db_size"] == 7 and set(held["two_stage_by_shortlist"]) == {2}
-    assert res["two_stage_recall_drop"] == held["two_stage_recall_drop"]
-    assert res["two_stage_recall_drop_by_set"].keys() == sets.keys()
+    drops = res["two_stage_recall_drop_by_set"]
+    assert drops.keys() == sets.keys() and drops["heldout_synthetic"] == held["two_stage_recall_drop"]
+    assert res["two_stage_recall_drop"] == max(drops.values()) == drops[res["recall_headline_set"]]
     table = bench.format_table(res)
     assert "shortlist 8: recall@1 two-stage" in table and "[heldout_synthetic] two-stage recall@1 drop" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
@@ -163,6 +167,21 @@ def test_heldout_places_are_the_held_back_split_and_distractors_are_not(train_di
     assert bench.heldout_paths(train_dir, 2, 0) == (held[:2], [])
     with pytest.raises(ValueError, match="distractors asked for"):
         bench.heldout_paths(train_dir, 1, len(train) + 1)
+
+
+def test_recall_sets_skip_the_heldout_set_with_a_reason(grid_recognizer, tmp_path):
+    bases = [description(s) for s in range(3)]
+    p = bench.BenchParams(n_distractors=4, shortlist=2, shortlist_sweep=(), heldout_places=5, heldout_distractors=3)
+    logged = []
+    sets = bench.recall_sets(grid_recognizer, bases[:2], bases[:2], bases, p, tmp_path / "absent", logged.append)
+    assert set(sets) == {"gardens_point_mini"} and sets["gardens_point_mini"]["recall_db_size"] == 6
+    assert any("skipped" in m and "absent" in m for m in logged)
+    (tmp_path / "few").mkdir()
+    cv2.imwrite(str(tmp_path / "few" / "a.png"), np.zeros((8, 8), np.uint8))
+    logged.clear()
+    assert set(bench.recall_sets(grid_recognizer, bases[:2], bases[:2], bases, p, tmp_path / "few", logged.append)) \
+        == {"gardens_point_mini"}
+    assert any("skipped" in m for m in logged)
 
 
 def test_fresh_process_malloc_comparison_runs():

@@ -92,6 +92,31 @@ def test_vectorised_database_scores_equal_the_pairwise_reference(cfg):
         assert exact[b] == pytest.approx(pair_score(q, qwh, db[b, :c], wh[b, :c], cfg)[0], abs=1e-5)
 
 
+@pytest.mark.parametrize("cross_check", [True, False])
+def test_vectorised_scores_equal_the_reference_with_exact_ties(cross_check):
+    """Duplicated and one-hot landmarks tie exactly (cosines 1 and 0 everywhere): the first of the
+    tied neighbours must win in both directions, as in the reference, whatever the block size."""
+    rng = np.random.default_rng(7)
+    cfg = MatchConfig(cross_check=cross_check)
+    P, D = 5, 4
+    eye = np.eye(D, dtype=np.float32)
+    for trial in range(30):
+        counts = rng.integers(0, P + 1, 6)
+        db = np.zeros((len(counts), P, D), np.float32)
+        wh = np.zeros((len(counts), P, 2), np.float32)
+        for b, c in enumerate(counts):
+            db[b, :c] = eye[rng.integers(0, D, c)]           # repeats: exact ties among database rows
+            wh[b, :c] = rng.integers(1, 4, (c, 2))
+        n = int(rng.integers(1, 6))
+        q, qwh = eye[rng.integers(0, D, n)], rng.integers(1, 4, (n, 2)).astype(np.float32)
+        for chunk in (1, 2, 64):
+            scores, n_mutual = landmark_scores(q, qwh, db.astype(np.float16), wh, counts, cfg, chunk=chunk)
+            for b, c in enumerate(counts):
+                ref, n_ref = pair_score(q, qwh, db[b, :c], wh[b, :c], cfg)
+                assert n_mutual[b] == n_ref, (trial, chunk, b)
+                assert scores[b] == pytest.approx(ref, abs=1e-6), (trial, chunk, b)
+
+
 def test_landmark_scores_on_empty_database_and_query():
     cfg = MatchConfig()
     s, n = landmark_scores(np.zeros((3, 4), np.float32), np.ones((3, 2)), np.zeros((0, 5, 4)), np.zeros((0, 5, 2)),
@@ -134,8 +159,11 @@ def test_first_index_of_max_takes_the_first_of_ties():
     one = torch.tensor([[np.nextafter(np.float32(1), np.float32(0)), 1.0, 1.0]])
     scratch = torch.empty_like(one)
     assert first_index_of_max(one, one.amax(dim=1, keepdim=True), 1, scratch=scratch).tolist() == [1]
-    wide = torch.tensor([[1e-320, 0.0, 1e-320], [0.5, 0.5, 1.0]], dtype=torch.float64)
-    assert first_index_of_max(wide, wide.amax(dim=1, keepdim=True), 1).tolist() == [0, 2]
+    # float64 needs its own scale: with float32's 2^127, a 1e-320 gap would not outweigh an index
+    wide = torch.tensor([[0.0, 1e-320, 1e-320], [0.5, 0.5, 1.0]], dtype=torch.float64)
+    assert first_index_of_max(wide, wide.amax(dim=1, keepdim=True), 1).tolist() == [1, 2]
+    with pytest.raises(ValueError, match="scratch must match"):
+        first_index_of_max(one, one.amax(dim=1, keepdim=True), 1, scratch=torch.empty(3))
     with pytest.raises(TypeError, match="float16"):
         first_index_of_max(one.half(), one.half().amax(dim=1, keepdim=True), 1)
 
