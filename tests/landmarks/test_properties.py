@@ -53,6 +53,15 @@ def adversarial_boxes(draw, n):
     return draw(hnp.arrays(np.float32, (n, 2), elements=st.floats(0, 4000, width=32)))
 
 
+def has_tied_maxima(sim: np.ndarray) -> bool:
+    """Does a row or a column of the similarity matrix reach its maximum more than once?"""
+    if sim.size == 0:
+        return False
+    rows = (sim == sim.max(axis=1, keepdims=True)).sum(axis=1) > 1
+    cols = (sim == sim.max(axis=0, keepdims=True)).sum(axis=0) > 1
+    return bool(rows.any() or cols.any())
+
+
 def generic(seed: int, n: int, dim: int, signed: bool) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(n, dim))
@@ -132,6 +141,8 @@ def test_pair_score_is_symmetric_with_sqrt_normalisation(seed, na, nb, dim, sign
 def test_pair_score_ignores_landmark_order(seed, na, nb, dim, signed, cfg, order):
     a, wa = generic(seed, na, dim, signed)
     b, wb = generic(seed + 1, nb, dim, signed)
+    # nearly one-hot unsigned 3-D rows can still tie in float32 (cosines that round to 1.0)
+    assume(not has_tied_maxima(cosine_similarity(a, b)))
     pa, pb = list(range(na)), list(range(nb))
     order.shuffle(pa)
     order.shuffle(pb)
