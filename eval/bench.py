@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import os
 import platform
@@ -428,11 +429,16 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
 # 4. recall lost by the two-stage query
 
 
-def top1_hits(db: PlaceDatabase, queries: Sequence[ImageDescription], shortlist: int) -> np.ndarray:
-    """Per query: is its true match (the database's i-th image for query i) ranked first?"""
+def database_scores(db: PlaceDatabase, queries: Sequence[ImageDescription], shortlist: int,
+                 method: str | None = None) -> np.ndarray:
+    """(Q, B) scores of every query against ``db`` with matching.shortlist = ``shortlist``."""
     with shortlist_of(db, shortlist):
-        scores = np.stack([db.scores(q)[0] for q in queries])
-    gt = np.eye(len(queries), len(db), dtype=bool)
+        return np.stack([db.scores(q, method)[0] for q in queries])
+
+
+def top1_hits(scores: np.ndarray) -> np.ndarray:
+    """Per query: is its true match (the database's i-th image for query i) ranked first?"""
+    gt = np.eye(*scores.shape, dtype=bool)
     return np.array([recall_at_k(s[None], g[None], 1) == 1.0 for s, g in zip(scores, gt)])
 
 
@@ -444,22 +450,18 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
     float16 storage, plus what int8 storage changes against float16 on the same images."""
     db = PlaceDatabase(recognizer, storage="float16")
     db8 = PlaceDatabase(recognizer, storage="int8")
-    for i, d in enumerate(database):
-        db.add(f"true{i}", d)
-        db8.add(f"true{i}", d)
-    for i, d in enumerate(distractors):
-        db.add(f"d{i}", d)
-        db8.add(f"d{i}", d)
-    exh, two = top1_hits(db, queries, 0), top1_hits(db, queries, shortlist)
-    r_exh, r_two, r_exh8 = exh.mean(), two.mean(), top1_hits(db8, queries, 0).mean()
-    with shortlist_of(db, 0), shortlist_of(db8, 0):
-        s16 = np.stack([db.scores(q)[0] for q in queries])
-        s8 = np.stack([db8.scores(q)[0] for q in queries])
+    keyed = itertools.chain(((f"true{i}", d) for i, d in enumerate(database)),
+                            ((f"d{i}", d) for i, d in enumerate(distractors)))
+    for key, d in keyed:
+        db.add(key, d)
+        db8.add(key, d)
+    s16, s8 = database_scores(db, queries, 0), database_scores(db8, queries, 0)     # exhaustive
+    exh, two = top1_hits(s16), top1_hits(database_scores(db, queries, shortlist))
+    r_exh, r_two, r_exh8 = exh.mean(), two.mean(), top1_hits(s8).mean()
     # how often the true match survives the holistic shortlist at all (the two-stage ceiling)
-    hol = np.stack([db.scores(q, method="holistic")[0] for q in queries])
-    gt = np.zeros(hol.shape, bool)
-    gt[np.arange(len(queries)), np.arange(len(queries))] = True
-    by_shortlist = {k: {"recall_at_1": top1_hits(db, queries, k).mean(),
+    hol = database_scores(db, queries, 0, method="holistic")
+    gt = np.eye(*hol.shape, dtype=bool)
+    by_shortlist = {k: {"recall_at_1": top1_hits(database_scores(db, queries, k)).mean(),
                         "shortlist_hit_rate": recall_at_k(hol, gt, k)}
                     for k in sweep if k < len(db)}
     return {"recall_at_1_exhaustive": r_exh, "recall_at_1_two_stage": r_two, "shortlist": shortlist,
