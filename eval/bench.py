@@ -13,16 +13,17 @@ alike and the ratios stay meaningful:
 3. query time against databases of 100 / 1k / 10k / 30k images, exhaustive and two-stage
    (holistic shortlist of 100, then landmark re-ranking), the databases made of real
    descriptions replicated with small perturbations;
-4. recall@1 lost by the two-stage query on two sets: gardens_point_mini day queries against
-   their night images hidden among perturbed real distractors (real day->night change, but only
-   10 queries), and the model card's held-back synthetic check (200 photos never trained on, each
-   queried by a homography-warped, tone-changed copy: the changes CALC is trained to ignore)
-   among 300 distinct real photos, with 0.5-point steps; ``two_stage_recall_drop`` is the larger
-   of the two drops, and the queries each loses and gains are counted;
+4. recall@1 lost by the two-stage query on three sets, each hiding its true matches among the
+   same 1,000 distinct real photos: gardens_point_mini day queries against their night images
+   (real day->night change, but only 10 queries), and the model card's held-back synthetic check
+   (200 photos never trained on, each queried by a homography-warped, tone-changed, noisy copy)
+   at its own strength and at a strength beyond CALC's training augmentations, with 0.5-point
+   steps; ``two_stage_recall_drop`` is the largest of the drops, and the queries each set loses
+   and gains are counted;
 5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
    ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
-   both recall sets.
+   every recall set.
 
 ``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine).
 """
@@ -82,14 +83,19 @@ class BenchParams:
     shortlist: int = 100
     query_warmup: int = 1
     query_repeats: int = 5
-    n_distractors: int = 1_000                      # recall test: perturbed real distractors
     descriptor_noise: float = 0.01                  # per-element sd before ReLU + renormalising
     box_jitter: float = 0.03                        # sd of box-corner jitter, fraction of box side
     fresh_process_rounds: int = 2                   # encoder in fresh processes, malloc policy A/B (0: skip)
-    shortlist_sweep: tuple[int, ...] = (300, 1_000)  # other shortlist sizes: recall and largest-db query time
-    heldout_places: int = 200                       # recall test 2: the model card's held-back check photos
-    heldout_distractors: int = 300                  # ... among this many distinct real photos
-    heldout_shortlist_sweep: tuple[int, ...] = (10, 25)
+    shortlist_sweep: tuple[int, ...] = (300, 1_000)  # other shortlist sizes: largest-db query time
+    # recall tests: every set's true matches hide among the same distinct real photos (a real map
+    # holds distinct images; perturbed copies of a few photos would make each one a cluster)
+    recall_distractors: int = 1_000
+    recall_shortlist_sweep: tuple[int, ...] = (25, 300)  # other shortlist sizes: recall@1 on every set
+    heldout_places: int = 200                       # the model card's held-back check photos
+    # the synthetic sets: name, tone-change strength, pixel noise (calc_core.synthetic); CALC is
+    # trained at strength 0.7 and noise 0.02, so the second set's changes go beyond its training
+    synthetic_sets: tuple[tuple[str, float, float], ...] = (("heldout_synthetic", 1.0, 0.02),
+                                                             ("heldout_strong", 1.6, 0.05))
     seed: int = 0
 
     @classmethod
@@ -102,8 +108,8 @@ class BenchParams:
         # describe needs no warm-up there: 20+ images have been described before it is timed
         return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
-                   query_repeats=3, n_distractors=300, fresh_process_rounds=1, shortlist_sweep=(200,),
-                   heldout_places=30, heldout_distractors=30, heldout_shortlist_sweep=(5,))
+                   query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=30,
+                   recall_shortlist_sweep=(5,), heldout_places=30)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -469,6 +475,7 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
             "two_stage_recall_drop": (r_exh - r_two) * 100, "recall_db_size": len(db),
             # paired: queries exhaustive gets right and two-stage wrong, and the other way round
             "two_stage_lost": int((exh & ~two).sum()), "two_stage_gained": int((two & ~exh).sum()),
+            "two_stage_lost_points": float((exh & ~two).mean() * 100),
             "recall_n_queries": len(queries), "recall_at_1_holistic": recall_at_k(hol, gt, 1),
             # int8 storage: its exhaustive recall, and how far its scores move from float16 storage
             "recall_at_1_exhaustive_int8": r_exh8, "int8_recall_at_1_drop": (r_exh - r_exh8) * 100,
@@ -492,43 +499,43 @@ def heldout_paths(root: Path, n_places: int, n_distractors: int) -> tuple[list[P
 
 
 def recall_sets(recognizer: PlaceRecognizer, night: Sequence[ImageDescription], day: Sequence[ImageDescription],
-                train: Sequence[ImageDescription], p: BenchParams, train_root: Path,
-                log: Callable[[str], None] = lambda s: None) -> dict:
-    """Two-stage vs exhaustive recall@1 on the two sets, by name.
+                p: BenchParams, train_root: Path, log: Callable[[str], None] = lambda s: None) -> dict:
+    """Two-stage vs exhaustive recall@1 on every set, by name; each set's true matches hide among
+    the same ``p.recall_distractors`` distinct real photos (training split, calc_core's loading).
 
-    ``gardens_point_mini``: the day queries against their night images among perturbed copies
-    of ``train`` (real day->night change, but 10 queries: one query is 10 points).
-    ``heldout_synthetic``: the model card's check, a held-back photo per place queried by its
-    homography-warped, tone-changed copy (calc_core.synthetic, fixed seed), among distinct real
-    photos: 200 queries (0.5-point steps), but its changes are the ones CALC was trained to
-    ignore, which favours the holistic shortlist. Skipped, with a log line, when its photos are
-    missing or too few.
+    ``gardens_point_mini``: the day queries against their night images (real day->night change,
+    but 10 queries: one query is 10 points).
+    ``p.synthetic_sets``: the model card's check, a held-back photo per place queried by its
+    homography-warped, tone-changed, noisy copy (calc_core.synthetic, fixed seed), at each set's
+    strength: 200 queries (0.5-point steps), but synthetic changes only.
+    Without the training photos the mini set is scored against its night images alone and the
+    synthetic sets are skipped, each with a log line.
     """
-    out = {}
-    if p.n_distractors and train:
-        stream = PerturbedStream(train, np.random.default_rng(p.seed + 2), p.descriptor_noise, p.box_jitter)
-        mini_distractors = (stream.next() for _ in range(p.n_distractors))
-    else:
-        mini_distractors = iter(())
-    out["gardens_point_mini"] = bench_two_stage_recall(recognizer, night, day, mini_distractors, p.shortlist,
-                                                       p.shortlist_sweep)
-    if p.heldout_places:
-        try:
-            place_paths, other_paths = heldout_paths(train_root, p.heldout_places, p.heldout_distractors)
-            # gray and at most 320 px, as calc_core's check loads them (unreadable photos are left out)
-            places, others = (load_gray(x, TrainConfig().max_side) for x in (place_paths, other_paths))
-            skipped = None if places else f"no readable held-back photos in {train_root}"
-        except (FileNotFoundError, ValueError) as exc:
-            skipped = str(exc)
-        if skipped:
-            log(f"held-out synthetic recall set skipped: {skipped}")
-        else:
-            log(f"describing {2 * len(places) + len(others)} held-out synthetic images ...")
-            check = make_synthetic_set(places)
-            out["heldout_synthetic"] = bench_two_stage_recall(
-                recognizer, [recognizer.describe(x) for x in check.database],
-                [recognizer.describe(x) for x in check.queries], (recognizer.describe(x) for x in others),
-                p.shortlist, p.heldout_shortlist_sweep)
+    places: list[np.ndarray] = []
+    others: list[ImageDescription] = []
+    try:
+        place_paths, other_paths = heldout_paths(train_root, p.heldout_places, p.recall_distractors)
+        # gray and at most 320 px, as calc_core's check loads them (unreadable photos are left out)
+        places, other_images = (load_gray(x, TrainConfig().max_side) for x in (place_paths, other_paths))
+        log(f"describing {len(other_images)} distinct distractor photos ...")
+        others = [recognizer.describe(x) for x in other_images]
+        skipped = None if places else f"no readable held-back photos in {train_root}"
+    except (FileNotFoundError, ValueError) as exc:
+        skipped = str(exc)
+    if p.recall_distractors and not others:
+        log(f"recall sets without distractors: {skipped or f'no readable photos in {train_root}'}")
+    out = {"gardens_point_mini": bench_two_stage_recall(recognizer, night, day, others, p.shortlist,
+                                                        p.recall_shortlist_sweep)}
+    if skipped and p.synthetic_sets:
+        log(f"synthetic recall sets skipped: {skipped}")
+        return out
+    originals = [recognizer.describe(x) for x in places] if p.synthetic_sets else []
+    for name, strength, noise in p.synthetic_sets:
+        log(f"[{name}] describing {len(places)} queries ...")
+        check = make_synthetic_set(places, photometric=strength, noise_sigma=noise)
+        out[name] = bench_two_stage_recall(recognizer, originals, [recognizer.describe(x) for x in check.queries],
+                                           others, p.shortlist, p.recall_shortlist_sweep)
+        out[name].update(tone_strength=strength, noise_sigma=noise)
     return out
 
 
@@ -640,7 +647,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     del big_db
 
     log("two-stage recall ...")
-    res["recall_sets"] = sets = recall_sets(recognizer, night, day, train, p, train_root, log)
+    res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)
     # the headline is the worst set: neither is the real traversal the target is about
     res["two_stage_recall_drop_by_set"] = drops = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
     res["recall_headline_set"] = max(drops, key=drops.get)
@@ -700,19 +707,20 @@ def format_table(r: dict) -> str:
         row(f"query, {_fmt_size(n)} images [{head}]", f"{r['query_ms'][n]:.1f} ms", note)
     largest = max(r["query_ms_two_stage"])
     for name, rs in r["recall_sets"].items():
-        what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night + perturbed distractors)"
+        what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night + distinct photos)"
                 if name == "gardens_point_mini" else
-                f"{rs['recall_n_queries']} warped, tone-changed queries vs {rs['recall_db_size']} images "
-                f"(held-back originals + distinct photos)")
+                f"{rs['recall_n_queries']} warped queries, tone change {rs['tone_strength']:g}, noise "
+                f"{rs['noise_sigma']:g}, vs {rs['recall_db_size']} images (held-back originals + distinct photos)")
         row(f"[{name}] recall@1 exhaustive / two-stage ({rs['shortlist']})",
             f"{rs['recall_at_1_exhaustive'] * 100:.1f}% / {rs['recall_at_1_two_stage'] * 100:.1f}%",
             f"{what}; holistic alone {rs['recall_at_1_holistic'] * 100:.1f}%; true match in the holistic top "
             f"{rs['shortlist']}: {rs['shortlist_hit_rate'] * 100:.1f}%")
         row(f"[{name}] two-stage recall@1 drop", f"{rs['two_stage_recall_drop']:.1f} points",
-            f"exhaustive minus two-stage, % points; {rs['two_stage_lost']} queries lost, {rs['two_stage_gained']} gained"
-            + (" (the headline: the larger drop)" if name == r["recall_headline_set"] else ""))
+            f"exhaustive minus two-stage, % points; {rs['two_stage_lost']} queries lost "
+            f"({rs['two_stage_lost_points']:.1f} points), {rs['two_stage_gained']} gained"
+            + (" (the headline: the largest drop)" if name == r["recall_headline_set"] else ""))
         for k, v in rs["two_stage_by_shortlist"].items():
-            ms = r.get("query_ms_largest_by_shortlist", {}).get(k) if name == "gardens_point_mini" else None
+            ms = r.get("query_ms_largest_by_shortlist", {}).get(k)
             row(f"  shortlist {k}: recall@1 two-stage", f"{v['recall_at_1'] * 100:.1f}%",
                 f"true match in the holistic top {k}: {v['shortlist_hit_rate'] * 100:.1f}%"
                 + (f"; query at {_fmt_size(largest)} images {ms:.1f} ms" if ms is not None else ""))

@@ -34,7 +34,8 @@ def test_floor_pooling_would_give_936_dims():
 
 
 def test_decoder_outputs_hog_sized_sigmoid():
-    z, pred = CalcAutoencoder()(torch.rand(3, 1, 120, 160))
+    with torch.no_grad():
+        z, pred = CalcAutoencoder()(torch.rand(3, 1, 120, 160))
     assert pred.shape == (3, HOG_DIM) == (3, 3648)
     assert float(pred.min()) > 0 and float(pred.max()) < 1
 

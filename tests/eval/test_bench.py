@@ -82,8 +82,7 @@ def test_min_cosine_counts_zero_rows_as_equal():
 def test_queries_recall_storage_and_float16_tiny(grid_recognizer):
     bases = [description(s) for s in range(4)]
     queries = [description(s + 100) for s in range(2)]
-    p = bench.BenchParams(db_sizes=(5, 20), exhaustive_max=20, shortlist=4, query_warmup=0, query_repeats=1,
-                          n_distractors=10)
+    p = bench.BenchParams(db_sizes=(5, 20), exhaustive_max=20, shortlist=4, query_warmup=0, query_repeats=1)
     q, db = bench.bench_queries(grid_recognizer, bases, queries, p)
     assert set(q["query_ms_exhaustive"]) == {5, 20} and set(q["query_ms_two_stage"]) == {5, 20}
     assert q["query_ms"][5] == q["query_ms_exhaustive"][5]
@@ -131,8 +130,9 @@ def test_train_image_sample_spreads_over_folders(tmp_path):
 def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     p = bench.BenchParams(encoder_batches=(8,), encoder_warmup=0, encoder_repeats=1, describe_warmup=0,
                           describe_runs=1, n_pairs=1, n_train_images=1, db_sizes=(10, 30), exhaustive_max=10,
-                          shortlist=5, query_warmup=0, query_repeats=1, n_distractors=10, fresh_process_rounds=0,
-                          shortlist_sweep=(8,), heldout_places=3, heldout_distractors=4, heldout_shortlist_sweep=(2,))
+                          shortlist=5, query_warmup=0, query_repeats=1, fresh_process_rounds=0,
+                          shortlist_sweep=(8,), recall_distractors=4, recall_shortlist_sweep=(2, 8), heldout_places=3,
+                          synthetic_sets=(("mild", 0.5, 0.0), ("harsh", 1.5, 0.05)))
     res = bench.run(p, mini_root=mini_dir, train_root=train_dir, bing_dir=bing_dir)
     for key in ("encoder_crops_per_s", "encoder_speedup_vs_fp32", "encoder_min_cosine", "describe_ms_median",
                 "describe_ms_by_stage", "query_ms", "query_ms_exhaustive", "query_ms_two_stage",
@@ -143,16 +143,21 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert set(res["describe_ms_by_stage"]) >= {"proposals", "crops", "encode"}
     assert set(res["query_ms"]) == {10, 30} and 30 not in res["query_ms_exhaustive"]
     sets = res["recall_sets"]
-    assert set(sets) == {"gardens_point_mini", "heldout_synthetic"}
-    assert sets["gardens_point_mini"]["recall_n_queries"] == 1 and sets["gardens_point_mini"]["recall_db_size"] == 11
-    assert set(sets["gardens_point_mini"]["two_stage_by_shortlist"]) == {8} and set(res["query_ms_largest_by_shortlist"]) == {8}
-    held = sets["heldout_synthetic"]
-    assert held["recall_n_queries"] == 3 and held["recall_db_size"] == 7 and set(held["two_stage_by_shortlist"]) == {2}
+    assert list(sets) == ["gardens_point_mini", "mild", "harsh"]
+    # every set hides its true matches among the same 4 distinct photos
+    assert sets["gardens_point_mini"]["recall_n_queries"] == 1 and sets["gardens_point_mini"]["recall_db_size"] == 5
+    assert set(sets["gardens_point_mini"]["two_stage_by_shortlist"]) == {2} and set(res["query_ms_largest_by_shortlist"]) == {8}
+    for name, strength in (("mild", 0.5), ("harsh", 1.5)):
+        held = sets[name]
+        assert held["recall_n_queries"] == 3 and held["recall_db_size"] == 7 and set(held["two_stage_by_shortlist"]) == {2}
+        assert held["tone_strength"] == strength
+        assert held["two_stage_lost_points"] == pytest.approx(held["two_stage_lost"] / 3 * 100)
     drops = res["two_stage_recall_drop_by_set"]
-    assert drops.keys() == sets.keys() and drops["heldout_synthetic"] == held["two_stage_recall_drop"]
+    assert drops.keys() == sets.keys() and drops["harsh"] == sets["harsh"]["two_stage_recall_drop"]
     assert res["two_stage_recall_drop"] == max(drops.values()) == drops[res["recall_headline_set"]]
     table = bench.format_table(res)
-    assert "shortlist 8: recall@1 two-stage" in table and "[heldout_synthetic] two-stage recall@1 drop" in table
+    assert "shortlist 2: recall@1 two-stage" in table and "[harsh] two-stage recall@1 drop" in table
+    assert "tone change 1.5, noise 0.05" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
 
@@ -169,19 +174,32 @@ def test_heldout_places_are_the_held_back_split_and_distractors_are_not(train_di
         bench.heldout_paths(train_dir, 1, len(train) + 1)
 
 
-def test_recall_sets_skip_the_heldout_set_with_a_reason(grid_recognizer, tmp_path):
+def test_recall_sets_without_training_photos_skip_with_a_reason(grid_recognizer, tmp_path):
     bases = [description(s) for s in range(3)]
-    p = bench.BenchParams(n_distractors=4, shortlist=2, shortlist_sweep=(), heldout_places=5, heldout_distractors=3)
+    p = bench.BenchParams(shortlist=2, recall_shortlist_sweep=(), heldout_places=5, recall_distractors=3)
     logged = []
-    sets = bench.recall_sets(grid_recognizer, bases[:2], bases[:2], bases, p, tmp_path / "absent", logged.append)
-    assert set(sets) == {"gardens_point_mini"} and sets["gardens_point_mini"]["recall_db_size"] == 6
-    assert any("skipped" in m and "absent" in m for m in logged)
+    sets = bench.recall_sets(grid_recognizer, bases[:2], bases[:2], p, tmp_path / "absent", logged.append)
+    # the mini set still runs, against its own database images only
+    assert set(sets) == {"gardens_point_mini"} and sets["gardens_point_mini"]["recall_db_size"] == 2
+    assert any("without distractors" in m and "absent" in m for m in logged)
+    assert any("synthetic recall sets skipped" in m and "absent" in m for m in logged)
     (tmp_path / "few").mkdir()
     cv2.imwrite(str(tmp_path / "few" / "a.png"), np.zeros((8, 8), np.uint8))
     logged.clear()
-    assert set(bench.recall_sets(grid_recognizer, bases[:2], bases[:2], bases, p, tmp_path / "few", logged.append)) \
+    assert set(bench.recall_sets(grid_recognizer, bases[:2], bases[:2], p, tmp_path / "few", logged.append)) \
         == {"gardens_point_mini"}
     assert any("skipped" in m for m in logged)
+
+
+def test_recall_sets_share_one_distractor_pool(grid_recognizer, train_dir):
+    """Both sets hold the same distinct photos: the same number of images beyond their own."""
+    night = [description(s) for s in range(2)]
+    p = bench.BenchParams(shortlist=2, recall_shortlist_sweep=(), heldout_places=2, recall_distractors=3,
+                          synthetic_sets=(("s", 1.0, 0.02),))
+    sets = bench.recall_sets(grid_recognizer, night, night, p, train_dir)
+    assert sets["gardens_point_mini"]["recall_db_size"] == 2 + 3 and sets["s"]["recall_db_size"] == 2 + 3
+    # the mini queries are their own database images: found first either way
+    assert sets["gardens_point_mini"]["recall_at_1_exhaustive"] == 1.0
 
 
 def test_fresh_process_malloc_comparison_runs():
