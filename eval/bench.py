@@ -12,7 +12,8 @@ alike and the ratios stay meaningful:
 2. ``PlaceRecognizer.describe`` of a 640x480 real image (50 landmarks), total and per stage;
 3. query time against databases of 100 / 1k / 10k / 30k images, exhaustive and two-stage
    (holistic shortlist of 100, then landmark re-ranking), the databases made of real
-   descriptions replicated with small perturbations;
+   descriptions replicated with small perturbations; at 1k images, where the exhaustive time
+   goes (scoring from float16 storage, from a float32 copy, the similarity product alone);
 4. recall@1 lost by the two-stage query on three sets, each hiding its true matches among the
    same 1,000 distinct real photos: gardens_point_mini day queries against their night images
    (real day->night change, but only 10 queries), and the model card's held-back synthetic check
@@ -409,7 +410,9 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
     db = PlaceDatabase(recognizer, storage="float16")
     db8 = PlaceDatabase(recognizer, storage="int8")
     stream = PerturbedStream(bases, np.random.default_rng(p.seed + 1), p.descriptor_noise, p.box_jitter)
-    exhaustive, two_stage, exhaustive8, two_stage8, build_s = {}, {}, {}, {}, 0.0
+    exhaustive, two_stage, exhaustive8, two_stage8, build_s, stages = {}, {}, {}, {}, 0.0, {}
+    # where the exhaustive query's time goes, at the largest exhaustive size up to 1k (the target's)
+    stage_size = max((n for n in p.db_sizes if n <= min(1_000, p.exhaustive_max)), default=None)
     for n in sorted(p.db_sizes):
         t = time.perf_counter()
         stream.fill([db, db8] if n <= p.exhaustive_max else db, n)
@@ -418,6 +421,8 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
             exhaustive[n] = time_queries(db, queries, 0, p.query_warmup, p.query_repeats)
             exhaustive8[n] = time_queries(db8, queries, 0, p.query_warmup, p.query_repeats)
             two_stage8[n] = time_queries(db8, queries, p.shortlist, p.query_warmup, p.query_repeats)
+        if n == stage_size:
+            stages = bench_scoring_stages(db, queries[0], p.query_warmup, p.query_repeats)
         two_stage[n] = time_queries(db, queries, p.shortlist, p.query_warmup, p.query_repeats)
     # the shortlist size trades time for recall: other sizes timed on the largest database
     largest = max(p.db_sizes)
@@ -428,7 +433,36 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
     return {"query_ms": headline, "query_ms_exhaustive": exhaustive, "query_ms_two_stage": two_stage,
             "query_ms_exhaustive_int8": exhaustive8, "query_ms_two_stage_int8": two_stage8,
             "bytes_per_image_int8": bytes8["bytes_per_image"], "query_ms_largest_by_shortlist": sweep_ms,
-            "query_shortlist": p.shortlist, "query_db_build_s": build_s}, db
+            "query_shortlist": p.shortlist, "query_db_build_s": build_s, **stages}, db
+
+
+def bench_scoring_stages(db: PlaceDatabase, query: ImageDescription, warmup: int, repeats: int,
+                         chunk: int = 64) -> dict:
+    """Where an exhaustive query's landmark scoring spends its time, on ``db``'s own float16
+    arrays, the three timed in turn round after round: landmark_scores as the database runs it
+    (float16 blocks widened to float32), the same from a float32 copy of the store (no
+    widening), and the float32 similarity product alone over the same blocks (no reductions)."""
+    snap = db._snapshot()
+    cfg = db.recognizer.config.matching
+    lm32 = snap.landmarks.astype(np.float32)
+    q = torch.from_numpy(np.ascontiguousarray(query.landmarks, np.float32))
+    rows = chunk * lm32.shape[1]
+    flat = torch.from_numpy(lm32.reshape(-1, lm32.shape[-1]))
+    out = torch.empty((len(q), rows), dtype=torch.float32)
+
+    def scores(lm: np.ndarray) -> Callable[[], object]:
+        return lambda: landmark_scores(query.landmarks, query.box_sizes, lm, snap.sizes, snap.counts, cfg, chunk)
+
+    def product() -> None:
+        with torch.inference_mode():
+            for start in range(0, len(flat), rows):
+                block = flat[start:start + rows]
+                torch.matmul(q, block.T, out=out[:, :len(block)])
+
+    (ms16, _), (ms32, _), (ms_prod, _) = _interleaved_median_ms([scores(snap.landmarks), scores(lm32), product],
+                                                                warmup, repeats)
+    return {"scoring_stages_db_size": snap.n, "scoring_ms_float16": ms16, "scoring_ms_float32_copy": ms32,
+            "scoring_ms_product_only": ms_prod}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -705,6 +739,11 @@ def format_table(r: dict) -> str:
             note += (f"; int8 storage: exhaustive {r['query_ms_exhaustive_int8'][n]:.1f} ms, "
                      f"two-stage {r['query_ms_two_stage_int8'][n]:.1f} ms")
         row(f"query, {_fmt_size(n)} images [{head}]", f"{r['query_ms'][n]:.1f} ms", note)
+    if "scoring_ms_float16" in r:
+        row(f"  exhaustive landmark scoring, {_fmt_size(r['scoring_stages_db_size'])} images, float16",
+            f"{r['scoring_ms_float16']:.1f} ms",
+            f"same from a float32 copy (no widening) {r['scoring_ms_float32_copy']:.1f} ms; the float32 "
+            f"similarity product alone {r['scoring_ms_product_only']:.1f} ms")
     largest = max(r["query_ms_two_stage"])
     for name, rs in r["recall_sets"].items():
         what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night + distinct photos)"

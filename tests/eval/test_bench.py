@@ -94,6 +94,9 @@ def test_queries_recall_storage_and_float16_tiny(grid_recognizer):
     # int8 twin: 1-byte codes plus a float32 scale and an int32 code sum per landmark
     assert q["bytes_per_image_int8"] == pad * D + pad * 4 + pad * 4 + pad * 2 * 4 + pad * 4 * 4 + 4 + D * 4 + 2 * 4
     assert set(q["query_ms_exhaustive_int8"]) == {5, 20}
+    # the scoring breakdown runs at the largest exhaustive size up to 1k
+    assert q["scoring_stages_db_size"] == 20
+    assert min(q["scoring_ms_float16"], q["scoring_ms_float32_copy"], q["scoring_ms_product_only"]) > 0
 
     # true matches: slightly perturbed copies of the queries, hidden among distractors
     near = bench.PerturbedStream(queries, np.random.default_rng(5), noise=0.002)
@@ -159,6 +162,7 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert "shortlist 2: recall@1 two-stage" in table and "[harsh] two-stage recall@1 drop" in table
     assert "tone change 1.5, noise 0.05" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
+    assert "exhaustive landmark scoring, 10 images, float16" in table
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
 
 
