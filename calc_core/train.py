@@ -203,8 +203,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         bar.update(1)
         if step % cfg.log_every == 0 or step == 1:
             last = {"step": step, "minutes": round((elapsed_before + time.time() - t0) / 60, 2),
-                    "lr": lr, "loss": float(loss), "reconstruction": float(rec), "contrastive": float(con)}
-            bar.set_postfix(loss=f"{float(loss):.4f}", rec=f"{float(rec):.4f}")
+                    "lr": lr, "loss": loss.item(), "reconstruction": rec.item(), "contrastive": con.item()}
+            bar.set_postfix(loss=f"{last['loss']:.4f}", rec=f"{last['reconstruction']:.4f}")
             log.write(json.dumps(last) + "\n")
             log.flush()
         if step % cfg.eval_every == 0:

@@ -47,13 +47,13 @@ def test_a_few_steps_reduce_the_loss_on_a_fixed_batch(contrastive):
             loss = loss + contrastive * info_nce(z, model.encoder(o), 0.1)
         return loss
 
-    first = float(loss_fn())
+    first = loss_fn().item()
     for _ in range(15):
         opt.zero_grad()
         loss = loss_fn()
         loss.backward()
         opt.step()
-    assert float(loss_fn()) < 0.8 * first
+    assert loss_fn().item() < 0.8 * first
 
 
 def test_info_nce_is_low_for_matching_views_and_high_for_shuffled():
