@@ -15,12 +15,13 @@ alike and the ratios stay meaningful:
    descriptions replicated with small perturbations; at 1k images, where the exhaustive time
    goes (scoring from float16 storage, from a float32 copy, the similarity product alone);
 4. recall@1 lost by the two-stage query on three sets, each hiding its true matches among the
-   same 1,000 distinct real photos: gardens_point_mini day queries against their night images
-   (real day->night change, but only 10 queries), and the model card's held-back synthetic check
-   (200 photos never trained on, each queried by a homography-warped, tone-changed, noisy copy)
-   at its own strength and at a strength beyond CALC's training augmentations, with 0.5-point
-   steps; ``two_stage_recall_drop`` is the largest of the drops, and the queries each set loses
-   and gains are counted;
+   same 1,000 distinct real photos (described at the set's own resolution): gardens_point_mini
+   day queries against their night images (real day->night change, but only 10 queries), and
+   the model card's held-back synthetic check (200 photos never trained on, each queried by a
+   homography-warped, tone-changed, noisy copy) at its own strength and at a strength beyond
+   CALC's training augmentations, with 0.5-point steps; ``two_stage_recall_drop`` is the
+   largest net drop, ``two_stage_recall_lost_points`` the most any set lost before its gains,
+   both over the sets where the shortlist is shorter than the database;
 5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
    ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
@@ -60,7 +61,7 @@ from eval.metrics import recall_at_k
 from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig
 from landmarks.config import ProposalConfig
 from landmarks.crops import crop_landmarks
-from landmarks.images import load_image
+from landmarks.images import InvalidImageError, load_image
 from landmarks.score import landmark_scores
 
 SHARED = REPO_ROOT.parent / "shared"
@@ -109,8 +110,8 @@ class BenchParams:
         # describe needs no warm-up there: 20+ images have been described before it is timed
         return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
-                   query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=30,
-                   recall_shortlist_sweep=(5,), heldout_places=30)
+                   query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=100,
+                   recall_shortlist_sweep=(25,), heldout_places=20)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -422,7 +423,7 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
             exhaustive8[n] = time_queries(db8, queries, 0, p.query_warmup, p.query_repeats)
             two_stage8[n] = time_queries(db8, queries, p.shortlist, p.query_warmup, p.query_repeats)
         if n == stage_size:
-            stages = bench_scoring_stages(db, queries[0], p.query_warmup, p.query_repeats)
+            stages = bench_scoring_stages(db, queries, p.query_warmup, p.query_repeats)
         two_stage[n] = time_queries(db, queries, p.shortlist, p.query_warmup, p.query_repeats)
     # the shortlist size trades time for recall: other sizes timed on the largest database
     largest = max(p.db_sizes)
@@ -436,33 +437,39 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
             "query_shortlist": p.shortlist, "query_db_build_s": build_s, **stages}, db
 
 
-def bench_scoring_stages(db: PlaceDatabase, query: ImageDescription, warmup: int, repeats: int,
+def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription], warmup: int, repeats: int,
                          chunk: int = 64) -> dict:
     """Where an exhaustive query's landmark scoring spends its time, on ``db``'s own float16
-    arrays, the three timed in turn round after round: landmark_scores as the database runs it
-    (float16 blocks widened to float32), the same from a float32 copy of the store (no
-    widening), and the float32 similarity product alone over the same blocks (no reductions)."""
+    arrays, timed apart from the query rows: three passes called in turn, round after round, on
+    the same query each round (cycled): landmark_scores as the database runs it (float16 blocks
+    widened to float32), the same from a float32 copy of the store (no widening), and the
+    float32 similarity product alone over the same blocks (no reductions). The two scoring
+    passes must agree (same numbers, only the widening differs)."""
     snap = db._snapshot()
     cfg = db.recognizer.config.matching
     lm32 = snap.landmarks.astype(np.float32)
-    q = torch.from_numpy(np.ascontiguousarray(query.landmarks, np.float32))
     rows = chunk * lm32.shape[1]
     flat = torch.from_numpy(lm32.reshape(-1, lm32.shape[-1]))
-    out = torch.empty((len(q), rows), dtype=torch.float32)
+    out = torch.empty((max(q.n_landmarks for q in queries), rows), dtype=torch.float32)
+
+    def cycled(fn: Callable[[ImageDescription], object]) -> Callable[[], object]:
+        it = itertools.cycle(queries)
+        return lambda: fn(next(it))
 
     def scores(lm: np.ndarray) -> Callable[[], object]:
-        return lambda: landmark_scores(query.landmarks, query.box_sizes, lm, snap.sizes, snap.counts, cfg, chunk)
+        return cycled(lambda q: landmark_scores(q.landmarks, q.box_sizes, lm, snap.sizes, snap.counts, cfg, chunk)[0])
 
-    def product() -> None:
+    def product(query: ImageDescription) -> None:
+        q = torch.from_numpy(np.ascontiguousarray(query.landmarks, np.float32))
         with torch.inference_mode():
             for start in range(0, len(flat), rows):
                 block = flat[start:start + rows]
-                torch.matmul(q, block.T, out=out[:, :len(block)])
+                torch.matmul(q, block.T, out=out[:len(q), :len(block)])
 
-    (ms16, _), (ms32, _), (ms_prod, _) = _interleaved_median_ms([scores(snap.landmarks), scores(lm32), product],
-                                                                warmup, repeats)
+    (ms16, s16), (ms32, s32), (ms_prod, _) = _interleaved_median_ms(
+        [scores(snap.landmarks), scores(lm32), cycled(product)], warmup, repeats)
     return {"scoring_stages_db_size": snap.n, "scoring_ms_float16": ms16, "scoring_ms_float32_copy": ms32,
-            "scoring_ms_product_only": ms_prod}
+            "scoring_ms_product_only": ms_prod, "scoring_float16_vs_float32_copy_max_abs_diff": float(np.abs(s16 - s32).max())}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -510,6 +517,8 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
             # paired: queries exhaustive gets right and two-stage wrong, and the other way round
             "two_stage_lost": int((exh & ~two).sum()), "two_stage_gained": int((two & ~exh).sum()),
             "two_stage_lost_points": float((exh & ~two).mean() * 100),
+            # only queries exhaustive gets right can be lost; a shortlist >= the database is exhaustive
+            "exhaustive_hits": int(exh.sum()), "two_stage_measured": 0 < shortlist < len(db),
             "recall_n_queries": len(queries), "recall_at_1_holistic": recall_at_k(hol, gt, 1),
             # int8 storage: its exhaustive recall, and how far its scores move from float16 storage
             "recall_at_1_exhaustive_int8": r_exh8, "int8_recall_at_1_drop": (r_exh - r_exh8) * 100,
@@ -532,38 +541,63 @@ def heldout_paths(root: Path, n_places: int, n_distractors: int) -> tuple[list[P
     return held[:n_places], [train[(i * len(train)) // n_distractors] for i in range(n_distractors)]
 
 
+def load_resized(paths: Sequence[Path], longer_side: int) -> list[np.ndarray]:
+    """Colour images scaled so their longer side is ``longer_side`` (unreadable files left out)."""
+    out = []
+    for path in paths:
+        try:
+            image = load_image(path)
+        except InvalidImageError:
+            continue
+        h, w = image.shape[:2]
+        f = longer_side / max(h, w)
+        size = (max(1, round(w * f)), max(1, round(h * f)))
+        out.append(cv2.resize(image, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR))
+    return out
+
+
 def recall_sets(recognizer: PlaceRecognizer, night: Sequence[ImageDescription], day: Sequence[ImageDescription],
                 p: BenchParams, train_root: Path, log: Callable[[str], None] = lambda s: None) -> dict:
     """Two-stage vs exhaustive recall@1 on every set, by name; each set's true matches hide among
-    the same ``p.recall_distractors`` distinct real photos (training split, calc_core's loading).
+    the same ``p.recall_distractors`` distinct real photos of the training split, described as
+    the set's own database images are (the shape term compares box sizes in pixels, so a map's
+    images must share a resolution).
 
     ``gardens_point_mini``: the day queries against their night images (real day->night change,
-    but 10 queries: one query is 10 points).
+    but 10 queries: one query is 10 points); its distractors in colour, scaled to the night
+    images' longer side.
     ``p.synthetic_sets``: the model card's check, a held-back photo per place queried by its
     homography-warped, tone-changed, noisy copy (calc_core.synthetic, fixed seed), at each set's
-    strength: 200 queries (0.5-point steps), but synthetic changes only.
+    strength: 200 queries (0.5-point steps), but synthetic changes only; everything gray and at
+    most 320 px, as calc_core loads it.
     Without the training photos the mini set is scored against its night images alone and the
     synthetic sets are skipped, each with a log line.
     """
-    places: list[np.ndarray] = []
-    others: list[ImageDescription] = []
+    names = ["gardens_point_mini"] + [name for name, _, _ in p.synthetic_sets]
+    if len(set(names)) != len(names):
+        raise ValueError(f"recall set names must be unique (and not 'gardens_point_mini'): {names}")
     try:
         place_paths, other_paths = heldout_paths(train_root, p.heldout_places, p.recall_distractors)
-        # gray and at most 320 px, as calc_core's check loads them (unreadable photos are left out)
-        places, other_images = (load_gray(x, TrainConfig().max_side) for x in (place_paths, other_paths))
-        log(f"describing {len(other_images)} distinct distractor photos ...")
-        others = [recognizer.describe(x) for x in other_images]
-        skipped = None if places else f"no readable held-back photos in {train_root}"
+        missing = None
     except (FileNotFoundError, ValueError) as exc:
-        skipped = str(exc)
-    if p.recall_distractors and not others:
-        log(f"recall sets without distractors: {skipped or f'no readable photos in {train_root}'}")
-    out = {"gardens_point_mini": bench_two_stage_recall(recognizer, night, day, others, p.shortlist,
-                                                        p.recall_shortlist_sweep)}
-    if skipped and p.synthetic_sets:
-        log(f"synthetic recall sets skipped: {skipped}")
+        place_paths, other_paths, missing = [], [], str(exc)
+    mini_side = max((max(d.image_size) for d in night), default=0)
+    mini_pool = load_resized(other_paths, mini_side) if mini_side else []
+    if p.recall_distractors and not mini_pool:
+        log(f"gardens_point_mini recall set without distractors: {missing or f'no readable photos in {train_root}'}")
+    log(f"describing {len(mini_pool)} distractor photos at {mini_side} px for gardens_point_mini ...")
+    out = {"gardens_point_mini": bench_two_stage_recall(recognizer, night, day, [recognizer.describe(x) for x in mini_pool],
+                                                        p.shortlist, p.recall_shortlist_sweep)}
+    if not p.synthetic_sets:
         return out
-    originals = [recognizer.describe(x) for x in places] if p.synthetic_sets else []
+    places = load_gray(place_paths, TrainConfig().max_side)
+    if not places:
+        why = missing or ("heldout_places = 0" if not p.heldout_places else f"no readable held-back photos in {train_root}")
+        log(f"synthetic recall sets skipped: {why}")
+        return out
+    log(f"describing {len(other_paths)} distractor and {len(places)} held-back photos for the synthetic sets ...")
+    others = [recognizer.describe(x) for x in load_gray(other_paths, TrainConfig().max_side)]
+    originals = [recognizer.describe(x) for x in places]
     for name, strength, noise in p.synthetic_sets:
         log(f"[{name}] describing {len(places)} queries ...")
         check = make_synthetic_set(places, photometric=strength, noise_sigma=noise)
@@ -682,10 +716,14 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
 
     log("two-stage recall ...")
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)
-    # the headline is the worst set: neither is the real traversal the target is about
+    # the headline is the worst set (none is the real traversal the target is about), among
+    # those where the shortlist is shorter than the database (else two-stage is exhaustive)
     res["two_stage_recall_drop_by_set"] = drops = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
-    res["recall_headline_set"] = max(drops, key=drops.get)
+    measured = [k for k, v in sets.items() if v["two_stage_measured"]] or list(sets)
+    res["recall_headline_set"] = max(measured, key=drops.get)
     res["two_stage_recall_drop"] = drops[res["recall_headline_set"]]
+    # the net drop can hide losses behind gains: the most any set lost, in points
+    res["two_stage_recall_lost_points"] = max(sets[k]["two_stage_lost_points"] for k in measured)
     res.update(bench_float16(recognizer, night, day))
     log("done")
     res["peak_rss_mb"] = peak_rss_mb()
@@ -742,17 +780,22 @@ def format_table(r: dict) -> str:
     if "scoring_ms_float16" in r:
         row(f"  exhaustive landmark scoring, {_fmt_size(r['scoring_stages_db_size'])} images, float16",
             f"{r['scoring_ms_float16']:.1f} ms",
-            f"same from a float32 copy (no widening) {r['scoring_ms_float32_copy']:.1f} ms; the float32 "
-            f"similarity product alone {r['scoring_ms_product_only']:.1f} ms")
+            f"timed apart, interleaved with: the same from a float32 copy (no widening) "
+            f"{r['scoring_ms_float32_copy']:.1f} ms (max |score diff| "
+            f"{r['scoring_float16_vs_float32_copy_max_abs_diff']:.1e}); the float32 similarity product alone "
+            f"{r['scoring_ms_product_only']:.1f} ms")
     largest = max(r["query_ms_two_stage"])
     for name, rs in r["recall_sets"].items():
-        what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night + distinct photos)"
+        what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night"
+                + (" + distinct photos)" if rs['recall_db_size'] > rs['recall_n_queries'] else " only)")
                 if name == "gardens_point_mini" else
                 f"{rs['recall_n_queries']} warped queries, tone change {rs['tone_strength']:g}, noise "
                 f"{rs['noise_sigma']:g}, vs {rs['recall_db_size']} images (held-back originals + distinct photos)")
         row(f"[{name}] recall@1 exhaustive / two-stage ({rs['shortlist']})",
             f"{rs['recall_at_1_exhaustive'] * 100:.1f}% / {rs['recall_at_1_two_stage'] * 100:.1f}%",
-            f"{what}; holistic alone {rs['recall_at_1_holistic'] * 100:.1f}%; true match in the holistic top "
+            f"{what}; exhaustive finds {rs['exhaustive_hits']} of {rs['recall_n_queries']}"
+            + ("" if rs["two_stage_measured"] else " (shortlist >= size: two-stage is exhaustive)")
+            + f"; holistic alone {rs['recall_at_1_holistic'] * 100:.1f}%; true match in the holistic top "
             f"{rs['shortlist']}: {rs['shortlist_hit_rate'] * 100:.1f}%")
         row(f"[{name}] two-stage recall@1 drop", f"{rs['two_stage_recall_drop']:.1f} points",
             f"exhaustive minus two-stage, % points; {rs['two_stage_lost']} queries lost "
@@ -768,6 +811,10 @@ def format_table(r: dict) -> str:
             f"{rs['recall_at_1_exhaustive_int8'] * 100:.1f}%; top-1 agrees for {rs['int8_top1_agreement'] * 100:.1f}% "
             f"of queries; |score diff| median {rs['int8_median_abs_score_diff']:.1e}, max "
             f"{rs['int8_max_abs_score_diff']:.1e}, {rs['int8_scores_changed_fraction'] * 100:.1f}% moved > 1e-3")
+    if r.get("recall_sets"):
+        row("two-stage recall@1: largest net drop", f"{r['two_stage_recall_drop']:.1f} points",
+            f"[{r['recall_headline_set']}]; the most any set lost before its gains: "
+            f"{r['two_stage_recall_lost_points']:.1f} points (sets whose shortlist is shorter than the database)")
     parts = r["bytes_per_image_by_array"]
     row("storage per image", f"{r['bytes_per_image'] / 1024:.1f} KiB",
         f"landmarks {parts['landmarks'] / 1024:.1f} KiB (fp16, P={r['bytes_db_padding']}), "

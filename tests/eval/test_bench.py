@@ -157,12 +157,19 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
         assert held["two_stage_lost_points"] == pytest.approx(held["two_stage_lost"] / 3 * 100)
     drops = res["two_stage_recall_drop_by_set"]
     assert drops.keys() == sets.keys() and drops["harsh"] == sets["harsh"]["two_stage_recall_drop"]
-    assert res["two_stage_recall_drop"] == max(drops.values()) == drops[res["recall_headline_set"]]
+    # shortlist 5 holds the mini set's 5 images: two-stage is exhaustive there, so no headline
+    assert not sets["gardens_point_mini"]["two_stage_measured"] and sets["mild"]["two_stage_measured"]
+    assert res["recall_headline_set"] in ("mild", "harsh")
+    assert res["two_stage_recall_drop"] == max(drops["mild"], drops["harsh"]) == drops[res["recall_headline_set"]]
+    assert res["two_stage_recall_lost_points"] == max(sets[k]["two_stage_lost_points"] for k in ("mild", "harsh"))
     table = bench.format_table(res)
+    assert "(shortlist >= size: two-stage is exhaustive)" in table.split("[gardens_point_mini] recall@1")[1].split("\n")[0]
     assert "shortlist 2: recall@1 two-stage" in table and "[harsh] two-stage recall@1 drop" in table
-    assert "tone change 1.5, noise 0.05" in table
+    assert "tone change 1.5, noise 0.05" in table and "{" not in table     # every field formatted
+    assert "two-stage recall@1: largest net drop" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert "exhaustive landmark scoring, 10 images, float16" in table
+    assert res["scoring_float16_vs_float32_copy_max_abs_diff"] < 1e-5   # the same numbers, widened or not
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
 
 
@@ -195,15 +202,83 @@ def test_recall_sets_without_training_photos_skip_with_a_reason(grid_recognizer,
     assert any("skipped" in m for m in logged)
 
 
-def test_recall_sets_share_one_distractor_pool(grid_recognizer, train_dir):
-    """Both sets hold the same distinct photos: the same number of images beyond their own."""
+def test_recall_sets_skip_reasons_name_the_parameter(grid_recognizer, train_dir):
     night = [description(s) for s in range(2)]
-    p = bench.BenchParams(shortlist=2, recall_shortlist_sweep=(), heldout_places=2, recall_distractors=3,
+    logged = []
+    p = bench.BenchParams(shortlist=2, recall_shortlist_sweep=(), heldout_places=0, recall_distractors=2)
+    assert set(bench.recall_sets(grid_recognizer, night, night, p, train_dir, logged.append)) == {"gardens_point_mini"}
+    assert any("skipped: heldout_places = 0" in m for m in logged)
+    p = bench.BenchParams(shortlist=2, recall_shortlist_sweep=(), heldout_places=2, recall_distractors=0,
                           synthetic_sets=(("s", 1.0, 0.02),))
     sets = bench.recall_sets(grid_recognizer, night, night, p, train_dir)
+    assert sets["gardens_point_mini"]["recall_db_size"] == 2 and sets["s"]["recall_db_size"] == 2
+    for names in ((("a", 1.0, 0.0), ("a", 2.0, 0.0)), (("gardens_point_mini", 1.0, 0.0),)):
+        with pytest.raises(ValueError, match="names must be unique"):
+            bench.recall_sets(grid_recognizer, night, night, bench.BenchParams(synthetic_sets=names), train_dir)
+
+
+class CountingRecognizer:
+    """Wraps a recogniser: counts describe calls and remembers each described image's shape."""
+
+    def __init__(self, inner):
+        self.inner, self.shapes = inner, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def describe(self, image):
+        self.shapes.append(image.shape)
+        return self.inner.describe(image)
+
+
+def test_recall_sets_share_one_distractor_pool(grid_recognizer, train_dir, monkeypatch):
+    """Every synthetic set gets the very same distractor descriptions; the mini set the same
+    photos, in colour at its night images' resolution; each photo described once per resolution."""
+    night = [description(s, size=(640, 360)) for s in range(2)]
+    p = bench.BenchParams(shortlist=2, recall_shortlist_sweep=(), heldout_places=2, recall_distractors=3,
+                          synthetic_sets=(("s", 1.0, 0.02), ("t", 1.6, 0.05)))
+    seen = {}
+    real = bench.bench_two_stage_recall
+
+    def spy(recognizer, database, queries, distractors, shortlist, sweep=()):
+        seen[len(seen)] = distractors
+        return real(recognizer, database, queries, distractors, shortlist, sweep)
+
+    monkeypatch.setattr(bench, "bench_two_stage_recall", spy)
+    rec = CountingRecognizer(grid_recognizer)
+    sets = bench.recall_sets(rec, night, night, p, train_dir)
+    mini, s, t = seen[0], seen[1], seen[2]
+    assert s is t and len(s) == len(mini) == 3
+    assert all(max(d.image_size) == 640 for d in mini) and all(max(d.image_size) <= 320 for d in s)
+    # 3 photos at 640 px (colour), then 3 + 2 originals gray at <= 320 px, then 2 queries per set
+    assert len(rec.shapes) == 3 + 3 + 2 + 2 * 2
+    assert all(len(shape) == 3 for shape in rec.shapes[:3]) and all(len(shape) == 2 for shape in rec.shapes[3:])
     assert sets["gardens_point_mini"]["recall_db_size"] == 2 + 3 and sets["s"]["recall_db_size"] == 2 + 3
     # the mini queries are their own database images: found first either way
     assert sets["gardens_point_mini"]["recall_at_1_exhaustive"] == 1.0
+    assert sets["gardens_point_mini"]["exhaustive_hits"] == 2
+
+
+def test_load_resized_scales_the_longer_side_and_skips_bad_files(tmp_path):
+    cv2.imwrite(str(tmp_path / "wide.png"), np.zeros((100, 200, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "tall.png"), np.zeros((300, 150, 3), np.uint8))
+    (tmp_path / "bad.jpg").write_bytes(b"not an image")
+    out = bench.load_resized([tmp_path / "wide.png", tmp_path / "bad.jpg", tmp_path / "tall.png"], 640)
+    assert [x.shape for x in out] == [(320, 640, 3), (640, 320, 3)]
+
+
+def test_quick_recall_sets_are_larger_than_the_shortlist():
+    """Else --quick would report two-stage recall that is exhaustive by construction."""
+    p = bench.BenchParams.quick()
+    assert p.recall_distractors + min(p.n_pairs, p.heldout_places) > p.shortlist
+    assert all(k < p.recall_distractors for k in p.recall_shortlist_sweep)
+
+
+def test_scoring_stages_only_up_to_the_exhaustive_size(grid_recognizer):
+    bases = [description(s) for s in range(4)]
+    p = bench.BenchParams(db_sizes=(5, 20), exhaustive_max=3, shortlist=4, query_warmup=0, query_repeats=1)
+    q, _ = bench.bench_queries(grid_recognizer, bases, bases[:2], p)
+    assert "scoring_ms_float16" not in q and q["query_ms_exhaustive"] == {}
 
 
 def test_fresh_process_malloc_comparison_runs():
