@@ -21,7 +21,8 @@ alike and the ratios stay meaningful:
    homography-warped, tone-changed, noisy copy) at its own strength and at a strength beyond
    CALC's training augmentations, with 0.5-point steps; ``two_stage_recall_drop`` is the
    largest net drop, ``two_stage_recall_lost_points`` the most any set lost before its gains,
-   both over the sets where the shortlist is shorter than the database;
+   both over the sets that can show a loss (a shortlist shorter than the database, and queries
+   that exhaustive matching gets right);
 5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
    ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
@@ -517,8 +518,9 @@ def bench_two_stage_recall(recognizer: PlaceRecognizer, database: Sequence[Image
             # paired: queries exhaustive gets right and two-stage wrong, and the other way round
             "two_stage_lost": int((exh & ~two).sum()), "two_stage_gained": int((two & ~exh).sum()),
             "two_stage_lost_points": float((exh & ~two).mean() * 100),
-            # only queries exhaustive gets right can be lost; a shortlist >= the database is exhaustive
-            "exhaustive_hits": int(exh.sum()), "two_stage_measured": 0 < shortlist < len(db),
+            # what two-stage can lose is only what exhaustive gets right, and a shortlist as long as
+            # the database is exhaustive: a set measures the loss only with hits and a real shortlist
+            "exhaustive_hits": int(exh.sum()), "two_stage_measured": bool(0 < shortlist < len(db) and exh.any()),
             "recall_n_queries": len(queries), "recall_at_1_holistic": recall_at_k(hol, gt, 1),
             # int8 storage: its exhaustive recall, and how far its scores move from float16 storage
             "recall_at_1_exhaustive_int8": r_exh8, "int8_recall_at_1_drop": (r_exh - r_exh8) * 100,
@@ -717,7 +719,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     log("two-stage recall ...")
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)
     # the headline is the worst set (none is the real traversal the target is about), among
-    # those where the shortlist is shorter than the database (else two-stage is exhaustive)
+    # those that can show a loss (a real shortlist, and queries exhaustive gets right)
     res["two_stage_recall_drop_by_set"] = drops = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
     measured = [k for k, v in sets.items() if v["two_stage_measured"]] or list(sets)
     res["recall_headline_set"] = max(measured, key=drops.get)
@@ -794,7 +796,8 @@ def format_table(r: dict) -> str:
         row(f"[{name}] recall@1 exhaustive / two-stage ({rs['shortlist']})",
             f"{rs['recall_at_1_exhaustive'] * 100:.1f}% / {rs['recall_at_1_two_stage'] * 100:.1f}%",
             f"{what}; exhaustive finds {rs['exhaustive_hits']} of {rs['recall_n_queries']}"
-            + ("" if rs["two_stage_measured"] else " (shortlist >= size: two-stage is exhaustive)")
+            + ("" if rs["two_stage_measured"] else " (shortlist >= size: two-stage is exhaustive)"
+               if rs["exhaustive_hits"] else " (nothing that two-stage could lose)")
             + f"; holistic alone {rs['recall_at_1_holistic'] * 100:.1f}%; true match in the holistic top "
             f"{rs['shortlist']}: {rs['shortlist_hit_rate'] * 100:.1f}%")
         row(f"[{name}] two-stage recall@1 drop", f"{rs['two_stage_recall_drop']:.1f} points",
@@ -814,7 +817,7 @@ def format_table(r: dict) -> str:
     if r.get("recall_sets"):
         row("two-stage recall@1: largest net drop", f"{r['two_stage_recall_drop']:.1f} points",
             f"[{r['recall_headline_set']}]; the most any set lost before its gains: "
-            f"{r['two_stage_recall_lost_points']:.1f} points (sets whose shortlist is shorter than the database)")
+            f"{r['two_stage_recall_lost_points']:.1f} points (over the sets that can show a loss)")
     parts = r["bytes_per_image_by_array"]
     row("storage per image", f"{r['bytes_per_image'] / 1024:.1f} KiB",
         f"landmarks {parts['landmarks'] / 1024:.1f} KiB (fp16, P={r['bytes_db_padding']}), "

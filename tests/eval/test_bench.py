@@ -113,6 +113,12 @@ def test_queries_recall_storage_and_float16_tiny(grid_recognizer):
     # a shortlist of 1 holds exactly the holistic best, so two-stage recall@1 is holistic recall@1
     r1 = bench.bench_two_stage_recall(grid_recognizer, truth, queries, (others.next() for _ in range(10)), 1)
     assert r1["recall_at_1_two_stage"] == r1["recall_at_1_holistic"] == r1["shortlist_hit_rate"]
+    assert r["two_stage_measured"] and r["exhaustive_hits"] == 2
+    # true matches unrelated to their queries, outranked by near copies of the queries: exhaustive
+    # finds none, so there is nothing two-stage could lose and the set cannot measure a loss
+    unrelated = [description(s + 200) for s in range(2)]
+    r0 = bench.bench_two_stage_recall(grid_recognizer, unrelated, queries, [near.next() for _ in range(4)], 4)
+    assert r0["exhaustive_hits"] == 0 and not r0["two_stage_measured"]
 
     f = bench.bench_float16(grid_recognizer, truth, queries)
     assert 0 <= f["fp16_max_abs_score_diff"] < 0.1 and f["fp16_n_pairs"] == 2
@@ -157,13 +163,18 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
         assert held["two_stage_lost_points"] == pytest.approx(held["two_stage_lost"] / 3 * 100)
     drops = res["two_stage_recall_drop_by_set"]
     assert drops.keys() == sets.keys() and drops["harsh"] == sets["harsh"]["two_stage_recall_drop"]
-    # shortlist 5 holds the mini set's 5 images: two-stage is exhaustive there, so no headline
-    assert not sets["gardens_point_mini"]["two_stage_measured"] and sets["mild"]["two_stage_measured"]
-    assert res["recall_headline_set"] in ("mild", "harsh")
-    assert res["two_stage_recall_drop"] == max(drops["mild"], drops["harsh"]) == drops[res["recall_headline_set"]]
-    assert res["two_stage_recall_lost_points"] == max(sets[k]["two_stage_lost_points"] for k in ("mild", "harsh"))
+    # a set can show a loss only with a real shortlist (5 < its size) and exhaustive hits
+    for v in sets.values():
+        assert v["two_stage_measured"] == (v["exhaustive_hits"] > 0 and v["recall_db_size"] > 5)
+    assert not sets["gardens_point_mini"]["two_stage_measured"]          # 5 images, shortlist 5
+    measured = [k for k, v in sets.items() if v["two_stage_measured"]] or list(sets)
+    assert res["recall_headline_set"] in measured
+    assert res["two_stage_recall_drop"] == max(drops[k] for k in measured) == drops[res["recall_headline_set"]]
+    assert res["two_stage_recall_lost_points"] == max(sets[k]["two_stage_lost_points"] for k in measured)
     table = bench.format_table(res)
-    assert "(shortlist >= size: two-stage is exhaustive)" in table.split("[gardens_point_mini] recall@1")[1].split("\n")[0]
+    mini_row = table.split("[gardens_point_mini] recall@1")[1].split("\n")[0]
+    assert ("(shortlist >= size: two-stage is exhaustive)" if sets["gardens_point_mini"]["exhaustive_hits"]
+            else "(nothing that two-stage could lose)") in mini_row
     assert "shortlist 2: recall@1 two-stage" in table and "[harsh] two-stage recall@1 drop" in table
     assert "tone change 1.5, noise 0.05" in table and "{" not in table     # every field formatted
     assert "two-stage recall@1: largest net drop" in table
