@@ -22,7 +22,7 @@ alike and the ratios stay meaningful:
    CALC's training augmentations, with 0.5-point steps; ``two_stage_recall_drop`` is the
    largest net drop, ``two_stage_recall_lost_points`` the most any set lost before its gains,
    both over the sets that can show a loss (a shortlist shorter than the database, and queries
-   that exhaustive matching gets right);
+   that exhaustive matching gets right), and None (``two_stage_recall_measured`` false) if none can;
 5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
    ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
@@ -609,6 +609,20 @@ def recall_sets(recognizer: PlaceRecognizer, night: Sequence[ImageDescription], 
     return out
 
 
+def recall_headline(sets: dict) -> dict:
+    """The two-stage recall headline over the sets that can show a loss (a real shortlist, and
+    queries exhaustive matching gets right): the worst set's net drop (none of the sets is the
+    real traversal the target is about) and the most any of them lost before its gains (a net
+    drop can hide losses behind gains). None, and ``two_stage_recall_measured`` False, when no
+    set can show a loss: a 0.0 there would read as a pass."""
+    drops = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
+    measured = [k for k, v in sets.items() if v["two_stage_measured"]]
+    worst = max(measured, key=drops.get) if measured else None
+    return {"two_stage_recall_drop_by_set": drops, "two_stage_recall_measured": bool(measured),
+            "recall_headline_set": worst, "two_stage_recall_drop": drops[worst] if measured else None,
+            "two_stage_recall_lost_points": max(sets[k]["two_stage_lost_points"] for k in measured) if measured else None}
+
+
 # ----------------------------------------------------------------------------------------------
 # 5. memory and the cost of float16 storage
 
@@ -718,14 +732,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
 
     log("two-stage recall ...")
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)
-    # the headline is the worst set (none is the real traversal the target is about), among
-    # those that can show a loss (a real shortlist, and queries exhaustive gets right)
-    res["two_stage_recall_drop_by_set"] = drops = {k: v["two_stage_recall_drop"] for k, v in sets.items()}
-    measured = [k for k, v in sets.items() if v["two_stage_measured"]] or list(sets)
-    res["recall_headline_set"] = max(measured, key=drops.get)
-    res["two_stage_recall_drop"] = drops[res["recall_headline_set"]]
-    # the net drop can hide losses behind gains: the most any set lost, in points
-    res["two_stage_recall_lost_points"] = max(sets[k]["two_stage_lost_points"] for k in measured)
+    res.update(recall_headline(sets))
     res.update(bench_float16(recognizer, night, day))
     log("done")
     res["peak_rss_mb"] = peak_rss_mb()
@@ -796,7 +803,7 @@ def format_table(r: dict) -> str:
         row(f"[{name}] recall@1 exhaustive / two-stage ({rs['shortlist']})",
             f"{rs['recall_at_1_exhaustive'] * 100:.1f}% / {rs['recall_at_1_two_stage'] * 100:.1f}%",
             f"{what}; exhaustive finds {rs['exhaustive_hits']} of {rs['recall_n_queries']}"
-            + ("" if rs["two_stage_measured"] else " (shortlist >= size: two-stage is exhaustive)"
+            + ("" if rs["two_stage_measured"] else " (two-stage is exhaustive: shortlist 0 or >= size)"
                if rs["exhaustive_hits"] else " (nothing that two-stage could lose)")
             + f"; holistic alone {rs['recall_at_1_holistic'] * 100:.1f}%; true match in the holistic top "
             f"{rs['shortlist']}: {rs['shortlist_hit_rate'] * 100:.1f}%")
@@ -814,10 +821,13 @@ def format_table(r: dict) -> str:
             f"{rs['recall_at_1_exhaustive_int8'] * 100:.1f}%; top-1 agrees for {rs['int8_top1_agreement'] * 100:.1f}% "
             f"of queries; |score diff| median {rs['int8_median_abs_score_diff']:.1e}, max "
             f"{rs['int8_max_abs_score_diff']:.1e}, {rs['int8_scores_changed_fraction'] * 100:.1f}% moved > 1e-3")
-    if r.get("recall_sets"):
+    if r.get("two_stage_recall_measured"):
         row("two-stage recall@1: largest net drop", f"{r['two_stage_recall_drop']:.1f} points",
             f"[{r['recall_headline_set']}]; the most any set lost before its gains: "
             f"{r['two_stage_recall_lost_points']:.1f} points (over the sets that can show a loss)")
+    elif "two_stage_recall_measured" in r:
+        row("two-stage recall@1: largest net drop", "not measured",
+            "no set can show a loss (each needs a shortlist shorter than its database and exhaustive hits)")
     parts = r["bytes_per_image_by_array"]
     row("storage per image", f"{r['bytes_per_image'] / 1024:.1f} KiB",
         f"landmarks {parts['landmarks'] / 1024:.1f} KiB (fp16, P={r['bytes_db_padding']}), "

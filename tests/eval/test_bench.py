@@ -167,21 +167,43 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     for v in sets.values():
         assert v["two_stage_measured"] == (v["exhaustive_hits"] > 0 and v["recall_db_size"] > 5)
     assert not sets["gardens_point_mini"]["two_stage_measured"]          # 5 images, shortlist 5
-    measured = [k for k, v in sets.items() if v["two_stage_measured"]] or list(sets)
-    assert res["recall_headline_set"] in measured
-    assert res["two_stage_recall_drop"] == max(drops[k] for k in measured) == drops[res["recall_headline_set"]]
-    assert res["two_stage_recall_lost_points"] == max(sets[k]["two_stage_lost_points"] for k in measured)
+    assert res["two_stage_recall_measured"] == any(v["two_stage_measured"] for v in sets.values())
+    if res["two_stage_recall_measured"]:
+        assert sets[res["recall_headline_set"]]["two_stage_measured"]
     table = bench.format_table(res)
     mini_row = table.split("[gardens_point_mini] recall@1")[1].split("\n")[0]
-    assert ("(shortlist >= size: two-stage is exhaustive)" if sets["gardens_point_mini"]["exhaustive_hits"]
+    assert ("(two-stage is exhaustive: shortlist 0 or >= size)" if sets["gardens_point_mini"]["exhaustive_hits"]
             else "(nothing that two-stage could lose)") in mini_row
     assert "shortlist 2: recall@1 two-stage" in table and "[harsh] two-stage recall@1 drop" in table
     assert "tone change 1.5, noise 0.05" in table and "{" not in table     # every field formatted
     assert "two-stage recall@1: largest net drop" in table
+    unmeasured = dict(res, **bench.recall_headline({"gardens_point_mini": sets["gardens_point_mini"]}))
+    # the mini set alone cannot show a loss here: the headline row says so instead of a 0.0
+    assert "not measured" in bench.format_table(unmeasured).split("largest net drop")[1].split("\n")[0]
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert "exhaustive landmark scoring, 10 images, float16" in table
     assert res["scoring_float16_vs_float32_copy_max_abs_diff"] < 1e-5   # the same numbers, widened or not
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
+
+
+def recall_set(drop: float, lost: float, measured: bool) -> dict:
+    return {"two_stage_recall_drop": drop, "two_stage_lost_points": lost, "two_stage_measured": measured}
+
+
+def test_recall_headline_is_the_worst_set_that_can_show_a_loss():
+    sets = {"a": recall_set(-5.5, 1.0, True), "b": recall_set(-6.0, 1.5, True), "c": recall_set(9.0, 9.0, False)}
+    h = bench.recall_headline(sets)
+    # c cannot show a loss (its figures are not a measurement), so it is neither worst nor most lost
+    assert h["recall_headline_set"] == "a" and h["two_stage_recall_drop"] == -5.5
+    assert h["two_stage_recall_lost_points"] == 1.5 and h["two_stage_recall_measured"]
+    assert h["two_stage_recall_drop_by_set"] == {"a": -5.5, "b": -6.0, "c": 9.0}
+
+
+def test_recall_headline_without_a_measurable_set_is_none_not_zero():
+    h = bench.recall_headline({"mini": recall_set(0.0, 0.0, False)})
+    assert not h["two_stage_recall_measured"]
+    assert h["two_stage_recall_drop"] is None and h["two_stage_recall_lost_points"] is None
+    assert h["recall_headline_set"] is None
 
 
 def test_heldout_places_are_the_held_back_split_and_distractors_are_not(train_dir):
