@@ -63,7 +63,7 @@ from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, Recogniz
 from landmarks.config import ProposalConfig
 from landmarks.crops import crop_landmarks
 from landmarks.images import InvalidImageError, load_image
-from landmarks.score import landmark_scores
+from landmarks.score import BlockSimilarity, landmark_scores
 
 SHARED = REPO_ROOT.parent / "shared"
 DEFAULT_BING_DIR = SHARED / "models" / "bing"
@@ -449,9 +449,6 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
     snap = db._snapshot()
     cfg = db.recognizer.config.matching
     lm32 = snap.landmarks.astype(np.float32)
-    rows = chunk * lm32.shape[1]
-    flat = torch.from_numpy(lm32.reshape(-1, lm32.shape[-1]))
-    out = torch.empty((max(q.n_landmarks for q in queries), rows), dtype=torch.float32)
 
     def cycled(fn: Callable[[ImageDescription], object]) -> Callable[[], object]:
         it = itertools.cycle(queries)
@@ -461,11 +458,11 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
         return cycled(lambda q: landmark_scores(q.landmarks, q.box_sizes, lm, snap.sizes, snap.counts, cfg, chunk)[0])
 
     def product(query: ImageDescription) -> None:
-        q = torch.from_numpy(np.ascontiguousarray(query.landmarks, np.float32))
+        # the blocks landmark_scores computes from the float32 copy, without its reductions
+        similarity = BlockSimilarity(query.landmarks, lm32, chunk)
         with torch.inference_mode():
-            for start in range(0, len(flat), rows):
-                block = flat[start:start + rows]
-                torch.matmul(q, block.T, out=out[:len(q), :len(block)])
+            for start in range(0, similarity.B, chunk):
+                similarity(start, min(start + chunk, similarity.B))
 
     (ms16, s16), (ms32, s32), (ms_prod, _) = _interleaved_median_ms(
         [scores(snap.landmarks), scores(lm32), cycled(product)], warmup, repeats)

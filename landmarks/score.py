@@ -129,7 +129,7 @@ def first_index_of_max(x: torch.Tensor, x_max: torch.Tensor, dim: int, scratch: 
     return (size - first).to(torch.int64)
 
 
-class _BlockSimilarity:
+class BlockSimilarity:
     """Cosines of the query landmarks with database images [start, stop), as (n, b, P) float32.
 
     float32 storage: one matmul. float16: the block widened into a reused float32 buffer, then
@@ -198,7 +198,7 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
     if n and not np.isfinite(query_desc).all():
         raise ValueError("query landmark descriptors contain NaN or infinity")
     with torch.inference_mode():
-        similarity = _BlockSimilarity(query_desc, db_desc, chunk)
+        similarity = BlockSimilarity(query_desc, db_desc, chunk)
         B, P = similarity.B, similarity.P
         if B == 0 or n == 0 or P == 0:
             return np.zeros(B), np.zeros(B, np.int64)
