@@ -99,6 +99,7 @@ class BenchParams:
     # trained at strength 0.7 and noise 0.02, so the second set's changes go beyond its training
     synthetic_sets: tuple[tuple[str, float, float], ...] = (("heldout_synthetic", 1.0, 0.02),
                                                              ("heldout_strong", 1.6, 0.05))
+    reference_rounds: int = 9                       # rounds interleaving the port with the absolute targets
     seed: int = 0
 
     @classmethod
@@ -112,7 +113,7 @@ class BenchParams:
         return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
                    query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=100,
-                   recall_shortlist_sweep=(25,), heldout_places=20)
+                   recall_shortlist_sweep=(25,), heldout_places=20, reference_rounds=3)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -471,6 +472,55 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
 
 
 # ----------------------------------------------------------------------------------------------
+# the absolute targets at the speed they assume
+
+# The issue's absolute targets (1,000 crops/s, describe <= 100 ms, 1k query <= 30 ms) assume a
+# machine on which the plain fp32 port encodes about this many crops/s; this shared machine's
+# speed drifts by 2x between phases of one run.
+REFERENCE_PORT_CROPS_PER_S = 200.0
+
+
+def bench_at_reference_speed(port: Callable[[], object], port_crops: int, timed: dict[str, Callable[[], object]],
+                             warmup: int, repeats: int) -> dict:
+    """Each function of ``timed`` and the plain fp32 port encoding ``port_crops`` crops, called
+    in turn round after round (the port first), so that each figure has the port's speed of the
+    same minutes beside it. ``ms_at_reference`` rescales each median to a machine on which the
+    port does REFERENCE_PORT_CROPS_PER_S, i.e. ms * (port crops/s here) / REFERENCE: the same
+    ratio to the port, the issue's own yardstick. It assumes the timed code speeds up and slows
+    down with the port, which is a convolution; the raw ms are kept beside it."""
+    names = list(timed)
+    results = _interleaved_median_ms([port, *(timed[k] for k in names)], warmup, repeats)
+    port_ms = results[0][0]
+    port_cps = port_crops / port_ms * 1000
+    ms = {k: results[i + 1][0] for i, k in enumerate(names)}
+    return {"reference_port_crops_per_s": port_cps, "reference_port_crops": port_crops, "reference_rounds": repeats,
+            "reference_ms": ms,
+            "ms_at_reference": {k: v * port_cps / REFERENCE_PORT_CROPS_PER_S for k, v in ms.items()}}
+
+
+def reference_speed_section(recognizer: PlaceRecognizer, image: np.ndarray, port_batch: np.ndarray,
+                            bases: Sequence[ImageDescription], queries: Sequence[ImageDescription],
+                            p: BenchParams) -> dict:
+    """bench_at_reference_speed for describe(``image``) and the exhaustive query against 1,000
+    images (the same perturbed copies as bench_queries builds, float16 and int8 storage), beside
+    the plain port encoding ``port_batch`` (one image's crops). Empty when 1,000 is not among
+    the exhaustive sizes or ``p.reference_rounds`` is 0."""
+    n = 1_000
+    if not p.reference_rounds or n not in p.db_sizes or n > p.exhaustive_max:
+        return {}
+    plain = plain_fp32_twin(recognizer.encoder)
+    db, db8 = PlaceDatabase(recognizer, storage="float16"), PlaceDatabase(recognizer, storage="int8")
+    PerturbedStream(bases, np.random.default_rng(p.seed + 1), p.descriptor_noise, p.box_jitter).fill([db, db8], n)
+    cycle16, cycle8 = itertools.cycle(queries), itertools.cycle(queries)
+    timed = {"describe": lambda: recognizer.describe(image),
+             "query_1k_exhaustive_float16": lambda: db.query(next(cycle16), k=5),
+             "query_1k_exhaustive_int8": lambda: db8.query(next(cycle8), k=5)}
+    with shortlist_of(db, 0), shortlist_of(db8, 0):
+        return bench_at_reference_speed(lambda: plain_encode(plain, port_batch), len(port_batch), timed,
+                                        p.query_warmup, p.reference_rounds)
+
+
+# ----------------------------------------------------------------------------------------------
 # 4. recall lost by the two-stage query
 
 
@@ -727,6 +777,11 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     res.update(storage_bytes_per_image(big_db))
     del big_db
 
+    if p.reference_rounds:
+        log("describe and the 1k query beside the plain port ...")
+        port_batch = next((b for b in batches if len(b) == 51), batches[0])
+        res.update(reference_speed_section(recognizer, img640, port_batch, night + day + train, day, p))
+
     log("two-stage recall ...")
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)
     res.update(recall_headline(sets))
@@ -790,6 +845,20 @@ def format_table(r: dict) -> str:
             f"{r['scoring_ms_float32_copy']:.1f} ms (max |score diff| "
             f"{r['scoring_float16_vs_float32_copy_max_abs_diff']:.1e}); the float32 similarity product alone "
             f"{r['scoring_ms_product_only']:.1f} ms")
+    if "ms_at_reference" in r:
+        cps, rounds = r["reference_port_crops_per_s"], r["reference_rounds"]
+        ref = f"a machine where the plain fp32 port does {REFERENCE_PORT_CROPS_PER_S:.0f} crops/s"
+        head = r["encoder_by_batch"][r["encoder_batch"]]
+        row(f"at the targets' speed: encoder, batch {r['encoder_batch']}",
+            f"{head['speedup_vs_fp32'] * REFERENCE_PORT_CROPS_PER_S:.0f} crops/s",
+            f"its x{head['speedup_vs_fp32']:.2f} to the port, on {ref}; target >= 1,000")
+        targets = {"describe": ("describe 640x480", 100), "query_1k_exhaustive_float16": ("query, 1k exhaustive, float16", 30),
+                   "query_1k_exhaustive_int8": ("query, 1k exhaustive, int8", 30)}
+        for k, v in r["ms_at_reference"].items():
+            what, target = targets.get(k, (k, None))
+            row(f"at the targets' speed: {what}", f"{v:.1f} ms",
+                f"{r['reference_ms'][k]:.1f} ms here beside the port at {cps:.0f} crops/s ({rounds} rounds "
+                f"in turn), rescaled to {ref}" + (f"; target <= {target} ms" if target else ""))
     largest = max(r["query_ms_two_stage"])
     for name, rs in r["recall_sets"].items():
         what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night"

@@ -205,6 +205,9 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
         padded = (counts < P).numpy()
+        # padding slots must never be anyone's match: -inf added there (a broadcast add costs a
+        # tenth of masked_fill here); first_index_of_max takes an all -inf column as a tie
+        padding = torch.zeros((B, P), dtype=torch.float32).masked_fill_(~valid, -torch.inf)
         best_sim = torch.empty((n, B), dtype=torch.float32)
         best_j = torch.empty((n, B), dtype=torch.int64)
         best_i = torch.empty((B, P), dtype=torch.int64)
@@ -212,8 +215,8 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         for start in range(0, B, chunk):
             stop = min(start + chunk, B)
             sim = similarity(start, stop)                                          # (n, b, P)
-            if padded[start:stop].any():       # padding rows must never be anyone's match
-                sim.masked_fill_(~valid[None, start:stop], -torch.inf)
+            if padded[start:stop].any():
+                sim.add_(padding[start:stop])
             # along the contiguous axis torch's max (first index on ties) is the fast one
             best_sim[:, start:stop], best_j[:, start:stop] = sim.max(dim=2)
             if cfg.cross_check:

@@ -184,6 +184,18 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert "exhaustive landmark scoring, 10 images, float16" in table
     assert res["scoring_float16_vs_float32_copy_max_abs_diff"] < 1e-5   # the same numbers, widened or not
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
+    # db_sizes (10, 30) hold no 1k database: no rows at the targets' speed; with them, one per target
+    assert "reference_ms" not in res and "at the targets' speed" not in table
+    ref = dict(res, reference_port_crops_per_s=400.0, reference_rounds=2, reference_port_crops=51,
+               reference_ms={"describe": 60.0, "query_1k_exhaustive_int8": 14.0},
+               ms_at_reference={"describe": 120.0, "query_1k_exhaustive_int8": 28.0})
+    lines = [x for x in bench.format_table(ref).splitlines() if x.startswith("at the targets' speed")]
+    assert len(lines) == 3
+    speedup = res["encoder_by_batch"][8]["speedup_vs_fp32"]
+    assert f"{speedup * 200:.0f} crops/s" in lines[0] and "target >= 1,000" in lines[0]
+    assert "describe 640x480" in lines[1] and "120.0 ms" in lines[1] and "60.0 ms here" in lines[1]
+    assert "target <= 100 ms" in lines[1] and "400 crops/s" in lines[1]
+    assert "int8" in lines[2] and "28.0 ms" in lines[2] and "target <= 30 ms" in lines[2]
 
 
 def recall_set(drop: float, lost: float, measured: bool) -> dict:
@@ -319,3 +331,56 @@ def test_fresh_process_malloc_comparison_runs():
     assert r["fresh_process_encode_ms_retained"] > 0 and r["fresh_process_encode_ms_default"] > 0
     assert r["fresh_process_retain_speedup"] == pytest.approx(
         r["fresh_process_encode_ms_default"] / r["fresh_process_encode_ms_retained"])
+
+
+def test_reference_speed_rescales_by_the_ports_speed_beside_it(monkeypatch):
+    """ms at the targets' speed = ms here x (port crops/s here) / 200, with the port timed first
+    in every round; hand-picked medians stand in for the clock."""
+    calls = []
+
+    def fake_interleaved(fns, warmup, repeats):
+        calls.append((len(fns), warmup, repeats))
+        assert fns[0]() == "port"                      # the port is the first of each round
+        return [(40.0, None), (80.0, None), (12.0, None)]
+
+    monkeypatch.setattr(bench, "_interleaved_median_ms", fake_interleaved)
+    out = bench.bench_at_reference_speed(lambda: "port", 20, {"describe": lambda: 1, "query": lambda: 2}, 1, 7)
+    assert calls == [(3, 1, 7)]
+    assert out["reference_port_crops_per_s"] == pytest.approx(500.0)          # 20 crops in 40 ms
+    assert out["reference_ms"] == {"describe": 80.0, "query": 12.0}
+    # the port runs 2.5x the reference's 200 crops/s here, so the reference machine is 2.5x slower
+    assert out["ms_at_reference"] == pytest.approx({"describe": 200.0, "query": 30.0})
+    assert out["reference_rounds"] == 7 and out["reference_port_crops"] == 20
+
+
+def test_reference_speed_section_times_exhaustive_1k_queries(grid_recognizer, monkeypatch):
+    base = [description(s) for s in range(3)]
+    port_batch = np.random.default_rng(0).integers(0, 256, (4, 120, 160), dtype=np.uint8)
+    image = np.random.default_rng(1).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    p = bench.BenchParams(db_sizes=(100, 1_000), exhaustive_max=1_000, query_warmup=0, reference_rounds=2)
+    seen = []
+    real_query = PlaceDatabase.query
+
+    def spy(self, desc, k=5):
+        seen.append((len(self), self.storage, self.recognizer.config.matching.shortlist))
+        return real_query(self, desc, k=k)
+
+    monkeypatch.setattr(PlaceDatabase, "query", spy)
+    cfg = grid_recognizer.config.matching
+    old = cfg.shortlist
+    cfg.shortlist = 100
+    try:
+        out = bench.reference_speed_section(grid_recognizer, image, port_batch, base, base[:2], p)
+        assert cfg.shortlist == 100                                    # restored afterwards
+    finally:
+        cfg.shortlist = old
+    assert set(out["reference_ms"]) == {"describe", "query_1k_exhaustive_float16", "query_1k_exhaustive_int8"}
+    assert out["reference_port_crops"] == 4 and out["reference_rounds"] == 2
+    # every query ran against 1,000 images with no shortlist, float16 and int8 alike
+    assert sorted(set(seen)) == [(1_000, "float16", 0), (1_000, "int8", 0)] and len(seen) == 4
+    scale = out["reference_port_crops_per_s"] / bench.REFERENCE_PORT_CROPS_PER_S
+    assert out["ms_at_reference"] == pytest.approx({k: v * scale for k, v in out["reference_ms"].items()})
+    # without 1k among the exhaustive sizes, or with no rounds, nothing is timed
+    for q in (bench.BenchParams(db_sizes=(100, 1_000), exhaustive_max=100),
+              bench.BenchParams(db_sizes=(100,), exhaustive_max=1_000), bench.BenchParams(reference_rounds=0)):
+        assert bench.reference_speed_section(grid_recognizer, image, port_batch, base, base[:2], q) == {}
