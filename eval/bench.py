@@ -26,7 +26,10 @@ alike and the ratios stay meaningful:
 5. bytes stored per image, peak RSS, and what float16 storage costs in score and recall@1;
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
    ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
-   every recall set.
+   every recall set;
+7. the absolute targets at the speed they assume: describe and the exhaustive 1k query (float16
+   and int8) called in turn with the plain port encoding one image's crops, each rescaled by the
+   port's speed in those rounds to a port at 200 crops/s (``ms_at_reference``).
 
 ``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine).
 """
@@ -472,7 +475,7 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
 
 
 # ----------------------------------------------------------------------------------------------
-# the absolute targets at the speed they assume
+# 7. the absolute targets at the speed they assume
 
 # The issue's absolute targets (1,000 crops/s, describe <= 100 ms, 1k query <= 30 ms) assume a
 # machine on which the plain fp32 port encodes about this many crops/s; this shared machine's
