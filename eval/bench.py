@@ -855,13 +855,14 @@ def format_table(r: dict) -> str:
         row(f"at the targets' speed: encoder, batch {r['encoder_batch']}",
             f"{head['speedup_vs_fp32'] * REFERENCE_PORT_CROPS_PER_S:.0f} crops/s",
             f"its x{head['speedup_vs_fp32']:.2f} to the port, on {ref}; target >= 1,000")
-        targets = {"describe": ("describe 640x480", 100), "query_1k_exhaustive_float16": ("query, 1k exhaustive, float16", 30),
+        w, h = r["describe_image_size"]
+        targets = {"describe": (f"describe {w}x{h}", 100), "query_1k_exhaustive_float16": ("query, 1k exhaustive, float16", 30),
                    "query_1k_exhaustive_int8": ("query, 1k exhaustive, int8", 30)}
         for k, v in r["ms_at_reference"].items():
             what, target = targets.get(k, (k, None))
             row(f"at the targets' speed: {what}", f"{v:.1f} ms",
-                f"{r['reference_ms'][k]:.1f} ms here beside the port at {cps:.0f} crops/s ({rounds} rounds "
-                f"in turn), rescaled to {ref}" + (f"; target <= {target} ms" if target else ""))
+                f"{r['reference_ms'][k]:.1f} ms here beside the port at {cps:.0f} crops/s on "
+                f"{r['reference_port_crops']} crops ({rounds} rounds in turn), rescaled to {ref}" + (f"; target <= {target} ms" if target else ""))
     largest = max(r["query_ms_two_stage"])
     for name, rs in r["recall_sets"].items():
         what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night"

@@ -205,8 +205,9 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
         padded = (counts < P).numpy()
-        # padding slots must never be anyone's match: -inf added there (a broadcast add costs a
-        # tenth of masked_fill here); first_index_of_max takes an all -inf column as a tie
+        # padding slots must never be anyone's match: -inf is added there (one broadcast add per
+        # block; padding must be finite, as the database's zero rows are), and first_index_of_max
+        # takes an all -inf column as a tie
         padding = torch.zeros((B, P), dtype=torch.float32).masked_fill_(~valid, -torch.inf)
         best_sim = torch.empty((n, B), dtype=torch.float32)
         best_j = torch.empty((n, B), dtype=torch.int64)

@@ -1,6 +1,7 @@
 """Smoke test of eval.bench: every piece at tiny sizes (no timing assertions)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -361,8 +362,11 @@ def test_reference_speed_section_times_exhaustive_1k_queries(grid_recognizer, mo
     seen = []
     real_query = PlaceDatabase.query
 
+    dbs = {}
+
     def spy(self, desc, k=5):
         seen.append((len(self), self.storage, self.recognizer.config.matching.shortlist))
+        dbs[self.storage] = self
         return real_query(self, desc, k=k)
 
     monkeypatch.setattr(PlaceDatabase, "query", spy)
@@ -378,6 +382,16 @@ def test_reference_speed_section_times_exhaustive_1k_queries(grid_recognizer, mo
     assert out["reference_port_crops"] == 4 and out["reference_rounds"] == 2
     # every query ran against 1,000 images with no shortlist, float16 and int8 alike
     assert sorted(set(seen)) == [(1_000, "float16", 0), (1_000, "int8", 0)] and len(seen) == 4
+    # the same 1,000 perturbed copies as bench_queries' 1k database
+    monkeypatch.setattr(PlaceDatabase, "query", real_query)
+    _, timed_db = bench.bench_queries(grid_recognizer, base, base[:2], dataclasses.replace(
+        p, query_repeats=1, shortlist_sweep=()))
+    for storage, db in dbs.items():
+        mine, theirs = db._snapshot(), timed_db._snapshot()
+        assert mine.keys == theirs.keys and len(mine.keys) == 1_000
+        assert np.array_equal(mine.sizes, theirs.sizes) and np.array_equal(mine.counts, theirs.counts)
+        if storage == "float16":
+            assert np.array_equal(mine.landmarks, theirs.landmarks)
     scale = out["reference_port_crops_per_s"] / bench.REFERENCE_PORT_CROPS_PER_S
     assert out["ms_at_reference"] == pytest.approx({k: v * scale for k, v in out["reference_ms"].items()})
     # without 1k among the exhaustive sizes, or with no rounds, nothing is timed
