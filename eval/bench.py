@@ -190,22 +190,11 @@ def shortlist_of(db: PlaceDatabase, value: int):
         cfg.shortlist = old
 
 
-def _median_ms(fn: Callable[[], object], warmup: int, repeats: int) -> tuple[float, object]:
-    """Median wall-clock ms of ``repeats`` calls after ``warmup`` calls, and the last result."""
-    for _ in range(warmup):
-        fn()
-    times, out = [], None
-    for _ in range(max(repeats, 1)):
-        t = time.perf_counter()
-        out = fn()
-        times.append((time.perf_counter() - t) * 1000)
-    return statistics.median(times), out
-
-
 def _interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, repeats: int
                            ) -> list[tuple[float, object]]:
-    """Like _median_ms for several functions called in turn, round after round, so a machine
-    that speeds up or slows down during the measurement affects them alike."""
+    """Per function: the median wall-clock ms of ``repeats`` calls after ``warmup`` calls, and
+    its last result. The functions are called in turn, round after round, so a machine that
+    speeds up or slows down during the measurement affects them alike."""
     for _ in range(warmup):
         for fn in fns:
             fn()
@@ -217,6 +206,17 @@ def _interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, rep
             outs[k] = fn()
             times[k].append((time.perf_counter() - t) * 1000)
     return [(statistics.median(t), o) for t, o in zip(times, outs)]
+
+
+def _median_ms(fn: Callable[[], object], warmup: int, repeats: int) -> tuple[float, object]:
+    """_interleaved_median_ms of one function."""
+    return _interleaved_median_ms([fn], warmup, repeats)[0]
+
+
+def cycled(items: Sequence, fn: Callable[[object], object]) -> Callable[[], object]:
+    """A no-argument call of ``fn`` on the next of ``items``, round and round (timed queries vary)."""
+    it = itertools.cycle(items)
+    return lambda: fn(next(it))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -401,22 +401,24 @@ class PerturbedStream:
 def time_queries(db: PlaceDatabase, queries: Sequence[ImageDescription], shortlist: int,
                  warmup: int, repeats: int) -> float:
     """Median ms of db.query(q, k=5) over ``repeats`` real queries (cycled), after a warm-up."""
-    it = iter(range(10 ** 9))
     with shortlist_of(db, shortlist):
-        ms, _ = _median_ms(lambda: db.query(queries[next(it) % len(queries)], k=5), warmup, repeats)
+        ms, _ = _median_ms(cycled(queries, lambda q: db.query(q, k=5)), warmup, repeats)
     return ms
 
 
 def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription],
-                  queries: Sequence[ImageDescription], p: BenchParams) -> tuple[dict, PlaceDatabase]:
+                  queries: Sequence[ImageDescription], p: BenchParams,
+                  at_1k: Callable[[PlaceDatabase, PlaceDatabase], dict] | None = None) -> tuple[dict, PlaceDatabase]:
     """One database grown to each size in turn (the largest built once); both query modes timed.
 
     An int8-storage twin holding the same images is timed beside it up to ``exhaustive_max``.
+    ``at_1k(db, db8)``, when given, runs on the two while they hold 1,000 images (if 1,000 is
+    an exhaustive size), and what it returns joins the results.
     """
     db = PlaceDatabase(recognizer, storage="float16")
     db8 = PlaceDatabase(recognizer, storage="int8")
     stream = PerturbedStream(bases, np.random.default_rng(p.seed + 1), p.descriptor_noise, p.box_jitter)
-    exhaustive, two_stage, exhaustive8, two_stage8, build_s, stages = {}, {}, {}, {}, 0.0, {}
+    exhaustive, two_stage, exhaustive8, two_stage8, build_s, stages, extra = {}, {}, {}, {}, 0.0, {}, {}
     # where the exhaustive query's time goes, at the largest exhaustive size up to 1k (the target's)
     stage_size = max((n for n in p.db_sizes if n <= min(1_000, p.exhaustive_max)), default=None)
     for n in sorted(p.db_sizes):
@@ -429,6 +431,8 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
             two_stage8[n] = time_queries(db8, queries, p.shortlist, p.query_warmup, p.query_repeats)
         if n == stage_size:
             stages = bench_scoring_stages(db, queries, p.query_warmup, p.query_repeats)
+        if n == 1_000 and n <= p.exhaustive_max and at_1k is not None:
+            extra = at_1k(db, db8)
         two_stage[n] = time_queries(db, queries, p.shortlist, p.query_warmup, p.query_repeats)
     # the shortlist size trades time for recall: other sizes timed on the largest database
     largest = max(p.db_sizes)
@@ -439,7 +443,7 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
     return {"query_ms": headline, "query_ms_exhaustive": exhaustive, "query_ms_two_stage": two_stage,
             "query_ms_exhaustive_int8": exhaustive8, "query_ms_two_stage_int8": two_stage8,
             "bytes_per_image_int8": bytes8["bytes_per_image"], "query_ms_largest_by_shortlist": sweep_ms,
-            "query_shortlist": p.shortlist, "query_db_build_s": build_s, **stages}, db
+            "query_shortlist": p.shortlist, "query_db_build_s": build_s, **stages, **extra}, db
 
 
 def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription], warmup: int, repeats: int,
@@ -454,12 +458,9 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
     cfg = db.recognizer.config.matching
     lm32 = snap.landmarks.astype(np.float32)
 
-    def cycled(fn: Callable[[ImageDescription], object]) -> Callable[[], object]:
-        it = itertools.cycle(queries)
-        return lambda: fn(next(it))
-
     def scores(lm: np.ndarray) -> Callable[[], object]:
-        return cycled(lambda q: landmark_scores(q.landmarks, q.box_sizes, lm, snap.sizes, snap.counts, cfg, chunk)[0])
+        return cycled(queries, lambda q: landmark_scores(q.landmarks, q.box_sizes, lm, snap.sizes, snap.counts, cfg,
+                                                         chunk)[0])
 
     def product(query: ImageDescription) -> None:
         # the blocks landmark_scores computes from the float32 copy, without its reductions
@@ -469,7 +470,7 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
                 similarity(start, min(start + chunk, similarity.B))
 
     (ms16, s16), (ms32, s32), (ms_prod, _) = _interleaved_median_ms(
-        [scores(snap.landmarks), scores(lm32), cycled(product)], warmup, repeats)
+        [scores(snap.landmarks), scores(lm32), cycled(queries, product)], warmup, repeats)
     return {"scoring_stages_db_size": snap.n, "scoring_ms_float16": ms16, "scoring_ms_float32_copy": ms32,
             "scoring_ms_product_only": ms_prod, "scoring_float16_vs_float32_copy_max_abs_diff": float(np.abs(s16 - s32).max())}
 
@@ -502,25 +503,21 @@ def bench_at_reference_speed(port: Callable[[], object], port_crops: int, timed:
 
 
 def reference_speed_section(recognizer: PlaceRecognizer, image: np.ndarray, port_batch: np.ndarray,
-                            bases: Sequence[ImageDescription], queries: Sequence[ImageDescription],
-                            p: BenchParams) -> dict:
-    """bench_at_reference_speed for describe(``image``) and the exhaustive query against 1,000
-    images (the same perturbed copies as bench_queries builds, float16 and int8 storage), beside
-    the plain port encoding ``port_batch`` (one image's crops). Empty when 1,000 is not among
-    the exhaustive sizes or ``p.reference_rounds`` is 0."""
-    n = 1_000
-    if not p.reference_rounds or n not in p.db_sizes or n > p.exhaustive_max:
+                            db: PlaceDatabase, db8: PlaceDatabase, queries: Sequence[ImageDescription],
+                            warmup: int, rounds: int, log: Callable[[str], None] = lambda s: None) -> dict:
+    """bench_at_reference_speed for describe(``image``) and the exhaustive query against ``db``
+    (float16) and ``db8`` (int8; bench_queries passes its own two at 1,000 images), beside the
+    plain port encoding ``port_batch`` (one image's crops). Empty with 0 ``rounds``."""
+    if not rounds:
         return {}
+    log("describe and the 1k query beside the plain port ...")
     plain = plain_fp32_twin(recognizer.encoder)
-    db, db8 = PlaceDatabase(recognizer, storage="float16"), PlaceDatabase(recognizer, storage="int8")
-    PerturbedStream(bases, np.random.default_rng(p.seed + 1), p.descriptor_noise, p.box_jitter).fill([db, db8], n)
-    cycle16, cycle8 = itertools.cycle(queries), itertools.cycle(queries)
     timed = {"describe": lambda: recognizer.describe(image),
-             "query_1k_exhaustive_float16": lambda: db.query(next(cycle16), k=5),
-             "query_1k_exhaustive_int8": lambda: db8.query(next(cycle8), k=5)}
+             "query_1k_exhaustive_float16": cycled(queries, lambda q: db.query(q, k=5)),
+             "query_1k_exhaustive_int8": cycled(queries, lambda q: db8.query(q, k=5))}
     with shortlist_of(db, 0), shortlist_of(db8, 0):
         return bench_at_reference_speed(lambda: plain_encode(plain, port_batch), len(port_batch), timed,
-                                        p.query_warmup, p.reference_rounds)
+                                        warmup, rounds)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -774,16 +771,17 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     img640 = cv2.resize(day_img[0], (640, 480), interpolation=cv2.INTER_AREA)
     res.update(bench_describe(recognizer, img640, p.describe_warmup, p.describe_runs))
 
+    port_batch = next((b for b in batches if len(b) == 51), batches[0])
+
+    def beside_the_port(db: PlaceDatabase, db8: PlaceDatabase) -> dict:
+        return reference_speed_section(recognizer, img640, port_batch, db, db8, day, p.query_warmup,
+                                       p.reference_rounds, log)
+
     log(f"query time at {', '.join(map(str, p.db_sizes))} images ...")
-    q_res, big_db = bench_queries(recognizer, night + day + train, day, p)
+    q_res, big_db = bench_queries(recognizer, night + day + train, day, p, at_1k=beside_the_port)
     res.update(q_res)
     res.update(storage_bytes_per_image(big_db))
     del big_db
-
-    if p.reference_rounds:
-        log("describe and the 1k query beside the plain port ...")
-        port_batch = next((b for b in batches if len(b) == 51), batches[0])
-        res.update(reference_speed_section(recognizer, img640, port_batch, night + day + train, day, p))
 
     log("two-stage recall ...")
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)

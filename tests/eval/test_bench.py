@@ -358,43 +358,45 @@ def test_reference_speed_section_times_exhaustive_1k_queries(grid_recognizer, mo
     base = [description(s) for s in range(3)]
     port_batch = np.random.default_rng(0).integers(0, 256, (4, 120, 160), dtype=np.uint8)
     image = np.random.default_rng(1).integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    p = bench.BenchParams(db_sizes=(100, 1_000), exhaustive_max=1_000, query_warmup=0, reference_rounds=2)
-    seen = []
+    p = bench.BenchParams(db_sizes=(100, 1_000), exhaustive_max=1_000, query_warmup=0, query_repeats=1,
+                          shortlist_sweep=(), reference_rounds=2)
+    seen, handed, sections, inside = [], [], [], []
     real_query = PlaceDatabase.query
-
-    dbs = {}
+    cfg = grid_recognizer.config.matching
 
     def spy(self, desc, k=5):
-        seen.append((len(self), self.storage, self.recognizer.config.matching.shortlist))
-        dbs[self.storage] = self
+        if inside:           # only the queries of the section, not bench_queries' own timings
+            seen.append((self, len(self), self.storage, self.recognizer.config.matching.shortlist))
         return real_query(self, desc, k=k)
 
+    def at_1k(db, db8):
+        handed.extend([db, db8])
+        before = cfg.shortlist
+        inside.append(True)
+        sections.append(bench.reference_speed_section(grid_recognizer, image, port_batch, db, db8, base[:2],
+                                                       p.query_warmup, p.reference_rounds))
+        inside.clear()
+        assert cfg.shortlist == before                                 # restored afterwards
+        return sections[-1]
+
     monkeypatch.setattr(PlaceDatabase, "query", spy)
-    cfg = grid_recognizer.config.matching
-    old = cfg.shortlist
-    cfg.shortlist = 100
-    try:
-        out = bench.reference_speed_section(grid_recognizer, image, port_batch, base, base[:2], p)
-        assert cfg.shortlist == 100                                    # restored afterwards
-    finally:
-        cfg.shortlist = old
+    res, _ = bench.bench_queries(grid_recognizer, base, base[:2], p, at_1k=at_1k)
+    assert len(sections) == 1
+    out = sections[0]
     assert set(out["reference_ms"]) == {"describe", "query_1k_exhaustive_float16", "query_1k_exhaustive_int8"}
     assert out["reference_port_crops"] == 4 and out["reference_rounds"] == 2
-    # every query ran against 1,000 images with no shortlist, float16 and int8 alike
-    assert sorted(set(seen)) == [(1_000, "float16", 0), (1_000, "int8", 0)] and len(seen) == 4
-    # the same 1,000 perturbed copies as bench_queries' 1k database
-    monkeypatch.setattr(PlaceDatabase, "query", real_query)
-    _, timed_db = bench.bench_queries(grid_recognizer, base, base[:2], dataclasses.replace(
-        p, query_repeats=1, shortlist_sweep=()))
-    for storage, db in dbs.items():
-        mine, theirs = db._snapshot(), timed_db._snapshot()
-        assert mine.keys == theirs.keys and len(mine.keys) == 1_000
-        assert np.array_equal(mine.sizes, theirs.sizes) and np.array_equal(mine.counts, theirs.counts)
-        if storage == "float16":
-            assert np.array_equal(mine.landmarks, theirs.landmarks)
+    assert res["ms_at_reference"] == out["ms_at_reference"]                # joins bench_queries' results
+    # every query ran against bench_queries' own databases at 1,000 images with no shortlist,
+    # float16 and int8 alike
+    assert [d.storage for d in handed] == ["float16", "int8"]
+    assert sorted({(s, n, k) for _, n, s, k in seen}) == [("float16", 1_000, 0), ("int8", 1_000, 0)]
+    assert len(seen) == 4 and all(d is handed[0] if s == "float16" else d is handed[1] for d, _, s, _ in seen)
     scale = out["reference_port_crops_per_s"] / bench.REFERENCE_PORT_CROPS_PER_S
     assert out["ms_at_reference"] == pytest.approx({k: v * scale for k, v in out["reference_ms"].items()})
-    # without 1k among the exhaustive sizes, or with no rounds, nothing is timed
-    for q in (bench.BenchParams(db_sizes=(100, 1_000), exhaustive_max=100),
-              bench.BenchParams(db_sizes=(100,), exhaustive_max=1_000), bench.BenchParams(reference_rounds=0)):
-        assert bench.reference_speed_section(grid_recognizer, image, port_batch, base, base[:2], q) == {}
+    # without 1k among the exhaustive sizes the section is never called, and with no rounds nothing is timed
+    monkeypatch.setattr(PlaceDatabase, "query", real_query)
+    for q in (dataclasses.replace(p, exhaustive_max=100), dataclasses.replace(p, db_sizes=(100,))):
+        called = []
+        bench.bench_queries(grid_recognizer, base, base[:2], q, at_1k=lambda db, db8: called.append(1) or {})
+        assert not called
+    assert bench.reference_speed_section(grid_recognizer, image, port_batch, handed[0], handed[1], base[:2], 0, 0) == {}
