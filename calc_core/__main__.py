@@ -7,6 +7,7 @@ import sys
 
 def main(argv: list[str] | None = None) -> int:
     from .config import ConfigError
+    from .encoder import WeightsError
 
     parser = argparse.ArgumentParser(prog="python -m calc_core", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -15,11 +16,20 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--resume", action="store_true", help="continue from out_dir/checkpoint.pt")
     t.add_argument("--out-dir", help="override the config's out_dir")
     t.add_argument("--max-minutes", type=float, help="override the wall-time budget")
-    e = sub.add_parser("evaluate", help="compare encoders on the synthetic check and gardens_point_mini")
-    e.add_argument("weights", nargs="*", help="weights files to evaluate (default: the bundled ones)")
+    e = sub.add_parser("evaluate", help="compare encoders and baselines on real condition change "
+                                         "(Gardens Point, nordland_sw20, mini) and the synthetic check")
+    e.add_argument("weights", nargs="*", help="weights files to evaluate (default: both bundled ones)")
     e.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
-    e.add_argument("--mini-dir", help="gardens_point_mini folder (default: LANDMARKS_GP_MINI or ../shared/...)")
+    e.add_argument("--data-root", help="folder holding GardensPoint/, nordland_sw20/, gardens_point_mini/ "
+                                       "(default: $LANDMARKS_DEV_DATA or ../shared/data)")
     e.add_argument("--markdown", action="store_true", help="print a Markdown table for the model card")
+    e.add_argument("--json", help="also write every figure to this JSON file")
+    w = sub.add_parser("whiten", help="learn the holistic whitening of a weights file on training photos")
+    w.add_argument("weights", help="CALC weights file to whiten")
+    w.add_argument("--out", required=True, help="where to write the weights with the whitening")
+    w.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
+    w.add_argument("--photos", type=int, default=2000, help="training photos to fit on (default 2000)")
+    w.add_argument("--eps", type=float, default=0.01, help="eigenvalue regulariser, x mean eigenvalue")
     args = parser.parse_args(argv)
     from .runtime import retain_freed_memory
 
@@ -34,10 +44,18 @@ def main(argv: list[str] | None = None) -> int:
             if args.max_minutes:
                 cfg = replace(cfg, max_minutes=args.max_minutes)
             train(cfg, resume=args.resume, progress=sys.stderr.isatty() or True)
+        elif args.command == "whiten":
+            from .train import load_config
+            from .whitening import whiten_weights
+            cfg = load_config(args.config)
+            whiten_weights(args.weights, args.out, cfg.data_dir, cfg.held_out_fraction, args.photos, args.eps,
+                           cfg.max_side)
+            print(f"wrote {args.out}: {args.weights} with a holistic whitening fitted on up to "
+                  f"{args.photos} training photos of {cfg.data_dir}")
         else:
             from .evaluate import run_evaluate
             run_evaluate(args)
-    except (ConfigError, FileNotFoundError) as exc:
+    except (ConfigError, FileNotFoundError, WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -13,8 +13,11 @@ from torch.nn import functional as F
 
 from .model import DESCRIPTOR_DIM, INPUT_HEIGHT, INPUT_WIDTH, CalcEncoder3, init_weights
 from .preprocess import prepare, to_tensor_batch
+from .whitening import Whitening
 
 BUNDLED_WEIGHTS = Path(__file__).with_name("weights") / "calc_encoder.pt"
+# whole-image encoder (CALC v2 with its whitening); see MODEL_CARD.md for why it differs
+BUNDLED_HOLISTIC_WEIGHTS = Path(__file__).with_name("weights") / "calc_holistic.pt"
 WEIGHTS_FORMAT = "calc-encoder"
 WEIGHTS_VERSION = 1
 
@@ -65,8 +68,9 @@ class CalcEncoder:
 
     def __init__(self, net: CalcEncoder3, *, equalize: bool, weights_hash: str,
                  precision: Precision = "auto", device: str | torch.device | None = None,
-                 meta: dict | None = None):
+                 meta: dict | None = None, whitening: "Whitening | None" = None):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.whitening = whitening
         self.net = net.to(self.device).eval()
         self.equalize = bool(equalize)
         self.weights_hash = weights_hash
@@ -97,17 +101,26 @@ class CalcEncoder:
             raise WeightsError(f"{path}: not a readable CALC weights file (corrupt, not a torch file, or it holds "
                                f"objects other than tensors; {type(exc).__name__})") from None
         state, equalize, meta = _unpack(blob, path)
+        whitening = _unpack_whitening(blob, path)
         net = CalcEncoder3()
         net.load_state_dict(state)
         digest = hashlib.sha256(raw).hexdigest()[:16]
-        return cls(net, equalize=equalize, weights_hash=digest, meta=meta, **kw)
+        return cls(net, equalize=equalize, weights_hash=digest, meta=meta, whitening=whitening, **kw)
 
     @classmethod
     def pretrained(cls, **kw) -> "CalcEncoder":
-        """The encoder trained here and shipped in the package (see calc_core/MODEL_CARD.md)."""
+        """The encoder of landmark crops trained here and shipped in the package (see
+        calc_core/MODEL_CARD.md)."""
         if not BUNDLED_WEIGHTS.exists():
             raise WeightsError(f"bundled CALC weights missing: {BUNDLED_WEIGHTS}; reinstall the package")
         return cls.from_file(BUNDLED_WEIGHTS, **kw)
+
+    @classmethod
+    def pretrained_holistic(cls, **kw) -> "CalcEncoder":
+        """The shipped whole-image encoder (CALC v2 with its whitening; see MODEL_CARD.md)."""
+        if not BUNDLED_HOLISTIC_WEIGHTS.exists():
+            raise WeightsError(f"bundled CALC weights missing: {BUNDLED_HOLISTIC_WEIGHTS}; reinstall the package")
+        return cls.from_file(BUNDLED_HOLISTIC_WEIGHTS, **kw)
 
     # -- inference -------------------------------------------------------------------------------
     def prepare(self, image: np.ndarray, name: str = "image") -> np.ndarray:
@@ -115,18 +128,24 @@ class CalcEncoder:
         return prepare(image, self.equalize, name)
 
     def encode(self, images: Sequence[np.ndarray] | np.ndarray, batch_size: int = 256) -> np.ndarray:
-        """Descriptors of whole images: (N, 1064) float32, L2-normalised, never NaN."""
+        """Holistic descriptors of whole images: (N, 1064) float32, L2-normalised, never NaN
+        (whitened when the weights carry a whitening, see :meth:`holistic`)."""
         if isinstance(images, np.ndarray) and images.ndim in (2, 3) and images.dtype != object:
             if images.ndim == 2 or images.shape[-1] in (1, 3, 4):
                 images = [images]
         prepared = [self.prepare(img, f"image {i}") for i, img in enumerate(images)]
-        return self.encode_prepared(np.asarray(prepared, dtype=np.uint8).reshape(-1, INPUT_HEIGHT, INPUT_WIDTH),
-                                    batch_size)
+        return self.holistic(self.encode_prepared(
+            np.asarray(prepared, dtype=np.uint8).reshape(-1, INPUT_HEIGHT, INPUT_WIDTH), batch_size))
+
+    def holistic(self, descriptors: np.ndarray) -> np.ndarray:
+        """Whole-image descriptors from :meth:`encode_prepared` rows: whitened and re-normalised
+        when the weights carry a whitening, else unchanged. Landmark crops are never whitened."""
+        return descriptors if self.whitening is None else self.whitening.apply(descriptors)
 
     @torch.inference_mode()
     def encode_prepared(self, batch: np.ndarray, batch_size: int = 256) -> np.ndarray:
         """Descriptors of already prepared (N, 120, 160) uint8 inputs, one forward per
-        ``batch_size`` inputs (at most CPU_PASS on the CPU)."""
+        ``batch_size`` inputs (at most CPU_PASS on the CPU); L2-normalised, not whitened."""
         n = len(batch)
         if self.device.type == "cpu" and batch_size > CPU_PASS and n:
             passes = -(-n // CPU_PASS)
@@ -147,11 +166,31 @@ class CalcEncoder:
         return self.net(x)
 
 
-def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict) -> dict:
-    """The deploy-only weights blob: encoder tensors plus the preprocessing flag and provenance."""
+def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict, whitening: "Whitening | None" = None) -> dict:
+    """The deploy-only weights blob: encoder tensors plus the preprocessing flag and provenance,
+    and optionally the holistic whitening (an optional key: files without it still load)."""
     state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
-    return {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "equalize": bool(equalize),
+    blob = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "equalize": bool(equalize),
             "meta": meta, "state_dict": state}
+    if whitening is not None:
+        blob["whitening"] = {"mean": torch.from_numpy(whitening.mean.copy()),
+                             "matrix": torch.from_numpy(whitening.matrix.copy())}
+    return blob
+
+
+def _unpack_whitening(blob: dict, path: Path) -> "Whitening | None":
+    w = blob.get("whitening")
+    if w is None:
+        return None
+    if not isinstance(w, dict) or not all(isinstance(w.get(k), torch.Tensor) for k in ("mean", "matrix")):
+        raise WeightsError(f"{path}: 'whitening' must hold the tensors 'mean' and 'matrix'")
+    mean, matrix = w["mean"].float().numpy(), w["matrix"].float().numpy()
+    if mean.shape != (DESCRIPTOR_DIM,) or matrix.shape != (DESCRIPTOR_DIM, DESCRIPTOR_DIM):
+        raise WeightsError(f"{path}: whitening shapes {tuple(mean.shape)} and {tuple(matrix.shape)}, "
+                           f"expected ({DESCRIPTOR_DIM},) and ({DESCRIPTOR_DIM}, {DESCRIPTOR_DIM})")
+    if not (np.isfinite(mean).all() and np.isfinite(matrix).all()):
+        raise WeightsError(f"{path}: whitening holds NaN or infinity")
+    return Whitening(mean, matrix)
 
 
 def _unpack(blob, path: Path):

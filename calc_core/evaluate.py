@@ -1,79 +1,92 @@
-"""``python -m calc_core evaluate``: the model card's table.
+"""``python -m calc_core evaluate``: the model card's table, on real condition change first.
 
-Holistic descriptors only (one per image, cosine similarity). Rows: each weights file given (the
-bundled weights by default), the untrained encoder (``CalcEncoder.untrained(seed=0)``, same
-preprocessing as the first trained one) and the 3,648-D HOG of the same 160x120 image. Columns:
-recall@1 and PR-AUC on the held-back synthetic check (fixed seed) and on gardens_point_mini.
+Holistic descriptors only (one per image). Rows: each weights file given (by default the two
+bundled ones: the whole-image encoder, then the landmark-crop encoder), the untrained encoder (``CalcEncoder.untrained(seed=0)``, with each evaluated
+preprocessing), CALC's 3,648-D HOG with and without equalisation, and SeqSLAM's raw pixels.
+Columns: recall@1 / PR-AUC / recall at 100 % precision on the real development sets of
+:mod:`eval.encoder_check` (Gardens Point pairs, nordland_sw20, gardens_point_mini), then on the
+held-back synthetic check (a sanity check: it rewards exactly what training simulates).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
 from .data import load_gray, split_images
-from .encoder import BUNDLED_WEIGHTS, CalcEncoder
-from .hog import hog_descriptor
-from .synthetic import RetrievalSet, make_synthetic_set, score_matrix
+from .encoder import BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS, CalcEncoder
+from .synthetic import make_synthetic_set
 from .train import load_config
 
-
-def _mini_set(mini_dir: str | None) -> RetrievalSet | None:
-    from eval.datasets import gardens_point_mini
-    from landmarks.images import load_image
-
-    try:
-        ds = gardens_point_mini(mini_dir)
-    except FileNotFoundError as exc:
-        print(f"gardens_point_mini not found, column left empty: {exc}")
-        return None
-    return RetrievalSet([load_image(p) for p in ds.database], [load_image(p) for p in ds.queries], ds.ground_truth)
+SYNTHETIC_KEY = "synthetic"
 
 
-def _metrics(describe, rs: RetrievalSet) -> tuple[float, float]:
-    from eval.metrics import evaluate_scores
+def _synthetic_set(args):
+    """The held-back synthetic check as a HolisticSet, or None when the training photos are absent."""
+    from eval.encoder_check import HolisticSet
 
-    m = evaluate_scores(score_matrix(describe, rs), rs.ground_truth)
-    return m.recall_at_1, m.auc
-
-
-def run_evaluate(args) -> list[dict]:
     cfg = load_config(args.config) if Path(args.config).exists() else None
     data_dir = cfg.data_dir if cfg else "../shared/data/train_images"
-    fraction = cfg.held_out_fraction if cfg else 0.05
-    check_size = cfg.check_size if cfg else 200
-    _, held = split_images(data_dir, fraction)
-    synthetic = make_synthetic_set(load_gray(held[:check_size], cfg.max_side if cfg else 320))
-    mini = _mini_set(args.mini_dir)
+    try:
+        _, held = split_images(data_dir, cfg.held_out_fraction if cfg else 0.05)
+    except FileNotFoundError as exc:
+        print(f"synthetic check left out: {exc} (set data_dir in --config)")
+        return None
+    rs = make_synthetic_set(load_gray(held[: cfg.check_size if cfg else 200], cfg.max_side if cfg else 320))
+    return HolisticSet(SYNTHETIC_KEY, "synthetic check (homography + tone change, held-back photos)",
+                       rs.database, rs.queries, rs.ground_truth)
 
-    weights = [Path(w) for w in args.weights] or [BUNDLED_WEIGHTS]
+
+def descriptors(weights: list[Path]):
+    """The table's rows: the given encoders, then the baselines with the same preprocessings."""
+    from eval.encoder_check import calc_descriptor, hog_descriptor_rows, pixels_descriptor
+
     encoders = [(str(w), CalcEncoder.from_file(w, precision="fp32")) for w in weights]
-    rows_spec = [(name, enc.encode) for name, enc in encoders]
-    # baselines with the same preprocessing as each evaluated encoder (equalisation on or off)
+    rows = [calc_descriptor(name, enc) for name, enc in encoders]
     for eq in sorted({enc.equalize for _, enc in encoders}, reverse=True):
-        untrained = CalcEncoder.untrained(0, equalize=eq, precision="fp32")
-        rows_spec.append((f"untrained (seed 0, equalize={eq})", untrained.encode))
-        rows_spec.append((f"HOG 3648-D (equalize={eq})",
-                          lambda ims, eq=eq: np.stack([hog_descriptor(i, equalize=eq) for i in ims])))
-
-    rows = []
-    for name, describe in rows_spec:
-        row = {"descriptor": name}
-        row["synthetic_r1"], row["synthetic_auc"] = _metrics(describe, synthetic)
-        if mini is not None:
-            row["mini_r1"], row["mini_auc"] = _metrics(describe, mini)
-        rows.append(row)
-
-    header = f"synthetic check: {len(synthetic.queries)} held-back photos; gardens_point_mini: " + \
-             (f"{len(mini.queries)} day queries vs night database" if mini else "absent")
-    print(header)
-    if args.markdown:
-        print("| descriptor | synthetic R@1 | synthetic PR-AUC | mini R@1 | mini PR-AUC |\n|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['descriptor']} | {r['synthetic_r1']:.3f} | {r['synthetic_auc']:.3f} | "
-                  f"{r.get('mini_r1', float('nan')):.2f} | {r.get('mini_auc', float('nan')):.3f} |")
-    else:
-        for r in rows:
-            print(f"{r['descriptor'][:60]:60s}  syn R@1 {r['synthetic_r1']:.3f}  AUC {r['synthetic_auc']:.3f}  "
-                  f"mini R@1 {r.get('mini_r1', float('nan')):.2f}  AUC {r.get('mini_auc', float('nan')):.3f}")
+        rows.append(calc_descriptor(f"untrained (seed 0, equalize={eq})",
+                                    CalcEncoder.untrained(0, equalize=eq, precision="fp32")))
+    rows += [hog_descriptor_rows(True), hog_descriptor_rows(False), pixels_descriptor()]
     return rows
+
+
+def markdown_table(results: dict, sets) -> str:
+    head = "| descriptor | " + " | ".join(f"{s.key} ({s.n_queries} q)" for s in sets) + " |"
+    lines = [head, "|---" * (len(sets) + 1) + "|"]
+    for name, per_set in results.items():
+        cells = [f"{m['recall_at_1']:.3f} / {m['auc']:.3f} / {m['recall_at_100p']:.2f}"
+                 for m in (per_set[s.key] for s in sets)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def run_evaluate(args) -> dict:
+    from eval.encoder_check import evaluate_descriptor, load_real_sets
+
+    weights = [Path(w) for w in args.weights] or [BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS]
+    rows = descriptors(weights)          # a bad weights file fails before any image is read
+    sets = load_real_sets(args.data_root)
+    synthetic = _synthetic_set(args)
+    if synthetic is not None:
+        sets.append(synthetic)
+    if not sets:
+        raise FileNotFoundError("no evaluation set found: pass --data-root (the folder holding "
+                                "GardensPoint/, nordland_sw20/, gardens_point_mini/)")
+    results: dict[str, dict] = {}
+    for d in rows:
+        results[d.name] = {s.key: evaluate_descriptor(d, s) for s in sets}
+        if not args.markdown:
+            print(f"{d.name[:58]:58s} " + "  ".join(
+                f"{s.key} {results[d.name][s.key]['recall_at_1']:.3f}/{results[d.name][s.key]['auc']:.3f}"
+                for s in sets), flush=True)
+    print("cells: recall@1 / PR-AUC / recall at 100 % precision; queries per set:")
+    for s in sets:
+        print(f"  {s.key}: {s.title}: {s.n_queries} queries, {len(s.database)} database images")
+    if args.markdown:
+        print(markdown_table(results, sets))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"sets": {s.key: {"title": s.title, "queries": s.n_queries,
+                                                                 "database": len(s.database)} for s in sets},
+                                               "results": results}, indent=2))
+    return results

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from .appearance import NAMES as APPEARANCE_NAMES
 from .config import load_toml, to_dict
 from .data import load_gray, sample_batch, split_images
 from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights
@@ -29,6 +30,7 @@ from .synthetic import make_synthetic_set, score_matrix
 @dataclass
 class TrainConfig:
     data_dir: str = "../shared/data/train_images"
+    data_subsets: tuple[str, ...] = ()  # only these top-level folders of data_dir; () = all photos
     out_dir: str = "runs/calc"
     seed: int = 0
     held_out_fraction: float = 0.05   # photos never trained on; the synthetic check uses them
@@ -48,11 +50,18 @@ class TrainConfig:
     flip: bool = False
     photometric: float = 0.0          # strength of the random gamma/contrast/brightness on the input
     noise_sigma: float = 0.0          # Gaussian pixel noise on the input (0-1 scale)
+    # appearance changes of the input view (calc_core.appearance.NAMES), each with appearance_p
+    appearance: tuple[str, ...] = ()
+    appearance_p: float = 0.5
+    box_crops: float = 0.0            # fraction of views that are proposal-like boxes stretched to 160x120
     contrastive_weight: float = 0.0   # 0 = the paper's objective only
     contrastive_temperature: float = 0.1
     bf16: Literal["auto", "on", "off"] = "auto"
     threads: int = 0                  # torch CPU threads; 0 = torch's default (all cores)
     data_init: bool = False           # centre each conv's pre-activations on real inputs before training
+    # real development sets (eval.encoder_check) scored at every evaluation for the log; never
+    # trained on. "" = synthetic check only
+    real_data_root: str = "../shared/data"
     log_every: int = 20
     eval_every: int = 250
     checkpoint_every: int = 250
@@ -66,6 +75,12 @@ class TrainConfig:
                      "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"option '{name}' must be >= 1")
+        unknown = sorted(set(self.appearance) - set(APPEARANCE_NAMES))
+        if unknown:
+            raise ValueError(f"option 'appearance' has unknown change(s) {', '.join(unknown)}; "
+                             f"accepted: {', '.join(APPEARANCE_NAMES)}")
+        if not 0 <= self.appearance_p <= 1 or not 0 <= self.box_crops <= 1:
+            raise ValueError("options 'appearance_p' and 'box_crops' must be in [0, 1]")
         if self.contrastive_weight > 0 and self.batch_size < 2:
             raise ValueError("option 'contrastive_weight' > 0 needs batch_size >= 2")
 
@@ -100,7 +115,8 @@ def standardise_targets(t: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.
 def _batch(images, cfg: TrainConfig, rng):
     return sample_batch(images, cfg.batch_size, rng, equalize=cfg.equalize, min_scale=cfg.min_scale,
                         flip=cfg.flip, photometric=cfg.photometric, noise_sigma=cfg.noise_sigma,
-                        other_photometric=cfg.photometric if cfg.contrastive_weight > 0 else 0.0)
+                        other_photometric=cfg.photometric if cfg.contrastive_weight > 0 else 0.0,
+                        box_crops=cfg.box_crops, appearance=cfg.appearance, appearance_p=cfg.appearance_p)
 
 
 def synthetic_check(net, equalize: bool, check) -> dict:
@@ -110,6 +126,22 @@ def synthetic_check(net, equalize: bool, check) -> dict:
     m = evaluate_scores(score_matrix(enc.encode, check), check.ground_truth)
     net.train()
     return {"recall_at_1": m.recall_at_1, "auc": m.auc}
+
+
+def real_check(net, equalize: bool, sets) -> dict:
+    """{set: {recall_at_1, auc, recall_at_100p}} on the real development sets (logged only)."""
+    from eval.encoder_check import check_encoder
+
+    out = check_encoder(CalcEncoder(net, equalize=equalize, weights_hash="training", precision="fp32"), sets)
+    net.train()
+    return {k: {m: round(v, 4) for m, v in r.items()} for k, r in out.items()}
+
+
+def evaluation_record(step: int, net, cfg: "TrainConfig", check, real_sets) -> dict:
+    rec = {"step": step, "check": synthetic_check(net, cfg.equalize, check)}
+    if real_sets:
+        rec["real"] = real_check(net, cfg.equalize, real_sets)
+    return rec
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
@@ -126,11 +158,15 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     use_bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and (device.type == "cuda" or cpu_has_fast_bf16()))
 
-    train_paths, held_paths = split_images(cfg.data_dir, cfg.held_out_fraction)
-    images = load_gray(train_paths, cfg.max_side)
+    train_paths, held_paths = split_images(cfg.data_dir, cfg.held_out_fraction, cfg.data_subsets)
+    images = load_gray(train_paths, cfg.max_side, color="color_gray" in cfg.appearance)
     check = make_synthetic_set(load_gray(held_paths[: cfg.check_size], cfg.max_side))
     if not images:
         raise FileNotFoundError(f"no readable training images under {cfg.data_dir}")
+    real_sets = []
+    if cfg.real_data_root:
+        from eval.encoder_check import load_real_sets
+        real_sets = load_real_sets(cfg.real_data_root, report=lambda m: print(m, flush=True))
 
     model = CalcAutoencoder()
     init_weights(model, cfg.seed)
@@ -166,6 +202,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         tmp = ckpt_path.with_suffix(".tmp")
         torch.save(blob, tmp)
         tmp.replace(ckpt_path)
+        # the encoder so far, usable (and evaluable) while the run goes on or after it is cut off
+        partial = {"steps": step, "partial": True, "config": to_dict(cfg)}
+        tmp = out / "calc_encoder.pt.tmp"
+        torch.save(pack_weights(model.encoder, cfg.equalize, partial), tmp)
+        tmp.replace(out / "calc_encoder.pt")
 
     budget_s = cfg.max_minutes * 60
     t0 = time.time()
@@ -174,7 +215,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     last: dict = {}
     model.train()
     if step == 0:  # where training starts from, for the log and the model card
-        log.write(json.dumps({"step": 0, "check": synthetic_check(model.encoder, cfg.equalize, check)}) + "\n")
+        log.write(json.dumps(evaluation_record(0, model.encoder, cfg, check, real_sets)) + "\n")
     while step < cfg.max_steps:
         elapsed = elapsed_before + time.time() - t0
         frac = max(step / cfg.max_steps, elapsed / budget_s)
@@ -208,10 +249,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
             log.write(json.dumps(last) + "\n")
             log.flush()
         if step % cfg.eval_every == 0:
-            ev = synthetic_check(model.encoder, cfg.equalize, check)
-            log.write(json.dumps({"step": step, "check": ev}) + "\n")
+            rec = evaluation_record(step, model.encoder, cfg, check, real_sets)
+            log.write(json.dumps(rec) + "\n")
             log.flush()
-            bar.write(f"step {step}: synthetic check recall@1 {ev['recall_at_1']:.3f} AUC {ev['auc']:.3f}")
+            ev = rec["check"]
+            real = "".join(f"; {k} {v['recall_at_1']:.2f}" for k, v in rec.get("real", {}).items())
+            bar.write(f"step {step}: synthetic check recall@1 {ev['recall_at_1']:.3f} AUC {ev['auc']:.3f}{real}")
         if step % cfg.checkpoint_every == 0:
             save_checkpoint()
     bar.close()
@@ -220,7 +263,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     final = synthetic_check(model.encoder, cfg.equalize, check)
     meta = {"steps": step, "wall_minutes": round(total_s / 60, 1), "batch_size": cfg.batch_size,
             "final_loss": last.get("loss"), "final_reconstruction": last.get("reconstruction"),
-            "synthetic_check": final, "device": str(device), "bf16": use_bf16,
+            "synthetic_check": final,
+            "real_check": real_check(model.encoder, cfg.equalize, real_sets) if real_sets else None, "device": str(device), "bf16": use_bf16,
             "n_train_images": len(images), "n_check": len(check.queries), "config": to_dict(cfg)}
     torch.save(pack_weights(model.encoder, cfg.equalize, meta), out / "calc_encoder.pt")
     (out / "summary.json").write_text(json.dumps(meta, indent=2))

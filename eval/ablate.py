@@ -264,6 +264,7 @@ def _result_key(method: str, cfg: RecognizerConfig, weights_hash: str) -> str:
         matching = {k: v for k, v in d["matching"].items() if k != "method"}
         if method == "landmarks":
             matching.pop("fusion_weight")
+            matching.pop("fusion_rule")
         relevant.update(proposals=d["proposals"], crops=d["crops"], matching=matching)
     return method + ":" + json.dumps(relevant, sort_keys=True)
 
@@ -284,17 +285,16 @@ def run_ablation(ablation: Ablation, dataset, *, weights: str | None = None, bin
     info: dict[str, Any] = {"weights_hash": set()}
     for i, (point, cfg) in enumerate(zip(points, configs)):
         t0 = time.perf_counter()
-        ekey = (cfg.weights, cfg.precision)
-        if ekey not in encoders:
-            encoders[ekey] = (CalcEncoder.from_file(cfg.weights, precision=cfg.precision) if cfg.weights
-                              else CalcEncoder.pretrained(precision=cfg.precision))
-        encoder = encoders[ekey]
-        info["weights_hash"].add(encoder.weights_hash)
-        keys = {m: _result_key(m, cfg, encoder.weights_hash) for m in ablation.methods}
+        ekey = (cfg.weights, cfg.holistic_weights, cfg.precision)
+        if ekey not in encoders:   # both encoders loaded once per (weights, holistic weights, precision)
+            loaded = PlaceRecognizer(cfg)
+            encoders[ekey] = (loaded.encoder, loaded.holistic_encoder)
+        recognizer = PlaceRecognizer(cfg, *encoders[ekey])
+        info["weights_hash"].add(recognizer.weights_hash)
+        keys = {m: _result_key(m, cfg, recognizer.weights_hash) for m in ablation.methods}
         todo = [m for m in ablation.methods if keys[m] not in done]
         fresh: dict[str, Row] = {}
         if todo:
-            recognizer = PlaceRecognizer(cfg, encoder=encoder)
             run = evaluate(dataset, recognizer, todo, cache_dir)
             info.setdefault("n_queries", len(run["queries"].images))
             info.setdefault("n_database", len(run["db"].images))

@@ -278,6 +278,22 @@ def gardens_point_mini(root: str | os.PathLike | None = None) -> Dataset:
 
 
 # ----------------------------------------------------------------------------------------------
+# Nordland summer -> winter (offline development set)
+
+NORDLAND_SW20_NAME = "nordland_sw20"
+
+
+def nordland_sw20(root: str | os.PathLike) -> Dataset:
+    """Nordland railway frames: summer ``database/`` (20 true places among 54), winter-dusk
+    ``query/``, pairs in ``ground_truth.csv``. Needs no network."""
+    root = Path(root)
+    ds = folders(root / "database", root / "query", ground_truth_csv=root / "ground_truth.csv",
+                 name=NORDLAND_SW20_NAME)
+    ds.pair = "summer:winter"
+    return ds
+
+
+# ----------------------------------------------------------------------------------------------
 # Gardens Point Walking (downloaded)
 
 

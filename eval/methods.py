@@ -47,12 +47,12 @@ class LandmarkMethod:
 
 
 class HolisticMethod:
-    """CALC on the whole image: one descriptor, cosine similarity."""
+    """CALC on the whole image (the recogniser's holistic encoder): one descriptor, cosine."""
 
     name = "holistic"
 
     def __init__(self, recognizer: PlaceRecognizer):
-        self.encoder = recognizer.encoder
+        self.encoder = recognizer.holistic_encoder
 
     def describe(self, images) -> np.ndarray:
         return self.encoder.encode(list(images))

@@ -103,9 +103,9 @@ def build_dataset(args):
 def _describe_key(method, recognizer) -> str:
     if method.name in ("landmarks", "fusion"):
         cfg = recognizer.config.to_dict()
-        return "landmarks:" + json.dumps([cfg["proposals"], cfg["crops"], recognizer.encoder.weights_hash], sort_keys=True)
+        return "landmarks:" + json.dumps([cfg["proposals"], cfg["crops"], recognizer.weights_hash], sort_keys=True)
     if method.name == "holistic":
-        return "holistic:" + recognizer.encoder.weights_hash
+        return "holistic:" + recognizer.holistic_encoder.weights_hash
     return method.name + ":" + json.dumps(getattr(method, "cache_params", {}), sort_keys=True)
 
 
@@ -224,7 +224,7 @@ def results_json(dataset, recognizer, run: dict) -> dict:
            "skipped_files": run["skipped"], "config": recognizer.config.to_dict(),
            "recall_convention": "recall = correct accepted / queries with a true match (Schubert et al.; not VPR-Bench)",
            "methods": {}}
-    out["config"]["weights_hash"] = recognizer.encoder.weights_hash
+    out["config"]["weights_hash"] = recognizer.weights_hash
     for r in run["results"]:
         m = r.metrics
         out["methods"][r.name] = {"auc": m.auc, "recall_at_100p": m.recall_at_100p, "recall_at_1": m.recall_at_1,

@@ -110,7 +110,7 @@ def cmd_db(args) -> int:
         return 0
     db = PlaceDatabase.load(path, rec)
     if args.db_command == "info":
-        print(json.dumps({"database": str(path), "n_images": len(db), "weights_hash": rec.encoder.weights_hash,
+        print(json.dumps({"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
                           "storage": db.storage, "keys_head": db.keys[:10]}, indent=2))
         return 0
     matches = db.query(args.image, k=args.k, method=args.method)

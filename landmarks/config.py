@@ -57,11 +57,15 @@ class CropConfig:
 
 @dataclass
 class MatchConfig:
-    method: Literal["landmarks", "holistic", "fusion"] = "landmarks"
+    # the default is the method best across viewpoint and appearance change (MODEL_CARD.md, README)
+    method: Literal["landmarks", "holistic", "fusion"] = "fusion"
     cross_check: bool = True         # keep only mutual nearest neighbours
     shape_term: bool = True          # Sünderhauf's box-shape penalty on the cosine distance
     normalization: Literal["sqrt", "query", "none"] = "sqrt"  # 1/sqrt(na nb), 1/na, or raw sum
-    fusion_weight: float = 0.5       # method "fusion": w * landmarks + (1 - w) * holistic
+    # method "fusion": fusion_weight * landmarks + (1 - fusion_weight) * holistic, each cue as
+    # per-query z-scores ("zscore") or as raw scores ("raw")
+    fusion_rule: Literal["zscore", "raw"] = "zscore"
+    fusion_weight: float = 0.5
     # per-query normalisation, so that thresholds mean the same for every query: "zscore" turns
     # a query's scores into standard deviations above its mean over the database
     query_norm: Literal["none", "zscore"] = "none"
@@ -85,7 +89,9 @@ class MatchConfig:
 
 @dataclass
 class RecognizerConfig:
-    weights: str | None = None       # CALC weights file; None = the bundled ones
+    weights: str | None = None       # CALC weights of landmark crops; None = the bundled ones
+    # CALC weights of whole images: None = the bundled holistic encoder, "same" = `weights`
+    holistic_weights: str | None = None
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     crops: CropConfig = field(default_factory=CropConfig)

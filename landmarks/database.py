@@ -26,7 +26,7 @@ import numpy as np
 from calc_core import DESCRIPTOR_DIM
 
 from .recognizer import ImageDescription, PlaceRecognizer
-from .score import Quantized, code_sums, holistic_scores, landmark_scores, quantize_8bit
+from .score import Quantized, code_sums, holistic_scores, landmark_scores, normaliser, quantize_8bit
 
 FORMAT_NAME = "landmarks-place-database"
 # version 1: float16 landmark storage; version 2 adds 8-bit storage ("int8": landmarks hold the
@@ -75,6 +75,34 @@ def zscore(scores: np.ndarray) -> np.ndarray:
     """(s - mean) / std over one query's database scores; a constant row becomes zeros."""
     std = scores.std()
     return (scores - scores.mean()) / std if std > 0 else np.zeros_like(scores)
+
+
+def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg) -> np.ndarray:
+    """One query's scores from its landmark-scale and holistic scores over the same images.
+
+    "fusion" mixes ``fusion_weight * landmark + (1 - fusion_weight) * holistic``; with
+    ``fusion_rule = "zscore"`` (the default) each cue is first turned into standard deviations
+    above its mean over these images. The raw scales differ (landmark scores ~0.1-0.3 spread
+    over a few hundredths, holistic cosines over tenths), so a raw mix is decided by the
+    holistic cue alone; per-query z-scores give both cues the same say.
+    """
+    if method == "landmarks":
+        return landmark
+    if cfg.fusion_rule == "zscore":
+        landmark, holistic = zscore(landmark), zscore(holistic)
+    return cfg.fusion_weight * landmark + (1 - cfg.fusion_weight) * holistic
+
+
+def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, cfg) -> np.ndarray:
+    """Landmark-scale scores of image pairs that cannot be landmark-matched.
+
+    The two whole images count as one matched landmark pair whose term is their holistic cosine,
+    normalised like any landmark score by the two landmark counts (each at least 1). A raw
+    cosine (~0.45 for unrelated CALC images) would outrank every landmark score (~0.15), so a
+    1x1 image in the map would beat every true match and pass any landmark threshold.
+    """
+    counts = np.maximum(np.asarray(db_counts, np.float64), 1.0)
+    return holistic * normaliser(max(int(n_query), 1), counts, cfg.normalization)
 
 
 def _layout(storage: str, pad: int) -> dict[str, tuple[tuple[int, ...], type]]:
@@ -213,8 +241,8 @@ class PlaceDatabase:
         """Score one description against every stored image.
 
         Returns (scores (B,), method used per image (B,) str array, matched pairs (B,), keys).
-        Landmark scoring falls back to holistic cosine when the query, or a stored image, has
-        fewer than ``matching.min_landmarks`` landmarks.
+        A pair where the query or the stored image has fewer than ``matching.min_landmarks``
+        landmarks is scored by :func:`fallback_scores`: holistic cosine on the landmark scale.
         """
         cfg = self.recognizer.config.matching
         method = method or cfg.method
@@ -224,23 +252,28 @@ class PlaceDatabase:
         hol = holistic_scores(query.holistic, snap.holistic)
         used = np.full(snap.n, "holistic", dtype=object)
         n_mutual = np.zeros(snap.n, np.int64)
-        if method == "holistic" or query.n_landmarks < max(cfg.min_landmarks, 1) or snap.n == 0:
+        if method == "holistic" or snap.n == 0:
             return (zscore(hol) if cfg.query_norm == "zscore" else hol), used.astype(str), n_mutual, snap.keys
-        ok = snap.counts >= max(cfg.min_landmarks, 1)
-        # two-stage for large maps: holistic shortlist, then landmark re-ranking of it only
-        if 0 < cfg.shortlist < snap.n:
-            pick = np.argpartition(-hol, cfg.shortlist - 1)[: cfg.shortlist]
-        else:
-            pick = slice(None)  # exhaustive: a view, not a fancy-indexed copy of the whole store
-        in_list = np.zeros(snap.n, bool)
-        in_list[pick] = True
-        lm = np.zeros(snap.n)
-        lm[pick], n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, snap.stored_landmarks[pick],
-                                                   snap.sizes[pick], snap.counts[pick], cfg)
-        combined = lm if method == "landmarks" else cfg.fusion_weight * lm + (1 - cfg.fusion_weight) * hol
+        # a pair without enough landmarks is scored on the landmark scale all the same
+        lm = fallback_scores(hol, query.n_landmarks, snap.counts, cfg)
+        in_list = np.ones(snap.n, bool)
+        ok = np.zeros(snap.n, bool)
+        if query.n_landmarks >= max(cfg.min_landmarks, 1):
+            ok = snap.counts >= max(cfg.min_landmarks, 1)
+            # two-stage for large maps: holistic shortlist, then landmark re-ranking of it only
+            if 0 < cfg.shortlist < snap.n:
+                pick = np.argpartition(-hol, cfg.shortlist - 1)[: cfg.shortlist]
+                in_list[:] = False
+                in_list[pick] = True
+            else:
+                pick = slice(None)  # exhaustive: a view, not a fancy-indexed copy of the whole store
+            scored, n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, snap.stored_landmarks[pick],
+                                                     snap.sizes[pick], snap.counts[pick], cfg)
+            lm[pick] = np.where(ok[pick], scored, lm[pick])
+        scores = np.empty(snap.n)
+        scores[in_list] = combine_scores(lm[in_list], hol[in_list], method, cfg)
         # images outside the shortlist rank below every shortlisted one, in holistic order
-        # (a landmark score is >= 1 - e > -2 and a cosine >= -1, so cosine - 4 is below both)
-        scores = np.where(in_list, np.where(ok, combined, hol), hol - 4.0)
+        scores[~in_list] = scores[in_list].min() - 2.0 + hol[~in_list]
         if cfg.query_norm == "zscore":
             scores = zscore(scores)
         used[in_list & ok] = method
@@ -272,7 +305,7 @@ class PlaceDatabase:
         config = self.recognizer.config.to_dict()
         config["matching"]["storage"] = self.storage      # what this file holds, whatever the recogniser says
         header = {"format": FORMAT_NAME, "version": FORMAT_VERSION_INT8 if self.storage == "int8" else FORMAT_VERSION,
-                  "storage": self.storage, "weights_hash": self.recognizer.encoder.weights_hash, "n_images": n,
+                  "storage": self.storage, "weights_hash": self.recognizer.weights_hash, "n_images": n,
                   "config": config}
         arrays = {"header": np.array(json.dumps(header)),
                   "keys": np.array(snap.keys, dtype=np.str_) if n else np.zeros(0, dtype="<U1"),
@@ -330,9 +363,9 @@ class PlaceDatabase:
         layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
         if missing := ({"keys"} | set(layout)) - set(data):
             raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
-        if header.get("weights_hash") != recognizer.encoder.weights_hash:
+        if header.get("weights_hash") != recognizer.weights_hash:
             raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
-                                f"but the recogniser uses {recognizer.encoder.weights_hash}; re-add the images")
+                                f"but the recogniser uses {recognizer.weights_hash}; re-add the images")
         n = header.get("n_images")
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")

@@ -38,16 +38,34 @@ class ImageDescription:
 
 
 class PlaceRecognizer:
-    """Describes images: BING boxes, one batched CALC forward over all crops, holistic CALC."""
+    """Describes images: BING boxes, one batched CALC forward over all crops, holistic CALC.
 
-    def __init__(self, config: RecognizerConfig | None = None, encoder: CalcEncoder | None = None):
+    Crops and whole images have their own encoders (``encoder`` and ``holistic_encoder``; by
+    default the two bundled ones, chosen on real data in calc_core/MODEL_CARD.md). Passing
+    ``encoder`` alone keeps the configured holistic encoder; ``holistic_weights = "same"``
+    describes both with ``encoder``."""
+
+    def __init__(self, config: RecognizerConfig | None = None, encoder: CalcEncoder | None = None,
+                 holistic_encoder: CalcEncoder | None = None):
         self.config = config or RecognizerConfig()
+        precision = self.config.precision
         if encoder is None:
-            encoder = (CalcEncoder.from_file(self.config.weights, precision=self.config.precision)
-                       if self.config.weights else CalcEncoder.pretrained(precision=self.config.precision))
-        self.encoder = encoder
+            encoder = (CalcEncoder.from_file(self.config.weights, precision=precision)
+                       if self.config.weights else CalcEncoder.pretrained(precision=precision))
+        self.encoder = encoder            # landmark crops
+        if holistic_encoder is None:
+            hw = self.config.holistic_weights
+            holistic_encoder = (encoder if hw == "same" else CalcEncoder.from_file(hw, precision=precision)
+                                if hw else CalcEncoder.pretrained_holistic(precision=precision))
+        self.holistic_encoder = holistic_encoder   # whole images
         self._bing: BingProposer | None = None
         self._bing_lock = threading.Lock()
+
+    @property
+    def weights_hash(self) -> str:
+        """Identifies both encoders: what a stored map's descriptors were made with."""
+        a, b = self.encoder.weights_hash, self.holistic_encoder.weights_hash
+        return a if self.holistic_encoder is self.encoder else f"{a}+{b}"
 
     def bing(self) -> BingProposer | None:
         """The BING model, loaded (and if need be fetched) on first use: a recogniser used only
@@ -80,13 +98,20 @@ class PlaceRecognizer:
         boxes = propose(to_uint8(image, name), self.config.proposals, self.bing())
         t2 = time.perf_counter()
         crops = crop_landmarks(gray, boxes, self.config.crops.aspect)
-        # the whole image rides in the same batch as its landmarks: one forward per image
-        batch = np.concatenate([crops, resize(gray)[None]], axis=0)
         t3 = time.perf_counter()
-        desc = self.encoder.encode_prepared(batch)
+        hol_enc = self.holistic_encoder
+        if hol_enc is self.encoder:
+            # the whole image rides in the same batch as its landmarks: one forward per image
+            desc = self.encoder.encode_prepared(np.concatenate([crops, resize(gray)[None]], axis=0))
+            landmarks, whole = desc[:-1], desc[-1:]
+        else:
+            whole_input = resize(gray) if hol_enc.equalize == self.equalize else hol_enc.prepare(image, name)
+            landmarks = self.encoder.encode_prepared(crops)
+            whole = hol_enc.encode_prepared(whole_input[None])
+        holistic = hol_enc.holistic(whole)[0]
         t4 = time.perf_counter()
         ms = lambda a, b: round((b - a) * 1000, 2)
-        return ImageDescription(boxes=boxes.astype(np.float32), landmarks=desc[:-1], holistic=desc[-1],
+        return ImageDescription(boxes=boxes.astype(np.float32), landmarks=landmarks, holistic=holistic,
                                 image_size=(w, h),
                                 timings_ms={"preprocess": ms(t0, t1), "proposals": ms(t1, t2),
                                             "crops": ms(t2, t3), "encode": ms(t3, t4), "total": ms(t0, t4)})

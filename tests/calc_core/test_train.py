@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -87,23 +88,59 @@ def test_config_rejects_unknown_and_mistyped_options():
         from_dict(TrainConfig, {"min_scale": 0})
 
 
-def test_tiny_training_run_checkpoints_and_resumes(tmp_path):
+def test_tiny_training_run_checkpoints_and_resumes(tmp_path, mini_dir):
     import cv2
     data = tmp_path / "photos"
     data.mkdir()
     for k, img in enumerate(_photos(30, seed=1)):
         cv2.imwrite(str(data / f"{k}.png"), img)
+    real = tmp_path / "real"       # a development-data folder holding only the mini set
+    real.mkdir()
+    (real / "gardens_point_mini").symlink_to(mini_dir)
     cfg = TrainConfig(data_dir=str(data), out_dir=str(tmp_path / "run"), held_out_fraction=0.2, check_size=5,
                       batch_size=4, max_steps=3, eval_every=2, checkpoint_every=2, log_every=1,
-                      target_norm="standard", contrastive_weight=0.5, photometric=0.5)
-    meta = train(cfg, progress=False)
+                      target_norm="standard", contrastive_weight=0.5, photometric=0.5,
+                      appearance=("night", "color_gray"), box_crops=0.5, real_data_root=str(real))
+    meta = train(replace(cfg, max_steps=2), progress=False)
+    # a run cut off after its checkpoint still leaves usable weights, marked partial
+    from calc_core import CalcEncoder
+    assert CalcEncoder.from_file(tmp_path / "run" / "calc_encoder.pt").meta["steps"] == 2
+    meta = train(replace(cfg, max_steps=3), resume=True, progress=False)
     assert meta["steps"] == 3
-    assert (tmp_path / "run" / "calc_encoder.pt").exists()
-    from dataclasses import replace
+    assert set(meta["real_check"]) == {"gp_mini"}       # the sets found; the others are reported
+    assert 0 <= meta["real_check"]["gp_mini"]["recall_at_1"] <= 1
     meta2 = train(replace(cfg, max_steps=5), resume=True, progress=False)
     assert meta2["steps"] == 5
     lines = [json.loads(l) for l in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
     assert any("check" in l for l in lines) and lines[-1]["final"]["steps"] == 5
+    assert [l["step"] for l in lines if "real" in l] == [0, 2, 4]   # logged at every evaluation
     from calc_core import CalcEncoder
     enc = CalcEncoder.from_file(tmp_path / "run" / "calc_encoder.pt")
     assert enc.meta["steps"] == 5
+
+
+def test_shipped_recipe_is_the_v2_standard_recipe_and_old_recipes_keep_their_photos():
+    from pathlib import Path
+
+    from calc_core.train import load_config
+
+    root = Path(__file__).resolve().parents[2] / "configs"
+    shipped, v2 = load_config(root / "calc_train.toml"), load_config(root / "calc_recipes" / "v2_standard.toml")
+    assert replace(shipped, out_dir=v2.out_dir) == v2
+    v1 = load_config(root / "calc_recipes" / "contrastive_lr1e-4.toml")   # the landmark-crop encoder's
+    assert v1.data_subsets == ("bsds500", "scene15", "sun_hays80") and v1.contrastive_weight == 10.0
+
+
+def test_data_subsets_keep_only_those_folders_and_name_a_missing_one(tmp_path):
+    import cv2
+
+    for sub in ("a", "b"):
+        (tmp_path / sub).mkdir()
+        for k in range(5):
+            cv2.imwrite(str(tmp_path / sub / f"{k}.png"), np.zeros((8, 8), np.uint8))
+    train_a, held_a = split_images(tmp_path, 0.3, ("a",))
+    assert len(train_a) + len(held_a) == 5 and all(p.parent.name == "a" for p in train_a + held_a)
+    train_all, held_all = split_images(tmp_path, 0.3)
+    assert set(held_a) == {p for p in held_all if p.parent.name == "a"}   # the same split, subset or not
+    with pytest.raises(FileNotFoundError, match="c"):
+        split_images(tmp_path, 0.3, ("a", "c"))

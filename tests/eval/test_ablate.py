@@ -204,7 +204,7 @@ def test_landmarks_and_fusion_share_one_cache_file(tmp_path):
     from eval.run import describe_cached
     from landmarks.config import RecognizerConfig
 
-    recognizer = SimpleNamespace(config=RecognizerConfig(), encoder=SimpleNamespace(weights_hash="h"))
+    recognizer = SimpleNamespace(config=RecognizerConfig(), weights_hash="h+g")
     image = tmp_path / "0.png"
     image.write_bytes(b"x")
     calls = []

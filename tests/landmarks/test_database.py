@@ -27,7 +27,9 @@ def _database(recognizer, descs):
 
 @pytest.fixture
 def recognizer():
-    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8)),
+    # landmark scoring itself is tested here, so the method is landmarks rather than the default fusion
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8),
+                                            matching=MatchConfig(method="landmarks")),
                            encoder=CalcEncoder.untrained(0, precision="fp32"))
 
 
@@ -119,9 +121,30 @@ def test_fusion_mixes_landmark_and_holistic(recognizer):
     lm = db.scores(q, "landmarks")[0][0]
     hol = db.scores(q, "holistic")[0][0]
     recognizer.config.matching.fusion_weight = 0.25
-    assert db.scores(q, "fusion")[0][0] == pytest.approx(0.25 * lm + 0.75 * hol)
+    recognizer.config.matching.fusion_rule = "raw"
+    try:
+        assert db.scores(q, "fusion")[0][0] == pytest.approx(0.25 * lm + 0.75 * hol)
+    finally:
+        recognizer.config.matching.fusion_rule = "zscore"
     with pytest.raises(ValueError, match="accepted"):
         db.scores(q, "magic")
+
+
+def test_zscore_fusion_gives_both_cues_the_same_say(recognizer):
+    rng = np.random.default_rng(8)
+    db = PlaceDatabase(recognizer)
+    for k in range(4):
+        db.add(str(k), _desc(rng, 8))
+    q = _desc(rng, 8)
+    lm = db.scores(q, "landmarks")[0]
+    hol = db.scores(q, "holistic")[0]
+    z = lambda x: (x - x.mean()) / x.std()
+    np.testing.assert_allclose(db.scores(q, "fusion")[0], 0.5 * z(lm) + 0.5 * z(hol), rtol=1e-9)
+    # by hand: landmark scores 1, 2, 3, 2 -> z = -1.414, 0, 1.414, 0; holistic 0, 0, 0, 4 -> z = -0.577 x3, 1.732
+    from landmarks.config import MatchConfig
+    from landmarks.database import combine_scores
+    got = combine_scores(np.array([1.0, 2, 3, 2]), np.array([0.0, 0, 0, 4]), "fusion", MatchConfig(fusion_weight=0.25))
+    np.testing.assert_allclose(got, [-0.78656, -0.43301, -0.07946, 1.29904], atol=1e-5)
 
 
 def test_calibrate_threshold_by_hand():
@@ -222,3 +245,32 @@ def test_float16_databases_are_still_written_as_version_1(recognizer, tmp_path):
         header = json.loads(str(z["header"]))
         assert "scales" not in z.files
     assert header["version"] == 1 and header["storage"] == "float16"
+
+
+def test_fallback_scores_share_the_landmark_scale(recognizer):
+    """An image too small for landmarks must not outrank a true landmark match (issue: a 1x1
+    image scored by raw holistic cosine beat every landmark score)."""
+    rng = np.random.default_rng(7)
+    true = _desc(rng, 8)
+    db = PlaceDatabase(recognizer)
+    db.add("true", true)
+    poor = _desc(rng, 2)
+    poor.holistic = true.holistic.copy()   # holistically identical: cosine 1.0 with the query
+    db.add("poor", poor)
+    q = _desc(rng, 8)
+    q.landmarks, q.holistic = true.landmarks.copy(), true.holistic.copy()
+    best, second = db.query(q, k=2)
+    assert (best.key, best.method) == ("true", "landmarks") and best.score == pytest.approx(1.0, abs=1e-3)
+    # the pair counts as one matched pair of cosine 1 among sqrt(8 * 2): 1 / 4 by hand
+    assert (second.key, second.method) == ("poor", "holistic")
+    assert second.score == pytest.approx(1.0 / 4.0, abs=1e-5)
+
+
+def test_fallback_scores_by_hand():
+    from landmarks.config import MatchConfig
+    from landmarks.database import fallback_scores
+
+    got = fallback_scores(np.array([0.5, 0.9, 0.2]), 4, np.array([0, 1, 9]), MatchConfig())
+    np.testing.assert_allclose(got, [0.5 / 2, 0.9 / 2, 0.2 / 6])
+    got = fallback_scores(np.array([0.6]), 0, np.array([0]), MatchConfig(normalization="query"))
+    np.testing.assert_allclose(got, [0.6])

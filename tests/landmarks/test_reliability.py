@@ -303,9 +303,14 @@ def test_query_without_proposals_falls_back_to_holistic(bing_rec, method: str):
     matches = db.query(tiny, k=3, method=method)
     assert len(matches) == 3
     assert all(m.method == "holistic" and m.n_mutual == 0 and np.isfinite(m.score) for m in matches)
-    # and the fallback score is the holistic cosine itself
-    for m in matches:
-        assert m.score == pytest.approx(float(db.description(m.key).holistic @ tiny.holistic), abs=1e-5)
+    # the fallback is the holistic cosine as one matched pair, normalised by 1/sqrt(1 * n_stored)
+    keys = [m.key for m in matches]
+    cos = np.array([float(db.description(k).holistic @ tiny.holistic) for k in keys])
+    on_landmark_scale = cos / np.sqrt([db.description(k).n_landmarks for k in keys])
+    z = lambda x: (x - x.mean()) / x.std()
+    expected = on_landmark_scale if method == "landmarks" else 0.5 * z(on_landmark_scale) + 0.5 * z(cos)
+    # z-scores magnify float32 rounding of near-equal cosines: compare to 1e-3 of a standard deviation
+    np.testing.assert_allclose([m.score for m in matches], expected, atol=1e-5 if method == "landmarks" else 1e-3)
 
 
 @needs_bing
@@ -318,7 +323,7 @@ def test_min_side_that_rejects_every_box_falls_back_to_holistic(encoder):
     assert d.n_landmarks == 0 and d.landmarks.shape == (0, D)
     db = PlaceDatabase(rec)
     db.add("self", d)
-    [m] = db.query(d, k=5)
+    [m] = db.query(d, k=5, method="landmarks")
     assert m.key == "self" and m.method == "holistic" and m.score == pytest.approx(1, abs=1e-4)
 
 
@@ -327,7 +332,7 @@ def test_stored_image_without_landmarks_is_scored_holistically(grid_rec):
     db = PlaceDatabase(grid_rec)
     db.add("rich", random_description(rng, 20))
     db.add("bare", random_description(rng, 0))
-    matches = {m.key: m for m in db.query(random_description(rng, 20), k=2)}
+    matches = {m.key: m for m in db.query(random_description(rng, 20), k=2, method="landmarks")}
     assert matches["rich"].method == "landmarks" and matches["bare"].method == "holistic"
 
 

@@ -1,0 +1,71 @@
+"""Whitening of holistic descriptors, learned on training photos (never on evaluation images).
+
+CALC's descriptors are ReLU outputs: every image shares a large common component and a few
+directions carry most of the variance, so cosine similarity is dominated by what all images have
+in common (and, across a condition change, by the condition). Whitening — subtract the mean
+descriptor, rescale the principal directions to unit variance — is the standard remedy for
+global descriptors (Jégou & Chum, ECCV 2012; NetVLAD ships PCA-whitening). It is learned once on
+generic photos and stored with the weights; here it is a full-rank ZCA, so the descriptor keeps
+its 1,064 dimensions, with a regularising ``eps`` added to every eigenvalue (a fraction of the
+mean eigenvalue) so that directions of almost no variance are not blown up.
+
+Only whole-image descriptors are whitened: on landmark crops it lost matches (measured in
+MODEL_CARD.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Whitening:
+    mean: np.ndarray     # (D,) float32
+    matrix: np.ndarray   # (D, D) float32, symmetric
+
+    def apply(self, descriptors: np.ndarray) -> np.ndarray:
+        """L2-normalised ``(x - mean) @ matrix`` of each row (an all-zero result stays zero)."""
+        x = (np.asarray(descriptors, np.float32) - self.mean) @ self.matrix
+        return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), np.float32(1e-12))
+
+
+def fit_whitening(descriptors: np.ndarray, eps: float = 0.01) -> Whitening:
+    """ZCA whitening of the rows of ``descriptors`` (N, D), N > 1: mean, then
+    V diag((lambda + eps * mean(lambda))^-1/2) V^T from the covariance's eigendecomposition."""
+    x = np.asarray(descriptors, np.float64)
+    if x.ndim != 2 or len(x) < 2:
+        raise ValueError(f"fit_whitening needs (N, D) descriptors with N >= 2, got shape {x.shape}")
+    if eps <= 0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    mean = x.mean(axis=0)
+    lam, vec = np.linalg.eigh(np.cov((x - mean).T))
+    lam = np.maximum(lam, 0.0)
+    scale = (lam + eps * max(lam.mean(), 1e-12)) ** -0.5
+    matrix = (vec * scale) @ vec.T
+    return Whitening(mean.astype(np.float32), matrix.astype(np.float32))
+
+
+def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: float = 0.05,
+                   n_photos: int = 2000, eps: float = 0.01, max_side: int = 320, seed: int = 0) -> Whitening:
+    """Fit the holistic whitening of ``weights`` on ``n_photos`` training photos (the training
+    split of ``data_dir``: held-back photos and evaluation images are never used) and write the
+    weights with it to ``out``."""
+    import torch
+
+    from .data import load_gray, split_images
+    from .encoder import CalcEncoder, pack_weights
+
+    enc = CalcEncoder.from_file(weights, precision="fp32")
+    train, _ = split_images(data_dir, held_out_fraction)
+    if len(train) < 2:
+        raise FileNotFoundError(f"whitening needs training photos; found {len(train)} under {data_dir}")
+    pick = np.random.default_rng(seed).choice(len(train), min(n_photos, len(train)), replace=False)
+    photos = load_gray([train[i] for i in sorted(pick)], max_side)
+    raw = enc.encode_prepared(np.stack([enc.prepare(p) for p in photos]))
+    whitening = fit_whitening(raw, eps)
+    meta = {**enc.meta, "whitening": {"photos": len(photos), "eps": eps, "data_dir": str(data_dir),
+                                      "held_out_fraction": held_out_fraction, "seed": seed,
+                                      "from_weights": enc.weights_hash}}
+    torch.save(pack_weights(enc.net, enc.equalize, meta, whitening), out)
+    return whitening

@@ -1,0 +1,179 @@
+"""The validation protocol for CALC decisions: holistic descriptors on real condition change.
+
+Every weights file, recipe and training checkpoint is judged on the same real sets, beside the
+same baselines, by recall@1, PR-AUC and recall at 100 % precision (:mod:`eval.metrics`):
+
+* ``gp_viewpoint``  Gardens Point day_left -> day_right (database -> queries): viewpoint change;
+* ``gp_day_night``  Gardens Point day_right -> night_right: day/night (the published pair);
+* ``gp_both``       Gardens Point day_left -> night_right: both;
+* ``nordland_sw20`` Nordland summer -> winter dusk: season (20 queries among 54);
+* ``gp_mini``       gardens_point_mini night -> day: 10 pairs, a smoke test.
+
+They are evaluation data only: nothing here is ever trained on. A set that is not on disk is
+skipped with a message; nothing is downloaded. The synthetic check of :mod:`calc_core.synthetic`
+stays as a sanity check beside them.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from calc_core.hog import hog_of_prepared
+from calc_core.preprocess import prepare, to_gray
+
+from .metrics import evaluate_scores
+
+ENV_DEV_DATA = "LANDMARKS_DEV_DATA"
+DEFAULT_DEV_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@dataclass
+class HolisticSet:
+    """Gray database and query images of one real set, with its ground truth."""
+
+    key: str
+    title: str
+    database: list[np.ndarray]
+    queries: list[np.ndarray]
+    ground_truth: np.ndarray
+    paths: tuple[list, list] = ([], [])   # (database, queries) files, where the set came from files
+    _prepared: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_queries(self) -> int:
+        return len(self.queries)
+
+    def prepared(self, equalize: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(database, queries) as 120x160 uint8 with CALC's preprocessing, computed once."""
+        if equalize not in self._prepared:
+            self._prepared[equalize] = tuple(np.stack([prepare(im, equalize) for im in images])
+                                             for images in (self.database, self.queries))
+        return self._prepared[equalize]
+
+
+# key, title, how to build the dataset from the data folder
+def _gp(pair: str):
+    def load(root: Path):
+        from .datasets import gardens_point
+        return gardens_point(root, pair=pair, tolerance=2, download=False)
+    return load
+
+
+def _mini(root: Path):
+    from .datasets import GP_MINI_NAME, gardens_point_mini
+    return gardens_point_mini(root / GP_MINI_NAME)
+
+
+def _nordland(root: Path):
+    from .datasets import NORDLAND_SW20_NAME, nordland_sw20
+    return nordland_sw20(root / NORDLAND_SW20_NAME)
+
+
+REAL_SETS: tuple[tuple[str, str, Callable], ...] = (
+    ("gp_viewpoint", "Gardens Point day_left -> day_right (viewpoint, +-2)", _gp("day_left:day_right")),
+    ("gp_day_night", "Gardens Point day_right -> night_right (day/night, +-2)", _gp("day_right:night_right")),
+    ("gp_both", "Gardens Point day_left -> night_right (both, +-2)", _gp("day_left:night_right")),
+    ("nordland_sw20", "nordland_sw20 summer -> winter dusk (season)", _nordland),
+    ("gp_mini", "gardens_point_mini night -> day (10 pairs)", _mini),
+)
+REAL_SET_KEYS = tuple(k for k, _, _ in REAL_SETS)
+
+
+def dev_data_root(explicit: str | os.PathLike | None = None) -> Path:
+    """Where the real development sets are: ``explicit``, $LANDMARKS_DEV_DATA, or ../shared/data."""
+    if explicit is not None:
+        return Path(explicit).expanduser()
+    from_env = os.environ.get(ENV_DEV_DATA, "").strip()
+    return Path(from_env).expanduser() if from_env else DEFAULT_DEV_DATA
+
+
+def load_real_sets(root: str | os.PathLike | None = None, keys: tuple[str, ...] = REAL_SET_KEYS,
+                   report: Callable[[str], None] = print) -> list[HolisticSet]:
+    """The real sets found under ``root`` (see :func:`dev_data_root`), gray images in memory.
+
+    Gardens Point traversals are read once and shared between the pairs. A set that is missing
+    or incomplete is reported and left out.
+    """
+    from landmarks.download import DownloadError
+    from landmarks.images import load_image
+
+    root = dev_data_root(root)
+    unknown = sorted(set(keys) - set(REAL_SET_KEYS))
+    if unknown:
+        raise ValueError(f"unknown real set(s) {', '.join(unknown)}; accepted: {', '.join(REAL_SET_KEYS)}")
+    read: dict[Path, np.ndarray] = {}
+
+    def gray(path: Path) -> np.ndarray:
+        if path not in read:
+            read[path] = to_gray(load_image(path), str(path))
+        return read[path]
+
+    out = []
+    for key, title, load in REAL_SETS:
+        if key not in keys:
+            continue
+        try:
+            ds = load(root)
+        except (FileNotFoundError, NotADirectoryError, ValueError, DownloadError) as exc:
+            report(f"real set {key} left out: {str(exc).splitlines()[0]}")
+            continue
+        out.append(HolisticSet(key, title, [gray(p) for p in ds.database], [gray(p) for p in ds.queries],
+                               ds.ground_truth, (list(ds.database), list(ds.queries))))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# descriptors: describe(set, which) -> (N, dim) rows; cosine of L2-normalised rows unless the
+# descriptor brings its own score
+
+
+@dataclass
+class Descriptor:
+    name: str
+    describe: Callable[[HolisticSet], tuple[np.ndarray, np.ndarray]]  # -> (database, queries)
+    score: Callable[[np.ndarray, np.ndarray], np.ndarray] = lambda q, d: q @ d.T
+
+
+def _l2_rows(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), np.float32(1e-12))
+
+
+def calc_descriptor(name: str, encoder) -> Descriptor:
+    """A CALC encoder on the whole image, with the preprocessing (and any whitening) stored in
+    its weights."""
+    def describe(s: HolisticSet):
+        return tuple(encoder.holistic(encoder.encode_prepared(x)) for x in s.prepared(encoder.equalize))
+    return Descriptor(name, describe)
+
+
+def hog_descriptor_rows(equalize: bool) -> Descriptor:
+    """CALC's 3,648-D HOG of the same 160x120 image, cosine (eval.baselines.HogMethod's)."""
+    def describe(s: HolisticSet):
+        return tuple(_l2_rows(np.stack([hog_of_prepared(im) for im in x])) for x in s.prepared(equalize))
+    return Descriptor(f"HOG 3648-D (equalize={equalize})", describe)
+
+
+def pixels_descriptor() -> Descriptor:
+    """SeqSLAM's patch-normalised 32x24 thumbnails and SAD score (eval.baselines.PixelsMethod)."""
+    from .baselines import PixelsMethod
+
+    method = PixelsMethod()
+    return Descriptor("raw pixels 32x24, patch-normalised (SAD)",
+                      lambda s: (method.describe(s.database), method.describe(s.queries)), method.score)
+
+
+def evaluate_descriptor(descriptor: Descriptor, s: HolisticSet) -> dict:
+    db, q = descriptor.describe(s)
+    m = evaluate_scores(np.asarray(descriptor.score(q, db), np.float64), s.ground_truth)
+    return {"recall_at_1": m.recall_at_1, "auc": m.auc, "recall_at_100p": m.recall_at_100p}
+
+
+def check_encoder(encoder, sets: list[HolisticSet]) -> dict[str, dict]:
+    """{set key: metrics} of one encoder: what training logs at every evaluation."""
+    d = calc_descriptor("encoder", encoder)
+    return {s.key: evaluate_descriptor(d, s) for s in sets}

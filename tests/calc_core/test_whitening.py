@@ -1,0 +1,86 @@
+"""Holistic whitening (calc_core.whitening) and its place in the weights file."""
+import numpy as np
+import pytest
+import torch
+
+from calc_core import CalcEncoder, WeightsError
+from calc_core.encoder import pack_weights
+from calc_core.model import CalcEncoder3, init_weights
+from calc_core.whitening import Whitening, fit_whitening, whiten_weights
+
+
+def test_whitening_makes_the_covariance_diagonal_with_the_regulariser_by_hand():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20000, 2)) * [2.0, 1.0] + [5.0, -3.0]      # variances 4 and 1
+    w = fit_whitening(x, eps=0.5)
+    np.testing.assert_allclose(w.mean, [5.0, -3.0], atol=0.05)
+    y = (x - w.mean) @ w.matrix
+    # eigenvalues ~4 and ~1, mean 2.5, eps * mean = 1.25: whitened variances 4/5.25 and 1/2.25
+    np.testing.assert_allclose(np.cov(y.T), np.diag([4 / 5.25, 1 / 2.25]), atol=0.02)
+    rows = w.apply(x[:5])
+    np.testing.assert_allclose(np.linalg.norm(rows, axis=1), 1.0, rtol=1e-5)
+
+
+def test_fit_refuses_too_few_rows_and_a_bad_eps():
+    with pytest.raises(ValueError, match="N >= 2"):
+        fit_whitening(np.zeros((1, 4)))
+    with pytest.raises(ValueError, match="eps"):
+        fit_whitening(np.zeros((3, 4)), eps=0)
+
+
+def _weights(tmp_path, whitening=None, name="w.pt"):
+    net = CalcEncoder3()
+    init_weights(net, 0)
+    path = tmp_path / name
+    torch.save(pack_weights(net, True, {"steps": 0}, whitening), path)
+    return path
+
+
+def test_a_whitened_encoder_whitens_whole_images_only(tmp_path):
+    rng = np.random.default_rng(1)
+    w = Whitening(rng.normal(size=1064).astype(np.float32) * 0.01,
+                  np.eye(1064, dtype=np.float32) + 0.01 * rng.normal(size=(1064, 1064)).astype(np.float32))
+    plain = CalcEncoder.from_file(_weights(tmp_path), precision="fp32")
+    white = CalcEncoder.from_file(_weights(tmp_path, w, "white.pt"), precision="fp32")
+    images = [rng.integers(0, 256, (120, 160)).astype(np.uint8) for _ in range(3)]
+    raw = plain.encode_prepared(np.stack([plain.prepare(i) for i in images]))
+    np.testing.assert_allclose(white.encode(images), w.apply(raw), atol=1e-5)
+    np.testing.assert_allclose(white.encode_prepared(np.stack([white.prepare(i) for i in images])), raw, atol=1e-6)
+    assert plain.whitening is None and np.array_equal(plain.encode(images), raw)
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"mean": torch.zeros(10), "matrix": torch.eye(1064)}, "shapes"),
+    ({"mean": torch.full((1064,), float("nan")), "matrix": torch.eye(1064)}, "NaN"),
+    ({"mean": torch.zeros(1064)}, "must hold"),
+])
+def test_a_bad_whitening_in_a_weights_file_is_refused(tmp_path, bad, message):
+    path = _weights(tmp_path)
+    blob = torch.load(path, weights_only=True)
+    blob["whitening"] = bad
+    torch.save(blob, path)
+    with pytest.raises(WeightsError, match=message):
+        CalcEncoder.from_file(path)
+
+
+def test_whiten_command_fits_on_training_photos_and_keeps_the_network(tmp_path):
+    import cv2
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(2)
+    for k in range(12):
+        cv2.imwrite(str(photos / f"{k}.png"), rng.integers(0, 256, (90, 120)).astype(np.uint8))
+    src = _weights(tmp_path)
+    out = tmp_path / "whitened.pt"
+    whiten_weights(str(src), str(out), str(photos), held_out_fraction=0.2, n_photos=8, eps=0.1)
+    enc = CalcEncoder.from_file(out)
+    base = CalcEncoder.from_file(src)
+    assert enc.whitening is not None and enc.meta["whitening"]["photos"] == 8
+    assert enc.meta["whitening"]["from_weights"] == base.weights_hash
+    for a, b in zip(enc.net.state_dict().values(), base.net.state_dict().values()):
+        assert torch.equal(a, b)
+    empty = tmp_path / "no_photos"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match="training photos"):
+        whiten_weights(str(src), str(out), str(empty), n_photos=8)

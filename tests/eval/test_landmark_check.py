@@ -1,0 +1,49 @@
+"""Crop-descriptor ablation and mutual-match counts (eval.landmark_check)."""
+import numpy as np
+import pytest
+
+from eval.landmark_check import CROP_DESCRIPTORS, describe_crops, main, score_matrices
+from landmarks.config import MatchConfig
+from landmarks.score import pair_score
+from shared_data import needs_bing
+
+
+def test_score_matrices_equal_the_reference_pair_score_image_by_image():
+    rng = np.random.default_rng(0)
+    unit = lambda n, d=16: (lambda x: x / np.linalg.norm(x, axis=1, keepdims=True))(rng.random((n, d)).astype(np.float32))
+    q = [unit(5), unit(3)]
+    db = [unit(4), unit(6), unit(2)]
+    size = lambda n: rng.uniform(10, 100, (n, 2)).astype(np.float32)
+    qs, dbs = [size(5), size(3)], [size(4), size(6), size(2)]
+    cfg = MatchConfig(shortlist=0)
+    scores, mutual = score_matrices(q, qs, db, dbs, cfg)
+    for i in range(2):
+        for j in range(3):
+            ref, n = pair_score(q[i], qs[i], db[j], dbs[j], cfg)
+            assert scores[i, j] == pytest.approx(ref, abs=1e-6) and mutual[i, j] == n
+
+
+def test_hog_crop_descriptors_are_unit_rows_and_empty_crops_give_no_rows():
+    crops = np.random.default_rng(1).integers(0, 256, (3, 120, 160)).astype(np.uint8)
+    d = describe_crops("hog", crops, encoder=None)
+    assert d.shape == (3, 3648)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-5)
+    assert describe_crops("hog", crops[:0], encoder=None).shape == (0, 3648)
+
+
+@needs_bing
+def test_command_on_the_mini_set_prints_every_crop_descriptor(tmp_path, mini_dir, capsys):
+    from shared_data import BING_DIR
+
+    (tmp_path / "gardens_point_mini").symlink_to(mini_dir)
+    assert main(["--data-root", str(tmp_path), "--sets", "gp_mini", "--bing-dir", str(BING_DIR)]) == 0
+    rows = [l for l in capsys.readouterr().out.splitlines() if l.startswith("gp_mini")]
+    assert [r.split(" | ")[1] for r in rows] == list(CROP_DESCRIPTORS)
+    for r in rows:
+        r1, auc, true_pairs, all_pairs = (float(x) for x in r.split(" | ")[2:])
+        assert 0 <= r1 <= 1 and 0 <= auc <= 1 and true_pairs >= 0 and all_pairs >= 0
+
+
+def test_command_names_an_unknown_set(capsys):
+    assert main(["--sets", "gp_everything"]) == 2
+    assert "unknown real set" in capsys.readouterr().err
