@@ -18,7 +18,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--max-minutes", type=float, help="override the wall-time budget")
     e = sub.add_parser("evaluate", help="compare encoders and baselines on real condition change "
                                          "(Gardens Point, nordland_sw20, mini) and the synthetic check")
-    e.add_argument("weights", nargs="*", help="weights files to evaluate (default: both bundled ones)")
+    e.add_argument("weights", nargs="*", help="weights files to evaluate (default: the bundled ones)")
     e.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
     e.add_argument("--data-root", help="folder holding GardensPoint/, nordland_sw20/, gardens_point_mini/ "
                                        "(default: $LANDMARKS_DEV_DATA or ../shared/data)")

@@ -16,8 +16,6 @@ from .preprocess import prepare, to_tensor_batch
 from .whitening import Whitening
 
 BUNDLED_WEIGHTS = Path(__file__).with_name("weights") / "calc_encoder.pt"
-# whole-image encoder (CALC v2 with its whitening); see MODEL_CARD.md for why it differs
-BUNDLED_HOLISTIC_WEIGHTS = Path(__file__).with_name("weights") / "calc_holistic.pt"
 WEIGHTS_FORMAT = "calc-encoder"
 WEIGHTS_VERSION = 1
 
@@ -109,18 +107,10 @@ class CalcEncoder:
 
     @classmethod
     def pretrained(cls, **kw) -> "CalcEncoder":
-        """The encoder of landmark crops trained here and shipped in the package (see
-        calc_core/MODEL_CARD.md)."""
+        """The encoder trained here and shipped in the package (see calc_core/MODEL_CARD.md)."""
         if not BUNDLED_WEIGHTS.exists():
             raise WeightsError(f"bundled CALC weights missing: {BUNDLED_WEIGHTS}; reinstall the package")
         return cls.from_file(BUNDLED_WEIGHTS, **kw)
-
-    @classmethod
-    def pretrained_holistic(cls, **kw) -> "CalcEncoder":
-        """The shipped whole-image encoder (CALC v2 with its whitening; see MODEL_CARD.md)."""
-        if not BUNDLED_HOLISTIC_WEIGHTS.exists():
-            raise WeightsError(f"bundled CALC weights missing: {BUNDLED_HOLISTIC_WEIGHTS}; reinstall the package")
-        return cls.from_file(BUNDLED_HOLISTIC_WEIGHTS, **kw)
 
     # -- inference -------------------------------------------------------------------------------
     def prepare(self, image: np.ndarray, name: str = "image") -> np.ndarray:

@@ -1,7 +1,7 @@
 """``python -m calc_core evaluate``: the model card's table, on real condition change first.
 
-Holistic descriptors only (one per image). Rows: each weights file given (by default the two
-bundled ones: the whole-image encoder, then the landmark-crop encoder), the untrained encoder (``CalcEncoder.untrained(seed=0)``, with each evaluated
+Holistic descriptors only (one per image). Rows: each weights file given (the bundled weights by
+default), the untrained encoder (``CalcEncoder.untrained(seed=0)``, with each evaluated
 preprocessing), CALC's 3,648-D HOG with and without equalisation, and SeqSLAM's raw pixels.
 Columns: recall@1 / PR-AUC / recall at 100 % precision on the real development sets of
 :mod:`eval.encoder_check` (Gardens Point pairs, nordland_sw20, gardens_point_mini), then on the
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .data import load_gray, split_images
-from .encoder import BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS, CalcEncoder
+from .encoder import BUNDLED_WEIGHTS, CalcEncoder
 from .synthetic import make_synthetic_set
 from .train import load_config
 
@@ -64,7 +64,7 @@ def markdown_table(results: dict, sets) -> str:
 def run_evaluate(args) -> dict:
     from eval.encoder_check import evaluate_descriptor, load_real_sets
 
-    weights = [Path(w) for w in args.weights] or [BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS]
+    weights = [Path(w) for w in args.weights] or [BUNDLED_WEIGHTS]
     rows = descriptors(weights)          # a bad weights file fails before any image is read
     sets = load_real_sets(args.data_root)
     synthetic = _synthetic_set(args)

@@ -63,7 +63,7 @@ from calc_core.train import TrainConfig
 from eval.datasets import REPO_ROOT, gardens_point_mini, list_images
 from eval.metrics import recall_at_k
 from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig
-from landmarks.config import ProposalConfig
+from landmarks.config import CropConfig, ProposalConfig
 from landmarks.crops import crop_landmarks
 from landmarks.images import InvalidImageError, load_image
 from landmarks.score import BlockSimilarity, landmark_scores
@@ -160,7 +160,9 @@ def proposal_config(bing_dir: str | Path | None = None) -> ProposalConfig:
 
 
 def make_recognizer(encoder: CalcEncoder, bing_dir: str | Path | None = None) -> PlaceRecognizer:
-    return PlaceRecognizer(RecognizerConfig(proposals=proposal_config(bing_dir)), encoder=encoder)
+    # uncentred landmarks: the bench compares float16 with int8 storage, whose codes are unsigned
+    return PlaceRecognizer(RecognizerConfig(proposals=proposal_config(bing_dir), crops=CropConfig(centre=False)),
+                           encoder=encoder)
 
 
 def train_image_sample(n: int, root: Path = DEFAULT_TRAIN_IMAGES) -> list[Path]:

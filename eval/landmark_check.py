@@ -3,7 +3,7 @@
 ``python -m eval.landmark_check [--data-root DIR] [--sets k1,k2] [--weights W]`` takes the same
 BING boxes of every image of the real development sets (:mod:`eval.encoder_check`) and describes
 the crops three ways: with the recogniser's CALC encoder, with the untrained encoder, and with
-CALC's 3,648-D HOG. Each is scored by the library's Sünderhauf matcher (exhaustive, default
+CALC's 3,648-D HOG (each centred per image when the recogniser centres its landmarks). Each is scored by the library's Sünderhauf matcher (exhaustive, default
 options). Per set and crop descriptor it prints recall@1 / PR-AUC and how many mutual landmark
 matches a true image pair keeps against the mean over all pairs: if true pairs keep no more
 matches than false ones whatever describes the crops, the boxes themselves do not recur across
@@ -24,7 +24,7 @@ from calc_core.preprocess import to_gray, to_uint8
 from landmarks.crops import crop_landmarks
 from landmarks.images import load_image
 from landmarks.proposals import box_sizes, propose
-from landmarks.recognizer import PlaceRecognizer
+from landmarks.recognizer import PlaceRecognizer, centre_landmarks
 from landmarks.score import landmark_scores
 
 from .encoder_check import REAL_SET_KEYS, HolisticSet, load_real_sets
@@ -49,11 +49,14 @@ def image_landmarks(recognizer: PlaceRecognizer, path) -> Landmarks:
     return Landmarks(box_sizes(boxes), crop_landmarks(equalised, boxes, recognizer.config.crops.aspect))
 
 
-def describe_crops(kind: str, crops: np.ndarray, encoder: CalcEncoder) -> np.ndarray:
+def describe_crops(kind: str, crops: np.ndarray, encoder: CalcEncoder, centre: bool = False) -> np.ndarray:
+    """One image's crop descriptors, centred on their mean like the recogniser's when ``centre``."""
     if kind == "hog":
         d = np.stack([hog_of_prepared(c) for c in crops]) if len(crops) else np.zeros((0, 3648), np.float32)
-        return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    return encoder.encode_prepared(crops)
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    else:
+        d = encoder.encode_prepared(crops)
+    return centre_landmarks(d) if centre and len(d) else d
 
 
 def _padded(descs: list[np.ndarray], sizes: list[np.ndarray]):
@@ -80,7 +83,8 @@ def check_set(s: HolisticSet, recognizer: PlaceRecognizer, encoders: dict[str, C
     out = {}
     for kind in CROP_DESCRIPTORS:
         enc = encoders.get(kind, encoders["calc"])
-        describe = lambda lms: [describe_crops(kind, lm.crops, enc) for lm in lms]
+        centre = recognizer.config.crops.centre
+        describe = lambda lms: [describe_crops(kind, lm.crops, enc, centre) for lm in lms]
         scores, mutual = score_matrices(describe(q_lm), [l.sizes for l in q_lm], describe(db_lm),
                                         [l.sizes for l in db_lm], cfg)
         m = evaluate_scores(scores, s.ground_truth)

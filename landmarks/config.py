@@ -50,6 +50,9 @@ class CropConfig:
     # first (inside the image where possible) so landmarks are not distorted.
     aspect: Literal["stretch", "expand"] = "stretch"
     equalize: Literal["encoder", "on", "off"] = "encoder"  # equalise the full image before cropping
+    # subtract the image's mean landmark descriptor from each (then re-normalise): what all of an
+    # image's crops share is largely its condition (night, season), not its place
+    centre: bool = True
 
     def validate(self) -> None:
         pass
@@ -62,9 +65,9 @@ class MatchConfig:
     cross_check: bool = True         # keep only mutual nearest neighbours
     shape_term: bool = True          # Sünderhauf's box-shape penalty on the cosine distance
     normalization: Literal["sqrt", "query", "none"] = "sqrt"  # 1/sqrt(na nb), 1/na, or raw sum
-    # method "fusion": fusion_weight * landmarks + (1 - fusion_weight) * holistic, each cue as
-    # per-query z-scores ("zscore") or as raw scores ("raw")
-    fusion_rule: Literal["zscore", "raw"] = "zscore"
+    # method "fusion" on per-query z-scores of both cues: "zmax" = per image the larger of the two;
+    # "zscore" = fusion_weight * landmarks + (1 - fusion_weight) * holistic; "raw" = that on raw scores
+    fusion_rule: Literal["zmax", "zscore", "raw"] = "zmax"
     fusion_weight: float = 0.5
     # per-query normalisation, so that thresholds mean the same for every query: "zscore" turns
     # a query's scores into standard deviations above its mean over the database
@@ -89,13 +92,19 @@ class MatchConfig:
 
 @dataclass
 class RecognizerConfig:
-    weights: str | None = None       # CALC weights of landmark crops; None = the bundled ones
-    # CALC weights of whole images: None = the bundled holistic encoder, "same" = `weights`
+    weights: str | None = None       # CALC weights; None = the bundled ones
+    # a second CALC weights file for whole images only (ablation: one encoder per input kind);
+    # None = `weights` describes both
     holistic_weights: str | None = None
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     crops: CropConfig = field(default_factory=CropConfig)
     matching: MatchConfig = field(default_factory=MatchConfig)
+
+    def validate(self) -> None:
+        if self.matching.storage == "int8" and self.crops.centre:
+            raise ValueError("[matching] storage = 'int8' stores non-negative descriptors only, and centred "
+                             "landmarks have negative values: set [crops] centre = false with it")
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "RecognizerConfig":

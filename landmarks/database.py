@@ -80,17 +80,22 @@ def zscore(scores: np.ndarray) -> np.ndarray:
 def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg) -> np.ndarray:
     """One query's scores from its landmark-scale and holistic scores over the same images.
 
-    "fusion" mixes ``fusion_weight * landmark + (1 - fusion_weight) * holistic``; with
-    ``fusion_rule = "zscore"`` (the default) each cue is first turned into standard deviations
-    above its mean over these images. The raw scales differ (landmark scores ~0.1-0.3 spread
-    over a few hundredths, holistic cosines over tenths), so a raw mix is decided by the
-    holistic cue alone; per-query z-scores give both cues the same say.
+    The raw scales differ (landmark scores spread over a few hundredths, holistic cosines over
+    tenths), so "fusion" first turns each cue into standard deviations above its mean over these
+    images (per-query z-scores). ``fusion_rule = "zmax"`` (the default) keeps, per image, the
+    larger of the two: an image is as good as the cue that singles it out more, so a cue that
+    says nothing (landmarks under strong appearance change, the whole image under viewpoint
+    change) does not drown the other. ``"zscore"`` mixes the z-scores with ``fusion_weight``;
+    ``"raw"`` mixes the raw scores.
     """
     if method == "landmarks":
         return landmark
-    if cfg.fusion_rule == "zscore":
-        landmark, holistic = zscore(landmark), zscore(holistic)
-    return cfg.fusion_weight * landmark + (1 - cfg.fusion_weight) * holistic
+    if cfg.fusion_rule == "raw":
+        return cfg.fusion_weight * landmark + (1 - cfg.fusion_weight) * holistic
+    zl, zh = zscore(landmark), zscore(holistic)
+    if cfg.fusion_rule == "zmax":
+        return np.maximum(zl, zh)
+    return cfg.fusion_weight * zl + (1 - cfg.fusion_weight) * zh
 
 
 def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, cfg) -> np.ndarray:
@@ -160,6 +165,9 @@ class PlaceDatabase:
         self.storage = storage or recognizer.config.matching.storage
         if self.storage not in STORAGE_DTYPES:
             raise ValueError(f"unknown landmark storage {self.storage!r}; accepted: {', '.join(STORAGE_DTYPES)}")
+        if self.storage == "int8" and recognizer.config.crops.centre:
+            raise ValueError("int8 storage needs non-negative landmark descriptors: the recogniser centres "
+                             "them ([crops] centre = true); set it to false for int8 storage")
         self._lock = threading.Lock()
         self._keys: list[str] = []
         self._index: dict[str, int] = {}
@@ -366,6 +374,12 @@ class PlaceDatabase:
         if header.get("weights_hash") != recognizer.weights_hash:
             raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
                                 f"but the recogniser uses {recognizer.weights_hash}; re-add the images")
+        stored_crops = (header.get("config") or {}).get("crops") or {}
+        centred = bool(stored_crops.get("centre", False))   # maps from before the option were uncentred
+        if centred != recognizer.config.crops.centre:
+            raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(centred).lower()}, but the "
+                                f"recogniser uses centre = {str(recognizer.config.crops.centre).lower()}: set it "
+                                f"to match or re-add the images")
         n = header.get("n_images")
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")

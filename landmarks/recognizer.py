@@ -9,13 +9,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calc_core import CalcEncoder
+from calc_core import CalcEncoder, l2_normalize
 from calc_core.preprocess import InvalidImageError, resize, to_gray, to_uint8
 
 from .config import RecognizerConfig
 from .crops import crop_landmarks
 from .images import load_image
 from .proposals import BingProposer, box_sizes, find_bing_dir, propose
+
+
+def centre_landmarks(landmarks: np.ndarray) -> np.ndarray:
+    """Each landmark descriptor minus the image's mean landmark descriptor, L2-normalised again
+    (a lone landmark becomes all zeros: it matches nothing)."""
+    return l2_normalize(landmarks - landmarks.mean(axis=0, keepdims=True))
 
 
 @dataclass
@@ -40,10 +46,8 @@ class ImageDescription:
 class PlaceRecognizer:
     """Describes images: BING boxes, one batched CALC forward over all crops, holistic CALC.
 
-    Crops and whole images have their own encoders (``encoder`` and ``holistic_encoder``; by
-    default the two bundled ones, chosen on real data in calc_core/MODEL_CARD.md). Passing
-    ``encoder`` alone keeps the configured holistic encoder; ``holistic_weights = "same"``
-    describes both with ``encoder``."""
+    ``holistic_encoder`` (default: ``encoder``; config ``holistic_weights``) may describe whole
+    images with other weights than the crops: an ablation measured in calc_core/MODEL_CARD.md."""
 
     def __init__(self, config: RecognizerConfig | None = None, encoder: CalcEncoder | None = None,
                  holistic_encoder: CalcEncoder | None = None):
@@ -55,8 +59,7 @@ class PlaceRecognizer:
         self.encoder = encoder            # landmark crops
         if holistic_encoder is None:
             hw = self.config.holistic_weights
-            holistic_encoder = (encoder if hw == "same" else CalcEncoder.from_file(hw, precision=precision)
-                                if hw else CalcEncoder.pretrained_holistic(precision=precision))
+            holistic_encoder = CalcEncoder.from_file(hw, precision=precision) if hw else encoder
         self.holistic_encoder = holistic_encoder   # whole images
         self._bing: BingProposer | None = None
         self._bing_lock = threading.Lock()
@@ -109,6 +112,8 @@ class PlaceRecognizer:
             landmarks = self.encoder.encode_prepared(crops)
             whole = hol_enc.encode_prepared(whole_input[None])
         holistic = hol_enc.holistic(whole)[0]
+        if self.config.crops.centre and len(landmarks):
+            landmarks = centre_landmarks(landmarks)
         t4 = time.perf_counter()
         ms = lambda a, b: round((b - a) * 1000, 2)
         return ImageDescription(boxes=boxes.astype(np.float32), landmarks=landmarks, holistic=holistic,

@@ -11,7 +11,7 @@ import pytest
 from calc_core import CalcEncoder
 from eval import bench
 from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig
-from landmarks.config import ProposalConfig
+from landmarks.config import CropConfig, ProposalConfig
 
 D = 1064
 
@@ -35,7 +35,8 @@ def description(seed: int, n: int = 12, size=(320, 240)) -> ImageDescription:
 @pytest.fixture(scope="module")
 def grid_recognizer():
     """A recogniser that needs no BING files (the descriptions here are made directly)."""
-    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=12)),
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=12),
+                                            crops=CropConfig(centre=False)),   # int8 storage is benched
                            encoder=CalcEncoder.untrained(0))
 
 

@@ -79,8 +79,7 @@ def test_evaluate_command_writes_one_table_with_every_baseline(tmp_path, mini_di
     assert table["sets"] == {"gp_mini": {"title": "gardens_point_mini night -> day (10 pairs)", "queries": 10,
                                          "database": 10}}
     names = list(table["results"])
-    assert names[0].endswith("calc_holistic.pt") and names[1].endswith("calc_encoder.pt")
-    assert any(n.startswith("untrained") for n in names)
+    assert names[0].endswith("calc_encoder.pt") and any(n.startswith("untrained") for n in names)
     assert {"HOG 3648-D (equalize=True)", "HOG 3648-D (equalize=False)"} <= set(names)
     assert any(n.startswith("raw pixels") for n in names)
 

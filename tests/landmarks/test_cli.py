@@ -289,11 +289,21 @@ def test_int8_storage_from_the_config(capsys, monkeypatch, files, tmp_path: Path
     config.write_text('[proposals]\nn_landmarks = 8\n[matching]\nstorage = "int8"\n')
     db_path = tmp_path / "db8.npz"
     common = ["--weights", files["weights"], "--config", config]
+    # int8 codes are unsigned: centred landmarks (the default) are refused, naming the fix
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"], *common)
+    assert rc == 2 and "centre = false" in err and not db_path.exists()
+    config.write_text('[proposals]\nn_landmarks = 8\n[crops]\ncentre = false\n[matching]\nstorage = "int8"\n')
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"], *common)
     assert rc == 0 and "added 3 images" in out
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
     assert rc == 0 and '"storage": "int8"' in out
-    # the file keeps its storage even when read with the default (float16) config
+    # the file keeps its storage even when read with a float16 config (uncentred, as the file is)
+    float16 = tmp_path / "float16.toml"
+    float16.write_text('[proposals]\nn_landmarks = 8\n[crops]\ncentre = false\n')
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "1",
+                              "--weights", files["weights"], "--config", float16)
+    assert rc == 0 and out.split()[1] == "place0.png"
+    # a recogniser that centres its landmarks cannot query uncentred ones
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "1",
                               "--weights", files["weights"], "--config", files["small"])
-    assert rc == 0 and out.split()[1] == "place0.png"
+    assert rc == 2 and "centre = false" in err

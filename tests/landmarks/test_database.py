@@ -4,7 +4,7 @@ import pytest
 from calc_core import CalcEncoder
 from landmarks import (DatabaseError, ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig,
                        calibrate_threshold)
-from landmarks.config import MatchConfig, ProposalConfig
+from landmarks.config import CropConfig, MatchConfig, ProposalConfig
 
 
 def _desc(rng, n, image_size=(640, 480)):
@@ -28,8 +28,9 @@ def _database(recognizer, descs):
 @pytest.fixture
 def recognizer():
     # landmark scoring itself is tested here, so the method is landmarks rather than the default fusion
+    # (and uncentred, as int8 storage needs)
     return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8),
-                                            matching=MatchConfig(method="landmarks")),
+                                            crops=CropConfig(centre=False), matching=MatchConfig(method="landmarks")),
                            encoder=CalcEncoder.untrained(0, precision="fp32"))
 
 
@@ -125,12 +126,12 @@ def test_fusion_mixes_landmark_and_holistic(recognizer):
     try:
         assert db.scores(q, "fusion")[0][0] == pytest.approx(0.25 * lm + 0.75 * hol)
     finally:
-        recognizer.config.matching.fusion_rule = "zscore"
+        recognizer.config.matching.fusion_rule = "zmax"
     with pytest.raises(ValueError, match="accepted"):
         db.scores(q, "magic")
 
 
-def test_zscore_fusion_gives_both_cues_the_same_say(recognizer):
+def test_fusion_rules_on_per_query_z_scores(recognizer):
     rng = np.random.default_rng(8)
     db = PlaceDatabase(recognizer)
     for k in range(4):
@@ -139,11 +140,14 @@ def test_zscore_fusion_gives_both_cues_the_same_say(recognizer):
     lm = db.scores(q, "landmarks")[0]
     hol = db.scores(q, "holistic")[0]
     z = lambda x: (x - x.mean()) / x.std()
-    np.testing.assert_allclose(db.scores(q, "fusion")[0], 0.5 * z(lm) + 0.5 * z(hol), rtol=1e-9)
+    np.testing.assert_allclose(db.scores(q, "fusion")[0], np.maximum(z(lm), z(hol)), rtol=1e-9)
     # by hand: landmark scores 1, 2, 3, 2 -> z = -1.414, 0, 1.414, 0; holistic 0, 0, 0, 4 -> z = -0.577 x3, 1.732
     from landmarks.config import MatchConfig
     from landmarks.database import combine_scores
-    got = combine_scores(np.array([1.0, 2, 3, 2]), np.array([0.0, 0, 0, 4]), "fusion", MatchConfig(fusion_weight=0.25))
+    lm_hand, hol_hand = np.array([1.0, 2, 3, 2]), np.array([0.0, 0, 0, 4])
+    got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig())
+    np.testing.assert_allclose(got, [-0.57735, 0.0, 1.41421, 1.73205], atol=1e-5)
+    got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig(fusion_rule="zscore", fusion_weight=0.25))
     np.testing.assert_allclose(got, [-0.78656, -0.43301, -0.07946, 1.29904], atol=1e-5)
 
 

@@ -1,13 +1,17 @@
-"""The recogniser's two encoders: landmark crops and whole images (bundled defaults, "same")."""
+"""The recogniser's encoders (one by default, optionally a second for whole images) and the
+per-image centring of landmark descriptors."""
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from calc_core import CalcEncoder
-from landmarks.config import ProposalConfig, RecognizerConfig
+from calc_core.encoder import pack_weights
+from calc_core.model import CalcEncoder3, init_weights
+from landmarks.config import CropConfig, ProposalConfig, RecognizerConfig
 from landmarks.crops import crop_landmarks
 from landmarks.database import DatabaseError, PlaceDatabase
-from landmarks.recognizer import PlaceRecognizer
+from landmarks.recognizer import PlaceRecognizer, centre_landmarks
 
 
 def _image(seed=0):
@@ -20,35 +24,58 @@ def _image(seed=0):
 
 
 def _config(**kw):
-    return RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=12), **kw)
+    crops = kw.pop("crops", CropConfig())
+    return RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=12), crops=crops, **kw)
 
 
-def test_default_recogniser_uses_the_bundled_holistic_encoder_for_whole_images():
-    rec = PlaceRecognizer(_config())
-    assert rec.holistic_encoder is not rec.encoder
-    assert rec.holistic_encoder.weights_hash == CalcEncoder.pretrained_holistic().weights_hash
-    assert rec.weights_hash == f"{rec.encoder.weights_hash}+{rec.holistic_encoder.weights_hash}"
+@pytest.fixture(scope="module")
+def untrained_file(tmp_path_factory):
+    net = CalcEncoder3()
+    init_weights(net, 3)
+    path = tmp_path_factory.mktemp("w") / "untrained.pt"
+    torch.save(pack_weights(net, True, {}), path)
+    return path
+
+
+def test_one_encoder_by_default_describes_crops_and_the_whole_image():
+    rec = PlaceRecognizer(_config(crops=CropConfig(centre=False)))
+    assert rec.holistic_encoder is rec.encoder and rec.weights_hash == rec.encoder.weights_hash
     img = _image()
     d = rec.describe(img)
-    np.testing.assert_allclose(d.holistic, rec.holistic_encoder.encode([img])[0], atol=1e-5)
-    # the crops are the landmark encoder's
+    np.testing.assert_allclose(d.holistic, rec.encoder.encode([img])[0], atol=1e-5)
     crop = crop_landmarks(cv2.equalizeHist(img), d.boxes[:1])
     np.testing.assert_allclose(d.landmarks[:1], rec.encoder.encode_prepared(crop), atol=1e-5)
 
 
-def test_same_describes_whole_images_with_the_landmark_encoder():
-    rec = PlaceRecognizer(_config(holistic_weights="same"))
-    assert rec.holistic_encoder is rec.encoder and rec.weights_hash == rec.encoder.weights_hash
+def test_a_second_encoder_describes_whole_images_only(untrained_file):
+    rec = PlaceRecognizer(_config(holistic_weights=str(untrained_file), crops=CropConfig(centre=False)))
+    other = CalcEncoder.from_file(untrained_file, precision="fp32")
+    assert rec.weights_hash == f"{rec.encoder.weights_hash}+{other.weights_hash}"
     img = _image(1)
-    np.testing.assert_allclose(rec.describe(img).holistic, rec.encoder.encode([img])[0], atol=1e-5)
+    d = rec.describe(img)
+    np.testing.assert_allclose(d.holistic, other.encode([img])[0], atol=1e-5)
+    same = PlaceRecognizer(_config(crops=CropConfig(centre=False))).describe(img)
+    np.testing.assert_allclose(d.landmarks, same.landmarks, atol=1e-6)
 
 
-def test_a_map_made_with_other_encoders_is_refused(tmp_path):
-    both = PlaceRecognizer(_config())
-    db = PlaceDatabase(both)
-    db.add("a", both.describe(_image(2)))
+def test_a_map_made_with_other_encoders_is_refused(tmp_path, untrained_file):
+    two = PlaceRecognizer(_config(holistic_weights=str(untrained_file)))
+    db = PlaceDatabase(two)
+    db.add("a", two.describe(_image(2)))
     db.save(tmp_path / "map.npz")
-    one = PlaceRecognizer(_config(holistic_weights="same"))
     with pytest.raises(DatabaseError, match="re-add"):
-        PlaceDatabase.load(tmp_path / "map.npz", one)
-    assert len(PlaceDatabase.load(tmp_path / "map.npz", PlaceRecognizer(_config()))) == 1
+        PlaceDatabase.load(tmp_path / "map.npz", PlaceRecognizer(_config()))
+    assert len(PlaceDatabase.load(tmp_path / "map.npz", PlaceRecognizer(_config(holistic_weights=str(untrained_file))))) == 1
+
+
+def test_centring_removes_what_all_landmarks_share_by_hand():
+    x = np.array([[3.0, 1.0], [1.0, 1.0]], np.float32)     # mean (2, 1): rows become (1, 0) and (-1, 0)
+    np.testing.assert_allclose(centre_landmarks(x), [[1, 0], [-1, 0]])
+    assert not centre_landmarks(np.ones((1, 4), np.float32)).any()   # a lone landmark matches nothing
+
+
+def test_describe_centres_landmarks_by_default():
+    plain = PlaceRecognizer(_config(crops=CropConfig(centre=False))).describe(_image(4))
+    centred = PlaceRecognizer(_config()).describe(_image(4))
+    np.testing.assert_allclose(centred.landmarks, centre_landmarks(plain.landmarks), atol=1e-5)
+    np.testing.assert_allclose(centred.holistic, plain.holistic)

@@ -25,6 +25,7 @@ import pytest
 from calc_core import CalcEncoder
 from landmarks import (DatabaseError, ImageDescription, InvalidImageError, PlaceDatabase, PlaceRecognizer,
                        ProposalConfig, RecognizerConfig, load_image)
+from landmarks.config import CropConfig
 from landmarks.download import DownloadError, download, partial_path, safe_extract
 from landmarks.images import decode_image
 from landmarks.proposals import BING_MODEL_FILES
@@ -55,9 +56,10 @@ def bing_rec(encoder) -> PlaceRecognizer:
 
 @pytest.fixture(scope="module")
 def grid_rec(encoder) -> PlaceRecognizer:
-    """No BING needed: grid proposals. Used where proposals do not matter."""
-    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=10)),
-                           encoder=encoder)
+    """No BING needed: grid proposals. Used where proposals do not matter; uncentred landmarks,
+    so that its databases may use int8 storage."""
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=10),
+                                            crops=CropConfig(centre=False)), encoder=encoder)
 
 
 def unit_rows(x: np.ndarray) -> np.ndarray:
@@ -308,7 +310,7 @@ def test_query_without_proposals_falls_back_to_holistic(bing_rec, method: str):
     cos = np.array([float(db.description(k).holistic @ tiny.holistic) for k in keys])
     on_landmark_scale = cos / np.sqrt([db.description(k).n_landmarks for k in keys])
     z = lambda x: (x - x.mean()) / x.std()
-    expected = on_landmark_scale if method == "landmarks" else 0.5 * z(on_landmark_scale) + 0.5 * z(cos)
+    expected = on_landmark_scale if method == "landmarks" else np.maximum(z(on_landmark_scale), z(cos))
     # z-scores magnify float32 rounding of near-equal cosines: compare to 1e-3 of a standard deviation
     np.testing.assert_allclose([m.score for m in matches], expected, atol=1e-5 if method == "landmarks" else 1e-3)
 
@@ -413,8 +415,9 @@ import os, sys, time
 import numpy as np
 from calc_core import CalcEncoder
 from landmarks import PlaceDatabase, PlaceRecognizer, RecognizerConfig, ProposalConfig, ImageDescription
-rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=50)),
-                      encoder=CalcEncoder.untrained(0))
+from landmarks.config import CropConfig
+rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=50),
+                                       crops=CropConfig(centre=False)), encoder=CalcEncoder.untrained(0))
 path = sys.argv[1]
 db = PlaceDatabase.load(path, rec)
 rng = np.random.default_rng(0)
