@@ -250,7 +250,10 @@ class PlaceDatabase:
 
         Returns (scores (B,), method used per image (B,) str array, matched pairs (B,), keys).
         A pair where the query or the stored image has fewer than ``matching.min_landmarks``
-        landmarks is scored by :func:`fallback_scores`: holistic cosine on the landmark scale.
+        landmarks is scored by :func:`fallback_scores`: holistic cosine on the landmark scale
+        (under fusion, a query without landmarks thus fuses two holistic cues, one scaled by
+        each stored image's landmark count). Fusion z-scores are taken over the shortlisted
+        images, so with a shortlist shorter than the map they depend on the shortlist.
         """
         cfg = self.recognizer.config.matching
         method = method or cfg.method
@@ -280,10 +283,10 @@ class PlaceDatabase:
             lm[pick] = np.where(ok[pick], scored, lm[pick])
         scores = np.empty(snap.n)
         scores[in_list] = combine_scores(lm[in_list], hol[in_list], method, cfg)
+        if cfg.query_norm == "zscore":   # over the scored images only, not the filler below
+            scores[in_list] = zscore(scores[in_list])
         # images outside the shortlist rank below every shortlisted one, in holistic order
         scores[~in_list] = scores[in_list].min() - 2.0 + hol[~in_list]
-        if cfg.query_norm == "zscore":
-            scores = zscore(scores)
         used[in_list & ok] = method
         return scores, used.astype(str), np.where(in_list & ok, n_mutual, 0), snap.keys
 
@@ -374,8 +377,10 @@ class PlaceDatabase:
         if header.get("weights_hash") != recognizer.weights_hash:
             raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
                                 f"but the recogniser uses {recognizer.weights_hash}; re-add the images")
-        stored_crops = (header.get("config") or {}).get("crops") or {}
-        centred = bool(stored_crops.get("centre", False))   # maps from before the option were uncentred
+        stored_config = header.get("config")
+        stored_crops = stored_config.get("crops") if isinstance(stored_config, dict) else None
+        # maps from before the option were uncentred
+        centred = bool(stored_crops.get("centre", False)) if isinstance(stored_crops, dict) else False
         if centred != recognizer.config.crops.centre:
             raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(centred).lower()}, but the "
                                 f"recogniser uses centre = {str(recognizer.config.crops.centre).lower()}: set it "

@@ -19,8 +19,9 @@ from .proposals import BingProposer, box_sizes, find_bing_dir, propose
 
 
 def centre_landmarks(landmarks: np.ndarray) -> np.ndarray:
-    """Each landmark descriptor minus the image's mean landmark descriptor, L2-normalised again
-    (a lone landmark becomes all zeros: it matches nothing)."""
+    """Each landmark descriptor minus the image's mean landmark descriptor, L2-normalised again.
+    A lone landmark becomes all zeros (cosine 0 with everything, a term of at most 0), two become
+    exact opposites; images with fewer than ``min_landmarks`` (default 5) use the fallback anyway."""
     return l2_normalize(landmarks - landmarks.mean(axis=0, keepdims=True))
 
 

@@ -278,3 +278,19 @@ def test_fallback_scores_by_hand():
     np.testing.assert_allclose(got, [0.5 / 2, 0.9 / 2, 0.2 / 6])
     got = fallback_scores(np.array([0.6]), 0, np.array([0]), MatchConfig(normalization="query"))
     np.testing.assert_allclose(got, [0.6])
+
+
+def test_query_norm_standardises_the_shortlisted_scores_not_the_filler(recognizer):
+    rng = np.random.default_rng(11)
+    db = PlaceDatabase(recognizer)
+    for k in range(12):
+        db.add(str(k), _desc(rng, 8))
+    cfg = recognizer.config.matching
+    cfg.query_norm, cfg.shortlist = "zscore", 5
+    try:
+        scores = db.scores(_desc(rng, 8))[0]
+    finally:
+        cfg.query_norm, cfg.shortlist = "none", 100
+    top = np.sort(scores)[-5:]                 # the 5 shortlisted images rank above the other 7
+    assert top.mean() == pytest.approx(0.0, abs=1e-9) and top.std() == pytest.approx(1.0)
+    assert np.sort(scores)[:7].max() < top.min()
