@@ -119,16 +119,17 @@ def _batch(images, cfg: TrainConfig, rng):
                         box_crops=cfg.box_crops, appearance=cfg.appearance, appearance_p=cfg.appearance_p)
 
 
-def _device_of(net) -> torch.device:
-    """Evaluate where the net trains: CalcEncoder moves its net to the device it is given."""
-    return next(net.parameters()).device
+def _training_encoder(net, equalize: bool) -> CalcEncoder:
+    """The net being trained as an fp32 encoder, on the device it trains on (CalcEncoder moves its
+    net to the device it is given, and switches it to eval mode: callers switch it back)."""
+    return CalcEncoder(net, equalize=equalize, weights_hash="training", precision="fp32",
+                       device=next(net.parameters()).device)
 
 
 def synthetic_check(net, equalize: bool, check) -> dict:
     from eval.metrics import evaluate_scores  # the project's one implementation of the metrics
 
-    enc = CalcEncoder(net, equalize=equalize, weights_hash="training", precision="fp32", device=_device_of(net))
-    m = evaluate_scores(score_matrix(enc.encode, check), check.ground_truth)
+    m = evaluate_scores(score_matrix(_training_encoder(net, equalize).encode, check), check.ground_truth)
     net.train()
     return {"recall_at_1": m.recall_at_1, "auc": m.auc}
 
@@ -137,8 +138,7 @@ def real_check(net, equalize: bool, sets) -> dict:
     """{set: {recall_at_1, auc, recall_at_100p}} on the real development sets (logged only)."""
     from eval.encoder_check import check_encoder
 
-    out = check_encoder(CalcEncoder(net, equalize=equalize, weights_hash="training", precision="fp32",
-                                    device=_device_of(net)), sets)
+    out = check_encoder(_training_encoder(net, equalize), sets)
     net.train()
     return {k: {m: round(v, 4) for m, v in r.items()} for k, r in out.items()}
 

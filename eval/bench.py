@@ -66,7 +66,7 @@ from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer, Recogniz
 from landmarks.config import CropConfig, ProposalConfig
 from landmarks.crops import crop_landmarks
 from landmarks.images import InvalidImageError, load_image
-from landmarks.score import BlockSimilarity, landmark_scores
+from landmarks.score import BlockSimilarity, landmark_scores, pad_landmarks
 
 SHARED = REPO_ROOT.parent / "shared"
 DEFAULT_BING_DIR = SHARED / "models" / "bing"
@@ -689,15 +689,7 @@ def storage_bytes_per_image(db: PlaceDatabase) -> dict:
 
 def padded(descs: Sequence[ImageDescription], dtype) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(B, P, D) descriptors, (B, P, 2) box sizes and (B,) counts, as the database stores them."""
-    pad = max(d.n_landmarks for d in descs)
-    dim = descs[0].landmarks.shape[1]
-    lm = np.zeros((len(descs), pad, dim), dtype)
-    wh = np.zeros((len(descs), pad, 2), np.float32)
-    counts = np.array([d.n_landmarks for d in descs], np.int64)
-    for i, d in enumerate(descs):
-        lm[i, :d.n_landmarks] = d.landmarks
-        wh[i, :d.n_landmarks] = d.box_sizes
-    return lm, wh, counts
+    return pad_landmarks([d.landmarks for d in descs], [d.box_sizes for d in descs], dtype)
 
 
 def bench_float16(recognizer: PlaceRecognizer, database: Sequence[ImageDescription],

@@ -22,6 +22,7 @@ from typing import Callable
 
 import numpy as np
 
+from calc_core import l2_normalize
 from calc_core.hog import hog_of_prepared
 from calc_core.preprocess import prepare, to_gray
 
@@ -138,11 +139,6 @@ class Descriptor:
     score: Callable[[np.ndarray, np.ndarray], np.ndarray] = lambda q, d: q @ d.T
 
 
-def _l2_rows(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float32)
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), np.float32(1e-12))
-
-
 def calc_descriptor(name: str, encoder) -> Descriptor:
     """A CALC encoder on the whole image, with the preprocessing (and any whitening) stored in
     its weights."""
@@ -154,7 +150,7 @@ def calc_descriptor(name: str, encoder) -> Descriptor:
 def hog_descriptor_rows(equalize: bool) -> Descriptor:
     """CALC's 3,648-D HOG of the same 160x120 image, cosine (eval.baselines.HogMethod's)."""
     def describe(s: HolisticSet):
-        return tuple(_l2_rows(np.stack([hog_of_prepared(im) for im in x])) for x in s.prepared(equalize))
+        return tuple(l2_normalize(np.stack([hog_of_prepared(im) for im in x])) for x in s.prepared(equalize))
     return Descriptor(f"HOG 3648-D (equalize={equalize})", describe)
 
 

@@ -18,14 +18,14 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from calc_core import CalcEncoder
+from calc_core import CalcEncoder, l2_normalize
 from calc_core.hog import hog_of_prepared
 from calc_core.preprocess import to_gray, to_uint8
 from landmarks.crops import crop_landmarks
 from landmarks.images import load_image
 from landmarks.proposals import box_sizes, propose
 from landmarks.recognizer import PlaceRecognizer, centre_landmarks
-from landmarks.score import landmark_scores
+from landmarks.score import landmark_scores, pad_landmarks
 
 from .encoder_check import REAL_SET_KEYS, HolisticSet, load_real_sets
 from .metrics import evaluate_scores
@@ -52,26 +52,16 @@ def image_landmarks(recognizer: PlaceRecognizer, path) -> Landmarks:
 def describe_crops(kind: str, crops: np.ndarray, encoder: CalcEncoder, centre: bool = False) -> np.ndarray:
     """One image's crop descriptors, centred on their mean like the recogniser's when ``centre``."""
     if kind == "hog":
-        d = np.stack([hog_of_prepared(c) for c in crops]) if len(crops) else np.zeros((0, 3648), np.float32)
-        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        d = l2_normalize(np.stack([hog_of_prepared(c) for c in crops]) if len(crops)
+                         else np.zeros((0, 3648), np.float32))
     else:
         d = encoder.encode_prepared(crops)
     return centre_landmarks(d) if centre and len(d) else d
 
 
-def _padded(descs: list[np.ndarray], sizes: list[np.ndarray]):
-    pad = max([len(d) for d in descs] + [1])
-    dim = descs[0].shape[1]
-    out = np.zeros((len(descs), pad, dim), np.float32)
-    wh = np.ones((len(descs), pad, 2), np.float32)
-    for i, (d, s) in enumerate(zip(descs, sizes)):
-        out[i, :len(d)], wh[i, :len(s)] = d, s
-    return out, wh, np.array([len(d) for d in descs])
-
-
 def score_matrices(q_desc, q_sizes, db_desc, db_sizes, cfg) -> tuple[np.ndarray, np.ndarray]:
     """(Q, D) landmark scores and mutual-match counts, every query against every database image."""
-    stored, wh, counts = _padded(db_desc, db_sizes)
+    stored, wh, counts = pad_landmarks(db_desc, db_sizes)
     rows = [landmark_scores(d, s, stored, wh, counts, cfg) for d, s in zip(q_desc, q_sizes)]
     return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
 

@@ -181,6 +181,18 @@ class BlockSimilarity:
         return out.view(len(self.q), stop - start, self.P)
 
 
+def pad_landmarks(descriptors, sizes, dtype=np.float32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The padded layout :func:`landmark_scores` takes, from per-image (n_i, D) descriptors and
+    (n_i, 2) box sizes: (B, P, D) descriptors, (B, P, 2) sizes and (B,) counts, P = max n_i (>= 1)."""
+    counts = np.array([len(d) for d in descriptors], np.int64)
+    pad = max(int(counts.max(initial=0)), 1)
+    lm = np.zeros((len(descriptors), pad, descriptors[0].shape[1]), dtype)
+    wh = np.zeros((len(descriptors), pad, 2), np.float32)
+    for i, (d, s) in enumerate(zip(descriptors, sizes)):
+        lm[i, :len(d)], wh[i, :len(s)] = d, s
+    return lm, wh, counts
+
+
 def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray | Quantized,
                     db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 64
                     ) -> tuple[np.ndarray, np.ndarray]:
