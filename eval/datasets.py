@@ -118,8 +118,9 @@ def _truthy(value: str | None) -> bool:
 def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
     """(line number, query filename, database filename) for every data row of a match CSV.
 
-    Blank lines are skipped; a first row ``query,database`` is a header. Anything that is not
-    exactly two non-empty cells is an error naming the file and line.
+    Blank lines are skipped; a first row ``query,database`` is a header. An empty database cell
+    (``query.jpg,``) declares a query whose place is not in the database (database filename "").
+    Anything else that is not two cells with a query filename is an error naming the file and line.
     """
     path = Path(path)
     rows: list[tuple[int, str, str]] = []
@@ -134,7 +135,7 @@ def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
                 header_allowed = False
                 continue
             header_allowed = False
-            if len(cells) != 2 or not all(cells):
+            if len(cells) != 2 or not cells[0]:
                 raise ValueError(f"{path}, line {reader.line_num}: expected "
                                  f"'query_filename,database_filename', got {','.join(raw)!r}")
             rows.append((reader.line_num, cells[0], cells[1]))
@@ -145,21 +146,31 @@ def csv_ground_truth(path: str | os.PathLike, query_names: Sequence[str | os.Pat
                      db_names: Sequence[str | os.PathLike]) -> np.ndarray:
     """Ground-truth matrix from a CSV of ``query_filename,database_filename`` rows.
 
-    A query may appear on several rows (several true matches) or on none (no true match, which
-    the metrics count as a query that cannot be answered correctly). Names are file names, so
-    paths may be passed too.
+    A query may appear on several rows (several true matches), on a row with an empty database
+    cell (declared without a true match: its place is not in the database) or on none (also no
+    true match). The metrics count a query without a match as one that cannot be answered
+    correctly, and report how a calibrated relocaliser treats such queries (metrics.open_set_metrics).
+    Names are file names, so paths may be passed too.
     """
     q_index = {name: i for i, name in enumerate(_file_names(query_names))}
     d_index = {name: j for j, name in enumerate(_file_names(db_names))}
     gt = np.zeros((len(q_index), len(d_index)), dtype=bool)
+    declared_unmatched: dict[str, int] = {}
     for line, q_name, d_name in read_match_rows(path):
         if q_name not in q_index:
             raise ValueError(f"{path}, line {line}: unknown query filename {q_name!r} "
                              f"(not among the {len(q_index)} query images)")
+        if not d_name:
+            declared_unmatched.setdefault(q_name, line)
+            continue
         if d_name not in d_index:
             raise ValueError(f"{path}, line {line}: unknown database filename {d_name!r} "
                              f"(not among the {len(d_index)} database images)")
         gt[q_index[q_name], d_index[d_name]] = True
+    for q_name, line in declared_unmatched.items():
+        if gt[q_index[q_name]].any():
+            raise ValueError(f"{path}, line {line}: query {q_name!r} is declared without a match "
+                             f"but another row gives it one")
     return gt
 
 
@@ -193,11 +204,12 @@ def _non_empty_images(directory: Path, role: str) -> list[Path]:
 
 def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
             tolerance: int | None = None, ground_truth_csv: str | os.PathLike | None = None,
-            name: str | None = None) -> Dataset:
+            name: str | None = None, unmatched_dir: str | os.PathLike | None = None) -> Dataset:
     """A dataset from two image folders; give exactly one of ``tolerance`` or ``ground_truth_csv``.
 
     ``tolerance`` suits frame-aligned traversals (query i matches database i +- tolerance);
-    the CSV suits everything else.
+    the CSV suits everything else. ``unmatched_dir``: more queries, after the others, whose places
+    are not in the database (open-set rejection); their file names must differ from the queries'.
     """
     if (tolerance is None) == (ground_truth_csv is None):
         raise ValueError("folders() needs exactly one of tolerance= (aligned traversals) or "
@@ -209,6 +221,14 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
         gt = tolerance_ground_truth(len(queries), len(database), tolerance)
     else:
         gt = csv_ground_truth(ground_truth_csv, queries, database)
+    if unmatched_dir is not None:
+        unmatched = _non_empty_images(Path(unmatched_dir), "unmatched query")
+        clash = sorted({p.name for p in unmatched} & {p.name for p in queries})
+        if clash:
+            raise ValueError(f"{unmatched_dir}: file names also among the queries in {queries_dir}: "
+                             f"{', '.join(clash[:5])} (query names must be unique)")
+        queries = queries + unmatched
+        gt = np.concatenate([gt, np.zeros((len(unmatched), len(database)), bool)])
     return Dataset(name=name or f"{database_dir.name}:{queries_dir.name}", database=database,
                    queries=queries, ground_truth=gt, pair=f"{database_dir.name}:{queries_dir.name}",
                    tolerance=tolerance)
@@ -283,12 +303,13 @@ def gardens_point_mini(root: str | os.PathLike | None = None) -> Dataset:
 NORDLAND_SW20_NAME = "nordland_sw20"
 
 
-def nordland_sw20(root: str | os.PathLike) -> Dataset:
+def nordland_sw20(root: str | os.PathLike, unmatched: bool = False) -> Dataset:
     """Nordland railway frames: summer ``database/`` (20 true places among 54), winter-dusk
-    ``query/``, pairs in ``ground_truth.csv``. Needs no network."""
+    ``query/``, pairs in ``ground_truth.csv``; with ``unmatched``, also the 10 queries of
+    ``query_unmatched/`` whose places are not in the database. Needs no network."""
     root = Path(root)
     ds = folders(root / "database", root / "query", ground_truth_csv=root / "ground_truth.csv",
-                 name=NORDLAND_SW20_NAME)
+                 name=NORDLAND_SW20_NAME, unmatched_dir=root / "query_unmatched" if unmatched else None)
     ds.pair = "summer:winter"
     return ds
 

@@ -105,6 +105,39 @@ class RetrievalMetrics:
     recall_at_5: float
     recall_at_10: float
     curve: PRCurve
+    open_set: OpenSetMetrics | None = None   # only when some queries have no true match
+
+
+@dataclass(frozen=True)
+class OpenSetMetrics:
+    """A relocaliser over queries with and without a true match, its threshold calibrated on the
+    queries with one (the lowest with 100 % precision there, as ``calibrate_threshold`` does)."""
+
+    n_unmatched: int               # queries whose place is not in the database
+    threshold: float | None        # None: even the best-scoring matched query is wrong
+    unmatched_accepted: int        # unmatched queries at or above the threshold: false relocalisations
+    precision: float               # correct accepted / accepted, over all queries
+    recall: float                  # correct accepted / queries with a true match
+
+
+def open_set_metrics(scores: np.ndarray, ground_truth: np.ndarray) -> OpenSetMetrics | None:
+    """How a calibrated relocaliser treats queries without a true match; None when every query has one."""
+    scores = np.asarray(scores, dtype=np.float64)
+    gt = np.asarray(ground_truth, dtype=bool)
+    has_match = gt.any(axis=1)
+    n_unmatched = int((~has_match).sum())
+    if n_unmatched == 0 or scores.shape[1] == 0:
+        return None
+    idx, best = best_matches(scores)
+    correct = gt[np.arange(len(idx)), idx]
+    _, threshold = recall_at_full_precision(pr_curve(best[has_match], correct[has_match], int(has_match.sum())))
+    if threshold is None:
+        return OpenSetMetrics(n_unmatched, None, 0, 0.0, 0.0)
+    accepted = best >= threshold
+    n_correct = int((accepted & correct).sum())
+    return OpenSetMetrics(n_unmatched, threshold, int((accepted & ~has_match).sum()),
+                          precision=n_correct / max(int(accepted.sum()), 1),
+                          recall=n_correct / max(int(has_match.sum()), 1))
 
 
 def evaluate_scores(scores: np.ndarray, ground_truth: np.ndarray) -> RetrievalMetrics:
@@ -125,6 +158,7 @@ def evaluate_scores(scores: np.ndarray, ground_truth: np.ndarray) -> RetrievalMe
     r100, t100 = recall_at_full_precision(curve)
     return RetrievalMetrics(auc=pr_auc(curve), recall_at_100p=r100, threshold_at_100p=t100,
                             recall_at_1=recall_at_k(scores, gt, 1), recall_at_5=recall_at_k(scores, gt, 5),
-                            recall_at_10=recall_at_k(scores, gt, 10), curve=curve)
+                            recall_at_10=recall_at_k(scores, gt, 10), curve=curve,
+                            open_set=open_set_metrics(scores, gt))
 
 

@@ -6,6 +6,7 @@ against the whole database (timed), then the CALC paper's protocol (see eval/met
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -32,7 +33,10 @@ def add_dataset_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mini-dir", help="gardens_point_mini folder (default $LANDMARKS_GP_MINI or ../shared/...)")
     p.add_argument("--database", help="folders: database image folder")
     p.add_argument("--queries", help="folders: query image folder")
-    p.add_argument("--ground-truth", help="folders: CSV of query_filename,database_filename rows")
+    p.add_argument("--ground-truth", help="folders: CSV of query_filename,database_filename rows "
+                   "(an empty database cell: a query whose place is not in the database)")
+    p.add_argument("--unmatched-queries", metavar="DIR", help="folders: more queries whose places are "
+                   "not in the database; reports how many a calibrated relocaliser wrongly accepts")
 
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
@@ -96,7 +100,8 @@ def build_dataset(args):
         raise ValueError("eval folders needs --database DIR and --queries DIR")
     if (args.tolerance is None) == (args.ground_truth is None):
         raise ValueError("eval folders needs exactly one of --tolerance N or --ground-truth FILE.csv")
-    return datasets.folders(args.database, args.queries, tolerance=args.tolerance, ground_truth_csv=args.ground_truth)
+    return datasets.folders(args.database, args.queries, tolerance=args.tolerance, ground_truth_csv=args.ground_truth,
+                            unmatched_dir=args.unmatched_queries)
 
 
 # -- descriptor cache -------------------------------------------------------------------------
@@ -147,11 +152,13 @@ def _load_descriptors(path: Path):
             ms = float(z["extract_ms"])
             if kind == "array":
                 return z["desc"], ms
-            counts = z["counts"]
+            # each array read once: every z[name] decompresses the whole array again
+            counts, boxes, landmarks, holistic, sizes = (z[name] for name in
+                                                         ("counts", "boxes", "landmarks", "holistic", "image_size"))
             ends = np.cumsum(counts)
             starts = ends - counts
-            descs = [ImageDescription(boxes=z["boxes"][s:e], landmarks=z["landmarks"][s:e], holistic=z["holistic"][k],
-                                      image_size=tuple(int(v) for v in z["image_size"][k]))
+            descs = [ImageDescription(boxes=boxes[s:e], landmarks=landmarks[s:e], holistic=holistic[k],
+                                      image_size=tuple(int(v) for v in sizes[k]))
                      for k, (s, e) in enumerate(zip(starts, ends))]
             return descs, ms
     except Exception:  # a stale or damaged cache entry is simply recomputed
@@ -231,6 +238,8 @@ def results_json(dataset, recognizer, run: dict) -> dict:
                                   "recall_at_5": m.recall_at_5, "recall_at_10": m.recall_at_10,
                                   "extract_ms_per_image": r.extract_ms, "query_ms": r.query_ms,
                                   "threshold_at_100p": m.threshold_at_100p, **r.extra}
+        if m.open_set is not None:
+            out["methods"][r.name]["open_set"] = dataclasses.asdict(m.open_set)
     return out
 
 
@@ -244,6 +253,16 @@ def format_table(res: dict) -> str:
                      f"{m['recall_at_5']:6.3f} {m['recall_at_10']:6.3f} {m['extract_ms_per_image']:10.1f} "
                      f"{m['query_ms']:9.2f}")
     lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
+    open_set = {name: m["open_set"] for name, m in res["methods"].items() if "open_set" in m}
+    if open_set:
+        n = next(iter(open_set.values()))["n_unmatched"]
+        lines.append(f"open set: {n} queries without a true match; threshold = lowest with 100 % precision "
+                     "on the matched queries")
+        lines.append(f"{'method':10s} {'threshold':>10s} {'unmatched accepted':>19s} {'precision':>9s} {'recall':>7s}")
+        for name, o in open_set.items():
+            t = "none" if o["threshold"] is None else f"{o['threshold']:.4f}"
+            lines.append(f"{name:10s} {t:>10s} {o['unmatched_accepted']:>12d} of {n:<4d} {o['precision']:9.3f} "
+                         f"{o['recall']:7.3f}")
     return "\n".join(lines)
 
 

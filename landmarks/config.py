@@ -15,7 +15,7 @@ from typing import Literal
 
 from calc_core.config import ConfigError, from_dict, load_toml, to_dict
 
-__all__ = ["ProposalConfig", "CropConfig", "MatchConfig", "RecognizerConfig", "ConfigError"]
+__all__ = ["ProposalConfig", "CropConfig", "MatchConfig", "VerifyConfig", "RecognizerConfig", "ConfigError"]
 
 
 @dataclass
@@ -65,9 +65,10 @@ class MatchConfig:
     cross_check: bool = True         # keep only mutual nearest neighbours
     shape_term: bool = True          # Sünderhauf's box-shape penalty on the cosine distance
     normalization: Literal["sqrt", "query", "none"] = "sqrt"  # 1/sqrt(na nb), 1/na, or raw sum
-    # method "fusion" on per-query z-scores of both cues: "zmax" = per image the larger of the two;
-    # "zscore" = fusion_weight * landmarks + (1 - fusion_weight) * holistic; "raw" = that on raw scores
-    fusion_rule: Literal["zmax", "zscore", "raw"] = "zmax"
+    # method "fusion" on per-query z-scores of both cues: "zscore" = fusion_weight * landmarks +
+    # (1 - fusion_weight) * holistic; "zmax" = per image the larger of the two; "raw" = the
+    # weighted sum of raw scores
+    fusion_rule: Literal["zmax", "zscore", "raw"] = "zscore"
     fusion_weight: float = 0.5
     # per-query normalisation, so that thresholds mean the same for every query: "zscore" turns
     # a query's scores into standard deviations above its mean over the database
@@ -91,6 +92,21 @@ class MatchConfig:
 
 
 @dataclass
+class VerifyConfig:
+    # spatial verification (verify.py): a pair's landmark score counts only the matches that agree
+    # on one shift-and-scale placement of the boxes; off = every mutual match counts (ablation)
+    enabled: bool = True
+    position_tolerance: float = 0.1  # box centre error allowed, as a fraction of the image diagonal
+    scale_tolerance: float = 2.0     # box size ratio allowed to differ from the model's by this factor
+
+    def validate(self) -> None:
+        if not self.position_tolerance > 0:
+            raise ValueError("option 'position_tolerance' must be > 0")
+        if not self.scale_tolerance >= 1:
+            raise ValueError("option 'scale_tolerance' must be >= 1")
+
+
+@dataclass
 class RecognizerConfig:
     weights: str | None = None       # CALC weights; None = the bundled ones
     # a second CALC weights file for whole images only (ablation: one encoder per input kind);
@@ -100,6 +116,7 @@ class RecognizerConfig:
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     crops: CropConfig = field(default_factory=CropConfig)
     matching: MatchConfig = field(default_factory=MatchConfig)
+    verification: VerifyConfig = field(default_factory=VerifyConfig)
 
     def validate(self) -> None:
         if self.matching.storage == "int8" and self.crops.centre:

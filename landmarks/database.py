@@ -26,7 +26,8 @@ import numpy as np
 from calc_core import DESCRIPTOR_DIM
 
 from .recognizer import ImageDescription, PlaceRecognizer
-from .score import Quantized, code_sums, holistic_scores, landmark_scores, normaliser, quantize_8bit
+from .score import Quantized, code_sums, holistic_scores, landmark_matches, normaliser, quantize_8bit
+from .verify import verified_scores
 
 FORMAT_NAME = "landmarks-place-database"
 # version 1: float16 landmark storage; version 2 adds 8-bit storage ("int8": landmarks hold the
@@ -49,6 +50,21 @@ class Match:
     score: float
     method: str      # what was actually used: "holistic" when the landmark fallback fired
     n_mutual: int    # matched landmark pairs (0 for holistic)
+    inliers: int = 0                      # matched pairs that passed spatial verification
+    verified_score: float | None = None   # landmark score over those pairs only; None: not verified
+
+
+@dataclass(frozen=True)
+class ScoredImages:
+    """One query scored against every stored image (arrays over the images, in storage order)."""
+
+    scores: np.ndarray      # (B,) the ranking score of the method
+    used: np.ndarray        # (B,) str: the method actually used per image ("holistic" on fallback)
+    n_mutual: np.ndarray    # (B,) matched landmark pairs
+    inliers: np.ndarray     # (B,) of those, the spatially consistent ones (0 when not verified)
+    verified: np.ndarray    # (B,) bool: whether spatial verification scored this image
+    landmark: np.ndarray    # (B,) the landmark-scale score (verified when verified), NaN if unscored
+    keys: list
 
 
 def calibrate_threshold(scores, correct) -> float | None:
@@ -82,11 +98,10 @@ def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg)
 
     The raw scales differ (landmark scores spread over a few hundredths, holistic cosines over
     tenths), so "fusion" first turns each cue into standard deviations above its mean over these
-    images (per-query z-scores). ``fusion_rule = "zmax"`` (the default) keeps, per image, the
-    larger of the two: an image is as good as the cue that singles it out more, so a cue that
-    says nothing (landmarks under strong appearance change, the whole image under viewpoint
-    change) does not drown the other. ``"zscore"`` mixes the z-scores with ``fusion_weight``;
-    ``"raw"`` mixes the raw scores.
+    images (per-query z-scores). ``fusion_rule = "zscore"`` (the default) mixes the two z-scores
+    with ``fusion_weight`` (equal weights by default: neither cue wins everywhere, landmarks
+    under viewpoint change, the whole image under season change). ``"zmax"`` keeps, per image,
+    the larger of the two; ``"raw"`` mixes the raw scores.
     """
     if method == "landmarks":
         return landmark
@@ -248,14 +263,25 @@ class PlaceDatabase:
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
         """Score one description against every stored image.
 
-        Returns (scores (B,), method used per image (B,) str array, matched pairs (B,), keys).
+        Returns (scores (B,), method used per image (B,) str array, matched pairs (B,), keys);
+        :meth:`score_images` has the rest (inliers, verified landmark scores).
+        """
+        s = self.score_images(query, method)
+        return s.scores, s.used, s.n_mutual, s.keys
+
+    def score_images(self, query: ImageDescription, method: Method | None = None) -> ScoredImages:
+        """Score one description against every stored image.
+
         A pair where the query or the stored image has fewer than ``matching.min_landmarks``
         landmarks is scored by :func:`fallback_scores`: holistic cosine on the landmark scale
         (under fusion, a query without landmarks thus fuses two holistic cues, one scaled by
-        each stored image's landmark count). Fusion z-scores are taken over the shortlisted
-        images, so with a shortlist shorter than the map they depend on the shortlist.
+        each stored image's landmark count). With ``verification.enabled`` a landmark-matched
+        pair's score counts only its spatially consistent matches (verify.py). Fusion z-scores
+        are taken over the shortlisted images, so with a shortlist shorter than the map they
+        depend on the shortlist.
         """
         cfg = self.recognizer.config.matching
+        verify_cfg = self.recognizer.config.verification
         method = method or cfg.method
         if method not in ("landmarks", "holistic", "fusion"):
             raise ValueError(f"unknown method {method!r}; accepted: 'landmarks', 'holistic', 'fusion'")
@@ -263,8 +289,11 @@ class PlaceDatabase:
         hol = holistic_scores(query.holistic, snap.holistic)
         used = np.full(snap.n, "holistic", dtype=object)
         n_mutual = np.zeros(snap.n, np.int64)
+        inliers = np.zeros(snap.n, np.int64)
+        verified = np.zeros(snap.n, bool)
         if method == "holistic" or snap.n == 0:
-            return (zscore(hol) if cfg.query_norm == "zscore" else hol), used.astype(str), n_mutual, snap.keys
+            scores = zscore(hol) if cfg.query_norm == "zscore" else hol
+            return ScoredImages(scores, used.astype(str), n_mutual, inliers, verified, np.full(snap.n, np.nan), snap.keys)
         # a pair without enough landmarks is scored on the landmark scale all the same
         lm = fallback_scores(hol, query.n_landmarks, snap.counts, cfg)
         in_list = np.ones(snap.n, bool)
@@ -278,8 +307,17 @@ class PlaceDatabase:
                 in_list[pick] = True
             else:
                 pick = slice(None)  # exhaustive: a view, not a fancy-indexed copy of the whole store
-            scored, n_mutual[pick] = landmark_scores(query.landmarks, query.box_sizes, snap.stored_landmarks[pick],
-                                                     snap.sizes[pick], snap.counts[pick], cfg)
+            counts = snap.counts[pick]
+            matches = landmark_matches(query.landmarks, query.box_sizes, snap.stored_landmarks[pick],
+                                       snap.sizes[pick], counts, cfg)
+            norm = normaliser(query.n_landmarks, counts, cfg.normalization)
+            n_mutual[pick] = matches.matched.sum(axis=0)
+            if verify_cfg.enabled:
+                scored, inliers[pick] = verified_scores(query.boxes, query.image_size, snap.boxes[pick],
+                                                        snap.image_size[pick], matches, norm, verify_cfg)
+                verified[pick] = ok[pick]
+            else:
+                scored = matches.terms.sum(axis=0) * norm
             lm[pick] = np.where(ok[pick], scored, lm[pick])
         scores = np.empty(snap.n)
         scores[in_list] = combine_scores(lm[in_list], hol[in_list], method, cfg)
@@ -288,18 +326,22 @@ class PlaceDatabase:
         # images outside the shortlist rank below every shortlisted one, in holistic order
         scores[~in_list] = scores[in_list].min() - 2.0 + hol[~in_list]
         used[in_list & ok] = method
-        return scores, used.astype(str), np.where(in_list & ok, n_mutual, 0), snap.keys
+        scored_here = in_list & ok
+        return ScoredImages(scores, used.astype(str), np.where(scored_here, n_mutual, 0),
+                            np.where(scored_here, inliers, 0), verified & scored_here,
+                            np.where(in_list, lm, np.nan), snap.keys)
 
     def query(self, image, k: int = 5, method: Method | None = None) -> list[Match]:
         """The k best matches, best first. An empty database gives an empty list."""
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         desc = image if isinstance(image, ImageDescription) else self.recognizer.describe(image)
-        scores, used, n_mutual, keys = self.scores(desc, method)
-        if len(scores) == 0:
+        s = self.score_images(desc, method)
+        if len(s.scores) == 0:
             return []
-        top = np.argsort(-scores, kind="stable")[:k]
-        return [Match(keys[i], float(scores[i]), str(used[i]), int(n_mutual[i])) for i in top]
+        top = np.argsort(-s.scores, kind="stable")[:k]
+        return [Match(s.keys[i], float(s.scores[i]), str(s.used[i]), int(s.n_mutual[i]), int(s.inliers[i]),
+                      float(s.landmark[i]) if s.verified[i] else None) for i in top]
 
     def relocalise(self, image, threshold: float, method: Method | None = None) -> Match | None:
         """High-precision mode: the best match only when its score reaches ``threshold``."""

@@ -193,15 +193,28 @@ def pad_landmarks(descriptors, sizes, dtype=np.float32) -> tuple[np.ndarray, np.
     return lm, wh, counts
 
 
-def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray | Quantized,
-                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 64
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Scores of one query against B database images at once.
+@dataclass(frozen=True)
+class LandmarkMatches:
+    """The matched landmark pairs of one query with B database images, as dense (n, B) arrays."""
+
+    matched: np.ndarray   # (n, B) bool: query landmark i has a (mutual) match in image b
+    j: np.ndarray         # (n, B) int64: which landmark of image b (meaningful where matched)
+    terms: np.ndarray     # (n, B) float64: the pair's score term 1 - d * s (0 where unmatched)
+
+    def pairs(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Image b's matches: query indices i, database indices j, terms; ascending i."""
+        i = np.flatnonzero(self.matched[:, b])
+        return i, self.j[i, b], self.terms[i, b]
+
+
+def landmark_matches(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray | Quantized,
+                     db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 64
+                     ) -> LandmarkMatches:
+    """The matched pairs and their terms of one query against B database images at once.
 
     query_desc (n, D), query_wh (n, 2); db_desc (B, P, D) padded to P landmarks per image
     (float32, float16, or 8-bit ``Quantized``), db_wh (B, P, 2), db_counts (B,) how
-    many of the P are real. Returns (B,) float64 scores and (B,) int matched-pair counts, equal
-    to ``pair_score`` image by image for float storage.
+    many of the P are real. Equal to ``match_terms`` image by image for float storage.
 
     Blocks of ``chunk`` images are scored in turn, each reduced (best database landmark per
     query landmark, best query landmark per database landmark) while it is in cache.
@@ -213,7 +226,7 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         similarity = BlockSimilarity(query_desc, db_desc, chunk)
         B, P = similarity.B, similarity.P
         if B == 0 or n == 0 or P == 0:
-            return np.zeros(B), np.zeros(B, np.int64)
+            return LandmarkMatches(np.zeros((n, B), bool), np.zeros((n, B), np.int64), np.zeros((n, B)))
         counts = torch.from_numpy(np.asarray(db_counts, np.int64))
         valid = torch.arange(P)[None, :] < counts[:, None]                         # (B, P)
         padded = (counts < P).numpy()
@@ -249,8 +262,20 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
         else:
             s = 1.0
         terms = torch.where(matched, 1.0 - d * s, torch.zeros((), dtype=torch.float64))
-        scores = terms.sum(dim=0).numpy() * normaliser(n, db_counts, cfg.normalization)
-        return scores, matched.sum(dim=0).numpy().astype(np.int64)
+        return LandmarkMatches(matched.numpy(), best_j.numpy(), terms.numpy())
+
+
+def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray | Quantized,
+                    db_wh: np.ndarray, db_counts: np.ndarray, cfg: MatchConfig, chunk: int = 64
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Scores of one query against B database images at once (arguments as ``landmark_matches``).
+
+    Returns (B,) float64 scores and (B,) int matched-pair counts, equal to ``pair_score`` image by
+    image for float storage.
+    """
+    m = landmark_matches(query_desc, query_wh, db_desc, db_wh, db_counts, cfg, chunk)
+    scores = m.terms.sum(axis=0) * normaliser(len(query_desc), db_counts, cfg.normalization)
+    return scores, m.matched.sum(axis=0).astype(np.int64)
 
 
 def holistic_scores(query_holistic: np.ndarray, db_holistic: np.ndarray) -> np.ndarray:

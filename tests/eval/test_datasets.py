@@ -135,11 +135,44 @@ def test_csv_unknown_database_filename(tmp_path: Path):
         csv_ground_truth(path, QUERIES, DATABASE)
 
 
-@pytest.mark.parametrize("bad_row", ["q1.jpg", "q1.jpg,d1.jpg,d2.jpg", "q1.jpg,"])
+@pytest.mark.parametrize("bad_row", ["q1.jpg", "q1.jpg,d1.jpg,d2.jpg", ",d1.jpg"])
 def test_csv_malformed_row_names_line(tmp_path: Path, bad_row: str):
     path = write_csv(tmp_path, f"q1.jpg,d1.jpg\n{bad_row}\n")
     with pytest.raises(ValueError, match="line 2: expected 'query_filename,database_filename'"):
         csv_ground_truth(path, QUERIES, DATABASE)
+
+
+def test_csv_empty_database_cell_declares_a_query_without_a_match(tmp_path: Path):
+    path = write_csv(tmp_path, "query,database\nq1.jpg,d2.jpg\nq2.jpg,\n")
+    np.testing.assert_array_equal(csv_ground_truth(path, QUERIES, DATABASE), [[0, 1], [0, 0], [0, 0]])
+    contradiction = write_csv(tmp_path, "q2.jpg,\nq2.jpg,d1.jpg\n")
+    with pytest.raises(ValueError, match="line 1: query 'q2.jpg' is declared without a match"):
+        csv_ground_truth(contradiction, QUERIES, DATABASE)
+    unknown = write_csv(tmp_path, "q9.jpg,\n")
+    with pytest.raises(ValueError, match="unknown query filename 'q9.jpg'"):
+        csv_ground_truth(unknown, QUERIES, DATABASE)
+
+
+def test_folders_appends_unmatched_queries_without_a_match(tmp_path: Path):
+    for i in range(3):
+        write_image(tmp_path / "db" / f"{i}.png", value=10 * i)
+        write_image(tmp_path / "q" / f"{i}.png", value=10 * i)
+    write_image(tmp_path / "other" / "7.png")
+    dataset = folders(tmp_path / "db", tmp_path / "q", tolerance=0, unmatched_dir=tmp_path / "other")
+    assert [p.name for p in dataset.queries] == ["0.png", "1.png", "2.png", "7.png"]
+    np.testing.assert_array_equal(dataset.ground_truth, np.r_[np.eye(3, dtype=bool), np.zeros((1, 3), bool)])
+    write_image(tmp_path / "other" / "1.png")          # a name the queries already use
+    with pytest.raises(ValueError, match=r"other: file names also among the queries .*1\.png"):
+        folders(tmp_path / "db", tmp_path / "q", tolerance=0, unmatched_dir=tmp_path / "other")
+
+
+def test_nordland_sw20_with_its_unmatched_queries():
+    root = ds.REPO_ROOT.parent / "shared" / "data" / "nordland_sw20"
+    if not (root / "query_unmatched").is_dir():
+        pytest.skip(f"nordland_sw20 not found at {root}")
+    closed, open_set = ds.nordland_sw20(root), ds.nordland_sw20(root, unmatched=True)
+    assert (len(closed.queries), len(open_set.queries), len(open_set.database)) == (20, 30, 54)
+    assert open_set.ground_truth[:20].sum() == 20 and not open_set.ground_truth[20:].any()
 
 
 def test_csv_header_only_allowed_first(tmp_path: Path):

@@ -121,12 +121,13 @@ def test_fusion_mixes_landmark_and_holistic(recognizer):
     db.add("a", a)
     lm = db.scores(q, "landmarks")[0][0]
     hol = db.scores(q, "holistic")[0][0]
-    recognizer.config.matching.fusion_weight = 0.25
-    recognizer.config.matching.fusion_rule = "raw"
+    matching = recognizer.config.matching
+    saved = matching.fusion_weight, matching.fusion_rule
+    matching.fusion_weight, matching.fusion_rule = 0.25, "raw"
     try:
         assert db.scores(q, "fusion")[0][0] == pytest.approx(0.25 * lm + 0.75 * hol)
     finally:
-        recognizer.config.matching.fusion_rule = "zmax"
+        matching.fusion_weight, matching.fusion_rule = saved
     with pytest.raises(ValueError, match="accepted"):
         db.scores(q, "magic")
 
@@ -140,13 +141,15 @@ def test_fusion_rules_on_per_query_z_scores(recognizer):
     lm = db.scores(q, "landmarks")[0]
     hol = db.scores(q, "holistic")[0]
     z = lambda x: (x - x.mean()) / x.std()
-    np.testing.assert_allclose(db.scores(q, "fusion")[0], np.maximum(z(lm), z(hol)), rtol=1e-9)
+    np.testing.assert_allclose(db.scores(q, "fusion")[0], 0.5 * z(lm) + 0.5 * z(hol), rtol=1e-9)
     # by hand: landmark scores 1, 2, 3, 2 -> z = -1.414, 0, 1.414, 0; holistic 0, 0, 0, 4 -> z = -0.577 x3, 1.732
     from landmarks.config import MatchConfig
     from landmarks.database import combine_scores
     lm_hand, hol_hand = np.array([1.0, 2, 3, 2]), np.array([0.0, 0, 0, 4])
-    got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig())
+    got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig(fusion_rule="zmax"))
     np.testing.assert_allclose(got, [-0.57735, 0.0, 1.41421, 1.73205], atol=1e-5)
+    got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig())   # the default: equal weights
+    np.testing.assert_allclose(got, [-0.99578, -0.28868, 0.41843, 0.86603], atol=1e-5)
     got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig(fusion_rule="zscore", fusion_weight=0.25))
     np.testing.assert_allclose(got, [-0.78656, -0.43301, -0.07946, 1.29904], atol=1e-5)
 
@@ -262,7 +265,7 @@ def test_fallback_scores_share_the_landmark_scale(recognizer):
     poor.holistic = true.holistic.copy()   # holistically identical: cosine 1.0 with the query
     db.add("poor", poor)
     q = _desc(rng, 8)
-    q.landmarks, q.holistic = true.landmarks.copy(), true.holistic.copy()
+    q.landmarks, q.holistic, q.boxes = true.landmarks.copy(), true.holistic.copy(), true.boxes.copy()
     best, second = db.query(q, k=2)
     assert (best.key, best.method) == ("true", "landmarks") and best.score == pytest.approx(1.0, abs=1e-3)
     # the pair counts as one matched pair of cosine 1 among sqrt(8 * 2): 1 / 4 by hand

@@ -1,0 +1,162 @@
+"""Spatial verification: hand-made box layouts with known consistent matches, then real images."""
+import math
+
+import numpy as np
+import pytest
+
+from landmarks.config import RecognizerConfig, VerifyConfig
+from landmarks.score import LandmarkMatches
+from landmarks.verify import consistent_matches, normalised_geometry, verified_scores
+from shared_data import SHARED, needs_bing
+
+SIZE = (300, 400)          # width, height: diagonal 500 pixels
+CFG = VerifyConfig()       # position_tolerance 0.1 (50 px here), scale_tolerance 2
+
+
+def _boxes(centres, sides):
+    """Square boxes of the given sides around the given centres (pixels)."""
+    c = np.asarray(centres, np.float64)
+    h = np.asarray(sides, np.float64)[:, None] / 2
+    return np.concatenate([c - h, c + h], axis=1).astype(np.float32)
+
+
+A = _boxes([[50, 50], [250, 60], [150, 300], [40, 350]], [40, 60, 30, 50])
+
+
+def test_normalised_geometry_by_hand():
+    centres, log_size = normalised_geometry(np.array([[0, 0, 30, 40]], np.float32), SIZE)
+    np.testing.assert_allclose(centres, [[15 / 500, 20 / 500]])
+    np.testing.assert_allclose(log_size, [math.log(math.sqrt(1200) / 500)])
+    # a degenerate box counts as one pixel, not log(0)
+    assert np.isfinite(normalised_geometry(np.array([[5, 5, 5, 5]], np.float32), SIZE)[1]).all()
+
+
+def test_a_common_shift_and_scale_keeps_every_match():
+    b = _boxes(np.array([[50, 50], [250, 60], [150, 300], [40, 350]]) * 0.8 + [20, -10], [32, 48, 24, 40])
+    assert consistent_matches(A, SIZE, b, SIZE, np.ones(4), CFG).all()
+
+
+def test_the_same_layout_at_another_resolution_is_consistent():
+    half = A / 2
+    assert consistent_matches(A, SIZE, half, (150, 200), np.ones(4), CFG).all()
+
+
+def test_a_displaced_match_is_rejected_at_the_tolerance_by_hand():
+    for dx, inlier in [(45.0, True), (55.0, False)]:     # 0.09 and 0.11 of the 500 px diagonal
+        b = A.copy()
+        b[3, [0, 2]] += dx
+        got = consistent_matches(A, SIZE, b, SIZE, np.ones(4), CFG)
+        assert got.tolist() == [True, True, True, inlier]
+
+
+def test_a_match_of_another_size_is_rejected_unless_the_tolerance_allows_it():
+    b = A.copy()
+    b[1] = _boxes([[250, 60]], [60 * 3])[0]               # same centre, three times the side
+    assert consistent_matches(A, SIZE, b, SIZE, np.ones(4), CFG).tolist() == [True, False, True, True]
+    loose = VerifyConfig(scale_tolerance=4.0)
+    assert consistent_matches(A, SIZE, b, SIZE, np.ones(4), loose).all()
+
+
+def test_the_heavier_placement_wins():
+    # matches 0, 1 agree with each other, 2, 3 with each other (another shift), far apart
+    b = A.copy()
+    b[2:, [0, 2]] += 200
+    assert consistent_matches(A, SIZE, b, SIZE, [1.0, 1.0, 0.5, 0.5], CFG).tolist() == [True, True, False, False]
+    assert consistent_matches(A, SIZE, b, SIZE, [0.5, 0.5, 1.0, 1.0], CFG).tolist() == [False, False, True, True]
+
+
+def test_no_matches_and_mismatched_inputs():
+    assert consistent_matches(np.zeros((0, 4)), SIZE, np.zeros((0, 4)), SIZE, np.zeros(0), CFG).shape == (0,)
+    with pytest.raises(ValueError, match="disagree"):
+        consistent_matches(A, SIZE, A[:3], SIZE, np.ones(4), CFG)
+
+
+def test_verified_scores_by_hand():
+    # query landmarks 0..3 = A; image 0 holds A with box 3 moved far away, image 1 has no match
+    db_boxes = np.zeros((2, 4, 4), np.float32)
+    db_boxes[0] = A
+    db_boxes[0, 3, [0, 2]] += 200
+    matched = np.zeros((4, 2), bool)
+    matched[:, 0] = True
+    j = np.tile(np.arange(4)[:, None], (1, 2))
+    terms = np.where(matched, [[0.9], [0.8], [0.7], [0.6]], 0.0)
+    scores, inliers = verified_scores(A, SIZE, db_boxes, np.array([SIZE, SIZE]), LandmarkMatches(matched, j, terms),
+                                      np.array([0.25, 0.5]), CFG)
+    np.testing.assert_allclose(scores, [(0.9 + 0.8 + 0.7) * 0.25, 0.0])
+    assert inliers.tolist() == [3, 0]
+
+
+def test_config_rejects_bad_tolerances():
+    with pytest.raises(Exception, match="position_tolerance"):
+        RecognizerConfig.from_dict({"verification": {"position_tolerance": 0.0}})
+    with pytest.raises(Exception, match="scale_tolerance"):
+        RecognizerConfig.from_dict({"verification": {"scale_tolerance": 0.5}})
+
+
+# -- through the database -------------------------------------------------------------------
+@pytest.fixture
+def recognizer():
+    from calc_core import CalcEncoder
+    from landmarks.recognizer import PlaceRecognizer
+
+    return PlaceRecognizer(RecognizerConfig(), encoder=CalcEncoder.untrained(0, precision="fp32"))
+
+
+def _description(rng, boxes, size=SIZE):
+    from landmarks.recognizer import ImageDescription
+
+    lm = rng.random((len(boxes), 1064)).astype(np.float32)
+    lm /= np.linalg.norm(lm, axis=1, keepdims=True)
+    h = rng.random(1064).astype(np.float32)
+    return ImageDescription(boxes=np.asarray(boxes, np.float32), landmarks=lm, holistic=h / np.linalg.norm(h),
+                            image_size=size)
+
+
+def test_database_reports_inliers_and_ranks_the_consistent_layout_first(recognizer):
+    from landmarks.database import PlaceDatabase
+
+    rng = np.random.default_rng(3)
+    boxes = _boxes(rng.uniform(40, 260, (8, 2)), rng.uniform(20, 60, 8))
+    stored = _description(rng, boxes)
+    scrambled = _description(rng, boxes[::-1].copy())          # same descriptors, boxes swapped around
+    scrambled.landmarks, scrambled.holistic = stored.landmarks.copy(), stored.holistic.copy()
+    db = PlaceDatabase(recognizer)
+    db.add("same layout", stored)
+    db.add("scrambled", scrambled)
+    query = _description(rng, boxes)
+    query.landmarks, query.holistic = stored.landmarks.copy(), stored.holistic.copy()
+    best, second = db.query(query, k=2, method="landmarks")
+    assert best.key == "same layout" and best.n_mutual == best.inliers == 8
+    assert best.verified_score == pytest.approx(best.score) and best.score == pytest.approx(1.0, abs=1e-5)
+    assert second.key == "scrambled" and second.n_mutual == 8 and second.inliers < 8
+    assert second.score < best.score
+    recognizer.config.verification.enabled = False
+    try:
+        unverified = db.query(query, k=2, method="landmarks")
+    finally:
+        recognizer.config.verification.enabled = True
+    # unverified, the two tie: every mutual match counts whatever its place
+    assert [m.inliers for m in unverified] == [0, 0] and unverified[0].verified_score is None
+    assert unverified[0].score == pytest.approx(unverified[1].score)
+
+
+@needs_bing
+def test_a_true_real_pair_keeps_more_inliers_than_a_wrong_one(bing_dir):
+    """Gardens Point day_left vs day_right, frames 100: the same place from the other side of the
+    path keeps more spatially consistent landmark matches than a place 60 frames away."""
+    from landmarks.database import PlaceDatabase
+    from landmarks.images import load_image
+    from landmarks.recognizer import PlaceRecognizer
+
+    root = SHARED / "data" / "GardensPoint"
+    if not (root / "day_right").is_dir():
+        pytest.skip(f"Gardens Point not found at {root}")
+    cfg = RecognizerConfig()
+    cfg.proposals.bing_dir = str(bing_dir)
+    rec = PlaceRecognizer(cfg)
+    db = PlaceDatabase(rec)
+    for frame in (100, 160):
+        db.add(str(frame), load_image(root / "day_right" / f"Image{frame:03d}.jpg"))
+    matches = {m.key: m for m in db.query(load_image(root / "day_left" / "Image100.jpg"), k=2, method="landmarks")}
+    assert matches["100"].inliers > matches["160"].inliers
+    assert matches["100"].score > matches["160"].score
