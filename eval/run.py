@@ -49,6 +49,11 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bing-dir", help="folder holding the BING model files")
     p.add_argument("--out", help="write results.json, pr_curves.png, matches.png and scores.npz here")
     p.add_argument("--cache-dir", help="descriptor cache (default <data root>/descriptor_cache)")
+    p.add_argument("--sequence-length", type=int, default=1, metavar="L",
+                   help="score each query by the best constant-velocity path through its last L frames "
+                        "(SeqSLAM; queries and database in frame order); 1 = single frames (default)")
+    p.add_argument("--sequence-velocity", default="0.8:1.25", metavar="MIN:MAX",
+                   help="database images per query frame that sequence paths may take (default 0.8:1.25)")
     p.add_argument("--no-cache", action="store_true", help="recompute every descriptor")
 
 
@@ -198,7 +203,26 @@ def parse_methods(text: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None) -> dict:
+def parse_velocity_range(text: str) -> np.ndarray:
+    """'MIN:MAX' (or one value) -> the path velocities sequence matching tries."""
+    from landmarks.sequence import velocities
+
+    try:
+        parts = [float(v) for v in text.split(":")]
+        if len(parts) not in (1, 2):
+            raise ValueError
+        return velocities(parts[0], parts[-1])
+    except ValueError as exc:
+        detail = f" ({exc})" if str(exc) else ""
+        raise ValueError(f"--sequence-velocity: expected MIN:MAX with 0 <= MIN <= MAX, got {text!r}{detail}") from None
+
+
+def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, sequence_length: int = 1,
+             path_velocities=None) -> dict:
+    """Every method on ``dataset``; with ``sequence_length`` > 1 each method's score matrix is
+    sequence-matched (landmarks.sequence) before the metrics."""
+    from landmarks.sequence import sequence_scores
+
     skipped: list[str] = []
     db = load_images(dataset.database, skipped)
     qs = load_images(dataset.queries, skipped)
@@ -214,6 +238,8 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None) -> 
         t0 = time.perf_counter()
         scores = method.score(q_desc, db_desc)
         query_ms = (time.perf_counter() - t0) * 1000 / max(len(qs.images), 1)
+        if sequence_length > 1:
+            scores = sequence_scores(scores, sequence_length, path_velocities)
         n_total = len(db.images) + len(qs.images)
         extract_ms = (db_ms * len(db.images) + q_ms * len(qs.images)) / max(n_total, 1)
         extra = {}
@@ -222,12 +248,15 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None) -> 
         results.append(MethodResult(name, scores, evaluate_scores(scores, gt), extract_ms, query_ms, extra))
         if name in ("landmarks", "fusion"):
             memo["_landmark_descs"] = (db_desc, q_desc)
-    return {"db": db, "queries": qs, "ground_truth": gt, "skipped": skipped, "results": results, "memo": memo}
+    return {"db": db, "queries": qs, "ground_truth": gt, "skipped": skipped, "results": results, "memo": memo,
+            "sequence_length": sequence_length,
+            "sequence_velocities": None if path_velocities is None else [float(v) for v in path_velocities]}
 
 
 def results_json(dataset, recognizer, run: dict) -> dict:
     out = {"dataset": dataset.name, "pair": dataset.pair, "tolerance": dataset.tolerance,
            "n_queries": len(run["queries"].images), "n_database": len(run["db"].images),
+           "sequence_length": run.get("sequence_length", 1), "sequence_velocities": run.get("sequence_velocities"),
            "skipped_files": run["skipped"], "config": recognizer.config.to_dict(),
            "recall_convention": "recall = correct accepted / queries with a true match (Schubert et al.; not VPR-Bench)",
            "methods": {}}
@@ -245,7 +274,8 @@ def results_json(dataset, recognizer, run: dict) -> dict:
 
 def format_table(res: dict) -> str:
     lines = [f"dataset {res['dataset']}  pair {res['pair']}  tolerance {res['tolerance']}  "
-             f"queries {res['n_queries']}  database {res['n_database']}  skipped {len(res['skipped_files'])}",
+             f"queries {res['n_queries']}  database {res['n_database']}  skipped {len(res['skipped_files'])}"
+             + (f"  sequence length {res['sequence_length']}" if res.get("sequence_length", 1) > 1 else ""),
              f"{'method':10s} {'PR-AUC':>7s} {'R@100P':>7s} {'R@1':>6s} {'R@5':>6s} {'R@10':>6s} "
              f"{'extract ms':>10s} {'query ms':>9s}"]
     for name, m in res["methods"].items():
@@ -285,6 +315,9 @@ def run_eval_command(args) -> int:
 
     try:
         methods = parse_methods(args.methods)
+        if args.sequence_length < 1:
+            raise ValueError(f"--sequence-length must be >= 1, got {args.sequence_length}")
+        path_velocities = parse_velocity_range(args.sequence_velocity)
         dataset = build_dataset(args)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -296,7 +329,7 @@ def run_eval_command(args) -> int:
         cfg.proposals.bing_dir = args.bing_dir
     recognizer = PlaceRecognizer(cfg)
     cache_dir = None if args.no_cache else (args.cache_dir or str(_default_cache_dir(args)))
-    run = evaluate(dataset, recognizer, methods, cache_dir)
+    run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities)
     res = results_json(dataset, recognizer, run)
     print(format_table(res))
     if args.out:

@@ -1,0 +1,66 @@
+"""Sequence matching in the style of SeqSLAM (Milford & Wyeth, ICRA 2012), over score matrices.
+
+A robot sees its frames in order, and so were the database's images taken. A single frame's best
+match may be wrong; a run of frames rarely agrees on a wrong place. So query frame q is scored
+against database image d by the best straight path through the last ``length`` query frames
+that ends at (q, d): frame q - k is compared with database image d - v * k (rounded), for a
+constant velocity v (database images per query frame) from a range, and the path's score is the
+mean of its single-frame scores. Near the start of the queries a path is shorter (the frames
+that exist); a step before the database's first image scores 0, the mean of a normalised row,
+so that short paths near the database's start do not win by their noise alone.
+
+Each query's row is first turned into z-scores over the database (``normalise``, SeqSLAM's
+local contrast enhancement in spirit), so that every frame of a path weighs the same whatever
+the scale of its scores.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def velocities(min_velocity: float = 0.8, max_velocity: float = 1.25, n: int = 5) -> np.ndarray:
+    """``n`` velocities evenly from ``min_velocity`` to ``max_velocity`` (one when they are equal)."""
+    if not 0 <= min_velocity <= max_velocity:
+        raise ValueError(f"velocities must satisfy 0 <= min <= max, got {min_velocity} and {max_velocity}")
+    if n < 1:
+        raise ValueError(f"number of velocities must be >= 1, got {n}")
+    return np.unique(np.linspace(min_velocity, max_velocity, n if max_velocity > min_velocity else 1))
+
+
+def row_zscores(scores: np.ndarray) -> np.ndarray:
+    """Each row as standard deviations above its mean (a constant row becomes zeros)."""
+    scores = np.asarray(scores, np.float64)
+    std = scores.std(axis=1, keepdims=True)
+    return (scores - scores.mean(axis=1, keepdims=True)) / np.where(std > 0, std, 1.0)
+
+
+def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, normalise: bool = True) -> np.ndarray:
+    """(Q, D) single-frame scores -> (Q, D) sequence scores, queries and database in frame order.
+
+    ``length`` 1 returns the (normalised) scores unchanged. ``path_velocities`` default to
+    :func:`velocities`' 0.8-1.25.
+    """
+    scores = np.asarray(scores, np.float64)
+    if scores.ndim != 2:
+        raise ValueError(f"scores must be a (queries, database) matrix, got shape {scores.shape}")
+    if length < 1:
+        raise ValueError(f"sequence length must be >= 1, got {length}")
+    if not np.isfinite(scores).all():
+        raise ValueError("scores contain NaN or infinity")
+    vs = velocities() if path_velocities is None else np.asarray(path_velocities, np.float64).reshape(-1)
+    if vs.size == 0 or (vs < 0).any():
+        raise ValueError("path velocities must be a non-empty list of values >= 0")
+    s = row_zscores(scores) if normalise else scores
+    Q, D = s.shape
+    best = np.full((Q, D), -np.inf)
+    for v in vs:
+        total = np.zeros((Q, D))
+        for k in range(min(length, Q)):
+            shift = int(np.floor(v * k + 0.5))
+            if shift >= D:
+                break
+            # path step k of (q, d) is (q - k, d - shift): it exists for q >= k and d >= shift
+            total[k:, shift:] += s[:Q - k, :D - shift]
+        frames = np.minimum(np.arange(1, Q + 1), length)[:, None]   # query frames a path spans
+        best = np.maximum(best, total / frames)
+    return best

@@ -1,0 +1,63 @@
+"""Sequence matching over score matrices: hand-computed paths, then its effect on a noisy diagonal."""
+import numpy as np
+import pytest
+
+from landmarks.sequence import row_zscores, sequence_scores, velocities
+
+
+def test_velocities():
+    np.testing.assert_allclose(velocities(0.8, 1.2, 3), [0.8, 1.0, 1.2])
+    np.testing.assert_allclose(velocities(1.0, 1.0, 5), [1.0])
+    with pytest.raises(ValueError, match="min <= max"):
+        velocities(2.0, 1.0)
+    with pytest.raises(ValueError, match=">= 1"):
+        velocities(1.0, 2.0, 0)
+
+
+def test_velocity_one_averages_the_diagonal_by_hand():
+    s = np.arange(12, dtype=float).reshape(4, 3)     # s[q, d] = 3q + d
+    got = sequence_scores(s, length=3, path_velocities=[1.0], normalise=False)
+    # (3, 2): mean of s[3,2], s[2,1], s[1,0] = (11 + 7 + 3) / 3; (1, 2): s[1,2], s[0,1] = (5 + 1) / 2
+    assert got[3, 2] == pytest.approx(7.0) and got[1, 2] == pytest.approx(3.0)
+    # q = 0: one frame, its own score; d = 0: the steps before the database's start score 0
+    np.testing.assert_allclose(got[0], s[0])
+    np.testing.assert_allclose(got[:, 0], s[:, 0] / [1, 2, 3, 3])
+
+
+def test_the_best_velocity_wins_and_velocity_zero_stays_in_one_column():
+    s = np.zeros((3, 4))
+    s[0, 0], s[1, 1], s[2, 3] = 1.0, 1.0, 1.0          # the place advanced by 1.5 per frame
+    two = sequence_scores(s, 3, path_velocities=[1.0, 1.5], normalise=False)
+    # v = 1.5 from (2, 3): steps (2, 3), (1, 3 - 2), (0, 3 - 3) (1.5 rounds half up) all hit 1.0
+    assert two[2, 3] == pytest.approx(1.0)
+    assert sequence_scores(s, 3, path_velocities=[1.0], normalise=False)[2, 3] == pytest.approx(1 / 3)
+    still = sequence_scores(s, 2, path_velocities=[0.0], normalise=False)
+    assert still[2, 3] == pytest.approx(0.5)              # s[2, 3] and s[1, 3]
+
+
+def test_length_one_is_the_normalised_single_frame_scores():
+    s = np.random.default_rng(0).random((5, 6))
+    np.testing.assert_allclose(sequence_scores(s, 1), row_zscores(s))
+    np.testing.assert_allclose(row_zscores(np.ones((2, 3))), 0.0)   # a constant row: zeros, not NaN
+
+
+def test_sequences_recover_a_route_that_single_frames_miss():
+    rng = np.random.default_rng(1)
+    n = 60
+    s = rng.normal(size=(n, n)) + 1.5 * np.eye(n)     # true place on the diagonal, weakly
+    single = np.mean(np.argmax(s, 1) == np.arange(n))
+    # within 2 frames, as Gardens Point counts it: other velocities share most of the true path
+    off = np.abs(np.argmax(sequence_scores(s, 10), 1)[10:] - np.arange(10, n))
+    assert single < 0.5 and np.mean(off <= 2) > 0.85
+
+
+@pytest.mark.parametrize("kwargs, message", [({"length": 0}, ">= 1"), ({"path_velocities": []}, "non-empty"),
+                                             ({"path_velocities": [-1.0]}, ">= 0")])
+def test_bad_arguments_are_refused(kwargs, message):
+    args = {"length": 2, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        sequence_scores(np.zeros((3, 3)), **args)
+    with pytest.raises(ValueError, match="NaN"):
+        sequence_scores(np.full((2, 2), np.nan), 2)
+    with pytest.raises(ValueError, match="matrix"):
+        sequence_scores(np.zeros(3), 2)
