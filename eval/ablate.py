@@ -265,7 +265,8 @@ def _result_key(method: str, cfg: RecognizerConfig, weights_hash: str) -> str:
         if method == "landmarks":
             matching.pop("fusion_weight")
             matching.pop("fusion_rule")
-        relevant.update(proposals=d["proposals"], crops=d["crops"], matching=matching)
+        relevant.update(proposals=d["proposals"], crops=d["crops"], matching=matching,
+                        verification=d["verification"])
     return method + ":" + json.dumps(relevant, sort_keys=True)
 
 

@@ -408,6 +408,29 @@ def time_queries(db: PlaceDatabase, queries: Sequence[ImageDescription], shortli
     return ms
 
 
+def bench_verification(db: PlaceDatabase, queries: Sequence[ImageDescription], shortlist: int,
+                       warmup: int, repeats: int) -> dict:
+    """Two-stage query time with spatial verification off and on (interleaved, same queries), and
+    the difference per verified pair (every shortlisted image is verified)."""
+    cfg = db.recognizer.config.verification
+    saved = cfg.enabled
+
+    def query_with(enabled: bool) -> Callable[[], object]:
+        def one(q):
+            cfg.enabled = enabled
+            return db.query(q, k=5)
+        return cycled(queries, one)
+
+    try:
+        with shortlist_of(db, shortlist):
+            (off, _), (on, _) = _interleaved_median_ms([query_with(False), query_with(True)], warmup, repeats)
+    finally:
+        cfg.enabled = saved
+    pairs = min(shortlist, len(db)) if shortlist else len(db)
+    return {"verify_query_ms_off": off, "verify_query_ms_on": on, "verify_pairs_per_query": pairs,
+            "verify_ms_per_pair": (on - off) / max(pairs, 1)}
+
+
 def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription],
                   queries: Sequence[ImageDescription], p: BenchParams,
                   at_1k: Callable[[PlaceDatabase, PlaceDatabase], dict] | None = None) -> tuple[dict, PlaceDatabase]:
@@ -433,6 +456,7 @@ def bench_queries(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
             two_stage8[n] = time_queries(db8, queries, p.shortlist, p.query_warmup, p.query_repeats)
         if n == stage_size:
             stages = bench_scoring_stages(db, queries, p.query_warmup, p.query_repeats)
+            stages.update(bench_verification(db, queries, p.shortlist, p.query_warmup, p.query_repeats))
         if n == 1_000 and n <= p.exhaustive_max and at_1k is not None:
             extra = at_1k(db, db8)
         two_stage[n] = time_queries(db, queries, p.shortlist, p.query_warmup, p.query_repeats)
@@ -855,6 +879,10 @@ def format_table(r: dict) -> str:
             row(f"at the targets' speed: {what}", f"{v:.1f} ms",
                 f"{r['reference_ms'][k]:.1f} ms here beside the port at {cps:.0f} crops/s on "
                 f"{r['reference_port_crops']} crops ({rounds} rounds in turn), rescaled to {ref}" + (f"; target <= {target} ms" if target else ""))
+    if "verify_ms_per_pair" in r:
+        row("spatial verification", f"{r['verify_ms_per_pair']:.3f} ms per pair",
+            f"two-stage query {r['verify_query_ms_off']:.1f} ms off, {r['verify_query_ms_on']:.1f} ms on (interleaved), "
+            f"{r['verify_pairs_per_query']} pairs verified per query; every other query time includes it")
     largest = max(r["query_ms_two_stage"])
     for name, rs in r["recall_sets"].items():
         what = (f"{rs['recall_n_queries']} day queries vs {rs['recall_db_size']} images (night"

@@ -118,7 +118,8 @@ def _truthy(value: str | None) -> bool:
 def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
     """(line number, query filename, database filename) for every data row of a match CSV.
 
-    Blank lines are skipped; a first row ``query,database`` is a header. An empty database cell
+    Blank lines are skipped; a first row ``query,database`` (or ``query_filename,database_filename``)
+    is a header. An empty database cell
     (``query.jpg,``) declares a query whose place is not in the database (database filename "").
     Anything else that is not two cells with a query filename is an error naming the file and line.
     """
@@ -131,7 +132,8 @@ def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
             cells = [c.strip() for c in raw]
             if not any(cells):
                 continue
-            if header_allowed and [c.lower() for c in cells] == ["query", "database"]:
+            if header_allowed and [c.lower() for c in cells] in (["query", "database"],
+                                                                  ["query_filename", "database_filename"]):
                 header_allowed = False
                 continue
             header_allowed = False

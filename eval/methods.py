@@ -35,10 +35,36 @@ class LandmarkMethod:
         return db
 
     def score(self, queries: list[ImageDescription], database: list[ImageDescription]) -> np.ndarray:
+        """(Q, D) scores. With spatial verification on it also records, per query, the best match
+        by the unverified landmark score, how many of its mutual matches verification kept, and
+        whether verification moved it off the top of the landmark ranking (``verification_check``)."""
         db = self.database(database)
         out = np.zeros((len(queries), len(database)))
+        self.checked = []   # (query, unverified best, its mutual matches, kept, verified best) per query
         for qi, q in enumerate(queries):
-            out[qi] = db.scores(q, self.method)[0]
+            s = db.score_images(q, self.method)
+            out[qi] = s.scores
+            if len(s.scores) and s.verified.any():
+                before = int(np.nanargmax(s.unverified))
+                after = int(np.nanargmax(np.where(s.verified, s.landmark, -np.inf)))
+                self.checked.append((qi, before, int(s.n_mutual[before]), int(s.inliers[before]), after))
+        return out
+
+    def verification_check(self, ground_truth: np.ndarray) -> dict:
+        """For the best matches by unverified landmark score, right and wrong ones apart: how many
+        verification moved off the top (rejected), how many right ones it replaced by a wrong
+        match (lost), and the mean share of their mutual matches it kept. Verification works when
+        it rejects wrong best matches more often than right ones."""
+        out = {}
+        rows = [(bool(ground_truth[qi, before]), pairs, kept, after != before, not ground_truth[qi, after])
+                for qi, before, pairs, kept, after in self.checked]
+        for label, want in (("right", True), ("wrong", False)):
+            mine = [r for r in rows if r[0] == want]
+            out[f"{label}_best"] = len(mine)
+            out[f"{label}_rejected"] = sum(r[3] for r in mine)
+            shares = [r[2] / r[1] for r in mine if r[1] > 0]
+            out[f"{label}_kept_share"] = float(np.mean(shares)) if shares else None
+        out["right_lost"] = sum(r[0] and r[4] for r in rows)
         return out
 
     def fallback_rate(self, queries: list[ImageDescription]) -> float:

@@ -21,11 +21,16 @@ from .metrics import evaluate_scores
 from .methods import ALL_METHODS, OPTIONAL_METHODS, make_method
 
 DATASETS = ("gardens_point", "gardens_point_mini", "folders")
+# the three standard Gardens Point pairs (database:query), which `eval gardens_point` runs
+# without --pair; published numbers (e.g. Schubert et al.'s VPR tutorial) use day_right:night_right
+GP_PAIRS = {"day_left:day_right": "viewpoint", "day_right:night_right": "day/night",
+            "day_left:night_right": "viewpoint + day/night"}
 
 
 def add_dataset_options(p: argparse.ArgumentParser) -> None:
     """Where the evaluation data is and how its ground truth is defined (eval and ablate share these)."""
-    p.add_argument("--pair", help="gardens_point traversals database:query (default day_left:night_right)")
+    p.add_argument("--pair", help="gardens_point traversals database:query (eval default: the three pairs "
+                   f"{', '.join(GP_PAIRS)} in one table; ablate default: day_left:night_right)")
     p.add_argument("--tolerance", type=int, help="frames either side that count as the same place "
                    "(gardens_point default 2; folders: natural filename order)")
     p.add_argument("--data-root", help="where datasets live (default $LANDMARKS_DATA_ROOT or ~/.cache/landmarks)")
@@ -72,6 +77,7 @@ class MethodResult:
     extract_ms: float
     query_ms: float
     extra: dict = field(default_factory=dict)
+    extract_cached: bool = False   # extract_ms was measured when the descriptor cache was filled
 
 
 def load_images(paths, skipped: list[str]) -> LoadedSet:
@@ -92,13 +98,14 @@ def load_images(paths, skipped: list[str]) -> LoadedSet:
     return LoadedSet(names, images, np.asarray(keep, dtype=np.int64))
 
 
-def build_dataset(args):
+def build_dataset(args, pair: str | None = None):
+    """The dataset the arguments name; ``pair`` overrides ``args.pair`` (Gardens Point)."""
     from . import datasets
 
     if args.dataset == "gardens_point_mini":
         return datasets.gardens_point_mini(args.mini_dir)
     if args.dataset == "gardens_point":
-        return datasets.gardens_point(args.data_root, pair=args.pair or "day_left:night_right",
+        return datasets.gardens_point(args.data_root, pair=pair or args.pair or "day_left:night_right",
                                       tolerance=2 if args.tolerance is None else args.tolerance,
                                       download=not args.no_download)
     if not args.database or not args.queries:
@@ -171,18 +178,25 @@ def _load_descriptors(path: Path):
 
 
 def describe_cached(method, recognizer, images, paths, dataset_name, split, cache_dir, memo):
+    """(descriptors, extract ms per image) from ``memo``, the disk cache or a fresh describe;
+    ``memo["_last_from_cache"]`` says whether they (and so the ms) came from the disk cache."""
     describe_key = _describe_key(method, recognizer)
     key = f"{dataset_name}|{split}|{describe_key}|{_files_key(paths)}"
+    from_disk = memo.setdefault("_from_cache", set())
+    memo["_last_from_cache"] = key in from_disk
     if key in memo:
         return memo[key]
     digest = hashlib.sha1(key.encode()).hexdigest()[:20]
     # named by what is described, not by the method: landmarks and fusion share one file
     kind = describe_key.split(":", 1)[0]
-    path = Path(cache_dir) / f"{dataset_name}-{split}-{kind}-{digest}.npz" if cache_dir else None
+    safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in dataset_name)   # no ':' in file names
+    path = Path(cache_dir) / f"{safe_name}-{split}-{kind}-{digest}.npz" if cache_dir else None
     if path is not None and path.exists():
         loaded = _load_descriptors(path)
         if loaded is not None:
             memo[key] = loaded
+            from_disk.add(key)
+            memo["_last_from_cache"] = True
             return loaded
     t0 = time.perf_counter()
     descs = method.describe(images)
@@ -234,7 +248,9 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         db_paths = [dataset.database[i] for i in db.keep]
         q_paths = [dataset.queries[i] for i in qs.keep]
         db_desc, db_ms = describe_cached(method, recognizer, db.images, db_paths, dataset.name, "database", cache_dir, memo)
+        from_cache = memo["_last_from_cache"]
         q_desc, q_ms = describe_cached(method, recognizer, qs.images, q_paths, dataset.name, "queries", cache_dir, memo)
+        from_cache = from_cache or memo["_last_from_cache"]
         t0 = time.perf_counter()
         scores = method.score(q_desc, db_desc)
         query_ms = (time.perf_counter() - t0) * 1000 / max(len(qs.images), 1)
@@ -245,7 +261,9 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         extra = {}
         if hasattr(method, "fallback_rate"):
             extra["holistic_fallback_rate"] = method.fallback_rate(q_desc)
-        results.append(MethodResult(name, scores, evaluate_scores(scores, gt), extract_ms, query_ms, extra))
+        if name == "landmarks" and getattr(method, "checked", None):
+            extra["verification"] = method.verification_check(gt)
+        results.append(MethodResult(name, scores, evaluate_scores(scores, gt), extract_ms, query_ms, extra, from_cache))
         if name in ("landmarks", "fusion"):
             memo["_landmark_descs"] = (db_desc, q_desc)
     return {"db": db, "queries": qs, "ground_truth": gt, "skipped": skipped, "results": results, "memo": memo,
@@ -266,23 +284,36 @@ def results_json(dataset, recognizer, run: dict) -> dict:
         out["methods"][r.name] = {"auc": m.auc, "recall_at_100p": m.recall_at_100p, "recall_at_1": m.recall_at_1,
                                   "recall_at_5": m.recall_at_5, "recall_at_10": m.recall_at_10,
                                   "extract_ms_per_image": r.extract_ms, "query_ms": r.query_ms,
-                                  "threshold_at_100p": m.threshold_at_100p, **r.extra}
+                                  "threshold_at_100p": m.threshold_at_100p, "extract_ms_from_cache": r.extract_cached,
+                                  **r.extra}
         if m.open_set is not None:
             out["methods"][r.name]["open_set"] = dataclasses.asdict(m.open_set)
     return out
 
 
 def format_table(res: dict) -> str:
-    lines = [f"dataset {res['dataset']}  pair {res['pair']}  tolerance {res['tolerance']}  "
+    truth = "ground truth CSV" if res["tolerance"] is None else f"tolerance {res['tolerance']}"
+    lines = [f"dataset {res['dataset']}  pair {res['pair']}  {truth}  "
              f"queries {res['n_queries']}  database {res['n_database']}  skipped {len(res['skipped_files'])}"
              + (f"  sequence length {res['sequence_length']}" if res.get("sequence_length", 1) > 1 else ""),
              f"{'method':10s} {'PR-AUC':>7s} {'R@100P':>7s} {'R@1':>6s} {'R@5':>6s} {'R@10':>6s} "
              f"{'extract ms':>10s} {'query ms':>9s}"]
     for name, m in res["methods"].items():
+        mark = "*" if m.get("extract_ms_from_cache") else " "
         lines.append(f"{name:10s} {m['auc']:7.3f} {m['recall_at_100p']:7.3f} {m['recall_at_1']:6.3f} "
-                     f"{m['recall_at_5']:6.3f} {m['recall_at_10']:6.3f} {m['extract_ms_per_image']:10.1f} "
+                     f"{m['recall_at_5']:6.3f} {m['recall_at_10']:6.3f} {m['extract_ms_per_image']:9.1f}{mark} "
                      f"{m['query_ms']:9.2f}")
+    if any(m.get("extract_ms_from_cache") for m in res["methods"].values()):
+        lines.append("* descriptors from the cache: extract ms as measured when it was filled (--no-cache to re-time)")
     lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
+    v = res["methods"].get("landmarks", {}).get("verification")
+    if v:
+        def share(x):
+            return "-" if x is None else f"{x:.0%}"
+        lines.append(f"spatial verification, of the best landmark matches before it: moved {v['right_rejected']} of "
+                     f"{v['right_best']} right ones off the top ({v['right_lost']} for a wrong match; kept "
+                     f"{share(v['right_kept_share'])} of their mutual matches), {v['wrong_rejected']} of "
+                     f"{v['wrong_best']} wrong ones (kept {share(v['wrong_kept_share'])})")
     open_set = {name: m["open_set"] for name, m in res["methods"].items() if "open_set" in m}
     if open_set:
         n = next(iter(open_set.values()))["n_unmatched"]
@@ -309,16 +340,32 @@ def write_outputs(out_dir: Path, res: dict, run: dict, dataset, recognizer) -> N
     plot_matches(run, recognizer, out_dir / "matches.png")
 
 
+def format_summary(results: list[dict]) -> str:
+    """One table over several runs (the Gardens Point pairs): R@1 / PR-AUC / R@100P per method."""
+    pairs = [r["pair"] for r in results]
+    head = f"{'method':10s}" + "".join(f" {p + ' (' + GP_PAIRS.get(p, '') + ')':>34s}" for p in pairs)
+    lines = [f"summary: recall@1 / PR-AUC / R@100P, {results[0]['n_queries']} queries per pair", head]
+    for name in results[0]["methods"]:
+        cells = []
+        for r in results:
+            m = r["methods"][name]
+            cells.append(f"{m['recall_at_1']:.3f} / {m['auc']:.3f} / {m['recall_at_100p']:.3f}")
+        lines.append(f"{name:10s}" + "".join(f" {c:>34s}" for c in cells))
+    return "\n".join(lines)
+
+
 def run_eval_command(args) -> int:
     from landmarks.config import RecognizerConfig
     from landmarks.recognizer import PlaceRecognizer
 
+    several = args.dataset == "gardens_point" and args.pair is None
+    pairs = list(GP_PAIRS) if several else [None]
     try:
         methods = parse_methods(args.methods)
         if args.sequence_length < 1:
             raise ValueError(f"--sequence-length must be >= 1, got {args.sequence_length}")
         path_velocities = parse_velocity_range(args.sequence_velocity)
-        dataset = build_dataset(args)
+        datasets = [build_dataset(args, pair) for pair in pairs]
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -329,12 +376,25 @@ def run_eval_command(args) -> int:
         cfg.proposals.bing_dir = args.bing_dir
     recognizer = PlaceRecognizer(cfg)
     cache_dir = None if args.no_cache else (args.cache_dir or str(_default_cache_dir(args)))
-    run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities)
-    res = results_json(dataset, recognizer, run)
-    print(format_table(res))
-    if args.out:
-        write_outputs(Path(args.out), res, run, dataset, recognizer)
-        print(f"wrote {args.out}/results.json, pr_curves.png, matches.png, scores.npz")
+    results = []
+    for dataset in datasets:
+        run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities)
+        res = results_json(dataset, recognizer, run)
+        results.append(res)
+        print(format_table(res))
+        if args.out:
+            out = Path(args.out) / dataset.pair.replace(":", "_to_") if several else Path(args.out)
+            write_outputs(out, res, run, dataset, recognizer)
+            print(f"wrote {out}/results.json, pr_curves.png, matches.png, scores.npz")
+        if several:
+            print()
+    if several:
+        print(format_summary(results))
+        if args.out:
+            (Path(args.out) / "summary.json").write_text(json.dumps(
+                {"pairs": {r["pair"]: {"change": GP_PAIRS[r["pair"]], "methods": r["methods"]} for r in results}},
+                indent=2))
+            print(f"wrote {args.out}/summary.json")
     return 0
 
 

@@ -1,17 +1,22 @@
 """landmarks: visual place recognition with CALC landmark descriptors.
 
 Pipeline, one module per step: proposals (BING boxes) -> crops -> encode (CALC) -> match
-(mutual nearest neighbours) -> score (Sünderhauf et al.), with holistic CALC as the fallback.
+(mutual nearest neighbours) -> score (Sünderhauf et al.) -> verify (one placement of the boxes),
+with holistic CALC as the fallback; sequence matching and online loop closure on top.
 """
 from calc_core.preprocess import InvalidImageError
 
-from .config import ConfigError, CropConfig, MatchConfig, ProposalConfig, RecognizerConfig
-from .database import DatabaseError, Match, PlaceDatabase, calibrate_threshold
+from .config import ConfigError, CropConfig, MatchConfig, ProposalConfig, RecognizerConfig, VerifyConfig
+from .database import DatabaseError, DuplicateKeyError, Match, PlaceDatabase, calibrate_threshold
 from .images import load_image
+from .loops import LoopClosure, LoopConfig, LoopDetector
+from .proposals import BingModelError
 from .recognizer import ImageDescription, PlaceRecognizer
+from .sequence import sequence_scores
 
 __all__ = [
-    "InvalidImageError", "ConfigError", "DatabaseError", "RecognizerConfig", "ProposalConfig", "CropConfig",
-    "MatchConfig", "PlaceRecognizer", "ImageDescription", "PlaceDatabase", "Match", "calibrate_threshold",
-    "load_image",
+    "InvalidImageError", "ConfigError", "DatabaseError", "DuplicateKeyError", "BingModelError",
+    "RecognizerConfig", "ProposalConfig", "CropConfig", "MatchConfig", "VerifyConfig", "PlaceRecognizer",
+    "ImageDescription", "PlaceDatabase", "Match", "calibrate_threshold", "load_image", "LoopDetector",
+    "LoopConfig", "LoopClosure", "sequence_scores",
 ]

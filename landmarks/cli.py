@@ -1,4 +1,4 @@
-"""Command line: ``python -m landmarks {eval,describe,match,db,relocalise} ...``.
+"""Command line: ``python -m landmarks {eval,describe,match,db,relocalise,loops} ...``.
 
 Errors a user can fix (bad option, config, image or database file) print one line naming the
 culprit and exit with code 2; no tracebacks.
@@ -43,6 +43,19 @@ def _image_files(items: list[str]) -> list[Path]:
     return files
 
 
+def _image_key(path: Path, mode: str, n_sources: int) -> str:
+    """The database key of an image: its file name, "folder/name", or its path. The default
+    ("auto") is the file name from one folder and folder/name from several, so that 0.jpg of
+    two folders do not collide."""
+    if mode == "auto":
+        mode = "name" if n_sources == 1 else "folder"
+    if mode == "name":
+        return path.name
+    if mode == "folder":
+        return f"{path.parent.name}/{path.name}"
+    return str(path)
+
+
 def cmd_describe(args) -> int:
     rec = _recognizer(args)
     d = rec.describe(args.image)
@@ -55,16 +68,22 @@ def cmd_match(args) -> int:
     import cv2
 
     from .images import load_image
-    from .score import pair_score
+    from .match import cosine_similarity
+    from .score import match_terms, normaliser
+    from .verify import consistent_matches
     from .viz import draw_matches
 
     rec = _recognizer(args)
     a, b = load_image(args.image_a), load_image(args.image_b)
     da, db = rec.describe(a), rec.describe(b)
     cfg = rec.config.matching
-    score, n = pair_score(da.landmarks, da.box_sizes, db.landmarks, db.box_sizes, cfg)
+    i, j, terms = match_terms(cosine_similarity(da.landmarks, db.landmarks), da.box_sizes, db.box_sizes, cfg)
+    norm = float(normaliser(da.n_landmarks, db.n_landmarks, cfg.normalization))
+    score, n = float(terms.sum()) * norm, len(terms)
     holistic = float(da.holistic @ db.holistic)
+    keep = consistent_matches(da.boxes[i], da.image_size, db.boxes[j], db.image_size, terms, rec.config.verification)
     print(f"landmark score {score:.4f} ({n} matched pairs of {da.n_landmarks} x {db.n_landmarks} landmarks); "
+          f"verified {float(terms[keep].sum()) * norm:.4f} ({int(keep.sum())} spatially consistent); "
           f"holistic cosine {holistic:.4f}")
     if args.out:
         pic = draw_matches(a, b, da, db, cfg, title=f"score {score:.3f}, {n} pairs, holistic {holistic:.3f}")
@@ -86,6 +105,17 @@ def cmd_db(args) -> int:
     if args.db_command == "add":
         db = PlaceDatabase.load(path, rec) if path.exists() else PlaceDatabase(rec)
         files = _image_files(args.images)
+        keys = [_image_key(f, args.key, len(args.images)) for f in files]
+        clash = sorted({k for k in keys if keys.count(k) > 1})
+        if clash:
+            print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
+                  f"use --key path (or --key folder)", file=sys.stderr)
+            return 2
+        present = [k for k in keys if k in db]
+        if present and not args.skip_existing:
+            print(f"error: {len(present)} key(s) already in {path}, e.g. {present[0]!r}; "
+                  f"--skip-existing adds only the others", file=sys.stderr)
+            return 2
         skipped = []
 
         def warn(item, exc):
@@ -93,17 +123,24 @@ def cmd_db(args) -> int:
             print(f"warning: skipped {exc}", file=sys.stderr)
 
         added = 0
-        for f in files:
-            key = f.name if args.key == "name" else str(f)
-            if key in db:
-                print(f"warning: skipped {f}: key {key!r} already in the database", file=sys.stderr)
-                skipped.append(str(f))
-                continue
-            desc = rec.describe_many([f], on_error=warn)[0]
-            if desc is not None:
-                db.add(key, desc)
-                added += 1
+        interrupted = False
+        try:
+            for f, key in zip(files, keys):
+                if key in db:
+                    print(f"warning: skipped {f}: key {key!r} already in the database", file=sys.stderr)
+                    skipped.append(str(f))
+                    continue
+                desc = rec.describe_many([f], on_error=warn)[0]
+                if desc is not None:
+                    db.add(key, desc)
+                    added += 1
+        except KeyboardInterrupt:   # keep what was described: save it, then say so
+            interrupted = True
         db.save(path)
+        if interrupted:
+            print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
+                  f"({len(files) - added - len(skipped)} not added)", file=sys.stderr)
+            return 130
         print(f"added {added} images, skipped {len(skipped)}; {len(db)} in {path}")
         for s in skipped:
             print(f"  skipped: {s}")
@@ -134,44 +171,147 @@ def cmd_relocalise(args) -> int:
     return 0
 
 
+def _frames(source: str):
+    """(key, image) of every frame of a video file or an image folder (natural file-name order)."""
+    import cv2
+
+    from .images import load_image
+
+    path = Path(source)
+    if path.is_dir():
+        from eval.datasets import list_images
+
+        for f in list_images(path):
+            yield f.name, load_image(f)
+        return
+    if not path.is_file():
+        raise OSError(f"{source}: no such folder or video file")
+    video = cv2.VideoCapture(str(path))
+    if not video.isOpened():
+        raise OSError(f"{source}: OpenCV cannot read it as a video (or give a folder of images)")
+    try:
+        index = 0
+        while True:
+            ok, frame = video.read()
+            if not ok:
+                break
+            yield f"frame{index:06d}", frame
+            index += 1
+    finally:
+        video.release()
+
+
+def cmd_loops(args) -> int:
+    import time
+
+    from .loops import LoopConfig, LoopDetector
+
+    rec = _recognizer(args)
+    cfg = LoopConfig()
+    for name in ("method", "threshold", "exclude_recent", "consecutive", "min_inliers"):
+        if getattr(args, name) is not None:
+            setattr(cfg, name, getattr(args, name))
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    detector = LoopDetector(rec, cfg, record_scores=args.out is not None)
+    start = time.perf_counter()
+    n = 0
+    for key, image in _frames(args.source):
+        closure = detector.process(image, key)
+        n += 1
+        if closure is not None:
+            print(f"loop: {closure.query_key} -> {closure.match_key}  score {closure.score:.3f}  "
+                  f"inliers {closure.inliers}", flush=True)
+    seconds = time.perf_counter() - start
+    if n == 0:
+        print(f"error: {args.source}: no frames", file=sys.stderr)
+        return 2
+    closures = detector.closures()
+    print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
+          f"(threshold {cfg.threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} frames excluded)")
+    if args.out:
+        _write_loops(Path(args.out), detector)
+    return 0
+
+
+def _write_loops(out: Path, detector) -> None:
+    import csv
+
+    import cv2
+
+    from .viz import draw_score_matrix
+
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "loops.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["query", "match", "score", "inliers"])
+        for c in detector.closures():
+            w.writerow([c.query_key, c.match_key, f"{c.score:.6f}", c.inliers])
+    marks = [(r.index, r.best_index) for r in detector.history if r.closure is not None]
+    if not cv2.imwrite(str(out / "score_matrix.png"), draw_score_matrix(detector.score_matrix(), marks)):
+        raise OSError(f"cannot write {out / 'score_matrix.png'}")
+    print(f"wrote {out}/loops.csv, score_matrix.png")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m landmarks", description="CALC landmark place recognition")
+    invoked = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
+    prog = "python -m landmarks" if invoked in ("", "__main__.py", "-c") else invoked
+    parser = argparse.ArgumentParser(prog=prog, description="CALC landmark place recognition")
     sub = parser.add_subparsers(dest="command", required=True)
 
     from eval.run import add_eval_arguments
     add_eval_arguments(sub.add_parser("eval", help="evaluate on a dataset (gardens_point, gardens_point_mini, folders)"))
 
     p = sub.add_parser("describe", help="proposals and timings for one image")
-    p.add_argument("image")
+    p.add_argument("image", help="image file")
     _add_recognizer_options(p)
 
     p = sub.add_parser("match", help="score two images and draw their landmark matches")
-    p.add_argument("image_a")
-    p.add_argument("image_b")
+    p.add_argument("image_a", help="first image file")
+    p.add_argument("image_b", help="second image file")
     p.add_argument("--out", help="write the side-by-side picture (PNG/JPEG)")
     _add_recognizer_options(p)
 
     p = sub.add_parser("db", help="build and query a place database (.npz)")
     dbs = p.add_subparsers(dest="db_command", required=True)
     a = dbs.add_parser("add", help="add image files or folders (bad files are skipped and listed)")
-    a.add_argument("database")
-    a.add_argument("images", nargs="+")
-    a.add_argument("--key", choices=["name", "path"], default="name", help="key each image by file name or path")
+    a.add_argument("database", help="database file (.npz); created when missing")
+    a.add_argument("images", nargs="+", help="image files and/or folders of images")
+    a.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",
+                   help="key of each image: its file name, folder/name or path (auto: the name from one "
+                        "folder or file list, folder/name from several)")
+    a.add_argument("--skip-existing", action="store_true", help="skip images whose key the database already "
+                   "holds (otherwise that is an error and nothing is added)")
     q = dbs.add_parser("query", help="best matches of an image")
-    q.add_argument("database")
-    q.add_argument("image")
-    q.add_argument("-k", type=int, default=5)
+    q.add_argument("database", help="database file (.npz)")
+    q.add_argument("image", help="query image")
+    q.add_argument("-k", type=int, default=5, help="how many matches to print (default 5)")
     q.add_argument("--method", choices=["landmarks", "holistic", "fusion"])
     i = dbs.add_parser("info", help="size and provenance of a database")
-    i.add_argument("database")
+    i.add_argument("database", help="database file (.npz)")
     for s in (a, q, i):
         _add_recognizer_options(s)
 
     p = sub.add_parser("relocalise", help="high-precision mode: a match only above a threshold")
-    p.add_argument("database")
-    p.add_argument("image")
-    p.add_argument("--threshold", type=float, required=True)
+    p.add_argument("database", help="database file (.npz)")
+    p.add_argument("image", help="query image")
+    p.add_argument("--threshold", type=float, required=True,
+                   help="the score a match must reach, on the method's scale: calibrate it on labelled "
+                        "queries (calibrate_threshold, or threshold_at_100p in eval's results.json)")
     p.add_argument("--method", choices=["landmarks", "holistic", "fusion"])
+    _add_recognizer_options(p)
+
+    p = sub.add_parser("loops", help="online loop closure over a video or an image folder (frames in order)")
+    p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
+    p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
+    p.add_argument("--threshold", type=float, help="score a match needs (default 0.25, on the landmark scale)")
+    p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
+    p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
+    p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4)")
+    p.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help="(default landmarks)")
     _add_recognizer_options(p)
     return parser
 
@@ -181,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     from eval.run import run_eval_command
 
     from .config import ConfigError
-    from .database import DatabaseError
+    from .database import DatabaseError, DuplicateKeyError
     from .download import DownloadError
     from .proposals import BingModelError
 
@@ -191,13 +331,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"argument -k: must be >= 1, got {args.k}")
     retain_freed_memory()   # an application may set process-wide malloc policy (calc_core/runtime.py)
     handlers = {"eval": run_eval_command, "describe": cmd_describe, "match": cmd_match, "db": cmd_db,
-                "relocalise": cmd_relocalise}
+                "relocalise": cmd_relocalise, "loops": cmd_loops}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             return handlers[args.command](args)
-    except (ConfigError, InvalidImageError, DatabaseError, WeightsError, BingModelError, DownloadError,
-            OSError) as exc:
+    except (ConfigError, InvalidImageError, DatabaseError, DuplicateKeyError, WeightsError, BingModelError,
+            DownloadError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

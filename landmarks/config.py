@@ -97,13 +97,13 @@ class VerifyConfig:
     # on one shift-and-scale placement of the boxes; off = every mutual match counts (ablation)
     enabled: bool = True
     position_tolerance: float = 0.1  # box centre error allowed, as a fraction of the image diagonal
-    scale_tolerance: float = 2.0     # box size ratio allowed to differ from the model's by this factor
+    scale_tolerance: float = 2.0     # a match's box size ratio must differ from the model's by less than this factor
 
     def validate(self) -> None:
         if not self.position_tolerance > 0:
             raise ValueError("option 'position_tolerance' must be > 0")
-        if not self.scale_tolerance >= 1:
-            raise ValueError("option 'scale_tolerance' must be >= 1")
+        if not self.scale_tolerance > 1:
+            raise ValueError("option 'scale_tolerance' must be > 1")
 
 
 @dataclass

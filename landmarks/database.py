@@ -44,6 +44,13 @@ class DatabaseError(ValueError):
     """A database file is unreadable, truncated, of another version or from other encoder weights."""
 
 
+class DuplicateKeyError(KeyError):
+    """``add`` with a key the database already holds (nothing was written)."""
+
+    def __str__(self) -> str:   # KeyError's own str() would show the message in quotes
+        return str(self.args[0]) if self.args else ""
+
+
 @dataclass(frozen=True)
 class Match:
     key: str
@@ -65,6 +72,7 @@ class ScoredImages:
     verified: np.ndarray    # (B,) bool: whether spatial verification scored this image
     landmark: np.ndarray    # (B,) the landmark-scale score (verified when verified), NaN if unscored
     keys: list
+    unverified: np.ndarray | None = None   # (B,) the landmark score before verification (all mutual matches)
 
 
 def calibrate_threshold(scores, correct) -> float | None:
@@ -236,7 +244,7 @@ class PlaceDatabase:
             row.update(landmarks=q.codes, scales=q.scale, code_sums=q.code_sum)
         with self._lock:
             if key in self._index:
-                raise KeyError(f"key {key!r} is already in the database")
+                raise DuplicateKeyError(f"key {key!r} is already in the database")
             capacity, pad = self._arrays["landmarks"].shape[:2]
             if self._n == capacity or n_lm > pad:
                 self._alloc(max(2 * capacity, 16) if self._n == capacity else capacity, max(pad, n_lm))
@@ -293,9 +301,11 @@ class PlaceDatabase:
         verified = np.zeros(snap.n, bool)
         if method == "holistic" or snap.n == 0:
             scores = zscore(hol) if cfg.query_norm == "zscore" else hol
-            return ScoredImages(scores, used.astype(str), n_mutual, inliers, verified, np.full(snap.n, np.nan), snap.keys)
+            none = np.full(snap.n, np.nan)
+            return ScoredImages(scores, used.astype(str), n_mutual, inliers, verified, none, snap.keys, none)
         # a pair without enough landmarks is scored on the landmark scale all the same
         lm = fallback_scores(hol, query.n_landmarks, snap.counts, cfg)
+        unverified = lm.copy()
         in_list = np.ones(snap.n, bool)
         ok = np.zeros(snap.n, bool)
         if query.n_landmarks >= max(cfg.min_landmarks, 1):
@@ -312,12 +322,14 @@ class PlaceDatabase:
                                        snap.sizes[pick], counts, cfg)
             norm = normaliser(query.n_landmarks, counts, cfg.normalization)
             n_mutual[pick] = matches.matched.sum(axis=0)
+            every_match = matches.terms.sum(axis=0) * norm
+            unverified[pick] = np.where(ok[pick], every_match, unverified[pick])
             if verify_cfg.enabled:
                 scored, inliers[pick] = verified_scores(query.boxes, query.image_size, snap.boxes[pick],
                                                         snap.image_size[pick], matches, norm, verify_cfg)
                 verified[pick] = ok[pick]
             else:
-                scored = matches.terms.sum(axis=0) * norm
+                scored = every_match
             lm[pick] = np.where(ok[pick], scored, lm[pick])
         scores = np.empty(snap.n)
         scores[in_list] = combine_scores(lm[in_list], hol[in_list], method, cfg)
@@ -329,7 +341,7 @@ class PlaceDatabase:
         scored_here = in_list & ok
         return ScoredImages(scores, used.astype(str), np.where(scored_here, n_mutual, 0),
                             np.where(scored_here, inliers, 0), verified & scored_here,
-                            np.where(in_list, lm, np.nan), snap.keys)
+                            np.where(in_list, lm, np.nan), snap.keys, np.where(in_list, unverified, np.nan))
 
     def query(self, image, k: int = 5, method: Method | None = None) -> list[Match]:
         """The k best matches, best first. An empty database gives an empty list."""

@@ -53,8 +53,8 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
         folder = Path(explicit).expanduser()
         if not _has_models(folder):
             missing = [n for n in BING_MODEL_FILES if not (folder / n).is_file()]
-            raise BingModelError(f"BING model folder {folder} (from the config's proposals.bing_dir) "
-                                 f"lacks {', '.join(missing)}")
+            raise BingModelError(f"BING model folder {folder} (from --bing-dir or the config's "
+                                 f"proposals.bing_dir) lacks {', '.join(missing)}")
         return folder
     env = os.environ.get("LANDMARKS_BING_DIR")
     if env:
@@ -70,19 +70,22 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
         raise BingModelError(_where_to_put(cache))
     from .download import DownloadError, download
 
+    existed = cache.exists()
     try:
         for name, digest in BING_MODEL_FILES.items():
             if not (cache / name).is_file():
                 download(BING_URL.format(name=name), cache / name, f"sha256:{digest}", progress=False)
     except DownloadError as exc:
+        if not existed and cache.is_dir() and not any(cache.iterdir()):
+            cache.rmdir()          # a failed fetch leaves no empty folder behind
         raise BingModelError(f"{exc}\n{_where_to_put(cache)}") from None
     return cache
 
 
 def _where_to_put(cache: Path) -> str:
     return ("BING model files (ObjNessB2W8{MAXBGR,HSV,I}.{idx,wS1,wS2}.yml.gz from opencv_contrib "
-            "modules/saliency/samples/ObjectnessTrainedModel) not found. Put them in a folder and set "
-            f"LANDMARKS_BING_DIR or [proposals] bing_dir, or copy them to {cache}.")
+            "modules/saliency/samples/ObjectnessTrainedModel) not found. Put them in a folder and pass "
+            f"--bing-dir FOLDER, set LANDMARKS_BING_DIR or [proposals] bing_dir, or copy them to {cache}.")
 
 
 class BingProposer:

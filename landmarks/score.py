@@ -46,7 +46,8 @@ def match_terms(sim: np.ndarray, wh_a: np.ndarray, wh_b: np.ndarray, cfg: MatchC
         i, j = np.arange(sim.shape[0]), nearest_neighbours(sim)[0]
     else:  # nothing on side b to match
         i = j = np.zeros(0, np.int64)
-    d = 1.0 - sim[i, j].astype(np.float64)
+    # float32 cosines of identical descriptors can exceed 1 by a few ulps; a term must not
+    d = 1.0 - np.clip(sim[i, j].astype(np.float64), -1.0, 1.0)
     s = shape_penalty(wh_a[i], wh_b[j]).astype(np.float64) if cfg.shape_term else 1.0
     return i, j, 1.0 - d * s
 
@@ -252,7 +253,8 @@ def landmark_matches(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.n
         if cfg.cross_check:
             back = torch.gather(best_i, 1, best_j.T).T                              # (n, B)
             matched &= back == torch.arange(n)[:, None]
-        d = 1.0 - torch.where(matched, best_sim, torch.ones(())).double()
+        # float32 cosines of identical descriptors can exceed 1 by a few ulps; a term must not
+        d = 1.0 - torch.where(matched, best_sim, torch.ones(())).double().clamp_(-1.0, 1.0)
         if cfg.shape_term:
             wh_db = torch.from_numpy(np.asarray(db_wh, np.float32))                 # (B, P, 2)
             wh_j = torch.gather(wh_db, 1, best_j.T[:, :, None].expand(B, n, 2))     # (B, n, 2)
@@ -286,4 +288,5 @@ def holistic_scores(query_holistic: np.ndarray, db_holistic: np.ndarray) -> np.n
     # which took the cores from torch's threads in the landmark scoring that follows (2-3x slower)
     with torch.inference_mode():
         db = torch.from_numpy(np.ascontiguousarray(db_holistic, np.float32))
-        return (db @ torch.from_numpy(np.ascontiguousarray(query_holistic, np.float32))).double().numpy()
+        cos = db @ torch.from_numpy(np.ascontiguousarray(query_holistic, np.float32))
+        return cos.double().clamp_(-1.0, 1.0).numpy()   # float32 rounding can pass 1 by a few ulps

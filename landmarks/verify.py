@@ -10,8 +10,8 @@ b) proposes one model by itself: s from the ratio of the two box sizes, t from t
 All proposals are tried (a deterministic one-point RANSAC; a pair has at most a few dozen
 matches), and the one whose consistent matches carry the largest total match weight wins. A match
 is consistent with a model when the model places its box centre within ``position_tolerance``
-(a fraction of the diagonal) of where it is, and its own size ratio is within a factor
-``scale_tolerance`` of the model's. No rotation: cameras of VPR data hardly roll, and a loose
+(a fraction of the diagonal) of where it is, and its own size ratio differs from the model's by
+less than a factor ``scale_tolerance``. No rotation: cameras of VPR data hardly roll, and a loose
 translation tolerance absorbs the rest.
 """
 from __future__ import annotations
@@ -23,16 +23,33 @@ from .score import LandmarkMatches
 
 
 def normalised_geometry(boxes: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
-    """Box centres (m, 2) and log box sizes (m,) in units of the image diagonal.
+    """Box centres (..., m, 2) and log box sizes (..., m) in units of the image diagonal.
 
-    boxes (m, 4) are x0, y0, x1, y1 in pixels; image_size is (width, height). The size of a box
-    is the square root of its area (at least one pixel)."""
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    width, height = (float(v) for v in image_size)
-    diagonal = max(np.hypot(width, height), 1.0)
-    centres = np.stack([boxes[:, 0] + boxes[:, 2], boxes[:, 1] + boxes[:, 3]], axis=1) / (2 * diagonal)
-    area = np.maximum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]), 1.0)
+    boxes (..., m, 4) are x0, y0, x1, y1 in pixels; image_size (..., 2) is (width, height), one
+    per leading index. The size of a box is the square root of its area (at least one pixel)."""
+    boxes = np.asarray(boxes, np.float64)
+    boxes = boxes.reshape(-1, 4) if boxes.ndim < 2 else boxes
+    size = np.asarray(image_size, np.float64)
+    diagonal = np.maximum(np.hypot(size[..., 0], size[..., 1]), 1.0)[..., None]     # (..., 1)
+    x0, y0, x1, y1 = (boxes[..., k] for k in range(4))
+    centres = np.stack([x0 + x1, y0 + y1], axis=-1) / (2 * diagonal[..., None])
+    area = np.maximum((x1 - x0) * (y1 - y0), 1.0)
     return centres, 0.5 * np.log(area) - np.log(diagonal)
+
+
+def scale_limit(cfg: VerifyConfig) -> float:
+    """The largest |log size ratio| two matches may differ by: just below log(scale_tolerance).
+    BING's box sides step by factors of 2, so size ratios of exactly 2 are common; the margin,
+    far above float32 rounding, keeps them out whatever the precision of the arithmetic (a
+    ratio below the tolerance is required; measured on the development sets, letting exact
+    factor-2 ratios in was no better)."""
+    return float(np.log(cfg.scale_tolerance)) - 1e-4
+
+
+def position_limit(cfg: VerifyConfig) -> float:
+    """The largest centre error allowed; the margin as in :func:`scale_limit` (boxes lie on a
+    pixel grid, so errors of exactly the tolerance happen)."""
+    return cfg.position_tolerance + 1e-5
 
 
 def consistent_matches(boxes_a: np.ndarray, size_a, boxes_b: np.ndarray, size_b,
@@ -55,29 +72,61 @@ def consistent_matches(boxes_a: np.ndarray, size_a, boxes_b: np.ndarray, size_b,
     shift = centres_b - scale[:, None] * centres_a                 # each match's model (m, 2)
     # placed[h, k]: where model h puts match k's box centre of a
     placed = scale[:, None, None] * centres_a[None] + shift[:, None]
-    near = np.linalg.norm(placed - centres_b[None], axis=2) <= cfg.position_tolerance
-    alike = np.abs(log_scale[None, :] - log_scale[:, None]) <= np.log(cfg.scale_tolerance)
+    near = np.linalg.norm(placed - centres_b[None], axis=2) <= position_limit(cfg)
+    alike = np.abs(log_scale[None, :] - log_scale[:, None]) <= scale_limit(cfg)
     agree = near & alike                                           # (models, matches)
     support = agree.astype(np.float64) @ np.maximum(weights, 0.0)
     return agree[int(np.argmax(support))]
 
 
 def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, db_image_sizes: np.ndarray,
-                    matches: LandmarkMatches, normalisers: np.ndarray, cfg: VerifyConfig
+                    matches: LandmarkMatches, normalisers: np.ndarray, cfg: VerifyConfig, chunk: int = 128
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Landmark scores counting only the spatially consistent matches, and their number.
 
-    One query against B images: db_boxes (B, P, 4) and db_image_sizes (B, 2) as stored,
-    ``matches`` from ``score.landmark_matches``, normalisers (B,) the score's 1/sqrt(n_a n_b).
-    Returns (B,) float64 verified scores and (B,) int64 inlier counts.
+    One query against B images at once, equal to :func:`consistent_matches` image by image:
+    db_boxes (B, P, 4) and db_image_sizes (B, 2) as stored, ``matches`` from
+    ``score.landmark_matches``, normalisers (B,) the score's 1/sqrt(n_a n_b). Returns (B,) float64
+    verified scores and (B,) int64 inlier counts. Images are taken ``chunk`` at a time, each
+    chunk as (images, models, matches) arrays over the query's n landmarks.
     """
-    B = len(normalisers)
+    n, B = matches.matched.shape
     scores, inliers = np.zeros(B), np.zeros(B, np.int64)
-    for b in range(B):
-        i, j, terms = matches.pairs(b)
-        if len(i) == 0:
+    if n == 0 or B == 0:
+        return scores, inliers
+    centres_a, log_a = normalised_geometry(query_boxes, query_size)             # (n, 2), (n,)
+    tolerance2 = np.float32(position_limit(cfg)) ** 2
+    log_tolerance = np.float32(scale_limit(cfg))
+    for start in range(0, B, chunk):
+        stop = min(start + chunk, B)
+        matched = matches.matched[:, start:stop].T                             # (b, n)
+        m = int(matched.sum(axis=1).max(initial=0))
+        if m == 0:
             continue
-        keep = consistent_matches(query_boxes[i], query_size, db_boxes[b][j], db_image_sizes[b], terms, cfg)
-        scores[b] = terms[keep].sum() * normalisers[b]
-        inliers[b] = int(keep.sum())
+        # each image's matched query landmarks first (ascending, so ties still go to the first
+        # proposing match), cut to the most any image has: (b, m) instead of (b, n)
+        order = np.argsort(~matched, axis=1, kind="stable")[:, :m]
+        valid = np.take_along_axis(matched, order, axis=1)
+        terms = np.take_along_axis(matches.terms[:, start:stop].T, order, axis=1)
+        j = np.take_along_axis(matches.j[:, start:stop].T, order, axis=1)
+        boxes = np.take_along_axis(np.asarray(db_boxes[start:stop]), j[:, :, None], axis=1)   # (b, m, 4)
+        centres_b, log_b = normalised_geometry(boxes, db_image_sizes[start:stop])
+        ca, cb = centres_a[order].astype(np.float32), centres_b.astype(np.float32)           # (b, m, 2)
+        log_scale = (log_b - log_a[order]).astype(np.float32)                                # (b, m)
+        # model h (from match h) places match k's centre at s_h ca_k + t_h, t_h = cb_h - s_h ca_h;
+        # x and y apart, as (b, h, k) arrays
+        scale = np.exp(log_scale)
+        shift = cb - scale[..., None] * ca
+        squared = np.zeros((stop - start, m, m), np.float32)
+        for c in range(2):
+            error = scale[:, :, None] * ca[:, None, :, c] + (shift[:, :, None, c] - cb[:, None, :, c])
+            squared += error * error
+        near = squared <= tolerance2
+        alike = np.abs(log_scale[:, None, :] - log_scale[:, :, None]) <= log_tolerance
+        agree = near & alike & valid[:, None, :]                                # (b, models, matches)
+        support = np.einsum("bhk,bk->bh", agree.astype(np.float64), np.maximum(terms, 0.0))   # as the reference
+        support[~valid] = -np.inf                                               # no model from padding
+        keep = agree[np.arange(stop - start), np.argmax(support, axis=1)] & valid
+        scores[start:stop] = (terms * keep).sum(axis=1) * normalisers[start:stop]
+        inliers[start:stop] = keep.sum(axis=1)
     return scores, inliers

@@ -64,3 +64,23 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
     cv2.rectangle(canvas, (0, 0), (min(canvas.shape[1], 9 * len(label) + 10), 22), (0, 0, 0), -1)
     cv2.putText(canvas, label, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return canvas
+
+
+def draw_score_matrix(scores: np.ndarray, closures: list[tuple[int, int]], min_side: int = 400) -> np.ndarray:
+    """A (frames, frames) score matrix as a BGR picture: brighter = more similar, grey where a
+    frame had no score (itself, recent frames, the future), a red dot per accepted closure
+    (row = the frame that closed the loop, column = the frame it matched)."""
+    scores = np.asarray(scores, np.float64)
+    n = max(scores.shape[0], 1)
+    finite = np.isfinite(scores)
+    pic = np.full(scores.shape + (3,), 96, np.uint8)
+    if finite.any():
+        lo, hi = np.percentile(scores[finite], [1, 99])
+        scaled = np.clip((scores - lo) / (hi - lo if hi > lo else 1.0), 0, 1)
+        colour = cv2.applyColorMap((np.nan_to_num(scaled) * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+        pic[finite] = colour[finite]
+    scale = max(1, int(np.ceil(min_side / n)))
+    pic = cv2.resize(pic, (pic.shape[1] * scale, pic.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+    for i, j in closures:
+        cv2.circle(pic, (int(j * scale + scale // 2), int(i * scale + scale // 2)), max(2, scale), (0, 0, 255), -1)
+    return pic

@@ -1,11 +1,34 @@
-"""Shared fixtures: real data from ../shared (tests skip with a reason where it is absent)."""
+"""Shared fixtures: real data from ../shared (tests skip with a reason where it is absent).
+
+Under CI (``CI`` set to true) a missing ../shared is an error, not a quietly green run of the
+tests that remain; locally, one line at the end says how many tests were skipped and why.
+"""
 from __future__ import annotations
 
+import os
+from collections import Counter
 from pathlib import Path
 
 import pytest
 
-from shared_data import BING_DIR, GP_MINI as MINI, TRAIN_IMAGES
+from shared_data import BING_DIR, GP_MINI as MINI, SHARED, TRAIN_IMAGES
+
+
+def pytest_sessionstart(session):
+    if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes") and not SHARED.is_dir():
+        raise pytest.UsageError(f"CI: the real test data is missing: {SHARED} does not exist. Many tests "
+                                "(BING, end to end, CLI) would be skipped. Put ../shared beside the "
+                                "repository or set LANDMARKS_SHARED.")
+
+
+def pytest_terminal_summary(terminalreporter):
+    skipped = terminalreporter.stats.get("skipped", [])
+    if not skipped:
+        return
+    reasons = Counter(str(r.longrepr[2]).removeprefix("Skipped: ") if isinstance(r.longrepr, tuple) else "?"
+                      for r in skipped)
+    top = "; ".join(f"{n} x {why}" for why, n in reasons.most_common(3))
+    terminalreporter.write_line(f"{len(skipped)} tests skipped: {top}")
 
 
 @pytest.fixture(scope="session")

@@ -134,6 +134,10 @@ def test_result_reuse_keys():
     assert ablate._result_key("landmarks", cfg, "h") != key("landmarks")
     assert ablate._result_key("holistic", cfg, "h") == key("holistic")
     assert ablate._result_key("holistic", cfg, "other") != key("holistic")
+    unverified = RecognizerConfig.from_dict({"verification": {"enabled": False}})
+    for method in ("landmarks", "fusion"):
+        assert ablate._result_key(method, unverified, "h") != key(method)
+    assert ablate._result_key("holistic", unverified, "h") == key("holistic")
 
 
 @pytest.fixture

@@ -92,3 +92,48 @@ def test_parse_methods():
     assert parse_methods("holistic, landmarks,holistic") == ["holistic", "landmarks"]
     with pytest.raises(ValueError, match="accepted"):
         parse_methods("")
+
+
+def test_verification_check_by_hand():
+    """Two right and two wrong unverified best matches; verification moves one right one to a
+    wrong image and one to another right one (within tolerance), and one wrong one away."""
+    from eval.methods import LandmarkMethod
+
+    method = LandmarkMethod.__new__(LandmarkMethod)
+    gt = np.array([[1, 1, 0], [1, 0, 0], [0, 0, 1], [0, 0, 1]], bool)
+    # (query, unverified best, its mutual matches, kept, verified best)
+    method.checked = [(0, 0, 10, 8, 1), (1, 0, 10, 4, 2), (2, 0, 5, 1, 2), (3, 1, 4, 2, 1)]
+    got = method.verification_check(gt)
+    assert (got["right_best"], got["right_rejected"], got["right_lost"]) == (2, 2, 1)
+    assert (got["wrong_best"], got["wrong_rejected"]) == (2, 1)
+    assert got["right_kept_share"] == pytest.approx((0.8 + 0.4) / 2)
+    assert got["wrong_kept_share"] == pytest.approx((0.2 + 0.5) / 2)
+
+
+def test_eval_gardens_point_runs_the_three_pairs_in_one_table(tmp_path, capsys):
+    """Without --pair: viewpoint, day/night and both, one results.json each and a summary; with
+    --pair only that one. Six real frames per traversal keep it quick."""
+    from shared_data import SHARED
+
+    source = SHARED / "data" / "GardensPoint"
+    if not (source / "night_right").is_dir():
+        pytest.skip(f"Gardens Point not found at {source}")
+    root = tmp_path / "data"
+    for traversal in ("day_left", "day_right", "night_right"):
+        (root / "GardensPoint" / traversal).mkdir(parents=True)
+        for i in range(6):
+            shutil.copy(source / traversal / f"Image{i:03d}.jpg", root / "GardensPoint" / traversal)
+    out = tmp_path / "out"
+    args = ["eval", "gardens_point", "--data-root", str(root), "--no-download", "--methods", "holistic,pixels",
+            "--cache-dir", str(tmp_path / "cache")]
+    assert main(args + ["--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "summary: recall@1 / PR-AUC / R@100P, 6 queries per pair" in printed
+    for pair in ("day_left_to_day_right", "day_right_to_night_right", "day_left_to_night_right"):
+        res = json.loads((out / pair / "results.json").read_text())
+        assert res["pair"] == pair.replace("_to_", ":") and set(res["methods"]) == {"holistic", "pixels"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pairs"]["day_right:night_right"]["change"] == "day/night"
+    assert main(args + ["--pair", "day_right:night_right"]) == 0
+    printed = capsys.readouterr().out
+    assert "pair day_right:night_right" in printed and "summary" not in printed

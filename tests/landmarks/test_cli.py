@@ -265,6 +265,8 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"], *common)
     assert rc == 0 and "added 3 images, skipped 1" in out
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["image"], *common)
+    assert rc == 2 and "1 key(s) already in" in err and "--skip-existing" in err     # nothing added
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["image"], "--skip-existing", *common)
     assert rc == 0 and "already in the database" in err and "added 0 images, skipped 1" in out
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "2", *common)
     assert rc == 0 and out.splitlines()[0].split()[1] == "place0.png" and len(out.splitlines()) == 2
@@ -307,3 +309,46 @@ def test_int8_storage_from_the_config(capsys, monkeypatch, files, tmp_path: Path
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "1",
                               "--weights", files["weights"], "--config", files["small"])
     assert rc == 2 and "centre = false" in err
+
+
+@needs_bing
+def test_db_add_keys_images_of_several_folders_by_folder(capsys, monkeypatch, files, tmp_path: Path):
+    """0.jpg of two folders must not collide (it used to skip the second silently)."""
+    import shutil
+
+    for folder in ("night", "day"):
+        (tmp_path / folder).mkdir()
+        shutil.copy(files["image"], tmp_path / folder / "0.png")
+    db_path = tmp_path / "db.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "night", tmp_path / "day", *common)
+    assert rc == 0 and "added 2 images" in out
+    rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
+    assert '"night/0.png"' in out and '"day/0.png"' in out
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "other.npz", tmp_path / "night",
+                              tmp_path / "day", "--key", "name", *common)
+    assert rc == 2 and "'0.png'" in err and "--key path" in err and not (tmp_path / "other.npz").exists()
+
+
+@needs_bing
+def test_interrupted_db_add_saves_what_was_described(capsys, monkeypatch, files, tmp_path: Path):
+    from landmarks.recognizer import PlaceRecognizer
+
+    real = PlaceRecognizer.describe_many
+    calls = []
+
+    def interrupt_on_third(self, items, on_error=None):   # files: corrupt.jpg (skipped), place0, place1, ...
+        calls.append(items)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(self, items, on_error=on_error)
+
+    monkeypatch.setattr(PlaceRecognizer, "describe_many", interrupt_on_third)
+    db_path = tmp_path / "db.npz"
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"],
+                              "--weights", files["weights"], "--config", files["small"])
+    assert rc == 130 and "interrupted: saved the 1 image(s) described so far" in err
+    monkeypatch.setattr(PlaceRecognizer, "describe_many", real)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, "--weights", files["weights"],
+                              "--config", files["small"])
+    assert '"n_images": 1' in out

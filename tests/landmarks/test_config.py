@@ -25,8 +25,10 @@ def test_landmarks_toml_holds_every_default():
 def test_realtime_preset_changes_only_the_storage_and_what_it_needs():
     preset = flat(RecognizerConfig.from_toml(CONFIGS / "realtime.toml").to_dict())
     default = flat(RecognizerConfig().to_dict())
-    assert {k for k in default if preset[k] != default[k]} == {"matching.storage", "crops.centre"}
+    assert {k for k in default if preset[k] != default[k]} == {"matching.storage", "crops.centre",
+                                                               "verification.enabled"}
     assert preset["matching.storage"] == "int8" and preset["crops.centre"] is False
+    assert preset["verification.enabled"] is False
 
 
 def test_int8_storage_with_centred_landmarks_is_refused_naming_both_options():

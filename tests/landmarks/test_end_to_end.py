@@ -24,7 +24,7 @@ def test_describe_real_image(recognizer, mini_dir):
     assert set(d.timings_ms) >= {"proposals", "crops", "encode", "total"}
 
 
-def test_gardens_point_mini_recall(recognizer, mini_dir, capsys):
+def test_gardens_point_mini_recall(recognizer, mini_dir):
     db = PlaceDatabase(recognizer)
     for i in range(10):
         db.add(str(i), mini_dir / "night" / f"{i}.jpg")
@@ -35,9 +35,6 @@ def test_gardens_point_mini_recall(recognizer, mini_dir, capsys):
             best = db.query(q, k=1, method=method)[0]
             hits[method] += best.key == str(i)
             assert np.isfinite(best.score)
-    with capsys.disabled():
-        print(f"\ngardens_point_mini recall@1: landmarks {hits['landmarks'] / 10:.1f}, "
-              f"holistic {hits['holistic'] / 10:.1f} (chance 0.1)")
     # 10 day/night pairs are very hard; the check is that the pipeline works end to end on real
     # images and beats chance overall, not a tuned number
     assert hits["landmarks"] + hits["holistic"] >= 2

@@ -105,3 +105,20 @@ def test_bing_dir_lookup_order(bing_dir, tmp_path, monkeypatch):
     monkeypatch.delenv("LANDMARKS_BING_DIR")
     with pytest.raises(BingModelError, match="LANDMARKS_BING_DIR or"):
         find_bing_dir(None, allow_download=False)
+
+
+def test_failed_bing_fetch_names_the_flag_and_leaves_no_empty_folder(monkeypatch, tmp_path):
+    import landmarks.download as download_module
+    from landmarks.proposals import BingModelError, find_bing_dir
+
+    monkeypatch.delenv("LANDMARKS_BING_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+
+    def offline(url, dest, checksum, progress=True):
+        dest.parent.mkdir(parents=True, exist_ok=True)   # as a real fetch does before failing
+        raise download_module.DownloadError(dest.name, url, dest, "offline")
+
+    monkeypatch.setattr(download_module, "download", offline)
+    with pytest.raises(BingModelError, match="--bing-dir FOLDER"):
+        find_bing_dir()
+    assert not (tmp_path / "landmarks" / "bing").exists()

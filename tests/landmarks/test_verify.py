@@ -90,7 +90,7 @@ def test_config_rejects_bad_tolerances():
     with pytest.raises(Exception, match="position_tolerance"):
         RecognizerConfig.from_dict({"verification": {"position_tolerance": 0.0}})
     with pytest.raises(Exception, match="scale_tolerance"):
-        RecognizerConfig.from_dict({"verification": {"scale_tolerance": 0.5}})
+        RecognizerConfig.from_dict({"verification": {"scale_tolerance": 1.0}})
 
 
 # -- through the database -------------------------------------------------------------------
@@ -160,3 +160,47 @@ def test_a_true_real_pair_keeps_more_inliers_than_a_wrong_one(bing_dir):
     matches = {m.key: m for m in db.query(load_image(root / "day_left" / "Image100.jpg"), k=2, method="landmarks")}
     assert matches["100"].inliers > matches["160"].inliers
     assert matches["100"].score > matches["160"].score
+
+
+def test_batched_verification_equals_the_per_pair_reference():
+    """verified_scores over many images at once = consistent_matches image by image, including
+    images without matches, ties, and chunk boundaries."""
+    rng = np.random.default_rng(11)
+    n, B, P = 9, 7, 6
+    query_boxes = _boxes(rng.uniform(50, 250, (n, 2)), rng.uniform(20, 60, n))
+    db_boxes = np.zeros((B, P, 4), np.float32)
+    for b in range(B):
+        db_boxes[b] = _boxes(rng.uniform(50, 250, (P, 2)), rng.uniform(20, 60, P))
+    db_boxes[2, :3] = query_boxes[:3] + 10          # one image with a consistent subset
+    sizes = np.array([SIZE] * B)
+    sizes[4] = (600, 800)
+    matched = rng.random((n, B)) < 0.6
+    matched[:, 5] = False                           # an image without matches
+    j = rng.integers(0, P, (n, B))
+    j[:3, 2] = np.arange(3)
+    matched[:3, 2] = True
+    terms = np.where(matched, np.round(rng.uniform(0.2, 1.0, (n, B)), 1), 0.0)   # rounded: ties happen
+    m = LandmarkMatches(matched, j, terms)
+    norm = rng.uniform(0.1, 1.0, B)
+    for chunk in (1, 3, 128):
+        scores, inliers = verified_scores(query_boxes, SIZE, db_boxes, sizes, m, norm, CFG, chunk=chunk)
+        for b in range(B):
+            i, jj, t = m.pairs(b)
+            keep = consistent_matches(query_boxes[i], SIZE, db_boxes[b][jj], sizes[b], t, CFG)
+            assert inliers[b] == keep.sum()
+            assert scores[b] == pytest.approx(t[keep].sum() * norm[b])
+    assert inliers[5] == 0 and inliers[2] >= 3
+
+
+def test_a_size_ratio_of_exactly_the_tolerance_is_out_in_both_implementations():
+    """BING's boxes come in sizes a factor 2 apart: a ratio of exactly scale_tolerance must fall
+    on the same side whatever the float precision (float32 rounding once split such pairs)."""
+    b = A.copy()
+    b[1] = _boxes([[250, 60]], [60 * 2])[0]               # same centre, exactly twice the side
+    assert consistent_matches(A, SIZE, b, SIZE, np.ones(4), CFG).tolist() == [True, False, True, True]
+    matches = LandmarkMatches(np.ones((4, 1), bool), np.arange(4)[:, None], np.ones((4, 1)))
+    _, inliers = verified_scores(A, SIZE, b[None], np.array([SIZE]), matches, np.ones(1), CFG)
+    assert inliers.tolist() == [3]
+    nearly = b.copy()
+    nearly[1] = _boxes([[250, 60]], [60 * 1.95])[0]
+    assert consistent_matches(A, SIZE, nearly, SIZE, np.ones(4), CFG).all()

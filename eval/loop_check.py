@@ -1,0 +1,105 @@
+"""How often does online loop closure close, and how often falsely, on a real revisit?
+
+``python -m eval.loop_check [--data-root DIR] [--step S] [--thresholds T,...] [--cache-dir DIR]``
+builds a stream from Gardens Point: day_left frames 0, S, 2S, ... (one traversal), then day_right
+over the same frames (a revisit from the other side of the path). It runs ``LoopDetector`` over
+it once per method and replays the detector's decisions at each threshold (the other options at
+their defaults). A closure is *true* when a revisit frame closes on the first traversal within
+Gardens Point's 2-frame tolerance; every other closure is false, and those within 6 frames are
+counted apart as near misses. Recall = revisit frames with a true closure / revisit frames.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import replace
+
+from .encoder_check import DEFAULT_DEV_DATA, ENV_DEV_DATA
+
+TOLERANCE = 2
+NEAR = 6
+DEFAULT_THRESHOLDS = {"landmarks": (0.15, 0.2, 0.25, 0.3), "fusion": (3.0, 3.5, 4.0)}
+
+
+def replay(history, cfg, labels) -> dict:
+    """Closures the detector would report with ``cfg`` from its recorded per-frame results.
+
+    ``labels[index]`` = (traversal, frame) of each stream position."""
+    from landmarks.loops import ClosureRun, is_match
+
+    run = ClosureRun(cfg)
+    true = false = near = 0
+    revisits = {i for i, (side, _) in enumerate(labels) if side == "day_right"}
+    closed = set()
+    for r in history:
+        if not run.update(r.best_index, is_match(r, cfg)):
+            continue
+        (q_side, q_frame), (m_side, m_frame) = labels[r.index], labels[r.best_index]
+        gap = abs(q_frame - m_frame)
+        if q_side == "day_right" and m_side == "day_left" and gap <= TOLERANCE:
+            true += 1
+            closed.add(r.index)
+        else:
+            false += 1
+            near += q_side == "day_right" and m_side == "day_left" and gap <= NEAR
+    return {"closures": true + false, "true": true, "false": false, "near_misses": near,
+            "recall": len(closed) / max(len(revisits), 1)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m eval.loop_check", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data-root", default=os.environ.get(ENV_DEV_DATA, str(DEFAULT_DEV_DATA)))
+    p.add_argument("--step", type=int, default=1, help="every S-th frame of each traversal (default 1)")
+    p.add_argument("--methods", default="landmarks,fusion")
+    p.add_argument("--thresholds", help="comma list (default per method)")
+    p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
+    args = p.parse_args(argv)
+
+    from landmarks.config import RecognizerConfig
+    from landmarks.loops import LoopConfig, LoopDetector
+    from landmarks.recognizer import PlaceRecognizer
+
+    from . import datasets
+    from .methods import make_method
+    from .run import describe_cached, load_images
+
+    try:
+        ds = datasets.gardens_point(args.data_root, pair="day_left:day_right", tolerance=TOLERANCE, download=False)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    recognizer = PlaceRecognizer(RecognizerConfig())
+    method = make_method("landmarks", recognizer)
+    described = {}
+    for side, paths, split in (("day_left", ds.database, "database"), ("day_right", ds.queries, "queries")):
+        loaded = load_images(paths, [])
+        described[side], _ = describe_cached(method, recognizer, loaded.images, paths, ds.name, split,
+                                             args.cache_dir, {})
+    n = len(ds.database)
+    labels = [(side, i) for side in ("day_left", "day_right") for i in range(0, n, args.step)]
+    print(f"stream: Gardens Point day_left then day_right, every {args.step} frame(s): {len(labels)} frames, "
+          f"{len(labels) // 2} revisit frames; true closure = within {TOLERANCE} frames of the revisited one")
+    print(f"{'method':10s} {'threshold':>9s} {'closures':>8s} {'true':>5s} {'false':>5s} "
+          f"{'(near)':>6s} {'recall':>6s}")
+    for name in args.methods.split(","):
+        base = LoopConfig(method=name)
+        det = LoopDetector(recognizer, replace(base, threshold=float("-inf"), min_inliers=0, consecutive=1))
+        start = time.perf_counter()
+        for k, (side, i) in enumerate(labels):
+            det.step(described[side][i], f"{side}/{i}")
+        rate = len(labels) / (time.perf_counter() - start)
+        thresholds = ([float(t) for t in args.thresholds.split(",")] if args.thresholds
+                      else DEFAULT_THRESHOLDS.get(name, (base.threshold,)))
+        for t in thresholds:
+            r = replay(det.history, replace(base, threshold=t), labels)
+            mark = " (default)" if t == LoopConfig().threshold and name == LoopConfig().method else ""
+            print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
+                  f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
+        print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""Online loop closure over a live stream of frames, as a SLAM front end uses it.
+
+Every frame is described once. It is compared with the frames seen before it, except the most
+recent ``exclude_recent`` ones (neighbours in time look alike without being a revisit), then
+becomes a candidate itself once it is that old. A frame's best candidate is a *match* when its
+score reaches ``threshold`` and, with spatial verification on, at least ``min_inliers`` of its
+landmark matches agree on one placement. A closure is reported only when ``consecutive`` frames
+in a row match and their matches advance together (each within ``max_jump`` frames of the one
+before), as the CALC paper's online test asked for 3 consecutive matches: one chance match does
+not make a loop, and a false loop corrupts a map.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .database import PlaceDatabase
+from .recognizer import ImageDescription, PlaceRecognizer
+
+
+@dataclass
+class LoopConfig:
+    # the score a match must reach, on the scale of `method`. Landmark scores (spatially verified)
+    # keep one scale however many frames are candidates; fusion's z-scores do not (with n
+    # candidates none can exceed sqrt(n - 1)), so the online default is landmarks.
+    # python -m eval.loop_check measures closures and false closures against the threshold.
+    threshold: float = 0.25
+    method: str = "landmarks"
+    exclude_recent: int = 20      # the last N frames are never candidates
+    consecutive: int = 3          # frames in a row that must match before a closure is reported
+    max_jump: int = 3             # consecutive matches may advance by at most this many frames
+    min_inliers: int = 4          # spatially consistent landmark matches a match needs (if verified)
+    min_candidates: int = 10      # no closure while fewer frames can be candidates
+
+    def validate(self) -> None:
+        for name in ("exclude_recent", "consecutive", "max_jump", "min_inliers", "min_candidates"):
+            if getattr(self, name) < (1 if name == "consecutive" else 0):
+                raise ValueError(f"option {name!r} must be >= {1 if name == 'consecutive' else 0}, "
+                                 f"got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class LoopClosure:
+    query_key: str
+    match_key: str
+    score: float
+    inliers: int
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What one processed frame found: its best candidate (if any) and whether it matched."""
+
+    key: str
+    index: int
+    best_index: int | None       # frame index of the best candidate; None without candidates
+    score: float | None
+    inliers: int
+    verified: bool               # whether spatial verification scored the best candidate
+    n_candidates: int
+    matched: bool
+    closure: LoopClosure | None
+    candidate_scores: np.ndarray  # (n candidates,) scores of frames 0..n-1 (empty if not recorded)
+
+
+def is_match(result: FrameResult, cfg: LoopConfig) -> bool:
+    """Whether a frame's best candidate counts as a match under ``cfg``."""
+    return (result.best_index is not None and result.n_candidates >= cfg.min_candidates
+            and result.score >= cfg.threshold and (not result.verified or result.inliers >= cfg.min_inliers))
+
+
+class ClosureRun:
+    """The run of consecutive matching frames; ``update`` says when it is long enough to report."""
+
+    def __init__(self, cfg: LoopConfig):
+        self.cfg = cfg
+        self.matches: list[int] = []     # best candidate of each frame of the run
+
+    def update(self, best_index: int | None, matched: bool) -> bool:
+        if not matched:
+            self.matches.clear()
+            return False
+        if self.matches and abs(best_index - self.matches[-1]) > self.cfg.max_jump:
+            self.matches.clear()             # a match elsewhere starts a new run
+        self.matches.append(best_index)
+        return len(self.matches) >= self.cfg.consecutive
+
+
+class LoopDetector:
+    """``process(image, key=None)`` per frame, in order; returns a ``LoopClosure`` or None."""
+
+    def __init__(self, recognizer: PlaceRecognizer, config: LoopConfig | None = None,
+                 record_scores: bool = True):
+        """``record_scores`` keeps every frame's candidate scores for :meth:`score_matrix`
+        (memory grows with the square of the stream's length: turn it off for long streams)."""
+        self.recognizer = recognizer
+        self.record_scores = record_scores
+        self.config = config or LoopConfig()
+        self.config.validate()
+        self.database = PlaceDatabase(recognizer)   # frames old enough to be candidates
+        self._recent: deque[tuple[str, ImageDescription]] = deque()
+        self._keys: list[str] = []
+        self._run = ClosureRun(self.config)
+        self.history: list[FrameResult] = []
+
+    def process(self, image, key: str | None = None) -> LoopClosure | None:
+        return self.step(image, key).closure
+
+    def step(self, image, key: str | None = None) -> FrameResult:
+        """``process`` with the whole per-frame result (best candidate, score, inliers)."""
+        cfg = self.config
+        index = len(self._keys)
+        key = str(index) if key is None else str(key)
+        if key in self._keys:
+            raise ValueError(f"frame key {key!r} was already processed; keys must be unique")
+        desc = image if isinstance(image, ImageDescription) else self.recognizer.describe(image)
+        result = self._match(desc, key, index)
+        self._keys.append(key)
+        self._recent.append((key, desc))
+        while len(self._recent) > cfg.exclude_recent:
+            self.database.add(*self._recent.popleft())
+        self.history.append(result)
+        return result
+
+    def _match(self, desc: ImageDescription, key: str, index: int) -> FrameResult:
+        cfg = self.config
+        n = len(self.database)
+        if n == 0:
+            self._run.update(None, False)
+            return FrameResult(key, index, None, None, 0, False, 0, False, None, np.zeros(0, np.float32))
+        scored = self.database.score_images(desc, cfg.method)
+        best = int(np.argmax(scored.scores))     # stored in frame order: position = frame index
+        kept = scored.scores.astype(np.float32) if self.record_scores else np.zeros(0, np.float32)
+        result = FrameResult(key, index, best, float(scored.scores[best]), int(scored.inliers[best]),
+                             bool(scored.verified[best]), n, False, None, kept)
+        matched = is_match(result, cfg)
+        closes = self._run.update(best, matched)
+        closure = LoopClosure(key, self._keys[best], result.score, result.inliers) if closes else None
+        return replace(result, matched=matched, closure=closure)
+
+    def score_matrix(self) -> np.ndarray:
+        """(frames, frames) scores of every processed frame against its candidates; NaN elsewhere."""
+        n = len(self.history)
+        out = np.full((n, n), np.nan, np.float32)
+        for r in self.history:
+            out[r.index, :len(r.candidate_scores)] = r.candidate_scores
+        return out
+
+    def closures(self) -> list[LoopClosure]:
+        return [r.closure for r in self.history if r.closure is not None]

@@ -1,0 +1,135 @@
+"""Online loop closure: hand-made streams with known revisits, then a real Gardens Point revisit."""
+import csv
+import shutil
+
+import numpy as np
+import pytest
+
+from calc_core import CalcEncoder
+from landmarks.cli import main
+from landmarks.config import RecognizerConfig
+from landmarks.loops import LoopConfig, LoopDetector
+from landmarks.recognizer import ImageDescription, PlaceRecognizer
+from shared_data import SHARED, needs_bing
+
+
+@pytest.fixture
+def recognizer():
+    return PlaceRecognizer(RecognizerConfig(), encoder=CalcEncoder.untrained(0, precision="fp32"))
+
+
+def _place(rng, n=12):
+    lm = rng.random((n, 1064)).astype(np.float32)
+    lm /= np.linalg.norm(lm, axis=1, keepdims=True)
+    xy = rng.uniform(0, 500, (n, 2))
+    boxes = np.concatenate([xy, xy + rng.uniform(30, 120, (n, 2))], 1).astype(np.float32)
+    h = rng.random(1064).astype(np.float32)
+    return ImageDescription(boxes=boxes, landmarks=lm, holistic=h / np.linalg.norm(h), image_size=(640, 640))
+
+
+def _stream(places, order):
+    return [places[i] for i in order]
+
+
+CFG = LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2)
+
+
+def test_a_revisit_closes_after_three_consecutive_matches(recognizer):
+    rng = np.random.default_rng(0)
+    places = [_place(rng) for _ in range(10)]
+    det = LoopDetector(recognizer, CFG)
+    # frames 0-9 see places 0-9, frames 10-13 revisit places 2-5
+    found = [det.process(d, f"f{k}") for k, d in enumerate(_stream(places, list(range(10)) + [2, 3, 4, 5]))]
+    assert found[:12] == [None] * 12                      # two matches in a row are not enough
+    assert [(c.query_key, c.match_key) for c in found[12:]] == [("f12", "f4"), ("f13", "f5")]
+    assert found[12].score == pytest.approx(1.0, abs=1e-4) and found[12].inliers == 12   # float16 storage
+    assert [c.query_key for c in det.closures()] == ["f12", "f13"]
+
+
+def test_recent_frames_are_never_candidates(recognizer):
+    rng = np.random.default_rng(1)
+    places = [_place(rng) for _ in range(6)]
+    det = LoopDetector(recognizer, CFG)
+    # place 5 seen four times in a row: every repeat is within the last 3 frames, so no candidate
+    for k, d in enumerate(_stream(places, [0, 1, 2, 3, 4, 5, 5, 5, 5])):
+        assert det.process(d, str(k)) is None
+    assert len(det.history[8].candidate_scores) == 5      # frames 0-4 only
+
+
+def test_matches_that_jump_around_break_the_run(recognizer):
+    rng = np.random.default_rng(2)
+    places = [_place(rng) for _ in range(20)]
+    det = LoopDetector(recognizer, CFG)   # max_jump 3
+    found = [det.process(d, str(k)) for k, d in enumerate(_stream(places, list(range(20)) + [2, 12, 3, 13, 4, 14]))]
+    assert all(f is None for f in found)
+    assert all(r.matched for r in det.history[20:])      # each frame matched, but never three in a row
+
+
+def test_an_unverified_placement_is_not_a_match(recognizer):
+    rng = np.random.default_rng(3)
+    places = [_place(rng) for _ in range(8)]
+    moved = []
+    for i in (2, 3, 4):       # same landmarks, boxes shuffled: descriptors agree, placement does not
+        d = places[i]
+        moved.append(ImageDescription(boxes=rng.permutation(d.boxes), landmarks=d.landmarks.copy(),
+                                      holistic=d.holistic.copy(), image_size=d.image_size))
+    det = LoopDetector(recognizer, LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2, threshold=0.5))
+    for k, d in enumerate(places + moved):
+        assert det.process(d, str(k)) is None
+
+
+def test_keys_must_be_unique_and_config_is_checked(recognizer):
+    det = LoopDetector(recognizer, CFG)
+    det.process(_place(np.random.default_rng(4)), "a")
+    with pytest.raises(ValueError, match="'a' was already processed"):
+        det.process(_place(np.random.default_rng(5)), "a")
+    with pytest.raises(ValueError, match="consecutive"):
+        LoopDetector(recognizer, LoopConfig(consecutive=0))
+
+
+def test_score_matrix_holds_each_frames_candidates_only(recognizer):
+    rng = np.random.default_rng(6)
+    det = LoopDetector(recognizer, CFG)
+    for k in range(6):
+        det.process(_place(rng), str(k))
+    m = det.score_matrix()
+    # frame k has candidates 0 .. k - 4 (the last 3 excluded)
+    assert np.isnan(m[:4]).all() and np.isfinite(m[4, :1]).all() and np.isnan(m[4, 1:]).all()
+    assert np.isfinite(m[5, :2]).all() and np.isnan(m[5, 2:]).all()
+
+
+@needs_bing
+def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, tmp_path, capsys):
+    """Gardens Point day_left frames 0-58 (every second), then day_right over the same stretch:
+    the second half revisits the first from the other side of the path. A closure is false when
+    its match is not the revisited place (more than 2 frames away, Gardens Point's tolerance)."""
+    root = SHARED / "data" / "GardensPoint"
+    if not (root / "day_right").is_dir():
+        pytest.skip(f"Gardens Point not found at {root}")
+    stream = tmp_path / "stream"
+    stream.mkdir()
+    frames = [(side, i) for side in ("day_left", "day_right") for i in range(0, 60, 2)]
+    for k, (side, i) in enumerate(frames):
+        shutil.copy(root / side / f"Image{i:03d}.jpg", stream / f"{k:03d}_{side}_{i:03d}.jpg")
+    assert main(["loops", str(stream), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir)]) == 0
+    printed = capsys.readouterr().out
+    with open(tmp_path / "out" / "loops.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and printed.count("loop: ") == len(rows)
+    for row in rows:
+        q_side, q_frame = row["query"][4:-4].rsplit("_", 1)
+        m_side, m_frame = row["match"][4:-4].rsplit("_", 1)
+        assert (q_side, m_side) == ("day_right", "day_left"), row
+        assert abs(int(q_frame) - int(m_frame)) <= 2, row
+    assert (tmp_path / "out" / "score_matrix.png").stat().st_size > 0
+    assert "60 frames" in printed and "frames/s" in printed
+
+
+def test_loops_cli_errors_name_the_source(tmp_path, capsys):
+    assert main(["loops", str(tmp_path / "missing")]) == 2
+    assert "missing: no such folder or video file" in capsys.readouterr().err
+    (tmp_path / "clip.mp4").write_bytes(b"not a video")
+    assert main(["loops", str(tmp_path / "clip.mp4")]) == 2
+    assert "clip.mp4" in capsys.readouterr().err
+    assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
+    assert "consecutive" in capsys.readouterr().err
