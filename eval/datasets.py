@@ -277,18 +277,81 @@ def gp_mini_candidates(root: str | os.PathLike | None = None) -> list[Path]:
             REPO_ROOT.parent / "shared" / "data" / GP_MINI_NAME]
 
 
-def gardens_point_mini(root: str | os.PathLike | None = None) -> Dataset:
+# The sample set of Schubert et al.'s VPR tutorial (public repository MubarizZaffar/VPR_Tutorial):
+# its query/ images are our day/, its ref/ images our night/; SHA-256 of the 20 files.
+GP_MINI_URL = ("https://raw.githubusercontent.com/MubarizZaffar/VPR_Tutorial/"
+               "432bee39998e48f9ffb4e8e45fc0cb6a8bb01c98/sample_dataset/{folder}/{name}")
+GP_MINI_SOURCE_FOLDER = {"day": "query", "night": "ref"}
+GP_MINI_FILES = {
+    "day/0.jpg": "849ee96fc00ef5c55bdaa212d86ea434f351d8d633f48273093f6b70eccb386e",
+    "day/1.jpg": "51012ee78d57b3aab94eb30682b3b8b2c3ae8bdde6d5dfe32143159fdcbd0393",
+    "day/2.jpg": "f186c6c070750e2f1738f0a497f00ad3253fb848488d5bcc5bb78f0bbab24716",
+    "day/3.jpg": "8db66b832a4c67edf7690579978529e1e68ebb6f0c86539e594aee8314e78b22",
+    "day/4.jpg": "77853da140a3845b0038dd5b48c99d5e5b6069343c6f64beaeaf8c65a6da33ba",
+    "day/5.jpg": "c40d176d575dfa1b4ab95840a3983a8ff41bc20234f35d09b63f0743424153e3",
+    "day/6.jpg": "fd65b5be51f6d1b8c8f9b4ed185a61c5d4eb84de23bda9ed76e79023fb8e64bc",
+    "day/7.jpg": "091e8d1d75ed25412e96e04230e424a277911a3c1464456ccee0a84a4682a633",
+    "day/8.jpg": "65a888763c13b57dcf6abf1f24da52903e483562ed430f69de956e6244dc1e30",
+    "day/9.jpg": "025a756288c1c46b93aea049a812ca726e0bf1c5c9748210b9a8078fc0902711",
+    "night/0.jpg": "e7a980270a68f64564f4102e17c28374d4b20ff3caf491546793a33c7dc07695",
+    "night/1.jpg": "d1cadb66aede4a0a11865e9b8ac77336b948781df439f2958199a0bf27d9033f",
+    "night/2.jpg": "6917d6860052fad8fa15dba57996752f36e58bc0f83f24cd92a6e735cac73aa2",
+    "night/3.jpg": "4e5b9e2838fbdb73d15c38d036b3bd590acffaf34138a51f6d29a65251977221",
+    "night/4.jpg": "5e8433e320ef6abfc82bf2ca121ae3ccdb3d7a8bd216ea8a5fcbaa9bc2cd2828",
+    "night/5.jpg": "b3ce4bd69e1a4800b93e61d184e655e77cf338975656cde2032c9c53fa5af636",
+    "night/6.jpg": "7a5ee01276abcbccba7818ac9f3633c39eeecc6c07616d27b3151669bacf1367",
+    "night/7.jpg": "1f643342100f0a33f33d1662965b884aa02e9e77cfd5db3679d5fcd4cf932296",
+    "night/8.jpg": "74c83221f6d3de0949aa9a408aa0580b4bcd2e9c21d04fc92635e47d716a21f2",
+    "night/9.jpg": "a90678ccf9d89f82b4ef39bee26d419fb9e14651df685a2bc7b511e856312491",
+}
+
+
+def fetch_gardens_point_mini(dest: Path, url: str | None = None) -> Path:
+    """Download the 20 sample images into ``dest/{day,night}/``, each checked against its SHA-256
+    (``url`` takes {folder} and {name}; default GP_MINI_URL). They are fetched into a staging
+    folder beside ``dest`` and moved into place only when all 20 are verified, so a failed or
+    interrupted fetch never leaves a half set that looks complete."""
+    url = url or GP_MINI_URL
+    if dest.exists():
+        raise ValueError(f"{dest} exists but does not hold day/ and night/: move it away to download "
+                         f"{GP_MINI_NAME} again")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{GP_MINI_NAME}-fetching-", dir=dest.parent))
+    try:
+        for relative, digest in GP_MINI_FILES.items():
+            folder, name = relative.split("/")
+            try:
+                download(url.format(folder=GP_MINI_SOURCE_FOLDER[folder], name=name), staging / relative,
+                         f"sha256:{digest}", progress=False)
+            except DownloadError as err:
+                raise DownloadError(f"{GP_MINI_NAME} ({relative})", err.source, dest / relative, err.reason,
+                                    hint=f"or pass --mini-dir / set {ENV_GP_MINI} to a folder holding day/ "
+                                         f"and night/ 0.jpg..9.jpg") from None
+        os.replace(staging, dest)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return dest
+
+
+def gardens_point_mini(root: str | os.PathLike | None = None, download: bool = True) -> Dataset:
     """Ten Gardens Point places, night (database) against day (queries); query i <-> database i.
 
-    Layout: ``night/0.jpg..9.jpg`` and ``day/0.jpg..9.jpg``. Needs no network.
+    Layout: ``night/0.jpg..9.jpg`` and ``day/0.jpg..9.jpg``. Looked for where
+    :func:`gp_mini_candidates` says; when found nowhere (and no folder was named explicitly) it is
+    downloaded into ``<data root>/gardens_point_mini`` with checksums, unless ``download=False``
+    or $LANDMARKS_NO_DOWNLOAD is set.
     """
     candidates = gp_mini_candidates(root)
     found = next((c for c in candidates if (c / "night").is_dir() and (c / "day").is_dir()), None)
+    explicit = root is not None or os.environ.get(ENV_GP_MINI, "").strip()
+    if found is None and not explicit and downloads_allowed(download):
+        found = fetch_gardens_point_mini(candidates[0])
     if found is None:
         looked = "\n".join(f"  {c}" for c in candidates)
         raise FileNotFoundError(
             f"{GP_MINI_NAME} not found (a folder with night/ and day/ image folders). Looked in:\n"
-            f"{looked}\nPass its folder explicitly or set {ENV_GP_MINI}.")
+            f"{looked}\nPass its folder explicitly or set {ENV_GP_MINI}"
+            + ("." if explicit else f", or allow the download (unset {ENV_NO_DOWNLOAD})."))
     database = _non_empty_images(found / "night", "database")
     queries = _non_empty_images(found / "day", "query")
     if [p.stem for p in database] != [p.stem for p in queries]:

@@ -103,7 +103,7 @@ def build_dataset(args, pair: str | None = None):
     from . import datasets
 
     if args.dataset == "gardens_point_mini":
-        return datasets.gardens_point_mini(args.mini_dir)
+        return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download)
     if args.dataset == "gardens_point":
         return datasets.gardens_point(args.data_root, pair=pair or args.pair or "day_left:night_right",
                                       tolerance=2 if args.tolerance is None else args.tolerance,

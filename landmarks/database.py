@@ -357,6 +357,9 @@ class PlaceDatabase:
 
     def relocalise(self, image, threshold: float, method: Method | None = None) -> Match | None:
         """High-precision mode: the best match only when its score reaches ``threshold``."""
+        if threshold is None or not isinstance(threshold, (int, float, np.floating)) or not np.isfinite(threshold):
+            raise ValueError(f"relocalise needs a finite threshold, got {threshold!r} (calibrate_threshold "
+                             f"returns None when no threshold gives 100 % precision on its queries)")
         best = self.query(image, k=1, method=method)
         return best[0] if best and best[0].score >= threshold else None
 

@@ -2,6 +2,7 @@
 at a closed local port (or a local file:// archive) for every test."""
 from __future__ import annotations
 
+import shutil
 import zipfile
 from pathlib import Path
 
@@ -291,7 +292,7 @@ def test_gardens_point_mini_from_argument_env_and_data_root(monkeypatch, tmp_pat
 def test_gardens_point_mini_missing_lists_where_it_looked(monkeypatch, tmp_path: Path):
     monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
     with pytest.raises(FileNotFoundError) as info:
-        gardens_point_mini()
+        gardens_point_mini(download=False)
     message = str(info.value)
     assert str(tmp_path / "xdg-cache" / "landmarks" / "gardens_point_mini") in message
     assert str(tmp_path / "shared" / "data" / "gardens_point_mini") in message
@@ -415,3 +416,37 @@ def test_hand_placed_archive_is_used_without_network(tmp_path: Path, monkeypatch
     monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
     dataset = gardens_point(root, download=False)
     assert len(dataset.database) == 2
+
+
+def _mini_source(tmp_path: Path) -> Path:
+    """The VPR tutorial's layout (query/ = day, ref/ = night) from the real files, as a file:// mirror."""
+    real = ds.REPO_ROOT.parent / "shared" / "data" / "gardens_point_mini"
+    if not (real / "day").is_dir():
+        pytest.skip(f"gardens_point_mini not found at {real}")
+    src = tmp_path / "mirror"
+    for ours, theirs in ds.GP_MINI_SOURCE_FOLDER.items():
+        shutil.copytree(real / ours, src / theirs)
+    return src
+
+
+def test_gardens_point_mini_is_downloaded_with_checksums_when_found_nowhere(monkeypatch, tmp_path: Path):
+    src = _mini_source(tmp_path)
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "no-repo" / "here")   # no ../shared candidate
+    monkeypatch.delenv(ds.ENV_GP_MINI, raising=False)
+    monkeypatch.delenv(ds.ENV_NO_DOWNLOAD, raising=False)
+    monkeypatch.setenv(ds.ENV_DATA_ROOT, str(tmp_path / "root"))
+    monkeypatch.setattr(ds, "GP_MINI_URL", src.as_uri() + "/{folder}/{name}")
+    dataset = gardens_point_mini()
+    assert len(dataset.queries) == len(dataset.database) == 10
+    assert dataset.queries[0] == tmp_path / "root" / "gardens_point_mini" / "day" / "0.jpg"
+    # a tampered mirror file is refused and leaves nothing behind
+    shutil.rmtree(tmp_path / "root")
+    (src / "ref" / "3.jpg").write_bytes(b"not the image")
+    with pytest.raises(DownloadError, match=r"(?s)night/3\.jpg.*--mini-dir") as err:
+        gardens_point_mini()
+    assert "checksum" in str(err.value).lower() or "sha256" in str(err.value).lower()
+    assert not (tmp_path / "root" / "gardens_point_mini").exists()        # no half set left
+    assert [p.name for p in (tmp_path / "root").iterdir()] == []          # nor a staging folder
+    monkeypatch.setenv(ds.ENV_NO_DOWNLOAD, "1")
+    with pytest.raises(FileNotFoundError, match="allow the download"):
+        gardens_point_mini()
