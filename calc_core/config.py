@@ -8,6 +8,7 @@ ablation grid never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -29,8 +30,8 @@ def _type_ok(value: Any, annotation: Any) -> bool:
         return any(_type_ok(value, arg) for arg in typing.get_args(annotation))
     if annotation is type(None):
         return value is None
-    if annotation is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if annotation is float:   # nan and inf are never a sensible option value
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if annotation is int:
         return isinstance(value, int) and not isinstance(value, bool)
     if origin in (tuple, list):
@@ -92,16 +93,26 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config") -> T:
     return obj
 
 
+MAX_TOML_BYTES = 4 * 2**20   # a config is a few hundred bytes; anything near this is not one
+
+
 def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
-    """The parsed TOML file; a missing file, a folder or bad TOML raises ConfigError naming it."""
+    """The parsed TOML file; a missing file, a folder, a FIFO or device, an oversized or non-UTF-8
+    file and bad TOML each raise ConfigError naming it."""
     path = Path(path)
+    if path.exists() and not path.is_dir() and not path.is_file():
+        raise ConfigError(f"{what} file {path} is not a regular file (a FIFO or device?)")
     try:
+        if path.is_file() and path.stat().st_size > MAX_TOML_BYTES:
+            raise ConfigError(f"{what} file {path} is larger than {MAX_TOML_BYTES // 2**20} MiB")
         with path.open("rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{what} file not found: {path}") from None
     except IsADirectoryError:
         raise ConfigError(f"{what} file {path} is a folder") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text (TOML files are UTF-8)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
 

@@ -197,7 +197,15 @@ def _unpack(blob, path: Path):
     if missing or extra:
         raise WeightsError(f"{path}: tensor names differ from the CALC encoder (missing {missing}, unexpected {extra})")
     for k, shape in expected.items():
+        if not isinstance(state[k], torch.Tensor):
+            raise WeightsError(f"{path}: '{k}' is a {type(state[k]).__name__}, not a tensor")
         got = tuple(state[k].shape)
         if got != shape:
             raise WeightsError(f"{path}: tensor '{k}' has shape {got}, the CALC encoder needs {shape}")
-    return state, bool(blob.get("equalize", True)), dict(blob.get("meta", {}))
+        if not torch.is_floating_point(state[k]) or not torch.isfinite(state[k]).all():
+            raise WeightsError(f"{path}: tensor '{k}' holds NaN, infinity or non-float values")
+    equalize, meta = blob.get("equalize", True), blob.get("meta", {})
+    if not isinstance(equalize, bool) or not isinstance(meta, dict):
+        raise WeightsError(f"{path}: 'equalize' must be true or false and 'meta' a table "
+                           f"(got {type(equalize).__name__} and {type(meta).__name__})")
+    return state, equalize, dict(meta)

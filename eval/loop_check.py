@@ -20,7 +20,7 @@ from .encoder_check import DEFAULT_DEV_DATA, ENV_DEV_DATA
 
 TOLERANCE = 2
 NEAR = 6
-DEFAULT_THRESHOLDS = {"landmarks": (0.15, 0.2, 0.25, 0.3), "fusion": (3.0, 3.5, 4.0)}
+SWEPT_THRESHOLDS = {"landmarks": (0.15, 0.2, 0.25, 0.3), "fusion": (3.0, 3.5, 4.0)}
 
 
 def replay(history, cfg, labels) -> dict:
@@ -56,9 +56,23 @@ def main(argv=None) -> int:
     p.add_argument("--thresholds", help="comma list (default per method)")
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
     args = p.parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    try:
+        thresholds = [float(t) for t in args.thresholds.split(",")] if args.thresholds else None
+        if args.step < 1:
+            raise ValueError(f"--step must be >= 1, got {args.step}")
+        for name in methods:
+            if name not in SWEPT_THRESHOLDS and thresholds is None:
+                raise ValueError(f"--methods: {name!r} needs --thresholds (swept by default: "
+                                 f"{', '.join(SWEPT_THRESHOLDS)})")
+            if name not in ("landmarks", "fusion", "holistic"):
+                raise ValueError(f"--methods: unknown {name!r}; accepted: landmarks, fusion, holistic")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
     from landmarks.config import RecognizerConfig
-    from landmarks.loops import LoopConfig, LoopDetector
+    from landmarks.loops import DEFAULT_THRESHOLDS, LoopConfig, LoopDetector
     from landmarks.recognizer import PlaceRecognizer
 
     from . import datasets
@@ -83,18 +97,16 @@ def main(argv=None) -> int:
           f"{len(labels) // 2} revisit frames; true closure = within {TOLERANCE} frames of the revisited one")
     print(f"{'method':10s} {'threshold':>9s} {'closures':>8s} {'true':>5s} {'false':>5s} "
           f"{'(near)':>6s} {'recall':>6s}")
-    for name in args.methods.split(","):
-        base = LoopConfig(method=name)
+    for name in methods:
+        base = LoopConfig(method=name, threshold=thresholds[0] if thresholds else None)
         det = LoopDetector(recognizer, replace(base, threshold=float("-inf"), min_inliers=0, consecutive=1))
         start = time.perf_counter()
         for k, (side, i) in enumerate(labels):
             det.step(described[side][i], f"{side}/{i}")
         rate = len(labels) / (time.perf_counter() - start)
-        thresholds = ([float(t) for t in args.thresholds.split(",")] if args.thresholds
-                      else DEFAULT_THRESHOLDS.get(name, (base.threshold,)))
-        for t in thresholds:
+        for t in thresholds or SWEPT_THRESHOLDS[name]:
             r = replay(det.history, replace(base, threshold=t), labels)
-            mark = " (default)" if t == LoopConfig().threshold and name == LoopConfig().method else ""
+            mark = " (default)" if t == DEFAULT_THRESHOLDS.get(name) else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")

@@ -40,12 +40,15 @@ class LandmarkMethod:
         whether verification moved it off the top of the landmark ranking (``verification_check``)."""
         db = self.database(database)
         out = np.zeros((len(queries), len(database)))
+        # which pairs were scored rather than ranked below them as shortlist filler
+        self.scored = np.ones((len(queries), len(database)), bool)
         self.checked = []   # (query, unverified best, its mutual matches, kept, verified best) per query
         for qi, q in enumerate(queries):
             s = db.score_images(q, self.method)
             out[qi] = s.scores
+            self.scored[qi] = ~np.isnan(s.landmark)
             if len(s.scores) and s.verified.any():
-                before = int(np.nanargmax(s.unverified))
+                before = int(np.argmax(np.where(s.verified, s.unverified, -np.inf)))
                 after = int(np.nanargmax(np.where(s.verified, s.landmark, -np.inf)))
                 self.checked.append((qi, before, int(s.n_mutual[before]), int(s.inliers[before]), after))
         return out

@@ -102,6 +102,8 @@ def build_dataset(args, pair: str | None = None):
     """The dataset the arguments name; ``pair`` overrides ``args.pair`` (Gardens Point)."""
     from . import datasets
 
+    if args.dataset != "folders" and getattr(args, "unmatched_queries", None):
+        raise ValueError(f"--unmatched-queries is for eval folders, not {args.dataset}")
     if args.dataset == "gardens_point_mini":
         return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download)
     if args.dataset == "gardens_point":
@@ -255,7 +257,9 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         scores = method.score(q_desc, db_desc)
         query_ms = (time.perf_counter() - t0) * 1000 / max(len(qs.images), 1)
         if sequence_length > 1:
-            scores = sequence_scores(scores, sequence_length, path_velocities)
+            # shortlist filler is not a score: sequence matching counts it as the row's mean
+            filler = ~getattr(method, "scored", np.ones(scores.shape, bool))
+            scores = sequence_scores(np.where(filler, np.nan, scores), sequence_length, path_velocities)
         n_total = len(db.images) + len(qs.images)
         extract_ms = (db_ms * len(db.images) + q_ms * len(qs.images)) / max(n_total, 1)
         extra = {}

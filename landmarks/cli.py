@@ -43,12 +43,12 @@ def _image_files(items: list[str]) -> list[Path]:
     return files
 
 
-def _image_key(path: Path, mode: str, n_sources: int) -> str:
+def _image_key(path: Path, mode: str, n_folders: int) -> str:
     """The database key of an image: its file name, "folder/name", or its path. The default
-    ("auto") is the file name from one folder and folder/name from several, so that 0.jpg of
-    two folders do not collide."""
+    ("auto") is the file name when every image lies in one folder and folder/name when they come
+    from several, so that 0.jpg of two folders do not collide."""
     if mode == "auto":
-        mode = "name" if n_sources == 1 else "folder"
+        mode = "name" if n_folders == 1 else "folder"
     if mode == "name":
         return path.name
     if mode == "folder":
@@ -97,54 +97,62 @@ def cmd_match(args) -> int:
     return 0
 
 
-def cmd_db(args) -> int:
+def _db_add(args, rec, path: Path) -> int:
     from .database import PlaceDatabase
+
+    db = PlaceDatabase.load(path, rec) if path.exists() else PlaceDatabase(rec)
+    files = _image_files(args.images)
+    n_folders = len({f.parent.resolve() for f in files})
+    keys = [_image_key(f, args.key, n_folders) for f in files]
+    clash = sorted({k for k in keys if keys.count(k) > 1})
+    if clash:
+        print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
+              f"use --key path (or --key folder)", file=sys.stderr)
+        return 2
+    present = [k for k in keys if k in db]
+    if present and not args.skip_existing:
+        print(f"error: {len(present)} key(s) already in {path}, e.g. {present[0]!r}; "
+              f"--skip-existing adds only the others", file=sys.stderr)
+        return 2
+    skipped = []
+
+    def warn(item, exc):
+        skipped.append(str(item))
+        print(f"warning: skipped {exc}", file=sys.stderr)
+
+    added = 0
+    interrupted = False
+    try:
+        for f, key in zip(files, keys):
+            if key in db:
+                print(f"warning: skipped {f}: key {key!r} already in the database", file=sys.stderr)
+                skipped.append(str(f))
+                continue
+            desc = rec.describe_many([f], on_error=warn)[0]
+            if desc is not None:
+                db.add(key, desc)
+                added += 1
+    except KeyboardInterrupt:   # keep what was described: save it, then say so
+        interrupted = True
+    db.save(path)
+    if interrupted:
+        print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
+              f"({len(files) - added - len(skipped)} not added)", file=sys.stderr)
+        return 130
+    print(f"added {added} images, skipped {len(skipped)}; {len(db)} in {path}")
+    for s in skipped:
+        print(f"  skipped: {s}")
+    return 0
+
+
+def cmd_db(args) -> int:
+    from .database import PlaceDatabase, map_lock
 
     rec = _recognizer(args)
     path = Path(args.database)
     if args.db_command == "add":
-        db = PlaceDatabase.load(path, rec) if path.exists() else PlaceDatabase(rec)
-        files = _image_files(args.images)
-        keys = [_image_key(f, args.key, len(args.images)) for f in files]
-        clash = sorted({k for k in keys if keys.count(k) > 1})
-        if clash:
-            print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
-                  f"use --key path (or --key folder)", file=sys.stderr)
-            return 2
-        present = [k for k in keys if k in db]
-        if present and not args.skip_existing:
-            print(f"error: {len(present)} key(s) already in {path}, e.g. {present[0]!r}; "
-                  f"--skip-existing adds only the others", file=sys.stderr)
-            return 2
-        skipped = []
-
-        def warn(item, exc):
-            skipped.append(str(item))
-            print(f"warning: skipped {exc}", file=sys.stderr)
-
-        added = 0
-        interrupted = False
-        try:
-            for f, key in zip(files, keys):
-                if key in db:
-                    print(f"warning: skipped {f}: key {key!r} already in the database", file=sys.stderr)
-                    skipped.append(str(f))
-                    continue
-                desc = rec.describe_many([f], on_error=warn)[0]
-                if desc is not None:
-                    db.add(key, desc)
-                    added += 1
-        except KeyboardInterrupt:   # keep what was described: save it, then say so
-            interrupted = True
-        db.save(path)
-        if interrupted:
-            print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
-                  f"({len(files) - added - len(skipped)} not added)", file=sys.stderr)
-            return 130
-        print(f"added {added} images, skipped {len(skipped)}; {len(db)} in {path}")
-        for s in skipped:
-            print(f"  skipped: {s}")
-        return 0
+        with map_lock(path):   # from load to save: another db add on this map waits its turn
+            return _db_add(args, rec, path)
     db = PlaceDatabase.load(path, rec)
     if args.db_command == "info":
         print(json.dumps({"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
@@ -179,10 +187,16 @@ def _frames(source: str):
 
     path = Path(source)
     if path.is_dir():
+        from calc_core import InvalidImageError
         from eval.datasets import list_images
 
         for f in list_images(path):
-            yield f.name, load_image(f)
+            try:
+                image = load_image(f)
+            except InvalidImageError as exc:   # one bad frame must not end the stream
+                print(f"warning: skipped {exc}", file=sys.stderr)
+                continue
+            yield f.name, image
         return
     if not path.is_file():
         raise OSError(f"{source}: no such folder or video file")
@@ -231,7 +245,7 @@ def cmd_loops(args) -> int:
         return 2
     closures = detector.closures()
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
-          f"(threshold {cfg.threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} frames excluded)")
+          f"(threshold {cfg.score_threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} frames excluded)")
     if args.out:
         _write_loops(Path(args.out), detector)
     return 0
@@ -281,8 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("database", help="database file (.npz); created when missing")
     a.add_argument("images", nargs="+", help="image files and/or folders of images")
     a.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",
-                   help="key of each image: its file name, folder/name or path (auto: the name from one "
-                        "folder or file list, folder/name from several)")
+                   help="key of each image: its file name, folder/name or path (auto: the name when all "
+                        "images lie in one folder, folder/name when they come from several)")
     a.add_argument("--skip-existing", action="store_true", help="skip images whose key the database already "
                    "holds (otherwise that is an error and nothing is added)")
     q = dbs.add_parser("query", help="best matches of an image")
@@ -307,7 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("loops", help="online loop closure over a video or an image folder (frames in order)")
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
-    p.add_argument("--threshold", type=float, help="score a match needs (default 0.25, on the landmark scale)")
+    p.add_argument("--threshold", type=float, help="score a match needs, on the method's scale (default: "
+                   "0.25 for landmarks, 3.5 for fusion z-scores; required for holistic)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
     p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4)")

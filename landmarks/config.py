@@ -32,10 +32,13 @@ class ProposalConfig:
     seed: int = 0                    # for source = "random"
 
     def validate(self) -> None:
-        if self.n_landmarks < 1:
-            raise ValueError("option 'n_landmarks' must be >= 1")
-        if self.working_side < 32:
-            raise ValueError("option 'working_side' must be >= 32")
+        # upper bounds: beyond them a value is a typo that would exhaust memory, not a setting
+        if not 1 <= self.n_landmarks <= 10_000:
+            raise ValueError("option 'n_landmarks' must be in [1, 10000]")
+        if not 32 <= self.working_side <= 8192:
+            raise ValueError("option 'working_side' must be in [32, 8192]")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError("option 'seed' must be in [0, 2^32)")
         if not 0 <= self.min_side < 1 or not 0 < self.max_area <= 1:
             raise ValueError("options 'min_side' in [0, 1) and 'max_area' in (0, 1] required")
         if self.max_aspect < 1:

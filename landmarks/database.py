@@ -12,8 +12,11 @@ each other.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
+import stat
 import tempfile
 import threading
 import zipfile
@@ -133,6 +136,75 @@ def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, c
     return holistic * normaliser(max(int(n_query), 1), counts, cfg.normalization)
 
 
+_held_locks: dict[tuple, list] = {}     # (map path, thread) -> [open lock file, depth]: reentrant per thread
+_held_guard = threading.Lock()
+
+
+@contextlib.contextmanager
+def map_lock(path: str | Path):
+    """Hold the advisory lock of the map at ``path`` (``fcntl.flock`` on a hidden ``.<name>.lock``
+    beside it): writers of one map take turns, across processes and threads. Reentrant within a
+    thread, so ``db add`` can hold it from load to save while ``save`` takes it too."""
+    path = Path(path).resolve()
+    key = (path, threading.get_ident())
+    with _held_guard:
+        held = _held_locks.get(key)
+        if held is not None:
+            held[1] += 1
+    if held is None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path.parent / f".{path.name}.lock", "a+b")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX)
+        except BaseException:
+            f.close()
+            raise
+        with _held_guard:
+            _held_locks[key] = held = [f, 1]
+    try:
+        yield
+    finally:
+        with _held_guard:
+            held[1] -= 1
+            last = held[1] == 0
+            if last:
+                del _held_locks[key]
+        if last:
+            fcntl.flock(held[0], fcntl.LOCK_UN)
+            held[0].close()
+
+
+def _file_signature(path: Path) -> tuple[int, int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def check_description(desc: ImageDescription, key: str, storage: str) -> None:
+    """Refuse a description that the database could not store faithfully (and ``load`` would refuse)."""
+    def bad(what: str) -> ValueError:
+        return ValueError(f"cannot add {key!r}: {what}")
+
+    n = len(desc.boxes)
+    lm, boxes, hol = (np.asarray(x) for x in (desc.landmarks, desc.boxes, desc.holistic))
+    if lm.shape != (n, DESCRIPTOR_DIM) or boxes.shape != (n, 4) or hol.shape != (DESCRIPTOR_DIM,):
+        raise bad(f"landmarks {lm.shape}, boxes {boxes.shape} and holistic {hol.shape} do not fit "
+                  f"({n}, {DESCRIPTOR_DIM}), ({n}, 4) and ({DESCRIPTOR_DIM},)")
+    for name, x in (("landmarks", lm), ("boxes", boxes), ("holistic", hol)):
+        if not np.issubdtype(x.dtype, np.number) or not np.isfinite(x).all():
+            raise bad(f"{name} hold NaN, infinity or non-numbers")
+    # float16 holds up to 65504; an 8-bit scale (max / 255) must stay <= 1, as load checks
+    limit = float(np.finfo(np.float16).max) if storage == "float16" else 255.0
+    if lm.size and np.abs(lm).max() > limit:
+        raise bad(f"landmark values up to {np.abs(lm).max():.4g} exceed what {storage} storage holds "
+                  f"({limit:g}; CALC's descriptors are L2-normalised)")
+    size = tuple(desc.image_size) if isinstance(desc.image_size, (tuple, list, np.ndarray)) else ()
+    if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and 0 < v < 2 ** 31 for v in size):
+        raise bad(f"image_size must be two positive integers, got {desc.image_size!r}")
+
+
 def _layout(storage: str, pad: int) -> dict[str, tuple[tuple[int, ...], type]]:
     """Every stored array: its shape after the image axis, and its dtype. The per-landmark arrays
     (second axis = ``pad``) come first; 8-bit storage adds a scale and a code sum per landmark
@@ -185,6 +257,9 @@ class PlaceDatabase:
         """An empty database; ``storage`` (default: the config's ``matching.storage``) is
         "float16" or "int8"."""
         self.recognizer = recognizer
+        # (resolved path, file signature) of the file this was loaded from or last saved to:
+        # save refuses to replace that file when another writer changed it in between
+        self._origin: tuple[Path, tuple | None] | None = None
         self.storage = storage or recognizer.config.matching.storage
         if self.storage not in STORAGE_DTYPES:
             raise ValueError(f"unknown landmark storage {self.storage!r}; accepted: {', '.join(STORAGE_DTYPES)}")
@@ -233,10 +308,16 @@ class PlaceDatabase:
                                 holistic=a["holistic"][i].copy(), image_size=(int(w), int(h)))
 
     def add(self, key: str, item) -> ImageDescription:
-        """Add an image (array or file path) or a ready ImageDescription under a unique key."""
+        """Add an image (array or file path) or a ready ImageDescription under a unique key.
+
+        What ``load`` would refuse is refused here, before anything is written, so that ``save``
+        can never write a file that ``load`` refuses (ValueError naming the key)."""
         if not isinstance(key, str) or not key:
             raise ValueError("database keys must be non-empty strings")
+        if "\x00" in key:   # numpy's fixed-width strings drop trailing NULs on save
+            raise ValueError(f"database key {key!r} contains a NUL character")
         desc = item if isinstance(item, ImageDescription) else self.recognizer.describe(item)
+        check_description(desc, key, self.storage)
         n_lm = desc.n_landmarks
         row = {"landmarks": desc.landmarks, "sizes": desc.box_sizes, "boxes": desc.boxes}
         if self.storage == "int8":      # quantised before any write: it refuses negative descriptors
@@ -366,8 +447,14 @@ class PlaceDatabase:
     # -- persistence ------------------------------------------------------------------------
     def save(self, path: str | Path) -> None:
         """Write atomically: temp file in the same folder, fsync, rename. A crash mid-save
-        leaves any previous file at ``path`` intact."""
+        leaves any previous file at ``path`` intact.
+
+        Writers of one map take turns (:func:`map_lock`); a map that another writer replaced
+        since this one loaded or saved it is not overwritten (DatabaseError: load it again). A
+        symlinked path is written through to its target, the file keeps its permissions, and
+        temp files of earlier saves that were killed are removed."""
         path = Path(path)
+        target = path.resolve() if path.is_symlink() else path
         snap = self._snapshot()
         n = snap.n
         config = self.recognizer.config.to_dict()
@@ -378,19 +465,37 @@ class PlaceDatabase:
         arrays = {"header": np.array(json.dumps(header)),
                   "keys": np.array(snap.keys, dtype=np.str_) if n else np.zeros(0, dtype="<U1"),
                   **{name: getattr(snap, name) for name in _layout(self.storage, 0) if name != "code_sums"}}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with map_lock(target):
+            if self._origin is not None and self._origin[0] == target.resolve() \
+                    and _file_signature(target) not in (None, self._origin[1]):
+                raise DatabaseError(f"{path}: another writer replaced this map after it was loaded here; "
+                                    f"not overwriting it (load it again and repeat the additions)")
+            for stale in target.parent.glob(f".{target.name}.*.tmp"):   # under the lock: nobody is writing them
+                stale.unlink(missing_ok=True)
+            try:
+                mode = stat.S_IMODE(os.stat(target).st_mode)
+            except FileNotFoundError:
+                umask = os.umask(0)
+                os.umask(umask)
+                mode = 0o666 & ~umask
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            try:
+                os.fchmod(fd, mode)
+                with os.fdopen(fd, "wb") as f:
+                    np.savez(f, **arrays)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, target)
+            except OSError as exc:
+                Path(tmp).unlink(missing_ok=True)
+                raise OSError(f"cannot save the map {path}: {exc.strerror or exc}") from None
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
+            self._origin = (target.resolve(), _file_signature(target))
         try:  # make the rename itself durable
-            dfd = os.open(path.parent, os.O_RDONLY)
+            dfd = os.open(target.parent, os.O_RDONLY)
             try:
                 os.fsync(dfd)
             finally:
@@ -402,6 +507,7 @@ class PlaceDatabase:
     def load(cls, path: str | Path, recognizer: PlaceRecognizer) -> "PlaceDatabase":
         """Read a saved database; refuses corrupt files, other versions and other encoder weights."""
         path = Path(path)
+        signature = _file_signature(path)
         try:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
@@ -472,4 +578,5 @@ class PlaceDatabase:
         db._keys = keys
         db._index = {k: i for i, k in enumerate(keys)}
         db._n = n
+        db._origin = (path.resolve(), signature)
         return db

@@ -1,6 +1,7 @@
 """Reading image files into the arrays the pipeline accepts, with one documented error type."""
 from __future__ import annotations
 
+import stat
 from pathlib import Path
 
 import cv2
@@ -8,7 +9,8 @@ import numpy as np
 
 from calc_core.preprocess import InvalidImageError, to_uint8
 
-MAX_PIXELS = 200_000_000  # refuse absurd sizes before decoding (decompression bombs)
+MAX_PIXELS = 200_000_000  # refuse absurd sizes (decompression bombs); calc_core sets OpenCV's own cap
+MAX_FILE_BYTES = 512 * 2**20   # no image file of a camera comes near this
 
 
 def decode_image(data: bytes, name: str = "image") -> np.ndarray:
@@ -37,6 +39,12 @@ def load_image(path: str | Path) -> np.ndarray:
     """Read an image file; raises InvalidImageError naming the file when it is missing or bad."""
     path = Path(path)
     try:
+        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):   # a FIFO would block forever, /dev/zero never end
+            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file (a FIFO or device?)"
+            raise InvalidImageError(f"{path}: {kind}")
+        if st.st_size > MAX_FILE_BYTES:
+            raise InvalidImageError(f"{path}: {st.st_size:,} bytes exceeds the {MAX_FILE_BYTES:,}-byte limit")
         data = path.read_bytes()
     except OSError as exc:
         raise InvalidImageError(f"{path}: cannot read file ({exc.strerror or exc})") from None

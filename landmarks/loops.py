@@ -20,21 +20,37 @@ from .database import PlaceDatabase
 from .recognizer import ImageDescription, PlaceRecognizer
 
 
+# thresholds with no false closure on the Gardens Point revisit of eval.loop_check (docs/runs/loop_check.txt)
+DEFAULT_THRESHOLDS = {"landmarks": 0.25, "fusion": 3.5}
+
+
 @dataclass
 class LoopConfig:
-    # the score a match must reach, on the scale of `method`. Landmark scores (spatially verified)
-    # keep one scale however many frames are candidates; fusion's z-scores do not (with n
-    # candidates none can exceed sqrt(n - 1)), so the online default is landmarks.
-    # python -m eval.loop_check measures closures and false closures against the threshold.
-    threshold: float = 0.25
+    # the score a match must reach, on the scale of `method`; None = the method's measured default
+    # (DEFAULT_THRESHOLDS; python -m eval.loop_check measures closures and false closures against
+    # it). Landmark scores (spatially verified) keep one scale however many frames are
+    # candidates; fusion's z-scores do not (with n candidates none can exceed sqrt(n - 1)), so
+    # the online default method is landmarks.
+    threshold: float | None = None
     method: str = "landmarks"
     exclude_recent: int = 20      # the last N frames are never candidates
     consecutive: int = 3          # frames in a row that must match before a closure is reported
     max_jump: int = 3             # consecutive matches may advance by at most this many frames
-    min_inliers: int = 4          # spatially consistent landmark matches a match needs (if verified)
+    # spatially consistent landmark matches a match needs; a match that was not verified
+    # (verification off, holistic method, too few landmarks) passes only when this is 0
+    min_inliers: int = 4
     min_candidates: int = 10      # no closure while fewer frames can be candidates
 
+    @property
+    def score_threshold(self) -> float:
+        """``threshold``, or the method's measured default when it is None."""
+        return DEFAULT_THRESHOLDS[self.method] if self.threshold is None else self.threshold
+
     def validate(self) -> None:
+        if self.method not in ("landmarks", "fusion", "holistic"):
+            raise ValueError(f"option 'method' must be 'landmarks', 'fusion' or 'holistic', got {self.method!r}")
+        if self.threshold is None and self.method not in DEFAULT_THRESHOLDS:
+            raise ValueError(f"method {self.method!r} has no measured default threshold: set 'threshold'")
         for name in ("exclude_recent", "consecutive", "max_jump", "min_inliers", "min_candidates"):
             if getattr(self, name) < (1 if name == "consecutive" else 0):
                 raise ValueError(f"option {name!r} must be >= {1 if name == 'consecutive' else 0}, "
@@ -67,8 +83,9 @@ class FrameResult:
 
 def is_match(result: FrameResult, cfg: LoopConfig) -> bool:
     """Whether a frame's best candidate counts as a match under ``cfg``."""
+    verified_enough = result.inliers >= cfg.min_inliers if result.verified else cfg.min_inliers == 0
     return (result.best_index is not None and result.n_candidates >= cfg.min_candidates
-            and result.score >= cfg.threshold and (not result.verified or result.inliers >= cfg.min_inliers))
+            and result.score >= cfg.score_threshold and verified_enough)
 
 
 class ClosureRun:
@@ -102,6 +119,7 @@ class LoopDetector:
         self.database = PlaceDatabase(recognizer)   # frames old enough to be candidates
         self._recent: deque[tuple[str, ImageDescription]] = deque()
         self._keys: list[str] = []
+        self._seen: set[str] = set()
         self._run = ClosureRun(self.config)
         self.history: list[FrameResult] = []
 
@@ -113,11 +131,12 @@ class LoopDetector:
         cfg = self.config
         index = len(self._keys)
         key = str(index) if key is None else str(key)
-        if key in self._keys:
+        if key in self._seen:
             raise ValueError(f"frame key {key!r} was already processed; keys must be unique")
         desc = image if isinstance(image, ImageDescription) else self.recognizer.describe(image)
         result = self._match(desc, key, index)
         self._keys.append(key)
+        self._seen.add(key)
         self._recent.append((key, desc))
         while len(self._recent) > cfg.exclude_recent:
             self.database.add(*self._recent.popleft())

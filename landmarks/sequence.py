@@ -11,7 +11,8 @@ so that short paths near the database's start do not win by their noise alone.
 
 Each query's row is first turned into z-scores over the database (``normalise``, SeqSLAM's
 local contrast enhancement in spirit), so that every frame of a path weighs the same whatever
-the scale of its scores.
+the scale of its scores. NaN marks a pair that was not scored (outside a two-stage shortlist):
+the z-scores are taken over the scored pairs, and an unscored one counts as the row's mean (0).
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import numpy as np
 
 def velocities(min_velocity: float = 0.8, max_velocity: float = 1.25, n: int = 5) -> np.ndarray:
     """``n`` velocities evenly from ``min_velocity`` to ``max_velocity`` (one when they are equal)."""
-    if not 0 <= min_velocity <= max_velocity:
+    if not (np.isfinite(min_velocity) and np.isfinite(max_velocity) and 0 <= min_velocity <= max_velocity):
         raise ValueError(f"velocities must satisfy 0 <= min <= max, got {min_velocity} and {max_velocity}")
     if n < 1:
         raise ValueError(f"number of velocities must be >= 1, got {n}")
@@ -28,10 +29,15 @@ def velocities(min_velocity: float = 0.8, max_velocity: float = 1.25, n: int = 5
 
 
 def row_zscores(scores: np.ndarray) -> np.ndarray:
-    """Each row as standard deviations above its mean (a constant row becomes zeros)."""
+    """Each row as standard deviations above the mean of its scored (non-NaN) entries; NaN and
+    constant rows become 0."""
     scores = np.asarray(scores, np.float64)
-    std = scores.std(axis=1, keepdims=True)
-    return (scores - scores.mean(axis=1, keepdims=True)) / np.where(std > 0, std, 1.0)
+    scored = ~np.isnan(scores)
+    n = np.maximum(scored.sum(axis=1, keepdims=True), 1)
+    filled = np.where(scored, scores, 0.0)
+    mean = filled.sum(axis=1, keepdims=True) / n
+    std = np.sqrt((np.where(scored, scores - mean, 0.0) ** 2).sum(axis=1, keepdims=True) / n)
+    return np.where(scored, (filled - mean) / np.where(std > 0, std, 1.0), 0.0)
 
 
 def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, normalise: bool = True) -> np.ndarray:
@@ -45,11 +51,11 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
         raise ValueError(f"scores must be a (queries, database) matrix, got shape {scores.shape}")
     if length < 1:
         raise ValueError(f"sequence length must be >= 1, got {length}")
-    if not np.isfinite(scores).all():
-        raise ValueError("scores contain NaN or infinity")
+    if np.isinf(scores).any() or (not normalise and np.isnan(scores).any()):
+        raise ValueError("scores contain infinity (or NaN, which only normalise=True accepts)")
     vs = velocities() if path_velocities is None else np.asarray(path_velocities, np.float64).reshape(-1)
-    if vs.size == 0 or (vs < 0).any():
-        raise ValueError("path velocities must be a non-empty list of values >= 0")
+    if vs.size == 0 or not np.isfinite(vs).all() or (vs < 0).any():
+        raise ValueError("path velocities must be a non-empty list of finite values >= 0")
     s = row_zscores(scores) if normalise else scores
     Q, D = s.shape
     best = np.full((Q, D), -np.inf)

@@ -72,7 +72,7 @@ def test_weights_grid_wins_over_command_line():
     ('[grid]\n"match.cross_check" = [true]', ["match.cross_check", "matching"]),
     ('[base]\nmatching.shape_terms = false', ["[base]", "matching.shape_terms"]),
     ('[grid]\n"proposals.n_landmarks" = ["many"]', ["proposals.n_landmarks", "'many'", "int"]),
-    ('[grid]\n"proposals.n_landmarks" = [0]', ["proposals.n_landmarks", ">= 1"]),
+    ('[grid]\n"proposals.n_landmarks" = [0]', ["proposals.n_landmarks", "[1, 10000]"]),
     ('[grid]\n"crops.aspect" = ["squash"]', ["crops.aspect", "'squash'", "'stretch'"]),
     ('[grid]\n"matching.cross_check" = true', ["matching.cross_check", "list"]),
     ('[grid]\n"matching.cross_check" = []', ["matching.cross_check", "non-empty"]),

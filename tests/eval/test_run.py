@@ -56,6 +56,43 @@ def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tm
                "--methods", "landmarks,holistic", "--out", str(tmp_path / "again"), "--cache-dir", str(tmp_path / "cache")])
     again = json.loads((tmp_path / "again" / "results.json").read_text())
     assert rc == 0 and again["methods"]["landmarks"]["auc"] == res["methods"]["landmarks"]["auc"]
+    assert again["methods"]["landmarks"]["extract_ms_from_cache"] is True
+    assert "* descriptors from the cache" in capsys.readouterr().out
+    # spatial verification's check of the unverified best matches, filled by the real scoring
+    v = res["methods"]["landmarks"]["verification"]
+    assert v["right_best"] + v["wrong_best"] == 10 and 0 <= v["right_lost"] <= v["right_rejected"] <= v["right_best"]
+    assert 0 <= v["wrong_kept_share"] <= 1
+
+
+def test_eval_with_sequences_and_unmatched_queries(mini_dir, tmp_path, untrained_weights, capsys):
+    """--sequence-length changes the scores (and says so); --unmatched-queries adds queries with
+    no true match and the open-set table."""
+    db, q, other = tmp_path / "db", tmp_path / "q", tmp_path / "other"
+    for d in (db, q, other):
+        d.mkdir()
+    for i in range(6):
+        shutil.copy(mini_dir / "night" / f"{i}.jpg", db / f"{i}.jpg")
+        shutil.copy(mini_dir / "day" / f"{i}.jpg", q / f"{i}.jpg")
+    for i in range(6, 8):
+        shutil.copy(mini_dir / "day" / f"{i}.jpg", other / f"u{i}.jpg")
+    common = ["eval", "folders", "--database", str(db), "--queries", str(q), "--tolerance", "0",
+              "--methods", "holistic,pixels", "--weights", str(untrained_weights), "--no-cache"]
+    assert main(common + ["--out", str(tmp_path / "one")]) == 0
+    assert main(common + ["--sequence-length", "3", "--out", str(tmp_path / "seq")]) == 0
+    printed = capsys.readouterr().out
+    assert "sequence length 3" in printed
+    one, seq = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "seq"))
+    assert seq["sequence_length"] == 3 and one["sequence_length"] == 1
+    with np.load(tmp_path / "one" / "scores.npz") as a, np.load(tmp_path / "seq" / "scores.npz") as b:
+        from landmarks.sequence import sequence_scores
+        np.testing.assert_allclose(b["pixels"], sequence_scores(a["pixels"], 3))
+    assert main(common + ["--unmatched-queries", str(other), "--out", str(tmp_path / "open")]) == 0
+    printed = capsys.readouterr().out
+    assert "open set: 2 queries without a true match" in printed
+    res = json.loads((tmp_path / "open" / "results.json").read_text())
+    assert res["n_queries"] == 8 and res["methods"]["pixels"]["open_set"]["n_unmatched"] == 2
+    assert main(["eval", "gardens_point_mini", "--unmatched-queries", str(other)]) == 2
+    assert "--unmatched-queries is for eval folders" in capsys.readouterr().err
 
 
 def test_eval_folders_with_csv_ground_truth_skips_bad_files(mini_dir, tmp_path, untrained_weights, capsys):

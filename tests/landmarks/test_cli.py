@@ -328,6 +328,13 @@ def test_db_add_keys_images_of_several_folders_by_folder(capsys, monkeypatch, fi
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "other.npz", tmp_path / "night",
                               tmp_path / "day", "--key", "name", *common)
     assert rc == 2 and "'0.png'" in err and "--key path" in err and not (tmp_path / "other.npz").exists()
+    # files listed one by one from one folder keep their plain names, as from the folder itself
+    shutil.copy(files["image"], tmp_path / "night" / "1.png")
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "list.npz", tmp_path / "night" / "0.png",
+                              tmp_path / "night" / "1.png", *common)
+    assert rc == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "info", tmp_path / "list.npz", *common)
+    assert '"0.png"' in out and '"1.png"' in out
 
 
 @needs_bing

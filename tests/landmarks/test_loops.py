@@ -78,6 +78,33 @@ def test_an_unverified_placement_is_not_a_match(recognizer):
         assert det.process(d, str(k)) is None
 
 
+def test_without_verification_a_match_needs_min_inliers_zero(recognizer):
+    """Verification off (as configs/realtime.toml sets it): a revisit cannot show consistent
+    matches, so it closes only when the config asks for none."""
+    rng = np.random.default_rng(7)
+    places = [_place(rng) for _ in range(10)]
+    recognizer.config.verification.enabled = False
+    try:
+        frames = _stream(places, list(range(10)) + [2, 3, 4, 5])
+        strict = LoopDetector(recognizer, CFG)
+        assert all(strict.process(d, str(k)) is None for k, d in enumerate(frames))
+        loose = LoopDetector(recognizer, LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2, min_inliers=0))
+        found = [c for c in (loose.process(d, str(k)) for k, d in enumerate(frames)) if c]
+        # the revisit closes; unverified random frames (cosines ~0.75) close on each other too
+        assert {("12", "4"), ("13", "5")} <= {(c.query_key, c.match_key) for c in found}
+    finally:
+        recognizer.config.verification.enabled = True
+
+
+def test_thresholds_default_per_method():
+    assert LoopConfig().score_threshold == 0.25 and LoopConfig(method="fusion").score_threshold == 3.5
+    assert LoopConfig(threshold=0.1).score_threshold == 0.1
+    with pytest.raises(ValueError, match="no measured default"):
+        LoopConfig(method="holistic").validate()
+    with pytest.raises(ValueError, match="'method'"):
+        LoopConfig(method="magic").validate()
+
+
 def test_keys_must_be_unique_and_config_is_checked(recognizer):
     det = LoopDetector(recognizer, CFG)
     det.process(_place(np.random.default_rng(4)), "a")
@@ -111,8 +138,11 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
     frames = [(side, i) for side in ("day_left", "day_right") for i in range(0, 60, 2)]
     for k, (side, i) in enumerate(frames):
         shutil.copy(root / side / f"Image{i:03d}.jpg", stream / f"{k:03d}_{side}_{i:03d}.jpg")
+    (stream / "030_broken.jpg").write_bytes(b"not a jpeg")      # one bad frame is skipped, not fatal
     assert main(["loops", str(stream), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir)]) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
+    assert "030_broken.jpg" in captured.err
     with open(tmp_path / "out" / "loops.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and printed.count("loop: ") == len(rows)
@@ -130,6 +160,11 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert "missing: no such folder or video file" in capsys.readouterr().err
     (tmp_path / "clip.mp4").write_bytes(b"not a video")
     assert main(["loops", str(tmp_path / "clip.mp4")]) == 2
-    assert "clip.mp4" in capsys.readouterr().err
+    assert "clip.mp4: OpenCV cannot read it as a video" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "consecutive" in capsys.readouterr().err
+    assert main(["loops", str(tmp_path), "--method", "holistic"]) == 2
+    assert "no measured default threshold" in capsys.readouterr().err
+    (tmp_path / "frames").mkdir()
+    assert main(["loops", str(tmp_path / "frames")]) == 2
+    assert "frames: no frames" in capsys.readouterr().err

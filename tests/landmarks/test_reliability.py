@@ -10,6 +10,7 @@ import json
 import os
 import re
 import signal
+import stat
 import subprocess
 import sys
 import textwrap
@@ -399,7 +400,7 @@ def test_save_load_round_trip(tmp_path: Path, grid_rec):
     for i in range(20):
         loaded.add(f"new-{i}", random_description(rng, 12))
     assert len(loaded) == len(db) + 20
-    assert not [p for p in path.parent.iterdir() if p.name != "places.npz"]  # no temp files left
+    assert not [p for p in path.parent.iterdir() if p.name.endswith(".tmp")]  # no temp files left (the .lock stays)
 
 
 def test_empty_database_round_trip(tmp_path: Path, grid_rec):
@@ -460,7 +461,7 @@ def test_writer_killed_mid_save_leaves_previous_file_intact(tmp_path: Path, grid
     try:
         line = proc.stdout.readline()
         assert line.strip() == "HALF-WRITTEN", proc.stderr.read() if proc.poll() is not None else line
-        temps = [p for p in tmp_path.iterdir() if p.name != "places.npz"]
+        temps = [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
         assert temps and temps[0].stat().st_size > 0  # the half-written file is beside, not at, path
     finally:
         _kill(proc)
@@ -471,6 +472,7 @@ def test_writer_killed_mid_save_leaves_previous_file_intact(tmp_path: Path, grid
     loaded.add("after-crash", random_description(np.random.default_rng(5), 3))
     loaded.save(path)
     assert len(PlaceDatabase.load(path, grid_rec)) == 6
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]   # and the killed save's temp is gone
 
 
 @pytest.mark.slow
@@ -817,3 +819,154 @@ def test_zip_with_corrupt_member_extracts_nothing(tmp_path: Path):
     with pytest.raises(DownloadError, match="corrupt archive"):
         safe_extract(archive, out)
     assert list(out.iterdir()) == []
+
+
+# -- round 2: add() refuses what load() would refuse; writers take turns; files keep their mode ----
+@pytest.mark.parametrize("spoil, storage, message", [
+    (lambda d: setattr(d, "holistic", np.full(1064, np.nan, np.float32)), "float16", "NaN"),
+    (lambda d: d.landmarks.__setitem__((0, 0), 70000.0), "float16", "exceed what float16"),
+    (lambda d: d.landmarks.__setitem__((0, 0), 300.0), "int8", "exceed what int8"),
+    (lambda d: setattr(d, "boxes", d.boxes[:1]), "float16", "do not fit"),
+    (lambda d: setattr(d, "image_size", (0, 480)), "float16", "image_size"),
+])
+def test_add_refuses_what_load_would_refuse(tmp_path: Path, grid_rec, spoil, storage, message):
+    db = PlaceDatabase(grid_rec, storage=storage)
+    db.add("good", random_description(np.random.default_rng(1), 3))
+    bad = random_description(np.random.default_rng(2), 3)
+    spoil(bad)
+    with pytest.raises(ValueError, match=message):
+        db.add("bad", bad)
+    assert db.keys == ["good"]
+    db.save(tmp_path / "m.npz")
+    assert PlaceDatabase.load(tmp_path / "m.npz", grid_rec).keys == ["good"]
+
+
+def test_add_refuses_keys_with_nul(grid_rec):
+    db = PlaceDatabase(grid_rec)
+    with pytest.raises(ValueError, match="NUL"):
+        db.add("abc\x00", random_description(np.random.default_rng(1), 3))
+    assert len(db) == 0
+
+
+def test_a_map_replaced_by_another_writer_is_not_overwritten(tmp_path: Path, grid_rec):
+    path = tmp_path / "m.npz"
+    _filled_db(grid_rec, n=2).save(path)
+    first, second = PlaceDatabase.load(path, grid_rec), PlaceDatabase.load(path, grid_rec)
+    first.add("from-first", random_description(np.random.default_rng(3), 3))
+    first.save(path)
+    second.add("from-second", random_description(np.random.default_rng(4), 3))
+    with pytest.raises(DatabaseError, match="another writer replaced this map"):
+        second.save(path)
+    assert "from-first" in PlaceDatabase.load(path, grid_rec)
+    first.add("again", random_description(np.random.default_rng(5), 3))
+    first.save(path)                       # its own earlier save is no conflict
+    assert len(PlaceDatabase.load(path, grid_rec)) == 4
+
+
+def test_map_lock_makes_writers_take_turns(tmp_path: Path):
+    import threading
+    from landmarks.database import map_lock
+
+    order = []
+    inside = threading.Event()
+
+    def other_writer():
+        with map_lock(tmp_path / "m.npz"):
+            order.append("other")
+
+    with map_lock(tmp_path / "m.npz"):
+        with map_lock(tmp_path / "m.npz"):      # reentrant in one process
+            t = threading.Thread(target=other_writer)
+            t.start()
+            inside.wait(0.3)                    # the other writer had time to take it, if it could
+            order.append("holder")
+    t.join(5)
+    assert order == ["holder", "other"]
+
+
+def test_save_keeps_the_mode_and_writes_through_a_symlink(tmp_path: Path, grid_rec):
+    real = tmp_path / "maps" / "real.npz"
+    real.parent.mkdir()
+    _filled_db(grid_rec, n=2).save(real)
+    os.chmod(real, 0o640)
+    link = tmp_path / "current.npz"
+    link.symlink_to(real)
+    db = PlaceDatabase.load(link, grid_rec)
+    db.add("new", random_description(np.random.default_rng(6), 3))
+    db.save(link)
+    assert link.is_symlink() and len(PlaceDatabase.load(real, grid_rec)) == 3
+    assert stat.S_IMODE(os.stat(real).st_mode) == 0o640
+    fresh = tmp_path / "fresh.npz"
+    umask = os.umask(0o022)
+    try:
+        _filled_db(grid_rec, n=1).save(fresh)
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(os.stat(fresh).st_mode) == 0o644   # the umask's default, not mkstemp's 0600
+
+
+def _jpeg_declaring(width: int, height: int) -> bytes:
+    """A valid 16x16 JPEG whose header claims width x height (a decompression bomb's shape)."""
+    import cv2
+
+    data = bytearray(cv2.imencode(".jpg", np.full((16, 16, 3), 128, np.uint8))[1].tobytes())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5:sof + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    return bytes(data)
+
+
+def test_decompression_bomb_is_refused_from_its_header(tmp_path: Path):
+    """32767 x 32767 declared in a few hundred bytes: refused before decoding (it took 6.4 GB)."""
+    import resource
+
+    bomb = tmp_path / "bomb.jpg"
+    bomb.write_bytes(_jpeg_declaring(32767, 32767))
+    code = ("import sys\nfrom landmarks.images import load_image\nfrom calc_core import InvalidImageError\n"
+            "try:\n    load_image(sys.argv[1])\nexcept InvalidImageError as e:\n    print('refused:', e)\n")
+    r = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True, timeout=60,
+                       )
+    assert "refused:" in r.stdout and str(bomb) in r.stdout, r.stderr
+    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    assert peak_mb < 1500, f"the child peaked at {peak_mb:.0f} MB"
+
+
+def test_fifo_and_devices_are_refused_not_read(tmp_path: Path):
+    from landmarks.images import load_image
+
+    fifo = tmp_path / "frame.jpg"
+    os.mkfifo(fifo)
+    with pytest.raises(InvalidImageError, match="not a regular file"):
+        load_image(fifo)                        # used to block forever
+    with pytest.raises(InvalidImageError, match="not a regular file"):
+        load_image("/dev/zero")                 # used to read until memory ran out
+    from landmarks.config import ConfigError, RecognizerConfig
+    with pytest.raises(ConfigError, match="not a regular file"):
+        RecognizerConfig.from_toml(fifo)
+
+
+@pytest.mark.parametrize("bad", [{"proposals": {"max_aspect": float("nan")}},
+                                 {"proposals": {"n_landmarks": 100_000_000}},
+                                 {"proposals": {"source": "random", "seed": -1}},
+                                 {"verification": {"position_tolerance": float("inf")}}])
+def test_config_refuses_non_finite_and_absurd_values(bad):
+    from landmarks.config import ConfigError, RecognizerConfig
+    with pytest.raises(ConfigError):
+        RecognizerConfig.from_dict(bad)
+
+
+def test_weights_with_nan_or_non_tensors_are_refused(tmp_path: Path):
+    import torch
+    from calc_core import CalcEncoder, WeightsError
+    from calc_core.encoder import pack_weights
+
+    net = CalcEncoder.untrained(0).net
+    blob = pack_weights(net, True, {})
+    name = next(iter(blob["state_dict"]))
+    for spoil, message in ((lambda b: b["state_dict"][name].fill_(float("nan")), "NaN"),
+                           (lambda b: b["state_dict"].__setitem__(name, [1.0]), "not a tensor"),
+                           (lambda b: b.__setitem__("meta", [1]), "'meta' a table")):
+        b = pack_weights(net, True, {})
+        spoil(b)
+        torch.save(b, tmp_path / "w.pt")
+        with pytest.raises(WeightsError, match=message):
+            CalcEncoder.from_file(tmp_path / "w.pt")

@@ -57,7 +57,23 @@ def test_bad_arguments_are_refused(kwargs, message):
     args = {"length": 2, **kwargs}
     with pytest.raises(ValueError, match=message):
         sequence_scores(np.zeros((3, 3)), **args)
+    with pytest.raises(ValueError, match="infinity"):
+        sequence_scores(np.full((2, 2), np.inf), 2)
     with pytest.raises(ValueError, match="NaN"):
-        sequence_scores(np.full((2, 2), np.nan), 2)
+        sequence_scores(np.full((2, 2), np.nan), 2, normalise=False)
+    with pytest.raises(ValueError, match="finite"):
+        sequence_scores(np.zeros((3, 3)), 2, path_velocities=[np.inf])
+    with pytest.raises(ValueError, match="min <= max"):
+        velocities(0.0, np.inf)
     with pytest.raises(ValueError, match="matrix"):
         sequence_scores(np.zeros(3), 2)
+
+
+def test_unscored_pairs_count_as_the_row_mean():
+    """NaN = outside a two-stage shortlist: the z-scores come from the scored pairs only."""
+    s = np.array([[1.0, 3.0, np.nan, np.nan]])
+    np.testing.assert_allclose(row_zscores(s), [[-1.0, 1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(row_zscores(np.full((1, 3), np.nan)), 0.0)
+    got = sequence_scores(np.array([[1.0, 3.0, np.nan], [np.nan, 2.0, 4.0]]), 2, path_velocities=[1.0])
+    # (1, 2): mean of z(row 1)[2] = 1 and z(row 0)[1] = 1
+    assert got[1, 2] == pytest.approx(1.0)
