@@ -13,8 +13,10 @@ import numpy as np
 from landmarks.database import PlaceDatabase
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
 
-ALL_METHODS = ("landmarks", "holistic", "hog", "pixels", "bow")
-OPTIONAL_METHODS = ("fusion",)
+# what `eval` compares by default: the recogniser's default method (fusion) first, its two cues,
+# then the baselines
+ALL_METHODS = ("fusion", "landmarks", "holistic", "hog", "pixels", "bow")
+OPTIONAL_METHODS = ()
 
 
 class LandmarkMethod:

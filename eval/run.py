@@ -157,7 +157,10 @@ def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
     return True
 
 
-def _load_descriptors(path: Path):
+def _load_descriptors(path: Path, n_images: int):
+    """A cache entry for ``n_images`` images, or None when it is missing, stale, damaged or
+    inconsistent (then it is recomputed): readable but wrong arrays must not crash a later run."""
+    from calc_core import DESCRIPTOR_DIM
     from landmarks.recognizer import ImageDescription
 
     try:
@@ -165,10 +168,18 @@ def _load_descriptors(path: Path):
             kind = str(z["kind"])
             ms = float(z["extract_ms"])
             if kind == "array":
-                return z["desc"], ms
+                desc = z["desc"]
+                ok = desc.ndim == 2 and len(desc) == n_images and np.isfinite(desc).all()
+                return (desc, ms) if ok else None
             # each array read once: every z[name] decompresses the whole array again
             counts, boxes, landmarks, holistic, sizes = (z[name] for name in
                                                          ("counts", "boxes", "landmarks", "holistic", "image_size"))
+            total = int(counts.sum()) if counts.ndim == 1 and (counts >= 0).all() else -1
+            if not (len(counts) == len(holistic) == len(sizes) == n_images and total == len(landmarks) == len(boxes)
+                    and landmarks.shape[1:] == (DESCRIPTOR_DIM,) and holistic.shape[1:] == (DESCRIPTOR_DIM,)
+                    and boxes.shape[1:] == (4,) and sizes.shape[1:] == (2,)
+                    and np.isfinite(landmarks).all() and np.isfinite(holistic).all()):
+                return None
             ends = np.cumsum(counts)
             starts = ends - counts
             descs = [ImageDescription(boxes=boxes[s:e], landmarks=landmarks[s:e], holistic=holistic[k],
@@ -194,7 +205,7 @@ def describe_cached(method, recognizer, images, paths, dataset_name, split, cach
     safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in dataset_name)   # no ':' in file names
     path = Path(cache_dir) / f"{safe_name}-{split}-{kind}-{digest}.npz" if cache_dir else None
     if path is not None and path.exists():
-        loaded = _load_descriptors(path)
+        loaded = _load_descriptors(path, len(images))
         if loaded is not None:
             memo[key] = loaded
             from_disk.add(key)
@@ -242,6 +253,9 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
     skipped: list[str] = []
     db = load_images(dataset.database, skipped)
     qs = load_images(dataset.queries, skipped)
+    for what, loaded, paths in (("database", db, dataset.database), ("query", qs, dataset.queries)):
+        if not loaded.images:
+            raise ValueError(f"none of the {len(paths)} {what} images of {dataset.name} could be read")
     gt = dataset.ground_truth[np.ix_(qs.keep, db.keep)]
     memo: dict = {}
     results: list[MethodResult] = []
@@ -382,7 +396,11 @@ def run_eval_command(args) -> int:
     cache_dir = None if args.no_cache else (args.cache_dir or str(_default_cache_dir(args)))
     results = []
     for dataset in datasets:
-        run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities)
+        try:
+            run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
         res = results_json(dataset, recognizer, run)
         results.append(res)
         print(format_table(res))

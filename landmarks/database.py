@@ -205,6 +205,48 @@ def check_description(desc: ImageDescription, key: str, storage: str) -> None:
         raise bad(f"image_size must be two positive integers, got {desc.image_size!r}")
 
 
+MAX_PAD = 10_000                  # the most landmarks per image a config allows (proposals.n_landmarks)
+MEMBERS = ("header", "keys", "landmarks", "sizes", "boxes", "scales", "holistic", "counts", "image_size")
+
+
+def _read_members(path: Path) -> dict[str, np.ndarray]:
+    """The known arrays of a database file, each checked before it is read: a regular file; a
+    plain .npy member of no object dtype; no more bytes declared than the member stores; no
+    member that inflates far beyond its compressed size. Unknown members are never read, so a
+    small file cannot make ``load`` allocate much more than its own size."""
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError("not a regular file (a FIFO or device?)")
+    out = {}
+    with zipfile.ZipFile(path) as zf:
+        names = set(zf.namelist())
+        for name in MEMBERS:
+            member = f"{name}.npy"
+            if member not in names:
+                continue
+            info = zf.getinfo(member)
+            if info.file_size > max(100 * info.compress_size, 2**20):
+                raise ValueError(f"member {member} inflates {info.compress_size:,} to {info.file_size:,} bytes")
+            with zf.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                               (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                if read_header is None:
+                    raise ValueError(f"member {member}: .npy format version {version}")
+                shape, fortran, dtype = read_header(f)
+                if dtype.hasobject:
+                    raise ValueError(f"member {member} holds Python objects")
+                declared = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                if declared > info.file_size:
+                    raise ValueError(f"member {member} declares {declared:,} bytes but stores {info.file_size:,}")
+                data = f.read(declared)
+                if len(data) != declared:
+                    raise ValueError(f"member {member} is truncated")
+            array = np.frombuffer(data, dtype=dtype)
+            out[name] = (array.reshape(shape[::-1]).T if fortran else array.reshape(shape)).copy()
+    return out
+
+
 def _layout(storage: str, pad: int) -> dict[str, tuple[tuple[int, ...], type]]:
     """Every stored array: its shape after the image axis, and its dtype. The per-landmark arrays
     (second axis = ``pad``) come first; 8-bit storage adds a scale and a code sum per landmark
@@ -374,6 +416,8 @@ class PlaceDatabase:
         method = method or cfg.method
         if method not in ("landmarks", "holistic", "fusion"):
             raise ValueError(f"unknown method {method!r}; accepted: 'landmarks', 'holistic', 'fusion'")
+        if not np.isfinite(np.asarray(query.holistic, np.float64)).all():
+            raise ValueError("the query's holistic descriptor contains NaN or infinity")
         snap = self._snapshot()
         hol = holistic_scores(query.holistic, snap.holistic)
         used = np.full(snap.n, "holistic", dtype=object)
@@ -509,12 +553,14 @@ class PlaceDatabase:
         path = Path(path)
         signature = _file_signature(path)
         try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
+            data = _read_members(path)
         except FileNotFoundError:
             raise DatabaseError(f"{path}: no such database file") from None
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-            raise DatabaseError(f"{path}: not a readable database file (truncated or corrupt: {exc})") from None
+        except MemoryError:
+            raise DatabaseError(f"{path}: its arrays do not fit in memory (corrupt or hostile file)") from None
+        except Exception as exc:   # zipfile and numpy's header parser raise many types on damage
+            raise DatabaseError(f"{path}: not a readable database file (truncated or corrupt: "
+                                f"{type(exc).__name__}: {exc})") from None
         if "header" not in data:
             raise DatabaseError(f"{path}: not a landmarks database (missing header)")
         try:
@@ -534,6 +580,9 @@ class PlaceDatabase:
             raise DatabaseError(f"{path}: corrupt header (storage {storage!r} in a version {version} file)")
         lm = data.get("landmarks")
         pad = lm.shape[1] if lm is not None and lm.ndim == 3 else 0     # a wrong ndim fails the shape check
+        if pad > MAX_PAD:
+            raise DatabaseError(f"{path}: {pad} landmarks per image declared, more than the {MAX_PAD} a "
+                                f"recogniser can make (corrupt file)")
         layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
         if missing := ({"keys"} | set(layout)) - set(data):
             raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")

@@ -35,7 +35,7 @@ def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tm
     res = json.loads((out / "results.json").read_text())
     assert res["dataset"] == "gardens_point_mini" and res["n_queries"] == 10 and res["n_database"] == 10
     assert res["tolerance"] == 0 and res["skipped_files"] == [] and isinstance(res["config"], dict)
-    assert set(res["methods"]) == {"landmarks", "holistic", "hog", "pixels", "bow"}
+    assert set(res["methods"]) == {"fusion", "landmarks", "holistic", "hog", "pixels", "bow"}
     for m in res["methods"].values():
         assert METRIC_KEYS <= set(m)
         assert 0 <= m["auc"] <= 1 and 0 <= m["recall_at_1"] <= m["recall_at_5"] <= m["recall_at_10"] <= 1
@@ -174,3 +174,31 @@ def test_eval_gardens_point_runs_the_three_pairs_in_one_table(tmp_path, capsys):
     assert main(args + ["--pair", "day_right:night_right"]) == 0
     printed = capsys.readouterr().out
     assert "pair day_right:night_right" in printed and "summary" not in printed
+
+
+def test_eval_with_no_readable_database_image_is_an_error(tmp_path, capsys):
+    db, q = tmp_path / "db", tmp_path / "q"
+    db.mkdir(), q.mkdir()
+    for i in range(2):
+        (db / f"{i}.jpg").write_bytes(b"not a jpeg")
+        cv2.imwrite(str(q / f"{i}.jpg"), np.full((32, 32, 3), 40 * i, np.uint8))
+    rc = main(["eval", "folders", "--database", str(db), "--queries", str(q), "--tolerance", "0",
+               "--methods", "pixels", "--no-cache"])
+    assert rc == 2 and "none of the 2 database images" in capsys.readouterr().err
+
+
+def test_a_damaged_but_readable_cache_entry_is_recomputed(tmp_path, capsys):
+    from eval.run import describe_cached
+    from eval.baselines import PixelsMethod
+
+    images = [np.full((32, 32), 10 * i, np.uint8) for i in range(3)]
+    paths = []
+    for i, im in enumerate(images):
+        paths.append(tmp_path / f"{i}.png")
+        cv2.imwrite(str(paths[-1]), im)
+    method = PixelsMethod()
+    first, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
+    entry = next((tmp_path / "cache").glob("*.npz"))
+    np.savez(entry, kind=np.array("array"), desc=np.zeros((1, 5)), extract_ms=np.array(1.0))   # wrong shape
+    again, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
+    np.testing.assert_array_equal(again, first)

@@ -970,3 +970,61 @@ def test_weights_with_nan_or_non_tensors_are_refused(tmp_path: Path):
         torch.save(b, tmp_path / "w.pt")
         with pytest.raises(WeightsError, match=message):
             CalcEncoder.from_file(tmp_path / "w.pt")
+
+
+def test_map_format_fuzz_raises_only_database_error_and_allocates_little(tmp_path: Path, grid_rec):
+    """Random truncations, byte flips and oversized declared shapes (a padding width of 1e8 with
+    0 images once asked for 3 TiB): load raises DatabaseError or succeeds, and peak memory stays
+    near the file's size."""
+    import resource
+
+    path = tmp_path / "m.npz"
+    _filled_db(grid_rec, n=4).save(path)
+    good = path.read_bytes()
+    rng = np.random.default_rng(0)
+    header = re.compile(rb"'shape': \(([0-9, ]*)\)")
+    cases = []
+    for _ in range(40):
+        cut = good[: int(rng.integers(0, len(good)))]
+        flipped = bytearray(good)
+        for i in rng.integers(0, len(good), 4):
+            flipped[i] ^= 1 << int(rng.integers(0, 8))
+        cases += [cut, bytes(flipped)]
+    for match in header.finditer(good):          # every array claims a huge shape, same header length
+        dims = match.group(1)
+        huge = b", ".join(b"99999999" for _ in dims.split(b",") if _.strip()) or b"99999999,"
+        patched = good[:match.start(1)] + huge.ljust(len(dims))[:max(len(dims), len(huge))] + good[match.end(1):]
+        cases.append(patched)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    outcomes = set()
+    for k, data in enumerate(cases):
+        bad = tmp_path / f"bad{k}.npz"
+        bad.write_bytes(data)
+        try:
+            PlaceDatabase.load(bad, grid_rec)
+            outcomes.add("loaded")
+        except DatabaseError:
+            outcomes.add("refused")
+    assert "refused" in outcomes
+    grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - before
+    assert grown < 200, f"peak memory grew by {grown:.0f} MB on files of {len(good) / 2**20:.1f} MB"
+
+
+def test_zero_images_with_a_huge_padding_width_is_refused_without_allocating(tmp_path: Path, grid_rec):
+    """0 images, 1e8 landmarks per image declared: it once asked for 3 TiB."""
+    import zipfile
+
+    path = tmp_path / "empty.npz"
+    PlaceDatabase(grid_rec).save(path)
+    bad = tmp_path / "wide.npz"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(bad, "w") as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename == "landmarks.npy":
+                old = re.search(rb"'shape': \(0, (\d+), 1064\), \}( *)\n", data)
+                grow = len(b"100000000") - len(old.group(1))
+                data = (data[:old.start(1)] + b"100000000, 1064), }" + old.group(2)[grow:] + b"\n"
+                        + data[old.end():])
+            dst.writestr(info.filename, data)
+    with pytest.raises(DatabaseError, match="100000000 landmarks per image"):
+        PlaceDatabase.load(bad, grid_rec)
