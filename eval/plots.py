@@ -62,7 +62,8 @@ def plot_matches(run: dict, recognizer, path: Path, n_queries: int = 4) -> None:
             q_d = db_d = ImageDescription(np.zeros((0, 4), np.float32), np.zeros((0, 1064), np.float32),
                                           np.zeros(1064, np.float32), (0, 0))
         pic = draw_matches(qs.images[qi], db.images[di], q_d, db_d, recognizer.config.matching, height=240,
-                           title=label)
+                           title=label, verify=recognizer.config.verification,
+                           names=(f"query {qs.names[qi]}", f"database {db.names[di]}"))
         rows.append(pic)
     if not rows:
         canvas = np.zeros((60, 400, 3), np.uint8)

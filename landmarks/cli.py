@@ -86,7 +86,11 @@ def cmd_match(args) -> int:
           f"verified {float(terms[keep].sum()) * norm:.4f} ({int(keep.sum())} spatially consistent); "
           f"holistic cosine {holistic:.4f}")
     if args.out:
-        pic = draw_matches(a, b, da, db, cfg, title=f"score {score:.3f}, {n} pairs, holistic {holistic:.3f}")
+        pic = draw_matches(a, b, da, db, cfg, verify=rec.config.verification,
+                           names=tuple(f"{Path(p).parent.name}/{Path(p).name}" for p in (args.image_a, args.image_b)),
+                           title=f"landmark score {score:.3f} ({n} mutual matches), verified "
+                                 f"{float(terms[keep].sum()) * norm:.3f} ({int(keep.sum())} consistent), "
+                                 f"holistic {holistic:.3f}")
         try:
             written = cv2.imwrite(args.out, pic)
         except cv2.error:  # OpenCV raises for an extension it has no writer for

@@ -6,10 +6,11 @@ import numpy as np
 
 from calc_core.preprocess import to_uint8
 
-from .config import MatchConfig
+from .config import MatchConfig, VerifyConfig
 from .match import cosine_similarity
 from .recognizer import ImageDescription
 from .score import match_terms
+from .verify import consistent_matches
 
 
 def _as_bgr(image: np.ndarray) -> np.ndarray:
@@ -28,9 +29,14 @@ def _colour(k: int) -> tuple[int, int, int]:
 
 def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription, desc_b: ImageDescription,
                  config: MatchConfig | None = None, height: int = 360, title: str | None = None,
-                 show_unmatched: bool = True) -> np.ndarray:
-    """Side-by-side BGR picture: both images at the same height, every proposal box in grey,
-    the matched (mutual) landmark pairs in colour joined by lines, each labelled with its term."""
+                 verify: VerifyConfig | None = None, names: tuple[str, str] | None = None,
+                 n_labels: int = 5) -> np.ndarray:
+    """Side-by-side BGR picture of two images' mutual landmark matches.
+
+    Only matched boxes are drawn: the spatially consistent pairs (``verify``, default the
+    recogniser's defaults) in colour joined by lines, the others as thin grey boxes; the
+    ``n_labels`` best consistent pairs carry their score term (1 = identical descriptors and box
+    shapes). ``names`` label the two images; ``title`` replaces the summary line at the top."""
     cfg = config or MatchConfig()
     a, b = _as_bgr(img_a), _as_bgr(img_b)
     sa, sb = height / a.shape[0], height / b.shape[0]
@@ -44,25 +50,35 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
         cv2.rectangle(canvas, (x0 + dx, y0), (x1 + dx - 1, y1 - 1), colour, thick)
         return (x0 + x1) // 2 + dx, (y0 + y1) // 2
 
-    if show_unmatched:
-        for box in desc_a.boxes:
-            rect(box, sa, 0, (128, 128, 128), 1)
-        for box in desc_b.boxes:
-            rect(box, sb, off, (128, 128, 128), 1)
-    n_pairs = 0
+    def text(at, label, colour=(255, 255, 255)):
+        (w, h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        x, y = at
+        cv2.rectangle(canvas, (x, y - h - 4), (x + w + 4, y + 3), (0, 0, 0), -1)
+        cv2.putText(canvas, label, (x + 2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+
+    n_pairs = n_kept = 0
     if desc_a.n_landmarks and desc_b.n_landmarks:
         sim = cosine_similarity(desc_a.landmarks, desc_b.landmarks)
         ii, jj, terms = match_terms(sim, desc_a.box_sizes, desc_b.box_sizes, cfg)
-        n_pairs = len(ii)
-        for k, (i, j, t) in enumerate(zip(ii, jj, terms)):
-            colour = _colour(k)
-            ca = rect(desc_a.boxes[i], sa, 0, colour, 2)
-            cb = rect(desc_b.boxes[j], sb, off, colour, 2)
+        kept = consistent_matches(desc_a.boxes[ii], desc_a.image_size, desc_b.boxes[jj], desc_b.image_size,
+                                  terms, verify or VerifyConfig())
+        n_pairs, n_kept = len(ii), int(kept.sum())
+        for i, j in zip(ii[~kept], jj[~kept]):
+            rect(desc_a.boxes[i], sa, 0, (150, 150, 150), 1)
+            rect(desc_b.boxes[j], sb, off, (150, 150, 150), 1)
+        order = np.argsort(-terms[kept], kind="stable")
+        for rank, k in enumerate(np.flatnonzero(kept)[order]):
+            colour = _colour(rank)
+            ca = rect(desc_a.boxes[ii[k]], sa, 0, colour, 2)
+            cb = rect(desc_b.boxes[jj[k]], sb, off, colour, 2)
             cv2.line(canvas, ca, cb, colour, 1, cv2.LINE_AA)
-            cv2.putText(canvas, f"{t:.2f}", (ca[0] + 3, ca[1] - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
-    label = title if title is not None else f"{n_pairs} matched landmark pairs"
-    cv2.rectangle(canvas, (0, 0), (min(canvas.shape[1], 9 * len(label) + 10), 22), (0, 0, 0), -1)
-    cv2.putText(canvas, label, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            if rank < n_labels:
+                text((ca[0] + 3, ca[1] - 3), f"{terms[k]:.2f}", colour)
+    if names:
+        text((4, height - 6), names[0])
+        text((off + 4, height - 6), names[1])
+    text((4, 18), title if title is not None else
+         f"{n_pairs} mutual landmark matches, {n_kept} spatially consistent (colour; grey: rejected)")
     return canvas
 
 
