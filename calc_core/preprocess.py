@@ -36,6 +36,12 @@ def to_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
     if image.dtype in (np.float32, np.float64):
         if not np.isfinite(image).all():
             raise InvalidImageError(f"{name}: float image contains NaN or infinity")
+        # one rule, no guessing: float images lie in [0, 1] (a 0..255 float image clipped to
+        # white silently; small rounding outside the range is tolerated)
+        lo, hi = float(image.min(initial=0.0)), float(image.max(initial=0.0))
+        if lo < -1e-3 or hi > 1 + 1e-3:
+            raise InvalidImageError(f"{name}: float image values span [{lo:.4g}, {hi:.4g}]; float images must lie "
+                                    f"in [0, 1] (divide 0..255 data by 255, or pass uint8)")
         return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
     raise InvalidImageError(f"{name}: unsupported dtype {image.dtype}; expected uint8, uint16 or float")
 

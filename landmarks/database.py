@@ -617,11 +617,15 @@ class PlaceDatabase:
             raise DatabaseError(f"{path}: duplicate keys (corrupt file)")
         db = cls(recognizer, storage=storage)   # the file's storage, whatever the config says
         db._alloc(capacity=max(n, 16), pad=max(pad, recognizer.config.proposals.n_landmarks))
-        for name in layout:
-            if name in PER_LANDMARK:
-                db._arrays[name][:n, :pad] = data[name]
-            else:
-                db._arrays[name][:n] = data[name]
+        with np.errstate(over="ignore"):   # a too-large value becomes inf here and is refused below
+            for name in layout:
+                if name in PER_LANDMARK:
+                    db._arrays[name][:n, :pad] = data[name]
+                else:
+                    db._arrays[name][:n] = data[name]
+        # float32 values above 65504 are finite in the file but infinite in float16 storage
+        if not all(np.isfinite(db._arrays[name][:n]).all() for name in layout if db._arrays[name].dtype.kind == "f"):
+            raise DatabaseError(f"{path}: values too large for {storage} storage (corrupt file)")
         if storage == "int8":
             db._arrays["code_sums"][:n, :pad] = code_sums(lm)
         db._keys = keys

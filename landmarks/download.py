@@ -25,6 +25,7 @@ import tempfile
 import urllib.error
 import urllib.request
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path, PureWindowsPath
 from typing import BinaryIO
@@ -308,6 +309,10 @@ def _check_and_write(archive: Path, dest_dir: Path, staging: Path) -> None:
     elif tarfile.is_tarfile(archive):
         with tarfile.open(archive, "r:*") as tf:
             reasons = [_tar_member_reason(member) for member in tf.getmembers()]
+            # tarfile stops reading at the tar end marker, before the gzip/bz2/xz trailer, so
+            # the stream's checksum was never checked: read it to its end first
+            while tf.fileobj.read(1 << 20):
+                pass
             _raise_first(archive, dest_dir, reasons)
             _write_entries(_tar_entries(tf), staging)
     else:
@@ -357,7 +362,10 @@ def safe_extract(archive: str | os.PathLike, dest_dir: str | os.PathLike) -> lis
     try:
         _check_and_write(archive, dest_dir, staging)
         return _move_into_place(staging, dest_dir, archive)
-    except (zipfile.BadZipFile, tarfile.TarError, EOFError) as err:
+    except DownloadError:
+        raise
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, RuntimeError, NotImplementedError,
+            zlib.error) as err:   # CRC errors, encrypted or unsupported members, file/folder clashes
         raise DownloadError(what=f"the contents of {archive.name}", source=str(archive),
                             manual_path=dest_dir, reason=f"corrupt archive ({err})") from err
     finally:

@@ -323,3 +323,38 @@ def test_not_an_archive_is_a_download_error(tmp_path: Path):
     with pytest.raises(DownloadError, match="not a zip or tar"):
         safe_extract(junk, tmp_path / "out")
     assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_tar_gz_with_a_damaged_byte_is_refused_by_its_crc(tmp_path: Path):
+    """tarfile stops at the tar end marker, before gzip's CRC: a flipped data byte used to
+    extract 'successfully' with the wrong content."""
+    import gzip
+
+    payload = bytes(range(256)) * 64
+    archive = tmp_path / "data.tar.gz"
+    with tarfile.open(archive, "w:gz") as tf:
+        add_tar_file(tf, "data/x.bin", payload)
+    raw = bytearray(gzip.decompress(archive.read_bytes()))
+    raw[512 + 100] ^= 0xFF                               # a byte of x.bin's content
+    good_crc_trailer = archive.read_bytes()[-8:]         # keep the original CRC and size
+    damaged = bytearray(gzip.compress(bytes(raw)))
+    damaged[-8:] = good_crc_trailer
+    archive.write_bytes(bytes(damaged))
+    with pytest.raises(DownloadError, match="corrupt archive"):
+        safe_extract(archive, tmp_path / "out")
+    assert not (tmp_path / "out" / "data").exists()
+
+
+def test_zip_with_an_encrypted_or_unknown_method_member_is_one_clear_error(tmp_path: Path):
+    archive = tmp_path / "odd.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        zf.writestr("a.txt", b"hello")
+    data = bytearray(archive.read_bytes())
+    # compression method 99 (AES) in both the local and the central header
+    for sig in (b"PK\x03\x04", b"PK\x01\x02"):
+        at = data.index(sig)
+        offset = 8 if sig == b"PK\x03\x04" else 10
+        data[at + offset:at + offset + 2] = (99).to_bytes(2, "little")
+    archive.write_bytes(bytes(data))
+    with pytest.raises(DownloadError, match="corrupt archive"):
+        safe_extract(archive, tmp_path / "out")

@@ -1028,3 +1028,23 @@ def test_zero_images_with_a_huge_padding_width_is_refused_without_allocating(tmp
             dst.writestr(info.filename, data)
     with pytest.raises(DatabaseError, match="100000000 landmarks per image"):
         PlaceDatabase.load(bad, grid_rec)
+
+
+def test_float32_landmarks_too_large_for_float16_are_refused_on_load(tmp_path: Path, grid_rec):
+    path = tmp_path / "m.npz"
+    _filled_db(grid_rec, n=3).save(path)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["landmarks"] = arrays["landmarks"].astype(np.float32)
+    arrays["landmarks"][1, 0, 0] = 1e5               # finite in float32, inf in float16
+    np.savez(tmp_path / "big.npz", **arrays)
+    with pytest.raises(DatabaseError, match="too large"):
+        PlaceDatabase.load(tmp_path / "big.npz", grid_rec)
+
+
+def test_float_images_outside_0_1_are_refused_not_clipped():
+    from calc_core.preprocess import to_uint8
+
+    with pytest.raises(InvalidImageError, match=r"must lie in \[0, 1\]"):
+        to_uint8(np.full((8, 8), 200.0, np.float32), "frame")
+    assert to_uint8(np.full((8, 8), 0.5, np.float32)).max() == 128
