@@ -1,4 +1,8 @@
-"""python -m calc_core {train,evaluate} ..."""
+"""python -m calc_core {train,evaluate,whiten} ...
+
+The command line is the application on top of the layers: it may use eval (the real-set checks
+of training and ``evaluate``'s report); the calc_core library modules never import eval.
+"""
 from __future__ import annotations
 
 import argparse
@@ -43,7 +47,11 @@ def main(argv: list[str] | None = None) -> int:
                 cfg = replace(cfg, out_dir=args.out_dir)
             if args.max_minutes:
                 cfg = replace(cfg, max_minutes=args.max_minutes)
-            train(cfg, resume=args.resume, progress=sys.stderr.isatty() or True)
+            real_check = None
+            if cfg.real_data_root:
+                from eval.encoder_check import real_set_check
+                real_check = real_set_check(cfg.real_data_root, report=lambda m: print(m, flush=True))
+            train(cfg, resume=args.resume, progress=sys.stderr.isatty() or True, real_check=real_check)
         elif args.command == "whiten":
             from .train import load_config
             from .whitening import whiten_weights
@@ -53,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {args.out}: {args.weights} with a holistic whitening fitted on up to "
                   f"{args.photos} training photos of {cfg.data_dir}")
         else:
-            from .evaluate import run_evaluate
+            from eval.encoder_report import run_evaluate
             run_evaluate(args)
     except (ConfigError, FileNotFoundError, WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

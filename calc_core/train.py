@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -60,7 +61,8 @@ class TrainConfig:
     threads: int = 0                  # torch CPU threads; 0 = torch's default (all cores)
     data_init: bool = False           # centre each conv's pre-activations on real inputs before training
     # real development sets (eval.encoder_check) scored at every evaluation for the log; never
-    # trained on. "" = synthetic check only
+    # trained on. "" = synthetic check only. Read by `python -m calc_core train`, which hands
+    # train() the check (calc_core itself never imports eval)
     real_data_root: str = "../shared/data"
     log_every: int = 20
     eval_every: int = 250
@@ -127,30 +129,34 @@ def _training_encoder(net, equalize: bool) -> CalcEncoder:
 
 
 def synthetic_check(net, equalize: bool, check) -> dict:
-    from eval.metrics import evaluate_scores  # the project's one implementation of the metrics
+    from .metrics import evaluate_scores  # the project's one implementation of the metrics
 
     m = evaluate_scores(score_matrix(_training_encoder(net, equalize).encode, check), check.ground_truth)
     net.train()
     return {"recall_at_1": m.recall_at_1, "auc": m.auc}
 
 
-def real_check(net, equalize: bool, sets) -> dict:
-    """{set: {recall_at_1, auc, recall_at_100p}} on the real development sets (logged only)."""
-    from eval.encoder_check import check_encoder
+RealCheck = Callable[[CalcEncoder], dict]   # encoder -> {set: {metric: value}} on real data
 
-    out = check_encoder(_training_encoder(net, equalize), sets)
+
+def real_check_record(net, equalize: bool, real_check: RealCheck) -> dict:
+    """The real development sets' metrics of the net being trained (logged only, rounded)."""
+    out = real_check(_training_encoder(net, equalize))
     net.train()
     return {k: {m: round(v, 4) for m, v in r.items()} for k, r in out.items()}
 
 
-def evaluation_record(step: int, net, cfg: "TrainConfig", check, real_sets) -> dict:
+def evaluation_record(step: int, net, cfg: "TrainConfig", check, real_check: RealCheck | None) -> dict:
     rec = {"step": step, "check": synthetic_check(net, cfg.equalize, check)}
-    if real_sets:
-        rec["real"] = real_check(net, cfg.equalize, real_sets)
+    if real_check is not None:
+        rec["real"] = real_check_record(net, cfg.equalize, real_check)
     return rec
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_check: RealCheck | None = None) -> dict:
+    """Train (or resume) per ``cfg``; ``real_check`` (an encoder's metrics on real data, from
+    eval.encoder_check.real_set_check, which ``python -m calc_core train`` builds from
+    ``cfg.real_data_root``) is logged at every evaluation. Returns the run's metadata."""
     from tqdm import tqdm
 
     out = Path(cfg.out_dir)
@@ -169,10 +175,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     check = make_synthetic_set(load_gray(held_paths[: cfg.check_size], cfg.max_side))
     if not images:
         raise FileNotFoundError(f"no readable training images under {cfg.data_dir}")
-    real_sets = []
-    if cfg.real_data_root:
-        from eval.encoder_check import load_real_sets
-        real_sets = load_real_sets(cfg.real_data_root, report=lambda m: print(m, flush=True))
 
     model = CalcAutoencoder()
     init_weights(model, cfg.seed)
@@ -221,7 +223,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     last: dict = {}
     model.train()
     if step == 0:  # where training starts from, for the log and the model card
-        log.write(json.dumps(evaluation_record(0, model.encoder, cfg, check, real_sets)) + "\n")
+        log.write(json.dumps(evaluation_record(0, model.encoder, cfg, check, real_check)) + "\n")
     while step < cfg.max_steps:
         elapsed = elapsed_before + time.time() - t0
         frac = max(step / cfg.max_steps, elapsed / budget_s)
@@ -255,7 +257,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
             log.write(json.dumps(last) + "\n")
             log.flush()
         if step % cfg.eval_every == 0:
-            rec = evaluation_record(step, model.encoder, cfg, check, real_sets)
+            rec = evaluation_record(step, model.encoder, cfg, check, real_check)
             log.write(json.dumps(rec) + "\n")
             log.flush()
             ev = rec["check"]
@@ -270,7 +272,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     meta = {"steps": step, "wall_minutes": round(total_s / 60, 1), "batch_size": cfg.batch_size,
             "final_loss": last.get("loss"), "final_reconstruction": last.get("reconstruction"),
             "synthetic_check": final,
-            "real_check": real_check(model.encoder, cfg.equalize, real_sets) if real_sets else None, "device": str(device), "bf16": use_bf16,
+            "real_check": real_check_record(model.encoder, cfg.equalize, real_check) if real_check else None, "device": str(device), "bf16": use_bf16,
             "n_train_images": len(images), "n_check": len(check.queries), "config": to_dict(cfg)}
     torch.save(pack_weights(model.encoder, cfg.equalize, meta), out / "calc_encoder.pt")
     (out / "summary.json").write_text(json.dumps(meta, indent=2))

@@ -173,3 +173,10 @@ def check_encoder(encoder, sets: list[HolisticSet]) -> dict[str, dict]:
     """{set key: metrics} of one encoder: what training logs at every evaluation."""
     d = calc_descriptor("encoder", encoder)
     return {s.key: evaluate_descriptor(d, s) for s in sets}
+
+
+def real_set_check(root: str | os.PathLike | None = None, report: Callable[[str], None] = print):
+    """What training logs on real data: a function encoder -> {set: metrics} over the real sets
+    under ``root``, or None when none is found (training then logs the synthetic check only)."""
+    sets = load_real_sets(root, report=report)
+    return (lambda encoder: check_encoder(encoder, sets)) if sets else None

@@ -28,7 +28,9 @@ class LandmarkMethod:
         self.method = method
 
     def describe(self, images) -> list[ImageDescription]:
-        return [self.recognizer.describe(im) for im in images]
+        from calc_core.progress import progress
+
+        return [self.recognizer.describe(im) for im in progress(images, f"describing ({self.name})")]
 
     def database(self, descriptions: list[ImageDescription]) -> PlaceDatabase:
         db = PlaceDatabase(self.recognizer)

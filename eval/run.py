@@ -1,7 +1,7 @@
 """``python -m landmarks eval DATASET``: every method on one dataset, PR metrics, plots, score dumps.
 
 Per method: describe every database and query image (timed, cached on disk), score each query
-against the whole database (timed), then the CALC paper's protocol (see eval/metrics.py).
+against the whole database (timed), then the CALC paper's protocol (see calc_core/metrics.py).
 """
 from __future__ import annotations
 
@@ -85,8 +85,10 @@ def load_images(paths, skipped: list[str]) -> LoadedSet:
     from landmarks.images import load_image
     from calc_core import InvalidImageError
 
+    from calc_core.progress import progress
+
     names, images, keep = [], [], []
-    for k, p in enumerate(paths):
+    for k, p in enumerate(progress(paths, "reading images")):
         try:
             images.append(load_image(p))
         except InvalidImageError as exc:

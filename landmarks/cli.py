@@ -127,7 +127,9 @@ def _db_add(args, rec, path: Path) -> int:
     added = 0
     interrupted = False
     try:
-        for f, key in zip(files, keys):
+        from calc_core.progress import progress
+
+        for f, key in progress(list(zip(files, keys)), f"adding to {path.name}"):
             if key in db:
                 print(f"warning: skipped {f}: key {key!r} already in the database", file=sys.stderr)
                 skipped.append(str(f))
@@ -237,7 +239,9 @@ def cmd_loops(args) -> int:
     detector = LoopDetector(rec, cfg, record_scores=args.out is not None)
     start = time.perf_counter()
     n = 0
-    for key, image in _frames(args.source):
+    from calc_core.progress import progress
+
+    for key, image in progress(_frames(args.source), "frames", unit="frame"):
         closure = detector.process(image, key)
         n += 1
         if closure is not None:

@@ -12,3 +12,10 @@ def test_retain_freed_memory_applies_on_glibc_and_refuses_bad_values():
     assert retain_freed_memory(mmap_mb=MMAP_THRESHOLD_MAX_MB + 1) is False   # glibc's 64-bit limit
     assert retain_freed_memory(trim_mb=1, mmap_mb=16) is False               # trim below mmap: pointless
     assert retain_freed_memory(mmap_mb=0) is False
+
+
+def test_progress_is_silent_off_a_terminal(capsys):
+    from calc_core.progress import progress
+
+    assert list(progress([1, 2, 3], "counting")) == [1, 2, 3]   # pytest's stderr is not a terminal
+    assert capsys.readouterr().err == ""

@@ -101,15 +101,17 @@ def test_tiny_training_run_checkpoints_and_resumes(tmp_path, mini_dir):
                       batch_size=4, max_steps=3, eval_every=2, checkpoint_every=2, log_every=1,
                       target_norm="standard", contrastive_weight=0.5, photometric=0.5,
                       appearance=("night", "color_gray"), box_crops=0.5, real_data_root=str(real))
-    meta = train(replace(cfg, max_steps=2), progress=False)
+    from eval.encoder_check import real_set_check    # what `python -m calc_core train` passes
+    check = real_set_check(cfg.real_data_root)
+    meta = train(replace(cfg, max_steps=2), progress=False, real_check=check)
     # a run cut off after its checkpoint still leaves usable weights, marked partial
     from calc_core import CalcEncoder
     assert CalcEncoder.from_file(tmp_path / "run" / "calc_encoder.pt").meta["steps"] == 2
-    meta = train(replace(cfg, max_steps=3), resume=True, progress=False)
+    meta = train(replace(cfg, max_steps=3), resume=True, progress=False, real_check=check)
     assert meta["steps"] == 3
     assert set(meta["real_check"]) == {"gp_mini"}       # the sets found; the others are reported
     assert 0 <= meta["real_check"]["gp_mini"]["recall_at_1"] <= 1
-    meta2 = train(replace(cfg, max_steps=5), resume=True, progress=False)
+    meta2 = train(replace(cfg, max_steps=5), resume=True, progress=False, real_check=check)
     assert meta2["steps"] == 5
     lines = [json.loads(l) for l in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
     assert any("check" in l for l in lines) and lines[-1]["final"]["steps"] == 5

@@ -14,17 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import load_gray, split_images
-from .encoder import BUNDLED_WEIGHTS, CalcEncoder
-from .synthetic import make_synthetic_set
-from .train import load_config
+from calc_core.data import load_gray, split_images
+from calc_core.encoder import BUNDLED_WEIGHTS, CalcEncoder
+from calc_core.synthetic import make_synthetic_set
+from calc_core.train import load_config
 
 SYNTHETIC_KEY = "synthetic"
 
 
 def _synthetic_set(args):
     """The held-back synthetic check as a HolisticSet, or None when the training photos are absent."""
-    from eval.encoder_check import HolisticSet
+    from .encoder_check import HolisticSet
 
     cfg = load_config(args.config) if Path(args.config).exists() else None
     data_dir = cfg.data_dir if cfg else "../shared/data/train_images"
@@ -40,7 +40,7 @@ def _synthetic_set(args):
 
 def descriptors(weights: list[Path]):
     """The table's rows: the given encoders, then the baselines with the same preprocessings."""
-    from eval.encoder_check import calc_descriptor, hog_descriptor_rows, pixels_descriptor
+    from .encoder_check import calc_descriptor, hog_descriptor_rows, pixels_descriptor
 
     encoders = [(str(w), CalcEncoder.from_file(w, precision="fp32")) for w in weights]
     rows = [calc_descriptor(name, enc) for name, enc in encoders]
@@ -62,7 +62,7 @@ def markdown_table(results: dict, sets) -> str:
 
 
 def run_evaluate(args) -> dict:
-    from eval.encoder_check import evaluate_descriptor, load_real_sets
+    from .encoder_check import evaluate_descriptor, load_real_sets
 
     weights = [Path(w) for w in args.weights] or [BUNDLED_WEIGHTS]
     rows = descriptors(weights)          # a bad weights file fails before any image is read

@@ -1,0 +1,164 @@
+"""Precision-recall metrics for place recognition, as in the CALC paper.
+
+Protocol: each query keeps its single best database match and that match's score. A query is
+*correct* when the best match is a true match. Sweeping a threshold tau over the best-match scores,
+a query is *accepted* when its score >= tau;
+
+    precision = correct accepted / accepted
+    recall    = correct accepted / queries that have at least one true match in the database
+
+so the curve ends at recall@1 (the convention of Schubert et al.'s VPR tutorial). VPR-Bench divides
+by the number of correct best matches instead, which inflates the AUC; we report ours.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PRCurve:
+    precision: np.ndarray  # one point per distinct threshold, thresholds descending
+    recall: np.ndarray
+    thresholds: np.ndarray
+
+
+def best_matches(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index and score of each query's best database match; (Q, D) -> (Q,), (Q,).
+
+    A query with no database entries (D == 0) gets index -1 and score -inf.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.ndim != 2:
+        raise ValueError(f"scores must be a (queries, database) matrix, got shape {scores.shape}")
+    if scores.shape[1] == 0:
+        return np.full(scores.shape[0], -1), np.full(scores.shape[0], -np.inf)
+    idx = np.argmax(scores, axis=1)
+    return idx, scores[np.arange(scores.shape[0]), idx]
+
+
+def pr_curve(best_scores: np.ndarray, correct: np.ndarray, n_positive_queries: int) -> PRCurve:
+    """Trace precision and recall over every distinct best-match score used as threshold.
+
+    Ties are handled as the protocol says: all queries with score >= tau are accepted together.
+    """
+    s = np.asarray(best_scores, dtype=np.float64)
+    c = np.asarray(correct, dtype=bool)
+    if s.shape != c.shape or s.ndim != 1:
+        raise ValueError("best_scores and correct must be 1-D arrays of the same length")
+    if s.size == 0 or n_positive_queries <= 0:
+        return PRCurve(np.zeros(0), np.zeros(0), np.zeros(0))
+    order = np.argsort(-s, kind="stable")
+    s, c = s[order], c[order]
+    tp = np.cumsum(c)
+    accepted = np.arange(1, s.size + 1)
+    # the last index of each run of equal scores: the point where that threshold's queries all count
+    last_of_run = np.r_[np.nonzero(np.diff(s))[0], s.size - 1]
+    return PRCurve(precision=tp[last_of_run] / accepted[last_of_run],
+                   recall=tp[last_of_run] / n_positive_queries,
+                   thresholds=s[last_of_run])
+
+
+def pr_auc(curve: PRCurve) -> float:
+    """Area under the PR curve: trapezoids from recall 0 (at the first point's precision)."""
+    if curve.recall.size == 0:
+        return 0.0
+    r = np.r_[0.0, curve.recall]
+    p = np.r_[curve.precision[0], curve.precision]
+    return float(np.sum(np.diff(r) * (p[1:] + p[:-1]) / 2.0))
+
+
+def recall_at_full_precision(curve: PRCurve) -> tuple[float, float | None]:
+    """(highest recall with precision exactly 1, the lowest threshold that achieves it) or (0, None)."""
+    ok = curve.precision >= 1.0
+    if not ok.any():
+        return 0.0, None
+    i = int(np.nonzero(ok)[0][np.argmax(curve.recall[ok])])
+    if curve.recall[i] == 0:
+        return 0.0, None
+    return float(curve.recall[i]), float(curve.thresholds[i])
+
+
+def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int) -> float:
+    """Fraction of queries with a true match whose top-k database entries contain one."""
+    scores = np.asarray(scores, dtype=np.float64)
+    gt = np.asarray(ground_truth, dtype=bool)
+    if scores.shape != gt.shape:
+        raise ValueError(f"scores {scores.shape} and ground truth {gt.shape} differ in shape")
+    has_match = gt.any(axis=1)
+    if not has_match.any():
+        return 0.0
+    k = min(k, scores.shape[1])
+    top = np.argpartition(-scores, k - 1, axis=1)[:, :k] if k < scores.shape[1] else \
+        np.broadcast_to(np.arange(scores.shape[1]), scores.shape)
+    hit = np.take_along_axis(gt, top, axis=1).any(axis=1)
+    return float(hit[has_match].mean())
+
+
+@dataclass(frozen=True)
+class RetrievalMetrics:
+    auc: float
+    recall_at_100p: float
+    threshold_at_100p: float | None
+    recall_at_1: float
+    recall_at_5: float
+    recall_at_10: float
+    curve: PRCurve
+    open_set: OpenSetMetrics | None = None   # only when some queries have no true match
+
+
+@dataclass(frozen=True)
+class OpenSetMetrics:
+    """A relocaliser over queries with and without a true match, its threshold calibrated on the
+    queries with one (the lowest with 100 % precision there, as ``calibrate_threshold`` does)."""
+
+    n_unmatched: int               # queries whose place is not in the database
+    threshold: float | None        # None: even the best-scoring matched query is wrong
+    unmatched_accepted: int        # unmatched queries at or above the threshold: false relocalisations
+    precision: float               # correct accepted / accepted, over all queries
+    recall: float                  # correct accepted / queries with a true match
+
+
+def open_set_metrics(scores: np.ndarray, ground_truth: np.ndarray) -> OpenSetMetrics | None:
+    """How a calibrated relocaliser treats queries without a true match; None when every query has one."""
+    scores = np.asarray(scores, dtype=np.float64)
+    gt = np.asarray(ground_truth, dtype=bool)
+    has_match = gt.any(axis=1)
+    n_unmatched = int((~has_match).sum())
+    if n_unmatched == 0 or scores.shape[1] == 0:
+        return None
+    idx, best = best_matches(scores)
+    correct = gt[np.arange(len(idx)), idx]
+    _, threshold = recall_at_full_precision(pr_curve(best[has_match], correct[has_match], int(has_match.sum())))
+    if threshold is None:
+        return OpenSetMetrics(n_unmatched, None, 0, 0.0, 0.0)
+    accepted = best >= threshold
+    n_correct = int((accepted & correct).sum())
+    return OpenSetMetrics(n_unmatched, threshold, int((accepted & ~has_match).sum()),
+                          precision=n_correct / max(int(accepted.sum()), 1),
+                          recall=n_correct / max(int(has_match.sum()), 1))
+
+
+def evaluate_scores(scores: np.ndarray, ground_truth: np.ndarray) -> RetrievalMetrics:
+    """All metrics from a (Q, D) score matrix (higher = more similar) and a boolean GT matrix."""
+    scores = np.asarray(scores, dtype=np.float64)
+    gt = np.asarray(ground_truth, dtype=bool)
+    if scores.shape != gt.shape:
+        raise ValueError(f"scores {scores.shape} and ground truth {gt.shape} differ in shape")
+    if not np.isfinite(scores).all():
+        raise ValueError("scores contain NaN or infinity")
+    n_pos = int(gt.any(axis=1).sum())
+    if scores.shape[1] == 0:
+        curve = PRCurve(np.zeros(0), np.zeros(0), np.zeros(0))
+        return RetrievalMetrics(0.0, 0.0, None, 0.0, 0.0, 0.0, curve)
+    idx, best = best_matches(scores)
+    correct = gt[np.arange(len(idx)), idx]
+    curve = pr_curve(best, correct, n_pos)
+    r100, t100 = recall_at_full_precision(curve)
+    return RetrievalMetrics(auc=pr_auc(curve), recall_at_100p=r100, threshold_at_100p=t100,
+                            recall_at_1=recall_at_k(scores, gt, 1), recall_at_5=recall_at_k(scores, gt, 5),
+                            recall_at_10=recall_at_k(scores, gt, 10), curve=curve,
+                            open_set=open_set_metrics(scores, gt))
+
+
