@@ -18,6 +18,12 @@ def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bing-dir", help="folder holding the BING model files")
 
 
+def _add_config_change_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-config-change", action="store_true",
+                   help="use a map built with other proposal/crop options (its descriptors and the new "
+                        "ones are then not comparable; off by default)")
+
+
 def _recognizer(args):
     from .config import RecognizerConfig
     from .recognizer import PlaceRecognizer
@@ -104,7 +110,7 @@ def cmd_match(args) -> int:
 def _db_add(args, rec, path: Path) -> int:
     from .database import PlaceDatabase
 
-    db = PlaceDatabase.load(path, rec) if path.exists() else PlaceDatabase(rec)
+    db = PlaceDatabase.load(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
     files = _image_files(args.images)
     n_folders = len({f.parent.resolve() for f in files})
     keys = [_image_key(f, args.key, n_folders) for f in files]
@@ -159,10 +165,11 @@ def cmd_db(args) -> int:
     if args.db_command == "add":
         with map_lock(path):   # from load to save: another db add on this map waits its turn
             return _db_add(args, rec, path)
-    db = PlaceDatabase.load(path, rec)
+    db = PlaceDatabase.load(path, rec, args.db_command == "info" or args.allow_config_change)
     if args.db_command == "info":
         print(json.dumps({"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
-                          "storage": db.storage, "keys_head": db.keys[:10]}, indent=2))
+                          "storage": db.storage, "describing_config": db.stored_config,
+                          "keys_head": db.keys[:10]}, indent=2))
         return 0
     matches = db.query(args.image, k=args.k, method=args.method)
     for m in matches:
@@ -176,7 +183,7 @@ def cmd_relocalise(args) -> int:
     from .database import PlaceDatabase
 
     rec = _recognizer(args)
-    db = PlaceDatabase.load(args.database, rec)
+    db = PlaceDatabase.load(args.database, rec, args.allow_config_change)
     m = db.relocalise(args.image, args.threshold, method=args.method)
     if m is None:
         print(f"no match at threshold {args.threshold}")
@@ -316,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("database", help="database file (.npz)")
     for s in (a, q, i):
         _add_recognizer_options(s)
+    for s in (a, q):
+        _add_config_change_option(s)
 
     p = sub.add_parser("relocalise", help="high-precision mode: a match only above a threshold")
     p.add_argument("database", help="database file (.npz)")
@@ -325,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "queries (calibrate_threshold, or threshold_at_100p in eval's results.json)")
     p.add_argument("--method", choices=["landmarks", "holistic", "fusion"])
     _add_recognizer_options(p)
+    _add_config_change_option(p)
 
     p = sub.add_parser("loops", help="online loop closure over a video or an image folder (frames in order)")
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")

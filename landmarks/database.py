@@ -136,6 +136,21 @@ def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, c
     return holistic * normaliser(max(int(n_query), 1), counts, cfg.normalization)
 
 
+# options that change what a stored description holds (where the BING files lie does not)
+_NOT_DESCRIBING = {"proposals.bing_dir", "proposals.allow_download"}
+
+
+def describing_options(config: dict | None) -> dict:
+    """The flat proposal and crop options of a config dict (as saved in a map's header)."""
+    out = {}
+    if isinstance(config, dict):
+        for section in ("proposals", "crops"):
+            table = config.get(section)
+            if isinstance(table, dict):
+                out.update({f"{section}.{k}": v for k, v in table.items() if f"{section}.{k}" not in _NOT_DESCRIBING})
+    return out
+
+
 _held_locks: dict[tuple, list] = {}     # (map path, thread) -> [open lock file, depth]: reentrant per thread
 _held_guard = threading.Lock()
 
@@ -302,6 +317,7 @@ class PlaceDatabase:
         # (resolved path, file signature) of the file this was loaded from or last saved to:
         # save refuses to replace that file when another writer changed it in between
         self._origin: tuple[Path, tuple | None] | None = None
+        self.stored_config: dict = {}   # describing options recorded in the loaded file
         self.storage = storage or recognizer.config.matching.storage
         if self.storage not in STORAGE_DTYPES:
             raise ValueError(f"unknown landmark storage {self.storage!r}; accepted: {', '.join(STORAGE_DTYPES)}")
@@ -548,8 +564,12 @@ class PlaceDatabase:
             pass
 
     @classmethod
-    def load(cls, path: str | Path, recognizer: PlaceRecognizer) -> "PlaceDatabase":
-        """Read a saved database; refuses corrupt files, other versions and other encoder weights."""
+    def load(cls, path: str | Path, recognizer: PlaceRecognizer, allow_config_change: bool = False
+             ) -> "PlaceDatabase":
+        """Read a saved database; refuses corrupt files, other versions and other encoder weights,
+        and (unless ``allow_config_change``) a recogniser whose proposal or crop options differ
+        from those the map's descriptors were made with: its queries and additions would not be
+        comparable with what is stored."""
         path = Path(path)
         signature = _file_signature(path)
         try:
@@ -597,6 +617,13 @@ class PlaceDatabase:
             raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(centred).lower()}, but the "
                                 f"recogniser uses centre = {str(recognizer.config.crops.centre).lower()}: set it "
                                 f"to match or re-add the images")
+        stored_describing = describing_options(stored_config)
+        changed = {k: (v, now) for k, now in describing_options(recognizer.config.to_dict()).items()
+                   if k in stored_describing and (v := stored_describing[k]) != now}
+        if changed and not allow_config_change:
+            listed = "; ".join(f"{k} = {old!r} in the map, {new!r} now" for k, (old, new) in changed.items())
+            raise DatabaseError(f"{path}: the map was built with other describing options ({listed}): use its "
+                                f"config, or allow the change explicitly (--allow-config-change)")
         n = header.get("n_images")
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
@@ -632,4 +659,5 @@ class PlaceDatabase:
         db._index = {k: i for i, k in enumerate(keys)}
         db._n = n
         db._origin = (path.resolve(), signature)
+        db.stored_config = stored_describing
         return db

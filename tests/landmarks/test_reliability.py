@@ -420,7 +420,7 @@ from landmarks.config import CropConfig
 rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=50),
                                        crops=CropConfig(centre=False)), encoder=CalcEncoder.untrained(0))
 path = sys.argv[1]
-db = PlaceDatabase.load(path, rec)
+db = PlaceDatabase.load(path, rec, allow_config_change=True)   # 50 boxes per image: bigger saves
 rng = np.random.default_rng(0)
 lm = np.full((50, 1064), 1 / np.sqrt(1064), np.float32)
 boxes = np.tile(np.float32([0, 0, 10, 10]), (50, 1))
@@ -1048,3 +1048,20 @@ def test_float_images_outside_0_1_are_refused_not_clipped():
     with pytest.raises(InvalidImageError, match=r"must lie in \[0, 1\]"):
         to_uint8(np.full((8, 8), 200.0, np.float32), "frame")
     assert to_uint8(np.full((8, 8), 0.5, np.float32)).max() == 128
+
+
+def test_a_map_refuses_a_recogniser_with_other_describing_options(tmp_path: Path, grid_rec, encoder):
+    """A map built with 10 landmarks per image must not be mixed with 50-landmark descriptions
+    (it loaded silently and its stored config was overwritten)."""
+    path = tmp_path / "m.npz"
+    _filled_db(grid_rec, n=2).save(path)
+    other = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=50),
+                                             crops=CropConfig(centre=False)), encoder=encoder)
+    with pytest.raises(DatabaseError, match=r"proposals.n_landmarks = 10 in the map, 50 now.*--allow-config-change"):
+        PlaceDatabase.load(path, other)
+    assert len(PlaceDatabase.load(path, other, allow_config_change=True)) == 2
+    moved = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=10,
+                                                                      bing_dir=str(tmp_path)),
+                                             crops=CropConfig(centre=False)), encoder=encoder)
+    loaded = PlaceDatabase.load(path, moved)            # where BING lies does not change descriptors
+    assert loaded.stored_config["proposals.n_landmarks"] == 10
