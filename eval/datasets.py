@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from landmarks.download import DownloadError, download, safe_extract
+from landmarks.download import DownloadError, checksum_matches, download, safe_extract
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm",
                             ".webp"})
@@ -41,16 +41,19 @@ GP_MINI_NAME = "gardens_point_mini"
 # of Schubert et al., "Visual Place Recognition: A Tutorial".
 GP_TRAVERSALS = ("day_left", "day_right", "night_right")
 GP_IMAGES_PER_TRAVERSAL = 200
-GP_URLS = (
-    "https://zenodo.org/records/4590133/files/GardensPointWalking.zip?download=1",
-    "https://www.tu-chemnitz.de/etit/proaut/datasets/GardensPoint_Walking.zip",
+# (archive file name, URL, checksum): Zenodo's archive has the MD5 that other public tools check;
+# the TU Chemnitz copy has none published, so its extracted layout is what vouches for it (the
+# three traversal folders with GP_IMAGES_PER_TRAVERSAL images each, checked for every archive).
+GP_SOURCES = (
+    ("GardensPointWalking.zip", "https://zenodo.org/records/4590133/files/GardensPointWalking.zip?download=1",
+     "md5:1284fe9747dd5cb3e6c3358b37ae361f"),
+    ("GardensPoint_Walking.zip", "https://www.tu-chemnitz.de/etit/proaut/datasets/GardensPoint_Walking.zip", None),
 )
-GP_ARCHIVE_NAME = "GardensPoint_Walking.zip"
+GP_ARCHIVE_NAMES = tuple(name for name, _, _ in GP_SOURCES)   # both accepted when placed by hand
+GP_ARCHIVE_NAME = GP_ARCHIVE_NAMES[1]
+# the published checksum of an archive by its file name (Zenodo's name: its MD5)
+GP_ARCHIVE_CHECKSUMS = {name: checksum for name, _, checksum in GP_SOURCES}
 GP_EXTRACT_DIR = "GardensPoint"
-# No checksum for the archive could be found published anywhere we could look (neither mirror
-# lists one), so none is checked; instead the extracted layout is verified: the three traversal
-# folders with GP_IMAGES_PER_TRAVERSAL images each. Fill in "sha256:<hex>" once known.
-GP_ARCHIVE_CHECKSUM_UNPUBLISHED: str | None = None
 
 
 @dataclass
@@ -438,11 +441,11 @@ def downloads_allowed(download_arg: bool) -> bool:
 def _gp_unavailable(root: Path, reason: str) -> DownloadError:
     """The one error a user sees when Gardens Point is neither present nor downloadable."""
     return DownloadError(
-        what="the Gardens Point Walking dataset", source=" or ".join(GP_URLS),
+        what="the Gardens Point Walking dataset", source=" or ".join(url for _, url, _ in GP_SOURCES),
         manual_path=root / GP_EXTRACT_DIR, reason=reason,
         hint=(f"That folder should hold {', '.join(t + '/' for t in GP_TRAVERSALS)} with "
               f"{GP_IMAGES_PER_TRAVERSAL} ImageNNN.jpg each; the zip placed at "
-              f"{root / GP_ARCHIVE_NAME} works too. To use another data folder, pass --data-root "
+              f"{' or '.join(str(root / n) for n in GP_ARCHIVE_NAMES)} works too. To use another data folder, pass --data-root "
               f"or set {ENV_DATA_ROOT}. Offline, 'python -m landmarks eval {GP_MINI_NAME}' runs on the 10 local image pairs."))
 
 
@@ -456,40 +459,70 @@ def _make_room_for(final: Path) -> None:
                               f"move it away so the dataset can be extracted there")
 
 
-def fetch_gardens_point(root: Path) -> Path:
-    """Download (or reuse a hand-placed) archive into ``root``, extract, verify, move into place.
+def placed_gp_archive(root: Path) -> Path | None:
+    """An archive the user put in ``root`` by hand, under either known name."""
+    return next((root / name for name in GP_ARCHIVE_NAMES if (root / name).is_file()), None)
 
-    Extraction goes to a hidden staging folder first and the layout is checked there (with no
-    published checksum, that check is what vouches for the download), so ``root`` only ever
-    gains a complete ``GardensPoint/`` folder. A bad archive is deleted so the next run fetches
-    it again instead of failing on the same file forever; a good one is deleted once moved.
+
+def _download_gp_archive(root: Path) -> Path:
+    """Fetch the archive from the first source that works, each under its own name and checksum."""
+    failures = []
+    for name, url, checksum in GP_SOURCES:
+        try:
+            return download(url, root / name, checksum)
+        except DownloadError as err:
+            failures.append(err.reason)
+    reason = "; ".join(failures)
+    if "are you offline?" in reason:   # said once, not once per mirror
+        reason = reason.replace("; are you offline?", "") + " (are you offline?)"
+    raise _gp_unavailable(root, reason)
+
+
+def fetch_gardens_point(root: Path) -> Path:
+    """Extract a hand-placed archive (either name) or a downloaded one into ``root``, verify it,
+    move it into place.
+
+    Extraction goes to a hidden staging folder first and the layout is checked there, so ``root``
+    only ever gains a complete ``GardensPoint/`` folder. Zenodo's archive is checked against its
+    MD5 whether downloaded or placed by hand. A downloaded archive that is bad is deleted so the
+    next run fetches it again, and a good one once it is extracted; an archive the user placed is
+    never deleted (a bad one is named in the error, to be replaced).
     """
-    archive = root / GP_ARCHIVE_NAME
     final = root / GP_EXTRACT_DIR
     _make_room_for(final)  # before spending minutes on the download
-    try:
-        download(GP_URLS, archive, GP_ARCHIVE_CHECKSUM_UNPUBLISHED)
-    except DownloadError as err:
-        raise _gp_unavailable(root, err.reason) from None
+    archive = placed_gp_archive(root)
+    by_hand = archive is not None
+    if by_hand:
+        checksum = GP_ARCHIVE_CHECKSUMS.get(archive.name)
+        if checksum is not None and not checksum_matches(archive, checksum):
+            raise _gp_unavailable(root, f"the archive placed at {archive} does not have the published "
+                                        f"checksum ({checksum}): it is damaged or another file; replace it")
+    else:
+        archive = _download_gp_archive(root)
+
+    def bad(reason: str) -> DownloadError:
+        if by_hand:
+            return _gp_unavailable(root, f"{reason} (the archive you placed at {archive} was kept: replace it)")
+        archive.unlink()
+        return _gp_unavailable(root, f"{reason} (the downloaded archive was deleted)")
+
     staging = Path(tempfile.mkdtemp(prefix=".gardens_point-extracting-", dir=root))
     try:
         try:
             safe_extract(archive, staging)
         except DownloadError as err:
-            archive.unlink()
-            raise _gp_unavailable(root, f"{err.reason} (the archive was deleted)") from None
+            raise bad(err.reason) from None
         extracted = find_gardens_point_dir(staging)
         problem = (gp_layout_problem(extracted, GP_IMAGES_PER_TRAVERSAL) if extracted is not None
                    else f"no {GP_TRAVERSALS[0]}/ folder in it")
         if problem:
-            archive.unlink()
-            raise _gp_unavailable(root, f"the archive did not hold the expected layout: {problem} "
-                                        f"(the archive was deleted)")
+            raise bad(f"the archive did not hold the expected layout: {problem}")
         _make_room_for(final)
         os.replace(extracted, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    archive.unlink()
+    if not by_hand:
+        archive.unlink()
     return final
 
 
@@ -506,9 +539,13 @@ def gardens_point(data_root: str | os.PathLike | None = None, pair: str = "day_l
     root = _resolve_data_root(data_root)
     gp_dir = find_gardens_point_dir(root)
     if gp_dir is None:
-        if not (downloads_allowed(download) or (root / GP_ARCHIVE_NAME).is_file()):
-            raise _gp_unavailable(root, f"it is not under {root} and downloading is disabled "
-                                        f"(download=False or {ENV_NO_DOWNLOAD} is set)")
+        if not (downloads_allowed(download) or placed_gp_archive(root) is not None):
+            raise FileNotFoundError(
+                f"Gardens Point Walking is not under {root}, and downloading is off (--no-download or "
+                f"{ENV_NO_DOWNLOAD}). Put its {', '.join(t + '/' for t in GP_TRAVERSALS)} folders in "
+                f"{root / GP_EXTRACT_DIR} or its zip ({' or '.join(GP_ARCHIVE_NAMES)}) in {root}; pass "
+                f"--data-root (or set {ENV_DATA_ROOT}) for another folder. Offline, 'python -m landmarks "
+                f"eval {GP_MINI_NAME}' runs on 10 image pairs.")
         gp_dir = fetch_gardens_point(root)
     else:
         problem = gp_layout_problem(gp_dir)

@@ -35,7 +35,7 @@ def isolated_environment(monkeypatch, tmp_path):
     for var in (ds.ENV_DATA_ROOT, ds.ENV_GP_MINI, ds.ENV_NO_DOWNLOAD):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg-cache"))
-    monkeypatch.setattr(ds, "GP_URLS", (UNREACHABLE,))
+    monkeypatch.setattr(ds, "GP_SOURCES", (("GardensPoint_Walking.zip", UNREACHABLE, None),))
 
 
 def write_image(path: Path, value: int = 128) -> Path:
@@ -350,9 +350,10 @@ def assert_clear_offline_message(message: str, root: Path):
 
 def test_absent_with_download_false_gives_one_clear_message(tmp_path: Path):
     root = tmp_path / "empty-root"
-    with pytest.raises(DownloadError) as info:
+    with pytest.raises(FileNotFoundError) as info:
         gardens_point(root, download=False)
     assert_clear_offline_message(str(info.value), root)
+    assert "Could not fetch" not in str(info.value) and "downloading is off" in str(info.value)
     assert info.value.__cause__ is None and info.value.__context__ is None  # no chained noise
     assert not root.exists()  # nothing created when nothing can be fetched
 
@@ -362,19 +363,28 @@ def test_env_var_vetoes_download(monkeypatch, tmp_path: Path):
         raise AssertionError("must not download")
     monkeypatch.setattr(ds, "download", fail)
     monkeypatch.setenv(ds.ENV_NO_DOWNLOAD, "1")
-    with pytest.raises(DownloadError, match=ds.ENV_NO_DOWNLOAD):
+    with pytest.raises(FileNotFoundError, match=ds.ENV_NO_DOWNLOAD):
         gardens_point(tmp_path / "root")
 
 
 def test_offline_download_failure_gives_one_clear_message(tmp_path: Path):
     root = tmp_path / "root"
     with pytest.raises(DownloadError) as info:
-        gardens_point(root)  # GP_URLS points at a closed local port
+        gardens_point(root)  # GP_SOURCES point at a closed local port
     message = str(info.value)
     assert_clear_offline_message(message, root)
     assert UNREACHABLE in message and "offline" in message
-    assert info.value.__suppress_context__  # the urllib traceback is summarised, not chained
+    # the urllib traceback is summarised, not chained
+    assert info.value.__cause__ is None and (info.value.__context__ is None or info.value.__suppress_context__)
     assert not (root / ds.GP_ARCHIVE_NAME).exists()
+
+
+def test_offline_is_said_once_for_several_mirrors(monkeypatch, tmp_path: Path):
+    monkeypatch.setattr(ds, "GP_SOURCES", (("GardensPointWalking.zip", UNREACHABLE, None),
+                                           ("GardensPoint_Walking.zip", UNREACHABLE.replace(":9", ":7"), None)))
+    with pytest.raises(DownloadError) as info:
+        gardens_point(tmp_path / "root")
+    assert str(info.value).count("are you offline?") == 1
 
 
 def make_gp_zip(path: Path, count: int, scratch: Path, top: str = "GardensPoint_Walking") -> Path:
@@ -388,7 +398,8 @@ def make_gp_zip(path: Path, count: int, scratch: Path, top: str = "GardensPoint_
 
 def test_download_extract_and_verify(monkeypatch, tmp_path: Path):
     archive = make_gp_zip(tmp_path / "src" / "gp.zip", 3, tmp_path)
-    monkeypatch.setattr(ds, "GP_URLS", (UNREACHABLE, archive.as_uri()))
+    monkeypatch.setattr(ds, "GP_SOURCES", (("GardensPointWalking.zip", UNREACHABLE, None),
+                                           ("GardensPoint_Walking.zip", archive.as_uri(), None)))
     monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 3)
     root = tmp_path / "root"
     dataset = gardens_point(root)
@@ -396,13 +407,13 @@ def test_download_extract_and_verify(monkeypatch, tmp_path: Path):
     assert dataset.database[0].is_relative_to(root / "GardensPoint")
     assert len(dataset.queries) == 3
     assert sorted(p.name for p in root.iterdir()) == ["GardensPoint"]  # archive and staging gone
-    monkeypatch.setattr(ds, "GP_URLS", (UNREACHABLE,))
+    monkeypatch.setattr(ds, "GP_SOURCES", (("GardensPoint_Walking.zip", UNREACHABLE, None),))
     assert len(gardens_point(root, download=False).database) == 3  # second run: offline
 
 
 def test_downloaded_archive_with_wrong_layout_is_rejected_and_deleted(monkeypatch, tmp_path: Path):
     archive = make_gp_zip(tmp_path / "src" / "gp.zip", 2, tmp_path)
-    monkeypatch.setattr(ds, "GP_URLS", (archive.as_uri(),))  # 2 per traversal, 200 expected
+    monkeypatch.setattr(ds, "GP_SOURCES", (("GardensPoint_Walking.zip", archive.as_uri(), None),))  # 2, not 200
     root = tmp_path / "root"
     with pytest.raises(DownloadError, match="expected 200 images per traversal"):
         gardens_point(root)
@@ -416,7 +427,33 @@ def test_hand_placed_archive_is_used_without_network(tmp_path: Path, monkeypatch
     monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
     dataset = gardens_point(root, download=False)
     assert len(dataset.database) == 2
+    assert (root / ds.GP_ARCHIVE_NAME).is_file()          # the user's zip is never deleted
 
+
+def test_zenodo_named_archive_placed_by_hand_is_checked_and_kept(tmp_path: Path, monkeypatch):
+    """Zenodo's file name is accepted; its published MD5 is checked; a bad one is named and kept."""
+    import hashlib
+
+    root = tmp_path / "root"
+    root.mkdir()
+    placed = make_gp_zip(root / "GardensPointWalking.zip", 2, tmp_path, top="GardensPoint_Walking")
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
+    with pytest.raises(DownloadError, match=r"(?s)does not have the published checksum.*replace it"):
+        gardens_point(root, download=False)
+    assert placed.is_file()
+    md5 = hashlib.md5(placed.read_bytes()).hexdigest()
+    monkeypatch.setitem(ds.GP_ARCHIVE_CHECKSUMS, "GardensPointWalking.zip", f"md5:{md5}")   # as if it were Zenodo's
+    assert len(gardens_point(root, download=False).queries) == 2
+    assert placed.is_file()
+
+
+def test_a_bad_hand_placed_archive_is_kept_and_named(tmp_path: Path, monkeypatch):
+    root = tmp_path / "root"
+    root.mkdir()
+    placed = make_gp_zip(root / ds.GP_ARCHIVE_NAME, 2, tmp_path)      # 2 per traversal, 200 expected
+    with pytest.raises(DownloadError, match=r"(?s)expected 200 images.*you placed .* was kept"):
+        gardens_point(root, download=False)
+    assert placed.is_file()
 
 def _mini_source(tmp_path: Path) -> Path:
     """The VPR tutorial's layout (query/ = day, ref/ = night) from the real files, as a file:// mirror."""
