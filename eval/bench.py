@@ -27,9 +27,9 @@ alike and the ratios stay meaningful:
 6. the same for int8 storage (``matching.storage = "int8"``): query times beside float16 up to
    ``exhaustive_max`` images, bytes per image, recall@1 and score changes against float16 on
    every recall set;
-7. the absolute targets at the speed they assume: describe and the exhaustive 1k query (float16
-   and int8) called in turn with the plain port encoding one image's crops, each rescaled by the
-   port's speed in those rounds to a port at 200 crops/s (``ms_at_reference``).
+7. describe and the exhaustive 1k query (float16 and int8) called in turn with the plain port
+   encoding one image's crops: raw ms and each one's ratio to the port's time in the same rounds
+   (``ratio_to_port``). Nothing is rescaled to another machine.
 
 ``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine).
 """
@@ -507,17 +507,14 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
 # The issue's absolute targets (1,000 crops/s, describe <= 100 ms, 1k query <= 30 ms) assume a
 # machine on which the plain fp32 port encodes about this many crops/s; this shared machine's
 # speed drifts by 2x between phases of one run.
-REFERENCE_PORT_CROPS_PER_S = 200.0
 
 
 def bench_at_reference_speed(port: Callable[[], object], port_crops: int, timed: dict[str, Callable[[], object]],
                              warmup: int, repeats: int) -> dict:
     """Each function of ``timed`` and the plain fp32 port encoding ``port_crops`` crops, called
     in turn round after round (the port first), so that each figure has the port's speed of the
-    same minutes beside it. ``ms_at_reference`` rescales each median to a machine on which the
-    port does REFERENCE_PORT_CROPS_PER_S, i.e. ms * (port crops/s here) / REFERENCE: the same
-    ratio to the port, the issue's own yardstick. It assumes the timed code speeds up and slows
-    down with the port, which is a convolution; the raw ms are kept beside it."""
+    same minutes beside it: raw medians (``reference_ms``) and their ratios to the port's median
+    (``ratio_to_port``), which drift less than raw times on a shared machine."""
     names = list(timed)
     results = _interleaved_median_ms([port, *(timed[k] for k in names)], warmup, repeats)
     port_ms = results[0][0]
@@ -525,7 +522,7 @@ def bench_at_reference_speed(port: Callable[[], object], port_crops: int, timed:
     ms = {k: results[i + 1][0] for i, k in enumerate(names)}
     return {"reference_port_crops_per_s": port_cps, "reference_port_crops": port_crops, "reference_rounds": repeats,
             "reference_ms": ms,
-            "ms_at_reference": {k: v * port_cps / REFERENCE_PORT_CROPS_PER_S for k, v in ms.items()}}
+            "reference_port_ms": port_ms, "ratio_to_port": {k: v / port_ms for k, v in ms.items()}}
 
 
 def reference_speed_section(recognizer: PlaceRecognizer, image: np.ndarray, port_batch: np.ndarray,
@@ -864,21 +861,15 @@ def format_table(r: dict) -> str:
             f"{r['scoring_ms_float32_copy']:.1f} ms (max |score diff| "
             f"{r['scoring_float16_vs_float32_copy_max_abs_diff']:.1e}); the float32 similarity product alone "
             f"{r['scoring_ms_product_only']:.1f} ms")
-    if "ms_at_reference" in r:
+    if "ratio_to_port" in r:
         cps, rounds = r["reference_port_crops_per_s"], r["reference_rounds"]
-        ref = f"a machine where the plain fp32 port does {REFERENCE_PORT_CROPS_PER_S:.0f} crops/s"
-        head = r["encoder_by_batch"][r["encoder_batch"]]
-        row(f"at the targets' speed: encoder, batch {r['encoder_batch']}",
-            f"{head['speedup_vs_fp32'] * REFERENCE_PORT_CROPS_PER_S:.0f} crops/s",
-            f"its x{head['speedup_vs_fp32']:.2f} to the port, on {ref}; target >= 1,000")
         w, h = r["describe_image_size"]
-        targets = {"describe": (f"describe {w}x{h}", 100), "query_1k_exhaustive_float16": ("query, 1k exhaustive, float16", 30),
-                   "query_1k_exhaustive_int8": ("query, 1k exhaustive, int8", 30)}
-        for k, v in r["ms_at_reference"].items():
-            what, target = targets.get(k, (k, None))
-            row(f"at the targets' speed: {what}", f"{v:.1f} ms",
-                f"{r['reference_ms'][k]:.1f} ms here beside the port at {cps:.0f} crops/s on "
-                f"{r['reference_port_crops']} crops ({rounds} rounds in turn), rescaled to {ref}" + (f"; target <= {target} ms" if target else ""))
+        names = {"describe": f"describe {w}x{h}", "query_1k_exhaustive_float16": "query, 1k exhaustive, float16",
+                 "query_1k_exhaustive_int8": "query, 1k exhaustive, int8"}
+        for k, ratio in r["ratio_to_port"].items():
+            row(f"beside the plain port: {names.get(k, k)}", f"{r['reference_ms'][k]:.1f} ms",
+                f"x{ratio:.2f} the plain fp32 port's time for {r['reference_port_crops']} crops "
+                f"({r['reference_port_ms']:.1f} ms, {cps:.0f} crops/s) in the same {rounds} rounds, in turn")
     if "verify_ms_per_pair" in r:
         row("spatial verification", f"{r['verify_ms_per_pair']:.3f} ms per pair",
             f"two-stage query {r['verify_query_ms_off']:.1f} ms off, {r['verify_query_ms_on']:.1f} ms on (interleaved), "

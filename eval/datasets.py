@@ -537,6 +537,8 @@ def gardens_point(data_root: str | os.PathLike | None = None, pair: str = "day_l
     """
     database_name, query_name = parse_gp_pair(pair)
     root = _resolve_data_root(data_root)
+    if root.exists() and not root.is_dir():
+        raise NotADirectoryError(f"data root {root} (--data-root or {ENV_DATA_ROOT}) is a file, not a folder")
     gp_dir = find_gardens_point_dir(root)
     if gp_dir is None:
         if not (downloads_allowed(download) or placed_gp_archive(root) is not None):

@@ -16,20 +16,22 @@ def _pyplot():
 
 
 def plot_pr_curves(results, path: Path, title: str = "") -> None:
-    """All methods on one precision-recall plot, each labelled with its AUC and r (R at 100 % P)."""
+    """All methods on one precision-recall plot, each labelled with its PR-AUC and its recall at
+    100 % precision; the legend sits beside the axes so that it covers no curve."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 5), dpi=120)
+    fig, ax = plt.subplots(figsize=(8.5, 5), dpi=120)
     for r in results:
         c = r.metrics.curve
         recall = np.r_[0.0, c.recall]
         precision = np.r_[c.precision[0] if c.precision.size else 1.0, c.precision]
-        ax.plot(recall, precision, label=f"{r.name}  AUC {r.metrics.auc:.3f}  r {r.metrics.recall_at_100p:.2f}")
+        ax.plot(recall, precision, label=f"{r.name}: PR-AUC {r.metrics.auc:.3f}, R@100P {r.metrics.recall_at_100p:.2f}")
     ax.set_xlabel("recall (of queries with a true match)")
     ax.set_ylabel("precision")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower left", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, borderaxespad=0,
+              title="R@100P: recall at 100 % precision\n(the CALC paper's r)", title_fontsize=7)
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path)

@@ -350,6 +350,8 @@ def format_table(res: dict) -> str:
 def write_outputs(out_dir: Path, res: dict, run: dict, dataset, recognizer) -> None:
     from .plots import plot_matches, plot_pr_curves
 
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(f"--out {out_dir}: is a file, not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "results.json").write_text(json.dumps(res, indent=2))
     arrays = {r.name: r.scores for r in run["results"]}
@@ -396,6 +398,10 @@ def run_eval_command(args) -> int:
         cfg.proposals.bing_dir = args.bing_dir
     recognizer = PlaceRecognizer(cfg)
     cache_dir = None if args.no_cache else (args.cache_dir or str(_default_cache_dir(args)))
+    for flag, folder in (("--out", args.out), ("--cache-dir", cache_dir)):
+        if folder and Path(folder).exists() and not Path(folder).is_dir():
+            print(f"error: {flag} {folder}: is a file, not a folder", file=sys.stderr)
+            return 2
     results = []
     for dataset in datasets:
         try:

@@ -358,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     from .download import DownloadError
     from .proposals import BingModelError
 
+    for stream in (sys.stdout, sys.stderr):   # a file name that is not UTF-8 must not end the command
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "db" and args.db_command == "query" and args.k < 1:

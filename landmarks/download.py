@@ -357,6 +357,9 @@ def safe_extract(archive: str | os.PathLike, dest_dir: str | os.PathLike) -> lis
     Existing entries in ``dest_dir`` are never overwritten.
     """
     archive, dest_dir = Path(archive), Path(dest_dir)
+    if not archive.is_file():
+        raise DownloadError(what=f"the contents of {archive.name}", source=str(archive), manual_path=dest_dir,
+                            reason=f"the archive {archive} does not exist or is not a file")
     dest_dir.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".extracting-", dir=dest_dir))
     try:

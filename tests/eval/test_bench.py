@@ -179,6 +179,10 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert "shortlist 2: recall@1 two-stage" in table and "[harsh] two-stage recall@1 drop" in table
     assert "tone change 1.5, noise 0.05" in table and "{" not in table     # every field formatted
     assert "two-stage recall@1: largest net drop" in table
+    # the benchmark page is generated from the JSON, table included, integer keys and all
+    from eval.bench_report import report
+    page = report(json.loads(json.dumps(bench._jsonable(res))), "bench.json")
+    assert page.startswith("# Benchmarks") and "do not edit by hand" in page and table.splitlines()[2] in page
     unmeasured = dict(res, **bench.recall_headline({"gardens_point_mini": sets["gardens_point_mini"]}))
     # the mini set alone cannot show a loss here: the headline row says so instead of a 0.0
     assert "not measured" in bench.format_table(unmeasured).split("largest net drop")[1].split("\n")[0]
@@ -186,18 +190,17 @@ def test_run_and_table_end_to_end_tiny(mini_dir, bing_dir, train_dir):
     assert "exhaustive landmark scoring, 10 images, float16" in table
     assert res["scoring_float16_vs_float32_copy_max_abs_diff"] < 1e-5   # the same numbers, widened or not
     assert json.loads(json.dumps(bench._jsonable(res)))["query_ms"].keys() == {"10", "30"}
-    # db_sizes (10, 30) hold no 1k database: no rows at the targets' speed; with them, one per target
-    assert "reference_ms" not in res and "at the targets' speed" not in table
+    # db_sizes (10, 30) hold no 1k database: no rows beside the port; with them, one per figure,
+    # raw ms and the ratio to the port's time (nothing rescaled to another machine)
+    assert "reference_ms" not in res and "beside the plain port" not in table
     ref = dict(res, reference_port_crops_per_s=400.0, reference_rounds=2, reference_port_crops=51,
-               reference_ms={"describe": 60.0, "query_1k_exhaustive_int8": 14.0},
-               ms_at_reference={"describe": 120.0, "query_1k_exhaustive_int8": 28.0})
-    lines = [x for x in bench.format_table(ref).splitlines() if x.startswith("at the targets' speed")]
-    assert len(lines) == 3
-    speedup = res["encoder_by_batch"][8]["speedup_vs_fp32"]
-    assert f"{speedup * 200:.0f} crops/s" in lines[0] and "target >= 1,000" in lines[0]
-    assert "describe 640x480" in lines[1] and "120.0 ms" in lines[1] and "60.0 ms here" in lines[1]
-    assert "target <= 100 ms" in lines[1] and "400 crops/s" in lines[1]
-    assert "int8" in lines[2] and "28.0 ms" in lines[2] and "target <= 30 ms" in lines[2]
+               reference_port_ms=127.5, reference_ms={"describe": 60.0, "query_1k_exhaustive_int8": 14.0},
+               ratio_to_port={"describe": 60.0 / 127.5, "query_1k_exhaustive_int8": 14.0 / 127.5})
+    lines = [x for x in bench.format_table(ref).splitlines() if x.startswith("beside the plain port")]
+    assert len(lines) == 2 and "at the targets' speed" not in bench.format_table(ref)
+    assert "describe 640x480" in lines[0] and "60.0 ms" in lines[0] and "x0.47" in lines[0]
+    assert "400 crops/s" in lines[0] and "127.5 ms" in lines[0]
+    assert "int8" in lines[1] and "14.0 ms" in lines[1] and "x0.11" in lines[1]
 
 
 def recall_set(drop: float, lost: float, measured: bool) -> dict:
@@ -335,9 +338,9 @@ def test_fresh_process_malloc_comparison_runs():
         r["fresh_process_encode_ms_default"] / r["fresh_process_encode_ms_retained"])
 
 
-def test_reference_speed_rescales_by_the_ports_speed_beside_it(monkeypatch):
-    """ms at the targets' speed = ms here x (port crops/s here) / 200, with the port timed first
-    in every round; hand-picked medians stand in for the clock."""
+def test_reference_speed_gives_ratios_to_the_port_beside_it(monkeypatch):
+    """ratio = ms / the port's ms of the same rounds, with the port timed first in every round;
+    hand-picked medians stand in for the clock."""
     calls = []
 
     def fake_interleaved(fns, warmup, repeats):
@@ -350,8 +353,8 @@ def test_reference_speed_rescales_by_the_ports_speed_beside_it(monkeypatch):
     assert calls == [(3, 1, 7)]
     assert out["reference_port_crops_per_s"] == pytest.approx(500.0)          # 20 crops in 40 ms
     assert out["reference_ms"] == {"describe": 80.0, "query": 12.0}
-    # the port runs 2.5x the reference's 200 crops/s here, so the reference machine is 2.5x slower
-    assert out["ms_at_reference"] == pytest.approx({"describe": 200.0, "query": 30.0})
+    assert out["ratio_to_port"] == pytest.approx({"describe": 2.0, "query": 0.3})
+    assert out["reference_port_ms"] == 40.0
     assert out["reference_rounds"] == 7 and out["reference_port_crops"] == 20
 
 
@@ -386,14 +389,13 @@ def test_reference_speed_section_times_exhaustive_1k_queries(grid_recognizer, mo
     out = sections[0]
     assert set(out["reference_ms"]) == {"describe", "query_1k_exhaustive_float16", "query_1k_exhaustive_int8"}
     assert out["reference_port_crops"] == 4 and out["reference_rounds"] == 2
-    assert res["ms_at_reference"] == out["ms_at_reference"]                # joins bench_queries' results
+    assert res["ratio_to_port"] == out["ratio_to_port"]                    # joins bench_queries' results
     # every query ran against bench_queries' own databases at 1,000 images with no shortlist,
     # float16 and int8 alike
     assert [d.storage for d in handed] == ["float16", "int8"]
     assert sorted({(s, n, k) for _, n, s, k in seen}) == [("float16", 1_000, 0), ("int8", 1_000, 0)]
     assert len(seen) == 4 and all(d is handed[0] if s == "float16" else d is handed[1] for d, _, s, _ in seen)
-    scale = out["reference_port_crops_per_s"] / bench.REFERENCE_PORT_CROPS_PER_S
-    assert out["ms_at_reference"] == pytest.approx({k: v * scale for k, v in out["reference_ms"].items()})
+    assert out["ratio_to_port"] == pytest.approx({k: v / out["reference_port_ms"] for k, v in out["reference_ms"].items()})
     # without 1k among the exhaustive sizes the section is never called, and with no rounds nothing is timed
     monkeypatch.setattr(PlaceDatabase, "query", real_query)
     for q in (dataclasses.replace(p, exhaustive_max=100), dataclasses.replace(p, db_sizes=(100,))):

@@ -202,3 +202,12 @@ def test_a_damaged_but_readable_cache_entry_is_recomputed(tmp_path, capsys):
     np.savez(entry, kind=np.array("array"), desc=np.zeros((1, 5)), extract_ms=np.array(1.0))   # wrong shape
     again, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
     np.testing.assert_array_equal(again, first)
+
+
+def test_out_data_root_or_cache_pointing_at_a_file_say_so(tmp_path, capsys):
+    f = tmp_path / "a-file"
+    f.write_text("x")
+    assert main(["eval", "gardens_point", "--data-root", str(f), "--no-download", "--methods", "pixels"]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert main(["eval", "gardens_point_mini", "--methods", "pixels", "--out", str(f)]) == 2
+    assert f"--out {f}: is a file, not a folder" in capsys.readouterr().err

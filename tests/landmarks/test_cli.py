@@ -359,3 +359,17 @@ def test_interrupted_db_add_saves_what_was_described(capsys, monkeypatch, files,
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, "--weights", files["weights"],
                               "--config", files["small"])
     assert '"n_images": 1' in out
+
+
+def test_non_utf8_file_names_print_under_a_strict_utf8_stdout(tmp_path: Path):
+    import os
+    import subprocess
+    import sys
+
+    bad = os.path.join(os.fsencode(tmp_path), b"caf\xe9.jpg")      # Latin-1 bytes, not UTF-8
+    with open(bad, "wb") as f:
+        f.write(b"not an image")
+    r = subprocess.run([sys.executable, "-m", "landmarks", "describe", bad], capture_output=True,
+                       env={**os.environ, "PYTHONIOENCODING": "utf-8:strict"}, timeout=120)
+    err = r.stderr.decode("utf-8", "replace")
+    assert r.returncode == 2 and "Traceback" not in err and "caf\\udce9.jpg" in err
