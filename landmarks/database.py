@@ -13,7 +13,6 @@ each other.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 import stat
@@ -151,15 +150,18 @@ def describing_options(config: dict | None) -> dict:
     return out
 
 
-_held_locks: dict[tuple, list] = {}     # (map path, thread) -> [open lock file, depth]: reentrant per thread
+_held_locks: dict[tuple, list] = {}     # (map path, thread) -> [FileLock, depth]: reentrant per thread
 _held_guard = threading.Lock()
 
 
 @contextlib.contextmanager
 def map_lock(path: str | Path):
-    """Hold the advisory lock of the map at ``path`` (``fcntl.flock`` on a hidden ``.<name>.lock``
-    beside it): writers of one map take turns, across processes and threads. Reentrant within a
-    thread, so ``db add`` can hold it from load to save while ``save`` takes it too."""
+    """Hold the advisory lock of the map at ``path`` (filelock's OS lock on a hidden
+    ``.<name>.lock`` beside it, on POSIX and Windows alike): writers of one map take turns,
+    across processes and threads. Reentrant within a thread, so ``db add`` can hold it from load
+    to save while ``save`` takes it too."""
+    from filelock import FileLock
+
     path = Path(path).resolve()
     key = (path, threading.get_ident())
     with _held_guard:
@@ -168,14 +170,14 @@ def map_lock(path: str | Path):
             held[1] += 1
     if held is None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(path.parent / f".{path.name}.lock", "a+b")
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX)
-        except BaseException:
-            f.close()
-            raise
+        lock_path = path.parent / f".{path.name}.lock"
+        try:   # keep the file: deleting it on release lets two writers lock two different inodes
+            lock = FileLock(lock_path, preserve_lock_file=True)
+        except TypeError:   # filelock 3, which never deletes it
+            lock = FileLock(lock_path)
+        lock.acquire()
         with _held_guard:
-            _held_locks[key] = held = [f, 1]
+            _held_locks[key] = held = [lock, 1]
     try:
         yield
     finally:
@@ -185,8 +187,7 @@ def map_lock(path: str | Path):
             if last:
                 del _held_locks[key]
         if last:
-            fcntl.flock(held[0], fcntl.LOCK_UN)
-            held[0].close()
+            held[0].release()
 
 
 def _file_signature(path: Path) -> tuple[int, int, int] | None:
