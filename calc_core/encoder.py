@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import stat
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal, Sequence
@@ -26,6 +27,9 @@ Precision = Literal["auto", "fp32", "bf16"]
 # back: the page faults cost more than the convolutions (batch 51 in one pass was ~30 % slower
 # than in passes of 16 here). Under that size freed buffers are reused.
 CPU_PASS = 16
+
+
+MAX_WEIGHTS_BYTES = 64 * 2**20   # the shipped file is 0.55 MB
 
 
 class WeightsError(ValueError):
@@ -89,6 +93,13 @@ class CalcEncoder:
     def from_file(cls, path: str | Path, **kw) -> "CalcEncoder":
         path = Path(path)
         try:
+            st = path.stat()
+            if not stat.S_ISREG(st.st_mode):   # a FIFO would block forever
+                raise WeightsError(f"CALC weights {path}: " + ("a folder" if stat.S_ISDIR(st.st_mode)
+                                                              else "not a regular file (a FIFO or device?)"))
+            if st.st_size > MAX_WEIGHTS_BYTES:
+                raise WeightsError(f"CALC weights {path}: {st.st_size:,} bytes, more than the "
+                                   f"{MAX_WEIGHTS_BYTES // 2**20} MiB any CALC weights file needs")
             raw = path.read_bytes()
         except OSError as exc:
             raise WeightsError(f"cannot read CALC weights {path}: {exc.strerror or exc}") from None
