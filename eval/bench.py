@@ -965,7 +965,15 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     retained = False if args.default_malloc else retain_freed_memory()
     p = BenchParams.quick() if args.quick else BenchParams.full()
-    res = run(p, log=lambda s: print(s, file=sys.stderr, flush=True))
+    from landmarks.download import DownloadError
+    from landmarks.proposals import BingModelError
+
+    try:
+        res = run(p, log=lambda s: print(s, file=sys.stderr, flush=True))
+    except (FileNotFoundError, DownloadError, BingModelError, ValueError) as exc:
+        # the bench needs gardens_point_mini and training photos (../shared/data/train_images)
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     res["quick"] = bool(args.quick)
     res["machine"]["freed_memory_retained"] = retained
     print(format_table(res))

@@ -403,3 +403,10 @@ def test_reference_speed_section_times_exhaustive_1k_queries(grid_recognizer, mo
         bench.bench_queries(grid_recognizer, base, base[:2], q, at_1k=lambda db, db8: called.append(1) or {})
         assert not called
     assert bench.reference_speed_section(grid_recognizer, image, port_batch, handed[0], handed[1], base[:2], 0, 0) == {}
+
+
+def test_bench_without_its_data_is_one_error_line(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("LANDMARKS_GP_MINI", str(tmp_path / "nowhere"))
+    assert bench.main(["--quick"]) == 2
+    err = capsys.readouterr().err
+    assert "error: gardens_point_mini not found" in err and "Traceback" not in err
