@@ -168,3 +168,23 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     (tmp_path / "frames").mkdir()
     assert main(["loops", str(tmp_path / "frames")]) == 2
     assert "frames: no frames" in capsys.readouterr().err
+
+
+@needs_bing
+def test_loops_reads_a_video_file_frame_by_frame(bing_dir, tmp_path, capsys):
+    import cv2
+
+    root = SHARED / "data" / "gardens_point_mini" / "day"
+    if not root.is_dir():
+        pytest.skip(f"gardens_point_mini not found at {root}")
+    first = cv2.imread(str(root / "0.jpg"))
+    h, w = first.shape[:2]
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (w, h))
+    for i in range(6):
+        writer.write(cv2.imread(str(root / f"{i}.jpg")))
+    writer.release()
+    assert main(["loops", str(video), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir)]) == 0
+    assert "6 frames" in capsys.readouterr().out
+    with open(tmp_path / "out" / "loops.csv") as f:
+        assert next(csv.reader(f)) == ["query", "match", "score", "inliers"]
