@@ -917,17 +917,17 @@ def _jpeg_declaring(width: int, height: int) -> bytes:
 
 def test_decompression_bomb_is_refused_from_its_header(tmp_path: Path):
     """32767 x 32767 declared in a few hundred bytes: refused before decoding (it took 6.4 GB)."""
-    import resource
-
     bomb = tmp_path / "bomb.jpg"
     bomb.write_bytes(_jpeg_declaring(32767, 32767))
-    code = ("import sys\nfrom landmarks.images import load_image\nfrom calc_core import InvalidImageError\n"
-            "try:\n    load_image(sys.argv[1])\nexcept InvalidImageError as e:\n    print('refused:', e)\n")
+    # the child reports its own peak (RUSAGE_CHILDREN would be the largest of all earlier children)
+    code = ("import resource, sys\nfrom landmarks.images import load_image\nfrom calc_core import InvalidImageError\n"
+            "try:\n    load_image(sys.argv[1])\nexcept InvalidImageError as e:\n    print('refused:', e)\n"
+            "print('peak_mb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n")
     r = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True, timeout=60,
                        )
     assert "refused:" in r.stdout and str(bomb) in r.stdout, r.stderr
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    assert peak_mb < 1500, f"the child peaked at {peak_mb:.0f} MB"
+    peak_mb = float(r.stdout.split("peak_mb")[1])
+    assert peak_mb < 1500, f"the child peaked at {peak_mb:.0f} MB"    # decoding would take 3 GB
 
 
 def test_fifo_and_devices_are_refused_not_read(tmp_path: Path):
