@@ -919,10 +919,14 @@ def test_decompression_bomb_is_refused_from_its_header(tmp_path: Path):
     """32767 x 32767 declared in a few hundred bytes: refused before decoding (it took 6.4 GB)."""
     bomb = tmp_path / "bomb.jpg"
     bomb.write_bytes(_jpeg_declaring(32767, 32767))
-    # the child reports its own peak (RUSAGE_CHILDREN would be the largest of all earlier children)
-    code = ("import resource, sys\nfrom landmarks.images import load_image\nfrom calc_core import InvalidImageError\n"
+    # the child reports its own peak: VmHWM of its own address space (getrusage's maxrss would
+    # include the test process it was forked from, and RUSAGE_CHILDREN every earlier child)
+    if not Path("/proc/self/status").is_file():
+        pytest.skip("needs Linux's /proc to read the child's peak memory")
+    code = ("import sys\nfrom landmarks.images import load_image\nfrom calc_core import InvalidImageError\n"
             "try:\n    load_image(sys.argv[1])\nexcept InvalidImageError as e:\n    print('refused:', e)\n"
-            "print('peak_mb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n")
+            "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]\n"
+            "print('peak_mb', int(hwm) / 1024)\n")
     r = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True, timeout=60,
                        )
     assert "refused:" in r.stdout and str(bomb) in r.stdout, r.stderr
