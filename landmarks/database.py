@@ -12,7 +12,6 @@ each other.
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import stat
@@ -24,6 +23,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from filelock import FileLock
 
 from calc_core import DESCRIPTOR_DIM
 
@@ -150,44 +150,27 @@ def describing_options(config: dict | None) -> dict:
     return out
 
 
-_held_locks: dict[tuple, list] = {}     # (map path, thread) -> [FileLock, depth]: reentrant per thread
-_held_guard = threading.Lock()
+_map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entries per thread itself
+_map_locks_guard = threading.Lock()
 
 
-@contextlib.contextmanager
-def map_lock(path: str | Path):
-    """Hold the advisory lock of the map at ``path`` (filelock's OS lock on a hidden
-    ``.<name>.lock`` beside it, on POSIX and Windows alike): writers of one map take turns,
-    across processes and threads. Reentrant within a thread, so ``db add`` can hold it from load
-    to save while ``save`` takes it too."""
-    from filelock import FileLock
-
+def map_lock(path: str | Path) -> FileLock:
+    """The advisory lock of the map at ``path`` (filelock's OS lock on a hidden ``.<name>.lock``
+    beside it, on POSIX and Windows alike), to hold with ``with``: writers of one map take turns,
+    across processes and threads. One lock object per map, which filelock makes reentrant within
+    a thread, so ``db add`` can hold it from load to save while ``save`` takes it too."""
     path = Path(path).resolve()
-    key = (path, threading.get_ident())
-    with _held_guard:
-        held = _held_locks.get(key)
-        if held is not None:
-            held[1] += 1
-    if held is None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        lock_path = path.parent / f".{path.name}.lock"
-        try:   # keep the file: deleting it on release lets two writers lock two different inodes
-            lock = FileLock(lock_path, preserve_lock_file=True)
-        except TypeError:   # filelock 3, which never deletes it
-            lock = FileLock(lock_path)
-        lock.acquire()
-        with _held_guard:
-            _held_locks[key] = held = [lock, 1]
-    try:
-        yield
-    finally:
-        with _held_guard:
-            held[1] -= 1
-            last = held[1] == 0
-            if last:
-                del _held_locks[key]
-        if last:
-            held[0].release()
+    with _map_locks_guard:
+        lock = _map_locks.get(path)
+        if lock is None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            lock_path = path.parent / f".{path.name}.lock"
+            try:   # keep the file: deleting it on release lets two writers lock two different inodes
+                lock = FileLock(lock_path, preserve_lock_file=True)
+            except TypeError:   # filelock 3, which never deletes it
+                lock = FileLock(lock_path)
+            _map_locks[path] = lock
+    return lock
 
 
 def _file_signature(path: Path) -> tuple[int, int, int] | None:
