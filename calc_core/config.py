@@ -15,6 +15,8 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
+from .files import unreadable_reason
+
 T = TypeVar("T")
 
 
@@ -100,17 +102,14 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
     """The parsed TOML file; a missing file, a folder, a FIFO or device, an oversized or non-UTF-8
     file and bad TOML each raise ConfigError naming it."""
     path = Path(path)
-    if path.exists() and not path.is_dir() and not path.is_file():
-        raise ConfigError(f"{what} file {path} is not a regular file (a FIFO or device?)")
     try:
-        if path.is_file() and path.stat().st_size > MAX_TOML_BYTES:
-            raise ConfigError(f"{what} file {path} is larger than {MAX_TOML_BYTES // 2**20} MiB")
+        problem = unreadable_reason(path, MAX_TOML_BYTES)
+        if problem:
+            raise ConfigError(f"{what} file {path} is {problem}")
         with path.open("rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{what} file not found: {path}") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{what} file {path} is a folder") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not UTF-8 text (TOML files are UTF-8)") from None
     except tomllib.TOMLDecodeError as exc:

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import stat
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal, Sequence
@@ -12,6 +11,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from .files import unreadable_reason
 from .model import DESCRIPTOR_DIM, INPUT_HEIGHT, INPUT_WIDTH, CalcEncoder3, init_weights
 from .preprocess import prepare, to_tensor_batch
 from .whitening import Whitening
@@ -93,13 +93,9 @@ class CalcEncoder:
     def from_file(cls, path: str | Path, **kw) -> "CalcEncoder":
         path = Path(path)
         try:
-            st = path.stat()
-            if not stat.S_ISREG(st.st_mode):   # a FIFO would block forever
-                raise WeightsError(f"CALC weights {path}: " + ("a folder" if stat.S_ISDIR(st.st_mode)
-                                                              else "not a regular file (a FIFO or device?)"))
-            if st.st_size > MAX_WEIGHTS_BYTES:
-                raise WeightsError(f"CALC weights {path}: {st.st_size:,} bytes, more than the "
-                                   f"{MAX_WEIGHTS_BYTES // 2**20} MiB any CALC weights file needs")
+            problem = unreadable_reason(path, MAX_WEIGHTS_BYTES)
+            if problem:
+                raise WeightsError(f"CALC weights {path}: {problem}")
             raw = path.read_bytes()
         except OSError as exc:
             raise WeightsError(f"cannot read CALC weights {path}: {exc.strerror or exc}") from None

@@ -26,6 +26,7 @@ import numpy as np
 from filelock import FileLock
 
 from calc_core import DESCRIPTOR_DIM
+from calc_core.files import unreadable_reason
 
 from .recognizer import ImageDescription, PlaceRecognizer
 from .score import Quantized, code_sums, holistic_scores, landmark_matches, normaliser, quantize_8bit
@@ -213,9 +214,9 @@ def _read_members(path: Path) -> dict[str, np.ndarray]:
     plain .npy member of no object dtype; no more bytes declared than the member stores; no
     member that inflates far beyond its compressed size. Unknown members are never read, so a
     small file cannot make ``load`` allocate much more than its own size."""
-    st = os.stat(path)
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError("not a regular file (a FIFO or device?)")
+    problem = unreadable_reason(path)   # members are size-checked one by one below
+    if problem:
+        raise ValueError(problem)
     out = {}
     with zipfile.ZipFile(path) as zf:
         names = set(zf.namelist())

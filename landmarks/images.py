@@ -1,12 +1,12 @@
 """Reading image files into the arrays the pipeline accepts, with one documented error type."""
 from __future__ import annotations
 
-import stat
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from calc_core.files import unreadable_reason
 from calc_core.preprocess import InvalidImageError, to_uint8
 
 MAX_PIXELS = 200_000_000  # refuse absurd sizes (decompression bombs); calc_core sets OpenCV's own cap
@@ -39,12 +39,9 @@ def load_image(path: str | Path) -> np.ndarray:
     """Read an image file; raises InvalidImageError naming the file when it is missing or bad."""
     path = Path(path)
     try:
-        st = path.stat()
-        if not stat.S_ISREG(st.st_mode):   # a FIFO would block forever, /dev/zero never end
-            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file (a FIFO or device?)"
-            raise InvalidImageError(f"{path}: {kind}")
-        if st.st_size > MAX_FILE_BYTES:
-            raise InvalidImageError(f"{path}: {st.st_size:,} bytes exceeds the {MAX_FILE_BYTES:,}-byte limit")
+        problem = unreadable_reason(path, MAX_FILE_BYTES)
+        if problem:
+            raise InvalidImageError(f"{path}: {problem}")
         data = path.read_bytes()
     except OSError as exc:
         raise InvalidImageError(f"{path}: cannot read file ({exc.strerror or exc})") from None
