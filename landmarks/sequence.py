@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .database import zscore
+
 
 def velocities(min_velocity: float = 0.8, max_velocity: float = 1.25, n: int = 5) -> np.ndarray:
     """``n`` velocities evenly from ``min_velocity`` to ``max_velocity`` (one when they are equal)."""
@@ -32,12 +34,12 @@ def row_zscores(scores: np.ndarray) -> np.ndarray:
     """Each row as standard deviations above the mean of its scored (non-NaN) entries; NaN and
     constant rows become 0."""
     scores = np.asarray(scores, np.float64)
-    scored = ~np.isnan(scores)
-    n = np.maximum(scored.sum(axis=1, keepdims=True), 1)
-    filled = np.where(scored, scores, 0.0)
-    mean = filled.sum(axis=1, keepdims=True) / n
-    std = np.sqrt((np.where(scored, scores - mean, 0.0) ** 2).sum(axis=1, keepdims=True) / n)
-    return np.where(scored, (filled - mean) / np.where(std > 0, std, 1.0), 0.0)
+    out = np.zeros_like(scores)
+    for q, row in enumerate(scores):   # the database's per-query z-score, over the scored entries
+        scored = ~np.isnan(row)
+        if scored.any():
+            out[q, scored] = zscore(row[scored])
+    return out
 
 
 def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, normalise: bool = True) -> np.ndarray:
