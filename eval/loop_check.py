@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     described = {}
     for side, paths, split in (("day_left", ds.database, "database"), ("day_right", ds.queries, "queries")):
         loaded = load_images(paths, [])
-        described[side], _ = describe_cached(method, recognizer, loaded.images, paths, ds.name, split,
+        described[side], _, _ = describe_cached(method, recognizer, loaded.images, paths, ds.name, split,
                                              args.cache_dir, {})
     n = len(ds.database)
     labels = [(side, i) for side in ("day_left", "day_right") for i in range(0, n, args.step)]

@@ -193,12 +193,10 @@ def _load_descriptors(path: Path, n_images: int):
 
 
 def describe_cached(method, recognizer, images, paths, dataset_name, split, cache_dir, memo):
-    """(descriptors, extract ms per image) from ``memo``, the disk cache or a fresh describe;
-    ``memo["_last_from_cache"]`` says whether they (and so the ms) came from the disk cache."""
+    """(descriptors, extract ms per image, whether both came from the disk cache) from ``memo``,
+    the disk cache or a fresh describe."""
     describe_key = _describe_key(method, recognizer)
     key = f"{dataset_name}|{split}|{describe_key}|{_files_key(paths)}"
-    from_disk = memo.setdefault("_from_cache", set())
-    memo["_last_from_cache"] = key in from_disk
     if key in memo:
         return memo[key]
     digest = hashlib.sha1(key.encode()).hexdigest()[:20]
@@ -209,17 +207,15 @@ def describe_cached(method, recognizer, images, paths, dataset_name, split, cach
     if path is not None and path.exists():
         loaded = _load_descriptors(path, len(images))
         if loaded is not None:
-            memo[key] = loaded
-            from_disk.add(key)
-            memo["_last_from_cache"] = True
-            return loaded
+            memo[key] = (*loaded, True)
+            return memo[key]
     t0 = time.perf_counter()
     descs = method.describe(images)
     ms = (time.perf_counter() - t0) * 1000 / max(len(images), 1)
     if path is not None:
         _save_descriptors(path, descs, ms)
-    memo[key] = (descs, ms)
-    return descs, ms
+    memo[key] = (descs, ms, False)
+    return memo[key]
 
 
 # -- the run --------------------------------------------------------------------------------------
@@ -265,10 +261,11 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         method = make_method(name, recognizer)
         db_paths = [dataset.database[i] for i in db.keep]
         q_paths = [dataset.queries[i] for i in qs.keep]
-        db_desc, db_ms = describe_cached(method, recognizer, db.images, db_paths, dataset.name, "database", cache_dir, memo)
-        from_cache = memo["_last_from_cache"]
-        q_desc, q_ms = describe_cached(method, recognizer, qs.images, q_paths, dataset.name, "queries", cache_dir, memo)
-        from_cache = from_cache or memo["_last_from_cache"]
+        db_desc, db_ms, db_cached = describe_cached(method, recognizer, db.images, db_paths, dataset.name,
+                                                    "database", cache_dir, memo)
+        q_desc, q_ms, q_cached = describe_cached(method, recognizer, qs.images, q_paths, dataset.name,
+                                                 "queries", cache_dir, memo)
+        from_cache = db_cached or q_cached
         t0 = time.perf_counter()
         scores = method.score(q_desc, db_desc)
         query_ms = (time.perf_counter() - t0) * 1000 / max(len(qs.images), 1)

@@ -219,6 +219,6 @@ def test_landmarks_and_fusion_share_one_cache_file(tmp_path):
             return np.ones((len(images), 3), np.float32)
         return SimpleNamespace(name=name, describe=describe)
 
-    first, _ = describe_cached(method("landmarks"), recognizer, [None], [image], "d", "queries", tmp_path, {})
-    again, _ = describe_cached(method("fusion"), recognizer, [None], [image], "d", "queries", tmp_path, {})
+    first, _, _ = describe_cached(method("landmarks"), recognizer, [None], [image], "d", "queries", tmp_path, {})
+    again, _, _ = describe_cached(method("fusion"), recognizer, [None], [image], "d", "queries", tmp_path, {})
     assert calls == ["landmarks"] and np.array_equal(first, again)

@@ -197,10 +197,10 @@ def test_a_damaged_but_readable_cache_entry_is_recomputed(tmp_path, capsys):
         paths.append(tmp_path / f"{i}.png")
         cv2.imwrite(str(paths[-1]), im)
     method = PixelsMethod()
-    first, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
+    first, _, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
     entry = next((tmp_path / "cache").glob("*.npz"))
     np.savez(entry, kind=np.array("array"), desc=np.zeros((1, 5)), extract_ms=np.array(1.0))   # wrong shape
-    again, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
+    again, _, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
     np.testing.assert_array_equal(again, first)
 
 
