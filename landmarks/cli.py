@@ -74,20 +74,19 @@ def cmd_match(args) -> int:
     import cv2
 
     from .images import load_image
-    from .match import cosine_similarity
-    from .score import match_terms, normaliser
-    from .verify import consistent_matches
+    from .score import normaliser
+    from .verify import verify_pair
     from .viz import draw_matches
 
     rec = _recognizer(args)
     a, b = load_image(args.image_a), load_image(args.image_b)
     da, db = rec.describe(a), rec.describe(b)
     cfg = rec.config.matching
-    i, j, terms = match_terms(cosine_similarity(da.landmarks, db.landmarks), da.box_sizes, db.box_sizes, cfg)
+    pair = verify_pair(da, db, cfg, rec.config.verification)
+    terms, keep = pair.terms, pair.consistent
     norm = float(normaliser(da.n_landmarks, db.n_landmarks, cfg.normalization))
     score, n = float(terms.sum()) * norm, len(terms)
     holistic = float(da.holistic @ db.holistic)
-    keep = consistent_matches(da.boxes[i], da.image_size, db.boxes[j], db.image_size, terms, rec.config.verification)
     print(f"landmark score {score:.4f} ({n} matched pairs of {da.n_landmarks} x {db.n_landmarks} landmarks); "
           f"verified {float(terms[keep].sum()) * norm:.4f} ({int(keep.sum())} spatially consistent); "
           f"holistic cosine {holistic:.4f}")

@@ -16,10 +16,14 @@ translation tolerance absorbs the rest.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from .config import VerifyConfig
-from .score import LandmarkMatches
+from .config import MatchConfig, VerifyConfig
+from .match import cosine_similarity
+from .recognizer import ImageDescription
+from .score import LandmarkMatches, match_terms
 
 
 def normalised_geometry(boxes: np.ndarray, image_size) -> tuple[np.ndarray, np.ndarray]:
@@ -130,3 +134,25 @@ def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, d
         scores[start:stop] = (terms * keep).sum(axis=1) * normalisers[start:stop]
         inliers[start:stop] = keep.sum(axis=1)
     return scores, inliers
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """Two images' mutual landmark matches (query index i, stored index j, score term) and which
+    of them are spatially consistent."""
+
+    i: np.ndarray
+    j: np.ndarray
+    terms: np.ndarray
+    consistent: np.ndarray   # bool, one per match
+
+
+def verify_pair(desc_a: ImageDescription, desc_b: ImageDescription, match_cfg: MatchConfig,
+                verify_cfg: VerifyConfig) -> PairMatches:
+    """The reference path for one pair (``match`` and its pictures): match_terms, then
+    consistent_matches."""
+    i, j, terms = match_terms(cosine_similarity(desc_a.landmarks, desc_b.landmarks), desc_a.box_sizes,
+                              desc_b.box_sizes, match_cfg)
+    keep = consistent_matches(desc_a.boxes[i], desc_a.image_size, desc_b.boxes[j], desc_b.image_size, terms,
+                              verify_cfg)
+    return PairMatches(i, j, terms, keep)

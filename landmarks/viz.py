@@ -7,10 +7,8 @@ import numpy as np
 from calc_core.preprocess import to_uint8
 
 from .config import MatchConfig, VerifyConfig
-from .match import cosine_similarity
 from .recognizer import ImageDescription
-from .score import match_terms
-from .verify import consistent_matches
+from .verify import verify_pair
 
 
 def _as_bgr(image: np.ndarray) -> np.ndarray:
@@ -58,10 +56,8 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
 
     n_pairs = n_kept = 0
     if desc_a.n_landmarks and desc_b.n_landmarks:
-        sim = cosine_similarity(desc_a.landmarks, desc_b.landmarks)
-        ii, jj, terms = match_terms(sim, desc_a.box_sizes, desc_b.box_sizes, cfg)
-        kept = consistent_matches(desc_a.boxes[ii], desc_a.image_size, desc_b.boxes[jj], desc_b.image_size,
-                                  terms, verify or VerifyConfig())
+        pair = verify_pair(desc_a, desc_b, cfg, verify or VerifyConfig())
+        ii, jj, terms, kept = pair.i, pair.j, pair.terms, pair.consistent
         n_pairs, n_kept = len(ii), int(kept.sum())
         for i, j in zip(ii[~kept], jj[~kept]):
             rect(desc_a.boxes[i], sa, 0, (150, 150, 150), 1)
