@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from .bench import format_table
+from .bench.output import format_table
 
 
 def _restore(x):

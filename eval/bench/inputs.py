@@ -1,0 +1,77 @@
+"""Set-up: the encoder and recogniser the benchmark times, the sample of training photos that
+varies its databases, and what the table says about the machine."""
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+
+import torch
+
+from calc_core import CalcEncoder, WeightsError
+from calc_core.encoder import BUNDLED_WEIGHTS, cpu_has_fast_bf16
+from eval.datasets import REPO_ROOT, list_images
+from landmarks import PlaceRecognizer, RecognizerConfig
+from landmarks.config import CropConfig, ProposalConfig
+
+SHARED = REPO_ROOT.parent / "shared"
+DEFAULT_BING_DIR = SHARED / "models" / "bing"
+DEFAULT_TRAIN_IMAGES = SHARED / "data" / "train_images"
+
+
+def machine_info(encoder: CalcEncoder) -> dict:
+    """What the table's header says about this machine: CPU, threads, load, bf16, versions."""
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        cpuinfo = ""
+    model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")),
+                 platform.processor() or "unknown CPU")
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    return {"cpu": model, "logical_cpus": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "amx_bf16": " amx_bf16" in cpuinfo,
+            "cpu_has_fast_bf16": cpu_has_fast_bf16(), "bf16_used": encoder.precision == "bf16",
+            "precision": encoder.precision, "load_avg_1_5_15min": load, "python": platform.python_version()}
+
+
+def load_encoder() -> tuple[CalcEncoder, str]:
+    """The bundled encoder, else the untrained seed-0 one (said in the table)."""
+    try:
+        enc = CalcEncoder.pretrained(precision="auto")
+        return enc, f"bundled ({enc.weights_hash})"
+    except WeightsError:
+        return CalcEncoder.untrained(0, precision="auto"), \
+            f"untrained(0): bundled weights missing ({BUNDLED_WEIGHTS.name})"
+
+
+def proposal_config(bing_dir: str | Path | None = None) -> ProposalConfig:
+    """BING from ``bing_dir``, else $LANDMARKS_BING_DIR, else ../shared/models/bing where it exists."""
+    if bing_dir is not None:
+        return ProposalConfig(bing_dir=str(bing_dir), allow_download=False)
+    if not os.environ.get("LANDMARKS_BING_DIR") and DEFAULT_BING_DIR.is_dir():
+        return ProposalConfig(bing_dir=str(DEFAULT_BING_DIR), allow_download=False)
+    return ProposalConfig(allow_download=False)
+
+
+def make_recognizer(encoder: CalcEncoder, bing_dir: str | Path | None = None) -> PlaceRecognizer:
+    # uncentred landmarks: the bench compares float16 with int8 storage, whose codes are unsigned
+    return PlaceRecognizer(RecognizerConfig(proposals=proposal_config(bing_dir), crops=CropConfig(centre=False)),
+                           encoder=encoder)
+
+
+def train_image_sample(n: int, root: Path = DEFAULT_TRAIN_IMAGES) -> list[Path]:
+    """n images spread evenly over the sub-folders of the training set (deterministic)."""
+    if n <= 0 or not root.is_dir():
+        return []
+    groups = [list_images(d) for d in sorted(p for p in root.iterdir() if p.is_dir())] or [list_images(root)]
+    groups = [g for g in groups if g]
+    out: list[Path] = []
+    for k in range(n):
+        g = groups[k % len(groups)]
+        r = k // len(groups)
+        per_group = -(-n // len(groups))
+        out.append(g[(r * len(g)) // per_group])
+    return out

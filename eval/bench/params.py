@@ -1,0 +1,50 @@
+"""Sizes and repeat counts of the benchmark: one dataclass, two presets (``full`` and ``quick``)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class BenchParams:
+    """Sizes and repeat counts; ``full()`` and ``quick()`` are the two presets."""
+
+    encoder_batches: tuple[int, ...] = (256, 51)   # the first is the headline batch
+    encoder_warmup: int = 2
+    encoder_repeats: int = 5
+    describe_warmup: int = 2
+    describe_runs: int = 15
+    n_pairs: int = 10                               # gardens_point_mini day/night pairs used
+    n_train_images: int = 36                        # extra real images (variety of the databases)
+    db_sizes: tuple[int, ...] = (100, 1_000, 10_000, 30_000)
+    exhaustive_max: int = 10_000                    # exhaustive query timed up to this size
+    shortlist: int = 100
+    query_warmup: int = 1
+    query_repeats: int = 5
+    descriptor_noise: float = 0.01                  # per-element sd before ReLU + renormalising
+    box_jitter: float = 0.03                        # sd of box-corner jitter, fraction of box side
+    fresh_process_rounds: int = 2                   # encoder in fresh processes, malloc policy A/B (0: skip)
+    shortlist_sweep: tuple[int, ...] = (300, 1_000)  # other shortlist sizes: largest-db query time
+    # recall tests: every set's true matches hide among the same distinct real photos (a real map
+    # holds distinct images; perturbed copies of a few photos would make each one a cluster)
+    recall_distractors: int = 1_000
+    recall_shortlist_sweep: tuple[int, ...] = (25, 300)  # other shortlist sizes: recall@1 on every set
+    heldout_places: int = 200                       # the model card's held-back check photos
+    # the synthetic sets: name, tone-change strength, pixel noise (calc_core.synthetic); CALC is
+    # trained at strength 0.7 and noise 0.02, so the second set's changes go beyond its training
+    synthetic_sets: tuple[tuple[str, float, float], ...] = (("heldout_synthetic", 1.0, 0.02),
+                                                             ("heldout_strong", 1.6, 0.05))
+    reference_rounds: int = 9                       # rounds interleaving the port with the absolute targets
+    seed: int = 0
+
+    @classmethod
+    def full(cls) -> "BenchParams":
+        return cls()
+
+    @classmethod
+    def quick(cls) -> "BenchParams":
+        # batch 51 only: the plain fp32 port needs ~10 s per batch of 256 on a busy 2-core box
+        # describe needs no warm-up there: 20+ images have been described before it is timed
+        return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
+                   describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
+                   query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=100,
+                   recall_shortlist_sweep=(25,), heldout_places=20, reference_rounds=3)

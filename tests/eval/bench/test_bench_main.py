@@ -1,0 +1,25 @@
+"""``python -m eval.bench``: its flags, and one error line when its data is missing."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from eval.bench.__main__ import main
+from shared_data import REPO
+
+
+def test_bench_without_its_data_is_one_error_line(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("LANDMARKS_GP_MINI", str(tmp_path / "nowhere"))
+    assert main(["--quick"]) == 2
+    err = capsys.readouterr().err
+    assert "error: gardens_point_mini not found" in err and "Traceback" not in err
+
+
+def test_python_dash_m_runs_the_package():
+    r = subprocess.run([sys.executable, "-m", "eval.bench", "--help"], capture_output=True, text=True, cwd=REPO,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("usage: python -m eval.bench")
+    for flag in ("--quick", "--json FILE", "--threads THREADS", "--default-malloc"):
+        assert flag in r.stdout
+    assert "Speed, memory and accuracy-cost benchmark" in r.stdout

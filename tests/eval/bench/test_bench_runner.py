@@ -1,0 +1,44 @@
+"""eval.bench.runner: the whole benchmark on real data at tiny sizes gives every measurement."""
+from __future__ import annotations
+
+import pytest
+
+
+def test_run_gives_every_measurement(tiny_run):
+    res = tiny_run
+    for key in ("encoder_crops_per_s", "encoder_speedup_vs_fp32", "encoder_min_cosine", "describe_ms_median",
+                "describe_ms_by_stage", "query_ms", "query_ms_exhaustive", "query_ms_two_stage",
+                "two_stage_recall_drop", "bytes_per_image", "peak_rss_mb", "fp16_max_abs_score_diff",
+                "fp16_recall_at_1_diff", "machine", "runtime_s", "cpu_s", "cpu_per_wall"):
+        assert key in res, key
+    assert res["describe_image_size"] == [640, 480]
+    assert set(res["describe_ms_by_stage"]) >= {"proposals", "crops", "encode"}
+    assert set(res["query_ms"]) == {10, 30} and 30 not in res["query_ms_exhaustive"]
+    assert res["scoring_float16_vs_float32_copy_max_abs_diff"] < 1e-5   # the same numbers, widened or not
+    # db_sizes (10, 30) hold no 1k database: nothing is timed beside the port
+    assert "reference_ms" not in res
+    assert "fresh_process_encode_ms_retained" not in res                 # fresh_process_rounds = 0
+
+
+def test_run_hides_every_recall_set_among_the_same_photos(tiny_run):
+    res = tiny_run
+    sets = res["recall_sets"]
+    assert list(sets) == ["gardens_point_mini", "mild", "harsh"]
+    # every set hides its true matches among the same 4 distinct photos
+    assert sets["gardens_point_mini"]["recall_n_queries"] == 1 and sets["gardens_point_mini"]["recall_db_size"] == 5
+    assert set(sets["gardens_point_mini"]["two_stage_by_shortlist"]) == {2}
+    assert set(res["query_ms_largest_by_shortlist"]) == {8}
+    for name, strength in (("mild", 0.5), ("harsh", 1.5)):
+        held = sets[name]
+        assert held["recall_n_queries"] == 3 and held["recall_db_size"] == 7 and set(held["two_stage_by_shortlist"]) == {2}
+        assert held["tone_strength"] == strength
+        assert held["two_stage_lost_points"] == pytest.approx(held["two_stage_lost"] / 3 * 100)
+    drops = res["two_stage_recall_drop_by_set"]
+    assert drops.keys() == sets.keys() and drops["harsh"] == sets["harsh"]["two_stage_recall_drop"]
+    # a set can show a loss only with a real shortlist (5 < its size) and exhaustive hits
+    for v in sets.values():
+        assert v["two_stage_measured"] == (v["exhaustive_hits"] > 0 and v["recall_db_size"] > 5)
+    assert not sets["gardens_point_mini"]["two_stage_measured"]          # 5 images, shortlist 5
+    assert res["two_stage_recall_measured"] == any(v["two_stage_measured"] for v in sets.values())
+    if res["two_stage_recall_measured"]:
+        assert sets[res["recall_headline_set"]]["two_stage_measured"]
