@@ -489,17 +489,19 @@ def main(argv: list[str] | None = None) -> int:
         ablation = load_ablation(args.ablation)
         preflight(ablation.configs(args.weights, args.bing_dir))
         dataset = build_dataset(args)
-    except (ConfigError, ValueError, FileNotFoundError, DownloadError) as exc:
+        out_dir = Path(args.out)
+        if out_dir.exists() and not out_dir.is_dir():   # found now, not after the last grid point
+            raise NotADirectoryError(f"--out {out_dir} is a file, not a folder")
+        tmp = tempfile.TemporaryDirectory(prefix="landmarks-ablate-") if args.no_cache else None
+        cache_dir = tmp.name if tmp else (args.cache_dir or str(_default_cache_dir(args)))
+    except (ConfigError, ValueError, OSError, DownloadError) as exc:   # OSError: e.g. a data root that is a file
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
-    out_dir = Path(args.out)
-    tmp = tempfile.TemporaryDirectory(prefix="landmarks-ablate-") if args.no_cache else None
-    cache_dir = tmp.name if tmp else (args.cache_dir or str(_default_cache_dir(args)))
     t0 = time.perf_counter()
     try:
         rows, info = run_ablation(ablation, dataset, weights=args.weights, bing_dir=args.bing_dir, cache_dir=cache_dir)
-    except (ConfigError, WeightsError, FileNotFoundError, DownloadError) as exc:
+    except (ConfigError, WeightsError, OSError, DownloadError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     finally:

@@ -37,16 +37,39 @@ def _recognizer(args):
 
 
 def _image_files(items: list[str]) -> list[Path]:
+    """The image files that ``db add``'s arguments name: each a file, or a folder whose image
+    files are taken in name order. An argument that names no image at all (a missing path, a
+    FIFO or device, a folder without image files) is an OSError naming it, raised before the map
+    is touched: a typo must not save an empty map. What a file holds is checked when it is
+    described (a corrupt one is skipped with a warning)."""
     from calc_core.data import IMAGE_SUFFIXES
+    from calc_core.files import unreadable_reason
 
     files: list[Path] = []
     for item in items:
         p = Path(item)
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: no such file or folder")
         if p.is_dir():
-            files.extend(sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES))
+            found = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise OSError(f"{p}: a folder with no image files ({', '.join(sorted(IMAGE_SUFFIXES))})")
+            files.extend(found)
+        elif reason := unreadable_reason(p):
+            raise OSError(f"{p}: {reason}")
         else:
             files.append(p)
     return files
+
+
+def _check_new_map_folder(path: Path) -> None:
+    """``db add`` creates a missing map and its folders; under a file it cannot, and saying so
+    here beats the OSError of a mkdir deep inside the map lock."""
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(f"{path}: cannot create the map there: {parent} is a file, not a folder")
+            return
 
 
 def _image_key(path: Path, mode: str, n_folders: int) -> str:
@@ -106,11 +129,10 @@ def cmd_match(args) -> int:
     return 0
 
 
-def _db_add(args, rec, path: Path) -> int:
+def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     from .database import PlaceDatabase
 
     db = PlaceDatabase.load(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
-    files = _image_files(args.images)
     n_folders = len({f.parent.resolve() for f in files})
     keys = [_image_key(f, args.key, n_folders) for f in files]
     clash = sorted({k for k in keys if keys.count(k) > 1})
@@ -162,8 +184,10 @@ def cmd_db(args) -> int:
     rec = _recognizer(args)
     path = Path(args.database)
     if args.db_command == "add":
+        files = _image_files(args.images)
+        _check_new_map_folder(path)
         with map_lock(path):   # from load to save: another db add on this map waits its turn
-            return _db_add(args, rec, path)
+            return _db_add(args, rec, path, files)
     db = PlaceDatabase.load(path, rec, args.db_command == "info" or args.allow_config_change)
     if args.db_command == "info":
         print(json.dumps({"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
