@@ -61,18 +61,39 @@ def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return x / np.maximum(norm, np.float32(1e-12))
 
 
+def check_holistic_power(power, what: str) -> float:
+    """A power-normalisation exponent: a finite number in (0, 1] (1 = off)."""
+    if isinstance(power, bool) or not isinstance(power, (int, float)) or not 0 < power <= 1:
+        raise WeightsError(f"{what} must be a number in (0, 1], got {power!r}")
+    return float(power)
+
+
+def power_normalize(descriptors: np.ndarray, power: float) -> np.ndarray:
+    """Rows raised element-wise to ``power`` (sign kept), then L2-normalised again.
+
+    Power normalisation (Perronnin et al., ECCV 2010; Jégou et al. for VLAD) damps the few large
+    activations that dominate a cosine. A whole image's CALC descriptor is bursty under condition
+    change — lighting or season moves a few strong responses — and the square root made it the
+    better holistic cue on four of the five real sets (calc_core/MODEL_CARD.md)."""
+    if power == 1.0:
+        return descriptors
+    return l2_normalize(np.sign(descriptors) * np.abs(descriptors) ** np.float32(power))
+
+
 class CalcEncoder:
     """The deployed CALC encoder plus its preprocessing.
 
     ``equalize`` (histogram equalisation before resizing) is stored with the weights, so an
-    encoder always preprocesses the way it was trained.
+    encoder always preprocesses the way it was trained; so are the whole-image descriptor's
+    ``holistic_power`` and optional whitening (see :meth:`holistic`).
     """
 
     def __init__(self, net: CalcEncoder3, *, equalize: bool, weights_hash: str,
                  precision: Precision = "auto", device: str | torch.device | None = None,
-                 meta: dict | None = None, whitening: "Whitening | None" = None):
+                 meta: dict | None = None, whitening: "Whitening | None" = None, holistic_power: float = 1.0):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.whitening = whitening
+        self.holistic_power = check_holistic_power(holistic_power, "holistic_power")
         self.net = net.to(self.device).eval()
         self.equalize = bool(equalize)
         self.weights_hash = weights_hash
@@ -107,10 +128,12 @@ class CalcEncoder:
                                f"objects other than tensors; {type(exc).__name__})") from None
         state, equalize, meta = _unpack(blob, path)
         whitening = _unpack_whitening(blob, path)
+        power = _unpack_holistic_power(blob, path)
         net = CalcEncoder3()
         net.load_state_dict(state)
         digest = hashlib.sha256(raw).hexdigest()[:16]
-        return cls(net, equalize=equalize, weights_hash=digest, meta=meta, whitening=whitening, **kw)
+        return cls(net, equalize=equalize, weights_hash=digest, meta=meta, whitening=whitening,
+                   holistic_power=power, **kw)
 
     @classmethod
     def pretrained(cls, **kw) -> "CalcEncoder":
@@ -135,9 +158,11 @@ class CalcEncoder:
             np.asarray(prepared, dtype=np.uint8).reshape(-1, INPUT_HEIGHT, INPUT_WIDTH), batch_size))
 
     def holistic(self, descriptors: np.ndarray) -> np.ndarray:
-        """Whole-image descriptors from :meth:`encode_prepared` rows: whitened and re-normalised
-        when the weights carry a whitening, else unchanged. Landmark crops are never whitened."""
-        return descriptors if self.whitening is None else self.whitening.apply(descriptors)
+        """Whole-image descriptors from :meth:`encode_prepared` rows: power-normalised (each value
+        raised to ``holistic_power``, then L2 again), then whitened when the weights carry a
+        whitening. Landmark crops get neither."""
+        powered = power_normalize(descriptors, self.holistic_power)
+        return powered if self.whitening is None else self.whitening.apply(powered)
 
     @torch.inference_mode()
     def encode_prepared(self, batch: np.ndarray, batch_size: int = 256) -> np.ndarray:
@@ -163,16 +188,39 @@ class CalcEncoder:
         return self.net(x)
 
 
-def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict, whitening: "Whitening | None" = None) -> dict:
+def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict, whitening: "Whitening | None" = None,
+                 holistic_power: float = 1.0) -> dict:
     """The deploy-only weights blob: encoder tensors plus the preprocessing flag and provenance,
-    and optionally the holistic whitening (an optional key: files without it still load)."""
+    and optionally the holistic power and whitening (optional keys: files without them load as
+    power 1, no whitening)."""
     state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
     blob = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "equalize": bool(equalize),
             "meta": meta, "state_dict": state}
+    if check_holistic_power(holistic_power, "holistic_power") != 1.0:
+        blob["holistic_power"] = float(holistic_power)
     if whitening is not None:
         blob["whitening"] = {"mean": torch.from_numpy(whitening.mean.copy()),
                              "matrix": torch.from_numpy(whitening.matrix.copy())}
     return blob
+
+
+def with_holistic_power(weights: str | Path, out: str | Path, power: float) -> CalcEncoder:
+    """Write ``weights`` to ``out`` with another holistic power normalisation (everything else
+    kept, the source recorded in the meta); returns the encoder of the new file."""
+    enc = CalcEncoder.from_file(weights)
+    if enc.whitening is not None:   # a whitening is fitted to one power: changing it needs a new fit
+        raise WeightsError(f"{weights} carries a whitening fitted at holistic power {enc.holistic_power}; "
+                           f"set the power on the unwhitened weights, then run `python -m calc_core whiten`")
+    meta = {**enc.meta, "holistic_power_from": enc.weights_hash}
+    torch.save(pack_weights(enc.net, enc.equalize, meta, None, check_holistic_power(power, "power")), out)
+    return CalcEncoder.from_file(out)
+
+
+def _unpack_holistic_power(blob: dict, path: Path) -> float:
+    try:
+        return check_holistic_power(blob.get("holistic_power", 1.0), "'holistic_power'")
+    except WeightsError as exc:
+        raise WeightsError(f"{path}: {exc}") from None
 
 
 def _unpack_whitening(blob: dict, path: Path) -> "Whitening | None":

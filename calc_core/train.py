@@ -46,6 +46,9 @@ class TrainConfig:
     max_steps: int = 100_000
     max_minutes: float = 60.0         # wall-time budget; training stops at whichever limit comes first
     equalize: bool = True             # histogram equalisation of both views (and at test time)
+    # whole-image descriptors' power normalisation at test time, stored with the weights (1 = off;
+    # training itself is unchanged: it shapes only how the deployed holistic descriptor is compared)
+    holistic_power: float = 1.0
     target_norm: Literal["none", "standard"] = "none"
     min_scale: float = 1.0            # random crop area fraction; 1.0 = whole photo
     flip: bool = False
@@ -73,6 +76,8 @@ class TrainConfig:
             raise ValueError("option 'held_out_fraction' must be in (0, 1)")
         if not 0 < self.min_scale <= 1:
             raise ValueError("option 'min_scale' must be in (0, 1]")
+        if not 0 < self.holistic_power <= 1:
+            raise ValueError("option 'holistic_power' must be in (0, 1]")
         for name in ("batch_size", "max_steps", "check_size", "max_side", "log_every", "eval_every",
                      "checkpoint_every"):
             if getattr(self, name) < 1:
@@ -121,17 +126,17 @@ def _batch(images, cfg: TrainConfig, rng):
                         box_crops=cfg.box_crops, appearance=cfg.appearance, appearance_p=cfg.appearance_p)
 
 
-def _training_encoder(net, equalize: bool) -> CalcEncoder:
+def _training_encoder(net, cfg: "TrainConfig") -> CalcEncoder:
     """The net being trained as an fp32 encoder, on the device it trains on (CalcEncoder moves its
     net to the device it is given, and switches it to eval mode: callers switch it back)."""
-    return CalcEncoder(net, equalize=equalize, weights_hash="training", precision="fp32",
-                       device=next(net.parameters()).device)
+    return CalcEncoder(net, equalize=cfg.equalize, weights_hash="training", precision="fp32",
+                       device=next(net.parameters()).device, holistic_power=cfg.holistic_power)
 
 
-def synthetic_check(net, equalize: bool, check) -> dict:
+def synthetic_check(net, cfg: "TrainConfig", check) -> dict:
     from .metrics import evaluate_scores  # the project's one implementation of the metrics
 
-    m = evaluate_scores(score_matrix(_training_encoder(net, equalize).encode, check), check.ground_truth)
+    m = evaluate_scores(score_matrix(_training_encoder(net, cfg).encode, check), check.ground_truth)
     net.train()
     return {"recall_at_1": m.recall_at_1, "auc": m.auc}
 
@@ -139,17 +144,17 @@ def synthetic_check(net, equalize: bool, check) -> dict:
 RealCheck = Callable[[CalcEncoder], dict]   # encoder -> {set: {metric: value}} on real data
 
 
-def real_check_record(net, equalize: bool, real_check: RealCheck) -> dict:
+def real_check_record(net, cfg: "TrainConfig", real_check: RealCheck) -> dict:
     """The real development sets' metrics of the net being trained (logged only, rounded)."""
-    out = real_check(_training_encoder(net, equalize))
+    out = real_check(_training_encoder(net, cfg))
     net.train()
     return {k: {m: round(v, 4) for m, v in r.items()} for k, r in out.items()}
 
 
 def evaluation_record(step: int, net, cfg: "TrainConfig", check, real_check: RealCheck | None) -> dict:
-    rec = {"step": step, "check": synthetic_check(net, cfg.equalize, check)}
+    rec = {"step": step, "check": synthetic_check(net, cfg, check)}
     if real_check is not None:
-        rec["real"] = real_check_record(net, cfg.equalize, real_check)
+        rec["real"] = real_check_record(net, cfg, real_check)
     return rec
 
 
@@ -213,7 +218,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
         # the encoder so far, usable (and evaluable) while the run goes on or after it is cut off
         partial = {"steps": step, "partial": True, "config": to_dict(cfg)}
         tmp = out / "calc_encoder.pt.tmp"
-        torch.save(pack_weights(model.encoder, cfg.equalize, partial), tmp)
+        torch.save(pack_weights(model.encoder, cfg.equalize, partial, holistic_power=cfg.holistic_power), tmp)
         tmp.replace(out / "calc_encoder.pt")
 
     budget_s = cfg.max_minutes * 60
@@ -268,13 +273,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     bar.close()
     save_checkpoint()
     total_s = elapsed_before + time.time() - t0
-    final = synthetic_check(model.encoder, cfg.equalize, check)
+    final = synthetic_check(model.encoder, cfg, check)
     meta = {"steps": step, "wall_minutes": round(total_s / 60, 1), "batch_size": cfg.batch_size,
             "final_loss": last.get("loss"), "final_reconstruction": last.get("reconstruction"),
             "synthetic_check": final,
-            "real_check": real_check_record(model.encoder, cfg.equalize, real_check) if real_check else None, "device": str(device), "bf16": use_bf16,
+            "real_check": real_check_record(model.encoder, cfg, real_check) if real_check else None, "device": str(device), "bf16": use_bf16,
             "n_train_images": len(images), "n_check": len(check.queries), "config": to_dict(cfg)}
-    torch.save(pack_weights(model.encoder, cfg.equalize, meta), out / "calc_encoder.pt")
+    torch.save(pack_weights(model.encoder, cfg.equalize, meta, holistic_power=cfg.holistic_power), out / "calc_encoder.pt")
     (out / "summary.json").write_text(json.dumps(meta, indent=2))
     log.write(json.dumps({"final": meta}) + "\n")
     log.close()

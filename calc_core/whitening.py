@@ -54,7 +54,7 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
     import torch
 
     from .data import load_gray, split_images
-    from .encoder import CalcEncoder, pack_weights
+    from .encoder import CalcEncoder, pack_weights, power_normalize
 
     enc = CalcEncoder.from_file(weights, precision="fp32")
     train, _ = split_images(data_dir, held_out_fraction)
@@ -63,9 +63,9 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
     pick = np.random.default_rng(seed).choice(len(train), min(n_photos, len(train)), replace=False)
     photos = load_gray([train[i] for i in sorted(pick)], max_side)
     raw = enc.encode_prepared(np.stack([enc.prepare(p) for p in photos]))
-    whitening = fit_whitening(raw, eps)
+    whitening = fit_whitening(power_normalize(raw, enc.holistic_power), eps)   # whitening follows the power
     meta = {**enc.meta, "whitening": {"photos": len(photos), "eps": eps, "data_dir": str(data_dir),
                                       "held_out_fraction": held_out_fraction, "seed": seed,
                                       "from_weights": enc.weights_hash}}
-    torch.save(pack_weights(enc.net, enc.equalize, meta, whitening), out)
+    torch.save(pack_weights(enc.net, enc.equalize, meta, whitening, enc.holistic_power), out)
     return whitening
