@@ -1,4 +1,4 @@
-"""python -m calc_core {train,evaluate,whiten} ...
+"""python -m calc_core {train,evaluate,whiten,power} ...
 
 The command line is the application on top of the layers: it may use eval (the real-set checks
 of training and ``evaluate``'s report); the calc_core library modules never import eval.
@@ -7,6 +7,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+
+def _require_photo_folder(data_dir: str, config: str) -> None:
+    """Training photos are needed: say in one line which option points elsewhere."""
+    from eval.encoder_report import DATA_DIR_HINT
+
+    if not Path(data_dir).is_dir():
+        raise FileNotFoundError(f"training photos not found: no folder {data_dir} ({DATA_DIR_HINT.format(config=config)})")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,7 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("weights", nargs="*", help="weights files to evaluate (default: the bundled ones)")
     e.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
     e.add_argument("--data-root", help="folder holding GardensPoint/, nordland_sw20/, gardens_point_mini/ "
-                                       "(default: $LANDMARKS_DEV_DATA or ../shared/data)")
+                                       "(default: $LANDMARKS_DEV_DATA or ../shared/data); a set not there is "
+                                       "left out, except gardens_point_mini: taken from the data cache, "
+                                       "downloaded there on first use")
+    e.add_argument("--no-download", action="store_true",
+                   help="never download gardens_point_mini (also $LANDMARKS_NO_DOWNLOAD=1)")
     e.add_argument("--markdown", action="store_true", help="print a Markdown table for the model card")
     e.add_argument("--json", help="also write every figure to this JSON file")
     w = sub.add_parser("whiten", help="learn the holistic whitening of a weights file on training photos")
@@ -34,6 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
     w.add_argument("--photos", type=int, default=2000, help="training photos to fit on (default 2000)")
     w.add_argument("--eps", type=float, default=0.01, help="eigenvalue regulariser, x mean eigenvalue")
+    pw = sub.add_parser("power", help="set the holistic power normalisation of a weights file")
+    pw.add_argument("weights", help="CALC weights file (without a whitening)")
+    pw.add_argument("--power", type=float, required=True, help="exponent in (0, 1]; 1 = off (the shipped file: 0.5)")
+    pw.add_argument("--out", required=True, help="where to write the weights with that power")
     args = parser.parse_args(argv)
     from .runtime import retain_freed_memory
 
@@ -43,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             from dataclasses import replace
             from .train import load_config, train
             cfg = load_config(args.config)
+            _require_photo_folder(cfg.data_dir, args.config)
             if args.out_dir:
                 cfg = replace(cfg, out_dir=args.out_dir)
             if args.max_minutes:
@@ -56,10 +74,15 @@ def main(argv: list[str] | None = None) -> int:
             from .train import load_config
             from .whitening import whiten_weights
             cfg = load_config(args.config)
+            _require_photo_folder(cfg.data_dir, args.config)
             whiten_weights(args.weights, args.out, cfg.data_dir, cfg.held_out_fraction, args.photos, args.eps,
                            cfg.max_side)
             print(f"wrote {args.out}: {args.weights} with a holistic whitening fitted on up to "
                   f"{args.photos} training photos of {cfg.data_dir}")
+        elif args.command == "power":
+            from .encoder import with_holistic_power
+            enc = with_holistic_power(args.weights, args.out, args.power)
+            print(f"wrote {args.out} ({enc.weights_hash}): {args.weights} with holistic power {enc.holistic_power}")
         else:
             from eval.encoder_report import run_evaluate
             run_evaluate(args)

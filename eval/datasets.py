@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from landmarks.download import DownloadError, checksum_matches, download, safe_extract
+from landmarks.download import DownloadError, checksum_matches, download, safe_extract, user_cache_dir
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm",
                             ".webp"})
@@ -245,17 +245,13 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
 
 def data_root(explicit: str | os.PathLike | None = None) -> Path:
     """Folder that holds downloaded datasets: ``explicit``, else $LANDMARKS_DATA_ROOT, else the
-    user cache (``$XDG_CACHE_HOME/landmarks``, default ``~/.cache/landmarks``). Not created here.
+    user cache (:func:`landmarks.download.user_cache_dir`: ``$XDG_CACHE_HOME/landmarks``, on
+    Linux by default ``~/.cache/landmarks``). Not created here.
     """
     if explicit is not None:
         return Path(explicit).expanduser()
     from_env = os.environ.get(ENV_DATA_ROOT, "").strip()
-    if from_env:
-        return Path(from_env).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
-    # the XDG spec says relative values are invalid and must be ignored
-    cache = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
-    return cache / "landmarks"
+    return Path(from_env).expanduser() if from_env else user_cache_dir()
 
 
 _resolve_data_root = data_root  # gardens_point()'s `data_root` argument shadows the function

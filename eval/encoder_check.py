@@ -10,8 +10,10 @@ same baselines, by recall@1, PR-AUC and recall at 100 % precision (:mod:`eval.me
 * ``gp_mini``       gardens_point_mini night -> day: 10 pairs, a smoke test.
 
 They are evaluation data only: nothing here is ever trained on. A set that is not on disk is
-skipped with a message; nothing is downloaded. The synthetic check of :mod:`calc_core.synthetic`
-stays as a sanity check beside them.
+skipped with one line saying which option points elsewhere, except gardens_point_mini: small
+enough to fetch, it is then taken from the data cache, and downloaded there once (checksummed)
+when asked (``python -m calc_core evaluate`` asks unless ``--no-download``). The synthetic check of
+:mod:`calc_core.synthetic` stays as a sanity check beside them.
 """
 from __future__ import annotations
 
@@ -25,7 +27,9 @@ import numpy as np
 from calc_core import l2_normalize
 from calc_core.hog import hog_of_prepared
 from calc_core.preprocess import prepare, to_gray
+from landmarks.download import DownloadError
 
+from .datasets import GP_EXTRACT_DIR, GP_MINI_NAME, NORDLAND_SW20_NAME, gardens_point, gardens_point_mini, nordland_sw20
 from .metrics import evaluate_scores
 
 ENV_DEV_DATA = "LANDMARKS_DEV_DATA"
@@ -56,32 +60,36 @@ class HolisticSet:
         return self._prepared[equalize]
 
 
-# key, title, how to build the dataset from the data folder
+# how to build each dataset from the data folder, and whether it may be downloaded
 def _gp(pair: str):
-    def load(root: Path):
-        from .datasets import gardens_point
-        return gardens_point(root, pair=pair, tolerance=2, download=False)
+    def load(root: Path, download: bool):
+        return gardens_point(root, pair=pair, tolerance=2, download=False)   # 600 photos: never fetched here
     return load
 
 
-def _mini(root: Path):
-    from .datasets import GP_MINI_NAME, gardens_point_mini
-    return gardens_point_mini(root / GP_MINI_NAME)
+def _mini(root: Path, download: bool):
+    """Under ``root``, else where ``landmarks eval gardens_point_mini`` finds it (the data cache;
+    with ``download``, fetched there on first use, each file checked against its SHA-256); the
+    caller reports where it came from."""
+    here = root / GP_MINI_NAME
+    return gardens_point_mini(here if here.exists() else None, download=download)
 
 
-def _nordland(root: Path):
-    from .datasets import NORDLAND_SW20_NAME, nordland_sw20
+def _nordland(root: Path, download: bool):
     return nordland_sw20(root / NORDLAND_SW20_NAME)
 
 
-REAL_SETS: tuple[tuple[str, str, Callable], ...] = (
-    ("gp_viewpoint", "Gardens Point day_left -> day_right (viewpoint, +-2)", _gp("day_left:day_right")),
-    ("gp_day_night", "Gardens Point day_right -> night_right (day/night, +-2)", _gp("day_right:night_right")),
-    ("gp_both", "Gardens Point day_left -> night_right (both, +-2)", _gp("day_left:night_right")),
-    ("nordland_sw20", "nordland_sw20 summer -> winter dusk (season)", _nordland),
-    ("gp_mini", "gardens_point_mini night -> day (10 pairs)", _mini),
+# key, title, its folder under the data root, how to load it
+REAL_SETS: tuple[tuple[str, str, str, Callable], ...] = (
+    ("gp_viewpoint", "Gardens Point day_left -> day_right (viewpoint, +-2)", GP_EXTRACT_DIR,
+     _gp("day_left:day_right")),
+    ("gp_day_night", "Gardens Point day_right -> night_right (day/night, +-2)", GP_EXTRACT_DIR,
+     _gp("day_right:night_right")),
+    ("gp_both", "Gardens Point day_left -> night_right (both, +-2)", GP_EXTRACT_DIR, _gp("day_left:night_right")),
+    ("nordland_sw20", "nordland_sw20 summer -> winter dusk (season)", NORDLAND_SW20_NAME, _nordland),
+    ("gp_mini", "gardens_point_mini night -> day (10 pairs)", GP_MINI_NAME, _mini),
 )
-REAL_SET_KEYS = tuple(k for k, _, _ in REAL_SETS)
+REAL_SET_KEYS = tuple(k for k, *_ in REAL_SETS)
 
 
 def dev_data_root(explicit: str | os.PathLike | None = None) -> Path:
@@ -92,14 +100,27 @@ def dev_data_root(explicit: str | os.PathLike | None = None) -> Path:
     return Path(from_env).expanduser() if from_env else DEFAULT_DEV_DATA
 
 
+def left_out_line(key: str, folder: str, root: Path, exc: Exception, points_elsewhere: str) -> str:
+    """The one line that says a set was left out: a missing or unfetchable set names the option
+    that points elsewhere; a broken one gives its error's first line."""
+    if isinstance(exc, FileNotFoundError):
+        return f"real set {key} left out: no {folder}/ under {root} ({points_elsewhere})"
+    first_line = str(exc).splitlines()[0]
+    if isinstance(exc, DownloadError):
+        return f"real set {key} left out: {first_line} ({points_elsewhere})"
+    return f"real set {key} left out: {first_line}"
+
+
 def load_real_sets(root: str | os.PathLike | None = None, keys: tuple[str, ...] = REAL_SET_KEYS,
-                   report: Callable[[str], None] = print) -> list[HolisticSet]:
+                   report: Callable[[str], None] = print, download: bool = False,
+                   points_elsewhere: str = "pass --data-root DIR, the folder that holds it") -> list[HolisticSet]:
     """The real sets found under ``root`` (see :func:`dev_data_root`), gray images in memory.
 
     Gardens Point traversals are read once and shared between the pairs. A set that is missing
-    or incomplete is reported and left out.
+    or incomplete is reported in one line (``points_elsewhere``: how to name another folder)
+    and left out. gardens_point_mini, when not under ``root``, comes from the data cache, with
+    ``download`` fetched there once if needed (vetoed by $LANDMARKS_NO_DOWNLOAD).
     """
-    from landmarks.download import DownloadError
     from landmarks.images import load_image
 
     root = dev_data_root(root)
@@ -114,14 +135,16 @@ def load_real_sets(root: str | os.PathLike | None = None, keys: tuple[str, ...] 
         return read[path]
 
     out = []
-    for key, title, load in REAL_SETS:
+    for key, title, folder, load in REAL_SETS:
         if key not in keys:
             continue
         try:
-            ds = load(root)
+            ds = load(root, download)
         except (FileNotFoundError, NotADirectoryError, ValueError, DownloadError) as exc:
-            report(f"real set {key} left out: {str(exc).splitlines()[0]}")
+            report(left_out_line(key, folder, root, exc, points_elsewhere))
             continue
+        if not Path(ds.database[0]).is_relative_to(root):
+            report(f"real set {key}: not under {root}, using {Path(ds.database[0]).parents[1]}")
         out.append(HolisticSet(key, title, [gray(p) for p in ds.database], [gray(p) for p in ds.queries],
                                ds.ground_truth, (list(ds.database), list(ds.queries))))
     return out
@@ -177,6 +200,7 @@ def check_encoder(encoder, sets: list[HolisticSet]) -> dict[str, dict]:
 
 def real_set_check(root: str | os.PathLike | None = None, report: Callable[[str], None] = print):
     """What training logs on real data: a function encoder -> {set: metrics} over the real sets
-    under ``root``, or None when none is found (training then logs the synthetic check only)."""
-    sets = load_real_sets(root, report=report)
+    under ``root`` (the training config's real_data_root), or None when none is found (training
+    then logs the synthetic check only)."""
+    sets = load_real_sets(root, report=report, points_elsewhere="set real_data_root in the training config")
     return (lambda encoder: check_encoder(encoder, sets)) if sets else None

@@ -2,7 +2,8 @@
 
 Holistic descriptors only (one per image). Rows: each weights file given (the bundled weights by
 default), the untrained encoder (``CalcEncoder.untrained(seed=0)``, with each evaluated
-preprocessing), CALC's 3,648-D HOG with and without equalisation, and SeqSLAM's raw pixels.
+preprocessing and holistic power), CALC's 3,648-D HOG with and without equalisation, and SeqSLAM's
+raw pixels.
 Columns: recall@1 / PR-AUC / recall at 100 % precision on the real development sets of
 :mod:`eval.encoder_check` (Gardens Point pairs, nordland_sw20, gardens_point_mini), then on the
 held-back synthetic check (a sanity check: it rewards exactly what training simulates).
@@ -20,6 +21,9 @@ from calc_core.synthetic import make_synthetic_set
 from calc_core.train import load_config
 
 SYNTHETIC_KEY = "synthetic"
+# the training photos default to ../shared/data/train_images, which only a checkout beside the
+# project's data has: a missing folder names the option that points elsewhere
+DATA_DIR_HINT = "set data_dir in {config} or pass --config FILE"
 
 
 def _synthetic_set(args):
@@ -31,7 +35,7 @@ def _synthetic_set(args):
     try:
         _, held = split_images(data_dir, cfg.held_out_fraction if cfg else 0.05)
     except FileNotFoundError as exc:
-        print(f"synthetic check left out: {exc} (set data_dir in --config)")
+        print(f"synthetic check left out: {exc} ({DATA_DIR_HINT.format(config=args.config)})")
         return None
     rs = make_synthetic_set(load_gray(held[: cfg.check_size if cfg else 200], cfg.max_side if cfg else 320))
     return HolisticSet(SYNTHETIC_KEY, "synthetic check (homography + tone change, held-back photos)",
@@ -44,9 +48,11 @@ def descriptors(weights: list[Path]):
 
     encoders = [(str(w), CalcEncoder.from_file(w, precision="fp32")) for w in weights]
     rows = [calc_descriptor(name, enc) for name, enc in encoders]
-    for eq in sorted({enc.equalize for _, enc in encoders}, reverse=True):
-        rows.append(calc_descriptor(f"untrained (seed 0, equalize={eq})",
-                                    CalcEncoder.untrained(0, equalize=eq, precision="fp32")))
+    # the untrained baseline gets each preprocessing and holistic power the evaluated files use
+    for eq, power in sorted({(enc.equalize, enc.holistic_power) for _, enc in encoders}, reverse=True):
+        label = f"equalize={eq}" + (f", holistic power {power:g}" if power != 1 else "")
+        rows.append(calc_descriptor(f"untrained (seed 0, {label})",
+                                    CalcEncoder.untrained(0, equalize=eq, precision="fp32", holistic_power=power)))
     rows += [hog_descriptor_rows(True), hog_descriptor_rows(False), pixels_descriptor()]
     return rows
 
@@ -66,13 +72,14 @@ def run_evaluate(args) -> dict:
 
     weights = [Path(w) for w in args.weights] or [BUNDLED_WEIGHTS]
     rows = descriptors(weights)          # a bad weights file fails before any image is read
-    sets = load_real_sets(args.data_root)
+    sets = load_real_sets(args.data_root, download=not args.no_download)
     synthetic = _synthetic_set(args)
     if synthetic is not None:
         sets.append(synthetic)
     if not sets:
         raise FileNotFoundError("no evaluation set found: pass --data-root (the folder holding "
-                                "GardensPoint/, nordland_sw20/, gardens_point_mini/)")
+                                "GardensPoint/, nordland_sw20/, gardens_point_mini/)"
+                                + (", or drop --no-download to fetch gardens_point_mini" if args.no_download else ""))
     results: dict[str, dict] = {}
     for d in rows:
         results[d.name] = {s.key: evaluate_descriptor(d, s) for s in sets}

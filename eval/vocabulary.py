@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 from calc_core.preprocess import to_gray
+from landmarks.download import user_cache_dir as default_cache_dir  # one cache for all downloads
 
 FORMAT_VERSION = 1
 DESCRIPTOR_BYTES = 32  # ORB: 256 bits
@@ -417,11 +418,6 @@ def repo_root() -> Path:
 def default_train_dir() -> Path:
     env = os.environ.get("LANDMARKS_TRAIN_DIR")
     return Path(env) if env else repo_root().parent / "shared" / "data" / "train_images"
-
-
-def default_cache_dir() -> Path:
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "landmarks"
 
 
 def cache_file_name(branching: int = DEFAULT_BRANCHING, depth: int = DEFAULT_DEPTH,

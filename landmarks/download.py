@@ -1,28 +1,33 @@
 """Download and unpack files (datasets, model files) so that a failure never leaves a trap behind.
 
-The rules this module keeps:
+pooch does the transfer and the checksum (sha256 or md5): it writes to a temporary file and moves
+it into place only once the checksum matches. Around it this module keeps these rules:
 
-* a file at ``dest`` is always complete: bytes go to ``dest + ".part"`` first, the checksum is
-  verified on the partial file, and only then is it renamed onto ``dest`` with ``os.replace``
-  (atomic on one file system). A leftover ``.part`` is never trusted and never resumed;
-* every failure removes what it half-wrote and raises :class:`DownloadError`, whose message says
-  what was being fetched, from where, and where the user can put the file by hand — so a machine
-  without internet gets an actionable message rather than a traceback from ``urllib``;
+* a file at ``dest`` is always complete: pooch downloads inside ``dest + ".part"`` (a folder) and
+  the verified file is then renamed onto ``dest`` with ``os.replace`` (atomic on one file
+  system). A leftover ``.part`` is never trusted and never resumed, only deleted;
+* mirrors are tried in turn; every failure removes what it half-wrote (folders it created
+  included) and raises :class:`DownloadError`, whose message says what was being fetched, from
+  where, and where the user can put the file by hand — so a machine without internet gets an
+  actionable line rather than a traceback from ``requests``;
+* ``file://`` URLs (a mirror on a local disk or share) work too, which pooch does not offer;
 * archives are checked member by member *before* anything is written (no absolute paths, no
-  ``..``, no links, no device files), extracted into a temporary folder inside the destination and
-  only then moved into place.
+  ``..``, no links or device files, no member that is both a file and a folder, nothing
+  encrypted or unreadable), extracted into a temporary folder inside the destination and only
+  then moved into place. pooch's Unzip/Untar check none of this, so :func:`safe_extract` is ours.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
-import http.client
+import logging
 import os
 import shutil
-import socket
 import stat
+import sys
 import tarfile
 import tempfile
-import urllib.error
+import urllib.parse
 import urllib.request
 import zipfile
 import zlib
@@ -30,14 +35,29 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path, PureWindowsPath
 from typing import BinaryIO
 
-from tqdm import tqdm
+import platformdirs
+import pooch
+import requests
 
 CHUNK_SIZE = 1 << 20  # 1 MiB: large enough to be fast, small enough for a smooth progress bar
 DEFAULT_TIMEOUT_S = 30.0
 SUPPORTED_DIGESTS = ("sha256", "md5")
+# what zipfile can decompress; anything else (99 is WinZip's AES encryption) fails mid-extraction
+READABLE_ZIP_METHODS = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2,
+                                  zipfile.ZIP_LZMA})
 
 # (path components, is a folder, opens the member's bytes): one archive member, zip or tar alike
 ArchiveEntry = tuple[tuple[str, ...], bool, Callable[[], BinaryIO]]
+
+
+def user_cache_dir() -> Path:
+    """The per-user cache for what is fetched once (datasets, BING models, vocabularies):
+    ``$XDG_CACHE_HOME/landmarks`` where that is set, else the operating system's place for it
+    (platformdirs: ``~/.cache/landmarks`` on Linux). Not created here."""
+    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
+    if os.path.isabs(xdg):  # honoured on every OS, as before; relative values are invalid (XDG spec)
+        return Path(xdg) / "landmarks"
+    return platformdirs.user_cache_path("landmarks", appauthor=False)
 
 
 class DownloadError(RuntimeError):
@@ -62,7 +82,9 @@ class DownloadError(RuntimeError):
 
 
 class UnsafeArchiveError(DownloadError, ValueError):
-    """An archive member would escape the destination folder or is not a plain file/folder.
+    """An archive member that cannot be extracted safely: it would escape the destination folder,
+    is not a plain file/folder, is both a file and a folder, or cannot be read (encrypted, an
+    unknown compression method). Raised before anything is written.
 
     A ``ValueError`` too, since the archive content (not the network) is what is wrong.
     """
@@ -95,24 +117,15 @@ def parse_checksum(expected: str) -> tuple[str, str]:
     return algorithm, digest
 
 
-def file_digest(path: str | os.PathLike, algorithm: str) -> str:
-    """Hex digest of a file, read in chunks so large archives do not fill memory."""
-    h = hashlib.new(algorithm)
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(CHUNK_SIZE), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def sha256_file(path: str | os.PathLike) -> str:
     """SHA-256 of a file as lower-case hex (handy to print a checksum to paste into a constant)."""
-    return file_digest(path, "sha256")
+    return pooch.file_hash(str(path), alg="sha256")
 
 
 def verify_checksum(path: str | os.PathLike, expected: str) -> None:
     """Raise DownloadError naming the file, the expected and the actual digest if they differ."""
     algorithm, digest = parse_checksum(expected)
-    actual = file_digest(path, algorithm)
+    actual = pooch.file_hash(str(path), alg=algorithm)
     if actual != digest:
         raise DownloadError(
             what=Path(path).name, source=str(path), manual_path=path,
@@ -132,54 +145,106 @@ def checksum_matches(path: Path, expected: str) -> bool:
 
 
 def partial_path(dest: Path) -> Path:
-    """Where the bytes of ``dest`` live while they are still arriving."""
+    """Where the bytes of ``dest`` arrive: a folder pooch downloads into, so that an interrupted
+    download leaves only this one name behind, which the next try deletes."""
     return dest.with_name(dest.name + ".part")
 
 
 def _remove_quietly(path: Path) -> None:
-    try:
-        path.unlink()
-    except FileNotFoundError:
-        pass
+    """Delete a file or folder if it is there (a ``.part`` of an older version is a file)."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
 
 
-def _describe_network_error(url: str, err: BaseException) -> str:
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, deepest first."""
+    missing = []
+    while not folder.exists() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    return missing
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    for folder in folders:  # deepest first; rmdir refuses a folder that holds anything
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+
+
+def _innermost_words(err: BaseException) -> str:
+    """The words of the exception at the bottom of the chain: requests wraps e.g. "Connection
+    refused" in three layers of pool and retry errors."""
+    while err.__context__ is not None:
+        err = err.__context__
+    return getattr(err, "strerror", None) or str(err)
+
+
+def _describe_failure(url: str, err: BaseException) -> str:
     """One line a user can act on; offline machines are the common case, so say so."""
-    if isinstance(err, urllib.error.HTTPError):
-        return f"{url} answered HTTP {err.code} {err.reason}"
-    if isinstance(err, (socket.timeout, TimeoutError)):
+    if isinstance(err, requests.HTTPError) and err.response is not None:
+        return f"{url} answered HTTP {err.response.status_code} {err.response.reason}"
+    if isinstance(err, requests.Timeout):
         return f"{url} timed out (are you offline or behind a firewall?)"
-    if isinstance(err, urllib.error.URLError):
-        return f"could not reach {url} ({err.reason}); are you offline?"
-    if isinstance(err, (http.client.HTTPException, ConnectionError)):
-        return f"the connection to {url} broke off ({err!r})"
+    if isinstance(err, requests.ConnectionError):
+        return f"could not reach {url} ({_innermost_words(err)}); are you offline?"
+    if isinstance(err, requests.RequestException):  # a body cut short, a URL requests cannot use
+        return f"{url}: {_innermost_words(err)}"
+    if isinstance(err, ValueError):  # pooch's checksum check; its advice after the figures is not ours
+        return f"{url}: checksum mismatch: {str(err).partition(' Deleted download')[0]}"
     return f"{url}: {err}"
 
 
-def _stream_to_file(response: BinaryIO, out: BinaryIO, total: int | None, label: str,
-                    progress: bool) -> int:
-    written = 0
-    with tqdm(total=total, unit="B", unit_scale=True, unit_divisor=1024, desc=label,
-              disable=not progress, leave=False) as bar:
-        for chunk in iter(lambda: response.read(CHUNK_SIZE), b""):
-            out.write(chunk)
-            written += len(chunk)
-            bar.update(len(chunk))
-    return written
+def _copy_local_file(url: str, output_file: str, _pooch=None) -> None:
+    """A pooch downloader for ``file://`` URLs, which pooch does not support itself."""
+    shutil.copyfile(urllib.request.url2pathname(urllib.parse.urlparse(url).path), output_file)
 
 
-def _fetch_one(url: str, part: Path, timeout: float, progress: bool) -> None:
-    """Copy ``url`` into ``part``; raise ``OSError``/``HTTPException`` on any failure."""
-    with urllib.request.urlopen(url, timeout=timeout) as response:
-        length = response.headers.get("Content-Length")
-        total = int(length) if length and length.isdigit() else None
-        with open(part, "wb") as out:
-            label = part.name.removesuffix(".part")
-            written = _stream_to_file(response, out, total, label, progress)
-            out.flush()
-            os.fsync(out.fileno())
-    if total is not None and written != total:
-        raise http.client.IncompleteRead(b"", total - written)
+def _downloader(url: str, timeout: float, progress: bool):
+    if urllib.parse.urlparse(url).scheme == "file":
+        return _copy_local_file
+    # a bar only where someone watches: in a log file it would be a wall of carriage returns
+    return pooch.HTTPDownloader(progressbar=progress and sys.stderr.isatty(), chunk_size=CHUNK_SIZE,
+                                timeout=timeout)
+
+
+@contextlib.contextmanager
+def _pooch_quiet():
+    """pooch logs "Downloading data from ... to file <the .part folder>" at INFO level to stderr;
+    our own messages say what matters."""
+    logger = pooch.get_logger()
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _flush_to_disk(path: Path) -> None:
+    """pooch does not fsync: without it a power cut after the rename could leave a
+    complete-looking file of zeros at ``dest``."""
+    with open(path, "r+b") as f:
+        os.fsync(f.fileno())
+
+
+def _fetch_verified(url: str, dest: Path, checksum: str | None, timeout: float, progress: bool) -> None:
+    """Fetch ``url`` with pooch inside ``dest``'s ``.part`` folder, then rename it onto ``dest``.
+
+    Raises ``OSError`` (requests' errors are OSErrors) or ``ValueError`` (checksum mismatch).
+    """
+    part = partial_path(dest)
+    _remove_quietly(part)  # never resume or trust leftovers
+    try:
+        with _pooch_quiet():
+            fetched = Path(pooch.retrieve(url, checksum, fname=dest.name, path=part,
+                                          downloader=_downloader(url, timeout, progress)))
+        _flush_to_disk(fetched)
+        os.replace(fetched, dest)
+    finally:
+        _remove_quietly(part)
 
 
 def _as_url_list(url: str | Sequence[str]) -> list[str]:
@@ -196,33 +261,25 @@ def download(url: str | Sequence[str], dest: str | os.PathLike, checksum: str | 
     An existing ``dest`` is returned untouched when it matches ``checksum`` — or when no checksum
     is given, since ``dest`` only ever appears complete (atomic rename, or put there by the user).
     A ``dest`` with the wrong checksum is fetched again. A mirror that fails or serves the wrong
-    bytes is skipped; if all fail, DownloadError lists each mirror's reason.
+    bytes is skipped; if all fail, DownloadError lists each mirror's reason, and the folders made
+    for ``dest`` are removed again. ``progress``: a progress bar, when stderr is a terminal.
     """
     urls = _as_url_list(url)
     dest = Path(dest)
     if checksum is not None:
-        parse_checksum(checksum)  # fail on a malformed constant before touching the network
+        checksum = ":".join(parse_checksum(checksum))  # a malformed constant fails before the network
     if dest.is_file() and (checksum is None or checksum_matches(dest, checksum)):
         return dest
 
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    part = partial_path(dest)
+    made_for_dest = _missing_folders(dest.parent)
     failures: list[str] = []
     for candidate in urls:
-        _remove_quietly(part)  # never resume or trust leftovers
         try:
-            _fetch_one(candidate, part, timeout, progress)
-            if checksum is not None:
-                verify_checksum(part, checksum)
-        except DownloadError as err:
-            failures.append(f"{candidate}: {err.reason}")
-        except (OSError, http.client.HTTPException, ValueError) as err:
-            failures.append(_describe_network_error(candidate, err))
-        else:
-            os.replace(part, dest)
+            _fetch_verified(candidate, dest, checksum, timeout, progress)
             return dest
-        finally:
-            _remove_quietly(part)  # a no-op after the successful rename
+        except (OSError, ValueError) as err:
+            failures.append(_describe_failure(candidate, err))
+    _remove_empty(made_for_dest)
     raise DownloadError(what=dest.name, source=" or ".join(urls), manual_path=dest,
                         reason="; ".join(failures))
 
@@ -250,6 +307,11 @@ def _zip_member_reason(info: zipfile.ZipInfo) -> str | None:
         return f"member {info.filename!r} is a symbolic link"
     if mode and stat.S_IFMT(mode) not in (0, stat.S_IFREG, stat.S_IFDIR):
         return f"member {info.filename!r} is not a regular file or folder"
+    if info.flag_bits & 0x1:  # general-purpose flag bit 0 (APPNOTE.TXT 4.4.4): zipfile needs a password
+        return f"member {info.filename!r} is encrypted"
+    if info.compress_type not in READABLE_ZIP_METHODS:
+        return (f"member {info.filename!r} uses compression method {info.compress_type}"
+                f"{' (WinZip AES encryption)' if info.compress_type == 99 else ''}, which cannot be read")
     return None
 
 
@@ -283,7 +345,20 @@ def _tar_entries(tf: tarfile.TarFile) -> Iterator[ArchiveEntry]:
         yield _relative_parts(member.name), member.isdir(), (lambda m=member: tf.extractfile(m))
 
 
-def _write_entries(entries: Iterator[ArchiveEntry], root: Path) -> None:
+def _file_folder_clash(entries: list[ArchiveEntry]) -> str | None:
+    """A name that one member makes a file and another a folder (``a`` and ``a/b.txt``): it cannot
+    be extracted, and finding that out halfway would be an OSError."""
+    files = {parts for parts, is_dir, _ in entries if parts and not is_dir}
+    for parts, is_dir, _ in entries:
+        folders = parts if is_dir else parts[:-1]
+        clash = next((folders[:i] for i in range(1, len(folders) + 1) if folders[:i] in files), None)
+        if clash:
+            return (f"member {'/'.join(clash)!r} is a file, but member "
+                    f"{'/'.join(parts) + ('/' if is_dir else '')!r} needs a folder of that name")
+    return None
+
+
+def _write_entries(entries: list[ArchiveEntry], root: Path) -> None:
     """Create folders and copy files below ``root``; names were checked already."""
     for parts, is_dir, open_member in entries:
         if not parts:
@@ -303,26 +378,28 @@ def _check_and_write(archive: Path, dest_dir: Path, staging: Path) -> None:
     """Open the archive, check every member, then write them all into ``staging``."""
     if zipfile.is_zipfile(archive):
         with zipfile.ZipFile(archive) as zf:
-            reasons = [_zip_member_reason(info) for info in zf.infolist()]
-            _raise_first(archive, dest_dir, reasons)
-            _write_entries(_zip_entries(zf), staging)
+            entries = list(_zip_entries(zf))
+            _refuse_unsafe(archive, dest_dir, [_zip_member_reason(info) for info in zf.infolist()], entries)
+            _write_entries(entries, staging)
     elif tarfile.is_tarfile(archive):
         with tarfile.open(archive, "r:*") as tf:
-            reasons = [_tar_member_reason(member) for member in tf.getmembers()]
+            entries = list(_tar_entries(tf))
             # tarfile stops reading at the tar end marker, before the gzip/bz2/xz trailer, so
             # the stream's checksum was never checked: read it to its end first
             while tf.fileobj.read(1 << 20):
                 pass
-            _raise_first(archive, dest_dir, reasons)
-            _write_entries(_tar_entries(tf), staging)
+            _refuse_unsafe(archive, dest_dir, [_tar_member_reason(m) for m in tf.getmembers()], entries)
+            _write_entries(entries, staging)
     else:
         raise DownloadError(what=f"the contents of {archive.name}", source=str(archive),
                             manual_path=dest_dir,
                             reason="not a zip or tar archive (a truncated or wrong download?)")
 
 
-def _raise_first(archive: Path, dest_dir: Path, reasons: list[str | None]) -> None:
-    bad = [r for r in reasons if r]
+def _refuse_unsafe(archive: Path, dest_dir: Path, member_reasons: list[str | None],
+                   entries: list[ArchiveEntry]) -> None:
+    """Raise UnsafeArchiveError naming the first bad member, if any (before anything is written)."""
+    bad = [r for r in member_reasons + [_file_folder_clash(entries)] if r]
     if bad:
         more = f" (and {len(bad) - 1} more unsafe members)" if len(bad) > 1 else ""
         raise UnsafeArchiveError(archive, dest_dir, bad[0] + more)
@@ -368,7 +445,7 @@ def safe_extract(archive: str | os.PathLike, dest_dir: str | os.PathLike) -> lis
     except DownloadError:
         raise
     except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, RuntimeError, NotImplementedError,
-            zlib.error) as err:   # CRC errors, encrypted or unsupported members, file/folder clashes
+            zlib.error) as err:   # CRC errors, truncated streams: what no check before writing sees
         raise DownloadError(what=f"the contents of {archive.name}", source=str(archive),
                             manual_path=dest_dir, reason=f"corrupt archive ({err})") from err
     finally:

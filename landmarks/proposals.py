@@ -39,10 +39,6 @@ class BingModelError(FileNotFoundError):
     """The BING model files are not where they were looked for and could not be fetched."""
 
 
-def user_cache_dir() -> Path:
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "landmarks"
-
-
 def _has_models(folder: Path) -> bool:
     return all((folder / name).is_file() for name in BING_MODEL_FILES)
 
@@ -63,21 +59,18 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
             raise BingModelError(f"LANDMARKS_BING_DIR={env} does not hold the BING model files "
                                  f"({', '.join(BING_MODEL_FILES)})")
         return folder
+    from .download import DownloadError, download, user_cache_dir
+
     cache = user_cache_dir() / "bing"
     if _has_models(cache):
         return cache
     if not allow_download:
         raise BingModelError(_where_to_put(cache))
-    from .download import DownloadError, download
-
-    existed = cache.exists()
-    try:
+    try:   # a failed first fetch removes the folders it made; files already verified stay
         for name, digest in BING_MODEL_FILES.items():
             if not (cache / name).is_file():
                 download(BING_URL.format(name=name), cache / name, f"sha256:{digest}", progress=False)
     except DownloadError as exc:
-        if not existed and cache.is_dir() and not any(cache.iterdir()):
-            cache.rmdir()          # a failed fetch leaves no empty folder behind
         raise BingModelError(f"{exc}\n{_where_to_put(cache)}") from None
     return cache
 

@@ -23,6 +23,7 @@ from eval.datasets import (
     tolerance_ground_truth,
 )
 from landmarks.download import DownloadError
+from zip_headers import ENCRYPTED_FLAG, WINZIP_AES_METHOD, set_zip_field
 
 _SHARED = Path(__file__).resolve().parents[2].parent / "shared"  # ../shared beside the repo
 REAL_GP_MINI = _SHARED / "data" / "gardens_point_mini"
@@ -454,6 +455,53 @@ def test_a_bad_hand_placed_archive_is_kept_and_named(tmp_path: Path, monkeypatch
     with pytest.raises(DownloadError, match=r"(?s)expected 200 images.*you placed .* was kept"):
         gardens_point(root, download=False)
     assert placed.is_file()
+
+
+FIRST_IMAGE = "GardensPoint_Walking/day_left/Image000.jpg"   # a member of make_gp_zip's archives
+
+
+def _put_a_folder_under_a_file(archive: Path) -> None:
+    with zipfile.ZipFile(archive, "a") as zf:
+        zf.writestr(f"{FIRST_IMAGE}/x.txt", b"needs Image000.jpg to be a folder")
+
+
+ZIP_SPOILERS = {   # ways a zip fails safe_extract's checks, before anything is written
+    "encrypted": lambda archive: set_zip_field(archive, FIRST_IMAGE, "flags", ENCRYPTED_FLAG),
+    "method 99": lambda archive: set_zip_field(archive, FIRST_IMAGE, "method", WINZIP_AES_METHOD),
+    "file and folder": _put_a_folder_under_a_file,
+}
+REFUSED_FIRST_IMAGE = r"(?s)refusing to extract: member 'GardensPoint_Walking/day_left/Image000\.jpg'"
+
+
+@pytest.mark.parametrize("spoil", ZIP_SPOILERS)
+def test_a_hand_placed_zip_that_cannot_be_extracted_is_kept_and_named(tmp_path: Path, monkeypatch, spoil):
+    root = tmp_path / "root"
+    placed = make_gp_zip(root / ds.GP_ARCHIVE_NAME, 2, tmp_path)
+    ZIP_SPOILERS[spoil](placed)
+    as_placed = placed.read_bytes()
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
+    with pytest.raises(DownloadError, match=REFUSED_FIRST_IMAGE + r".*you placed at .*GardensPoint_Walking\.zip was kept"):
+        gardens_point(root, download=False)
+    assert placed.read_bytes() == as_placed
+    assert [p.name for p in root.iterdir()] == [ds.GP_ARCHIVE_NAME]   # no GardensPoint/, no staging folder
+
+
+@pytest.mark.parametrize("spoil", ZIP_SPOILERS)
+def test_a_downloaded_zip_that_cannot_be_extracted_is_deleted_and_fetched_again(tmp_path: Path, monkeypatch,
+                                                                                spoil):
+    bad = make_gp_zip(tmp_path / "mirror" / "bad.zip", 2, tmp_path)
+    ZIP_SPOILERS[spoil](bad)
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
+    monkeypatch.setattr(ds, "GP_SOURCES", (("GardensPoint_Walking.zip", bad.as_uri(), None),))
+    root = tmp_path / "root"
+    with pytest.raises(DownloadError, match=REFUSED_FIRST_IMAGE + r".*the downloaded archive was deleted"):
+        gardens_point(root)
+    assert list(root.iterdir()) == []
+    good = make_gp_zip(tmp_path / "mirror" / "good.zip", 2, tmp_path)
+    monkeypatch.setattr(ds, "GP_SOURCES", (("GardensPoint_Walking.zip", good.as_uri(), None),))
+    assert len(gardens_point(root).queries) == 2               # the next run fetches it again
+    assert [p.name for p in root.iterdir()] == ["GardensPoint"]
+
 
 def _mini_source(tmp_path: Path) -> Path:
     """The VPR tutorial's layout (query/ = day, ref/ = night) from the real files, as a file:// mirror."""

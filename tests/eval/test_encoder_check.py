@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from calc_core import CalcEncoder
-from eval.encoder_check import (REAL_SET_KEYS, Descriptor, HolisticSet, calc_descriptor, evaluate_descriptor,
-                                hog_descriptor_rows, load_real_sets, pixels_descriptor)
+from eval.encoder_check import (Descriptor, HolisticSet, calc_descriptor, evaluate_descriptor,
+                                hog_descriptor_rows, load_real_sets, pixels_descriptor, real_set_check)
 from shared_data import SHARED
 
 DEV_DATA = SHARED / "data"
@@ -43,12 +43,127 @@ def test_prepared_images_are_computed_once_per_preprocessing():
     assert a[0].shape == (2, 120, 160) and a[0].dtype == np.uint8
 
 
-def test_missing_sets_are_reported_and_left_out(tmp_path):
+@pytest.fixture
+def no_shared_data(monkeypatch, tmp_path):
+    """A user's machine: no ../shared beside the checkout, no data settings, an empty cache
+    (tmp_path/xdg). Returns the development-data root that does not exist."""
+    import eval.datasets as ds
+    import eval.encoder_check as ec
+
+    for var in (ec.ENV_DEV_DATA, ds.ENV_DATA_ROOT, ds.ENV_GP_MINI, ds.ENV_NO_DOWNLOAD):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "checkout")
+    monkeypatch.setattr(ec, "DEFAULT_DEV_DATA", tmp_path / "no-shared" / "data")
+    return tmp_path / "no-shared" / "data"
+
+
+def missing_set_lines(root, points_elsewhere="pass --data-root DIR, the folder that holds it"):
+    return [f"real set {key} left out: no {folder}/ under {root} ({points_elsewhere})"
+            for key, folder in (("gp_viewpoint", "GardensPoint"), ("gp_day_night", "GardensPoint"),
+                                ("gp_both", "GardensPoint"), ("nordland_sw20", "nordland_sw20"),
+                                ("gp_mini", "gardens_point_mini"))]
+
+
+def test_missing_sets_are_reported_and_left_out(tmp_path, no_shared_data):
     said = []
     assert load_real_sets(tmp_path, report=said.append) == []
-    assert len(said) == len(REAL_SET_KEYS) and all("left out" in m for m in said)
+    assert said == missing_set_lines(tmp_path)
+    said.clear()
+    assert real_set_check(tmp_path, report=said.append) is None      # what training is told
+    assert said == missing_set_lines(tmp_path, "set real_data_root in the training config")
     with pytest.raises(ValueError, match="unknown real set"):
         load_real_sets(tmp_path, keys=("gp_everything",))
+
+
+def fake_mini_mirror(mirror, monkeypatch):
+    """A local stand-in for the VPR tutorial's sample folders (query/ = day, ref/ = night): ten
+    small photos each, night a darker copy of day, with GP_MINI_FILES set to their checksums and
+    GP_MINI_URL to this folder, so the real download code runs without the network."""
+    import hashlib
+
+    import cv2
+
+    import eval.datasets as ds
+
+    rng = np.random.default_rng(0)
+    checksums = {}
+    for i in range(10):
+        day = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+        for ours, image in (("day", day), ("night", day // 3)):
+            path = mirror / ds.GP_MINI_SOURCE_FOLDER[ours] / f"{i}.jpg"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            assert cv2.imwrite(str(path), image)
+            checksums[f"{ours}/{i}.jpg"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    monkeypatch.setattr(ds, "GP_MINI_FILES", checksums)
+    monkeypatch.setattr(ds, "GP_MINI_URL", mirror.as_uri() + "/{folder}/{name}")
+    return mirror
+
+
+def test_evaluate_without_shared_data_fetches_the_mini_set_once_into_the_cache(tmp_path, no_shared_data,
+                                                                               monkeypatch, capsys):
+    import shutil
+
+    from calc_core.__main__ import main
+
+    mirror = fake_mini_mirror(tmp_path / "mirror", monkeypatch)
+    config = tmp_path / "train.toml"
+    config.write_text(f'data_dir = "{tmp_path / "no_photos"}"\n')
+    out = tmp_path / "table.json"
+    evaluate = ["evaluate", "--config", str(config), "--json", str(out)]
+    assert main(evaluate) == 0
+    lines = capsys.readouterr().out.splitlines()
+    cache = tmp_path / "xdg" / "landmarks" / "gardens_point_mini"
+    assert [line for line in lines if "left out" in line] == missing_set_lines(no_shared_data)[:4] + [
+        f"synthetic check left out: training image folder not found: {tmp_path / 'no_photos'} "
+        f"(set data_dir in {config} or pass --config FILE)"]
+    assert f"real set gp_mini: not under {no_shared_data}, using {cache}" in lines
+    assert sorted(p.name for p in (cache / "night").iterdir()) == [f"{i}.jpg" for i in range(10)]
+    assert json.loads(out.read_text())["sets"] == {"gp_mini": {"title": "gardens_point_mini night -> day (10 pairs)",
+                                                               "queries": 10, "database": 10}}
+    shutil.rmtree(mirror)                                # offline now: the cached copy serves
+    assert main(evaluate + ["--no-download"]) == 0
+    assert json.loads(out.read_text())["sets"].keys() == {"gp_mini"}
+    capsys.readouterr()
+
+
+def test_evaluate_with_no_download_and_no_sets_says_what_to_do(tmp_path, no_shared_data, monkeypatch, capsys):
+    from calc_core.__main__ import main
+
+    fake_mini_mirror(tmp_path / "mirror", monkeypatch)   # there, but not to be fetched
+    config = tmp_path / "train.toml"
+    config.write_text(f'data_dir = "{tmp_path / "no_photos"}"\n')
+    assert main(["evaluate", "--config", str(config), "--no-download"]) == 2
+    captured = capsys.readouterr()
+    assert [line for line in captured.out.splitlines() if "left out" in line][:5] == missing_set_lines(no_shared_data)
+    assert captured.err == ("error: no evaluation set found: pass --data-root (the folder holding GardensPoint/, "
+                            "nordland_sw20/, gardens_point_mini/), or drop --no-download to fetch gardens_point_mini\n")
+    assert not (tmp_path / "xdg").exists()               # nothing fetched, no folder made
+
+
+def test_evaluate_offline_says_so_in_one_line(tmp_path, no_shared_data, monkeypatch, capsys):
+    import eval.datasets as ds
+    from calc_core.__main__ import main
+
+    monkeypatch.setattr(ds, "GP_MINI_URL", "http://127.0.0.1:9/{folder}/{name}")   # nothing listens
+    config = tmp_path / "train.toml"
+    config.write_text(f'data_dir = "{tmp_path / "no_photos"}"\n')
+    assert main(["evaluate", "--config", str(config)]) == 2
+    mini_line = [line for line in capsys.readouterr().out.splitlines() if line.startswith("real set gp_mini")]
+    assert len(mini_line) == 1 and "left out: Could not fetch gardens_point_mini (day/0.jpg)" in mini_line[0]
+    assert mini_line[0].endswith("are you offline? (pass --data-root DIR, the folder that holds it)")
+    assert not (tmp_path / "xdg" / "landmarks" / "gardens_point_mini").exists()
+
+
+@pytest.mark.parametrize("command", [["train"], ["whiten", "w.pt", "--out", "o.pt"]])
+def test_commands_that_need_training_photos_name_the_option(tmp_path, capsys, command):
+    from calc_core.__main__ import main
+
+    config = tmp_path / "train.toml"
+    config.write_text(f'data_dir = "{tmp_path / "no_photos"}"\n')
+    assert main([*command, "--config", str(config)]) == 2
+    assert capsys.readouterr().err == (f"error: training photos not found: no folder {tmp_path / 'no_photos'} "
+                                       f"(set data_dir in {config} or pass --config FILE)\n")
 
 
 @pytest.mark.skipif(not (DEV_DATA / "GardensPoint").is_dir() or not (DEV_DATA / "nordland_sw20").is_dir(),
@@ -79,7 +194,9 @@ def test_evaluate_command_writes_one_table_with_every_baseline(tmp_path, mini_di
     assert table["sets"] == {"gp_mini": {"title": "gardens_point_mini night -> day (10 pairs)", "queries": 10,
                                          "database": 10}}
     names = list(table["results"])
-    assert names[0].endswith("calc_encoder.pt") and any(n.startswith("untrained") for n in names)
+    assert names[0].endswith("calc_encoder.pt")
+    # the untrained baseline is compared with the shipped file's preprocessing and holistic power
+    assert "untrained (seed 0, equalize=True, holistic power 0.5)" in names
     assert {"HOG 3648-D (equalize=True)", "HOG 3648-D (equalize=False)"} <= set(names)
     assert any(n.startswith("raw pixels") for n in names)
 

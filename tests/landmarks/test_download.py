@@ -5,6 +5,7 @@ import hashlib
 import http.server
 import io
 import stat
+import sys
 import tarfile
 import threading
 import time
@@ -20,8 +21,10 @@ from landmarks.download import (
     partial_path,
     safe_extract,
     sha256_file,
+    user_cache_dir,
     verify_checksum,
 )
+from zip_headers import ENCRYPTED_FLAG, WINZIP_AES_METHOD, set_zip_field
 
 PAYLOAD = b"landmarks test payload\n" * 1000
 UNREACHABLE = "http://127.0.0.1:9/nothing-listens-here.zip"  # port 9 (discard) is closed
@@ -113,6 +116,17 @@ def test_malformed_checksum_is_a_value_error(source_file: Path, spec: str):
         verify_checksum(source_file, spec)
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="platformdirs' cache folder differs by OS")
+def test_user_cache_dir_follows_xdg_and_ignores_a_relative_value(monkeypatch, tmp_path: Path):
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert user_cache_dir() == tmp_path / "xdg" / "landmarks"
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/cache")   # invalid by the XDG spec
+    assert user_cache_dir() == tmp_path / "home" / ".cache" / "landmarks"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert user_cache_dir() == tmp_path / "home" / ".cache" / "landmarks"
+
+
 # ----------------------------------------------------------------------------------------------
 # download
 
@@ -194,6 +208,53 @@ def test_all_mirrors_failing_lists_each(dest: Path, tmp_path: Path):
     with pytest.raises(DownloadError) as info:
         download([UNREACHABLE, missing], dest, None, progress=False, timeout=5)
     assert UNREACHABLE in str(info.value) and missing in str(info.value)
+
+
+def test_a_leftover_part_folder_is_deleted_not_trusted(dest: Path):
+    """An interrupted download leaves pooch's file inside the .part folder, even with the right
+    bytes; pooch alone would return such a file without fetching."""
+    partial_path(dest).mkdir(parents=True)
+    (partial_path(dest) / dest.name).write_bytes(PAYLOAD)
+    with pytest.raises(DownloadError, match="offline"):
+        download(UNREACHABLE, dest, sha256_spec(PAYLOAD), progress=False, timeout=5)
+    assert not dest.exists() and not partial_path(dest).exists()
+
+
+def test_a_failed_download_leaves_no_folder_it_made(tmp_path: Path):
+    dest = tmp_path / "cache" / "landmarks" / "bing" / "model.yml.gz"
+    with pytest.raises(DownloadError):
+        download(UNREACHABLE, dest, None, progress=False, timeout=5)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / "mine.txt").write_text("the user's")
+    with pytest.raises(DownloadError):
+        download(UNREACHABLE, dest, None, progress=False, timeout=5)
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == ["mine.txt"]   # only what it made goes
+
+
+def test_progress_bar_only_on_a_terminal_and_no_pooch_log_lines(http_url: str, dest: Path, capsys,
+                                                                monkeypatch):
+    import logging
+
+    import pooch
+
+    logged: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = logged.append
+    pooch.get_logger().addHandler(handler)
+    try:
+        download(f"{http_url}/payload.bin", dest, sha256_spec(PAYLOAD), progress=True)
+        assert capsys.readouterr().err == ""          # stderr is no terminal here
+        dest.unlink()
+        monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+        download(f"{http_url}/payload.bin", dest, sha256_spec(PAYLOAD), progress=True)
+        assert "100%" in capsys.readouterr().err
+        dest.unlink()
+        download(f"{http_url}/payload.bin", dest, sha256_spec(PAYLOAD), progress=False)
+        assert capsys.readouterr().err == ""
+    finally:
+        pooch.get_logger().removeHandler(handler)
+    assert logged == []   # pooch's "Downloading data from ... to file <.part folder>" is silenced
 
 
 def test_download_over_http(http_url: str, dest: Path):
@@ -345,16 +406,51 @@ def test_tar_gz_with_a_damaged_byte_is_refused_by_its_crc(tmp_path: Path):
     assert not (tmp_path / "out" / "data").exists()
 
 
-def test_zip_with_an_encrypted_or_unknown_method_member_is_one_clear_error(tmp_path: Path):
-    archive = tmp_path / "odd.zip"
-    with zipfile.ZipFile(archive, "w") as zf:
-        zf.writestr("a.txt", b"hello")
-    data = bytearray(archive.read_bytes())
-    # compression method 99 (AES) in both the local and the central header
-    for sig in (b"PK\x03\x04", b"PK\x01\x02"):
-        at = data.index(sig)
-        offset = 8 if sig == b"PK\x03\x04" else 10
-        data[at + offset:at + offset + 2] = (99).to_bytes(2, "little")
-    archive.write_bytes(bytes(data))
-    with pytest.raises(DownloadError, match="corrupt archive"):
+@pytest.mark.parametrize("field,value,expected", [
+    ("method", WINZIP_AES_METHOD, r"'b\.txt' uses compression method 99 \(WinZip AES encryption\)"),
+    ("method", 7, r"'b\.txt' uses compression method 7, which cannot be read"),
+    ("flags", ENCRYPTED_FLAG, r"'b\.txt' is encrypted"),
+])
+def test_zip_with_an_encrypted_or_unknown_method_member_is_one_clear_error(tmp_path: Path, field: str,
+                                                                           value: int, expected: str):
+    archive = make_zip(tmp_path / "odd.zip", {"a.txt": b"hello", "b.txt": b"world"})
+    set_zip_field(archive, "b.txt", field, value)
+    out = tmp_path / "out"
+    with pytest.raises(UnsafeArchiveError, match=expected) as info:
+        safe_extract(archive, out)
+    assert "odd.zip" in str(info.value)
+    assert list(out.iterdir()) == []          # not even a.txt, which comes first and is fine
+
+
+@pytest.mark.parametrize("members", [
+    {"a": b"file", "a/b.txt": b"inside"},          # the file first: writing a/b.txt would fail
+    {"a/b.txt": b"inside", "a": b"file"},          # the folder first: writing a would fail
+    {"a/": b"", "a": b"file"},                     # an explicit folder entry
+    {"top/a": b"file", "top/a/deep/b.txt": b"x"},  # deeper down
+])
+def test_zip_member_that_is_both_file_and_folder_is_refused_before_writing(tmp_path: Path,
+                                                                           members: dict[str, bytes]):
+    archive = make_zip(tmp_path / "clash.zip", {"first.txt": b"fine", **members})
+    clash = "top/a" if "top/a" in members else "a"
+    out = tmp_path / "out"
+    with pytest.raises(UnsafeArchiveError) as info:
+        safe_extract(archive, out)
+    message = str(info.value)
+    assert f"member {clash!r} is a file, but member" in message and "clash.zip" in message
+    assert list(out.iterdir()) == []
+
+
+def test_tar_member_that_is_both_file_and_folder_is_refused(tmp_path: Path):
+    archive = tmp_path / "clash.tar"
+    with tarfile.open(archive, "w") as tf:
+        add_tar_file(tf, "data/a", b"file")
+        add_tar_file(tf, "data/a/b.txt", b"inside")
+    with pytest.raises(UnsafeArchiveError, match=r"'data/a' is a file, but member 'data/a/b\.txt'"):
         safe_extract(archive, tmp_path / "out")
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_same_folder_named_twice_is_no_clash(tmp_path: Path):
+    archive = make_zip(tmp_path / "ok.zip", {"a/": b"", "a/b.txt": b"b", "a/c/": b"", "a/c/d.txt": b"d"})
+    assert safe_extract(archive, tmp_path / "out") == [tmp_path / "out" / "a" / "b.txt",
+                                                       tmp_path / "out" / "a" / "c" / "d.txt"]

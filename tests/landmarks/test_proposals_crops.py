@@ -108,17 +108,16 @@ def test_bing_dir_lookup_order(bing_dir, tmp_path, monkeypatch):
 
 
 def test_failed_bing_fetch_names_the_flag_and_leaves_no_empty_folder(monkeypatch, tmp_path):
-    import landmarks.download as download_module
+    import landmarks.proposals as proposals
     from landmarks.proposals import BingModelError, find_bing_dir
 
     monkeypatch.delenv("LANDMARKS_BING_DIR", raising=False)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-
-    def offline(url, dest, checksum, progress=True):
-        dest.parent.mkdir(parents=True, exist_ok=True)   # as a real fetch does before failing
-        raise download_module.DownloadError(dest.name, url, dest, "offline")
-
-    monkeypatch.setattr(download_module, "download", offline)
-    with pytest.raises(BingModelError, match="--bing-dir FOLDER"):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(proposals, "BING_URL", (tmp_path / "empty-mirror").as_uri() + "/{name}")
+    with pytest.raises(BingModelError, match=r"(?s)empty-mirror/ObjNessB2W8HSV\.idx\.yml\.gz.*--bing-dir FOLDER"):
         find_bing_dir()
-    assert not (tmp_path / "landmarks" / "bing").exists()
+    assert not (tmp_path / "xdg").exists()      # neither xdg/landmarks/bing nor the folders above it
+    (tmp_path / "xdg" / "landmarks").mkdir(parents=True)   # a cache folder the user already has stays
+    with pytest.raises(BingModelError):
+        find_bing_dir()
+    assert list((tmp_path / "xdg").rglob("*")) == [tmp_path / "xdg" / "landmarks"]
