@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from calc_core.data import IMAGE_SUFFIXES
+from landmarks.images import list_images, natural_key   # noqa: F401  (part of this module's API)
 from landmarks.download import DownloadError, checksum_matches, download, safe_extract, user_cache_dir
 
-IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm",
-                            ".webp"})
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ENV_DATA_ROOT = "LANDMARKS_DATA_ROOT"
@@ -78,17 +78,6 @@ class Dataset:
 
 # ----------------------------------------------------------------------------------------------
 # small pure helpers
-
-
-def natural_key(name: str | os.PathLike) -> tuple:
-    """Sort key that orders digit runs by value, so "img2" < "img10" (case-insensitive).
-
-    Splitting on digit runs always yields text at even and numbers at odd positions, so keys of
-    different names compare element by element without mixing str and int.
-    """
-    text = str(name)
-    parts = re.split(r"(\d+)", text)
-    return tuple(int(p) if i % 2 else p.casefold() for i, p in enumerate(parts)), text
 
 
 def tolerance_ground_truth(n_queries: int, n_database: int, tolerance: int) -> np.ndarray:
@@ -181,22 +170,6 @@ def csv_ground_truth(path: str | os.PathLike, query_names: Sequence[str | os.Pat
 
 # ----------------------------------------------------------------------------------------------
 # folders
-
-
-def list_images(directory: str | os.PathLike) -> list[Path]:
-    """Image files directly in ``directory``, in natural order ("2.jpg" before "10.jpg").
-
-    Hidden files are skipped: archives made on macOS carry "._name.jpg" metadata files that
-    would otherwise shift every index by one.
-    """
-    directory = Path(directory)
-    if not directory.is_dir():
-        if directory.exists():
-            raise NotADirectoryError(f"expected a folder of images, but {directory} is a file")
-        raise FileNotFoundError(f"image folder {directory} does not exist")
-    images = [p for p in directory.iterdir()
-              if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
-    return sorted(images, key=lambda p: natural_key(p.name))
 
 
 def _non_empty_images(directory: Path, role: str) -> list[Path]:

@@ -45,12 +45,12 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from calc_core.data import list_images   # training photos, recursively, by path
 from calc_core.preprocess import to_gray
 from landmarks.download import user_cache_dir as default_cache_dir  # one cache for all downloads
 
 FORMAT_VERSION = 1
 DESCRIPTOR_BYTES = 32  # ORB: 256 bits
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"}
 
 DEFAULT_BRANCHING = 10
 DEFAULT_DEPTH = 4
@@ -346,12 +346,6 @@ def compute_idf(vocab_or_transform, per_image_descriptors: Sequence[np.ndarray],
             df[np.unique(transform(d))] += 1
     n_images = max(len(per_image_descriptors), 1)
     return np.log(n_images / np.maximum(df, 1)).astype(np.float64)
-
-
-def list_images(directory: str | os.PathLike) -> list[Path]:
-    """All image files under a directory (recursively), sorted by path."""
-    directory = Path(directory)
-    return sorted(p for p in directory.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
 def train_vocabulary(image_paths: Iterable[str | os.PathLike], branching: int = DEFAULT_BRANCHING,

@@ -45,13 +45,15 @@ def _image_files(items: list[str]) -> list[Path]:
     from calc_core.data import IMAGE_SUFFIXES
     from calc_core.files import unreadable_reason
 
+    from .images import list_images
+
     files: list[Path] = []
     for item in items:
         p = Path(item)
         if not p.exists():
             raise FileNotFoundError(f"{p}: no such file or folder")
         if p.is_dir():
-            found = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+            found = list_images(p)
             if not found:
                 raise OSError(f"{p}: a folder with no image files ({', '.join(sorted(IMAGE_SUFFIXES))})")
             files.extend(found)
@@ -114,7 +116,7 @@ def cmd_match(args) -> int:
           f"verified {float(terms[keep].sum()) * norm:.4f} ({int(keep.sum())} spatially consistent); "
           f"holistic cosine {holistic:.4f}")
     if args.out:
-        pic = draw_matches(a, b, da, db, cfg, verify=rec.config.verification,
+        pic = draw_matches(a, b, da, db, cfg, verify=rec.config.verification, pair=pair,
                            names=tuple(f"{Path(p).parent.name}/{Path(p).name}" for p in (args.image_a, args.image_b)),
                            title=f"landmark score {score:.3f} ({n} mutual matches), verified "
                                  f"{float(terms[keep].sum()) * norm:.3f} ({int(keep.sum())} consistent), "
@@ -224,7 +226,8 @@ def _frames(source: str):
     path = Path(source)
     if path.is_dir():
         from calc_core import InvalidImageError
-        from eval.datasets import list_images
+
+        from .images import list_images
 
         for f in list_images(path):
             try:

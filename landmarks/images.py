@@ -1,11 +1,14 @@
 """Reading image files into the arrays the pipeline accepts, with one documented error type."""
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from calc_core.data import IMAGE_SUFFIXES
 from calc_core.files import unreadable_reason
 from calc_core.preprocess import InvalidImageError, to_uint8
 
@@ -46,3 +49,31 @@ def load_image(path: str | Path) -> np.ndarray:
     except OSError as exc:
         raise InvalidImageError(f"{path}: cannot read file ({exc.strerror or exc})") from None
     return decode_image(data, str(path))
+
+
+def natural_key(name: str | os.PathLike) -> tuple:
+    """Sort key that orders digit runs by value, so "img2" < "img10" (case-insensitive).
+
+    Splitting on digit runs always yields text at even and numbers at odd positions, so keys of
+    different names compare element by element without mixing str and int.
+    """
+    text = str(name)
+    parts = re.split(r"(\d+)", text)
+    return tuple(int(p) if i % 2 else p.casefold() for i, p in enumerate(parts)), text
+
+
+def list_images(directory: str | os.PathLike) -> list[Path]:
+    """Image files directly in ``directory``, in natural order ("2.jpg" before "10.jpg"): the
+    order of a camera's frames, used by ``db add``, ``loops`` and every evaluation set.
+
+    Hidden files are skipped: archives made on macOS carry "._name.jpg" metadata files that
+    would otherwise shift every index by one.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        if directory.exists():
+            raise NotADirectoryError(f"expected a folder of images, but {directory} is a file")
+        raise FileNotFoundError(f"image folder {directory} does not exist")
+    images = [p for p in directory.iterdir()
+              if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
+    return sorted(images, key=lambda p: natural_key(p.name))

@@ -8,7 +8,7 @@ from calc_core.preprocess import to_uint8
 
 from .config import MatchConfig, VerifyConfig
 from .recognizer import ImageDescription
-from .verify import verify_pair
+from .verify import PairMatches, verify_pair
 
 
 def _as_bgr(image: np.ndarray) -> np.ndarray:
@@ -28,13 +28,14 @@ def _colour(k: int) -> tuple[int, int, int]:
 def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription, desc_b: ImageDescription,
                  config: MatchConfig | None = None, height: int = 360, title: str | None = None,
                  verify: VerifyConfig | None = None, names: tuple[str, str] | None = None,
-                 n_labels: int = 5) -> np.ndarray:
+                 n_labels: int = 5, pair: PairMatches | None = None) -> np.ndarray:
     """Side-by-side BGR picture of two images' mutual landmark matches.
 
     Only matched boxes are drawn: the spatially consistent pairs (``verify``, default the
     recogniser's defaults) in colour joined by lines, the others as thin grey boxes; the
     ``n_labels`` best consistent pairs carry their score term (1 = identical descriptors and box
-    shapes). ``names`` label the two images; ``title`` replaces the summary line at the top."""
+    shapes). ``names`` label the two images; ``title`` replaces the summary line at the top;
+    ``pair`` is :func:`verify_pair`'s result when the caller has it already."""
     cfg = config or MatchConfig()
     a, b = _as_bgr(img_a), _as_bgr(img_b)
     sa, sb = height / a.shape[0], height / b.shape[0]
@@ -56,7 +57,7 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
 
     n_pairs = n_kept = 0
     if desc_a.n_landmarks and desc_b.n_landmarks:
-        pair = verify_pair(desc_a, desc_b, cfg, verify or VerifyConfig())
+        pair = pair or verify_pair(desc_a, desc_b, cfg, verify or VerifyConfig())
         ii, jj, terms, kept = pair.i, pair.j, pair.terms, pair.consistent
         n_pairs, n_kept = len(ii), int(kept.sum())
         for i, j in zip(ii[~kept], jj[~kept]):

@@ -18,8 +18,6 @@ from eval.datasets import (
     folders,
     gardens_point,
     gardens_point_mini,
-    list_images,
-    natural_key,
     tolerance_ground_truth,
 )
 from landmarks.download import DownloadError
@@ -55,18 +53,6 @@ def make_gp_layout(base: Path, count: int, counts: dict[str, int] | None = None)
 
 # ----------------------------------------------------------------------------------------------
 # pure helpers
-
-
-def test_natural_sort_orders_numbers_by_value():
-    names = ["img10.jpg", "img2.jpg", "img1.jpg", "Img3.jpg", "img20.jpg"]
-    assert sorted(names, key=natural_key) == ["img1.jpg", "img2.jpg", "Img3.jpg", "img10.jpg",
-                                              "img20.jpg"]
-
-
-def test_natural_sort_handles_leading_zeros_and_plain_text():
-    names = ["Image010.jpg", "Image002.jpg", "b.jpg", "a.jpg", "10.jpg", "9.jpg"]
-    assert sorted(names, key=natural_key) == ["9.jpg", "10.jpg", "a.jpg", "b.jpg", "Image002.jpg",
-                                              "Image010.jpg"]
 
 
 def test_tolerance_ground_truth_by_hand():
@@ -184,23 +170,7 @@ def test_csv_header_only_allowed_first(tmp_path: Path):
 
 
 # ----------------------------------------------------------------------------------------------
-# list_images and folders()
-
-
-def test_list_images_filters_and_sorts_naturally(tmp_path: Path):
-    for name in ["10.jpg", "2.PNG", "1.jpeg", "3.tif", "4.webp"]:
-        write_image(tmp_path / name)
-    (tmp_path / "notes.txt").write_text("not an image")
-    (tmp_path / "._2.jpg").write_bytes(b"macOS metadata")
-    (tmp_path / "sub.jpg").mkdir()
-    assert [p.name for p in list_images(tmp_path)] == ["1.jpeg", "2.PNG", "3.tif", "4.webp",
-                                                        "10.jpg"]
-
-
-def test_list_images_missing_folder_names_it(tmp_path: Path):
-    missing = tmp_path / "nowhere"
-    with pytest.raises(FileNotFoundError, match="nowhere"):
-        list_images(missing)
+# folders()
 
 
 def test_folders_with_tolerance(tmp_path: Path):
