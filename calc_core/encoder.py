@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal, Sequence
@@ -167,7 +168,8 @@ class CalcEncoder:
     @torch.inference_mode()
     def encode_prepared(self, batch: np.ndarray, batch_size: int = 256) -> np.ndarray:
         """Descriptors of already prepared (N, 120, 160) uint8 inputs, one forward per
-        ``batch_size`` inputs (at most CPU_PASS on the CPU); L2-normalised, not whitened."""
+        ``batch_size`` inputs (at most CPU_PASS on the CPU); L2-normalised, neither powered nor whitened
+        (what landmark crops get; whole images go on through :meth:`holistic`)."""
         n = len(batch)
         if self.device.type == "cpu" and batch_size > CPU_PASS and n:
             passes = -(-n // CPU_PASS)
@@ -204,15 +206,39 @@ def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict, whitening: "Whit
     return blob
 
 
+def check_weights_out(out: str | Path) -> Path:
+    """``out`` as a Path, or a WeightsError naming it when it is a folder or its folder is missing
+    (checked before long work, such as fitting a whitening, not after it)."""
+    out = Path(out)
+    if out.is_dir():
+        raise WeightsError(f"cannot write weights to {out}: it is a folder")
+    if not out.parent.is_dir():
+        raise WeightsError(f"cannot write weights to {out}: folder {out.parent} does not exist")
+    return out
+
+
+def save_weights(blob: dict, out: str | Path) -> None:
+    """Write a weights blob to ``out`` through a temporary file beside it, so an interrupted write
+    (or ``out`` naming the source file) never leaves a half-written weights file."""
+    out = check_weights_out(out)
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        torch.save(blob, tmp)
+        os.replace(tmp, out)
+    except (OSError, RuntimeError) as exc:   # torch reports a failed write as RuntimeError
+        tmp.unlink(missing_ok=True)
+        raise WeightsError(f"cannot write weights to {out}: {exc}") from None
+
+
 def with_holistic_power(weights: str | Path, out: str | Path, power: float) -> CalcEncoder:
     """Write ``weights`` to ``out`` with another holistic power normalisation (everything else
     kept, the source recorded in the meta); returns the encoder of the new file."""
     enc = CalcEncoder.from_file(weights)
-    if enc.whitening is not None:   # a whitening is fitted to one power: changing it needs a new fit
+    if enc.whitening is not None and power != enc.holistic_power:   # a whitening is fitted to one power
         raise WeightsError(f"{weights} carries a whitening fitted at holistic power {enc.holistic_power}; "
                            f"set the power on the unwhitened weights, then run `python -m calc_core whiten`")
     meta = {**enc.meta, "holistic_power_from": enc.weights_hash}
-    torch.save(pack_weights(enc.net, enc.equalize, meta, None, check_holistic_power(power, "power")), out)
+    save_weights(pack_weights(enc.net, enc.equalize, meta, enc.whitening, check_holistic_power(power, "power")), out)
     return CalcEncoder.from_file(out)
 
 

@@ -152,7 +152,8 @@ def real_check_record(net, cfg: "TrainConfig", real_check: RealCheck) -> dict:
 
 
 def evaluation_record(step: int, net, cfg: "TrainConfig", check, real_check: RealCheck | None) -> dict:
-    rec = {"step": step, "check": synthetic_check(net, cfg, check)}
+    # the power shapes every holistic figure, so a log resumed under another power says so
+    rec = {"step": step, "holistic_power": cfg.holistic_power, "check": synthetic_check(net, cfg, check)}
     if real_check is not None:
         rec["real"] = real_check_record(net, cfg, real_check)
     return rec

@@ -51,11 +51,10 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
     """Fit the holistic whitening of ``weights`` on ``n_photos`` training photos (the training
     split of ``data_dir``: held-back photos and evaluation images are never used) and write the
     weights with it to ``out``."""
-    import torch
-
     from .data import load_gray, split_images
-    from .encoder import CalcEncoder, pack_weights, power_normalize
+    from .encoder import CalcEncoder, check_weights_out, pack_weights, power_normalize, save_weights
 
+    check_weights_out(out)
     enc = CalcEncoder.from_file(weights, precision="fp32")
     train, _ = split_images(data_dir, held_out_fraction)
     if len(train) < 2:
@@ -67,5 +66,5 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
     meta = {**enc.meta, "whitening": {"photos": len(photos), "eps": eps, "data_dir": str(data_dir),
                                       "held_out_fraction": held_out_fraction, "seed": seed,
                                       "from_weights": enc.weights_hash}}
-    torch.save(pack_weights(enc.net, enc.equalize, meta, whitening, enc.holistic_power), out)
+    save_weights(pack_weights(enc.net, enc.equalize, meta, whitening, enc.holistic_power), out)
     return whitening

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import csv
 import os
-import re
 import shutil
 import tempfile
 from collections.abc import Iterable, Sequence
@@ -26,7 +25,8 @@ import numpy as np
 
 from calc_core.data import IMAGE_SUFFIXES
 from landmarks.images import list_images, natural_key   # noqa: F401  (part of this module's API)
-from landmarks.download import DownloadError, checksum_matches, download, safe_extract, user_cache_dir
+from landmarks.download import (DownloadError, checksum_matches, download, missing_folders, remove_empty,
+                                safe_extract, user_cache_dir)
 
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -287,6 +287,7 @@ def fetch_gardens_point_mini(dest: Path, url: str | None = None) -> Path:
     if dest.exists():
         raise ValueError(f"{dest} exists but does not hold day/ and night/: move it away to download "
                          f"{GP_MINI_NAME} again")
+    made = missing_folders(dest.parent)   # removed again if the fetch fails
     dest.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{GP_MINI_NAME}-fetching-", dir=dest.parent))
     try:
@@ -302,6 +303,7 @@ def fetch_gardens_point_mini(dest: Path, url: str | None = None) -> Path:
         os.replace(staging, dest)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+        remove_empty(made)   # nothing once dest is in place
     return dest
 
 

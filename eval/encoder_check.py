@@ -103,7 +103,7 @@ def dev_data_root(explicit: str | os.PathLike | None = None) -> Path:
 def left_out_line(key: str, folder: str, root: Path, exc: Exception, points_elsewhere: str) -> str:
     """The one line that says a set was left out: a missing or unfetchable set names the option
     that points elsewhere; a broken one gives its error's first line."""
-    if isinstance(exc, FileNotFoundError):
+    if isinstance(exc, FileNotFoundError) and not (root / folder).exists():
         return f"real set {key} left out: no {folder}/ under {root} ({points_elsewhere})"
     first_line = str(exc).splitlines()[0]
     if isinstance(exc, DownloadError):

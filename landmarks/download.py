@@ -53,11 +53,14 @@ ArchiveEntry = tuple[tuple[str, ...], bool, Callable[[], BinaryIO]]
 def user_cache_dir() -> Path:
     """The per-user cache for what is fetched once (datasets, BING models, vocabularies):
     ``$XDG_CACHE_HOME/landmarks`` where that is set, else the operating system's place for it
-    (platformdirs: ``~/.cache/landmarks`` on Linux). Not created here."""
+    (platformdirs: ``~/.cache/landmarks`` on Linux), or ``~/.cache/landmarks`` on other systems
+    while that still holds what earlier versions fetched there. Not created here."""
     xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
     if os.path.isabs(xdg):  # honoured on every OS, as before; relative values are invalid (XDG spec)
         return Path(xdg) / "landmarks"
-    return platformdirs.user_cache_path("landmarks", appauthor=False)
+    legacy = Path.home() / ".cache" / "landmarks"   # where every OS cached before platformdirs
+    native = platformdirs.user_cache_path("landmarks", appauthor=False)
+    return legacy if legacy.is_dir() and not native.is_dir() else native
 
 
 class DownloadError(RuntimeError):
@@ -159,7 +162,7 @@ def _remove_quietly(path: Path) -> None:
             path.unlink()
 
 
-def _missing_folders(folder: Path) -> list[Path]:
+def missing_folders(folder: Path) -> list[Path]:
     """``folder`` and those of its parents that do not exist yet, deepest first."""
     missing = []
     while not folder.exists() and folder != folder.parent:
@@ -168,7 +171,7 @@ def _missing_folders(folder: Path) -> list[Path]:
     return missing
 
 
-def _remove_empty(folders: list[Path]) -> None:
+def remove_empty(folders: list[Path]) -> None:
     for folder in folders:  # deepest first; rmdir refuses a folder that holds anything
         with contextlib.suppress(OSError):
             folder.rmdir()
@@ -271,7 +274,7 @@ def download(url: str | Sequence[str], dest: str | os.PathLike, checksum: str | 
     if dest.is_file() and (checksum is None or checksum_matches(dest, checksum)):
         return dest
 
-    made_for_dest = _missing_folders(dest.parent)
+    made_for_dest = missing_folders(dest.parent)
     failures: list[str] = []
     for candidate in urls:
         try:
@@ -279,7 +282,7 @@ def download(url: str | Sequence[str], dest: str | os.PathLike, checksum: str | 
             return dest
         except (OSError, ValueError) as err:
             failures.append(_describe_failure(candidate, err))
-    _remove_empty(made_for_dest)
+    remove_empty(made_for_dest)
     raise DownloadError(what=dest.name, source=" or ".join(urls), manual_path=dest,
                         reason="; ".join(failures))
 

@@ -57,7 +57,7 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
 
     n_pairs = n_kept = 0
     if desc_a.n_landmarks and desc_b.n_landmarks:
-        pair = pair or verify_pair(desc_a, desc_b, cfg, verify or VerifyConfig())
+        pair = pair if pair is not None else verify_pair(desc_a, desc_b, cfg, verify or VerifyConfig())
         ii, jj, terms, kept = pair.i, pair.j, pair.terms, pair.consistent
         n_pairs, n_kept = len(ii), int(kept.sum())
         for i, j in zip(ii[~kept], jj[~kept]):

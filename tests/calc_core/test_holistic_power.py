@@ -92,3 +92,33 @@ def test_the_shipped_weights_use_the_square_root_and_the_recipe_says_so():
 def test_train_config_refuses_a_bad_power():
     with pytest.raises(ValueError, match="holistic_power"):
         TrainConfig(holistic_power=0).validate()
+
+
+def test_power_command_refuses_a_bad_out_in_one_line_and_never_half_writes(tmp_path, capsys):
+    src = _weights(tmp_path)
+    before = src.read_bytes()
+    for out, why in ((tmp_path / "no" / "such" / "w.pt", "does not exist"), (tmp_path, "it is a folder")):
+        assert main(["power", str(src), "--power", "0.5", "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: cannot write weights to {out}") and why in err[0]
+    # writing onto the source goes through a temporary file: the result is whole and loads
+    assert main(["power", str(src), "--power", "0.5", "--out", str(src)]) == 0
+    assert src.read_bytes() != before and CalcEncoder.from_file(src).holistic_power == 0.5
+    assert [p.name for p in tmp_path.iterdir()] == ["w.pt"]   # no temporary file left
+
+
+def test_a_separate_holistic_encoder_powers_whole_images_and_not_the_crops(tmp_path):
+    from landmarks.config import RecognizerConfig
+    from landmarks.recognizer import PlaceRecognizer
+
+    plain = CalcEncoder.from_file(_weights(tmp_path), precision="fp32")
+    with_holistic_power(_weights(tmp_path), tmp_path / "p.pt", 0.5)
+    powered = CalcEncoder.from_file(tmp_path / "p.pt", precision="fp32")
+    cfg = RecognizerConfig()
+    cfg.proposals.source = "grid"   # no BING files needed
+    image = np.random.default_rng(4).integers(0, 256, (240, 320)).astype(np.uint8)
+    shared = PlaceRecognizer(cfg, encoder=powered).describe(image)
+    split = PlaceRecognizer(cfg, encoder=plain, holistic_encoder=powered).describe(image)
+    np.testing.assert_allclose(shared.holistic, powered.encode([image])[0], atol=1e-5)
+    np.testing.assert_allclose(split.holistic, shared.holistic, atol=1e-5)
+    np.testing.assert_allclose(split.landmarks, shared.landmarks, atol=1e-5)   # crops: no power either way

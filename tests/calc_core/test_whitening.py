@@ -63,14 +63,18 @@ def test_a_bad_whitening_in_a_weights_file_is_refused(tmp_path, bad, message):
         CalcEncoder.from_file(path)
 
 
-def test_whiten_command_fits_on_training_photos_and_keeps_the_network(tmp_path):
+def _noise_photos(folder, n):
     import cv2
 
-    photos = tmp_path / "photos"
-    photos.mkdir()
+    folder.mkdir()
     rng = np.random.default_rng(2)
-    for k in range(12):
-        cv2.imwrite(str(photos / f"{k}.png"), rng.integers(0, 256, (90, 120)).astype(np.uint8))
+    for k in range(n):
+        cv2.imwrite(str(folder / f"{k}.png"), rng.integers(0, 256, (90, 120)).astype(np.uint8))
+    return folder
+
+
+def test_whiten_command_fits_on_training_photos_and_keeps_the_network(tmp_path):
+    photos = _noise_photos(tmp_path / "photos", 12)
     src = _weights(tmp_path)
     out = tmp_path / "whitened.pt"
     whiten_weights(str(src), str(out), str(photos), held_out_fraction=0.2, n_photos=8, eps=0.1)
@@ -84,3 +88,25 @@ def test_whiten_command_fits_on_training_photos_and_keeps_the_network(tmp_path):
     empty.mkdir()
     with pytest.raises(FileNotFoundError, match="training photos"):
         whiten_weights(str(src), str(out), str(empty), n_photos=8)
+
+
+def test_whitening_is_fitted_on_powered_descriptors_and_keeps_the_power(tmp_path):
+    from calc_core.encoder import power_normalize, with_holistic_power
+
+    photos = _noise_photos(tmp_path / "photos", 12)
+    with_holistic_power(_weights(tmp_path), tmp_path / "p.pt", 0.5)
+    src = CalcEncoder.from_file(tmp_path / "p.pt", precision="fp32")   # as whiten_weights encodes
+    out = tmp_path / "white.pt"
+    w = whiten_weights(str(tmp_path / "p.pt"), str(out), str(photos), held_out_fraction=0.2, n_photos=8, eps=0.1)
+    white = CalcEncoder.from_file(out)
+    assert white.holistic_power == 0.5 and white.whitening is not None
+    # the mean it subtracts is the mean of the powered descriptors of the photos it saw
+    from calc_core.data import load_gray, split_images
+
+    train, _ = split_images(str(photos), 0.2)
+    pick = np.random.default_rng(0).choice(len(train), 8, replace=False)
+    raw = src.encode_prepared(np.stack([src.prepare(p) for p in load_gray([train[i] for i in sorted(pick)], 320)]))
+    np.testing.assert_allclose(w.mean, power_normalize(raw, 0.5).mean(axis=0), atol=1e-6)
+    assert not np.allclose(w.mean, raw.mean(axis=0), atol=1e-3)   # and not of the unpowered ones
+    # the same power on a whitened file is allowed (nothing to refit); another is not
+    assert with_holistic_power(out, tmp_path / "same.pt", 0.5).whitening is not None

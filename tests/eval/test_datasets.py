@@ -501,7 +501,7 @@ def test_gardens_point_mini_is_downloaded_with_checksums_when_found_nowhere(monk
         gardens_point_mini()
     assert "checksum" in str(err.value).lower() or "sha256" in str(err.value).lower()
     assert not (tmp_path / "root" / "gardens_point_mini").exists()        # no half set left
-    assert [p.name for p in (tmp_path / "root").iterdir()] == []          # nor a staging folder
+    assert not (tmp_path / "root").exists()     # nor a staging folder, nor the folder it made
     monkeypatch.setenv(ds.ENV_NO_DOWNLOAD, "1")
     with pytest.raises(FileNotFoundError, match="allow the download"):
         gardens_point_mini()

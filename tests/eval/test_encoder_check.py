@@ -76,6 +76,14 @@ def test_missing_sets_are_reported_and_left_out(tmp_path, no_shared_data):
         load_real_sets(tmp_path, keys=("gp_everything",))
 
 
+def test_a_set_that_is_there_but_incomplete_says_what_is_missing(tmp_path, no_shared_data):
+    (tmp_path / "gardens_point_mini" / "night").mkdir(parents=True)   # day/ missing
+    said = []
+    assert load_real_sets(tmp_path, keys=("gp_mini",), report=said.append) == []
+    assert len(said) == 1 and said[0].startswith("real set gp_mini left out: ")
+    assert f"no gardens_point_mini/ under {tmp_path}" not in said[0] and "day" in said[0]
+
+
 def fake_mini_mirror(mirror, monkeypatch):
     """A local stand-in for the VPR tutorial's sample folders (query/ = day, ref/ = night): ten
     small photos each, night a darker copy of day, with GP_MINI_FILES set to their checksums and

@@ -127,6 +127,22 @@ def test_user_cache_dir_follows_xdg_and_ignores_a_relative_value(monkeypatch, tm
     assert user_cache_dir() == tmp_path / "home" / ".cache" / "landmarks"
 
 
+def test_user_cache_dir_keeps_the_folder_earlier_versions_filled(monkeypatch, tmp_path: Path):
+    """Before platformdirs every OS cached in ~/.cache/landmarks: while that holds the downloads
+    and the OS's own cache folder does not exist yet, nothing is fetched again."""
+    import landmarks.download as dl
+
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    native = tmp_path / "Library" / "Caches" / "landmarks"
+    monkeypatch.setattr(dl.platformdirs, "user_cache_path", lambda *a, **k: native)
+    assert user_cache_dir() == native                       # a new user: the OS's place
+    (tmp_path / "home" / ".cache" / "landmarks").mkdir(parents=True)
+    assert user_cache_dir() == tmp_path / "home" / ".cache" / "landmarks"   # an earlier user's cache
+    native.mkdir(parents=True)
+    assert user_cache_dir() == native                       # once the OS's folder exists, it wins
+
+
 # ----------------------------------------------------------------------------------------------
 # download
 
