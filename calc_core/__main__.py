@@ -1,4 +1,4 @@
-"""python -m calc_core {train,evaluate,whiten,power} ...
+"""python -m calc_core {train,evaluate,whiten,power,export-onnx} ...
 
 The command line is the application on top of the layers: it may use eval (the real-set checks
 of training and ``evaluate``'s report); the calc_core library modules never import eval.
@@ -25,7 +25,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m calc_core", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train the CALC autoencoder (unsupervised)")
-    t.add_argument("--config", default="configs/calc_train.toml")
+    t.add_argument("--config", default="configs/calc_train.toml",
+                   help="training TOML: photos (data_dir), steps, output folder (default configs/calc_train.toml)")
     t.add_argument("--resume", action="store_true", help="continue from out_dir/checkpoint.pt")
     t.add_argument("--out-dir", help="override the config's out_dir")
     t.add_argument("--max-minutes", type=float, help="override the wall-time budget")
@@ -51,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     pw.add_argument("weights", help="CALC weights file (without a whitening)")
     pw.add_argument("--power", type=float, required=True, help="exponent in (0, 1]; 1 = off (the shipped file: 0.5)")
     pw.add_argument("--out", required=True, help="where to write the weights with that power")
+    ox = sub.add_parser("export-onnx", help="export the encoder to ONNX, with its preprocessing spec (OUT.json)")
+    ox.add_argument("out", help="the .onnx file to write; the spec goes beside it as .json")
+    ox.add_argument("--weights", help="CALC weights file without a whitening (default: the bundled ones)")
     args = parser.parse_args(argv)
     from .runtime import retain_freed_memory
 
@@ -69,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
             if cfg.real_data_root:
                 from eval.encoder_check import real_set_check
                 real_check = real_set_check(cfg.real_data_root, report=lambda m: print(m, flush=True))
-            train(cfg, resume=args.resume, progress=sys.stderr.isatty() or True, real_check=real_check)
+            # a progress bar on a terminal only, as every loop over images (calc_core.progress)
+            train(cfg, resume=args.resume, progress=sys.stderr.isatty(), real_check=real_check)
         elif args.command == "whiten":
             from .train import load_config
             from .whitening import whiten_weights
@@ -79,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
                            cfg.max_side)
             print(f"wrote {args.out}: {args.weights} with a holistic whitening fitted on up to "
                   f"{args.photos} training photos of {cfg.data_dir}")
+        elif args.command == "export-onnx":
+            from .onnx_export import OPSET, export_onnx
+            model, spec = export_onnx(args.out, args.weights)
+            print(f"wrote {model} (ONNX opset {OPSET}: float32 N x 1 x 120 x 160 in [0, 1] -> N x 1064, "
+                  f"L2-normalised) and {spec} (preprocessing and post-processing)")
         elif args.command == "power":
             from .encoder import with_holistic_power
             enc = with_holistic_power(args.weights, args.out, args.power)

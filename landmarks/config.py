@@ -80,6 +80,13 @@ class MatchConfig:
     # two-stage query for large maps: landmark-score only the top `shortlist` images by holistic
     # cosine (0 = always exhaustive). Databases up to this size are scored exhaustively anyway.
     shortlist: int = 100
+    # how query() finds that shortlist (landmarks/shortlist.py): "numpy" = exact, every stored
+    # image's holistic cosine; "faiss_flat" = the same inside FAISS; "faiss_hnsw" = an approximate
+    # graph index whose time barely grows with the map (for maps of ~100k images and more). The
+    # FAISS ones need faiss-cpu; an index is built on the first query and after additions
+    shortlist_index: Literal["numpy", "faiss_flat", "faiss_hnsw"] = "numpy"
+    hnsw_m: int = 32                 # graph neighbours per image: more = higher recall, memory, build time
+    hnsw_ef_search: int = 128        # candidates kept while searching (at least `shortlist`): more = higher recall, slower
     # how the database stores landmark descriptors: "float16" (scored in float32: exact) or
     # "int8" with one scale per descriptor (half the memory and a faster integer product; the
     # quantisation changes scores slightly, measured by eval.bench)
@@ -92,6 +99,14 @@ class MatchConfig:
             raise ValueError("option 'min_landmarks' must be >= 0")
         if self.shortlist < 0:
             raise ValueError("option 'shortlist' must be >= 0 (0 = exhaustive)")
+        if not 4 <= self.hnsw_m <= 256:
+            raise ValueError("option 'hnsw_m' must be in [4, 256]")
+        if not 1 <= self.hnsw_ef_search <= 65_536:
+            raise ValueError("option 'hnsw_ef_search' must be in [1, 65536]")
+        if self.shortlist_index != "numpy":
+            # imported here: shortlist imports score, which imports this module
+            from .shortlist import load_faiss
+            load_faiss()   # a missing FAISS is a config error now, not at the first query
 
 
 @dataclass

@@ -8,7 +8,9 @@ holistic descriptors (B, 1064) float32.
 Concurrency: ``add`` writes only into rows past the current length and swaps in grown arrays
 under a lock, while ``query`` takes a consistent snapshot under the same lock and computes
 without it, so adding from one thread while others query is safe and queries never block on
-each other.
+each other. A FAISS shortlist index (``matching.shortlist_index``, shortlist.py) is built from a
+snapshot on the first query that needs it and never changed after: ``add`` drops it, and the
+next such query builds a new one (one build at a time; queries arriving meanwhile wait for it).
 """
 from __future__ import annotations
 
@@ -18,7 +20,9 @@ import stat
 import tempfile
 import threading
 import zipfile
-from dataclasses import dataclass
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Literal
 
@@ -30,6 +34,7 @@ from calc_core.files import unreadable_reason
 
 from .recognizer import ImageDescription, PlaceRecognizer
 from .score import Quantized, code_sums, holistic_scores, landmark_matches, normaliser, quantize_8bit
+from .shortlist import HolisticIndex, IndexSettings, top_k
 from .verify import verified_scores
 
 FORMAT_NAME = "landmarks-place-database"
@@ -155,23 +160,33 @@ _map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entrie
 _map_locks_guard = threading.Lock()
 
 
-def map_lock(path: str | Path) -> FileLock:
+@contextmanager
+def map_lock(path: str | Path) -> Iterator[FileLock]:
     """The advisory lock of the map at ``path`` (filelock's OS lock on a hidden ``.<name>.lock``
-    beside it, on POSIX and Windows alike), to hold with ``with``: writers of one map take turns,
-    across processes and threads. One lock object per map, which filelock makes reentrant within
-    a thread, so ``db add`` can hold it from load to save while ``save`` takes it too."""
-    path = Path(path).resolve()
-    with _map_locks_guard:
-        lock = _map_locks.get(path)
-        if lock is None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            lock_path = path.parent / f".{path.name}.lock"
-            try:   # keep the file: deleting it on release lets two writers lock two different inodes
-                lock = FileLock(lock_path, preserve_lock_file=True)
-            except TypeError:   # filelock 3, which never deletes it
-                lock = FileLock(lock_path)
-            _map_locks[path] = lock
-    return lock
+    beside it, on POSIX and Windows alike), held for a ``with`` block: writers of one map take
+    turns, across processes and threads. One lock object per map, which filelock makes reentrant
+    within a thread, so ``db add`` can hold it from load to save while ``save`` takes it too.
+    A lock file that cannot be made (an unwritable folder) is an OSError naming the map."""
+    resolved = Path(path).resolve()
+    lock_path = resolved.parent / f".{resolved.name}.lock"
+    try:
+        with _map_locks_guard:
+            lock = _map_locks.get(resolved)
+            if lock is None:
+                resolved.parent.mkdir(parents=True, exist_ok=True)
+                try:   # keep the file: deleting it on release lets two writers lock two different inodes
+                    lock = FileLock(lock_path, preserve_lock_file=True)
+                except TypeError:   # filelock 3, which never deletes it
+                    lock = FileLock(lock_path)
+                _map_locks[resolved] = lock
+        lock.acquire()
+    except OSError as exc:
+        raise OSError(f"cannot lock map {path}: cannot create its lock file {lock_path}: "
+                      f"{exc.strerror or exc}") from None
+    try:
+        yield lock
+    finally:
+        lock.release()
 
 
 def _file_signature(path: Path) -> tuple[int, int, int] | None:
@@ -180,6 +195,18 @@ def _file_signature(path: Path) -> tuple[int, int, int] | None:
     except OSError:
         return None
     return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+HOLISTIC_NORM_TOLERANCE = 1e-3   # how far from 1 a holistic descriptor's L2 norm may be (float32 rounding: ~1e-6)
+
+
+def off_unit_norms(holistic: np.ndarray) -> np.ndarray:
+    """The L2 norms of the holistic descriptors (rows) that are neither unit length nor all zero
+    (an all-black image's). Holistic scores are cosines clamped to [-1, 1]: an unnormalised
+    descriptor would score 1.0 against every image."""
+    h = np.atleast_2d(np.asarray(holistic, np.float32))
+    norms = np.sqrt(np.einsum("ij,ij->i", h, h))
+    return norms[(norms != 0) & (np.abs(norms - 1) > HOLISTIC_NORM_TOLERANCE)]
 
 
 def check_description(desc: ImageDescription, key: str, storage: str) -> None:
@@ -195,6 +222,8 @@ def check_description(desc: ImageDescription, key: str, storage: str) -> None:
     for name, x in (("landmarks", lm), ("boxes", boxes), ("holistic", hol)):
         if not np.issubdtype(x.dtype, np.number) or not np.isfinite(x).all():
             raise bad(f"{name} hold NaN, infinity or non-numbers")
+    if len(norm := off_unit_norms(hol)):
+        raise bad(f"its holistic descriptor has L2 norm {norm[0]:.6g}, not 1 (CALC's descriptors are L2-normalised)")
     # float16 holds up to 65504; an 8-bit scale (max / 255) must stay <= 1, as load checks
     limit = float(np.finfo(np.float16).max) if storage == "float16" else 255.0
     if lm.size and np.abs(lm).max() > limit:
@@ -293,6 +322,12 @@ class _Snapshot:
     def stored_landmarks(self) -> np.ndarray | Quantized:
         return _stored_landmarks(self.landmarks, self.scales, self.code_sums)
 
+    def rows(self, pick: np.ndarray) -> "_Snapshot":
+        """The snapshot of the images ``pick`` only, in that order."""
+        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("n", "keys")}
+        return _Snapshot(len(pick), [self.keys[i] for i in pick],
+                         **{name: None if a is None else a[pick] for name, a in arrays.items()})
+
 
 class PlaceDatabase:
     def __init__(self, recognizer: PlaceRecognizer, storage: str | None = None):
@@ -314,6 +349,8 @@ class PlaceDatabase:
         self._index: dict[str, int] = {}
         self._n = 0
         self._alloc(capacity=16, pad=recognizer.config.proposals.n_landmarks)
+        self._holistic_index: HolisticIndex | None = None   # of the first _holistic_index.n images
+        self._index_build = threading.Lock()
 
     # -- storage ----------------------------------------------------------------------------
     def _alloc(self, capacity: int, pad: int) -> None:
@@ -383,6 +420,7 @@ class PlaceDatabase:
             self._keys.append(key)
             self._index[key] = i
             self._n = i + 1  # published last: a concurrent snapshot never sees a half-written row
+            self._holistic_index = None   # it lacks the new image; the next query that needs one builds it
         return desc
 
     def _snapshot(self) -> _Snapshot:
@@ -401,7 +439,8 @@ class PlaceDatabase:
         s = self.score_images(query, method)
         return s.scores, s.used, s.n_mutual, s.keys
 
-    def score_images(self, query: ImageDescription, method: Method | None = None) -> ScoredImages:
+    def score_images(self, query: ImageDescription, method: Method | None = None, *,
+                     shortlist_only: bool = False) -> ScoredImages:
         """Score one description against every stored image.
 
         A pair where the query or the stored image has fewer than ``matching.min_landmarks``
@@ -411,6 +450,12 @@ class PlaceDatabase:
         pair's score counts only its spatially consistent matches (verify.py). Fusion z-scores
         are taken over the shortlisted images, so with a shortlist shorter than the map they
         depend on the shortlist.
+
+        Ranking every image takes every holistic cosine, so the shortlist is picked exactly from
+        them whatever ``matching.shortlist_index`` says. ``shortlist_only`` (what :meth:`query`
+        asks for when its k best all come from the shortlist): with a FAISS index, score only the
+        shortlisted images (``keys`` says which), found without the holistic cosine of every
+        stored image; their scores are the ones they would get among all.
         """
         cfg = self.recognizer.config.matching
         verify_cfg = self.recognizer.config.verification
@@ -419,7 +464,19 @@ class PlaceDatabase:
             raise ValueError(f"unknown method {method!r}; accepted: 'landmarks', 'holistic', 'fusion'")
         if not np.isfinite(np.asarray(query.holistic, np.float64)).all():
             raise ValueError("the query's holistic descriptor contains NaN or infinity")
+        if len(norm := off_unit_norms(query.holistic)):
+            raise ValueError(f"the query's holistic descriptor has L2 norm {norm[0]:.6g}, not 1 "
+                             f"(CALC's descriptors are L2-normalised)")
         snap = self._snapshot()
+        # when the code below shortlists (a landmark method, a query with landmarks, a large map)
+        two_stage = method != "holistic" and 0 < cfg.shortlist < snap.n \
+            and query.n_landmarks >= max(cfg.min_landmarks, 1)
+        if shortlist_only and two_stage and cfg.shortlist_index != "numpy":
+            pick = self._shortlist_index(snap).search(query.holistic, cfg.shortlist)
+            if len(pick) == cfg.shortlist:   # HNSW may find fewer: then every image is ranked
+                # these rows only, in storage order as below; as many as the shortlist, they are
+                # scored exhaustively, which is how they are scored among all
+                snap = snap.rows(np.sort(pick))
         hol = holistic_scores(query.holistic, snap.holistic)
         used = np.full(snap.n, "holistic", dtype=object)
         n_mutual = np.zeros(snap.n, np.int64)
@@ -438,7 +495,7 @@ class PlaceDatabase:
             ok = snap.counts >= max(cfg.min_landmarks, 1)
             # two-stage for large maps: holistic shortlist, then landmark re-ranking of it only
             if 0 < cfg.shortlist < snap.n:
-                pick = np.argpartition(-hol, cfg.shortlist - 1)[: cfg.shortlist]
+                pick = np.sort(top_k(hol, cfg.shortlist))   # storage order, as a FAISS shortlist is scored
                 in_list[:] = False
                 in_list[pick] = True
             else:
@@ -469,12 +526,34 @@ class PlaceDatabase:
                             np.where(scored_here, inliers, 0), verified & scored_here,
                             np.where(in_list, lm, np.nan), snap.keys, np.where(in_list, unverified, np.nan))
 
+    def _shortlist_index(self, snap: _Snapshot) -> HolisticIndex:
+        """The FAISS index of the snapshot's holistic descriptors: the map's current one when it
+        covers exactly the snapshot's images, else a new one, kept for later queries if no image
+        was added while it was built."""
+        cfg = self.recognizer.config.matching
+        settings = IndexSettings(cfg.shortlist_index, cfg.hnsw_m, cfg.hnsw_ef_search)
+
+        def current(index: HolisticIndex | None) -> bool:   # rows only ever append: same n, same rows
+            return index is not None and index.n == snap.n and index.settings == settings
+
+        if current(index := self._holistic_index):
+            return index
+        with self._index_build:   # one build at a time: a query arriving meanwhile waits, then reuses it
+            if current(index := self._holistic_index):
+                return index
+            index = HolisticIndex(snap.holistic, settings)
+            with self._lock:
+                if self._n == index.n:
+                    self._holistic_index = index
+        return index
+
     def query(self, image, k: int = 5, method: Method | None = None) -> list[Match]:
         """The k best matches, best first. An empty database gives an empty list."""
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         desc = image if isinstance(image, ImageDescription) else self.recognizer.describe(image)
-        s = self.score_images(desc, method)
+        # images outside the shortlist rank below it: k within it needs no ranking of the rest
+        s = self.score_images(desc, method, shortlist_only=k <= self.recognizer.config.matching.shortlist)
         if len(s.scores) == 0:
             return []
         top = np.argsort(-s.scores, kind="stable")[:k]
@@ -524,19 +603,20 @@ class PlaceDatabase:
                 umask = os.umask(0)
                 os.umask(umask)
                 mode = 0o666 & ~umask
-            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-            try:
+            tmp = None
+            try:   # errors name the map, not the hidden temp file
+                fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
                 os.fchmod(fd, mode)
                 with os.fdopen(fd, "wb") as f:
                     np.savez(f, **arrays)
                     f.flush()
                     os.fsync(f.fileno())
                 os.replace(tmp, target)
-            except OSError as exc:
-                Path(tmp).unlink(missing_ok=True)
-                raise OSError(f"cannot save the map {path}: {exc.strerror or exc}") from None
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
+            except BaseException as exc:
+                if tmp:
+                    Path(tmp).unlink(missing_ok=True)
+                if isinstance(exc, OSError):
+                    raise OSError(f"cannot save the map {path}: {exc.strerror or exc}") from None
                 raise
             self._origin = (target.resolve(), _file_signature(target))
         try:  # make the rename itself durable
@@ -638,6 +718,8 @@ class PlaceDatabase:
         # float32 values above 65504 are finite in the file but infinite in float16 storage
         if not all(np.isfinite(db._arrays[name][:n]).all() for name in layout if db._arrays[name].dtype.kind == "f"):
             raise DatabaseError(f"{path}: values too large for {storage} storage (corrupt file)")
+        if len(norm := off_unit_norms(db._arrays["holistic"][:n])):
+            raise DatabaseError(f"{path}: a holistic descriptor of L2 norm {norm[0]:.6g}, not 1 (corrupt file)")
         if storage == "int8":
             db._arrays["code_sums"][:n, :pad] = code_sums(lm)
         db._keys = keys

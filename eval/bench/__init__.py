@@ -29,12 +29,21 @@ alike and the ratios stay meaningful:
    every recall set;
 7. describe and the exhaustive 1k query (float16 and int8) called in turn with the plain port
    encoding one image's crops: raw ms and each one's ratio to the port's time in the same rounds
-   (``ratio_to_port``). Nothing is rescaled to another machine.
+   (``ratio_to_port``);
+8. the encoder on one image's crops in other runtimes, in turn with ours: the graph of ``python -m
+   calc_core export-onnx`` in onnxruntime (``onnxruntime_crops_per_s``, ``onnx_vs_torch_ratio``:
+   its crops/s over ours) and in OpenVINO where it is installed (``openvino_crops_per_s``);
+9. the holistic shortlist alone on synthetic CALC-like maps of 10k, 100k and 1M images (``--quick``:
+   10k and 100k): per-query ms of FAISS HNSW and FAISS flat, each in turn with numpy brute force
+   (raw ms and the ratio), HNSW's recall of the exact shortlist and build times
+   (``shortlist_1m_query_ms``, ``shortlist_1m_recall``; None with a note when 1M is not run).
+   Nothing is rescaled to another machine.
 
-``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine).
+``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine, plus
+~2 minutes for section 9, mostly its HNSW build at 100k images).
 
 One module per section: ``encoder`` (1), ``describe`` (2), ``queries`` (3, and 6's query times),
-``recall`` (4, and 6's recall), ``memory`` (5), ``reference`` (7); ``databases`` makes the
+``recall`` (4, and 6's recall), ``memory`` (5), ``reference`` (7), ``onnx`` (8), ``shortlist_scale`` (9); ``databases`` makes the
 perturbed databases, ``timing`` the interleaved medians, ``inputs`` the recogniser and photos,
 ``params`` the sizes, ``runner`` the whole run, ``output`` the table and JSON, ``__main__`` the
 command line. ``python -m eval.bench_report`` turns the ``--json`` file into docs/benchmarks.md.

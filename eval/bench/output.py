@@ -26,6 +26,25 @@ def encoder_rows(r: dict) -> Iterator[Row]:
                f"x{r['fresh_process_retain_speedup']:.2f} (calc_core.retain_freed_memory, which the CLI calls)")
 
 
+def onnx_rows(r: dict) -> Iterator[Row]:
+    """Our encoder beside onnxruntime and OpenVINO (eval/bench/onnx.py); a skipped runtime says why."""
+    if "onnxruntime_crops_per_s" not in r:
+        if "onnx_note" in r:
+            yield "encoder: onnxruntime / OpenVINO", "skipped", r["onnx_note"]
+        return
+    n, ours = r["onnx_batch"], r["onnx_torch_crops_per_s"]
+    same = f"ours {ours:.1f} crops/s in the same rounds ({r['onnx_threads']} threads)"
+    yield (f"encoder, batch {n}: onnxruntime {r['onnxruntime_version']} (fp32, opset {r['onnx_opset']})",
+           f"{r['onnxruntime_crops_per_s']:.1f} crops/s",
+           f"{same} -> x{r['onnx_vs_torch_ratio']:.2f}; min cosine to ours {r['onnxruntime_min_cosine']:.5f}")
+    if "openvino_crops_per_s" in r:
+        yield (f"encoder, batch {n}: OpenVINO {r['openvino_version'].split('-')[0]} ({r['openvino_precision']})",
+               f"{r['openvino_crops_per_s']:.1f} crops/s",
+               f"{same} -> x{r['openvino_vs_torch_ratio']:.2f}; min cosine to ours {r['openvino_min_cosine']:.5f}")
+    else:
+        yield "encoder: OpenVINO", "skipped", r.get("openvino_note", "")
+
+
 def describe_rows(r: dict) -> Iterator[Row]:
     w, h = r["describe_image_size"]
     yield (f"describe {w}x{h}, {r['describe_n_landmarks']} landmarks: total", f"{r['describe_ms_median']:.1f} ms",
@@ -142,7 +161,34 @@ def memory_rows(r: dict) -> Iterator[Row]:
            "fp32 minus fp16, % points")
 
 
-SECTIONS = (encoder_rows, describe_rows, query_rows, reference_rows, verification_rows, recall_rows, memory_rows)
+def shortlist_scale_rows(r: dict) -> Iterator[Row]:
+    """The holistic shortlist on synthetic maps (eval/bench/shortlist_scale.py): per size, FAISS
+    HNSW and FAISS flat each beside numpy brute force timed in turn with it."""
+    if "shortlist_scale" not in r:
+        if "shortlist_scale_note" in r:
+            yield "holistic shortlist at scale", "skipped", r["shortlist_scale_note"]
+        return
+    k = r["shortlist_scale_k"]
+    for n, s in r["shortlist_scale"].items():
+        yield (f"shortlist of {k}, {_fmt_size(n)} synthetic images: faiss_hnsw", f"{s['faiss_hnsw_ms']:.2f} ms",
+               f"numpy brute force {s['numpy_ms']:.2f} ms in turn -> x{s['hnsw_ratio_to_numpy']:.3f}; recall@{k} "
+               f"{s['hnsw_recall'] * 100:.1f}% of the exact shortlist; index built in {s['hnsw_build_s']:.1f} s")
+        yield ("  faiss_flat (exact)", f"{s['faiss_flat_ms']:.2f} ms",
+               f"numpy brute force {s['numpy_ms_beside_flat']:.2f} ms in turn -> x{s['flat_ratio_to_numpy']:.2f}; "
+               f"same shortlist for {s['flat_same_shortlist'] * 100:.0f}% of queries; built in {s['flat_build_s']:.1f} s")
+    stats = r["shortlist_descriptor_stats"]
+    yield ("  synthetic maps: mean cosine / participation ratio",
+           f"{stats['mean_cosine']:.2f} / {stats['participation_ratio']:.0f}",
+           f"real CALC on Gardens Point 0.82 / 18; HNSW M {r['shortlist_scale_hnsw_m']}, efSearch "
+           f"{r['shortlist_scale_hnsw_ef_search']}; medians of {r['shortlist_scale_queries']} queries per size")
+    yield (f"  HNSW recall@{k}, isotropic random vectors, {_fmt_size(r['shortlist_isotropic_size'])} images",
+           f"{r['shortlist_isotropic_recall'] * 100:.1f}%", "a graph index's worst case: no structure to follow")
+    if r.get("shortlist_1m_query_ms") is None:
+        yield "  shortlist at 1M images", "not run", r.get("shortlist_1m_note", "")
+
+
+SECTIONS = (encoder_rows, onnx_rows, describe_rows, query_rows, reference_rows, verification_rows, recall_rows,
+            memory_rows, shortlist_scale_rows)
 
 
 def header_line(r: dict) -> str:

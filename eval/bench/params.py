@@ -34,6 +34,9 @@ class BenchParams:
     synthetic_sets: tuple[tuple[str, float, float], ...] = (("heldout_synthetic", 1.0, 0.02),
                                                              ("heldout_strong", 1.6, 0.05))
     reference_rounds: int = 9                       # rounds interleaving the port with the absolute targets
+    # the holistic shortlist at scale (shortlist_scale.py): synthetic maps of these sizes, timed queries per size
+    shortlist_scale_sizes: tuple[int, ...] = (10_000, 100_000, 1_000_000)
+    shortlist_scale_queries: int = 50
     seed: int = 0
 
     @classmethod
@@ -47,4 +50,5 @@ class BenchParams:
         return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
                    query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=100,
-                   recall_shortlist_sweep=(25,), heldout_places=20, reference_rounds=3)
+                   recall_shortlist_sweep=(25,), heldout_places=20, reference_rounds=3,
+                   shortlist_scale_sizes=(10_000, 100_000))   # 1M: 4.3 GB and a ~20 min HNSW build on 2 cores

@@ -16,17 +16,22 @@ from landmarks.images import load_image
 
 from .describe import bench_describe
 from .encoder import bench_encoder, bench_fresh_process_malloc, real_crops
-from .inputs import DEFAULT_TRAIN_IMAGES, load_encoder, machine_info, make_recognizer, train_image_sample
+from .inputs import describe_all, load_encoder, machine_info, make_recognizer, train_image_sample, train_images_dir
 from .memory import bench_float16, peak_rss_mb, storage_bytes_per_image
+from .onnx import bench_onnx_runtimes
 from .params import BenchParams
 from .queries import bench_queries
 from .recall import recall_headline, recall_sets
 from .reference import reference_speed_section
+from .shortlist_scale import bench_shortlist_scale
 
 
-def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = DEFAULT_TRAIN_IMAGES,
-        bing_dir: str | Path | None = None, log: Callable[[str], None] = lambda s: None) -> dict:
-    """Every measurement of the table as one dict (the keys ``--json`` writes)."""
+def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | None = None,
+        bing_dir: str | Path | None = None, log: Callable[[str], None] = lambda s: None,
+        data_root: str | Path | None = None) -> dict:
+    """Every measurement of the table as one dict (the keys ``--json`` writes). gardens_point_mini
+    is found as ``landmarks eval`` finds it (``mini_root``: --mini-dir, ``data_root``: --data-root);
+    ``train_root``: the training photos (default :func:`inputs.train_images_dir`)."""
     t_start = time.perf_counter()
     ru = resource.getrusage(resource.RUSAGE_SELF)
     cpu_start = ru.ru_utime + ru.ru_stime
@@ -36,16 +41,17 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     recognizer = make_recognizer(encoder, bing_dir)
     res: dict = {"params": asdict(p), "weights": weights, "machine": machine_info(encoder)}
 
-    ds = gardens_point_mini(mini_root)
+    ds = gardens_point_mini(mini_root, data_root=data_root)
+    train_root = train_images_dir(train_root)
     night_paths, day_paths = ds.database[:p.n_pairs], ds.queries[:p.n_pairs]
     log(f"describing {2 * len(day_paths)} gardens_point_mini images ...")
     night_img = [load_image(x) for x in night_paths]
     day_img = [load_image(x) for x in day_paths]
-    night = [recognizer.describe(x) for x in night_img]
-    day = [recognizer.describe(x) for x in day_img]
-    train_paths = train_image_sample(p.n_train_images, train_root)
+    night = describe_all(recognizer, night_img, "night images")
+    day = describe_all(recognizer, day_img, "day images")
+    train_paths = train_image_sample(p.n_train_images, train_root, log)
     log(f"describing {len(train_paths)} training images ...")
-    train = [recognizer.describe(x) for x in train_paths]
+    train = describe_all(recognizer, train_paths, "training images")
 
     log("encoder throughput ...")
     batches = real_crops(recognizer, night_img + day_img, night + day)
@@ -61,6 +67,8 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     res.update(bench_describe(recognizer, img640, p.describe_warmup, p.describe_runs))
 
     port_batch = next((b for b in batches if len(b) == 51), batches[0])
+    log("encoder beside onnxruntime / OpenVINO ...")
+    res.update(bench_onnx_runtimes(encoder, port_batch, p.encoder_warmup, p.encoder_repeats))
 
     def beside_the_port(db: PlaceDatabase, db8: PlaceDatabase) -> dict:
         return reference_speed_section(recognizer, img640, port_batch, db, db8, day, p.query_warmup,
@@ -76,8 +84,11 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path = 
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)
     res.update(recall_headline(sets))
     res.update(bench_float16(recognizer, night, day))
+    res["peak_rss_mb"] = peak_rss_mb()   # of the sections above: the synthetic maps below reach 4.3 GB
+    log("holistic shortlist at scale ...")
+    res.update(bench_shortlist_scale(p, log))
+    res["shortlist_scale_peak_rss_mb"] = peak_rss_mb()
     log("done")
-    res["peak_rss_mb"] = peak_rss_mb()
     res["n_base_descriptions"] = len(night) + len(day) + len(train)
     res["runtime_s"] = time.perf_counter() - t_start
     ru = resource.getrusage(resource.RUSAGE_SELF)

@@ -6,7 +6,8 @@ import sys
 import calc_core
 
 LIBRARY_MODULES = ["calc_core", "calc_core.train", "calc_core.encoder", "calc_core.metrics", "calc_core.appearance",
-                   "calc_core.whitening", "calc_core.synthetic", "calc_core.data", "calc_core.progress"]
+                   "calc_core.whitening", "calc_core.synthetic", "calc_core.data", "calc_core.progress",
+                   "calc_core.onnx_export"]
 
 BLOCK = """
 import sys

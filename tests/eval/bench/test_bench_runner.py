@@ -18,6 +18,7 @@ def test_run_gives_every_measurement(tiny_run):
     # db_sizes (10, 30) hold no 1k database: nothing is timed beside the port
     assert "reference_ms" not in res
     assert "fresh_process_encode_ms_retained" not in res                 # fresh_process_rounds = 0
+    assert set(res["shortlist_scale"]) == {300} and res["shortlist_1m_query_ms"] is None   # synthetic, last
 
 
 def test_run_hides_every_recall_set_among_the_same_photos(tiny_run):
@@ -42,3 +43,27 @@ def test_run_hides_every_recall_set_among_the_same_photos(tiny_run):
     assert res["two_stage_recall_measured"] == any(v["two_stage_measured"] for v in sets.values())
     if res["two_stage_recall_measured"]:
         assert sets[res["recall_headline_set"]]["two_stage_measured"]
+
+
+class _StopAfterDescribing(Exception):
+    pass
+
+
+def test_run_describes_through_the_progress_bar_and_says_what_lacks_training_photos(mini_dir, bing_dir, tmp_path,
+                                                                                     monkeypatch):
+    import eval.bench.inputs as inputs
+    import eval.bench.runner as runner
+    from eval.bench.params import BenchParams
+
+    labels, logged = [], []
+    monkeypatch.setattr(inputs, "progress", lambda items, label, **kw: labels.append(label) or iter(items))
+
+    def stop(*args):
+        raise _StopAfterDescribing
+
+    monkeypatch.setattr(runner, "real_crops", stop)                  # the first section after describing
+    with pytest.raises(_StopAfterDescribing):
+        runner.run(BenchParams(n_pairs=1, n_train_images=2), mini_root=mini_dir, train_root=tmp_path / "absent",
+                   bing_dir=bing_dir, log=logged.append)
+    assert labels == ["night images", "day images", "training images"]
+    assert any("without training photos" in m and "absent" in m and "--train-dir" in m for m in logged)
