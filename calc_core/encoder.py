@@ -213,7 +213,8 @@ def check_weights_out(out: str | Path) -> Path:
     if out.is_dir():
         raise WeightsError(f"cannot write weights to {out}: it is a folder")
     if not out.parent.is_dir():
-        raise WeightsError(f"cannot write weights to {out}: folder {out.parent} does not exist")
+        problem = "is a file, not a folder" if out.parent.exists() else "does not exist"
+        raise WeightsError(f"cannot write weights to {out}: {out.parent} {problem}")
     return out
 
 

@@ -64,7 +64,7 @@ from calc_core.config import ConfigError, read_toml
 from landmarks.config import RecognizerConfig
 
 from .methods import ALL_METHODS, OPTIONAL_METHODS
-from .run import DATASETS, add_dataset_options, build_dataset, evaluate
+from .run import DATASET_HELP, DATASETS, add_dataset_options, build_dataset, evaluate
 
 TOP_LEVEL_KEYS = ("name", "description", "methods", "base", "grid")
 METRICS = ("auc", "recall_at_100p", "recall_at_1", "recall_at_5", "recall_at_10")
@@ -455,7 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m eval.ablate",
                                 description="Run an ablation grid (see the module docstring for the file format).")
     p.add_argument("ablation", help="ablation TOML, e.g. configs/ablations/n_landmarks.toml")
-    p.add_argument("--dataset", required=True, choices=DATASETS)
+    p.add_argument("--dataset", required=True, choices=DATASETS, help=DATASET_HELP)
     add_dataset_options(p)
     p.add_argument("--out", required=True, help="write <name>.csv, <name>.png and <name>.json here")
     p.add_argument("--weights", help="CALC weights file for every point (default: [base] weights, else bundled)")

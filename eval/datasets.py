@@ -234,18 +234,22 @@ _resolve_data_root = data_root  # gardens_point()'s `data_root` argument shadows
 # Gardens Point mini (offline)
 
 
-def gp_mini_candidates(root: str | os.PathLike | None = None) -> list[Path]:
-    """Where gardens_point_mini is looked for, in order.
+def gp_mini_candidates(root: str | os.PathLike | None = None,
+                       data_root: str | os.PathLike | None = None) -> list[Path]:
+    """Where gardens_point_mini is looked for, in order: ``root`` (``--mini-dir``), else
+    $LANDMARKS_GP_MINI, else ``<data root>/gardens_point_mini`` (``data_root``: ``--data-root``, see
+    :func:`data_root`), then ``../shared/data/gardens_point_mini`` beside the repository.
 
-    An explicit argument or $LANDMARKS_GP_MINI is the only candidate: silently using other data
-    than the one asked for would make results misleading.
+    An explicit folder or $LANDMARKS_GP_MINI is the only candidate: silently using other data
+    than the one asked for would make results misleading. The first candidate is where the set
+    is downloaded to.
     """
     if root is not None:
         return [Path(root).expanduser()]
     from_env = os.environ.get(ENV_GP_MINI, "").strip()
     if from_env:
         return [Path(from_env).expanduser()]
-    return [_resolve_data_root() / GP_MINI_NAME,
+    return [_resolve_data_root(data_root) / GP_MINI_NAME,
             REPO_ROOT.parent / "shared" / "data" / GP_MINI_NAME]
 
 
@@ -307,25 +311,31 @@ def fetch_gardens_point_mini(dest: Path, url: str | None = None) -> Path:
     return dest
 
 
-def gardens_point_mini(root: str | os.PathLike | None = None, download: bool = True) -> Dataset:
+def gardens_point_mini(root: str | os.PathLike | None = None, download: bool = True,
+                       data_root: str | os.PathLike | None = None) -> Dataset:
     """Ten Gardens Point places, night (database) against day (queries); query i <-> database i.
 
     Layout: ``night/0.jpg..9.jpg`` and ``day/0.jpg..9.jpg``. Looked for where
-    :func:`gp_mini_candidates` says; when found nowhere (and no folder was named explicitly) it is
-    downloaded into ``<data root>/gardens_point_mini`` with checksums, unless ``download=False``
-    or $LANDMARKS_NO_DOWNLOAD is set.
+    :func:`gp_mini_candidates` says (``root``: ``--mini-dir``; ``data_root``: ``--data-root``);
+    when found nowhere (and no folder was named explicitly) it is downloaded into
+    ``<data root>/gardens_point_mini`` with checksums, unless ``download=False`` (``--no-download``)
+    or $LANDMARKS_NO_DOWNLOAD is set. When it is not found, the error is one line.
     """
-    candidates = gp_mini_candidates(root)
+    candidates = gp_mini_candidates(root, data_root)
     found = next((c for c in candidates if (c / "night").is_dir() and (c / "day").is_dir()), None)
-    explicit = root is not None or os.environ.get(ENV_GP_MINI, "").strip()
-    if found is None and not explicit and downloads_allowed(download):
+    from_env = root is None and os.environ.get(ENV_GP_MINI, "").strip()
+    veto = download_veto(download)
+    if found is None and root is None and not from_env and veto is None:
         found = fetch_gardens_point_mini(candidates[0])
     if found is None:
-        looked = "\n".join(f"  {c}" for c in candidates)
+        if root is not None or from_env:
+            named = f" (${ENV_GP_MINI})" if from_env else ""
+            raise FileNotFoundError(f"{GP_MINI_NAME} not found at {candidates[0]}{named}: that folder "
+                                    f"must hold night/ and day/ image folders (0.jpg..9.jpg)")
         raise FileNotFoundError(
-            f"{GP_MINI_NAME} not found (a folder with night/ and day/ image folders). Looked in:\n"
-            f"{looked}\nPass its folder explicitly or set {ENV_GP_MINI}"
-            + ("." if explicit else f", or allow the download (unset {ENV_NO_DOWNLOAD})."))
+            f"{GP_MINI_NAME} not found in {' or '.join(map(str, candidates))} and downloading is off "
+            f"({veto}): pass --mini-dir DIR (or set ${ENV_GP_MINI}) for a folder holding night/ and day/, "
+            f"or --data-root DIR for a data root holding {GP_MINI_NAME}/")
     database = _non_empty_images(found / "night", "database")
     queries = _non_empty_images(found / "day", "query")
     if [p.stem for p in database] != [p.stem for p in queries]:
@@ -367,21 +377,37 @@ def parse_gp_pair(pair: str) -> tuple[str, str]:
     return parts[0], parts[1]
 
 
-def _looks_like_gp_folder(path: Path) -> bool:
-    return path.is_dir() and path.name.lower().replace("_", "").startswith("gardenspoint")
+GP_SEARCH_DEPTH = 4   # folder levels below the data root searched for the traversal folders
 
 
-def find_gardens_point_dir(root: Path) -> Path | None:
-    """The folder holding ``day_left/`` etc.: ``root`` itself, a ``GardensPoint*`` folder in it,
-    or a folder directly inside that (archives differ in how they nest their top folder).
+def find_gardens_point_dir(root: Path, max_depth: int = GP_SEARCH_DEPTH) -> Path | None:
+    """The folder holding ``day_left/``, ``day_right/`` and ``night_right/``, however an archive
+    nests them: ``root`` or a folder up to ``max_depth`` levels below it, shallowest first (in
+    name order), hidden folders (``.*``, ``__MACOSX``) and the traversals' own folders skipped.
+    Where no folder holds all three, the shallowest holding any of them (its layout is then
+    reported as incomplete); None when there is none.
     """
-    if not root.is_dir():
-        return None
-    candidates = [root]
-    for outer in sorted(p for p in root.iterdir() if _looks_like_gp_folder(p)):
-        candidates.append(outer)
-        candidates.extend(sorted(p for p in outer.iterdir() if p.is_dir()))
-    return next((c for c in candidates if (c / GP_TRAVERSALS[0]).is_dir()), None)
+    level = [root] if root.is_dir() else []
+    partial = None
+    for _ in range(max_depth + 1):
+        for folder in level:
+            present = [(folder / t).is_dir() for t in GP_TRAVERSALS]
+            if all(present):
+                return folder
+            if partial is None and any(present):
+                partial = folder
+        level = [sub for folder in level for sub in _searched_subfolders(folder)]
+    return partial
+
+
+def _searched_subfolders(folder: Path) -> list[Path]:
+    """Sub-folders that may hold the traversals, in name order (an unreadable folder has none)."""
+    try:
+        with os.scandir(folder) as entries:
+            return sorted(Path(e.path) for e in entries if e.is_dir() and not e.name.startswith((".", "__"))
+                          and e.name not in GP_TRAVERSALS)
+    except OSError:
+        return []
 
 
 def gp_layout_problem(gp_dir: Path, expected_count: int | None = None) -> str | None:
@@ -404,9 +430,17 @@ def gp_layout_problem(gp_dir: Path, expected_count: int | None = None) -> str | 
     return None
 
 
+def download_veto(download_arg: bool) -> str | None:
+    """What forbids downloading, as a user would name it: ``--no-download`` (``download_arg``
+    False), ``$LANDMARKS_NO_DOWNLOAD``, both, or None when downloading is allowed."""
+    env = os.environ.get(ENV_NO_DOWNLOAD)
+    causes = ([] if download_arg else ["--no-download"]) + ([f"${ENV_NO_DOWNLOAD}={env.strip()}"] if _truthy(env) else [])
+    return " and ".join(causes) or None
+
+
 def downloads_allowed(download_arg: bool) -> bool:
     """Downloading needs both the argument and no $LANDMARKS_NO_DOWNLOAD veto."""
-    return download_arg and not _truthy(os.environ.get(ENV_NO_DOWNLOAD))
+    return download_veto(download_arg) is None
 
 
 def _gp_unavailable(root: Path, reason: str) -> DownloadError:

@@ -27,6 +27,7 @@ import numpy as np
 from calc_core import l2_normalize
 from calc_core.hog import hog_of_prepared
 from calc_core.preprocess import prepare, to_gray
+from calc_core.progress import progress
 from landmarks.download import DownloadError
 
 from .datasets import GP_EXTRACT_DIR, GP_MINI_NAME, NORDLAND_SW20_NAME, gardens_point, gardens_point_mini, nordland_sw20
@@ -145,7 +146,8 @@ def load_real_sets(root: str | os.PathLike | None = None, keys: tuple[str, ...] 
             continue
         if not Path(ds.database[0]).is_relative_to(root):
             report(f"real set {key}: not under {root}, using {Path(ds.database[0]).parents[1]}")
-        out.append(HolisticSet(key, title, [gray(p) for p in ds.database], [gray(p) for p in ds.queries],
+        images = [gray(p) for p in progress(list(ds.database) + list(ds.queries), f"reading {key}")]
+        out.append(HolisticSet(key, title, images[:len(ds.database)], images[len(ds.database):],
                                ds.ground_truth, (list(ds.database), list(ds.queries))))
     return out
 
@@ -173,7 +175,8 @@ def calc_descriptor(name: str, encoder) -> Descriptor:
 def hog_descriptor_rows(equalize: bool) -> Descriptor:
     """CALC's 3,648-D HOG of the same 160x120 image, cosine (eval.baselines.HogMethod's)."""
     def describe(s: HolisticSet):
-        return tuple(l2_normalize(np.stack([hog_of_prepared(im) for im in x])) for x in s.prepared(equalize))
+        return tuple(l2_normalize(np.stack([hog_of_prepared(im) for im in progress(x, f"HOG of {s.key}")]))
+                     for x in s.prepared(equalize))
     return Descriptor(f"HOG 3648-D (equalize={equalize})", describe)
 
 

@@ -70,6 +70,12 @@ def markdown_table(results: dict, sets) -> str:
 def run_evaluate(args) -> dict:
     from .encoder_check import evaluate_descriptor, load_real_sets
 
+    if args.data_root and Path(args.data_root).is_file():
+        raise ValueError(f"--data-root {args.data_root}: is a file, not a folder")
+    json_out = Path(args.json) if args.json else None
+    if json_out and (json_out.is_dir() or not json_out.parent.is_dir()):   # said before the long run, not after
+        raise ValueError(f"--json {json_out}: " + ("is a folder" if json_out.is_dir() else
+                                                   f"no folder {json_out.parent} to write into"))
     weights = [Path(w) for w in args.weights] or [BUNDLED_WEIGHTS]
     rows = descriptors(weights)          # a bad weights file fails before any image is read
     sets = load_real_sets(args.data_root, download=not args.no_download)

@@ -21,6 +21,8 @@ from .metrics import evaluate_scores
 from .methods import ALL_METHODS, OPTIONAL_METHODS, make_method
 
 DATASETS = ("gardens_point", "gardens_point_mini", "folders")
+DATASET_HELP = ("gardens_point (the benchmark, downloaded once), gardens_point_mini (10 day/night pairs, "
+                "fetched on first use) or folders (your own: --database and --queries)")
 # the three standard Gardens Point pairs (database:query), which `eval gardens_point` runs
 # without --pair; published numbers (e.g. Schubert et al.'s VPR tutorial) use day_right:night_right
 GP_PAIRS = {"day_left:day_right": "viewpoint", "day_right:night_right": "day/night",
@@ -35,7 +37,8 @@ def add_dataset_options(p: argparse.ArgumentParser) -> None:
                    "(gardens_point default 2; folders: natural filename order)")
     p.add_argument("--data-root", help="where datasets live (default $LANDMARKS_DATA_ROOT or ~/.cache/landmarks)")
     p.add_argument("--no-download", action="store_true", help="never download; fail with instructions instead")
-    p.add_argument("--mini-dir", help="gardens_point_mini folder (default $LANDMARKS_GP_MINI or ../shared/...)")
+    p.add_argument("--mini-dir", help="gardens_point_mini folder (default $LANDMARKS_GP_MINI, else <data root>/"
+                   "gardens_point_mini, else ../shared/data/gardens_point_mini, else downloaded into the data root)")
     p.add_argument("--database", help="folders: database image folder")
     p.add_argument("--queries", help="folders: query image folder")
     p.add_argument("--ground-truth", help="folders: CSV of query_filename,database_filename rows "
@@ -45,7 +48,7 @@ def add_dataset_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", choices=DATASETS)
+    p.add_argument("dataset", choices=DATASETS, help=DATASET_HELP)
     add_dataset_options(p)
     p.add_argument("--methods", default=",".join(ALL_METHODS),
                    help=f"comma list from {', '.join(ALL_METHODS + OPTIONAL_METHODS)} (default: {','.join(ALL_METHODS)})")
@@ -107,7 +110,7 @@ def build_dataset(args, pair: str | None = None):
     if args.dataset != "folders" and getattr(args, "unmatched_queries", None):
         raise ValueError(f"--unmatched-queries is for eval folders, not {args.dataset}")
     if args.dataset == "gardens_point_mini":
-        return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download)
+        return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download, data_root=args.data_root)
     if args.dataset == "gardens_point":
         return datasets.gardens_point(args.data_root, pair=pair or args.pair or "day_left:night_right",
                                       tolerance=2 if args.tolerance is None else args.tolerance,
@@ -426,6 +429,10 @@ def run_eval_command(args) -> int:
 
 
 def _default_cache_dir(args) -> Path:
-    from .datasets import data_root
+    from .datasets import ENV_DATA_ROOT, data_root
 
-    return data_root(args.data_root) / "descriptor_cache"
+    root = data_root(args.data_root)
+    if root.is_file():   # else the first cache write says only "[Errno 20] Not a directory"
+        raise NotADirectoryError(f"data root {root} (--data-root or {ENV_DATA_ROOT}, where the descriptor cache "
+                                 f"goes) is a file, not a folder")
+    return root / "descriptor_cache"

@@ -311,6 +311,10 @@ def _write_loops(out: Path, detector) -> None:
     print(f"wrote {out}/loops.csv, score_matrix.png")
 
 
+METHOD_HELP = ("how images are scored: landmarks (matched landmark regions), holistic (one whole-image "
+               "descriptor) or fusion (both); default: the config's matching.method (fusion)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     invoked = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
     prog = "python -m landmarks" if invoked in ("", "__main__.py", "-c") else invoked
@@ -344,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("database", help="database file (.npz)")
     q.add_argument("image", help="query image")
     q.add_argument("-k", type=int, default=5, help="how many matches to print (default 5)")
-    q.add_argument("--method", choices=["landmarks", "holistic", "fusion"])
+    q.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help=METHOD_HELP)
     i = dbs.add_parser("info", help="size and provenance of a database")
     i.add_argument("database", help="database file (.npz)")
     for s in (a, q, i):
@@ -358,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, required=True,
                    help="the score a match must reach, on the method's scale: calibrate it on labelled "
                         "queries (calibrate_threshold, or threshold_at_100p in eval's results.json)")
-    p.add_argument("--method", choices=["landmarks", "holistic", "fusion"])
+    p.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help=METHOD_HELP)
     _add_recognizer_options(p)
     _add_config_change_option(p)
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import re
+import struct
 from pathlib import Path
 
 import cv2
@@ -14,6 +15,48 @@ from calc_core.preprocess import InvalidImageError, to_uint8
 
 MAX_PIXELS = 200_000_000  # refuse absurd sizes (decompression bombs); calc_core sets OpenCV's own cap
 MAX_FILE_BYTES = 512 * 2**20   # no image file of a camera comes near this
+# decoded size cap: a 200-megapixel 8-bit BGRA frame is 800 MB, while a 14000 x 14000 16-bit RGBA
+# PNG (196 MP, under MAX_PIXELS) would take 1.6 GB, and more again in the conversion to 8 bits
+MAX_DECODED_BYTES = 2**30
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_CHANNELS = {0: 1, 2: 3, 3: 4, 4: 2, 6: 4}   # by colour type; a palette may expand to BGRA
+
+
+def declared_size(data: bytes) -> tuple[int, int, int, int] | None:
+    """(width, height, channels, bytes per sample) that a PNG or JPEG header declares, or None
+    (another format, or no frame header found): read before decoding, because OpenCV's own pixel
+    cap (calc_core sets it) is ignored when the application imported cv2 first."""
+    if data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR" and len(data) >= 26:
+        width, height, depth, colour = struct.unpack(">IIBB", data[16:26])
+        return width, height, PNG_CHANNELS.get(colour, 4), 2 if depth == 16 else 1
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:   # JPEG markers up to the first frame header (SOFn)
+        marker = data[i + 1]
+        if marker == 0xFF:   # a fill byte
+            i += 1
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD7:   # TEM, RSTn: markers without a length
+            i += 2
+        elif 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):   # SOFn, not DHT/JPG/DAC
+            if i + 10 > len(data):
+                return None
+            precision, height, width, channels = struct.unpack(">BHHB", data[i + 4:i + 10])
+            return width, height, channels, 2 if precision > 8 else 1
+        elif marker in (0xD9, 0xDA):   # end of image or start of scan before any frame header
+            return None
+        else:
+            i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return None
+
+
+def check_image_size(name: str, width: int, height: int, channels: int, sample_bytes: int) -> None:
+    """InvalidImageError naming ``name`` for more than MAX_PIXELS pixels or MAX_DECODED_BYTES bytes."""
+    if width * height > MAX_PIXELS:
+        raise InvalidImageError(f"{name}: {width}x{height} pixels exceeds the {MAX_PIXELS:,} limit")
+    if width * height * channels * sample_bytes > MAX_DECODED_BYTES:
+        raise InvalidImageError(f"{name}: {width}x{height} pixels of {channels} {8 * sample_bytes}-bit channels "
+                                f"exceed the {MAX_DECODED_BYTES:,}-byte limit of a decoded image")
 
 
 def decode_image(data: bytes, name: str = "image") -> np.ndarray:
@@ -24,6 +67,9 @@ def decode_image(data: bytes, name: str = "image") -> np.ndarray:
     """
     if not data:
         raise InvalidImageError(f"{name}: empty file")
+    declared = declared_size(data)
+    if declared:   # PNG and JPEG; other formats rely on OpenCV's cap and the check after decoding
+        check_image_size(name, *declared)
     buf = np.frombuffer(data, dtype=np.uint8)
     try:
         image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
@@ -31,8 +77,7 @@ def decode_image(data: bytes, name: str = "image") -> np.ndarray:
         raise InvalidImageError(f"{name}: cannot decode image ({exc.msg.strip() if hasattr(exc, 'msg') else exc})") from None
     if image is None or image.size == 0:
         raise InvalidImageError(f"{name}: not a readable image (unknown format, truncated or corrupt)")
-    if image.shape[0] * image.shape[1] > MAX_PIXELS:
-        raise InvalidImageError(f"{name}: {image.shape[1]}x{image.shape[0]} pixels exceeds the {MAX_PIXELS:,} limit")
+    check_image_size(name, image.shape[1], image.shape[0], image.shape[2] if image.ndim == 3 else 1, image.itemsize)
     if image.ndim == 3 and image.shape[2] == 2:  # gray + alpha
         image = image[:, :, 0]
     return to_uint8(image, name)

@@ -1,4 +1,5 @@
-"""``python -m eval.bench [--quick] [--json FILE] [--threads N] [--default-malloc]``."""
+"""``python -m eval.bench [--quick] [--json FILE] [--threads N] [--default-malloc] [--mini-dir DIR]
+[--data-root DIR] [--train-dir DIR]``."""
 from __future__ import annotations
 
 import argparse
@@ -25,15 +26,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's own choice)")
     ap.add_argument("--default-malloc", action="store_true",
                     help="leave glibc's malloc thresholds alone (default: retain freed memory, as the CLI does)")
+    ap.add_argument("--mini-dir", metavar="DIR", help="gardens_point_mini folder (default: found as "
+                    "'landmarks eval gardens_point_mini' finds it, downloaded on first use)")
+    ap.add_argument("--data-root", metavar="DIR", help="data root whose gardens_point_mini/ is used or "
+                    "downloaded into (default $LANDMARKS_DATA_ROOT, else the user cache)")
+    ap.add_argument("--train-dir", metavar="DIR", help="training photos for the databases and recall sets "
+                    "(default $LANDMARKS_TRAIN_DIR, else ../shared/data/train_images; sections without them "
+                    "are skipped, each with one line)")
     args = ap.parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
+    if args.json and (Path(args.json).is_dir() or not Path(args.json).parent.is_dir()):   # now, not after the run
+        ap.error(f"--json {args.json}: not a file in an existing folder")
     if args.threads:
         torch.set_num_threads(args.threads)
     retained = False if args.default_malloc else retain_freed_memory()
     p = BenchParams.quick() if args.quick else BenchParams.full()
     try:
-        res = run(p, log=lambda s: print(s, file=sys.stderr, flush=True))
+        res = run(p, mini_root=args.mini_dir, train_root=args.train_dir, data_root=args.data_root,
+                  log=lambda s: print(s, file=sys.stderr, flush=True))
     except (FileNotFoundError, DownloadError, BingModelError, ValueError) as exc:
-        # the bench needs gardens_point_mini and training photos (../shared/data/train_images)
+        # the bench needs gardens_point_mini; without training photos it skips what needs them
         print(f"error: {exc}", file=sys.stderr)
         return 2
     res["quick"] = bool(args.quick)

@@ -5,18 +5,34 @@ from __future__ import annotations
 import os
 import platform
 from pathlib import Path
+from typing import Callable
 
 import torch
 
 from calc_core import CalcEncoder, WeightsError
 from calc_core.encoder import BUNDLED_WEIGHTS, cpu_has_fast_bf16
+from calc_core.progress import progress
 from eval.datasets import REPO_ROOT, list_images
+from eval.vocabulary import default_train_dir
 from landmarks import PlaceRecognizer, RecognizerConfig
 from landmarks.config import CropConfig, ProposalConfig
 
 SHARED = REPO_ROOT.parent / "shared"
 DEFAULT_BING_DIR = SHARED / "models" / "bing"
 DEFAULT_TRAIN_IMAGES = SHARED / "data" / "train_images"
+# what a line about missing training photos adds: how to point the bench at them
+TRAIN_DIR_HINT = "--train-dir DIR or $LANDMARKS_TRAIN_DIR names the folder of training photos"
+
+
+def train_images_dir(explicit: str | Path | None = None) -> Path:
+    """The training photos: ``explicit`` (``--train-dir``), else $LANDMARKS_TRAIN_DIR, else
+    ../shared/data/train_images beside the repository."""
+    return Path(explicit).expanduser() if explicit else default_train_dir()
+
+
+def describe_all(recognizer: PlaceRecognizer, images, label: str) -> list:
+    """``recognizer.describe`` of every image (arrays or files), with a progress bar on a terminal."""
+    return [recognizer.describe(x) for x in progress(images, label)]
 
 
 def machine_info(encoder: CalcEncoder) -> dict:
@@ -62,12 +78,19 @@ def make_recognizer(encoder: CalcEncoder, bing_dir: str | Path | None = None) ->
                            encoder=encoder)
 
 
-def train_image_sample(n: int, root: Path = DEFAULT_TRAIN_IMAGES) -> list[Path]:
-    """n images spread evenly over the sub-folders of the training set (deterministic)."""
-    if n <= 0 or not root.is_dir():
+def train_image_sample(n: int, root: Path = DEFAULT_TRAIN_IMAGES, log: Callable[[str], None] = lambda s: None
+                       ) -> list[Path]:
+    """n images spread evenly over the sub-folders of the training set (deterministic); none,
+    said in one line to ``log``, when ``root`` holds no images."""
+    if n <= 0:
         return []
-    groups = [list_images(d) for d in sorted(p for p in root.iterdir() if p.is_dir())] or [list_images(root)]
+    groups = ([list_images(d) for d in sorted(p for p in root.iterdir() if p.is_dir())] or [list_images(root)]
+              if root.is_dir() else [])
     groups = [g for g in groups if g]
+    if not groups:
+        log(f"query-time databases without training photos (gardens_point_mini's only): no images in {root} "
+            f"({TRAIN_DIR_HINT})")
+        return []
     out: list[Path] = []
     for k in range(n):
         g = groups[k % len(groups)]

@@ -17,6 +17,7 @@ from landmarks import ImageDescription, PlaceDatabase, PlaceRecognizer
 from landmarks.images import InvalidImageError, load_image
 
 from .databases import shortlist_of
+from .inputs import TRAIN_DIR_HINT, describe_all
 from .params import BenchParams
 
 
@@ -129,24 +130,27 @@ def recall_sets(recognizer: PlaceRecognizer, night: Sequence[ImageDescription], 
     mini_side = max((max(d.image_size) for d in night), default=0)
     mini_pool = load_resized(other_paths, mini_side) if mini_side else []
     if p.recall_distractors and not mini_pool:
-        log(f"gardens_point_mini recall set without distractors: {missing or f'no readable photos in {train_root}'}")
+        log(f"gardens_point_mini recall set without distractors: {missing or f'no readable photos in {train_root}'} "
+            f"({TRAIN_DIR_HINT})")
     log(f"describing {len(mini_pool)} distractor photos at {mini_side} px for gardens_point_mini ...")
-    out = {"gardens_point_mini": bench_two_stage_recall(recognizer, night, day, [recognizer.describe(x) for x in mini_pool],
+    out = {"gardens_point_mini": bench_two_stage_recall(recognizer, night, day,
+                                                        describe_all(recognizer, mini_pool, "distractors (mini)"),
                                                         p.shortlist, p.recall_shortlist_sweep)}
     if not p.synthetic_sets:
         return out
     places = load_gray(place_paths, TrainConfig().max_side)
     if not places:
         why = missing or ("heldout_places = 0" if not p.heldout_places else f"no readable held-back photos in {train_root}")
-        log(f"synthetic recall sets skipped: {why}")
+        hint = "" if why == "heldout_places = 0" else f" ({TRAIN_DIR_HINT})"
+        log(f"synthetic recall sets ({', '.join(names[1:])}) skipped: {why}{hint}")
         return out
     log(f"describing {len(other_paths)} distractor and {len(places)} held-back photos for the synthetic sets ...")
-    others = [recognizer.describe(x) for x in load_gray(other_paths, TrainConfig().max_side)]
-    originals = [recognizer.describe(x) for x in places]
+    others = describe_all(recognizer, load_gray(other_paths, TrainConfig().max_side), "distractors")
+    originals = describe_all(recognizer, places, "held-back photos")
     for name, strength, noise in p.synthetic_sets:
         log(f"[{name}] describing {len(places)} queries ...")
         check = make_synthetic_set(places, photometric=strength, noise_sigma=noise)
-        out[name] = bench_two_stage_recall(recognizer, originals, [recognizer.describe(x) for x in check.queries],
+        out[name] = bench_two_stage_recall(recognizer, originals, describe_all(recognizer, check.queries, f"{name} queries"),
                                            others, p.shortlist, p.recall_shortlist_sweep)
         out[name].update(tone_strength=strength, noise_sigma=noise)
     return out

@@ -19,3 +19,19 @@ def test_progress_is_silent_off_a_terminal(capsys):
 
     assert list(progress([1, 2, 3], "counting")) == [1, 2, 3]   # pytest's stderr is not a terminal
     assert capsys.readouterr().err == ""
+
+
+def test_progress_shows_a_bar_on_a_terminal(monkeypatch):
+    import io
+    import sys
+
+    from calc_core.progress import progress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    terminal = Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert list(progress([1, 2, 3], "counting")) == [1, 2, 3]
+    assert "counting:" in terminal.getvalue() and "/3 " in terminal.getvalue()   # label and total

@@ -147,3 +147,37 @@ def test_data_subsets_keep_only_those_folders_and_name_a_missing_one(tmp_path):
     assert set(held_a) == {p for p in held_all if p.parent.name == "a"}   # the same split, subset or not
     with pytest.raises(FileNotFoundError, match="c"):
         split_images(tmp_path, 0.3, ("a", "c"))
+
+
+class _Terminal:
+    """A stand-in stderr that says it is a terminal (and keeps what is written to it)."""
+
+    def __init__(self):
+        self.written = []
+
+    def isatty(self):
+        return True
+
+    def write(self, text):
+        self.written.append(text)
+
+    def flush(self):
+        pass
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+def test_train_command_shows_its_bar_on_a_terminal_only(tmp_path, monkeypatch, terminal):
+    import sys
+
+    import calc_core.train as train_module
+    from calc_core.__main__ import main
+
+    (tmp_path / "photos").mkdir()
+    config = tmp_path / "train.toml"
+    config.write_text(f'data_dir = "{tmp_path / "photos"}"\nreal_data_root = ""\n')
+    seen = {}
+    monkeypatch.setattr(train_module, "train", lambda cfg, resume, progress, real_check: seen.update(progress=progress))
+    if terminal:
+        monkeypatch.setattr(sys, "stderr", _Terminal())
+    assert main(["train", "--config", str(config)]) == 0
+    assert seen == {"progress": terminal}

@@ -299,6 +299,33 @@ def test_gardens_point_nested_archive_folder(tmp_path: Path):
     assert len(gardens_point(tmp_path / "root", download=False).database) == 2
 
 
+def test_gardens_point_is_found_three_levels_deep_past_decoys(tmp_path: Path):
+    root = tmp_path / "root"
+    make_gp_layout(root / "__MACOSX" / "GardensPoint", 1)       # an archive's resource forks: skipped
+    make_gp_layout(root / ".trash", 1)                           # hidden: skipped
+    write_image(root / "a" / "day_left" / "Image000.jpg")        # a decoy with one traversal, shallower
+    real = make_gp_layout(root / "b" / "c" / "d", 2)
+    assert ds.find_gardens_point_dir(root) == real
+    assert len(gardens_point(root, download=False).database) == 2
+    # beyond the search depth only the decoy is seen, and reported as incomplete, not downloaded over
+    assert ds.find_gardens_point_dir(root, max_depth=2) == root / "a"
+    make_gp_layout(tmp_path / "deep" / "1" / "2" / "3" / "4" / "5", 1)
+    assert ds.find_gardens_point_dir(tmp_path / "deep") is None
+    assert ds.find_gardens_point_dir(tmp_path / "absent") is None
+
+
+def test_a_zip_nesting_the_traversals_three_levels_deep_is_extracted(tmp_path: Path, monkeypatch):
+    root = tmp_path / "root"
+    placed = make_gp_zip(root / ds.GP_ARCHIVE_NAME, 2, tmp_path, top="outer/inner/GardensPoint_Walking")
+    with zipfile.ZipFile(placed, "a") as zf:                     # macOS's resource forks, shallower
+        for traversal in ds.GP_TRAVERSALS:
+            zf.writestr(f"__MACOSX/{traversal}/._Image000.jpg", b"resource fork")
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
+    assert len(gardens_point(root, download=False).queries) == 2
+    assert sorted(p.name for p in (root / "GardensPoint" / "day_left").iterdir()) == ["Image000.jpg", "Image001.jpg"]
+    assert placed.is_file()
+
+
 def test_gardens_point_unequal_traversals_is_an_error(tmp_path: Path):
     make_gp_layout(tmp_path / "root", count=3, counts={"night_right": 2})
     with pytest.raises(ValueError, match="equally many"):
@@ -503,5 +530,82 @@ def test_gardens_point_mini_is_downloaded_with_checksums_when_found_nowhere(monk
     assert not (tmp_path / "root" / "gardens_point_mini").exists()        # no half set left
     assert not (tmp_path / "root").exists()     # nor a staging folder, nor the folder it made
     monkeypatch.setenv(ds.ENV_NO_DOWNLOAD, "1")
-    with pytest.raises(FileNotFoundError, match="allow the download"):
+    with pytest.raises(FileNotFoundError, match=r"downloading is off \(\$LANDMARKS_NO_DOWNLOAD=1\)"):
+        gardens_point_mini()
+
+
+def test_eval_and_ablate_take_the_mini_set_from_data_root_and_download_it_there(monkeypatch, tmp_path: Path):
+    """`landmarks eval gardens_point_mini --data-root DIR` and `eval.ablate --dataset
+    gardens_point_mini --data-root DIR` download into DIR/gardens_point_mini, then find it there."""
+    from eval.ablate import build_parser as ablate_parser
+    from eval.run import build_dataset
+    from landmarks.cli import build_parser as cli_parser
+
+    src = _mini_source(tmp_path)
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "no-repo" / "here")   # no ../shared candidate
+    monkeypatch.setattr(ds, "GP_MINI_URL", src.as_uri() + "/{folder}/{name}")
+    monkeypatch.setenv(ds.ENV_DATA_ROOT, str(tmp_path / "env-root"))     # --data-root wins over it
+    root = tmp_path / "flag-root"
+    first = build_dataset(cli_parser().parse_args(["eval", "gardens_point_mini", "--data-root", str(root)]))
+    assert first.queries[0] == root / "gardens_point_mini" / "day" / "0.jpg"
+    assert not (tmp_path / "env-root").exists() and not (tmp_path / "xdg-cache").exists()
+    monkeypatch.setattr(ds, "GP_MINI_URL", "http://127.0.0.1:9/{folder}/{name}")   # offline from now on
+    ablate = ablate_parser().parse_args(["grid.toml", "--dataset", "gardens_point_mini", "--out", "o",
+                                         "--data-root", str(root), "--no-download"])
+    assert build_dataset(ablate).queries == first.queries
+
+
+def test_gardens_point_mini_is_looked_for_in_the_documented_order(monkeypatch, tmp_path: Path):
+    """--mini-dir, $LANDMARKS_GP_MINI, <data root> (--data-root, $LANDMARKS_DATA_ROOT, the user
+    cache), then ../shared/data beside the repository."""
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
+    make_mini(tmp_path / "shared" / "data" / "gardens_point_mini", 1)
+    assert len(gardens_point_mini(download=False).queries) == 1
+    make_mini(tmp_path / "xdg-cache" / "landmarks" / "gardens_point_mini", 2)
+    assert len(gardens_point_mini(download=False).queries) == 2
+    monkeypatch.setenv(ds.ENV_DATA_ROOT, str(make_mini(tmp_path / "env-root" / "gardens_point_mini", 3).parent))
+    assert len(gardens_point_mini(download=False).queries) == 3
+    flag_root = make_mini(tmp_path / "flag-root" / "gardens_point_mini", 4).parent
+    assert len(gardens_point_mini(download=False, data_root=flag_root).queries) == 4
+    assert len(gardens_point_mini(download=False, data_root=tmp_path / "empty").queries) == 1   # then ../shared
+    monkeypatch.setenv(ds.ENV_GP_MINI, str(make_mini(tmp_path / "env-mini", 5)))
+    assert len(gardens_point_mini(data_root=flag_root).queries) == 5
+    assert len(gardens_point_mini(make_mini(tmp_path / "mini-dir", 6), data_root=flag_root).queries) == 6
+
+
+MINI_OFFLINE = ("gardens_point_mini not found in {root}/gardens_point_mini or {repo}/shared/data/gardens_point_mini "
+                "and downloading is off ({cause}): pass --mini-dir DIR (or set $LANDMARKS_GP_MINI) for a folder "
+                "holding night/ and day/, or --data-root DIR for a data root holding gardens_point_mini/")
+
+
+@pytest.mark.parametrize("flag, env, cause", [(True, None, "--no-download"),
+                                              (False, "1", "$LANDMARKS_NO_DOWNLOAD=1"),
+                                              (True, "yes", "--no-download and $LANDMARKS_NO_DOWNLOAD=yes")])
+def test_gardens_point_mini_offline_is_one_line_naming_what_forbade_the_download(monkeypatch, tmp_path: Path,
+                                                                                 flag, env, cause):
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
+    if env:
+        monkeypatch.setenv(ds.ENV_NO_DOWNLOAD, env)
+    with pytest.raises(FileNotFoundError) as info:
+        gardens_point_mini(download=not flag, data_root=tmp_path / "root")
+    assert str(info.value) == MINI_OFFLINE.format(root=tmp_path / "root", repo=tmp_path, cause=cause)
+    assert not (tmp_path / "root").exists()
+
+
+def test_eval_gardens_point_mini_with_no_download_is_one_error_line(monkeypatch, tmp_path: Path, capsys):
+    from landmarks.cli import main
+
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
+    assert main(["eval", "gardens_point_mini", "--no-download", "--data-root", str(tmp_path / "root")]) == 2
+    assert capsys.readouterr().err == "error: " + MINI_OFFLINE.format(root=tmp_path / "root", repo=tmp_path,
+                                                                      cause="--no-download") + "\n"
+
+
+def test_a_named_mini_folder_that_is_not_one_is_one_line(monkeypatch, tmp_path: Path):
+    with pytest.raises(FileNotFoundError) as info:
+        gardens_point_mini(tmp_path / "nowhere")
+    assert str(info.value) == (f"gardens_point_mini not found at {tmp_path / 'nowhere'}: that folder must hold "
+                               "night/ and day/ image folders (0.jpg..9.jpg)")
+    monkeypatch.setenv(ds.ENV_GP_MINI, str(tmp_path / "elsewhere"))
+    with pytest.raises(FileNotFoundError, match=r"^gardens_point_mini not found at \S+elsewhere \(\$LANDMARKS_GP_MINI\): "):
         gardens_point_mini()

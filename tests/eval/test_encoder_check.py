@@ -217,3 +217,21 @@ def test_evaluate_command_names_a_bad_weights_file(tmp_path, capsys):
     (tmp_path / "data").mkdir()
     assert main(["evaluate", str(bad), "--data-root", str(tmp_path / "data")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_reading_and_describing_go_through_the_progress_bar(tmp_path, no_shared_data, monkeypatch):
+    import cv2
+
+    import eval.encoder_check as ec
+
+    for folder in ("night", "day"):
+        for i in range(2):
+            (tmp_path / "gardens_point_mini" / folder).mkdir(parents=True, exist_ok=True)
+            assert cv2.imwrite(str(tmp_path / "gardens_point_mini" / folder / f"{i}.jpg"),
+                               np.full((24, 32), 40 * i + 60, np.uint8))
+    labels = []
+    monkeypatch.setattr(ec, "progress", lambda items, label, **kw: labels.append(label) or iter(items))
+    (mini,) = load_real_sets(tmp_path, keys=("gp_mini",), report=lambda m: None)
+    assert len(mini.database) == len(mini.queries) == 2
+    hog_descriptor_rows(False).describe(mini)
+    assert labels == ["reading gp_mini", "HOG of gp_mini", "HOG of gp_mini"]

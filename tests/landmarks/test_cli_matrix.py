@@ -3,14 +3,21 @@
 Also ``db add`` (image arguments, the map, --config) and ``python -m eval.ablate`` (the ablation
 file, the data, --out), each case checked against what its error line must say.
 """
+import errno
 import os
+import re
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+import landmarks.database
+from calc_core.__main__ import main as calc_core_main
+from calc_core.encoder import BUNDLED_WEIGHTS as BUNDLED
 from eval.ablate import main as ablate_main
+from eval.bench.__main__ import main as bench_main
 from landmarks.cli import main
 
 
@@ -22,10 +29,11 @@ def run_main(entry, args) -> int:
 
 
 def assert_one_error_line(rc: int, err: str, *mentions: str) -> None:
-    """Exit code 2, no traceback, one line starting with 'error:', and every mention in the message."""
+    """Exit code 2, no traceback, one line starting with 'error:' (or argparse's 'PROG: error:'),
+    and every mention in the message."""
     assert rc == 2, err
     assert "Traceback" not in err and err.count("error:") == 1, err
-    assert err.startswith("error:") or "\nerror:" in err, err
+    assert re.search(r"^(python -m [\w.]+: )?error:", err, re.MULTILINE), err
     for text in mentions:
         assert text in err, (text, err)
 
@@ -192,3 +200,163 @@ def test_ablate_refuses_an_out_path_that_is_a_file_before_running(ablation_files
     rc = run_main(ablate_main, [ablation_files["grid"], "--dataset", "gardens_point_mini", "--mini-dir", mini_dir,
                                 "--no-cache", "--out", bad_inputs["garbage"]])
     assert_one_error_line(rc, capsys.readouterr().err, f"--out {bad_inputs['garbage']} is a file, not a folder")
+
+
+# -- db add: the map cannot be written (tests run as root, whom a read-only folder does not stop,
+# so the call that would fail is made to fail) ------------------------------------------------------
+def _denied(*args, **kwargs):
+    raise PermissionError(errno.EACCES, "Permission denied", "/maps/.map.npz.x1y2.tmp")
+
+
+def _disk_full(*args, **kwargs):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+MAP_WRITE_FAULTS = {   # what fails -> (object, attribute, replacement, what the error line says)
+    "lock file": (landmarks.database.FileLock, "acquire", _denied, "cannot create its lock file"),
+    "temp file": (tempfile, "mkstemp", _denied, "cannot save the map"),
+    "full disk": (np, "savez", _disk_full, "cannot save the map"),
+}
+
+
+@pytest.mark.parametrize("fault", list(MAP_WRITE_FAULTS))
+def test_db_add_that_cannot_write_the_map_names_the_map(fault, good_image, tmp_path, monkeypatch, capsys):
+    config = tmp_path / "grid.toml"
+    config.write_text('[proposals]\nsource = "grid"\nn_landmarks = 5\n')   # no BING needed
+    map_path = tmp_path / "map.npz"
+    assert run_main(main, ["db", "add", map_path, good_image, "--config", config]) == 0
+    before = map_path.read_bytes()
+    capsys.readouterr()
+    owner, name, replacement, says = MAP_WRITE_FAULTS[fault]
+    monkeypatch.setattr(owner, name, replacement)
+    other = tmp_path / "other.png"
+    other.write_bytes(good_image.read_bytes())
+    rc = run_main(main, ["db", "add", map_path, other, "--config", config])
+    err = capsys.readouterr().err
+    reason = "No space left on device" if fault == "full disk" else "Permission denied"
+    assert_one_error_line(rc, err, str(map_path), says, reason)
+    assert "Errno" not in err and ".tmp" not in err, err    # what and where, not the hidden temp file
+    assert map_path.read_bytes() == before
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+# -- landmarks eval gardens_point / gardens_point_mini ---------------------------------------------
+# case -> (arguments, given the mini folder, a missing path, an empty folder and the bad inputs; what the error says)
+EVAL_CASES = {
+    "gardens_point, missing data root": (
+        lambda mini, nowhere, empty, bad: ["gardens_point", "--data-root", nowhere, "--no-download"],
+        lambda mini, nowhere, empty, bad: [f"Gardens Point Walking is not under {nowhere}"]),
+    "gardens_point, data root a file": (
+        lambda mini, nowhere, empty, bad: ["gardens_point", "--data-root", bad["garbage"]],
+        lambda mini, nowhere, empty, bad: [f"data root {bad['garbage']}", "is a file, not a folder"]),
+    "gardens_point_mini, data root a file": (   # where the descriptor cache goes
+        lambda mini, nowhere, empty, bad: ["gardens_point_mini", "--mini-dir", mini, "--data-root", bad["garbage"],
+                                           "--methods", "pixels"],
+        lambda mini, nowhere, empty, bad: [f"data root {bad['garbage']}", "is a file, not a folder"]),
+    "gardens_point_mini, mini folder a file": (
+        lambda mini, nowhere, empty, bad: ["gardens_point_mini", "--mini-dir", bad["garbage"]],
+        lambda mini, nowhere, empty, bad: [f"gardens_point_mini not found at {bad['garbage']}"]),
+    "gardens_point_mini, mini folder empty": (
+        lambda mini, nowhere, empty, bad: ["gardens_point_mini", "--mini-dir", empty],
+        lambda mini, nowhere, empty, bad: [f"gardens_point_mini not found at {empty}", "night/ and day/"]),
+    "gardens_point_mini, missing mini folder, --no-download": (
+        lambda mini, nowhere, empty, bad: ["gardens_point_mini", "--mini-dir", nowhere, "--no-download"],
+        lambda mini, nowhere, empty, bad: [f"gardens_point_mini not found at {nowhere}"]),
+}
+
+
+@pytest.mark.parametrize("case", list(EVAL_CASES))
+def test_eval_gardens_point_with_bad_inputs_gives_one_error_line(case, mini_dir, bad_inputs, tmp_path, monkeypatch,
+                                                                 capsys):
+    monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "1")        # never reach for the network
+    arguments, mentions = EVAL_CASES[case]
+    paths = (mini_dir, tmp_path / "nowhere", tmp_path / "empty", bad_inputs)
+    (tmp_path / "empty").mkdir()
+    rc = run_main(main, ["eval", *arguments(*paths), "--out", tmp_path / "out"])
+    assert_one_error_line(rc, capsys.readouterr().err, *mentions(*paths))
+    assert not (tmp_path / "out").exists()
+
+
+# -- python -m calc_core ---------------------------------------------------------------------------
+@pytest.fixture
+def calc_files(tmp_path, bad_inputs) -> dict[str, Path]:
+    not_toml = tmp_path / "not_toml.toml"
+    not_toml.write_text("[train\nlr = 1\n")
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("nonsense_option = 3\n")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    config = tmp_path / "calc.toml"         # whiten reads its photo folder from here
+    config.write_text(f'data_dir = "{photos}"\n')
+    return {"missing.toml": tmp_path / "missing.toml", "not_toml": not_toml, "unknown": unknown, "config": config,
+            "missing.pt": tmp_path / "missing.pt", "under a file": bad_inputs["garbage"] / "w.pt",
+            "folder": tmp_path, "garbage": bad_inputs["garbage"]}
+
+
+# case -> (arguments, given the files above; what the error says)
+CALC_CORE_CASES = {
+    "train, missing config": (lambda f: ["train", "--config", f["missing.toml"]],
+                              lambda f: [f"config file not found: {f['missing.toml']}"]),
+    "train, config not TOML": (lambda f: ["train", "--config", f["not_toml"]],
+                               lambda f: [f"{f['not_toml']}: not valid TOML"]),
+    "train, unknown option": (lambda f: ["train", "--config", f["unknown"]],
+                              lambda f: [f"{f['unknown']}: unknown option(s) nonsense_option"]),
+    "evaluate, missing weights": (lambda f: ["evaluate", f["missing.pt"], "--no-download"],
+                                  lambda f: [f"cannot read CALC weights {f['missing.pt']}"]),
+    "evaluate, weights not a weights file": (lambda f: ["evaluate", f["garbage"], "--no-download"],
+                                             lambda f: [f"{f['garbage']}: not a readable CALC weights file"]),
+    "evaluate, data root a file": (lambda f: ["evaluate", "--data-root", f["garbage"], "--no-download"],
+                                   lambda f: [f"--data-root {f['garbage']}: is a file, not a folder"]),
+    "evaluate, --json under a file": (lambda f: ["evaluate", "--json", f["under a file"], "--no-download"],
+                                      lambda f: [f"--json {f['under a file']}: no folder {f['garbage']}"]),
+    "whiten, missing weights": (lambda f: ["whiten", f["missing.pt"], "--out", f["folder"] / "w.pt",
+                                           "--config", f["config"]],
+                                lambda f: [f"cannot read CALC weights {f['missing.pt']}"]),
+    "whiten, --out under a file": (lambda f: ["whiten", BUNDLED, "--out", f["under a file"], "--config", f["config"]],
+                                   lambda f: [f"cannot write weights to {f['under a file']}", "is a file"]),
+    "power, missing weights": (lambda f: ["power", f["missing.pt"], "--power", "0.5", "--out", f["folder"] / "w.pt"],
+                               lambda f: [f"cannot read CALC weights {f['missing.pt']}"]),
+    "power, --out under a file": (lambda f: ["power", BUNDLED, "--power", "0.5", "--out", f["under a file"]],
+                                  lambda f: [f"cannot write weights to {f['under a file']}", "is a file"]),
+    "power, --out a folder": (lambda f: ["power", BUNDLED, "--power", "0.5", "--out", f["folder"]],
+                              lambda f: [f"cannot write weights to {f['folder']}: it is a folder"]),
+    "export-onnx, missing weights": (lambda f: ["export-onnx", f["folder"] / "m.onnx", "--weights", f["missing.pt"]],
+                                     lambda f: [f"cannot read CALC weights {f['missing.pt']}"]),
+}
+
+
+@pytest.mark.parametrize("case", list(CALC_CORE_CASES))
+def test_calc_core_with_bad_inputs_gives_one_error_line(case, calc_files, capsys):
+    arguments, mentions = CALC_CORE_CASES[case]
+    rc = run_main(calc_core_main, arguments(calc_files))
+    assert_one_error_line(rc, capsys.readouterr().err, *mentions(calc_files))
+    assert not list(calc_files["folder"].glob("*.pt")) and not list(calc_files["folder"].glob("*.onnx"))
+
+
+# -- python -m eval.bench --------------------------------------------------------------------------
+BENCH_CASES = {   # case -> (arguments, given a missing folder and the bad inputs; what the error says)
+    "unknown option": (lambda nowhere, bad: ["--bogus"], lambda nowhere, bad: ["unrecognized arguments: --bogus"]),
+    "--threads 0": (lambda nowhere, bad: ["--threads", "0"], lambda nowhere, bad: ["--threads must be >= 1"]),
+    "--json under a file": (lambda nowhere, bad: ["--json", bad["garbage"] / "b.json"],
+                            lambda nowhere, bad: [f"--json {bad['garbage'] / 'b.json'}"]),
+    "missing mini folder": (lambda nowhere, bad: ["--quick", "--mini-dir", nowhere],
+                            lambda nowhere, bad: [f"gardens_point_mini not found at {nowhere}"]),
+    "mini folder a file": (lambda nowhere, bad: ["--quick", "--mini-dir", bad["garbage"]],
+                           lambda nowhere, bad: [f"gardens_point_mini not found at {bad['garbage']}"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BENCH_CASES))
+def test_bench_with_bad_inputs_gives_one_error_line(case, bad_inputs, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "1")
+    arguments, mentions = BENCH_CASES[case]
+    rc = run_main(bench_main, arguments(tmp_path / "nowhere", bad_inputs))
+    assert_one_error_line(rc, capsys.readouterr().err, *mentions(tmp_path / "nowhere", bad_inputs))
+
+
+def test_bench_without_gardens_point_mini_gives_one_error_line(tmp_path, monkeypatch, capsys):
+    """The data missing as the environment names it ($LANDMARKS_GP_MINI), not an option."""
+    monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "1")
+    monkeypatch.setenv("LANDMARKS_GP_MINI", str(tmp_path / "nowhere"))
+    rc = run_main(bench_main, ["--quick"])
+    assert_one_error_line(rc, capsys.readouterr().err, f"gardens_point_mini not found at {tmp_path / 'nowhere'}")

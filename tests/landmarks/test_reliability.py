@@ -821,6 +821,16 @@ def test_zip_with_corrupt_member_extracts_nothing(tmp_path: Path):
     assert list(out.iterdir()) == []
 
 
+@pytest.mark.parametrize("kind", ["missing", "a folder"])
+def test_safe_extract_of_a_missing_archive_names_it(tmp_path: Path, kind: str):
+    archive = tmp_path / "GardensPoint.zip"
+    if kind == "a folder":
+        archive.mkdir()
+    with pytest.raises(DownloadError, match=re.escape(f"the archive {archive} does not exist or is not a file")):
+        safe_extract(archive, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
 # -- round 2: add() refuses what load() would refuse; writers take turns; files keep their mode ----
 @pytest.mark.parametrize("spoil, storage, message", [
     (lambda d: setattr(d, "holistic", np.full(1064, np.nan, np.float32)), "float16", "NaN"),
@@ -828,6 +838,7 @@ def test_zip_with_corrupt_member_extracts_nothing(tmp_path: Path):
     (lambda d: d.landmarks.__setitem__((0, 0), 300.0), "int8", "exceed what int8"),
     (lambda d: setattr(d, "boxes", d.boxes[:1]), "float16", "do not fit"),
     (lambda d: setattr(d, "image_size", (0, 480)), "float16", "image_size"),
+    (lambda d: setattr(d, "holistic", d.holistic * 1000), "float16", "holistic descriptor has L2 norm 1000"),
 ])
 def test_add_refuses_what_load_would_refuse(tmp_path: Path, grid_rec, spoil, storage, message):
     db = PlaceDatabase(grid_rec, storage=storage)
@@ -915,23 +926,48 @@ def _jpeg_declaring(width: int, height: int) -> bytes:
     return bytes(data)
 
 
-def test_decompression_bomb_is_refused_from_its_header(tmp_path: Path):
-    """32767 x 32767 declared in a few hundred bytes: refused before decoding (it took 6.4 GB)."""
-    bomb = tmp_path / "bomb.jpg"
-    bomb.write_bytes(_jpeg_declaring(32767, 32767))
+def _png_declaring(width: int, height: int, depth: int, colour: int) -> bytes:
+    """A PNG signature and IHDR declaring width x height, then a cut-off IDAT: refused from its
+    header before any decoding (the issue's 14000^2 16-bit RGBA PNG would decode to 1.6 GB)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(bytes(4096)))[:40]
+
+
+BOMBS = {   # name -> (file bytes, import cv2 before landmarks, what the refusal says)
+    "32767^2 JPEG": (lambda: _jpeg_declaring(32767, 32767), False, ""),   # by calc_core's OpenCV cap or ours
+    # an application that imported cv2 first: OpenCV ignores the cap calc_core sets (it decoded 1.7 GB)
+    "16000^2 JPEG, cv2 imported first": (lambda: _jpeg_declaring(16000, 16000), True, "pixels exceeds"),
+    "14000^2 16-bit RGBA PNG, cv2 imported first": (lambda: _png_declaring(14000, 14000, 16, 6), True,
+                                                    "16-bit channels exceed the 1,073,741,824-byte limit"),
+}
+
+
+@pytest.mark.parametrize("bomb", list(BOMBS))
+def test_decompression_bomb_is_refused_from_its_header(tmp_path: Path, bomb: str):
+    """A few hundred bytes declaring a huge image: refused before decoding (it took 6.4 GB)."""
+    make, cv2_first, message = BOMBS[bomb]
+    path = tmp_path / "bomb.img"
+    path.write_bytes(make())
     # the child reports its own peak: VmHWM of its own address space (getrusage's maxrss would
     # include the test process it was forked from, and RUSAGE_CHILDREN every earlier child)
     if not Path("/proc/self/status").is_file():
         pytest.skip("needs Linux's /proc to read the child's peak memory")
-    code = ("import sys\nfrom landmarks.images import load_image\nfrom calc_core import InvalidImageError\n"
+    code = ("import sys\n" + ("import cv2\n" if cv2_first else "") +
+            "from landmarks.images import load_image\nfrom calc_core import InvalidImageError\n"
             "try:\n    load_image(sys.argv[1])\nexcept InvalidImageError as e:\n    print('refused:', e)\n"
             "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]\n"
             "print('peak_mb', int(hwm) / 1024)\n")
-    r = subprocess.run([sys.executable, "-c", code, str(bomb)], capture_output=True, text=True, timeout=60,
-                       )
-    assert "refused:" in r.stdout and str(bomb) in r.stdout, r.stderr
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_IO_MAX_IMAGE_PIXELS"}   # calc_core set it here
+    r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120, env=env)
+    assert f"refused: {path}: " in r.stdout and message in r.stdout, (r.stdout, r.stderr)
     peak_mb = float(r.stdout.split("peak_mb")[1])
-    assert peak_mb < 1500, f"the child peaked at {peak_mb:.0f} MB"    # decoding would take 3 GB
+    assert peak_mb < 700, f"the child peaked at {peak_mb:.0f} MB"   # imports ~250 MB; decoding 16000^2: 1 GB+
 
 
 def test_fifo_and_devices_are_refused_not_read(tmp_path: Path):
@@ -978,16 +1014,17 @@ def test_weights_with_nan_or_non_tensors_are_refused(tmp_path: Path):
 
 def test_map_format_fuzz_raises_only_database_error_and_allocates_little(tmp_path: Path, grid_rec):
     """Random truncations, byte flips and oversized declared shapes (a padding width of 1e8 with
-    0 images once asked for 3 TiB): load raises DatabaseError or succeeds, and peak memory stays
-    near the file's size."""
-    import resource
+    0 images once asked for 3 TiB): load raises DatabaseError or succeeds, and allocates little
+    more than the file's size. Measured per load by tracemalloc, which numpy's arrays report to
+    (the process's peak RSS could not tell: in a full run earlier tests already set it higher)."""
+    import tracemalloc
 
     path = tmp_path / "m.npz"
     _filled_db(grid_rec, n=4).save(path)
     good = path.read_bytes()
     rng = np.random.default_rng(0)
     header = re.compile(rb"'shape': \(([0-9, ]*)\)")
-    cases = []
+    cases = [good]                               # a load that succeeds: its storage counts too
     for _ in range(40):
         cut = good[: int(rng.integers(0, len(good)))]
         flipped = bytearray(good)
@@ -999,19 +1036,25 @@ def test_map_format_fuzz_raises_only_database_error_and_allocates_little(tmp_pat
         huge = b", ".join(b"99999999" for _ in dims.split(b",") if _.strip()) or b"99999999,"
         patched = good[:match.start(1)] + huge.ljust(len(dims))[:max(len(dims), len(huge))] + good[match.end(1):]
         cases.append(patched)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    outcomes = set()
-    for k, data in enumerate(cases):
-        bad = tmp_path / f"bad{k}.npz"
-        bad.write_bytes(data)
-        try:
-            PlaceDatabase.load(bad, grid_rec)
-            outcomes.add("loaded")
-        except DatabaseError:
-            outcomes.add("refused")
+    outcomes, worst = set(), 0
+    tracemalloc.start()
+    try:
+        for k, data in enumerate(cases):
+            bad = tmp_path / f"bad{k}.npz"
+            bad.write_bytes(data)
+            tracemalloc.reset_peak()
+            before = tracemalloc.get_traced_memory()[0]
+            try:
+                PlaceDatabase.load(bad, grid_rec)
+                outcomes.add("loaded")
+            except DatabaseError:
+                outcomes.add("refused")
+            worst = max(worst, tracemalloc.get_traced_memory()[1] - before)
+    finally:
+        tracemalloc.stop()
     assert "refused" in outcomes
-    grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - before
-    assert grown < 200, f"peak memory grew by {grown:.0f} MB on files of {len(good) / 2**20:.1f} MB"
+    # a map's first storage (16 images, ~0.4 MB here; twice: empty, then loaded) plus a few times the file
+    assert worst < 2**20 + 4 * len(good), f"a load allocated {worst / 2**20:.1f} MB, the file is {len(good):,} bytes"
 
 
 def test_zero_images_with_a_huge_padding_width_is_refused_without_allocating(tmp_path: Path, grid_rec):
@@ -1052,6 +1095,34 @@ def test_float_images_outside_0_1_are_refused_not_clipped():
     with pytest.raises(InvalidImageError, match=r"must lie in \[0, 1\]"):
         to_uint8(np.full((8, 8), 200.0, np.float32), "frame")
     assert to_uint8(np.full((8, 8), 0.5, np.float32)).max() == 128
+
+
+@pytest.mark.parametrize("spoil, message", [
+    (lambda h: np.full_like(h, np.nan), "contains NaN or infinity"),
+    (lambda h: h * 1000, "has L2 norm 1000, not 1"),     # was clamped: a score of 1.0 for every image
+])
+def test_a_query_with_a_nan_or_unnormalised_holistic_descriptor_is_refused(grid_rec, spoil, message):
+    rng = np.random.default_rng(7)
+    db = _filled_db(grid_rec, n=3)
+    query = random_description(rng, 4)
+    query.holistic = spoil(query.holistic)
+    for method in ("landmarks", "holistic", "fusion"):
+        with pytest.raises(ValueError, match=message):
+            db.query(query, k=2, method=method)
+    black = random_description(rng, 0)
+    black.holistic = np.zeros_like(black.holistic)      # an all-black image's descriptor is all zero
+    assert np.isfinite(db.scores(black, "fusion")[0]).all()
+
+
+def test_a_map_with_an_unnormalised_holistic_descriptor_is_refused_on_load(tmp_path: Path, grid_rec):
+    path = tmp_path / "m.npz"
+    _filled_db(grid_rec, n=3).save(path)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["holistic"][1] *= 1000
+    np.savez(tmp_path / "loud.npz", **arrays)
+    with pytest.raises(DatabaseError, match="holistic descriptor of L2 norm 1000"):
+        PlaceDatabase.load(tmp_path / "loud.npz", grid_rec)
 
 
 def test_a_map_refuses_a_recogniser_with_other_describing_options(tmp_path: Path, grid_rec, encoder):

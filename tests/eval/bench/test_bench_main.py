@@ -15,11 +15,27 @@ def test_bench_without_its_data_is_one_error_line(monkeypatch, tmp_path, capsys)
     assert "error: gardens_point_mini not found" in err and "Traceback" not in err
 
 
+def test_bench_finds_the_mini_set_by_its_own_options(monkeypatch, tmp_path, capsys):
+    import eval.datasets as ds
+
+    monkeypatch.delenv("LANDMARKS_GP_MINI", raising=False)
+    assert main(["--quick", "--mini-dir", str(tmp_path / "nowhere")]) == 2
+    assert capsys.readouterr().err == (f"error: gardens_point_mini not found at {tmp_path / 'nowhere'}: that folder "
+                                       "must hold night/ and day/ image folders (0.jpg..9.jpg)\n")
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")          # no ../shared beside it
+    monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "1")
+    assert main(["--quick", "--data-root", str(tmp_path / "root")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: gardens_point_mini not found in {tmp_path / 'root' / 'gardens_point_mini'} or ")
+    assert "($LANDMARKS_NO_DOWNLOAD=1)" in err and err.count("\n") == 1
+
+
 def test_python_dash_m_runs_the_package():
     r = subprocess.run([sys.executable, "-m", "eval.bench", "--help"], capture_output=True, text=True, cwd=REPO,
                        timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("usage: python -m eval.bench")
-    for flag in ("--quick", "--json FILE", "--threads THREADS", "--default-malloc"):
+    for flag in ("--quick", "--json FILE", "--threads THREADS", "--default-malloc", "--mini-dir DIR", "--data-root DIR",
+                 "--train-dir DIR"):
         assert flag in r.stdout
     assert "Speed, memory and accuracy-cost benchmark" in r.stdout

@@ -75,8 +75,10 @@ def test_recall_sets_without_training_photos_skip_with_a_reason(grid_recognizer,
     sets = recall.recall_sets(grid_recognizer, bases[:2], bases[:2], p, tmp_path / "absent", logged.append)
     # the mini set still runs, against its own database images only
     assert set(sets) == {"gardens_point_mini"} and sets["gardens_point_mini"]["recall_db_size"] == 2
-    assert any("without distractors" in m and "absent" in m for m in logged)
-    assert any("synthetic recall sets skipped" in m and "absent" in m for m in logged)
+    hint = "(--train-dir DIR or $LANDMARKS_TRAIN_DIR names the folder of training photos)"
+    assert any("without distractors" in m and "absent" in m and m.endswith(hint) for m in logged)
+    assert any(m.startswith("synthetic recall sets (heldout_synthetic, heldout_strong) skipped: ") and "absent" in m
+               and m.endswith(hint) for m in logged)
     (tmp_path / "few").mkdir()
     cv2.imwrite(str(tmp_path / "few" / "a.png"), np.zeros((8, 8), np.uint8))
     logged.clear()
@@ -140,6 +142,18 @@ def test_recall_sets_share_one_distractor_pool(grid_recognizer, train_dir, monke
     # the mini queries are their own database images: found first either way
     assert sets["gardens_point_mini"]["recall_at_1_exhaustive"] == 1.0
     assert sets["gardens_point_mini"]["exhaustive_hits"] == 2
+
+
+def test_recall_sets_describe_through_the_progress_bar(grid_recognizer, train_dir, monkeypatch):
+    import eval.bench.inputs as inputs
+
+    labels = []
+    monkeypatch.setattr(inputs, "progress", lambda items, label, **kw: labels.append(label) or iter(items))
+    night = [description(s) for s in range(2)]
+    p = BenchParams(shortlist=2, recall_shortlist_sweep=(), heldout_places=2, recall_distractors=2,
+                    synthetic_sets=(("s", 1.0, 0.02),))
+    recall.recall_sets(grid_recognizer, night, night, p, train_dir)
+    assert labels == ["distractors (mini)", "distractors", "held-back photos", "s queries"]
 
 
 def test_load_resized_scales_the_longer_side_and_skips_bad_files(tmp_path):

@@ -1,0 +1,37 @@
+"""Every argument a newcomer types has a help text: ``--help`` of each command says what it is."""
+from __future__ import annotations
+
+import pytest
+
+
+def _help(main, argv: list[str], capsys) -> str:
+    with pytest.raises(SystemExit) as done:
+        main([*argv, "--help"])
+    assert done.value.code == 0
+    return " ".join(capsys.readouterr().out.split())   # argparse wraps lines at the terminal width
+
+
+def _landmarks(argv):
+    from landmarks.cli import main
+    return main(argv)
+
+
+def _ablate(argv):
+    from eval.ablate import main
+    return main(argv)
+
+
+def _calc_core(argv):
+    from calc_core.__main__ import main
+    return main(argv)
+
+
+@pytest.mark.parametrize("main, argv, says", [
+    (_landmarks, ["eval"], "{gardens_point,gardens_point_mini,folders} gardens_point (the benchmark, downloaded once)"),
+    (_landmarks, ["db", "query"], "--method {landmarks,holistic,fusion} how images are scored: landmarks"),
+    (_landmarks, ["relocalise"], "--method {landmarks,holistic,fusion} how images are scored: landmarks"),
+    (_ablate, [], "--dataset {gardens_point,gardens_point_mini,folders} gardens_point (the benchmark"),
+    (_calc_core, ["train"], "--config CONFIG training TOML: photos (data_dir)"),
+])
+def test_help_explains_every_argument(main, argv, says, capsys):
+    assert says in _help(main, argv, capsys)
