@@ -188,7 +188,11 @@ def cmd_db(args) -> int:
     if args.db_command == "add":
         files = _image_files(args.images)
         _check_new_map_folder(path)
-        with map_lock(path):   # from load to save: another db add on this map waits its turn
+        def say_waiting(lock_path: Path) -> None:
+            print(f"waiting for another writer of {path} to finish (it holds {lock_path}) ...",
+                  file=sys.stderr, flush=True)
+
+        with map_lock(path, on_wait=say_waiting):   # from load to save: another db add waits its turn
             return _db_add(args, rec, path, files)
     db = PlaceDatabase.load(path, rec, args.db_command == "info" or args.allow_config_change)
     if args.db_command == "info":

@@ -20,14 +20,14 @@ import stat
 import tempfile
 import threading
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from filelock import FileLock
+from filelock import FileLock, Timeout
 
 from calc_core import DESCRIPTOR_DIM
 from calc_core.files import unreadable_reason
@@ -161,12 +161,13 @@ _map_locks_guard = threading.Lock()
 
 
 @contextmanager
-def map_lock(path: str | Path) -> Iterator[FileLock]:
+def map_lock(path: str | Path, on_wait: Callable[[Path], None] | None = None) -> Iterator[FileLock]:
     """The advisory lock of the map at ``path`` (filelock's OS lock on a hidden ``.<name>.lock``
     beside it, on POSIX and Windows alike), held for a ``with`` block: writers of one map take
     turns, across processes and threads. One lock object per map, which filelock makes reentrant
     within a thread, so ``db add`` can hold it from load to save while ``save`` takes it too.
-    A lock file that cannot be made (an unwritable folder) is an OSError naming the map."""
+    A lock file that cannot be made (an unwritable folder) is an OSError naming the map.
+    ``on_wait(lock_path)`` is called once if another writer holds the lock (say so, then wait)."""
     resolved = Path(path).resolve()
     lock_path = resolved.parent / f".{resolved.name}.lock"
     try:
@@ -179,7 +180,11 @@ def map_lock(path: str | Path) -> Iterator[FileLock]:
                 except TypeError:   # filelock 3, which never deletes it
                     lock = FileLock(lock_path)
                 _map_locks[resolved] = lock
-        lock.acquire()
+        try:
+            lock.acquire(timeout=0 if on_wait else -1)
+        except Timeout:   # only with on_wait: another writer has it
+            on_wait(lock_path)
+            lock.acquire()
     except OSError as exc:
         raise OSError(f"cannot lock map {path}: cannot create its lock file {lock_path}: "
                       f"{exc.strerror or exc}") from None

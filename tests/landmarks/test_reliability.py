@@ -895,6 +895,29 @@ def test_map_lock_makes_writers_take_turns(tmp_path: Path):
     assert order == ["holder", "other"]
 
 
+def test_a_writer_that_must_wait_is_told_once_and_an_uncontended_one_never(tmp_path: Path):
+    import threading
+    from landmarks.database import map_lock
+
+    told, order = [], []
+
+    def other_writer():
+        with map_lock(tmp_path / "m.npz", on_wait=told.append):
+            order.append("other")
+
+    with map_lock(tmp_path / "m.npz", on_wait=told.append):   # nobody holds it: no message
+        assert told == []
+        t = threading.Thread(target=other_writer)
+        t.start()
+        for _ in range(100):                   # until the other writer has found the lock taken
+            if told:
+                break
+            threading.Event().wait(0.05)
+        order.append("holder")
+    t.join(5)
+    assert told == [tmp_path / ".m.npz.lock"] and order == ["holder", "other"]
+
+
 def test_save_keeps_the_mode_and_writes_through_a_symlink(tmp_path: Path, grid_rec):
     real = tmp_path / "maps" / "real.npz"
     real.parent.mkdir()
