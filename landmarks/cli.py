@@ -74,12 +74,21 @@ def _check_new_map_folder(path: Path) -> None:
             return
 
 
-def _image_key(path: Path, mode: str, n_folders: int) -> str:
-    """The database key of an image: its file name, "folder/name", or its path. The default
-    ("auto") is the file name when every image lies in one folder and folder/name when they come
-    from several, so that 0.jpg of two folders do not collide."""
-    if mode == "auto":
-        mode = "name" if n_folders == 1 else "folder"
+def auto_key_mode(existing_keys: list[str], n_folders: int) -> str:
+    """What ``--key auto`` means: the style of the keys the map already holds (so a second
+    ``db add`` of a folder finds the images the first one added), else the file name when every
+    image lies in one folder and folder/name when they come from several (0.jpg of two folders
+    must not collide)."""
+    if existing_keys:
+        slashes = {k.replace("\\", "/").count("/") for k in existing_keys}
+        if slashes == {0}:
+            return "name"
+        return "folder" if slashes == {1} else "path"
+    return "name" if n_folders == 1 else "folder"
+
+
+def _image_key(path: Path, mode: str) -> str:
+    """The database key of an image: its file name, "folder/name", or its path."""
     if mode == "name":
         return path.name
     if mode == "folder":
@@ -135,8 +144,10 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     from .database import PlaceDatabase
 
     db = PlaceDatabase.load(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
-    n_folders = len({f.parent.resolve() for f in files})
-    keys = [_image_key(f, args.key, n_folders) for f in files]
+    mode = args.key
+    if mode == "auto":
+        mode = auto_key_mode(db.keys, len({f.parent.resolve() for f in files}))
+    keys = [_image_key(f, mode) for f in files]
     clash = sorted({k for k in keys if keys.count(k) > 1})
     if clash:
         print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
@@ -344,8 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("database", help="database file (.npz); created when missing")
     a.add_argument("images", nargs="+", help="image files and/or folders of images")
     a.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",
-                   help="key of each image: its file name, folder/name or path (auto: the name when all "
-                        "images lie in one folder, folder/name when they come from several)")
+                   help="key of each image: its file name, folder/name or path (auto: the style of the keys "
+                        "the map holds; for a new map the name when all images lie in one folder, "
+                        "folder/name when they come from several)")
     a.add_argument("--skip-existing", action="store_true", help="skip images whose key the database already "
                    "holds (otherwise that is an error and nothing is added)")
     q = dbs.add_parser("query", help="best matches of an image")

@@ -325,6 +325,13 @@ def test_db_add_keys_images_of_several_folders_by_folder(capsys, monkeypatch, fi
     assert rc == 0 and "added 2 images" in out
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
     assert '"night/0.png"' in out and '"day/0.png"' in out
+    # adding one of the folders again keys it the way the map does: found, not added twice
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "night", *common)
+    assert rc == 2 and "already in" in err and "'night/0.png'" in err
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "night", "--skip-existing", *common)
+    assert rc == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
+    assert '"n_images": 2' in out
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "other.npz", tmp_path / "night",
                               tmp_path / "day", "--key", "name", *common)
     assert rc == 2 and "'0.png'" in err and "--key path" in err and not (tmp_path / "other.npz").exists()
@@ -373,3 +380,14 @@ def test_non_utf8_file_names_print_under_a_strict_utf8_stdout(tmp_path: Path):
                        env={**os.environ, "PYTHONIOENCODING": "utf-8:strict"}, timeout=120)
     err = r.stderr.decode("utf-8", "replace")
     assert r.returncode == 2 and "Traceback" not in err and "caf\\udce9.jpg" in err
+
+
+@pytest.mark.parametrize("existing, n_folders, mode", [
+    ([], 1, "name"), ([], 2, "folder"),                       # a new map: by how many folders
+    (["0.jpg", "1.jpg"], 2, "name"),                          # the map's style wins
+    (["night/0.jpg"], 1, "folder"), (["/data/night/0.jpg"], 1, "path"), (["a\\b\\c.jpg"], 1, "path"),
+])
+def test_auto_keys_follow_the_map(existing, n_folders, mode):
+    from landmarks.cli import auto_key_mode
+
+    assert auto_key_mode(existing, n_folders) == mode
