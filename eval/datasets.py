@@ -66,6 +66,9 @@ class Dataset:
     ground_truth: np.ndarray  # (n_queries, n_database) bool
     pair: str | None = None  # "database:query" traversal names, where that applies
     tolerance: int | None = None  # index tolerance the ground truth was built with, if any
+    # which run of consecutive frames each query belongs to (sequence matching never crosses
+    # from one to the next), e.g. 0 for the queries and 1 for a folder of unmatched ones; None: one
+    query_runs: np.ndarray | None = None
 
     def __post_init__(self):
         self.ground_truth = np.asarray(self.ground_truth, dtype=bool)
@@ -205,11 +208,14 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
         if clash:
             raise ValueError(f"{unmatched_dir}: file names also among the queries in {queries_dir}: "
                              f"{', '.join(clash[:5])} (query names must be unique)")
+        runs = np.r_[np.zeros(len(queries), np.int64), np.ones(len(unmatched), np.int64)]
         queries = queries + unmatched
         gt = np.concatenate([gt, np.zeros((len(unmatched), len(database)), bool)])
+    else:
+        runs = None
     return Dataset(name=name or f"{database_dir.name}:{queries_dir.name}", database=database,
                    queries=queries, ground_truth=gt, pair=f"{database_dir.name}:{queries_dir.name}",
-                   tolerance=tolerance)
+                   tolerance=tolerance, query_runs=runs)
 
 
 # ----------------------------------------------------------------------------------------------

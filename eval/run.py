@@ -275,7 +275,9 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         if sequence_length > 1:
             # shortlist filler is not a score: sequence matching counts it as the row's mean
             filler = ~getattr(method, "scored", np.ones(scores.shape, bool))
-            scores = sequence_scores(np.where(filler, np.nan, scores), sequence_length, path_velocities)
+            runs = None if dataset.query_runs is None else dataset.query_runs[qs.keep]
+            scores = sequence_scores(np.where(filler, np.nan, scores), sequence_length, path_velocities,
+                                     query_runs=runs)
         n_total = len(db.images) + len(qs.images)
         extract_ms = (db_ms * len(db.images) + q_ms * len(qs.images)) / max(n_total, 1)
         extra = {}

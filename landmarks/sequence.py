@@ -42,12 +42,24 @@ def row_zscores(scores: np.ndarray) -> np.ndarray:
     return out
 
 
-def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, normalise: bool = True) -> np.ndarray:
+def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, normalise: bool = True,
+                    query_runs=None) -> np.ndarray:
     """(Q, D) single-frame scores -> (Q, D) sequence scores, queries and database in frame order.
 
     ``length`` 1 returns the (normalised) scores unchanged. ``path_velocities`` default to
-    :func:`velocities`' 0.8-1.25.
+    :func:`velocities`' 0.8-1.25. ``query_runs`` (Q,) labels which run of consecutive frames each
+    query belongs to (e.g. matched queries, then a separate stream of unmatched ones): a path never
+    reaches back across a change of label, so each run starts afresh. None: one run.
     """
+    if query_runs is not None:
+        runs = np.asarray(query_runs).reshape(-1)
+        if runs.shape != (len(scores),):
+            raise ValueError(f"query_runs must hold one label per query ({len(scores)}), got shape {runs.shape}")
+        starts = np.flatnonzero(np.r_[True, runs[1:] != runs[:-1]])
+        if len(starts) > 1:   # each run on its own rows: no path reaches into the run before it
+            ends = np.r_[starts[1:], len(runs)]
+            return np.concatenate([sequence_scores(np.asarray(scores)[a:b], length, path_velocities, normalise)
+                                   for a, b in zip(starts, ends)])
     scores = np.asarray(scores, np.float64)
     if scores.ndim != 2:
         raise ValueError(f"scores must be a (queries, database) matrix, got shape {scores.shape}")

@@ -149,6 +149,8 @@ def test_folders_appends_unmatched_queries_without_a_match(tmp_path: Path):
     dataset = folders(tmp_path / "db", tmp_path / "q", tolerance=0, unmatched_dir=tmp_path / "other")
     assert [p.name for p in dataset.queries] == ["0.png", "1.png", "2.png", "7.png"]
     np.testing.assert_array_equal(dataset.ground_truth, np.r_[np.eye(3, dtype=bool), np.zeros((1, 3), bool)])
+    np.testing.assert_array_equal(dataset.query_runs, [0, 0, 0, 1])   # two streams for sequences
+    assert folders(tmp_path / "db", tmp_path / "q", tolerance=0).query_runs is None
     write_image(tmp_path / "other" / "1.png")          # a name the queries already use
     with pytest.raises(ValueError, match=r"other: file names also among the queries .*1\.png"):
         folders(tmp_path / "db", tmp_path / "q", tolerance=0, unmatched_dir=tmp_path / "other")

@@ -91,6 +91,12 @@ def test_eval_with_sequences_and_unmatched_queries(mini_dir, tmp_path, untrained
     assert "open set: 2 queries without a true match" in printed
     res = json.loads((tmp_path / "open" / "results.json").read_text())
     assert res["n_queries"] == 8 and res["methods"]["pixels"]["open_set"]["n_unmatched"] == 2
+    # with sequences the unmatched queries are a run of their own: no path starts among the matched
+    assert main(common + ["--unmatched-queries", str(other), "--sequence-length", "3",
+                          "--out", str(tmp_path / "open_seq")]) == 0
+    with np.load(tmp_path / "open" / "scores.npz") as a, np.load(tmp_path / "open_seq" / "scores.npz") as b:
+        np.testing.assert_allclose(b["pixels"][:6], sequence_scores(a["pixels"][:6], 3))
+        np.testing.assert_allclose(b["pixels"][6:], sequence_scores(a["pixels"][6:], 3))
     assert main(["eval", "gardens_point_mini", "--unmatched-queries", str(other)]) == 2
     assert "--unmatched-queries is for eval folders" in capsys.readouterr().err
 

@@ -35,6 +35,19 @@ def test_the_best_velocity_wins_and_velocity_zero_stays_in_one_column():
     assert still[2, 3] == pytest.approx(0.5)              # s[2, 3] and s[1, 3]
 
 
+def test_a_path_never_reaches_back_into_the_run_before_it():
+    s = np.arange(12, dtype=float).reshape(4, 3)     # s[q, d] = 3q + d, as above
+    got = sequence_scores(s, length=3, path_velocities=[1.0], normalise=False, query_runs=[0, 0, 1, 1])
+    # query 2 starts a new run: its path is itself alone, not (2, 2), (1, 1), (0, 0)
+    assert got[2, 2] == pytest.approx(8.0) and got[3, 2] == pytest.approx((11 + 7) / 2)
+    np.testing.assert_allclose(got[:2], sequence_scores(s[:2], 3, [1.0], normalise=False))
+    # one label throughout is one run
+    np.testing.assert_allclose(sequence_scores(s, 3, [1.0], False, query_runs=[5] * 4),
+                               sequence_scores(s, 3, [1.0], False))
+    with pytest.raises(ValueError, match="one label per query"):
+        sequence_scores(s, 3, query_runs=[0, 1])
+
+
 def test_length_one_is_the_normalised_single_frame_scores():
     s = np.random.default_rng(0).random((5, 6))
     np.testing.assert_allclose(sequence_scores(s, 1), row_zscores(s))
