@@ -11,6 +11,7 @@ import numpy as np
 from .appearance import apply_changes, to_gray_random
 from .hog import hog_of_prepared
 from .model import INPUT_HEIGHT, INPUT_WIDTH
+from .progress import progress
 from .warp import photometric_change, random_warp
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"}
@@ -44,11 +45,12 @@ def split_images(root: str | Path, held_out_fraction: float,
     return train, held
 
 
-def load_gray(paths: list[Path], max_side: int, color: bool = False) -> list[np.ndarray]:
+def load_gray(paths: list[Path], max_side: int, color: bool = False, label: str = "loading photos") -> list[np.ndarray]:
     """Grayscale (or, with ``color``, BGR) photos, shrunk so the longer side is at most
-    ``max_side`` (keeps memory small)."""
+    ``max_side`` (keeps memory small); ``label`` names the progress bar (thousands of photos
+    take minutes to read)."""
     out = []
-    for p in paths:
+    for p in progress(paths, label, unit="photo"):
         img = cv2.imread(str(p), cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE)
         if img is None:
             continue

@@ -177,8 +177,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     use_bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and (device.type == "cuda" or cpu_has_fast_bf16()))
 
     train_paths, held_paths = split_images(cfg.data_dir, cfg.held_out_fraction, cfg.data_subsets)
-    images = load_gray(train_paths, cfg.max_side, color="color_gray" in cfg.appearance)
-    check = make_synthetic_set(load_gray(held_paths[: cfg.check_size], cfg.max_side))
+    images = load_gray(train_paths, cfg.max_side, color="color_gray" in cfg.appearance,
+                       label="loading training photos")
+    check = make_synthetic_set(load_gray(held_paths[: cfg.check_size], cfg.max_side, label="loading check photos"))
     if not images:
         raise FileNotFoundError(f"no readable training images under {cfg.data_dir}")
 

@@ -60,7 +60,7 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
     if len(train) < 2:
         raise FileNotFoundError(f"whitening needs training photos; found {len(train)} under {data_dir}")
     pick = np.random.default_rng(seed).choice(len(train), min(n_photos, len(train)), replace=False)
-    photos = load_gray([train[i] for i in sorted(pick)], max_side)
+    photos = load_gray([train[i] for i in sorted(pick)], max_side, label="loading whitening photos")
     raw = enc.encode_prepared(np.stack([enc.prepare(p) for p in photos]))
     whitening = fit_whitening(power_normalize(raw, enc.holistic_power), eps)   # whitening follows the power
     meta = {**enc.meta, "whitening": {"photos": len(photos), "eps": eps, "data_dir": str(data_dir),

@@ -100,17 +100,21 @@ class Ablation:
         return nest(flat)
 
     def config(self, point: dict[str, Any], weights: str | None = None, bing_dir: str | None = None,
-               index: int | None = None) -> RecognizerConfig:
+               index: int | None = None, allow_download: bool = True) -> RecognizerConfig:
         """The validated RecognizerConfig of one point; ``bing_dir`` fills proposals.bing_dir
-        unless the file sets it."""
+        unless the file sets it; ``allow_download`` False (--no-download, $LANDMARKS_NO_DOWNLOAD)
+        forbids the BING fetch whatever the file says."""
         flat = self.config_dict(point, weights)
         if bing_dir is not None and "proposals.bing_dir" not in self.base and "proposals.bing_dir" not in self.grid:
             flat.setdefault("proposals", {})["bing_dir"] = bing_dir
+        if not allow_download:
+            flat.setdefault("proposals", {})["allow_download"] = False
         where = f"{self.source} [grid] point" + (f" {index}" if index is not None else "")
         return RecognizerConfig.from_dict(flat, source=f"{where} ({point_label(point) or 'base only'})")
 
-    def configs(self, weights: str | None = None, bing_dir: str | None = None) -> list[RecognizerConfig]:
-        return [self.config(p, weights, bing_dir, i) for i, p in enumerate(self.points())]
+    def configs(self, weights: str | None = None, bing_dir: str | None = None,
+                allow_download: bool = True) -> list[RecognizerConfig]:
+        return [self.config(p, weights, bing_dir, i, allow_download) for i, p in enumerate(self.points())]
 
 
 def expand_grid(grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
@@ -271,14 +275,14 @@ def _result_key(method: str, cfg: RecognizerConfig, weights_hash: str) -> str:
 
 
 def run_ablation(ablation: Ablation, dataset, *, weights: str | None = None, bing_dir: str | None = None,
-                 cache_dir: str, log=None) -> tuple[list[Row], dict]:
+                 cache_dir: str, log=None, allow_download: bool = True) -> tuple[list[Row], dict]:
     """Evaluate every grid point; returns the rows (point-major, methods in file order) and run info."""
     from calc_core import CalcEncoder
     from landmarks.recognizer import PlaceRecognizer
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     points = ablation.points()
-    configs = ablation.configs(weights, bing_dir)
+    configs = ablation.configs(weights, bing_dir, allow_download)
 
     encoders: dict[tuple, CalcEncoder] = {}
     done: dict[str, Row] = {}
@@ -467,11 +471,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def preflight(configs: list[RecognizerConfig]) -> None:
     """Fail before the first point, not after an hour: weights files exist, BING models are found."""
+    from calc_core import WeightsError
+    from calc_core.encoder import MAX_WEIGHTS_BYTES
+    from calc_core.files import unreadable_reason
     from landmarks.proposals import find_bing_dir
 
     for w in sorted({c.weights for c in configs if c.weights}):
-        if not Path(w).expanduser().is_file():
+        path = Path(w).expanduser()
+        if not path.exists():
             raise FileNotFoundError(f"CALC weights file not found: {w}")
+        if problem := unreadable_reason(path, MAX_WEIGHTS_BYTES):   # the reason calc_core would give at load
+            raise WeightsError(f"CALC weights {w}: {problem}")
     for d, allow in sorted({(c.proposals.bing_dir or "", c.proposals.allow_download)
                             for c in configs if c.proposals.source == "bing"}):
         find_bing_dir(d or None, allow)
@@ -481,13 +491,15 @@ def main(argv: list[str] | None = None) -> int:
     from calc_core import WeightsError, retain_freed_memory
     from landmarks.download import DownloadError
 
+    from .datasets import downloads_allowed
     from .run import _default_cache_dir
 
     args = build_parser().parse_args(argv)
     retain_freed_memory()   # process-wide malloc policy, as the CLI sets it (calc_core/runtime.py)
     try:
         ablation = load_ablation(args.ablation)
-        preflight(ablation.configs(args.weights, args.bing_dir))
+        allow_download = downloads_allowed(not args.no_download)   # the BING models as well as the data
+        preflight(ablation.configs(args.weights, args.bing_dir, allow_download))
         dataset = build_dataset(args)
         out_dir = Path(args.out)
         if out_dir.exists() and not out_dir.is_dir():   # found now, not after the last grid point
@@ -500,7 +512,8 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     try:
-        rows, info = run_ablation(ablation, dataset, weights=args.weights, bing_dir=args.bing_dir, cache_dir=cache_dir)
+        rows, info = run_ablation(ablation, dataset, weights=args.weights, bing_dir=args.bing_dir, cache_dir=cache_dir,
+                                  allow_download=allow_download)
     except (ConfigError, WeightsError, OSError, DownloadError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

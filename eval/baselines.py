@@ -27,6 +27,7 @@ from scipy.spatial.distance import cdist
 
 from calc_core import hog_descriptor
 from calc_core.preprocess import to_gray
+from calc_core.progress import progress
 
 from .vocabulary import DEFAULT_NFEATURES, Vocabulary, default_vocabulary, make_orb, orb_descriptors
 
@@ -77,7 +78,7 @@ class PixelsMethod:
         """(N, width*height) float32."""
         images = _check_images(images)
         out = np.zeros((len(images), self.width * self.height), np.float32)
-        for i, im in enumerate(images):
+        for i, im in enumerate(progress(images, f"describing ({self.name})")):
             out[i] = self.describe_one(im, f"image {i}")
         return out
 
@@ -116,7 +117,8 @@ class HogMethod:
         images = _check_images(images)
         if not images:
             return np.zeros((0, 3648), np.float32)
-        return np.stack([hog_descriptor(im, equalize=self.equalize, normalize=True) for im in images])
+        return np.stack([hog_descriptor(im, equalize=self.equalize, normalize=True)
+                         for im in progress(images, f"describing ({self.name})")])
 
     def score(self, query_descs: np.ndarray, db_descs: np.ndarray) -> np.ndarray:
         """Cosine similarity (Q, D) float64 by one matrix product (rows re-normalised; zero rows -> 0)."""
@@ -224,7 +226,7 @@ class BowMethod:
         """Sparse (N, n_words) float64 rows: L1-normalised tf-idf; a featureless image gives a zero row."""
         images = _check_images(images)
         rows, cols, vals = [], [], []
-        for i, im in enumerate(images):
+        for i, im in enumerate(progress(images, f"describing ({self.name})")):
             v = self.bow_vector(orb_descriptors(im, self._orb, name=f"image {i}"))
             nz = np.flatnonzero(v)
             rows.append(np.full(nz.size, i, np.int64))

@@ -317,18 +317,30 @@ def fetch_gardens_point_mini(dest: Path, url: str | None = None) -> Path:
     return dest
 
 
+def found_elsewhere_line(data_root: str | os.PathLike | None, candidates: list[Path], found: Path | None) -> str | None:
+    """The one line that says gardens_point_mini came from elsewhere than the --data-root the
+    user named (``../shared``, say), or None: otherwise results look like they were made on the
+    data root's copy."""
+    if data_root is None or found is None or found == candidates[0]:
+        return None
+    return f"{GP_MINI_NAME}: not under --data-root {data_root}; using the one found at {found}"
+
+
 def gardens_point_mini(root: str | os.PathLike | None = None, download: bool = True,
-                       data_root: str | os.PathLike | None = None) -> Dataset:
+                       data_root: str | os.PathLike | None = None, log=None) -> Dataset:
     """Ten Gardens Point places, night (database) against day (queries); query i <-> database i.
 
     Layout: ``night/0.jpg..9.jpg`` and ``day/0.jpg..9.jpg``. Looked for where
     :func:`gp_mini_candidates` says (``root``: ``--mini-dir``; ``data_root``: ``--data-root``);
     when found nowhere (and no folder was named explicitly) it is downloaded into
     ``<data root>/gardens_point_mini`` with checksums, unless ``download=False`` (``--no-download``)
-    or $LANDMARKS_NO_DOWNLOAD is set. When it is not found, the error is one line.
+    or $LANDMARKS_NO_DOWNLOAD is set. When it is not found, the error is one line. ``log`` gets
+    the line that says where it was found when that is not under ``data_root``.
     """
     candidates = gp_mini_candidates(root, data_root)
     found = next((c for c in candidates if (c / "night").is_dir() and (c / "day").is_dir()), None)
+    if log and (line := found_elsewhere_line(data_root, candidates, found)):
+        log(line)
     from_env = root is None and os.environ.get(ENV_GP_MINI, "").strip()
     veto = download_veto(download)
     if found is None and root is None and not from_env and veto is None:

@@ -107,8 +107,8 @@ def left_out_line(key: str, folder: str, root: Path, exc: Exception, points_else
     if isinstance(exc, FileNotFoundError) and not (root / folder).exists():
         return f"real set {key} left out: no {folder}/ under {root} ({points_elsewhere})"
     first_line = str(exc).splitlines()[0]
-    if isinstance(exc, DownloadError):
-        return f"real set {key} left out: {first_line} ({points_elsewhere})"
+    if isinstance(exc, DownloadError):   # what failed and why; where to put it by hand is the option's to say
+        return f"real set {key} left out: {exc.failure} ({points_elsewhere})"
     return f"real set {key} left out: {first_line}"
 
 

@@ -110,7 +110,8 @@ def build_dataset(args, pair: str | None = None):
     if args.dataset != "folders" and getattr(args, "unmatched_queries", None):
         raise ValueError(f"--unmatched-queries is for eval folders, not {args.dataset}")
     if args.dataset == "gardens_point_mini":
-        return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download, data_root=args.data_root)
+        return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download, data_root=args.data_root,
+                                           log=lambda line: print(line, file=sys.stderr))
     if args.dataset == "gardens_point":
         return datasets.gardens_point(args.data_root, pair=pair or args.pair or "day_left:night_right",
                                       tolerance=2 if args.tolerance is None else args.tolerance,
@@ -141,6 +142,16 @@ def _files_key(paths) -> str:
     return h.hexdigest()
 
 
+def write_or_remove(path: Path, write) -> None:
+    """``write(path)``; where it fails (a full disk) the partial file is removed, and the OSError
+    names the file in one line instead of a bare "[Errno 28] No space left on device"."""
+    try:
+        write(path)
+    except OSError as exc:
+        path.unlink(missing_ok=True)
+        raise OSError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
 def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
     from landmarks.recognizer import ImageDescription
 
@@ -157,7 +168,7 @@ def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
         return False  # e.g. sparse BoW vectors: cheap enough to recompute
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, extract_ms=np.array(extract_ms), **arrays)
+    write_or_remove(tmp, lambda p: np.savez(p, extract_ms=np.array(extract_ms), **arrays))
     tmp.replace(path)
     return True
 
@@ -355,11 +366,11 @@ def write_outputs(out_dir: Path, res: dict, run: dict, dataset, recognizer) -> N
     if out_dir.exists() and not out_dir.is_dir():
         raise NotADirectoryError(f"--out {out_dir}: is a file, not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "results.json").write_text(json.dumps(res, indent=2))
+    write_or_remove(out_dir / "results.json", lambda p: p.write_text(json.dumps(res, indent=2)))
     arrays = {r.name: r.scores for r in run["results"]}
-    np.savez(out_dir / "scores.npz", ground_truth=run["ground_truth"],
-             query_files=np.array(run["queries"].names, dtype=np.str_),
-             database_files=np.array(run["db"].names, dtype=np.str_), **arrays)
+    write_or_remove(out_dir / "scores.npz", lambda p: np.savez(
+        p, ground_truth=run["ground_truth"], query_files=np.array(run["queries"].names, dtype=np.str_),
+        database_files=np.array(run["db"].names, dtype=np.str_), **arrays))
     plot_pr_curves(run["results"], out_dir / "pr_curves.png", title=f"{res['dataset']} ({res['pair'] or ''})")
     plot_matches(run, recognizer, out_dir / "matches.png")
 
@@ -382,6 +393,8 @@ def run_eval_command(args) -> int:
     from landmarks.config import RecognizerConfig
     from landmarks.recognizer import PlaceRecognizer
 
+    from .datasets import downloads_allowed
+
     several = args.dataset == "gardens_point" and args.pair is None
     pairs = list(GP_PAIRS) if several else [None]
     try:
@@ -398,6 +411,8 @@ def run_eval_command(args) -> int:
         cfg.weights = args.weights
     if args.bing_dir:
         cfg.proposals.bing_dir = args.bing_dir
+    if not downloads_allowed(not args.no_download):   # the BING models as well as the data
+        cfg.proposals.allow_download = False
     recognizer = PlaceRecognizer(cfg)
     cache_dir = None if args.no_cache else (args.cache_dir or str(_default_cache_dir(args)))
     for flag, folder in (("--out", args.out), ("--cache-dir", cache_dir)):
@@ -423,9 +438,8 @@ def run_eval_command(args) -> int:
     if several:
         print(format_summary(results))
         if args.out:
-            (Path(args.out) / "summary.json").write_text(json.dumps(
-                {"pairs": {r["pair"]: {"change": GP_PAIRS[r["pair"]], "methods": r["methods"]} for r in results}},
-                indent=2))
+            summary = {"pairs": {r["pair"]: {"change": GP_PAIRS[r["pair"]], "methods": r["methods"]} for r in results}}
+            write_or_remove(Path(args.out) / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
             print(f"wrote {args.out}/summary.json")
     return 0
 

@@ -465,13 +465,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="training images (default: $LANDMARKS_TRAIN_DIR or ../shared/data/train_images)")
     ap.add_argument("--out", type=Path, default=None,
                     help="output .npz (default: the cache file that default_vocabulary() loads)")
-    ap.add_argument("--branching", type=int, default=DEFAULT_BRANCHING)
-    ap.add_argument("--depth", type=int, default=DEFAULT_DEPTH)
-    ap.add_argument("--nfeatures", type=int, default=DEFAULT_NFEATURES)
-    ap.add_argument("--per-image", type=int, default=DEFAULT_PER_IMAGE, help="0 = all features")
-    ap.add_argument("--max-descriptors", type=int, default=DEFAULT_MAX_DESCRIPTORS)
-    ap.add_argument("--max-iter", type=int, default=DEFAULT_MAX_ITER)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--branching", type=int, default=DEFAULT_BRANCHING,
+                    help=f"children per node of the tree (default {DEFAULT_BRANCHING})")
+    ap.add_argument("--depth", type=int, default=DEFAULT_DEPTH,
+                    help=f"levels of the tree: up to branching^depth words (default {DEFAULT_DEPTH})")
+    ap.add_argument("--nfeatures", type=int, default=DEFAULT_NFEATURES,
+                    help=f"ORB features detected per image (default {DEFAULT_NFEATURES})")
+    ap.add_argument("--per-image", type=int, default=DEFAULT_PER_IMAGE,
+                    help=f"features sampled per image for clustering, 0 = all (default {DEFAULT_PER_IMAGE})")
+    ap.add_argument("--max-descriptors", type=int, default=DEFAULT_MAX_DESCRIPTORS,
+                    help=f"cap on the descriptors clustered, sampled at random (default {DEFAULT_MAX_DESCRIPTORS:,})")
+    ap.add_argument("--max-iter", type=int, default=DEFAULT_MAX_ITER,
+                    help=f"k-majority iterations per node at most (default {DEFAULT_MAX_ITER})")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="random seed of the sampling and of the cluster starts (default 0)")
     args = ap.parse_args(argv)
     per_image = args.per_image if args.per_image > 0 else None
     train_dir = args.train_dir if args.train_dir is not None else default_train_dir()

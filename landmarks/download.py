@@ -63,11 +63,18 @@ def user_cache_dir() -> Path:
     return legacy if legacy.is_dir() and not native.is_dir() else native
 
 
+def one_line(text: str) -> str:
+    """``text`` with its line breaks turned into "; ": a CLI prints an error as one ``error:``
+    line, and a reason quoted from an exception may span several."""
+    return "; ".join(line.strip() for line in str(text).splitlines() if line.strip())
+
+
 class DownloadError(RuntimeError):
     """A file could not be fetched (or verified, or unpacked).
 
     The message always names *what* was being fetched, *from where*, and *where the user can put
-    the file by hand* instead, because the usual reader is someone on an offline machine.
+    the file by hand* instead, because the usual reader is someone on an offline machine; all on
+    one line, as the CLI prints one ``error:`` line.
     """
 
     def __init__(self, what: str, source: str, manual_path: str | os.PathLike, reason: str,
@@ -77,11 +84,11 @@ class DownloadError(RuntimeError):
         self.manual_path = Path(manual_path)
         self.reason = reason
         self.hint = hint
-        lines = [f"Could not fetch {what} from {source}: {reason}",
-                 f"To provide it by hand, put it at: {self.manual_path}"]
+        self.failure = one_line(f"could not fetch {what} from {source}: {reason}")
+        parts = [self.failure, f"put it by hand at {self.manual_path}"]
         if hint:
-            lines.append(hint)
-        super().__init__("\n".join(lines))
+            parts.append(hint)
+        super().__init__(one_line("; ".join(parts)))
 
 
 class UnsafeArchiveError(DownloadError, ValueError):

@@ -22,13 +22,14 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_CHANNELS = {0: 1, 2: 3, 3: 4, 4: 2, 6: 4}   # by colour type; a palette may expand to BGRA
 
 
-def declared_size(data: bytes) -> tuple[int, int, int, int] | None:
-    """(width, height, channels, bytes per sample) that a PNG or JPEG header declares, or None
-    (another format, or no frame header found): read before decoding, because OpenCV's own pixel
-    cap (calc_core sets it) is ignored when the application imported cv2 first."""
-    if data[:8] == PNG_SIGNATURE and data[12:16] == b"IHDR" and len(data) >= 26:
-        width, height, depth, colour = struct.unpack(">IIBB", data[16:26])
-        return width, height, PNG_CHANNELS.get(colour, 4), 2 if depth == 16 else 1
+def _png_size(data: bytes) -> tuple[int, int, int, int] | None:
+    if data[:8] != PNG_SIGNATURE or data[12:16] != b"IHDR" or len(data) < 26:
+        return None
+    width, height, depth, colour = struct.unpack(">IIBB", data[16:26])
+    return width, height, PNG_CHANNELS.get(colour, 4), 2 if depth == 16 else 1
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int, int, int] | None:
     if data[:2] != b"\xff\xd8":
         return None
     i = 2
@@ -50,6 +51,102 @@ def declared_size(data: bytes) -> tuple[int, int, int, int] | None:
     return None
 
 
+# TIFF field types that hold the integers read here: BYTE, SHORT, LONG, LONG8 -> struct code
+TIFF_INTEGER_TYPES = {1: "B", 3: "H", 4: "I", 16: "Q"}
+TIFF_PALETTE = 3   # PhotometricInterpretation of a palette image, which OpenCV expands to BGR
+
+
+def _tiff_size(data: bytes) -> tuple[int, int, int, int] | None:
+    """The first IFD's ImageWidth (256), ImageLength (257), BitsPerSample (258, the largest),
+    SamplesPerPixel (277) and PhotometricInterpretation (262): the page OpenCV decodes. Classic
+    TIFF and BigTIFF, either byte order; None where a field is missing or out of the data."""
+    order = {b"II": "<", b"MM": ">"}.get(data[:2])
+    if order is None or len(data) < 16:
+        return None
+    version = struct.unpack(order + "H", data[2:4])[0]
+    if version == 42:      # entry: tag, type, count (4 bytes), value or offset (4 bytes)
+        ifd, count_code, field_code = struct.unpack(order + "I", data[4:8])[0], "H", "I"
+    elif version == 43:    # BigTIFF: 8-byte entry counts, counts and offsets
+        ifd, count_code, field_code = struct.unpack(order + "Q", data[8:16])[0], "Q", "Q"
+    else:
+        return None
+    count_bytes, field_size = struct.calcsize(count_code), struct.calcsize(field_code)
+    entry_size = 4 + 2 * field_size
+    if ifd + count_bytes > len(data):
+        return None
+    n_entries = struct.unpack(order + count_code, data[ifd:ifd + count_bytes])[0]
+    fields = {}
+    for k in range(min(n_entries, 4096)):
+        at = ifd + count_bytes + k * entry_size
+        if at + entry_size > len(data):
+            return None
+        tag, kind = struct.unpack(order + "HH", data[at:at + 4])
+        n = struct.unpack(order + field_code, data[at + 4:at + 4 + field_size])[0]
+        code = TIFF_INTEGER_TYPES.get(kind)
+        if tag not in (256, 257, 258, 262, 277) or code is None or not 0 < n <= 64:
+            continue
+        values_at = at + 4 + field_size
+        size = n * struct.calcsize(code)
+        if size > field_size:   # the values are elsewhere; the field holds their offset
+            values_at = struct.unpack(order + field_code, data[values_at:values_at + field_size])[0]
+        if values_at + size > len(data):
+            return None
+        fields[tag] = struct.unpack(f"{order}{n}{code}", data[values_at:values_at + size])
+    if 256 not in fields or 257 not in fields:
+        return None
+    samples = fields.get(277, (1,))[0]
+    channels = max(samples, 4) if fields.get(262, (0,))[0] == TIFF_PALETTE else samples
+    bits = max(fields.get(258, (1,)))
+    return fields[256][0], fields[257][0], max(channels, 1), max(1, -(-bits // 8))
+
+
+def _bmp_size(data: bytes) -> tuple[int, int, int, int] | None:
+    """BITMAPCOREHEADER (12 bytes) or BITMAPINFOHEADER and its successors (40+): OpenCV decodes
+    to BGR, or BGRA from 32 bits per pixel; a negative height means top-down rows."""
+    if data[:2] != b"BM" or len(data) < 26:
+        return None
+    header_size = struct.unpack("<I", data[14:18])[0]
+    if header_size == 12:
+        width, height, _, bits = struct.unpack("<HHHH", data[18:26])
+    elif header_size >= 40 and len(data) >= 30:
+        width, height, _, bits = struct.unpack("<iiHH", data[18:30])
+    else:
+        return None
+    return abs(width), abs(height), 4 if bits == 32 else 3, 1
+
+
+def _webp_size(data: bytes) -> tuple[int, int, int, int] | None:
+    """The first chunk of a RIFF WEBP file: lossy VP8 (14-bit sizes after the start code),
+    lossless VP8L (14-bit sizes minus one) or extended VP8X (24-bit canvas sizes minus one).
+    Counted as BGRA, since OpenCV keeps an alpha channel where there is one."""
+    if data[:4] != b"RIFF" or data[8:12] != b"WEBP" or len(data) < 30:
+        return None
+    chunk, body = data[12:16], data[20:]
+    if chunk == b"VP8 " and body[3:6] == b"\x9d\x01\x2a":
+        width, height = struct.unpack("<HH", body[6:10])
+        return width & 0x3FFF, height & 0x3FFF, 4, 1
+    if chunk == b"VP8L" and body[0] == 0x2F:
+        bits = int.from_bytes(body[1:5], "little")
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1, 4, 1
+    if chunk == b"VP8X":
+        return int.from_bytes(body[4:7], "little") + 1, int.from_bytes(body[7:10], "little") + 1, 4, 1
+    return None
+
+
+HEADER_READERS = (_png_size, _jpeg_size, _tiff_size, _bmp_size, _webp_size)
+
+
+def declared_size(data: bytes) -> tuple[int, int, int, int] | None:
+    """(width, height, channels, bytes per sample) that a PNG, JPEG, TIFF, BMP or WebP header
+    declares, or None (another format, or no usable header found): read before decoding, because
+    OpenCV's own pixel cap (calc_core sets it) is ignored when the application imported cv2 first,
+    and OpenCV offers no way to read an image's size from memory without decoding it."""
+    for read in HEADER_READERS:
+        if (size := read(data)) is not None:
+            return size
+    return None
+
+
 def check_image_size(name: str, width: int, height: int, channels: int, sample_bytes: int) -> None:
     """InvalidImageError naming ``name`` for more than MAX_PIXELS pixels or MAX_DECODED_BYTES bytes."""
     if width * height > MAX_PIXELS:
@@ -68,7 +165,7 @@ def decode_image(data: bytes, name: str = "image") -> np.ndarray:
     if not data:
         raise InvalidImageError(f"{name}: empty file")
     declared = declared_size(data)
-    if declared:   # PNG and JPEG; other formats rely on OpenCV's cap and the check after decoding
+    if declared:   # formats without a parsed header rely on OpenCV's cap and the check after decoding
         check_image_size(name, *declared)
     buf = np.frombuffer(data, dtype=np.uint8)
     try:

@@ -21,6 +21,11 @@ def _ablate(argv):
     return main(argv)
 
 
+def _vocabulary(argv):
+    from eval.vocabulary import main
+    return main(argv)
+
+
 def _calc_core(argv):
     from calc_core.__main__ import main
     return main(argv)
@@ -32,6 +37,12 @@ def _calc_core(argv):
     (_landmarks, ["relocalise"], "--method {landmarks,holistic,fusion} how images are scored: landmarks"),
     (_ablate, [], "--dataset {gardens_point,gardens_point_mini,folders} gardens_point (the benchmark"),
     (_calc_core, ["train"], "--config CONFIG training TOML: photos (data_dir)"),
+    (_vocabulary, [], "--branching BRANCHING children per node of the tree"),
+    (_vocabulary, [], "--depth DEPTH levels of the tree"),
+    (_vocabulary, [], "--nfeatures NFEATURES ORB features detected per image"),
+    (_vocabulary, [], "--max-descriptors MAX_DESCRIPTORS cap on the descriptors clustered"),
+    (_vocabulary, [], "--max-iter MAX_ITER k-majority iterations per node"),
+    (_vocabulary, [], "--seed SEED random seed"),
 ])
 def test_help_explains_every_argument(main, argv, says, capsys):
     assert says in _help(main, argv, capsys)

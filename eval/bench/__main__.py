@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from calc_core import retain_freed_memory
+from calc_core.files import unreadable_reason
 from landmarks.download import DownloadError
 from landmarks.proposals import BingModelError
 
@@ -17,6 +18,22 @@ from . import __doc__ as OVERVIEW
 from .output import format_table, jsonable
 from .params import BenchParams
 from .runner import run
+
+
+def path_argument_problem(flag: str, value: str | None, want: str) -> str | None:
+    """Why ``value`` of ``flag`` cannot be used, or None: refused before the run (minutes of
+    measuring otherwise come first). ``want`` "folder": it may be missing (then downloaded into
+    or skipped) but not a file; "file": it is written, so an existing one must be a regular file
+    (a FIFO would block the write until something reads it)."""
+    if value is None or not Path(value).exists():
+        return None
+    path = Path(value)
+    if want == "folder" and not path.is_dir():
+        return f"{flag} {value}: is a file, not a folder" if path.is_file() else \
+            f"{flag} {value}: not a folder (a FIFO or device?)"
+    if want == "file" and (problem := unreadable_reason(path)):
+        return f"{flag} {value}: {problem}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,6 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.threads is not None and args.threads < 1:
         ap.error(f"--threads must be >= 1, got {args.threads}")
+    for flag, value, want in (("--data-root", args.data_root, "folder"), ("--train-dir", args.train_dir, "folder"),
+                              ("--json", args.json, "file")):
+        if problem := path_argument_problem(flag, value, want):
+            ap.error(problem)
     if args.json and (Path(args.json).is_dir() or not Path(args.json).parent.is_dir()):   # now, not after the run
         ap.error(f"--json {args.json}: not a file in an existing folder")
     if args.threads:

@@ -41,7 +41,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
     recognizer = make_recognizer(encoder, bing_dir)
     res: dict = {"params": asdict(p), "weights": weights, "machine": machine_info(encoder)}
 
-    ds = gardens_point_mini(mini_root, data_root=data_root)
+    ds = gardens_point_mini(mini_root, data_root=data_root, log=log)
     train_root = train_images_dir(train_root)
     night_paths, day_paths = ds.database[:p.n_pairs], ds.queries[:p.n_pairs]
     log(f"describing {2 * len(day_paths)} gardens_point_mini images ...")

@@ -181,3 +181,28 @@ def test_train_command_shows_its_bar_on_a_terminal_only(tmp_path, monkeypatch, t
         monkeypatch.setattr(sys, "stderr", _Terminal())
     assert main(["train", "--config", str(config)]) == 0
     assert seen == {"progress": terminal}
+
+
+def test_training_photos_load_through_the_progress_bar(tmp_path, monkeypatch):
+    """Reading thousands of photos takes minutes before the first step: on a terminal, a bar."""
+    import cv2
+
+    import calc_core.data
+    import calc_core.train as train_module
+
+    data = tmp_path / "photos"
+    data.mkdir()
+    for k, img in enumerate(_photos(10, seed=2)):
+        cv2.imwrite(str(data / f"{k}.png"), img)
+    labels = []
+    monkeypatch.setattr(calc_core.data, "progress", lambda items, label, **kw: labels.append(label) or iter(items))
+
+    class Loaded(Exception):
+        pass
+
+    def stop(*args):
+        raise Loaded
+    monkeypatch.setattr(train_module, "make_synthetic_set", stop)   # both loads done, no training
+    with pytest.raises(Loaded):
+        train(TrainConfig(data_dir=str(data), out_dir=str(tmp_path / "run"), held_out_fraction=0.2), progress=False)
+    assert labels == ["loading training photos", "loading check photos"]

@@ -110,3 +110,14 @@ def test_whitening_is_fitted_on_powered_descriptors_and_keeps_the_power(tmp_path
     assert not np.allclose(w.mean, raw.mean(axis=0), atol=1e-3)   # and not of the unpowered ones
     # the same power on a whitened file is allowed (nothing to refit); another is not
     assert with_holistic_power(out, tmp_path / "same.pt", 0.5).whitening is not None
+
+
+def test_whitening_photos_load_through_the_progress_bar(tmp_path, monkeypatch):
+    import calc_core.data
+
+    photos = _noise_photos(tmp_path / "photos", 6)
+    labels = []
+    monkeypatch.setattr(calc_core.data, "progress", lambda items, label, **kw: labels.append(label) or iter(items))
+    whiten_weights(str(_weights(tmp_path)), str(tmp_path / "w.pt"), str(photos), held_out_fraction=0.2,
+                   n_photos=4, eps=0.1)
+    assert labels == ["loading whitening photos"]

@@ -287,3 +287,15 @@ def test_bow_ranks_shifted_copy_first_real_photos():
     s = m.score(m.describe([shifted_brighter(p) for p in photos]), m.describe(photos))
     np.testing.assert_array_equal(s.argmax(axis=1), np.arange(len(photos)))
     assert (np.diag(s) > 0.3).all()
+
+
+def test_baselines_describe_through_the_progress_bar(tiny_vocab, monkeypatch):
+    """Each baseline's loop over the images: on a terminal, a bar named after the method."""
+    import eval.baselines as baselines
+
+    labels = []
+    monkeypatch.setattr(baselines, "progress", lambda items, label, **kw: labels.append(label) or iter(items))
+    images = [synthetic_image(s) for s in range(2)]
+    for method in (PixelsMethod(), HogMethod(), BowMethod(tiny_vocab)):
+        method.describe(images)
+    assert labels == ["describing (pixels)", "describing (hog)", "describing (bow)"]

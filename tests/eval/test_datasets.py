@@ -353,7 +353,7 @@ def test_absent_with_download_false_gives_one_clear_message(tmp_path: Path):
     with pytest.raises(FileNotFoundError) as info:
         gardens_point(root, download=False)
     assert_clear_offline_message(str(info.value), root)
-    assert "Could not fetch" not in str(info.value) and "downloading is off" in str(info.value)
+    assert "could not fetch" not in str(info.value) and "downloading is off" in str(info.value)
     assert info.value.__cause__ is None and info.value.__context__ is None  # no chained noise
     assert not root.exists()  # nothing created when nothing can be fetched
 
@@ -573,6 +573,24 @@ def test_gardens_point_mini_is_looked_for_in_the_documented_order(monkeypatch, t
     monkeypatch.setenv(ds.ENV_GP_MINI, str(make_mini(tmp_path / "env-mini", 5)))
     assert len(gardens_point_mini(data_root=flag_root).queries) == 5
     assert len(gardens_point_mini(make_mini(tmp_path / "mini-dir", 6), data_root=flag_root).queries) == 6
+
+
+def test_a_mini_set_found_outside_the_named_data_root_says_where_in_one_line(monkeypatch, tmp_path: Path, capsys):
+    """`landmarks eval gardens_point_mini --data-root DIR` with no DIR/gardens_point_mini/ runs on
+    ../shared's copy: one line on stderr says so, instead of results that look like DIR's."""
+    from eval.run import build_dataset
+    from landmarks.cli import build_parser
+
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
+    shared = make_mini(tmp_path / "shared" / "data" / "gardens_point_mini", 1)
+    build_dataset(build_parser().parse_args(["eval", "gardens_point_mini", "--data-root", str(tmp_path / "empty")]))
+    err = capsys.readouterr().err
+    assert err == (f"gardens_point_mini: not under --data-root {tmp_path / 'empty'}; using the one found at "
+                   f"{shared}\n")
+    flag_root = make_mini(tmp_path / "flag-root" / "gardens_point_mini", 2).parent
+    build_dataset(build_parser().parse_args(["eval", "gardens_point_mini", "--data-root", str(flag_root)]))
+    build_dataset(build_parser().parse_args(["eval", "gardens_point_mini"]))   # no data root named: nothing to say
+    assert capsys.readouterr().err == ""
 
 
 MINI_OFFLINE = ("gardens_point_mini not found in {root}/gardens_point_mini or {repo}/shared/data/gardens_point_mini "

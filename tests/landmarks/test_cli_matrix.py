@@ -172,6 +172,12 @@ ABLATE_CASES = {
                                lambda f, bad: [f"{f['not_toml']}: not valid TOML"]),
     "ablation file a FIFO": (lambda f, bad: [bad["fifo"], "--dataset", "gardens_point_mini"],
                              lambda f, bad: [str(bad["fifo"]), "not a regular file"]),
+    "missing weights": (lambda f, bad: [f["grid"], "--dataset", "gardens_point_mini", "--weights", f["missing"]],
+                        lambda f, bad: [f"CALC weights file not found: {f['missing']}"]),
+    "weights a FIFO": (lambda f, bad: [f["grid"], "--dataset", "gardens_point_mini", "--weights", bad["fifo"]],
+                       lambda f, bad: [f"CALC weights {bad['fifo']}: not a regular file"]),
+    "weights 600 MB": (lambda f, bad: [f["grid"], "--dataset", "gardens_point_mini", "--weights", bad["huge"]],
+                       lambda f, bad: [f"CALC weights {bad['huge']}: 629,145,600 bytes, more than the"]),
     "missing data root": (lambda f, bad: [f["grid"], "--dataset", "gardens_point", "--data-root", f["nowhere"],
                                           "--no-download"],
                           lambda f, bad: [f"Gardens Point Walking is not under {f['nowhere']}"]),
@@ -290,7 +296,7 @@ def calc_files(tmp_path, bad_inputs) -> dict[str, Path]:
     config.write_text(f'data_dir = "{photos}"\n')
     return {"missing.toml": tmp_path / "missing.toml", "not_toml": not_toml, "unknown": unknown, "config": config,
             "missing.pt": tmp_path / "missing.pt", "under a file": bad_inputs["garbage"] / "w.pt",
-            "folder": tmp_path, "garbage": bad_inputs["garbage"]}
+            "folder": tmp_path, "garbage": bad_inputs["garbage"], "fifo": bad_inputs["fifo"], "huge": bad_inputs["huge"]}
 
 
 # case -> (arguments, given the files above; what the error says)
@@ -320,6 +326,16 @@ CALC_CORE_CASES = {
                                   lambda f: [f"cannot write weights to {f['under a file']}", "is a file"]),
     "power, --out a folder": (lambda f: ["power", BUNDLED, "--power", "0.5", "--out", f["folder"]],
                               lambda f: [f"cannot write weights to {f['folder']}: it is a folder"]),
+    "train, config a FIFO": (lambda f: ["train", "--config", f["fifo"]],
+                             lambda f: [str(f["fifo"]), "not a regular file (a FIFO or device?)"]),
+    "train, config 600 MB": (lambda f: ["train", "--config", f["huge"]],
+                             lambda f: [str(f["huge"]), "629,145,600 bytes, more than the"]),
+    "evaluate, weights a FIFO": (lambda f: ["evaluate", f["fifo"], "--no-download"],
+                                 lambda f: [f"CALC weights {f['fifo']}: not a regular file (a FIFO or device?)"]),
+    "evaluate, weights 600 MB": (lambda f: ["evaluate", f["huge"], "--no-download"],
+                                 lambda f: [f"CALC weights {f['huge']}: 629,145,600 bytes, more than the"]),
+    "power, weights a FIFO": (lambda f: ["power", f["fifo"], "--power", "0.5", "--out", f["folder"] / "w.pt"],
+                              lambda f: [f"CALC weights {f['fifo']}: not a regular file"]),
     "export-onnx, missing weights": (lambda f: ["export-onnx", f["folder"] / "m.onnx", "--weights", f["missing.pt"]],
                                      lambda f: [f"cannot read CALC weights {f['missing.pt']}"]),
 }
@@ -343,6 +359,21 @@ BENCH_CASES = {   # case -> (arguments, given a missing folder and the bad input
                             lambda nowhere, bad: [f"gardens_point_mini not found at {nowhere}"]),
     "mini folder a file": (lambda nowhere, bad: ["--quick", "--mini-dir", bad["garbage"]],
                            lambda nowhere, bad: [f"gardens_point_mini not found at {bad['garbage']}"]),
+    "--data-root a file": (lambda nowhere, bad: ["--quick", "--data-root", bad["garbage"]],
+                           lambda nowhere, bad: [f"--data-root {bad['garbage']}: is a file, not a folder"]),
+    "--data-root a FIFO": (lambda nowhere, bad: ["--quick", "--data-root", bad["fifo"]],
+                           lambda nowhere, bad: [f"--data-root {bad['fifo']}: not a folder (a FIFO or device?)"]),
+    "--data-root 600 MB": (lambda nowhere, bad: ["--quick", "--data-root", bad["huge"]],
+                           lambda nowhere, bad: [f"--data-root {bad['huge']}: is a file, not a folder"]),
+    "--train-dir a FIFO": (lambda nowhere, bad: ["--quick", "--train-dir", bad["fifo"]],
+                           lambda nowhere, bad: [f"--train-dir {bad['fifo']}: not a folder (a FIFO or device?)"]),
+    "--train-dir 600 MB": (lambda nowhere, bad: ["--quick", "--train-dir", bad["huge"]],
+                           lambda nowhere, bad: [f"--train-dir {bad['huge']}: is a file, not a folder"]),
+    "--json a FIFO": (lambda nowhere, bad: ["--quick", "--json", bad["fifo"]],
+                      lambda nowhere, bad: [f"--json {bad['fifo']}: not a regular file (a FIFO or device?)"]),
+    # an existing regular file is simply overwritten: the run gets as far as the missing data
+    "--json 600 MB": (lambda nowhere, bad: ["--quick", "--json", bad["huge"], "--mini-dir", nowhere],
+                      lambda nowhere, bad: [f"gardens_point_mini not found at {nowhere}"]),
 }
 
 
@@ -360,3 +391,99 @@ def test_bench_without_gardens_point_mini_gives_one_error_line(tmp_path, monkeyp
     monkeypatch.setenv("LANDMARKS_GP_MINI", str(tmp_path / "nowhere"))
     rc = run_main(bench_main, ["--quick"])
     assert_one_error_line(rc, capsys.readouterr().err, f"gardens_point_mini not found at {tmp_path / 'nowhere'}")
+
+
+# -- landmarks eval on a full disk: the file named in one line, no partial file left ---------------
+def _partial_then_disk_full(path, *args, **kwargs):
+    """What a full disk leaves: the file created (0 bytes), then ENOSPC."""
+    Path(str(path)).write_bytes(b"")
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+EVAL_WRITE_FAULTS = {   # what fails -> (object, attribute, the file the error line must name, relative to tmp_path)
+    "descriptor cache": (np, "savez", "cache"),
+    "results.json": (Path, "write_text", "out/results.json"),
+}
+
+
+@pytest.mark.parametrize("fault", list(EVAL_WRITE_FAULTS))
+def test_eval_on_a_full_disk_names_the_file_and_leaves_no_partial_file(fault, mini_dir, tmp_path, monkeypatch,
+                                                                       capsys):
+    monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "1")
+    owner, name, names = EVAL_WRITE_FAULTS[fault]
+    monkeypatch.setattr(owner, name, _partial_then_disk_full)
+    rc = run_main(main, ["eval", "gardens_point_mini", "--mini-dir", mini_dir, "--methods", "pixels",
+                         "--cache-dir", tmp_path / "cache", "--out", tmp_path / "out"])
+    err = capsys.readouterr().err
+    assert_one_error_line(rc, err, f"cannot write {tmp_path / names}", "No space left on device")
+    assert "Errno" not in err, err
+    partial = [p for p in tmp_path.rglob("*") if p.is_file() and (".tmp" in p.name or p.stat().st_size == 0)]
+    assert not partial, partial
+
+
+# -- a failed fetch: one error line, where to put the file by hand on the same line ---------------
+def test_download_error_is_one_line_with_the_manual_path_and_hint():
+    from landmarks.download import DownloadError
+
+    err = DownloadError("m.bin", "https://example.org/m.bin", "/cache/m.bin", "timed out\n(after 3 tries)",
+                        hint="or pass --model-dir")
+    assert str(err) == ("could not fetch m.bin from https://example.org/m.bin: timed out; (after 3 tries); "
+                        "put it by hand at /cache/m.bin; or pass --model-dir")
+
+
+FETCH_FAILURES = {   # what cannot be fetched -> (module attribute with the URL, its replacement's file name, arguments)
+    "BING models": ("landmarks.proposals.BING_URL", "{name}", lambda img, tmp: ["describe", img]),
+    "gardens_point_mini": ("eval.datasets.GP_MINI_URL", "{folder}/{name}",
+                           lambda img, tmp: ["eval", "gardens_point_mini", "--data-root", tmp / "data",
+                                             "--methods", "pixels", "--no-cache"]),
+}
+
+
+@pytest.mark.parametrize("what", list(FETCH_FAILURES))
+def test_a_failed_fetch_prints_exactly_one_error_line(what, good_image, tmp_path, monkeypatch, capsys):
+    """The README promises one line offline; the message used to span three."""
+    monkeypatch.delenv("LANDMARKS_NO_DOWNLOAD", raising=False)
+    monkeypatch.delenv("LANDMARKS_BING_DIR", raising=False)
+    monkeypatch.delenv("LANDMARKS_GP_MINI", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    attribute, name, arguments = FETCH_FAILURES[what]
+    monkeypatch.setattr(attribute, (tmp_path / "empty-mirror").as_uri() + "/" + name)
+    # not found anywhere (../shared holds a copy), so it is fetched into the data root
+    monkeypatch.setattr("eval.datasets.gp_mini_candidates", lambda root, data_root: [Path(data_root) / "gp_mini"])
+    rc = run_main(main, arguments(good_image, tmp_path))
+    err = capsys.readouterr().err
+    assert_one_error_line(rc, err, "could not fetch", "empty-mirror", "put it by hand at")
+    assert len(err.strip().splitlines()) == 1, err
+
+
+# -- --no-download / $LANDMARKS_NO_DOWNLOAD also forbid the BING model fetch ----------------------
+def _no_network(*args, **kwargs):
+    pytest.fail("tried to download although downloading is off")
+
+
+BING_VETO_COMMANDS = {   # command -> (entry point, arguments given the mini folder and an ablation file)
+    "landmarks eval": (main, lambda mini, grid: ["eval", "gardens_point_mini", "--mini-dir", mini,
+                                                 "--methods", "landmarks", "--no-cache"]),
+    "eval.ablate": (ablate_main, lambda mini, grid: [grid, "--dataset", "gardens_point_mini", "--mini-dir", mini,
+                                                     "--no-cache"]),
+}
+
+
+@pytest.mark.parametrize("veto", ["--no-download", "LANDMARKS_NO_DOWNLOAD=1"])
+@pytest.mark.parametrize("command", list(BING_VETO_COMMANDS))
+def test_no_download_says_where_to_put_the_bing_files(command, veto, mini_dir, tmp_path, monkeypatch, capsys):
+    import landmarks.download
+
+    monkeypatch.delenv("LANDMARKS_BING_DIR", raising=False)
+    monkeypatch.delenv("LANDMARKS_NO_DOWNLOAD", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))   # no BING files in the cache
+    monkeypatch.setattr(landmarks.download, "download", _no_network)
+    if veto.startswith("LANDMARKS"):
+        monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "1")
+    grid = tmp_path / "bing.toml"
+    grid.write_text('[base]\n"proposals.source" = "bing"\n')
+    entry, arguments = BING_VETO_COMMANDS[command]
+    rc = run_main(entry, [*arguments(mini_dir, grid), *(["--no-download"] if veto == "--no-download" else []),
+                          "--out", tmp_path / "out"])
+    assert_one_error_line(rc, capsys.readouterr().err, "BING model files", "--bing-dir FOLDER",
+                          str(tmp_path / "xdg"))

@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
+from image_headers import bmp_declaring, tiff_declaring, webp_declaring
 from landmarks.images import list_images, natural_key
 
 
@@ -45,3 +46,45 @@ def test_db_add_and_eval_list_a_folder_the_same_way(tmp_path: Path):
     for name in ["10.png", "9.png", "._9.png"]:
         assert cv2.imwrite(str(tmp_path / name), np.zeros((8, 8), np.uint8))
     assert _image_files([str(tmp_path)]) == eval_list_images(tmp_path) == [tmp_path / "9.png", tmp_path / "10.png"]
+
+
+CRAFTED_HEADERS = {   # name -> (header bytes, the (width, height, channels, bytes per sample) declared)
+    "TIFF little-endian": (tiff_declaring("<", 14000, 14000, 16, 4), (14000, 14000, 4, 2)),
+    "TIFF big-endian": (tiff_declaring(">", 14000, 14000, 16, 4), (14000, 14000, 4, 2)),
+    "BigTIFF": (tiff_declaring("<", 14000, 14000, 16, 4, big=True), (14000, 14000, 4, 2)),
+    "TIFF gray, bits inline": (tiff_declaring(">", 30000, 20000, 8, 1), (30000, 20000, 1, 1)),
+    "BMP info header": (bmp_declaring(20000, -15000, 32), (20000, 15000, 4, 1)),
+    "BMP core header": (bmp_declaring(65535, 65535, 24, core=True), (65535, 65535, 3, 1)),
+    "WebP lossy": (webp_declaring(b"VP8 ", 16383, 16383), (16383, 16383, 4, 1)),
+    "WebP lossless": (webp_declaring(b"VP8L", 16383, 16383), (16383, 16383, 4, 1)),
+    "WebP extended": (webp_declaring(b"VP8X", 100000, 3000), (100000, 3000, 4, 1)),
+}
+
+
+@pytest.mark.parametrize("name", list(CRAFTED_HEADERS))
+def test_crafted_headers_are_read_and_refused_before_decoding(name, monkeypatch):
+    """A 14000^2 16-bit RGBA TIFF peaked at 3.3 GB when decoded before the size check; these
+    few-byte headers must be refused from the header alone (decoding would fail the test)."""
+    from landmarks import images
+
+    data, size = CRAFTED_HEADERS[name]
+    assert images.declared_size(data) == size
+    monkeypatch.setattr(images.cv2, "imdecode", lambda *a: pytest.fail("decoded before checking the header"))
+    with pytest.raises(images.InvalidImageError, match="exceed"):
+        images.decode_image(data, "bomb")
+
+
+@pytest.mark.parametrize("suffix, shape, dtype, params", [
+    (".tif", (17, 23, 3), np.uint8, []), (".tif", (17, 23), np.uint16, []), (".tif", (17, 23, 4), np.uint16, []),
+    (".bmp", (17, 23, 3), np.uint8, []), (".bmp", (17, 23, 4), np.uint8, []),
+    (".webp", (17, 23, 3), np.uint8, [cv2.IMWRITE_WEBP_QUALITY, 80]), (".webp", (17, 23, 4), np.uint8, [])])
+def test_header_sizes_agree_with_what_opencv_decodes(suffix, shape, dtype, params):
+    """The header readers against OpenCV's own files: the same width and height, and no fewer
+    bytes per pixel than the decoded image has (so the cap is never under-counted)."""
+    from landmarks.images import declared_size
+
+    data = cv2.imencode(suffix, np.zeros(shape, dtype), params)[1].tobytes()
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    width, height, channels, sample_bytes = declared_size(data)
+    assert (height, width) == decoded.shape[:2]
+    assert channels * sample_bytes >= (decoded.shape[2] if decoded.ndim == 3 else 1) * decoded.itemsize

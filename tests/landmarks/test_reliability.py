@@ -31,6 +31,7 @@ from landmarks.download import DownloadError, download, partial_path, safe_extra
 from landmarks.images import decode_image
 from landmarks.proposals import BING_MODEL_FILES
 
+from image_headers import tiff_declaring  # noqa: E402
 from shared_data import BING_DIR, GP_MINI, HAVE_BING, REPO, needs_bing  # noqa: E402
 REAL_IMAGE = GP_MINI / "day" / "0.jpg"
 needs_real_image = pytest.mark.skipif(not REAL_IMAGE.is_file(), reason=f"sample image {REAL_IMAGE} not found")
@@ -968,6 +969,9 @@ BOMBS = {   # name -> (file bytes, import cv2 before landmarks, what the refusal
     "16000^2 JPEG, cv2 imported first": (lambda: _jpeg_declaring(16000, 16000), True, "pixels exceeds"),
     "14000^2 16-bit RGBA PNG, cv2 imported first": (lambda: _png_declaring(14000, 14000, 16, 6), True,
                                                     "16-bit channels exceed the 1,073,741,824-byte limit"),
+    # decoded before the size check, it peaked at 3.3 GB
+    "14000^2 16-bit RGBA TIFF, cv2 imported first": (lambda: tiff_declaring("<", 14000, 14000, 16, 4), True,
+                                                     "16-bit channels exceed the 1,073,741,824-byte limit"),
 }
 
 
@@ -1035,6 +1039,61 @@ def test_weights_with_nan_or_non_tensors_are_refused(tmp_path: Path):
             CalcEncoder.from_file(tmp_path / "w.pt")
 
 
+def _npy_header(f) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """The (shape, fortran order, dtype) of the .npy file open at ``f``, which is left at its data."""
+    version = np.lib.format.read_magic(f)
+    return {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}[version](f)
+
+
+def _npy_with_declared_shape(member: bytes, shape: tuple[int, ...]) -> bytes:
+    """``member`` (a .npy file's bytes) with its header rewritten to declare ``shape``; the data
+    bytes stay as they were, so the header promises far more than the member stores."""
+    f = io.BytesIO(member)
+    _, fortran, dtype = _npy_header(f)
+    out = io.BytesIO()
+    np.lib.format.write_array_header_1_0(out, {"descr": np.lib.format.dtype_to_descr(dtype),
+                                               "fortran_order": fortran, "shape": shape})
+    return out.getvalue() + member[f.tell():]
+
+
+def _maps_with_one_oversized_member(path: Path, declared_bytes: int = 64 * 2**20) -> list[bytes]:
+    """Valid zips of the map at ``path``, each with one array member declaring ``declared_bytes``
+    of data (same ndim). Rewritten through zipfile, so the archive stays readable and the load
+    gets as far as the array header; 64 MiB is small enough that a reader which allocates from
+    the declared shape succeeds in allocating (and tracemalloc sees it) rather than failing."""
+    with zipfile.ZipFile(path) as src:
+        members = {info.filename: src.read(info) for info in src.infolist()}
+    maps = []
+    for name, member in members.items():
+        shape, _, dtype = _npy_header(io.BytesIO(member))
+        if not shape:
+            continue                               # a scalar cannot declare more elements
+        huge = (-(-declared_bytes // dtype.itemsize),) + (1,) * (len(shape) - 1)   # rounded up
+        out = io.BytesIO()
+        with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as dst:
+            for other, data in members.items():
+                dst.writestr(other, _npy_with_declared_shape(data, huge) if other == name else data)
+        maps.append(out.getvalue())
+    return maps
+
+
+def test_oversized_member_maps_are_valid_zips_declaring_the_huge_shape(tmp_path: Path, grid_rec):
+    """The fuzz test's oversized cases must reach the array header: a zip whose bytes shifted
+    would die as BadZipFile first and could never catch a reader that trusts the shape."""
+    path = tmp_path / "m.npz"
+    _filled_db(grid_rec, n=4).save(path)
+    maps = _maps_with_one_oversized_member(path)
+    assert len(maps) >= 5
+    for data in maps:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            declared = []
+            for name in zf.namelist():
+                with zf.open(name) as f:
+                    shape, _, dtype = _npy_header(f)
+                    declared.append(int(np.prod(shape)) * dtype.itemsize)
+        assert sum(b >= 64 * 2**20 for b in declared) == 1
+
+
 def test_map_format_fuzz_raises_only_database_error_and_allocates_little(tmp_path: Path, grid_rec):
     """Random truncations, byte flips and oversized declared shapes (a padding width of 1e8 with
     0 images once asked for 3 TiB): load raises DatabaseError or succeeds, and allocates little
@@ -1046,7 +1105,6 @@ def test_map_format_fuzz_raises_only_database_error_and_allocates_little(tmp_pat
     _filled_db(grid_rec, n=4).save(path)
     good = path.read_bytes()
     rng = np.random.default_rng(0)
-    header = re.compile(rb"'shape': \(([0-9, ]*)\)")
     cases = [good]                               # a load that succeeds: its storage counts too
     for _ in range(40):
         cut = good[: int(rng.integers(0, len(good)))]
@@ -1054,11 +1112,7 @@ def test_map_format_fuzz_raises_only_database_error_and_allocates_little(tmp_pat
         for i in rng.integers(0, len(good), 4):
             flipped[i] ^= 1 << int(rng.integers(0, 8))
         cases += [cut, bytes(flipped)]
-    for match in header.finditer(good):          # every array claims a huge shape, same header length
-        dims = match.group(1)
-        huge = b", ".join(b"99999999" for _ in dims.split(b",") if _.strip()) or b"99999999,"
-        patched = good[:match.start(1)] + huge.ljust(len(dims))[:max(len(dims), len(huge))] + good[match.end(1):]
-        cases.append(patched)
+    cases += _maps_with_one_oversized_member(path)
     outcomes, worst = set(), 0
     tracemalloc.start()
     try:
