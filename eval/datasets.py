@@ -25,14 +25,14 @@ import numpy as np
 
 from calc_core.data import IMAGE_SUFFIXES
 from landmarks.images import list_images, natural_key   # noqa: F401  (part of this module's API)
-from landmarks.download import (DownloadError, checksum_matches, download, missing_folders, remove_empty,
-                                safe_extract, user_cache_dir)
+from landmarks.download import (NO_DOWNLOAD_ENV, DownloadError, checksum_matches, download, downloads_vetoed,
+                                missing_folders, remove_empty, safe_extract, user_cache_dir)
 
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ENV_DATA_ROOT = "LANDMARKS_DATA_ROOT"
 ENV_GP_MINI = "LANDMARKS_GP_MINI"
-ENV_NO_DOWNLOAD = "LANDMARKS_NO_DOWNLOAD"  # "1"/"true"/"yes"/"on": never download datasets
+ENV_NO_DOWNLOAD = NO_DOWNLOAD_ENV  # "1"/"true"/"yes"/"on": never download (landmarks.download)
 GP_MINI_NAME = "gardens_point_mini"
 
 # Gardens Point Walking (Sünderhauf et al.): the same campus walk three times, 200 frames each,
@@ -100,10 +100,6 @@ def tolerance_ground_truth(n_queries: int, n_database: int, tolerance: int) -> n
 
 def _file_names(items: Iterable[str | os.PathLike]) -> list[str]:
     return [Path(item).name for item in items]
-
-
-def _truthy(value: str | None) -> bool:
-    return (value or "").strip().lower() in {"1", "true", "yes", "on"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -452,7 +448,7 @@ def download_veto(download_arg: bool) -> str | None:
     """What forbids downloading, as a user would name it: ``--no-download`` (``download_arg``
     False), ``$LANDMARKS_NO_DOWNLOAD``, both, or None when downloading is allowed."""
     env = os.environ.get(ENV_NO_DOWNLOAD)
-    causes = ([] if download_arg else ["--no-download"]) + ([f"${ENV_NO_DOWNLOAD}={env.strip()}"] if _truthy(env) else [])
+    causes = ([] if download_arg else ["--no-download"]) + ([f"${ENV_NO_DOWNLOAD}={env.strip()}"] if downloads_vetoed() else [])
     return " and ".join(causes) or None
 
 

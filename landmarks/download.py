@@ -50,6 +50,14 @@ READABLE_ZIP_METHODS = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipf
 ArchiveEntry = tuple[tuple[str, ...], bool, Callable[[], BinaryIO]]
 
 
+NO_DOWNLOAD_ENV = "LANDMARKS_NO_DOWNLOAD"   # "1"/"true"/"yes"/"on": fetch nothing, whatever the command
+
+
+def downloads_vetoed() -> bool:
+    """Whether $LANDMARKS_NO_DOWNLOAD forbids every download (datasets and model files alike)."""
+    return os.environ.get(NO_DOWNLOAD_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
 def user_cache_dir() -> Path:
     """The per-user cache for what is fetched once (datasets, BING models, vocabularies):
     ``$XDG_CACHE_HOME/landmarks`` where that is set, else the operating system's place for it

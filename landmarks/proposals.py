@@ -59,12 +59,12 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
             raise BingModelError(f"LANDMARKS_BING_DIR={env} does not hold the BING model files "
                                  f"({', '.join(BING_MODEL_FILES)})")
         return folder
-    from .download import DownloadError, download, user_cache_dir
+    from .download import DownloadError, download, downloads_vetoed, user_cache_dir
 
     cache = user_cache_dir() / "bing"
     if _has_models(cache):
         return cache
-    if not allow_download:
+    if not allow_download or downloads_vetoed():
         raise BingModelError(_where_to_put(cache))
     try:   # a failed first fetch removes the folders it made; files already verified stay
         for name, digest in BING_MODEL_FILES.items():

@@ -121,3 +121,21 @@ def test_failed_bing_fetch_names_the_flag_and_leaves_no_empty_folder(monkeypatch
     with pytest.raises(BingModelError):
         find_bing_dir()
     assert list((tmp_path / "xdg").rglob("*")) == [tmp_path / "xdg" / "landmarks"]
+
+
+def test_the_no_download_variable_stops_the_bing_fetch_in_every_command(monkeypatch, tmp_path):
+    import landmarks.download as dl
+
+    def fetch(*args, **kwargs):
+        raise AssertionError("LANDMARKS_NO_DOWNLOAD=1 must not reach the network")
+
+    monkeypatch.delenv("LANDMARKS_BING_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(dl, "download", fetch)
+    monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "1")
+    with pytest.raises(BingModelError, match="--bing-dir FOLDER") as err:
+        find_bing_dir()          # allow_download left at its default, as describe/match/db use it
+    assert "\n" not in str(err.value) and str(tmp_path / "xdg" / "landmarks" / "bing") in str(err.value)
+    monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "no")
+    with pytest.raises(AssertionError, match="must not reach"):
+        find_bing_dir()          # not a veto: the (patched) fetch is tried
