@@ -23,7 +23,7 @@ from torch.nn import functional as F
 from .appearance import NAMES as APPEARANCE_NAMES
 from .config import load_toml, to_dict
 from .data import load_gray, sample_batch, split_images
-from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights
+from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights, save_weights
 from .model import CalcAutoencoder, data_dependent_init, init_weights
 from .synthetic import make_synthetic_set, score_matrix
 
@@ -219,9 +219,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
         tmp.replace(ckpt_path)
         # the encoder so far, usable (and evaluable) while the run goes on or after it is cut off
         partial = {"steps": step, "partial": True, "config": to_dict(cfg)}
-        tmp = out / "calc_encoder.pt.tmp"
-        torch.save(pack_weights(model.encoder, cfg.equalize, partial, holistic_power=cfg.holistic_power), tmp)
-        tmp.replace(out / "calc_encoder.pt")
+        save_weights(pack_weights(model.encoder, cfg.equalize, partial, holistic_power=cfg.holistic_power),
+                     out / "calc_encoder.pt")
 
     budget_s = cfg.max_minutes * 60
     t0 = time.time()
@@ -281,7 +280,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
             "synthetic_check": final,
             "real_check": real_check_record(model.encoder, cfg, real_check) if real_check else None, "device": str(device), "bf16": use_bf16,
             "n_train_images": len(images), "n_check": len(check.queries), "config": to_dict(cfg)}
-    torch.save(pack_weights(model.encoder, cfg.equalize, meta, holistic_power=cfg.holistic_power), out / "calc_encoder.pt")
+    # through a temporary file, as the partial ones: a cut-off final write keeps the last checkpoint's weights
+    save_weights(pack_weights(model.encoder, cfg.equalize, meta, holistic_power=cfg.holistic_power), out / "calc_encoder.pt")
     (out / "summary.json").write_text(json.dumps(meta, indent=2))
     log.write(json.dumps({"final": meta}) + "\n")
     log.close()
