@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     pw.add_argument("--out", required=True, help="where to write the weights with that power")
     ox = sub.add_parser("export-onnx", help="export the encoder to ONNX, with its preprocessing spec (OUT.json)")
     ox.add_argument("out", help="the .onnx file to write; the spec goes beside it as .json")
-    ox.add_argument("--weights", help="CALC weights file without a whitening (default: the bundled ones)")
+    ox.add_argument("--weights", help="CALC weights file without a whitening (default: the bundled crop weights; "
+                    "calc_core/weights/calc_holistic.pt is the bundled whole-image one)")
     args = parser.parse_args(argv)
     from .runtime import retain_freed_memory
 

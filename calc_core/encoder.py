@@ -17,7 +17,10 @@ from .model import DESCRIPTOR_DIM, INPUT_HEIGHT, INPUT_WIDTH, CalcEncoder3, init
 from .preprocess import prepare, to_tensor_batch
 from .whitening import Whitening
 
+# two shipped files (calc_core/MODEL_CARD.md): one network describes landmark crops, a longer-trained
+# one whole images (better holistic, worse on crops); a single-file user passes either to from_file
 BUNDLED_WEIGHTS = Path(__file__).with_name("weights") / "calc_encoder.pt"
+BUNDLED_HOLISTIC_WEIGHTS = Path(__file__).with_name("weights") / "calc_holistic.pt"
 WEIGHTS_FORMAT = "calc-encoder"
 WEIGHTS_VERSION = 1
 
@@ -137,11 +140,16 @@ class CalcEncoder:
                    holistic_power=power, **kw)
 
     @classmethod
-    def pretrained(cls, **kw) -> "CalcEncoder":
-        """The encoder trained here and shipped in the package (see calc_core/MODEL_CARD.md)."""
-        if not BUNDLED_WEIGHTS.exists():
-            raise WeightsError(f"bundled CALC weights missing: {BUNDLED_WEIGHTS}; reinstall the package")
-        return cls.from_file(BUNDLED_WEIGHTS, **kw)
+    def pretrained(cls, kind: Literal["crops", "holistic"] = "crops", **kw) -> "CalcEncoder":
+        """An encoder trained here and shipped in the package (see calc_core/MODEL_CARD.md):
+        ``kind="crops"`` for landmark crops, ``"holistic"`` for whole images."""
+        paths = {"crops": BUNDLED_WEIGHTS, "holistic": BUNDLED_HOLISTIC_WEIGHTS}
+        if kind not in paths:
+            raise ValueError(f"kind must be 'crops' or 'holistic', got {kind!r}")
+        path = paths[kind]
+        if not path.exists():
+            raise WeightsError(f"bundled CALC weights missing: {path}; reinstall the package")
+        return cls.from_file(path, **kw)
 
     # -- inference -------------------------------------------------------------------------------
     def prepare(self, image: np.ndarray, name: str = "image") -> np.ndarray:

@@ -1,7 +1,7 @@
 """``python -m calc_core evaluate``: the model card's table, on real condition change first.
 
-Holistic descriptors only (one per image). Rows: each weights file given (the bundled weights by
-default), the untrained encoder (``CalcEncoder.untrained(seed=0)``, with each evaluated
+Holistic descriptors only (one per image). Rows: each weights file given (the bundled holistic and crop
+weights by default), the untrained encoder (``CalcEncoder.untrained(seed=0)``, with each evaluated
 preprocessing and holistic power), CALC's 3,648-D HOG with and without equalisation, and SeqSLAM's
 raw pixels.
 Columns: recall@1 / PR-AUC / recall at 100 % precision on the real development sets of
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from calc_core.data import load_gray, split_images
-from calc_core.encoder import BUNDLED_WEIGHTS, CalcEncoder
+from calc_core.encoder import BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS, CalcEncoder
 from calc_core.synthetic import make_synthetic_set
 from calc_core.train import load_config
 
@@ -76,7 +76,7 @@ def run_evaluate(args) -> dict:
     if json_out and (json_out.is_dir() or not json_out.parent.is_dir()):   # said before the long run, not after
         raise ValueError(f"--json {json_out}: " + ("is a folder" if json_out.is_dir() else
                                                    f"no folder {json_out.parent} to write into"))
-    weights = [Path(w) for w in args.weights] or [BUNDLED_WEIGHTS]
+    weights = [Path(w) for w in args.weights] or [BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS]
     rows = descriptors(weights)          # a bad weights file fails before any image is read
     sets = load_real_sets(args.data_root, download=not args.no_download)
     synthetic = _synthetic_set(args)

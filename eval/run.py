@@ -53,7 +53,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", default=",".join(ALL_METHODS),
                    help=f"comma list from {', '.join(ALL_METHODS + OPTIONAL_METHODS)} (default: {','.join(ALL_METHODS)})")
     p.add_argument("--config", help="recogniser TOML")
-    p.add_argument("--weights", help="CALC weights file (default: bundled)")
+    p.add_argument("--weights", help="CALC weights file for crops and whole images (default: the bundled crop and "
+                   "holistic weights)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
     p.add_argument("--out", help="write results.json, pr_curves.png, matches.png and scores.npz here")
     p.add_argument("--cache-dir", help="descriptor cache (default <data root>/descriptor_cache)")

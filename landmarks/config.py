@@ -126,9 +126,10 @@ class VerifyConfig:
 
 @dataclass
 class RecognizerConfig:
-    weights: str | None = None       # CALC weights; None = the bundled ones
-    # a second CALC weights file for whole images only (ablation: one encoder per input kind);
-    # None = `weights` describes both
+    # CALC weights for the landmark crops; None = the bundled crop weights
+    weights: str | None = None
+    # CALC weights for whole images. None: the bundled holistic weights when `weights` is unset too,
+    # else `weights` (one file describes both, as an experiment with one network expects)
     holistic_weights: str | None = None
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     proposals: ProposalConfig = field(default_factory=ProposalConfig)

@@ -47,20 +47,28 @@ class ImageDescription:
 class PlaceRecognizer:
     """Describes images: BING boxes, one batched CALC forward over all crops, holistic CALC.
 
-    ``holistic_encoder`` (default: ``encoder``; config ``holistic_weights``) may describe whole
-    images with other weights than the crops: an ablation measured in calc_core/MODEL_CARD.md."""
+    Whole images go through ``holistic_encoder``: by default the bundled holistic weights, which
+    describe whole images better than the crop weights do (calc_core/MODEL_CARD.md). When the
+    crop encoder is chosen (``encoder`` or config ``weights``) and the holistic one is not
+    (``holistic_encoder`` or config ``holistic_weights``), that one encoder describes both."""
 
     def __init__(self, config: RecognizerConfig | None = None, encoder: CalcEncoder | None = None,
                  holistic_encoder: CalcEncoder | None = None):
         self.config = config or RecognizerConfig()
         precision = self.config.precision
+        crops_chosen = encoder is not None or bool(self.config.weights)
         if encoder is None:
             encoder = (CalcEncoder.from_file(self.config.weights, precision=precision)
                        if self.config.weights else CalcEncoder.pretrained(precision=precision))
         self.encoder = encoder            # landmark crops
         if holistic_encoder is None:
             hw = self.config.holistic_weights
-            holistic_encoder = CalcEncoder.from_file(hw, precision=precision) if hw else encoder
+            if hw:
+                holistic_encoder = CalcEncoder.from_file(hw, precision=precision)
+            elif crops_chosen:
+                holistic_encoder = encoder
+            else:
+                holistic_encoder = CalcEncoder.pretrained("holistic", precision=precision)
         self.holistic_encoder = holistic_encoder   # whole images
         self._bing: BingProposer | None = None
         self._bing_lock = threading.Lock()

@@ -202,7 +202,8 @@ def test_evaluate_command_writes_one_table_with_every_baseline(tmp_path, mini_di
     assert table["sets"] == {"gp_mini": {"title": "gardens_point_mini night -> day (10 pairs)", "queries": 10,
                                          "database": 10}}
     names = list(table["results"])
-    assert names[0].endswith("calc_encoder.pt")
+    # both shipped files, the whole-image one (what the recogniser's holistic descriptor uses) first
+    assert names[0].endswith("calc_holistic.pt") and names[1].endswith("calc_encoder.pt")
     # the untrained baseline is compared with the shipped file's preprocessing and holistic power
     assert "untrained (seed 0, equalize=True, holistic power 0.5)" in names
     assert {"HOG 3648-D (equalize=True)", "HOG 3648-D (equalize=False)"} <= set(names)

@@ -1,12 +1,12 @@
-"""The recogniser's encoders (one by default, optionally a second for whole images) and the
-per-image centring of landmark descriptors."""
+"""The recogniser's encoders (by default the two bundled files: crops and whole images; one file
+when the user names one) and the per-image centring of landmark descriptors."""
 import cv2
 import numpy as np
 import pytest
 import torch
 
 from calc_core import CalcEncoder
-from calc_core.encoder import pack_weights
+from calc_core.encoder import BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS, pack_weights
 from calc_core.model import CalcEncoder3, init_weights
 from landmarks.config import CropConfig, ProposalConfig, RecognizerConfig
 from landmarks.crops import crop_landmarks
@@ -37,14 +37,39 @@ def untrained_file(tmp_path_factory):
     return path
 
 
-def test_one_encoder_by_default_describes_crops_and_the_whole_image():
+def test_by_default_the_bundled_crop_and_holistic_files_describe_an_image():
     rec = PlaceRecognizer(_config(crops=CropConfig(centre=False)))
+    crops = CalcEncoder.from_file(BUNDLED_WEIGHTS, precision="fp32")
+    whole = CalcEncoder.from_file(BUNDLED_HOLISTIC_WEIGHTS, precision="fp32")
+    assert crops.weights_hash != whole.weights_hash
+    assert rec.weights_hash == f"{crops.weights_hash}+{whole.weights_hash}"
+    img = _image()
+    d = rec.describe(img)
+    np.testing.assert_allclose(d.holistic, whole.encode([img])[0], atol=1e-5)
+    assert not np.allclose(d.holistic, crops.encode([img])[0], atol=1e-3)
+    crop = crop_landmarks(cv2.equalizeHist(img), d.boxes[:1])
+    np.testing.assert_allclose(d.landmarks[:1], crops.encode_prepared(crop), atol=1e-5)
+
+
+@pytest.mark.parametrize("how", ["config", "argument"])
+def test_one_chosen_encoder_describes_crops_and_the_whole_image(untrained_file, how):
+    if how == "config":
+        rec = PlaceRecognizer(_config(weights=str(untrained_file), crops=CropConfig(centre=False)))
+    else:
+        rec = PlaceRecognizer(_config(crops=CropConfig(centre=False)),
+                              encoder=CalcEncoder.from_file(untrained_file, precision="fp32"))
     assert rec.holistic_encoder is rec.encoder and rec.weights_hash == rec.encoder.weights_hash
     img = _image()
     d = rec.describe(img)
+    # one forward carries the crops and the whole image: same numbers as two separate encodes
     np.testing.assert_allclose(d.holistic, rec.encoder.encode([img])[0], atol=1e-5)
     crop = crop_landmarks(cv2.equalizeHist(img), d.boxes[:1])
     np.testing.assert_allclose(d.landmarks[:1], rec.encoder.encode_prepared(crop), atol=1e-5)
+
+
+def test_bundled_kind_must_be_crops_or_holistic():
+    with pytest.raises(ValueError, match="kind"):
+        CalcEncoder.pretrained("whole")
 
 
 def test_a_second_encoder_describes_whole_images_only(untrained_file):
