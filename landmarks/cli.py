@@ -14,8 +14,19 @@ from pathlib import Path
 
 def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="recogniser TOML (see configs/landmarks.toml)")
-    p.add_argument("--weights", help="CALC weights file (default: the bundled ones)")
+    p.add_argument("--weights", help="CALC weights file for crops and whole images (default: the bundled "
+                   "crop and holistic weights)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def _add_config_change_option(p: argparse.ArgumentParser) -> None:
@@ -140,10 +151,29 @@ def cmd_match(args) -> int:
     return 0
 
 
+def _open_map(path: Path, rec, allow_config_change: bool):
+    """A map file (.npz) or a sharded map folder, whichever ``path`` is."""
+    from .database import PlaceDatabase
+    from .shards import ShardedMap, is_sharded_map
+
+    if is_sharded_map(path):
+        return ShardedMap.open(path, rec, allow_config_change)
+    if path.is_dir():
+        raise NotADirectoryError(f"{path}: a folder, but not a sharded map (no manifest.json)")
+    return PlaceDatabase.load(path, rec, allow_config_change)
+
+
 def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     from .database import PlaceDatabase
+    from .shards import ShardedMap, is_sharded_map
 
-    db = PlaceDatabase.load(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
+    sharded = args.sharded or is_sharded_map(path)
+    if sharded and path.exists() and not is_sharded_map(path) and not path.is_dir():
+        raise NotADirectoryError(f"{path}: --sharded needs a folder, and this is a file")
+    if sharded:
+        db = ShardedMap.open(path, rec, args.allow_config_change) if is_sharded_map(path) else ShardedMap(rec, path)
+    else:
+        db = _open_map(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
     mode = args.key
     if mode == "auto":
         mode = auto_key_mode(db.keys, len({f.parent.resolve() for f in files}))
@@ -166,6 +196,14 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
 
     added = 0
     interrupted = False
+    pending: list = []    # a sharded map: described images not yet in a shard
+
+    def flush() -> None:
+        nonlocal added
+        if pending:
+            added += db.append(pending, shard_size=args.shard_size)
+            pending.clear()
+
     try:
         from calc_core.progress import progress
 
@@ -175,12 +213,21 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
                 skipped.append(str(f))
                 continue
             desc = rec.describe_many([f], on_error=warn)[0]
-            if desc is not None:
+            if desc is None:
+                continue
+            if sharded:   # each full shard is written at once: a killed run keeps them
+                pending.append((key, desc))
+                if len(pending) == args.shard_size:
+                    flush()
+            else:
                 db.add(key, desc)
                 added += 1
     except KeyboardInterrupt:   # keep what was described: save it, then say so
         interrupted = True
-    db.save(path)
+    if sharded:
+        flush()
+    else:
+        db.save(path)
     if interrupted:
         print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
               f"({len(files) - added - len(skipped)} not added)", file=sys.stderr)
@@ -205,11 +252,19 @@ def cmd_db(args) -> int:
 
         with map_lock(path, on_wait=say_waiting):   # from load to save: another db add waits its turn
             return _db_add(args, rec, path, files)
-    db = PlaceDatabase.load(path, rec, args.db_command == "info" or args.allow_config_change)
+    if args.db_command == "shard":
+        return _db_shard(args, rec, path)
+    db = _open_map(path, rec, args.db_command == "info" or args.allow_config_change)
     if args.db_command == "info":
-        print(json.dumps({"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
-                          "storage": db.storage, "describing_config": db.stored_config,
-                          "keys_head": db.keys[:10]}, indent=2))
+        info = {"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
+                "storage": db.storage, "describing_config": db.stored_config, "keys_head": db.keys[:10]}
+        if hasattr(db, "shards"):
+            if args.verify:
+                db.verify_data()
+            info.update(shards=len(db.shards), shard_images=[s["n_images"] for s in db.shards],
+                        data_mib=round(db.data_bytes / 2**20, 1),
+                        verified="every file's SHA-256" if args.verify else "sizes, headers, small files' SHA-256")
+        print(json.dumps(info, indent=2))
         return 0
     matches = db.query(args.image, k=args.k, method=args.method)
     for m in matches:
@@ -219,11 +274,20 @@ def cmd_db(args) -> int:
     return 0
 
 
-def cmd_relocalise(args) -> int:
+def _db_shard(args, rec, source: Path) -> int:
     from .database import PlaceDatabase
+    from .shards import write_sharded
 
+    db = PlaceDatabase.load(source, rec, args.allow_config_change)
+    write_sharded(db, args.out, shard_size=args.shard_size)
+    n_shards = -(-len(db) // args.shard_size)
+    print(f"wrote {args.out}: {len(db)} images in {n_shards} shard(s) of up to {args.shard_size}")
+    return 0
+
+
+def cmd_relocalise(args) -> int:
     rec = _recognizer(args)
-    db = PlaceDatabase.load(args.database, rec, args.allow_config_change)
+    db = _open_map(Path(args.database), rec, args.allow_config_change)
     m = db.relocalise(args.image, args.threshold, method=args.method)
     if m is None:
         print(f"no match at threshold {args.threshold}")
@@ -331,6 +395,8 @@ METHOD_HELP = ("how images are scored: landmarks (matched landmark regions), hol
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .shards import DEFAULT_SHARD_SIZE
+
     invoked = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
     prog = "python -m landmarks" if invoked in ("", "__main__.py", "-c") else invoked
     parser = argparse.ArgumentParser(prog=prog, description="CALC landmark place recognition")
@@ -349,10 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the side-by-side picture (PNG/JPEG)")
     _add_recognizer_options(p)
 
-    p = sub.add_parser("db", help="build and query a place database (.npz)")
+    p = sub.add_parser("db", help="build and query a place database (.npz file or sharded folder)")
     dbs = p.add_subparsers(dest="db_command", required=True)
     a = dbs.add_parser("add", help="add image files or folders (bad files are skipped and listed)")
-    a.add_argument("database", help="database file (.npz); created when missing")
+    a.add_argument("database", help="database file (.npz) or sharded map folder; created when missing")
     a.add_argument("images", nargs="+", help="image files and/or folders of images")
     a.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",
                    help="key of each image: its file name, folder/name or path (auto: the style of the keys "
@@ -360,20 +426,31 @@ def build_parser() -> argparse.ArgumentParser:
                         "folder/name when they come from several)")
     a.add_argument("--skip-existing", action="store_true", help="skip images whose key the database already "
                    "holds (otherwise that is an error and nothing is added)")
+    a.add_argument("--sharded", action="store_true", help="make a new map a sharded folder (landmark data stays "
+                   "on disk; queries read only the images they score)")
+    a.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
+                   help=f"images per shard of a sharded map (default {DEFAULT_SHARD_SIZE})")
     q = dbs.add_parser("query", help="best matches of an image")
-    q.add_argument("database", help="database file (.npz)")
+    q.add_argument("database", help="database file (.npz) or sharded map folder")
     q.add_argument("image", help="query image")
     q.add_argument("-k", type=int, default=5, help="how many matches to print (default 5)")
     q.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help=METHOD_HELP)
     i = dbs.add_parser("info", help="size and provenance of a database")
-    i.add_argument("database", help="database file (.npz)")
-    for s in (a, q, i):
+    i.add_argument("database", help="database file (.npz) or sharded map folder")
+    i.add_argument("--verify", action="store_true", help="sharded maps: check every shard file's SHA-256 (reads "
+                   "all of them; opening checks sizes, headers and the small files only)")
+    sh = dbs.add_parser("shard", help="write a database file as a sharded map folder")
+    sh.add_argument("database", help="database file (.npz) to read")
+    sh.add_argument("out", help="new folder for the sharded map")
+    sh.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
+                    help=f"images per shard (default {DEFAULT_SHARD_SIZE})")
+    for s in (a, q, i, sh):
         _add_recognizer_options(s)
-    for s in (a, q):
+    for s in (a, q, sh):
         _add_config_change_option(s)
 
     p = sub.add_parser("relocalise", help="high-precision mode: a match only above a threshold")
-    p.add_argument("database", help="database file (.npz)")
+    p.add_argument("database", help="database file (.npz) or sharded map folder")
     p.add_argument("image", help="query image")
     p.add_argument("--threshold", type=float, required=True,
                    help="the score a match must reach, on the method's scale: calibrate it on labelled "

@@ -156,6 +156,31 @@ def describing_options(config: dict | None) -> dict:
     return out
 
 
+def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_config_change: bool) -> dict:
+    """Refuse a map (DatabaseError naming ``path``) whose descriptors the recogniser cannot
+    compare with its own: other CALC weights, other landmark centring, or (unless
+    ``allow_config_change``) other proposal or crop options. Returns the map's describing options."""
+    if header.get("weights_hash") != recognizer.weights_hash:
+        raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
+                            f"but the recogniser uses {recognizer.weights_hash}; re-add the images")
+    stored_config = header.get("config")
+    stored_crops = stored_config.get("crops") if isinstance(stored_config, dict) else None
+    # maps from before the option were uncentred
+    centred = bool(stored_crops.get("centre", False)) if isinstance(stored_crops, dict) else False
+    if centred != recognizer.config.crops.centre:
+        raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(centred).lower()}, but the "
+                            f"recogniser uses centre = {str(recognizer.config.crops.centre).lower()}: set it "
+                            f"to match or re-add the images")
+    stored_describing = describing_options(stored_config)
+    changed = {k: (v, now) for k, now in describing_options(recognizer.config.to_dict()).items()
+               if k in stored_describing and (v := stored_describing[k]) != now}
+    if changed and not allow_config_change:
+        listed = "; ".join(f"{k} = {old!r} in the map, {new!r} now" for k, (old, new) in changed.items())
+        raise DatabaseError(f"{path}: the map was built with other describing options ({listed}): use its "
+                            f"config, or allow the change explicitly (--allow-config-change)")
+    return stored_describing
+
+
 _map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entries per thread itself
 _map_locks_guard = threading.Lock()
 
@@ -574,6 +599,12 @@ class PlaceDatabase:
         return best[0] if best and best[0].score >= threshold else None
 
     # -- persistence ------------------------------------------------------------------------
+    def provenance(self) -> dict:
+        """What a saved map records of how its descriptors were made (checked by check_compatible)."""
+        config = self.recognizer.config.to_dict()
+        config["matching"]["storage"] = self.storage      # what the map holds, whatever the recogniser says
+        return {"storage": self.storage, "weights_hash": self.recognizer.weights_hash, "config": config}
+
     def save(self, path: str | Path) -> None:
         """Write atomically: temp file in the same folder, fsync, rename. A crash mid-save
         leaves any previous file at ``path`` intact.
@@ -586,11 +617,8 @@ class PlaceDatabase:
         target = path.resolve() if path.is_symlink() else path
         snap = self._snapshot()
         n = snap.n
-        config = self.recognizer.config.to_dict()
-        config["matching"]["storage"] = self.storage      # what this file holds, whatever the recogniser says
         header = {"format": FORMAT_NAME, "version": FORMAT_VERSION_INT8 if self.storage == "int8" else FORMAT_VERSION,
-                  "storage": self.storage, "weights_hash": self.recognizer.weights_hash, "n_images": n,
-                  "config": config}
+                  **self.provenance(), "n_images": n}
         arrays = {"header": np.array(json.dumps(header)),
                   "keys": np.array(snap.keys, dtype=np.str_) if n else np.zeros(0, dtype="<U1"),
                   **{name: getattr(snap, name) for name in _layout(self.storage, 0) if name != "code_sums"}}
@@ -676,24 +704,7 @@ class PlaceDatabase:
         layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
         if missing := ({"keys"} | set(layout)) - set(data):
             raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
-        if header.get("weights_hash") != recognizer.weights_hash:
-            raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
-                                f"but the recogniser uses {recognizer.weights_hash}; re-add the images")
-        stored_config = header.get("config")
-        stored_crops = stored_config.get("crops") if isinstance(stored_config, dict) else None
-        # maps from before the option were uncentred
-        centred = bool(stored_crops.get("centre", False)) if isinstance(stored_crops, dict) else False
-        if centred != recognizer.config.crops.centre:
-            raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(centred).lower()}, but the "
-                                f"recogniser uses centre = {str(recognizer.config.crops.centre).lower()}: set it "
-                                f"to match or re-add the images")
-        stored_describing = describing_options(stored_config)
-        changed = {k: (v, now) for k, now in describing_options(recognizer.config.to_dict()).items()
-                   if k in stored_describing and (v := stored_describing[k]) != now}
-        if changed and not allow_config_change:
-            listed = "; ".join(f"{k} = {old!r} in the map, {new!r} now" for k, (old, new) in changed.items())
-            raise DatabaseError(f"{path}: the map was built with other describing options ({listed}): use its "
-                                f"config, or allow the change explicitly (--allow-config-change)")
+        stored_describing = check_compatible(path, header, recognizer, allow_config_change)
         n = header.get("n_images")
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")

@@ -1,0 +1,402 @@
+"""Maps larger than RAM: a folder of fixed-size shards whose landmark data stays on disk.
+
+Layout of a sharded map folder::
+
+    MAP/manifest.json          format, version, storage, weights, config, and per shard its
+                               image count and every file's size and SHA-256
+    MAP/shards/00000/*.npy     one plain .npy per array (as database._layout), keys.json
+
+A query needs every holistic descriptor (the shortlist ranks them all), so those, the keys and
+the landmark counts are read into memory when the map is opened (about 4 KiB per image). The
+per-landmark arrays (descriptors, box sizes and boxes: about 110 KiB per image in float16) are
+read from the shard files only for the images a query scores, with positioned reads of the
+rows needed (no memory mapping, which would count whole files against an address-space limit).
+Scoring is :class:`~landmarks.database.PlaceDatabase`'s own, so results equal the in-memory map's.
+
+Integrity: opening checks the manifest, every file's size and .npy header, and the SHA-256 of
+the small arrays it reads whole; :meth:`ShardedMap.verify_data` streams the SHA-256 of the large
+ones (``db info --verify``). Rows read at query time are checked for NaN and infinity.
+
+Growing: :meth:`ShardedMap.append` writes new shards under a temporary name, renames each into
+place, then replaces the manifest atomically; a crash leaves the previous map as it was (an
+unfinished shard folder is not in the manifest and is removed by the next append).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _Snapshot, check_compatible,
+                       map_lock, off_unit_norms)
+from .recognizer import ImageDescription, PlaceRecognizer
+
+SHARDED_FORMAT = "landmarks-sharded-map"
+SHARDED_VERSION = 1
+MANIFEST = "manifest.json"
+DEFAULT_SHARD_SIZE = 1000          # images per shard: about 110 MB of float16 landmark data
+IN_MEMORY = ("holistic", "counts", "image_size")   # read whole at open; the rest is read by rows
+
+
+def is_sharded_map(path: str | Path) -> bool:
+    """Whether ``path`` is a sharded map folder (it holds a manifest)."""
+    return (Path(path) / MANIFEST).is_file()
+
+
+def _sha256(path: Path, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+@dataclass(frozen=True)
+class _RowFile:
+    """One shard's .npy file of one array: rows of ``row_shape`` starting at byte ``offset``."""
+    path: Path
+    offset: int
+    n: int
+    row_shape: tuple
+    dtype: np.dtype
+
+    @property
+    def row_bytes(self) -> int:
+        return int(np.prod(self.row_shape, dtype=np.int64)) * self.dtype.itemsize
+
+
+def _npy_rows(path: Path, n: int, row_shape: tuple, dtype, size: int) -> _RowFile:
+    """Check a .npy file's header against the manifest (shape, dtype, C order, exact size)."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                       (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+        if read_header is None:
+            raise DatabaseError(f"{path}: .npy format version {version} (corrupt shard)")
+        shape, fortran, got = read_header(f)
+        offset = f.tell()
+    want = np.dtype(dtype)
+    if fortran or got != want or tuple(shape) != (n, *row_shape):
+        raise DatabaseError(f"{path}: holds {got} {tuple(shape)}, the manifest says {want} {(n, *row_shape)} "
+                            f"(corrupt shard)")
+    rows = _RowFile(path, offset, n, tuple(row_shape), want)
+    if offset + n * rows.row_bytes != size:
+        raise DatabaseError(f"{path}: {size:,} bytes, but its header declares {offset + n * rows.row_bytes:,} "
+                            f"(truncated or corrupt shard)")
+    return rows
+
+
+class RowReader:
+    """One per-landmark array over all shards, read by rows on indexing (``reader[rows]``).
+
+    Indexing takes an int, a slice or an integer array and returns a numpy array, as indexing
+    the in-memory array would; consecutive rows of one shard are read with one call."""
+
+    def __init__(self, name: str, files: list[_RowFile], row_shape: tuple, dtype):
+        self.name = name
+        self.files = files
+        self.row_shape = tuple(row_shape)
+        self.dtype = np.dtype(dtype)
+        self.starts = np.cumsum([0] + [f.n for f in files])
+        self.shape = (int(self.starts[-1]), *self.row_shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index) -> np.ndarray:
+        if isinstance(index, (int, np.integer)):
+            return self[np.array([index])][0]
+        rows = np.arange(len(self))[index] if isinstance(index, slice) else np.asarray(index, np.int64).reshape(-1)
+        if len(rows) and (rows.min() < 0 or rows.max() >= len(self)):
+            raise IndexError(f"rows out of range for {len(self)} images")
+        order = np.argsort(rows, kind="stable")
+        ordered = rows[order]
+        out = np.empty((len(rows), *self.row_shape), self.dtype)
+        shard_of = np.searchsorted(self.starts, ordered, side="right") - 1
+        at = 0
+        for s in np.unique(shard_of):
+            f = self.files[s]
+            local = ordered[shard_of == s] - self.starts[s]
+            # runs of consecutive rows, each one read
+            breaks = np.flatnonzero(np.diff(local) != 1) + 1
+            with open(f.path, "rb", buffering=0) as fh:
+                for run in np.split(local, breaks):
+                    block = out[at:at + len(run)]
+                    fh.seek(f.offset + int(run[0]) * f.row_bytes)
+                    if fh.readinto(memoryview(block).cast("B")) != block.nbytes:
+                        raise DatabaseError(f"{f.path}: shorter than its header says (truncated shard)")
+                    if block.dtype.kind == "f" and not np.isfinite(
+                            block.reshape(len(run), -1).sum(axis=1, dtype=np.float32)).all():
+                        raise DatabaseError(f"{f.path}: {self.name} contain NaN or infinity (corrupt shard; "
+                                            f"check it with `db info --verify`)")
+                    at += len(run)
+        if not np.array_equal(order, np.arange(len(rows))):
+            back = np.empty_like(out)
+            back[order] = out
+            out = back
+        return out
+
+
+class ShardedMap(PlaceDatabase):
+    """A :class:`PlaceDatabase` stored as shards (module docstring): query, relocalise and
+    describe as the in-memory map does, with equal results; grow it with :meth:`append`.
+
+    Open one with :meth:`open`; make one with :func:`write_sharded` or :meth:`append`."""
+
+    def __init__(self, recognizer: PlaceRecognizer, folder: str | Path, storage: str | None = None):
+        super().__init__(recognizer, storage)
+        self.folder = Path(folder)
+        self.shards: list[dict] = []
+        self._readers: dict[str, RowReader] = {}
+        self._pad = recognizer.config.proposals.n_landmarks
+
+    # -- opening ----------------------------------------------------------------------------
+    @classmethod
+    def open(cls, folder: str | Path, recognizer: PlaceRecognizer, allow_config_change: bool = False
+             ) -> "ShardedMap":
+        """Open a sharded map folder; refuses what :meth:`PlaceDatabase.load` refuses, and shards
+        whose files are missing or differ from the manifest (DatabaseError naming the file)."""
+        folder = Path(folder)
+        manifest = _read_manifest(folder)
+        stored = check_compatible(folder, manifest, recognizer, allow_config_change)
+        db = cls(recognizer, folder, storage=manifest["storage"])
+        db.stored_config = stored
+        db._pad = manifest["pad"]
+        db._attach(manifest["shards"])
+        return db
+
+    def _attach(self, shards: list[dict]) -> None:
+        layout = _layout(self.storage, self._pad)
+        files: dict[str, list[_RowFile]] = {name: [] for name in layout if name in PER_LANDMARK}
+        memory: dict[str, list[np.ndarray]] = {name: [] for name in IN_MEMORY}
+        keys: list[str] = []
+        for shard in shards:
+            base = self.folder / "shards" / shard["name"]
+            n = shard["n_images"]
+            listed = shard["files"]
+            for name, (tail, dtype) in layout.items():
+                path = base / f"{name}.npy"
+                record = listed.get(f"{name}.npy")
+                size = _checked_size(path, record)
+                if name in IN_MEMORY:
+                    _check_hash(path, record)
+                    _npy_rows(path, n, tail, dtype, size)     # header and size as the manifest says
+                    memory[name].append(np.load(path, allow_pickle=False))
+                else:
+                    files[name].append(_npy_rows(path, n, tail, dtype, size))
+            path = base / "keys.json"
+            _checked_size(path, listed.get("keys.json"))
+            _check_hash(path, listed.get("keys.json"))
+            shard_keys = json.loads(path.read_text())
+            if not (isinstance(shard_keys, list) and len(shard_keys) == n
+                    and all(isinstance(k, str) and k for k in shard_keys)):
+                raise DatabaseError(f"{path}: not {n} keys (corrupt shard)")
+            keys.extend(shard_keys)
+        if len(set(keys)) != len(keys):
+            raise DatabaseError(f"{self.folder}: duplicate keys across shards (corrupt map)")
+        arrays = {name: (np.concatenate(parts) if parts else np.zeros((0, *layout[name][0]), layout[name][1]))
+                  for name, parts in memory.items()}
+        if not np.isfinite(arrays["holistic"]).all() or len(off_unit_norms(arrays["holistic"])):
+            raise DatabaseError(f"{self.folder}: holistic descriptors not finite and L2-normalised (corrupt map)")
+        counts = arrays["counts"]
+        if len(counts) and (counts.min() < 0 or counts.max() > self._pad):
+            raise DatabaseError(f"{self.folder}: landmark counts outside 0..{self._pad} (corrupt map)")
+        self.shards = list(shards)
+        self._readers = {name: RowReader(name, parts, *layout[name]) for name, parts in files.items()}
+        self._memory = arrays
+        self._keys = keys
+        self._index = {k: i for i, k in enumerate(keys)}
+        self._n = len(keys)
+        self._holistic_index = None
+
+    def verify_data(self) -> None:
+        """Stream the SHA-256 of every shard file and compare it with the manifest (DatabaseError
+        naming the first file that differs)."""
+        for shard in self.shards:
+            for fname, record in shard["files"].items():
+                _check_hash(self.folder / "shards" / shard["name"] / fname, record)
+
+    # -- what PlaceDatabase's scoring reads ---------------------------------------------------
+    def _snapshot(self) -> _Snapshot:
+        r, m = self._readers, self._memory
+        return _Snapshot(self._n, list(self._keys), holistic=m["holistic"], landmarks=r["landmarks"],
+                         sizes=r["sizes"], counts=m["counts"], boxes=r["boxes"], image_size=m["image_size"],
+                         scales=r.get("scales"), code_sums=r.get("code_sums"))
+
+    def description(self, key: str) -> ImageDescription:
+        i = self._index[key]
+        snap = self._snapshot()
+        n = int(snap.counts[i])
+        stored = snap.stored_landmarks[np.array([i])]
+        stored = stored.dequantize() if hasattr(stored, "dequantize") else stored.astype(np.float32)
+        w, h = snap.image_size[i]
+        return ImageDescription(boxes=snap.boxes[i][:n].copy(), landmarks=stored[0, :n],
+                                holistic=snap.holistic[i].copy(), image_size=(int(w), int(h)))
+
+    @property
+    def data_bytes(self) -> int:
+        """Bytes of the shard files on disk."""
+        return sum(rec["bytes"] for shard in self.shards for rec in shard["files"].values())
+
+    # -- growing --------------------------------------------------------------------------------
+    def add(self, key: str, item) -> ImageDescription:
+        raise DatabaseError(f"{self.folder}: a sharded map grows by whole shards: use append([(key, image), ...])")
+
+    def save(self, path: str | Path) -> None:
+        raise DatabaseError(f"{self.folder}: a sharded map is written shard by shard (append); it has no save")
+
+    def append(self, items, shard_size: int = DEFAULT_SHARD_SIZE) -> int:
+        """Add (key, image or ImageDescription) pairs as new shards; returns how many were added.
+        Each is checked as :meth:`PlaceDatabase.add` checks it before anything is written."""
+        batch = PlaceDatabase(self.recognizer, storage=self.storage)
+        for key, item in items:
+            if key in self._index:
+                raise DatabaseError(f"key {key!r} is already in the map {self.folder}")
+            batch.add(key, item)
+        if len(batch):
+            _append_shards(self.folder, batch, shard_size, self)
+        return len(batch)
+
+
+def _checked_size(path: Path, record) -> int:
+    if not isinstance(record, dict) or not isinstance(record.get("bytes"), int):
+        raise DatabaseError(f"{path}: not listed in the manifest (corrupt map)")
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise DatabaseError(f"{path}: missing (the map's manifest lists it)") from None
+    if size != record["bytes"]:
+        raise DatabaseError(f"{path}: {size:,} bytes, the manifest says {record['bytes']:,} (truncated or "
+                            f"changed shard)")
+    return size
+
+
+def _check_hash(path: Path, record: dict) -> None:
+    if _sha256(path) != record.get("sha256"):
+        raise DatabaseError(f"{path}: its SHA-256 differs from the manifest's (corrupt shard)")
+
+
+def _read_manifest(folder: Path) -> dict:
+    path = folder / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DatabaseError(f"{folder}: not a sharded map (no {MANIFEST})") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatabaseError(f"{path}: not a readable manifest ({type(exc).__name__})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != SHARDED_FORMAT:
+        raise DatabaseError(f"{path}: not a sharded landmarks map")
+    if manifest.get("version") != SHARDED_VERSION:
+        raise DatabaseError(f"{path}: sharded map version {manifest.get('version')!r}; this version of "
+                            f"landmarks reads version {SHARDED_VERSION}")
+    shards, pad = manifest.get("shards"), manifest.get("pad")
+    ok = (manifest.get("storage") in ("float16", "int8") and isinstance(pad, int) and 0 < pad <= MAX_PAD
+          and isinstance(shards, list)
+          and all(isinstance(s, dict) and isinstance(s.get("name"), str) and s["name"].isdigit()
+                  and isinstance(s.get("n_images"), int) and s["n_images"] > 0 and isinstance(s.get("files"), dict)
+                  for s in shards))
+    if not ok:
+        raise DatabaseError(f"{path}: corrupt manifest")
+    return manifest
+
+
+def _write_shard(folder: Path, snap: _Snapshot, storage: str, pad: int) -> dict:
+    """Write one shard's files into ``folder`` (fsynced); returns their manifest record."""
+    files = {}
+    for name in _layout(storage, pad):
+        array = getattr(snap, name)
+        if name == "code_sums" and array is None:
+            continue
+        if name in PER_LANDMARK:   # padded to the map's width
+            full = np.zeros((snap.n, pad, *array.shape[2:]), array.dtype)
+            width = min(pad, array.shape[1])   # columns past every count are padding
+            full[:, :width] = array[:, :width]
+            array = full
+        files[f"{name}.npy"] = array
+    records = {}
+    for fname, array in files.items():
+        path = folder / fname
+        with open(path, "wb") as f:
+            np.save(f, np.ascontiguousarray(array), allow_pickle=False)
+            f.flush()
+            os.fsync(f.fileno())
+    (folder / "keys.json").write_text(json.dumps(list(snap.keys)))
+    for fname in [*files, "keys.json"]:
+        path = folder / fname
+        records[fname] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+    return {"n_images": snap.n, "files": records}
+
+
+def _append_shards(folder: Path, batch: PlaceDatabase, shard_size: int, opened: ShardedMap | None = None) -> None:
+    if shard_size < 1:
+        raise ValueError(f"shard_size must be >= 1, got {shard_size}")
+    folder.mkdir(parents=True, exist_ok=True)
+    with map_lock(folder / MANIFEST):
+        if is_sharded_map(folder):
+            manifest = _read_manifest(folder)
+            check_compatible(folder, manifest, batch.recognizer, allow_config_change=False)
+            if manifest["storage"] != batch.storage:
+                raise DatabaseError(f"{folder}: the map stores {manifest['storage']}, not {batch.storage}")
+            if opened is not None and [s["name"] for s in manifest["shards"]] != [s["name"] for s in opened.shards]:
+                raise DatabaseError(f"{folder}: another writer changed this map after it was opened here; open it "
+                                    f"again and repeat the additions")
+        else:
+            if any(not p.name.startswith(f".{MANIFEST}") for p in folder.iterdir()):   # its lock file aside
+                raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
+            manifest = {"format": SHARDED_FORMAT, "version": SHARDED_VERSION, **batch.provenance(),
+                        "pad": batch._arrays["landmarks"].shape[1], "shards": []}
+        pad = manifest["pad"]
+        if batch._arrays["landmarks"].shape[1] > pad and int(batch._snapshot().counts.max(initial=0)) > pad:
+            raise DatabaseError(f"{folder}: images with more than the map's {pad} landmarks per image")
+        shard_root = folder / "shards"
+        shard_root.mkdir(exist_ok=True)
+        listed = {s["name"] for s in manifest["shards"]}
+        for stale in shard_root.iterdir():    # left by a killed append: not in the manifest
+            if stale.name not in listed:
+                shutil.rmtree(stale, ignore_errors=True)
+        snap = batch._snapshot()
+        next_index = 1 + max((int(s["name"]) for s in manifest["shards"]), default=-1)
+        for start in range(0, snap.n, shard_size):
+            part = snap.rows(np.arange(start, min(start + shard_size, snap.n)))
+            tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=shard_root))
+            record = _write_shard(tmp, part, batch.storage, pad)
+            name = f"{next_index:05d}"
+            next_index += 1
+            os.replace(tmp, shard_root / name)
+            manifest["shards"].append({"name": name, **record})
+        _fsync_dir(shard_root)
+        manifest["n_images"] = sum(s["n_images"] for s in manifest["shards"])
+        fd, tmp_manifest = tempfile.mkstemp(prefix=".manifest.", suffix=".tmp", dir=folder)
+        with os.fdopen(fd, "w") as f:
+            json.dump(manifest, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp_manifest, folder / MANIFEST)
+        _fsync_dir(folder)
+    if opened is not None:
+        opened._attach(manifest["shards"])
+
+
+def write_sharded(db: PlaceDatabase, folder: str | Path, shard_size: int = DEFAULT_SHARD_SIZE) -> None:
+    """Write an in-memory map as a new sharded map folder (``folder`` must be new or empty)."""
+    folder = Path(folder)
+    if is_sharded_map(folder):
+        raise DatabaseError(f"{folder}: already a sharded map; append to it instead")
+    _append_shards(folder, db, shard_size)

@@ -1,0 +1,302 @@
+"""Sharded maps (landmarks/shards.py): equal results to the in-memory map, growth by shards,
+integrity checks, and a query under a memory limit far below the map's landmark data."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from landmarks.config import MatchConfig, ProposalConfig, RecognizerConfig
+from landmarks.database import DatabaseError, PlaceDatabase
+from landmarks.recognizer import ImageDescription, PlaceRecognizer
+from landmarks.shards import ShardedMap, is_sharded_map, write_sharded
+
+
+def _config(**matching):
+    return RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=12),
+                            matching=MatchConfig(**matching))
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return PlaceRecognizer(_config(shortlist=8))
+
+
+def _desc(rng, n=12, width=12):
+    lm = rng.standard_normal((n, 1064)).astype(np.float32)
+    lm /= np.linalg.norm(lm, axis=1, keepdims=True)
+    hol = rng.random(1064).astype(np.float32)
+    hol /= np.linalg.norm(hol)
+    x0, y0 = rng.uniform(0, 500, n), rng.uniform(0, 300, n)
+    boxes = np.stack([x0, y0, x0 + rng.uniform(16, 128, n), y0 + rng.uniform(16, 128, n)], 1).astype(np.float32)
+    return ImageDescription(boxes=boxes, landmarks=lm, holistic=hol, image_size=(640, 480))
+
+
+def _maps(rec, tmp_path, n=60, shard_size=16, seed=0):
+    rng = np.random.default_rng(seed)
+    db = PlaceDatabase(rec)
+    for i in range(n):   # some images with too few landmarks: the fallback path is compared too
+        db.add(f"img{i:03d}", _desc(rng, n=int(rng.integers(0, 13))))
+    write_sharded(db, tmp_path / "map", shard_size=shard_size)
+    return db, ShardedMap.open(tmp_path / "map", rec), rng
+
+
+@pytest.mark.parametrize("method", ["landmarks", "holistic", "fusion"])
+@pytest.mark.parametrize("shortlist", [0, 8])
+def test_sharded_map_scores_equal_the_in_memory_map(tmp_path, method, shortlist):
+    rec = PlaceRecognizer(_config(shortlist=shortlist))
+    db, sharded, rng = _maps(rec, tmp_path)
+    assert len(sharded) == 60 and sharded.keys == db.keys and len(sharded.shards) == 4   # 16+16+16+12
+    for _ in range(4):
+        q = _desc(rng)
+        a, b = db.score_images(q, method), sharded.score_images(q, method)
+        np.testing.assert_array_equal(a.scores, b.scores)
+        np.testing.assert_array_equal(a.inliers, b.inliers)
+        assert db.query(q, k=5, method=method) == sharded.query(q, k=5, method=method)
+
+
+def test_stored_descriptions_come_back_from_the_shards(rec, tmp_path):
+    db, sharded, _ = _maps(rec, tmp_path)
+    for key in ("img000", "img017", "img059"):
+        a, b = db.description(key), sharded.description(key)
+        np.testing.assert_array_equal(a.landmarks, b.landmarks)
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+        np.testing.assert_array_equal(a.holistic, b.holistic)
+        assert a.image_size == b.image_size
+
+
+def test_append_adds_shards_and_a_reopened_map_sees_them(rec, tmp_path):
+    db, sharded, rng = _maps(rec, tmp_path)
+    new = [(f"new{i}", _desc(rng)) for i in range(20)]
+    assert sharded.append(new, shard_size=16) == 20
+    for key, d in new:
+        db.add(key, d)
+    reopened = ShardedMap.open(tmp_path / "map", rec)
+    assert [s["name"] for s in reopened.shards] == ["00000", "00001", "00002", "00003", "00004", "00005"]
+    q = _desc(rng)
+    for m in (sharded, reopened):
+        np.testing.assert_array_equal(m.score_images(q).scores, db.score_images(q).scores)
+    with pytest.raises(DatabaseError, match="already in the map"):
+        reopened.append([("new3", _desc(rng))])
+    with pytest.raises(DatabaseError, match="grows by whole shards"):
+        reopened.add("x", _desc(rng))
+
+
+def test_a_killed_append_leaves_the_previous_map(rec, tmp_path, monkeypatch):
+    _, sharded, rng = _maps(rec, tmp_path)
+    import landmarks.shards as shards
+
+    def crash(*a, **k):
+        raise KeyboardInterrupt   # as if the process died after the shard files, before the manifest
+
+    monkeypatch.setattr(shards.json, "dump", crash)
+    with pytest.raises(KeyboardInterrupt):
+        sharded.append([(f"new{i}", _desc(rng)) for i in range(5)])
+    monkeypatch.undo()
+    again = ShardedMap.open(tmp_path / "map", rec)
+    assert len(again) == 60 and "new0" not in again
+    again.append([("new0", _desc(rng))])     # the orphan shard folder is cleared, the name reused
+    assert sorted(p.name for p in (tmp_path / "map" / "shards").iterdir()) == \
+        ["00000", "00001", "00002", "00003", "00004"]
+
+
+def test_damaged_shards_are_refused_naming_the_file(rec, tmp_path):
+    _maps(rec, tmp_path)
+    shard = tmp_path / "map" / "shards" / "00001"
+    holistic = shard / "holistic.npy"
+    data = bytearray(holistic.read_bytes())
+    data[-3] ^= 0xFF                      # same size, other content: only the hash sees it
+    holistic.write_bytes(bytes(data))
+    with pytest.raises(DatabaseError, match=r"00001/holistic.npy: its SHA-256 differs"):
+        ShardedMap.open(tmp_path / "map", rec)
+
+
+def test_truncated_or_flipped_landmark_data_is_caught(rec, tmp_path):
+    _, _, rng = _maps(rec, tmp_path)
+    lm = tmp_path / "map" / "shards" / "00002" / "landmarks.npy"
+    data = bytearray(lm.read_bytes())
+    lm.write_bytes(bytes(data[:-10]))
+    with pytest.raises(DatabaseError, match=r"00002/landmarks.npy: .*manifest says"):
+        ShardedMap.open(tmp_path / "map", rec)
+    nan16 = np.array([np.nan], np.float16).tobytes()
+    data[-200:-198] = nan16               # a NaN the quick open does not read, the query does
+    lm.write_bytes(bytes(data))
+    opened = ShardedMap.open(tmp_path / "map", PlaceRecognizer(_config(shortlist=0)))   # reads every row
+    with pytest.raises(DatabaseError, match=r"00002/landmarks.npy: landmarks contain NaN"):
+        opened.score_images(_desc(rng), "landmarks")
+    with pytest.raises(DatabaseError, match=r"00002/landmarks.npy: its SHA-256 differs"):
+        opened.verify_data()
+
+
+def test_opening_checks_the_manifest_and_the_recogniser(rec, tmp_path):
+    _maps(rec, tmp_path)
+    folder = tmp_path / "map"
+    other = PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=30)))
+    with pytest.raises(DatabaseError, match="other describing options"):
+        ShardedMap.open(folder, other)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["version"] = 99
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatabaseError, match="version 99"):
+        ShardedMap.open(folder, rec)
+    (folder / "manifest.json").write_text("{not json")
+    with pytest.raises(DatabaseError, match="not a readable manifest"):
+        ShardedMap.open(folder, rec)
+    with pytest.raises(DatabaseError, match="not a sharded map"):
+        ShardedMap.open(tmp_path, rec)
+    assert is_sharded_map(folder) and not is_sharded_map(tmp_path)
+
+
+def test_write_sharded_refuses_a_used_folder(rec, tmp_path):
+    db, _, _ = _maps(rec, tmp_path)
+    with pytest.raises(DatabaseError, match="already a sharded map"):
+        write_sharded(db, tmp_path / "map")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(DatabaseError, match="not empty"):
+        write_sharded(db, tmp_path / "other")
+    assert (tmp_path / "other" / "notes.txt").read_text() == "mine"
+
+
+CHILD = textwrap.dedent("""
+    import json, resource, sys
+    import numpy as np
+    from landmarks.config import MatchConfig, ProposalConfig, RecognizerConfig
+    from landmarks.recognizer import ImageDescription, PlaceRecognizer
+    from landmarks.shards import ShardedMap
+    folder, queries, budget = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    rec = PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=50),
+                                           matching=MatchConfig(shortlist=20)))
+    m = ShardedMap.open(folder, rec)
+    q = dict(np.load(queries))
+    descs = [ImageDescription(boxes=q["boxes"][i], landmarks=q["landmarks"][i], holistic=q["holistic"][i],
+                              image_size=(640, 480)) for i in range(len(q["holistic"]))]
+    m.query(descs[0], k=3)                     # warm up: thread pools and arenas exist before the limit
+    vm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmSize")) * 1024
+    resource.setrlimit(resource.RLIMIT_AS, (vm + budget, vm + budget))
+    out = [[(r.key, r.score) for r in m.query(d, k=3)] for d in descs]
+    try:                                       # the limit binds: reading every landmark does not fit
+        m._readers["landmarks"][:]
+        out.append("read all")
+    except MemoryError:
+        out.append("limit holds")
+    print(json.dumps(out))
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="address-space limit and /proc are Linux's")
+def test_a_query_succeeds_with_memory_far_below_the_maps_landmark_data(tmp_path):
+    rec = PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=50),
+                                           matching=MatchConfig(shortlist=20)))
+    rng = np.random.default_rng(5)
+    db = PlaceDatabase(rec)
+    for i in range(1300):                      # 1,300 x 50 x 1,064 float16: 138 MB of landmarks
+        db.add(f"p{i}", _desc(rng, n=50))
+    write_sharded(db, tmp_path / "map", shard_size=250)
+    data = sum(f.stat().st_size for f in (tmp_path / "map" / "shards").rglob("landmarks.npy"))
+    budget = 40 * 2**20
+    assert data >= 3 * budget
+    queries = [_desc(rng, n=50) for _ in range(3)]
+    np.savez(tmp_path / "q.npz", **{k: np.stack([getattr(d, k) for d in queries])
+                                   for k in ("boxes", "landmarks", "holistic")})
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    run = subprocess.run([sys.executable, "-c", CHILD, str(tmp_path / "map"), str(tmp_path / "q.npz"), str(budget)],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    assert got[-1] == "limit holds"
+    want = [[[r.key, r.score] for r in db.query(d, k=3)] for d in queries]
+    assert got[:-1] == want
+
+
+# -- the command line: db add --sharded, db shard, db info --verify, query and relocalise ---------
+
+def _cli(capsys, *args):
+    from landmarks.cli import main
+
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as exc:   # argparse
+        rc = exc.code
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture
+def grid_config(tmp_path):
+    path = tmp_path / "grid.toml"   # grid proposals: no BING model needed
+    path.write_text('precision = "fp32"\n[proposals]\nsource = "grid"\nn_landmarks = 12\n')
+    return path
+
+
+def _mini(kind):
+    from shared_data import GP_MINI
+
+    folder = GP_MINI / kind
+    if not folder.is_dir():
+        pytest.skip(f"gardens_point_mini not found at {GP_MINI}")
+    return folder
+
+
+def test_cli_builds_queries_and_verifies_a_sharded_map_like_a_map_file(capsys, tmp_path, grid_config):
+    day, night = _mini("day"), _mini("night")
+    query = sorted(night.iterdir())[3]
+    rc, out, err = _cli(capsys, "db", "add", tmp_path / "map", day, "--sharded", "--shard-size", 4,
+                        "--config", grid_config)
+    assert rc == 0, err
+    assert "added 10 images" in out
+    rc, out, _ = _cli(capsys, "db", "info", tmp_path / "map", "--verify", "--config", grid_config)
+    info = json.loads(out)
+    assert rc == 0 and info["n_images"] == 10 and info["shard_images"] == [4, 4, 2]
+    assert info["verified"] == "every file's SHA-256"
+    assert _cli(capsys, "db", "add", tmp_path / "map.npz", day, "--config", grid_config)[0] == 0
+    rc, out, err = _cli(capsys, "db", "shard", tmp_path / "map.npz", tmp_path / "copy", "--shard-size", 3,
+                        "--config", grid_config)
+    assert rc == 0 and "10 images in 4 shard(s)" in out, err
+    answers = [_cli(capsys, "db", "query", m, query, "-k", 4, "--config", grid_config)
+               for m in (tmp_path / "map.npz", tmp_path / "map", tmp_path / "copy")]
+    assert all(a[0] == 0 for a in answers) and answers[0][1] == answers[1][1] == answers[2][1]
+    best = float(answers[0][1].split()[0])
+    rc, out, _ = _cli(capsys, "relocalise", tmp_path / "map", query, "--threshold", best, "--config", grid_config)
+    assert rc == 0 and out.split()[0] == answers[0][1].split()[1]
+
+
+def test_cli_appends_to_a_sharded_map_and_keeps_full_shards_when_interrupted(capsys, tmp_path, grid_config,
+                                                                             monkeypatch):
+    from landmarks.recognizer import PlaceRecognizer
+
+    day, night = _mini("day"), _mini("night")
+    assert _cli(capsys, "db", "add", tmp_path / "map", day, "--sharded", "--config", grid_config)[0] == 0
+    real = PlaceRecognizer.describe_many
+    calls = []
+
+    def stop_at_sixth(self, items, on_error=None):
+        calls.append(items)
+        if len(calls) == 6:
+            raise KeyboardInterrupt
+        return real(self, items, on_error)
+
+    monkeypatch.setattr(PlaceRecognizer, "describe_many", stop_at_sixth)
+    rc, out, err = _cli(capsys, "db", "add", tmp_path / "map", night, "--key", "path", "--shard-size", 4,
+                        "--config", grid_config)
+    assert rc == 130 and "saved the 5 image(s)" in err
+    rc, out, _ = _cli(capsys, "db", "info", tmp_path / "map", "--config", grid_config)
+    assert json.loads(out)["shard_images"] == [10, 4, 1]
+
+
+@pytest.mark.parametrize("args, mentions", [
+    (["db", "add", "FILE", "IMAGES", "--sharded"], "--sharded needs a folder"),
+    (["db", "query", "DIR", "IMAGE"], "not a sharded map"),
+    (["db", "add", "DIR/map", "IMAGES", "--sharded", "--shard-size", "0"], "--shard-size"),
+])
+def test_cli_sharded_map_mistakes_fail_in_one_line(capsys, tmp_path, grid_config, args, mentions):
+    day = _mini("day")
+    (tmp_path / "file.npz").write_bytes(b"x")
+    image = sorted(day.iterdir())[0]
+    subst = {"FILE": tmp_path / "file.npz", "IMAGES": day, "DIR": tmp_path, "IMAGE": image, "DIR/map": tmp_path / "m"}
+    rc, out, err = _cli(capsys, *[subst.get(a, a) for a in args], "--config", grid_config)
+    assert rc == 2 and "Traceback" not in err and mentions in err
+    assert (tmp_path / "file.npz").read_bytes() == b"x"
