@@ -163,6 +163,55 @@ def _open_map(path: Path, rec, allow_config_change: bool):
     return PlaceDatabase.load(path, rec, allow_config_change)
 
 
+def _keys_for(files: list[Path], mode: str, existing_keys: list[str]) -> list[str] | None:
+    """The key of each image (``--key``); None, said on stderr, when two images would share one."""
+    if mode == "auto":
+        mode = auto_key_mode(existing_keys, len({f.parent.resolve() for f in files}))
+    keys = [_image_key(f, mode) for f in files]
+    seen: set[str] = set()
+    clash = sorted({k for k in keys if k in seen or seen.add(k)})
+    if clash:
+        print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
+              f"use --key path (or --key folder)", file=sys.stderr)
+        return None
+    return keys
+
+
+def _db_build(args, rec, path: Path, files: list[Path]) -> int:
+    import time
+
+    from calc_core.progress import progress
+
+    from .build import build_map
+    from .shards import ShardedMap, is_sharded_map
+
+    if path.exists() and not is_sharded_map(path) and not (path.is_dir() and not any(path.iterdir())):
+        raise NotADirectoryError(f"{path}: db build writes a sharded map folder; this is a file or a folder "
+                                 f"that is not one")
+    existing = ShardedMap.open(path, rec).keys if is_sharded_map(path) else []
+    keys = _keys_for(files, args.key, existing)
+    if keys is None:
+        return 2
+    present = set(existing)
+    if not args.resume and present:
+        print(f"error: {path} already holds {len(present)} image(s); --resume continues an interrupted build "
+              f"of the same images (db add appends others)", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    report = build_map(rec.config, list(zip(keys, files)), path, engine=args.engine, workers=args.workers,
+                       shard_size=args.shard_size, address=args.address, recognizer=rec,
+                       progress=lambda it, total: progress(it, f"building {path.name}", total=total, unit="shard"))
+    for item, why in report.skipped:
+        print(f"warning: skipped {why}", file=sys.stderr)
+    kept = f" ({report.chunks_done_before} shard(s) kept from an earlier build)" if report.chunks_done_before else ""
+    print(f"built {path}: added {report.added} images in {report.shards_written} shard(s){kept}, skipped "
+          f"{len(report.skipped)}; {time.perf_counter() - t0:.1f} s with --engine {args.engine}"
+          + (f" --workers {args.workers}" if args.engine == "ray" else ""))
+    for item, _ in report.skipped:
+        print(f"  skipped: {item}")
+    return 0
+
+
 def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     from .database import PlaceDatabase
     from .shards import ShardedMap, is_sharded_map
@@ -174,14 +223,8 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         db = ShardedMap.open(path, rec, args.allow_config_change) if is_sharded_map(path) else ShardedMap(rec, path)
     else:
         db = _open_map(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
-    mode = args.key
-    if mode == "auto":
-        mode = auto_key_mode(db.keys, len({f.parent.resolve() for f in files}))
-    keys = [_image_key(f, mode) for f in files]
-    clash = sorted({k for k in keys if keys.count(k) > 1})
-    if clash:
-        print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
-              f"use --key path (or --key folder)", file=sys.stderr)
+    keys = _keys_for(files, args.key, db.keys)
+    if keys is None:
         return 2
     present = [k for k in keys if k in db]
     if present and not args.skip_existing:
@@ -254,6 +297,10 @@ def cmd_db(args) -> int:
             return _db_add(args, rec, path, files)
     if args.db_command == "shard":
         return _db_shard(args, rec, path)
+    if args.db_command == "build":
+        files = _image_files(args.images)
+        with map_lock(path):   # one build or add of this map at a time
+            return _db_build(args, rec, path, files)
     db = _open_map(path, rec, args.db_command == "info" or args.allow_config_change)
     if args.db_command == "info":
         info = {"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
@@ -444,7 +491,21 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("out", help="new folder for the sharded map")
     sh.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
                     help=f"images per shard (default {DEFAULT_SHARD_SIZE})")
-    for s in (a, q, i, sh):
+    b = dbs.add_parser("build", help="describe image folders into a new sharded map, in parallel (Ray) or "
+                       "in this process; the result is the same map either way")
+    b.add_argument("database", help="new sharded map folder (or one an interrupted build left, with --resume)")
+    b.add_argument("images", nargs="+", help="image files and/or folders of images")
+    b.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="local: this process; ray: Ray workers (pip install ray), one CPU each (default local)")
+    b.add_argument("--workers", type=_positive_int, default=2, help="Ray workers (default 2)")
+    b.add_argument("--address", help="an existing Ray cluster (default: start a local one with --workers CPUs)")
+    b.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
+                   help=f"images per shard (default {DEFAULT_SHARD_SIZE}); each shard is one task")
+    b.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",
+                   help="key of each image, as for db add")
+    b.add_argument("--resume", action="store_true", help="continue a build that was interrupted: the shards it "
+                   "wrote are kept, the rest is described")
+    for s in (a, q, i, sh, b):
         _add_recognizer_options(s)
     for s in (a, q, sh):
         _add_config_change_option(s)
@@ -476,6 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     from calc_core import InvalidImageError, WeightsError, retain_freed_memory
     from eval.run import run_eval_command
 
+    from .build import BuildError
     from .config import ConfigError
     from .database import DatabaseError, DuplicateKeyError
     from .download import DownloadError
@@ -495,8 +557,8 @@ def main(argv: list[str] | None = None) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             return handlers[args.command](args)
-    except (ConfigError, InvalidImageError, DatabaseError, DuplicateKeyError, WeightsError, BingModelError,
-            DownloadError, OSError) as exc:
+    except (BuildError, ConfigError, InvalidImageError, DatabaseError, DuplicateKeyError, WeightsError,
+            BingModelError, DownloadError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

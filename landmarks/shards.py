@@ -271,7 +271,7 @@ class ShardedMap(PlaceDatabase):
                 raise DatabaseError(f"key {key!r} is already in the map {self.folder}")
             batch.add(key, item)
         if len(batch):
-            _append_shards(self.folder, batch, shard_size, self)
+            self._attach(append_shards(self.folder, batch, shard_size, [s["name"] for s in self.shards]))
         return len(batch)
 
 
@@ -344,7 +344,12 @@ def _write_shard(folder: Path, snap: _Snapshot, storage: str, pad: int) -> dict:
     return {"n_images": snap.n, "files": records}
 
 
-def _append_shards(folder: Path, batch: PlaceDatabase, shard_size: int, opened: ShardedMap | None = None) -> None:
+def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DEFAULT_SHARD_SIZE,
+                  expect_shards: list[str] | None = None) -> list[dict]:
+    """Write the in-memory map ``batch`` as new shards of the sharded map ``folder`` (made if it
+    is new or empty) and return the manifest's shard records. ``expect_shards``: the shard names
+    the caller last saw; if the map has others, another writer changed it (DatabaseError)."""
+    folder = Path(folder)
     if shard_size < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
     folder.mkdir(parents=True, exist_ok=True)
@@ -354,7 +359,7 @@ def _append_shards(folder: Path, batch: PlaceDatabase, shard_size: int, opened: 
             check_compatible(folder, manifest, batch.recognizer, allow_config_change=False)
             if manifest["storage"] != batch.storage:
                 raise DatabaseError(f"{folder}: the map stores {manifest['storage']}, not {batch.storage}")
-            if opened is not None and [s["name"] for s in manifest["shards"]] != [s["name"] for s in opened.shards]:
+            if expect_shards is not None and [s["name"] for s in manifest["shards"]] != list(expect_shards):
                 raise DatabaseError(f"{folder}: another writer changed this map after it was opened here; open it "
                                     f"again and repeat the additions")
         else:
@@ -390,8 +395,7 @@ def _append_shards(folder: Path, batch: PlaceDatabase, shard_size: int, opened: 
             os.fsync(f.fileno())
         os.replace(tmp_manifest, folder / MANIFEST)
         _fsync_dir(folder)
-    if opened is not None:
-        opened._attach(manifest["shards"])
+    return manifest["shards"]
 
 
 def write_sharded(db: PlaceDatabase, folder: str | Path, shard_size: int = DEFAULT_SHARD_SIZE) -> None:
@@ -399,4 +403,4 @@ def write_sharded(db: PlaceDatabase, folder: str | Path, shard_size: int = DEFAU
     folder = Path(folder)
     if is_sharded_map(folder):
         raise DatabaseError(f"{folder}: already a sharded map; append to it instead")
-    _append_shards(folder, db, shard_size)
+    append_shards(folder, db, shard_size)

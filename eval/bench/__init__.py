@@ -36,14 +36,20 @@ alike and the ratios stay meaningful:
 9. the holistic shortlist alone on synthetic CALC-like maps of 10k, 100k and 1M images (``--quick``:
    10k and 100k): per-query ms of FAISS HNSW and FAISS flat, each in turn with numpy brute force
    (raw ms and the ratio), HNSW's recall of the exact shortlist and build times
-   (``shortlist_1m_query_ms``, ``shortlist_1m_recall``; None with a note when 1M is not run).
+   (``shortlist_1m_query_ms``, ``shortlist_1m_recall``; None with a note when 1M is not run);
+10. a sharded map (6,000 images; ``--quick``: 2,000) queried from a fresh process: its peak RSS
+   (``sharded_query_peak_rss_mib``) beside the map's size on disk (``sharded_data_mib``), and its
+   query time beside the same map in memory;
+11. a sharded map built from 1,000 training photos (``--quick``: 400) on 2 Ray workers and in one
+   process (``ray_build_speedup``: the one-process wall time over Ray's, its start included), and
+   whether both wrote the same bytes.
    Nothing is rescaled to another machine.
 
 ``--quick`` uses small sizes and few repeats (about a minute on a busy 2-core machine, plus
 ~2 minutes for section 9, mostly its HNSW build at 100k images).
 
 One module per section: ``encoder`` (1), ``describe`` (2), ``queries`` (3, and 6's query times),
-``recall`` (4, and 6's recall), ``memory`` (5), ``reference`` (7), ``onnx`` (8), ``shortlist_scale`` (9); ``databases`` makes the
+``recall`` (4, and 6's recall), ``memory`` (5), ``reference`` (7), ``onnx`` (8), ``shortlist_scale`` (9), ``sharded`` (10), ``build`` (11); ``databases`` makes the
 perturbed databases, ``timing`` the interleaved medians, ``inputs`` the recogniser and photos,
 ``params`` the sizes, ``runner`` the whole run, ``output`` the table and JSON, ``__main__`` the
 command line. ``python -m eval.bench_report`` turns the ``--json`` file into docs/benchmarks.md.

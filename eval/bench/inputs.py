@@ -54,13 +54,24 @@ def machine_info(encoder: CalcEncoder) -> dict:
 
 
 def load_encoder() -> tuple[CalcEncoder, str]:
-    """The bundled encoder, else the untrained seed-0 one (said in the table)."""
+    """The bundled crop encoder, else the untrained seed-0 one (said in the table)."""
     try:
         enc = CalcEncoder.pretrained(precision="auto")
         return enc, f"bundled ({enc.weights_hash})"
     except WeightsError:
         return CalcEncoder.untrained(0, precision="auto"), \
             f"untrained(0): bundled weights missing ({BUNDLED_WEIGHTS.name})"
+
+
+def whole_image_encoder(crops: CalcEncoder) -> CalcEncoder:
+    """What the recogniser's default uses for whole images beside ``crops``: the bundled holistic
+    file when ``crops`` is the bundled crop file, else ``crops`` itself (one file for both)."""
+    if crops.weights_hash.startswith("untrained"):
+        return crops
+    try:
+        return CalcEncoder.pretrained("holistic", precision=crops.precision)
+    except WeightsError:
+        return crops
 
 
 def proposal_config(bing_dir: str | Path | None = None) -> ProposalConfig:
@@ -73,9 +84,10 @@ def proposal_config(bing_dir: str | Path | None = None) -> ProposalConfig:
 
 
 def make_recognizer(encoder: CalcEncoder, bing_dir: str | Path | None = None) -> PlaceRecognizer:
-    # uncentred landmarks: the bench compares float16 with int8 storage, whose codes are unsigned
+    """The default recogniser around ``encoder`` (crops; whole images as :func:`whole_image_encoder`),
+    with uncentred landmarks: the bench compares float16 with int8 storage, whose codes are unsigned."""
     return PlaceRecognizer(RecognizerConfig(proposals=proposal_config(bing_dir), crops=CropConfig(centre=False)),
-                           encoder=encoder)
+                           encoder=encoder, holistic_encoder=whole_image_encoder(encoder))
 
 
 def train_image_sample(n: int, root: Path = DEFAULT_TRAIN_IMAGES, log: Callable[[str], None] = lambda s: None

@@ -187,8 +187,37 @@ def shortlist_scale_rows(r: dict) -> Iterator[Row]:
         yield "  shortlist at 1M images", "not run", r.get("shortlist_1m_note", "")
 
 
+def sharded_rows(r: dict) -> Iterator[Row]:
+    """A sharded map queried from a fresh process (eval/bench/sharded.py)."""
+    if r.get("sharded_query_peak_rss_mib") is None:
+        yield "sharded map query", "not run", r.get("sharded_note", "")
+        return
+    yield (f"sharded map, {_fmt_size(r['sharded_images'])} images: query peak RSS",
+           f"{r['sharded_query_peak_rss_mib']:.0f} MiB",
+           f"map on disk {r['sharded_data_mib']:.0f} MiB ({r['sharded_landmark_data_mib']:.0f} MiB landmarks, "
+           f"shards of {r['sharded_shard_size']}); the process held {r['sharded_rss_before_open_mib']:.0f} MiB "
+           f"before opening it")
+    yield ("  sharded map: query, shortlist " + str(r["sharded_shortlist"]), f"{r['sharded_query_ms']:.1f} ms",
+           f"same map in memory {r['sharded_in_memory_query_ms']:.1f} ms (parent process) -> "
+           f"x{r['sharded_query_ms'] / r['sharded_in_memory_query_ms']:.2f}; same top-5 for "
+           f"{'all' if r['sharded_same_results'] else 'NOT all'} {r['sharded_n_queries']} queries; "
+           f"written in {r['sharded_write_s']:.1f} s")
+
+
+def build_rows(r: dict) -> Iterator[Row]:
+    """A sharded map built from real photos on Ray workers and in one process (eval/bench/build.py)."""
+    if r.get("ray_build_speedup") is None:
+        yield "map build on Ray", "not run", r.get("ray_build_note", "")
+        return
+    yield (f"map build, {r['ray_build_images']} photos: Ray, {r['ray_build_workers']} workers",
+           f"{r['ray_build_start_s'] + r['ray_build_s']:.1f} s",
+           f"one process {r['ray_build_local_s']:.1f} s -> x{r['ray_build_speedup']:.2f} (Ray's start "
+           f"{r['ray_build_start_s']:.1f} s included; x{r['ray_build_speedup_after_start']:.2f} without it); "
+           f"shards of {r['ray_build_shard_size']}; same bytes: {'yes' if r['ray_build_same_bytes'] else 'NO'}")
+
+
 SECTIONS = (encoder_rows, onnx_rows, describe_rows, query_rows, reference_rows, verification_rows, recall_rows,
-            memory_rows, shortlist_scale_rows)
+            memory_rows, shortlist_scale_rows, sharded_rows, build_rows)
 
 
 def header_line(r: dict) -> str:

@@ -37,6 +37,13 @@ class BenchParams:
     # the holistic shortlist at scale (shortlist_scale.py): synthetic maps of these sizes, timed queries per size
     shortlist_scale_sizes: tuple[int, ...] = (10_000, 100_000, 1_000_000)
     shortlist_scale_queries: int = 50
+    # a sharded map queried from a fresh process (sharded.py): images (~110 KiB of landmarks each)
+    sharded_images: int = 6_000
+    sharded_shard_size: int = 1_000
+    # a sharded map built from this many training photos, on Ray workers and in one process (build.py)
+    build_images: int = 1_000
+    build_shard_size: int = 50
+    build_workers: int = 2
     seed: int = 0
 
     @classmethod
@@ -51,4 +58,5 @@ class BenchParams:
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
                    query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=100,
                    recall_shortlist_sweep=(25,), heldout_places=20, reference_rounds=3,
-                   shortlist_scale_sizes=(10_000, 100_000))   # 1M: 4.3 GB and a ~20 min HNSW build on 2 cores
+                   shortlist_scale_sizes=(10_000, 100_000), sharded_images=2_000, sharded_shard_size=500,
+                   build_images=400)   # 1M: 4.3 GB and a ~20 min HNSW build on 2 cores

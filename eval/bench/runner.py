@@ -14,6 +14,7 @@ from eval.datasets import gardens_point_mini
 from landmarks import PlaceDatabase
 from landmarks.images import load_image
 
+from .build import bench_ray_build
 from .describe import bench_describe
 from .encoder import bench_encoder, bench_fresh_process_malloc, real_crops
 from .inputs import describe_all, load_encoder, machine_info, make_recognizer, train_image_sample, train_images_dir
@@ -23,6 +24,7 @@ from .params import BenchParams
 from .queries import bench_queries
 from .recall import recall_headline, recall_sets
 from .reference import reference_speed_section
+from .sharded import bench_sharded
 from .shortlist_scale import bench_shortlist_scale
 
 
@@ -84,7 +86,11 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)
     res.update(recall_headline(sets))
     res.update(bench_float16(recognizer, night, day))
+    log("sharded map from a fresh process ...")
+    res.update(bench_sharded(recognizer, night + day + train, day, p, log))
     res["peak_rss_mb"] = peak_rss_mb()   # of the sections above: the synthetic maps below reach 4.3 GB
+    log("map build on Ray against one process ...")
+    res.update(bench_ray_build(recognizer, train_image_sample(p.build_images, train_root, log), p, log))
     log("holistic shortlist at scale ...")
     res.update(bench_shortlist_scale(p, log))
     res["shortlist_scale_peak_rss_mb"] = peak_rss_mb()

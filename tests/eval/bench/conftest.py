@@ -26,5 +26,6 @@ def tiny_run(mini_dir, bing_dir, train_dir) -> dict:
                     shortlist=5, query_warmup=0, query_repeats=1, fresh_process_rounds=0,
                     shortlist_sweep=(8,), recall_distractors=4, recall_shortlist_sweep=(2, 8), heldout_places=3,
                     synthetic_sets=(("mild", 0.5, 0.0), ("harsh", 1.5, 0.05)),
-                    shortlist_scale_sizes=(300,), shortlist_scale_queries=3)
+                    shortlist_scale_sizes=(300,), shortlist_scale_queries=3, sharded_images=40,
+                    sharded_shard_size=16, build_images=6, build_shard_size=2)
     return run(p, mini_root=mini_dir, train_root=train_dir, bing_dir=bing_dir)

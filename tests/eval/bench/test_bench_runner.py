@@ -19,6 +19,15 @@ def test_run_gives_every_measurement(tiny_run):
     assert "reference_ms" not in res
     assert "fresh_process_encode_ms_retained" not in res                 # fresh_process_rounds = 0
     assert set(res["shortlist_scale"]) == {300} and res["shortlist_1m_query_ms"] is None   # synthetic, last
+    # the sharded map, queried from a fresh process, answers as the in-memory one
+    assert res["sharded_images"] == 40 and res["sharded_same_results"] and res["sharded_n_queries"] == 1
+    assert 0 < res["sharded_landmark_data_mib"] < res["sharded_data_mib"]
+    assert res["sharded_query_peak_rss_mib"] >= res["sharded_rss_before_open_mib"] > 0
+    # the map build: Ray and one process write the same bytes (times are not asserted)
+    if res["ray_build_speedup"] is not None:
+        assert res["ray_build_same_bytes"] and res["ray_build_images"] + res["ray_build_skipped"] <= 6
+    else:
+        assert "Ray" in res["ray_build_note"] or "photos" in res["ray_build_note"]
 
 
 def test_run_hides_every_recall_set_among_the_same_photos(tiny_run):

@@ -1,0 +1,150 @@
+"""Building a sharded map from image files: in this process, or on Ray workers.
+
+    python -m landmarks db build MAP FOLDER... [--engine local|ray] [--workers N] [--address ADDR]
+
+The images are cut, in order, into chunks of ``shard_size``; each chunk becomes one shard. Workers
+describe whole chunks (each loads the recogniser once), and this process writes the shards in
+chunk order as their descriptions come back, so every engine and worker count writes the same
+map, byte for byte (describing is deterministic: the same image gives the same bytes whatever
+the number of torch threads). A chunk's shard is written atomically (shards.py), so a killed
+build keeps its finished shards, and running the same build again describes only the chunks
+that have none.
+
+Ray (``pip install ray``): a local instance with ``workers`` CPUs, or the cluster at ``address``.
+Each worker uses one CPU and one torch thread.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Literal, Sequence
+
+from .config import RecognizerConfig
+from .database import PlaceDatabase
+from .recognizer import ImageDescription, PlaceRecognizer
+from .shards import DEFAULT_SHARD_SIZE, ShardedMap, append_shards, is_sharded_map
+
+Engine = Literal["local", "ray"]
+RAY_HINT = "pip install ray (or the 'scale' extra)"
+
+
+class BuildError(RuntimeError):
+    """A build that cannot start (no Ray)."""
+
+Chunk = list[tuple[str, str]]                       # (key, image path) pairs of one shard
+Described = tuple[list[tuple[str, ImageDescription]], list[tuple[str, str]]]   # described, (path, why) skipped
+
+
+@dataclass
+class BuildReport:
+    added: int = 0
+    shards_written: int = 0
+    chunks_done_before: int = 0                      # chunks an earlier, interrupted build had written
+    skipped: list[tuple[str, str]] = field(default_factory=list)   # (image path, why)
+
+
+def chunked(items: Sequence[tuple[str, str]], shard_size: int) -> list[Chunk]:
+    """(key, path) pairs in order, cut into chunks of ``shard_size`` (the last may be shorter)."""
+    if shard_size < 1:
+        raise ValueError(f"shard_size must be >= 1, got {shard_size}")
+    return [list(items[i:i + shard_size]) for i in range(0, len(items), shard_size)]
+
+
+def describe_chunk(recognizer: PlaceRecognizer, chunk: Chunk) -> Described:
+    """Describe one chunk; an image that cannot be read is skipped with its reason."""
+    from calc_core import InvalidImageError
+
+    described, skipped = [], []
+    for key, path in chunk:
+        try:
+            described.append((key, recognizer.describe(path)))
+        except InvalidImageError as exc:
+            skipped.append((path, str(exc)))
+    return described, skipped
+
+
+class ChunkDescriber:
+    """What a worker holds: one recogniser, made once from the config dict."""
+
+    def __init__(self, config: dict, torch_threads: int | None = None):
+        if torch_threads:
+            import torch
+
+            torch.set_num_threads(torch_threads)
+        from calc_core import retain_freed_memory
+
+        retain_freed_memory()
+        self.recognizer = PlaceRecognizer(RecognizerConfig.from_dict(config, "build config"))
+
+    def describe(self, chunk: Chunk) -> Described:
+        return describe_chunk(self.recognizer, chunk)
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise BuildError(f"--engine ray needs Ray: {RAY_HINT}") from None
+    return ray
+
+
+def _ray_results(config: RecognizerConfig, chunks: list[Chunk], workers: int, address: str | None):
+    """Described chunks from Ray actors, yielded in chunk order (as ``ActorPool.map`` returns them)."""
+    ray = _import_ray()
+    from ray.util import ActorPool
+
+    started = not ray.is_initialized()
+    if started:
+        kw = {"address": address} if address else {"num_cpus": workers, "object_store_memory": 200 * 2**20}
+        ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kw)
+    try:
+        actor = ray.remote(num_cpus=1)(ChunkDescriber)
+        pool = ActorPool([actor.remote(config.to_dict(), 1) for _ in range(workers)])
+        yield from pool.map(lambda a, chunk: a.describe.remote(chunk), chunks)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def build_map(config: RecognizerConfig, items: Sequence[tuple[str, str | Path]], folder: str | Path, *,
+              engine: Engine = "local", workers: int = 2, shard_size: int = DEFAULT_SHARD_SIZE,
+              address: str | None = None, recognizer: PlaceRecognizer | None = None,
+              progress: Callable[[Iterator[Described], int], Iterator[Described]] = lambda it, total: it
+              ) -> BuildReport:
+    """Describe (key, image path) pairs into the sharded map ``folder`` (module docstring).
+
+    ``progress(results, n_chunks)`` may wrap the described chunks (a progress bar); ``recognizer``
+    (local engine) saves loading one when the caller has it. A map already at ``folder`` must come from the same
+    recogniser options; chunks with a key in it are not described again."""
+    if engine not in ("local", "ray"):
+        raise ValueError(f"unknown engine {engine!r}; accepted: 'local', 'ray'")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    folder = Path(folder)
+    recognizer = recognizer or PlaceRecognizer(config)
+    pairs = [(key, str(path)) for key, path in items]
+    chunks = chunked(pairs, shard_size)
+    keys: set[str] = set()
+    names: list[str] = []
+    if is_sharded_map(folder):   # an earlier build's shards: checked, then only their keys are kept
+        earlier = ShardedMap.open(folder, recognizer)
+        keys, names = set(earlier.keys), [s["name"] for s in earlier.shards]
+        del earlier
+    report = BuildReport()
+    todo = [c for c in chunks if not any(key in keys for key, _ in c)]
+    report.chunks_done_before = len(chunks) - len(todo)
+    if engine == "ray" and todo:
+        _import_ray()   # a missing Ray is said before anything is described
+        results = _ray_results(config, todo, workers, address)
+    else:
+        results = (describe_chunk(recognizer, chunk) for chunk in todo)
+    for described, skipped in progress(iter(results), len(todo)):
+        report.skipped.extend(skipped)
+        if described:
+            batch = PlaceDatabase(recognizer)
+            for key, desc in described:
+                batch.add(key, desc)
+            names = [s["name"] for s in append_shards(folder, batch, shard_size, names)]
+            report.added += len(batch)
+            report.shards_written += 1
+    return report

@@ -1,0 +1,138 @@
+"""Building a sharded map (landmarks/build.py): every engine writes the same bytes, bad images
+are skipped and listed, and a killed build resumes into the map an uninterrupted one writes."""
+import shutil
+from pathlib import Path
+
+import pytest
+
+from landmarks.build import BuildError, build_map, chunked
+from landmarks.config import ProposalConfig, RecognizerConfig
+from landmarks.recognizer import PlaceRecognizer
+from landmarks.shards import ShardedMap
+
+from shared_data import BING_DIR, GP_MINI, needs_bing
+
+
+def _files(tmp_path: Path) -> list[tuple[str, Path]]:
+    """gardens_point_mini's 20 images plus one corrupt file, keyed folder/name."""
+    if not (GP_MINI / "day").is_dir():
+        pytest.skip(f"gardens_point_mini not found at {GP_MINI}")
+    src = tmp_path / "images"
+    for kind in ("day", "night"):
+        shutil.copytree(GP_MINI / kind, src / kind)
+    (src / "night" / "zz_broken.jpg").write_bytes(b"\xff\xd8 not a jpeg")
+    return [(f"{p.parent.name}/{p.name}", p) for p in sorted(src.rglob("*.jpg"))]
+
+
+def _config() -> RecognizerConfig:
+    return RecognizerConfig(proposals=ProposalConfig(bing_dir=str(BING_DIR), allow_download=False))
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and not p.name.endswith(".lock")}
+
+
+def test_chunks_keep_the_order_and_the_last_is_shorter():
+    items = [(str(i), f"{i}.jpg") for i in range(7)]
+    assert [[k for k, _ in c] for c in chunked(items, 3)] == [["0", "1", "2"], ["3", "4", "5"], ["6"]]
+    with pytest.raises(ValueError, match="shard_size"):
+        chunked(items, 0)
+
+
+@needs_bing
+def test_ray_workers_write_the_same_map_as_one_process_and_list_bad_images(tmp_path):
+    pytest.importorskip("ray")
+    items = _files(tmp_path)
+    cfg = _config()
+    local = build_map(cfg, items, tmp_path / "local", engine="local", shard_size=6)
+    ray = build_map(cfg, items, tmp_path / "ray", engine="ray", workers=2, shard_size=6)
+    for report in (local, ray):
+        assert report.added == 20 and report.shards_written == 4
+        assert [Path(p).name for p, _ in report.skipped] == ["zz_broken.jpg"]
+        assert "zz_broken.jpg" in report.skipped[0][1]
+    assert _tree(tmp_path / "local") == _tree(tmp_path / "ray")
+    assert len(ShardedMap.open(tmp_path / "ray", PlaceRecognizer(cfg))) == 20
+
+
+@needs_bing
+def test_a_killed_build_resumes_into_the_same_map(tmp_path, monkeypatch):
+    import landmarks.build as build
+
+    items = _files(tmp_path)
+    cfg = _config()
+    rec = PlaceRecognizer(cfg)
+    build_map(cfg, items, tmp_path / "whole", shard_size=6, recognizer=rec)
+    real, calls = build.describe_chunk, []
+
+    def killed_at_third_chunk(recognizer, chunk):
+        calls.append(chunk)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(recognizer, chunk)
+
+    monkeypatch.setattr(build, "describe_chunk", killed_at_third_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        build_map(cfg, items, tmp_path / "resumed", shard_size=6, recognizer=rec)
+    assert len(ShardedMap.open(tmp_path / "resumed", rec).shards) == 2
+    monkeypatch.setattr(build, "describe_chunk", real)
+    report = build_map(cfg, items, tmp_path / "resumed", shard_size=6, recognizer=rec)
+    assert report.chunks_done_before == 2 and report.shards_written == 2 and report.added == 8   # 6 + 3 images, one broken
+    assert _tree(tmp_path / "resumed") == _tree(tmp_path / "whole")
+
+
+def test_engine_and_workers_are_checked(tmp_path):
+    with pytest.raises(ValueError, match="engine"):
+        build_map(RecognizerConfig(), [], tmp_path / "m", engine="dask")
+    with pytest.raises(ValueError, match="workers"):
+        build_map(RecognizerConfig(), [], tmp_path / "m", workers=0)
+
+
+def test_ray_missing_is_one_clear_error(tmp_path, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_ray(name, *args, **kw):
+        if name == "ray" or name.startswith("ray."):
+            raise ImportError("no ray here")
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid")))
+    with pytest.raises(BuildError, match="pip install ray"):
+        build_map(rec.config, [("a", tmp_path / "a.jpg")], tmp_path / "m", engine="ray", recognizer=rec)
+    assert not (tmp_path / "m").exists()
+
+
+# -- the command line ----------------------------------------------------------------------------
+
+def _cli(capsys, *args):
+    from landmarks.cli import main
+
+    try:
+        rc = main([str(a) for a in args])
+    except SystemExit as exc:
+        rc = exc.code
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@needs_bing
+def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("LANDMARKS_BING_DIR", str(BING_DIR))
+    items = _files(tmp_path)
+    folder = tmp_path / "images"
+    rc, out, err = _cli(capsys, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8)
+    assert rc == 0, err
+    assert "added 20 images in 3 shard(s)" in out and "skipped 1" in out and "zz_broken.jpg" in out
+    assert "warning: skipped" in err
+    rc, out, err = _cli(capsys, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8)
+    assert rc == 2 and "--resume" in err
+    rc, out, err = _cli(capsys, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8,
+                        "--resume")
+    assert rc == 0 and "added 0 images" in out and "3 shard(s) kept" in out
+    (tmp_path / "file").write_text("mine")
+    rc, out, err = _cli(capsys, "db", "build", tmp_path / "file", folder / "day")
+    assert rc == 2 and "sharded map folder" in err and (tmp_path / "file").read_text() == "mine"
+    assert len(items) == 21
