@@ -40,7 +40,7 @@ alike and the ratios stay meaningful:
 10. a sharded map (6,000 images; ``--quick``: 2,000) queried from a fresh process: its peak RSS
    (``sharded_query_peak_rss_mib``) beside the map's size on disk (``sharded_data_mib``), and its
    query time beside the same map in memory;
-11. a sharded map built from 1,000 training photos (``--quick``: 400) on 2 Ray workers and in one
+11. a sharded map built from 1,000 training photos on 2 Ray workers and in one
    process (``ray_build_speedup``: the one-process wall time over Ray's, its start included), and
    whether both wrote the same bytes.
    Nothing is rescaled to another machine.

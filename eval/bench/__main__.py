@@ -36,6 +36,16 @@ def path_argument_problem(flag: str, value: str | None, want: str) -> str | None
     return None
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(v.replace("_", "")) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma list of whole numbers: {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be >= 1: {text!r}")
+    return sizes
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.bench", description=OVERVIEW.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, few repeats (about a minute)")
@@ -50,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-dir", metavar="DIR", help="training photos for the databases and recall sets "
                     "(default $LANDMARKS_TRAIN_DIR, else ../shared/data/train_images; sections without them "
                     "are skipped, each with one line)")
+    ap.add_argument("--shortlist-sizes", metavar="N,N,...", type=_sizes,
+                    help="map sizes of the holistic shortlist section (default 10000,100000,1000000; "
+                         "--quick: 10000,100000); 1,000,000 needs about 9 GB and a 20-minute HNSW build on 2 cores")
     args = ap.parse_args(argv)
     if args.threads is not None and args.threads < 1:
         ap.error(f"--threads must be >= 1, got {args.threads}")
@@ -63,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     retained = False if args.default_malloc else retain_freed_memory()
     p = BenchParams.quick() if args.quick else BenchParams.full()
+    if args.shortlist_sizes:
+        p.shortlist_scale_sizes = args.shortlist_sizes
     try:
         res = run(p, mini_root=args.mini_dir, train_root=args.train_dir, data_root=args.data_root,
                   log=lambda s: print(s, file=sys.stderr, flush=True))

@@ -195,8 +195,8 @@ def sharded_rows(r: dict) -> Iterator[Row]:
     yield (f"sharded map, {_fmt_size(r['sharded_images'])} images: query peak RSS",
            f"{r['sharded_query_peak_rss_mib']:.0f} MiB",
            f"map on disk {r['sharded_data_mib']:.0f} MiB ({r['sharded_landmark_data_mib']:.0f} MiB landmarks, "
-           f"shards of {r['sharded_shard_size']}); the process held {r['sharded_rss_before_open_mib']:.0f} MiB "
-           f"before opening it")
+           f"shards of {r['sharded_shard_size']}); its peak before opening the map (imports, encoders) "
+           f"{r['sharded_rss_before_open_mib']:.0f} MiB")
     yield ("  sharded map: query, shortlist " + str(r["sharded_shortlist"]), f"{r['sharded_query_ms']:.1f} ms",
            f"same map in memory {r['sharded_in_memory_query_ms']:.1f} ms (parent process) -> "
            f"x{r['sharded_query_ms'] / r['sharded_in_memory_query_ms']:.2f}; same top-5 for "

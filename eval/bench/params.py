@@ -58,5 +58,4 @@ class BenchParams:
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
                    query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=100,
                    recall_shortlist_sweep=(25,), heldout_places=20, reference_rounds=3,
-                   shortlist_scale_sizes=(10_000, 100_000), sharded_images=2_000, sharded_shard_size=500,
-                   build_images=400)   # 1M: 4.3 GB and a ~20 min HNSW build on 2 cores
+                   shortlist_scale_sizes=(10_000, 100_000), sharded_images=2_000, sharded_shard_size=500)   # 1M: 4.3 GB and a ~20 min HNSW build on 2 cores

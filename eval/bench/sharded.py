@@ -31,8 +31,14 @@ from .params import BenchParams
 MIB = 2**20
 
 
-def _rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # Linux reports KiB
+def _peak_rss_mib() -> float:
+    """This process's peak resident memory. Linux's VmHWM belongs to the process's own memory map;
+    ru_maxrss would carry the parent's peak across fork and exec."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:")) / 1024
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # Linux and BSD report KiB
 
 
 def _save_queries(queries: Sequence[ImageDescription], path: Path) -> None:
@@ -103,7 +109,7 @@ def _child(folder: str, queries_file: str, shortlist: int) -> None:
     recognizer = make_recognizer(load_encoder()[0])
     recognizer.config.matching.shortlist = shortlist
     queries = _load_queries(Path(queries_file))
-    before = _rss_mib()
+    before = _peak_rss_mib()
     sharded = ShardedMap.open(folder, recognizer)
     sharded.query(queries[0], k=5)
     keys, times = [], []
@@ -111,7 +117,7 @@ def _child(folder: str, queries_file: str, shortlist: int) -> None:
         t = time.perf_counter()
         keys.append([m.key for m in sharded.query(q, k=5)])
         times.append((time.perf_counter() - t) * 1000)
-    print(json.dumps({"rss_before_open_mib": before, "peak_rss_mib": _rss_mib(),
+    print(json.dumps({"rss_before_open_mib": before, "peak_rss_mib": _peak_rss_mib(),
                       "query_ms": statistics.median(times), "keys": keys}))
 
 

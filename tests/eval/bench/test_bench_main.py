@@ -39,3 +39,23 @@ def test_python_dash_m_runs_the_package():
                  "--train-dir DIR"):
         assert flag in r.stdout
     assert "Speed, memory and accuracy-cost benchmark" in r.stdout
+
+
+def test_shortlist_sizes_reach_the_run_and_bad_ones_are_refused(monkeypatch, capsys):
+    import eval.bench.__main__ as bench_main
+
+    seen = {}
+
+    def fake_run(p, **kw):
+        seen["sizes"] = p.shortlist_scale_sizes
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(bench_main, "run", fake_run)
+    assert main(["--quick", "--shortlist-sizes", "10_000,1000000"]) == 2
+    assert seen["sizes"] == (10_000, 1_000_000)
+    for bad in ("ten", "0,5", ""):
+        try:
+            main(["--shortlist-sizes", bad])
+        except SystemExit as exc:
+            assert exc.code == 2
+        assert "--shortlist-sizes" in capsys.readouterr().err
