@@ -2,7 +2,8 @@
 
 Pipeline, one module per step: proposals (BING boxes) -> crops -> encode (CALC) -> match
 (mutual nearest neighbours) -> score (Sünderhauf et al.) -> verify (one placement of the boxes),
-with holistic CALC as the fallback; sequence matching and online loop closure on top.
+with holistic CALC as the fallback; sequence matching and online loop closure on top; maps
+larger than memory as shards (``shards``), built in parallel by ``build``.
 """
 from calc_core.preprocess import InvalidImageError
 
@@ -13,10 +14,11 @@ from .loops import LoopClosure, LoopConfig, LoopDetector
 from .proposals import BingModelError
 from .recognizer import ImageDescription, PlaceRecognizer
 from .sequence import sequence_scores
+from .shards import ShardedMap, write_sharded
 
 __all__ = [
     "InvalidImageError", "ConfigError", "DatabaseError", "DuplicateKeyError", "BingModelError",
     "RecognizerConfig", "ProposalConfig", "CropConfig", "MatchConfig", "VerifyConfig", "PlaceRecognizer",
     "ImageDescription", "PlaceDatabase", "Match", "calibrate_threshold", "load_image", "LoopDetector",
-    "LoopConfig", "LoopClosure", "sequence_scores",
+    "LoopConfig", "LoopClosure", "sequence_scores", "ShardedMap", "write_sharded",
 ]

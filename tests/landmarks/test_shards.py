@@ -300,3 +300,25 @@ def test_cli_sharded_map_mistakes_fail_in_one_line(capsys, tmp_path, grid_config
     rc, out, err = _cli(capsys, *[subst.get(a, a) for a in args], "--config", grid_config)
     assert rc == 2 and "Traceback" not in err and mentions in err
     assert (tmp_path / "file.npz").read_bytes() == b"x"
+
+
+def test_a_faiss_shortlist_reads_only_the_shortlisted_rows(tmp_path, monkeypatch):
+    pytest.importorskip("faiss")
+    from landmarks.shards import RowReader
+
+    rec = PlaceRecognizer(_config(shortlist=8, shortlist_index="faiss_flat"))
+    db, sharded, rng = _maps(rec, tmp_path)
+    read = []
+    real = RowReader.__getitem__
+
+    def counting(self, index):
+        out = real(self, index)
+        if self.name == "landmarks":
+            read.append(len(out))
+        return out
+
+    monkeypatch.setattr(RowReader, "__getitem__", counting)
+    for _ in range(3):
+        q = _desc(rng)
+        assert sharded.query(q, k=5) == db.query(q, k=5)
+    assert read == [8, 8, 8]      # the shortlist's rows, never the map's 60
