@@ -85,12 +85,17 @@ class HolisticIndex:
         self.n = len(vectors)
         self._index = index
 
-    def search(self, query_holistic: np.ndarray, k: int) -> np.ndarray:
-        """The rows of (at most) ``k`` stored descriptors most similar to the query's, best first."""
+    def search(self, query_holistic: np.ndarray, k: int, ef_search: int | None = None) -> np.ndarray:
+        """The rows of (at most) ``k`` stored descriptors most similar to the query's, best first.
+        ``ef_search`` (HNSW only) overrides the index's setting for this search alone."""
         k = min(k, self.n)
         if k <= 0:
             return np.zeros(0, np.int64)
         query = np.ascontiguousarray(query_holistic, np.float32).reshape(1, -1)
-        _, rows = self._index.search(query, k)
+        if ef_search is not None and self.settings.kind == "faiss_hnsw":
+            params = load_faiss().SearchParametersHNSW(efSearch=int(ef_search))
+            _, rows = self._index.search(query, k, params=params)
+        else:
+            _, rows = self._index.search(query, k)
         found = rows[0].astype(np.int64)
         return found[found >= 0]   # FAISS pads with -1 when a graph search reaches fewer than k

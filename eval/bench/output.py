@@ -161,6 +161,12 @@ def memory_rows(r: dict) -> Iterator[Row]:
            "fp32 minus fp16, % points")
 
 
+def _key_size(n) -> str:
+    from .shortlist_scale import size_name
+
+    return size_name(int(n))
+
+
 def shortlist_scale_rows(r: dict) -> Iterator[Row]:
     """The holistic shortlist on synthetic maps (eval/bench/shortlist_scale.py): per size, FAISS
     HNSW and FAISS flat each beside numpy brute force timed in turn with it."""
@@ -173,6 +179,10 @@ def shortlist_scale_rows(r: dict) -> Iterator[Row]:
         yield (f"shortlist of {k}, {_fmt_size(n)} synthetic images: faiss_hnsw", f"{s['faiss_hnsw_ms']:.2f} ms",
                f"numpy brute force {s['numpy_ms']:.2f} ms in turn -> x{s['hnsw_ratio_to_numpy']:.3f}; recall@{k} "
                f"{s['hnsw_recall'] * 100:.1f}% of the exact shortlist; index built in {s['hnsw_build_s']:.1f} s")
+        for ef, e in sorted((int(a), b) for a, b in s.get("hnsw_by_ef_search", {}).items()):
+            mark = " (headline)" if ef == r.get(f"shortlist_{_key_size(n)}_ef_search") else ""
+            yield f"  faiss_hnsw, efSearch {ef}{mark}", f"{e['ms']:.2f} ms", f"recall@{k} {e['recall'] * 100:.1f}%; " \
+                  "the efSearch values searched in turn on the same graph"
         yield ("  faiss_flat (exact)", f"{s['faiss_flat_ms']:.2f} ms",
                f"numpy brute force {s['numpy_ms_beside_flat']:.2f} ms in turn -> x{s['flat_ratio_to_numpy']:.2f}; "
                f"same shortlist for {s['flat_same_shortlist'] * 100:.0f}% of queries; built in {s['flat_build_s']:.1f} s")

@@ -27,6 +27,7 @@ from landmarks.shortlist import HolisticIndex, IndexSettings, load_faiss, shortl
 
 from .params import BenchParams
 
+HEADLINE_RECALL = 0.95  # the per-size keys report the cheapest efSearch reaching this share of the exact shortlist
 MODEL_SEED = 1234        # the synthetic model itself (mean, basis); samples take their own seeds
 LATENT_RANK, SPECTRUM_DECAY, LATENT_AMPLITUDE, NOISE_SD = 128, 0.55, 0.22, 0.1
 
@@ -91,17 +92,25 @@ def built(db: np.ndarray, settings: IndexSettings) -> tuple[HolisticIndex, float
     return index, time.perf_counter() - t
 
 
-def bench_one_size(db: np.ndarray, queries: np.ndarray, k: int, hnsw: IndexSettings) -> dict:
+def bench_one_size(db: np.ndarray, queries: np.ndarray, k: int, hnsw: IndexSettings,
+                   ef_sweep: Sequence[int] = ()) -> dict:
     """All three ways on one map. Only one index exists at a time (each holds a copy of ``db``),
-    so numpy brute force is timed twice, in turn with each, and each ratio is to its own round."""
+    so numpy brute force is timed twice, in turn with each, and each ratio is to its own round.
+    ``ef_sweep``: other HNSW efSearch values, each searched on the same graph in turn with the default."""
     brute = lambda q: shortlist(q, db, k)  # noqa: E731
     flat, flat_build_s = built(db, IndexSettings("faiss_flat"))
     (numpy_flat_ms, exact), (flat_ms, flat_found) = searched_in_turn([brute, lambda q: flat.search(q, k)], queries)
     del flat
     graph, hnsw_build_s = built(db, hnsw)
     (numpy_ms, _), (hnsw_ms, hnsw_found) = searched_in_turn([brute, lambda q: graph.search(q, k)], queries)
+    sweep = {}
+    if ef_sweep:
+        searches = [lambda q: graph.search(q, k)] + [lambda q, ef=ef: graph.search(q, k, ef_search=ef) for ef in ef_sweep]
+        timed = searched_in_turn(searches, queries)
+        sweep = {hnsw.hnsw_ef_search: {"ms": timed[0][0], "recall": recall(timed[0][1], exact)},
+                 **{ef: {"ms": ms, "recall": recall(found, exact)} for ef, (ms, found) in zip(ef_sweep, timed[1:])}}
     return {"numpy_ms": numpy_ms, "faiss_hnsw_ms": hnsw_ms, "hnsw_ratio_to_numpy": hnsw_ms / numpy_ms,
-            "hnsw_recall": recall(hnsw_found, exact), "hnsw_build_s": hnsw_build_s,
+            "hnsw_recall": recall(hnsw_found, exact), "hnsw_build_s": hnsw_build_s, "hnsw_by_ef_search": sweep,
             "numpy_ms_beside_flat": numpy_flat_ms, "faiss_flat_ms": flat_ms,
             "flat_ratio_to_numpy": flat_ms / numpy_flat_ms, "flat_build_s": flat_build_s,
             # exact both: the same set for every query, barring ties
@@ -115,8 +124,11 @@ def size_name(n: int) -> str:
 
 def bench_shortlist_scale(p: BenchParams, log: Callable[[str], None] = lambda s: None) -> dict:
     """Every size of ``p.shortlist_scale_sizes``, the shortlist of ``p.shortlist`` with HNSW at
-    the database's defaults. Keys ``shortlist_<size>_query_ms`` (HNSW) and ``shortlist_<size>_recall``
-    per size; the 1M ones stay None, with ``shortlist_1m_note`` saying why, when 1M is not run."""
+    the database's defaults and at the efSearch values of ``p.hnsw_ef_sweep``. Keys
+    ``shortlist_<size>_query_ms`` and ``shortlist_<size>_recall`` per size, at
+    ``shortlist_<size>_ef_search``: the smallest efSearch tried whose recall reaches
+    HEADLINE_RECALL, else the largest; the 1M ones stay None, with ``shortlist_1m_note`` saying
+    why, when 1M is not run."""
     res: dict = {"shortlist_1m_query_ms": None, "shortlist_1m_recall": None}
     try:
         load_faiss()
@@ -130,9 +142,14 @@ def bench_shortlist_scale(p: BenchParams, log: Callable[[str], None] = lambda s:
     for n in sizes:
         log(f"shortlist at {n:,} synthetic images: generating, then numpy / FAISS flat / FAISS HNSW ...")
         db = synthetic_holistic(n, seed=p.seed + 2)
-        by_size[n] = bench_one_size(db, queries, k, hnsw)
-        res[f"shortlist_{size_name(n)}_query_ms"] = by_size[n]["faiss_hnsw_ms"]
-        res[f"shortlist_{size_name(n)}_recall"] = by_size[n]["hnsw_recall"]
+        by_size[n] = one = bench_one_size(db, queries, k, hnsw, p.hnsw_ef_sweep)
+        # the headline: the smallest efSearch that reaches the target recall (else the largest tried)
+        tried = one["hnsw_by_ef_search"] or {hnsw.hnsw_ef_search: {"ms": one["faiss_hnsw_ms"],
+                                                                    "recall": one["hnsw_recall"]}}
+        ef = next((e for e in sorted(tried) if tried[e]["recall"] >= HEADLINE_RECALL), max(tried))
+        res[f"shortlist_{size_name(n)}_query_ms"] = tried[ef]["ms"]
+        res[f"shortlist_{size_name(n)}_recall"] = tried[ef]["recall"]
+        res[f"shortlist_{size_name(n)}_ef_search"] = ef
         del db
     if 1_000_000 not in by_size:
         res["shortlist_1m_note"] = f"1M images not run (sizes run: {', '.join(map(size_name, sizes))})"

@@ -190,3 +190,17 @@ def test_a_missing_faiss_is_a_config_error_naming_the_install(recognizer, monkey
 def test_index_options_out_of_range_are_refused(option, value):
     with pytest.raises(ConfigError, match=option):
         RecognizerConfig.from_dict({"matching": {option: value}})
+
+
+def test_an_hnsw_search_may_take_its_own_ef_search_and_leaves_the_index_as_it_was():
+    pytest.importorskip("faiss")
+    rng = np.random.default_rng(3)
+    db = rng.standard_normal((2_000, 64)).astype(np.float32)
+    db /= np.linalg.norm(db, axis=1, keepdims=True)
+    q = db[:20] + 0.3 * rng.standard_normal((20, 64)).astype(np.float32)
+    index = HolisticIndex(db, IndexSettings("faiss_hnsw", hnsw_m=8, hnsw_ef_search=16))
+    exact = [set(shortlist(x, db, 50)) for x in q]
+    found = lambda **kw: np.mean([len(set(index.search(x, 50, **kw)) & e) / 50 for x, e in zip(q, exact)])  # noqa: E731
+    before = found()
+    assert found(ef_search=512) > before                      # a wider search finds more of the exact list
+    assert found() == before                                   # and the index's own setting is untouched
