@@ -218,13 +218,15 @@ class ShardedMap(PlaceDatabase):
         counts = arrays["counts"]
         if len(counts) and (counts.min() < 0 or counts.max() > self._pad):
             raise DatabaseError(f"{self.folder}: landmark counts outside 0..{self._pad} (corrupt map)")
-        self.shards = list(shards)
-        self._readers = {name: RowReader(name, parts, *layout[name]) for name, parts in files.items()}
-        self._memory = arrays
-        self._keys = keys
-        self._index = {k: i for i, k in enumerate(keys)}
-        self._n = len(keys)
-        self._holistic_index = None
+        readers = {name: RowReader(name, parts, *layout[name]) for name, parts in files.items()}
+        with self._lock:   # a query running meanwhile takes its snapshot before or after, never between
+            self.shards = list(shards)
+            self._readers = readers
+            self._memory = arrays
+            self._keys = keys
+            self._index = {k: i for i, k in enumerate(keys)}
+            self._n = len(keys)
+            self._holistic_index = None
 
     def verify_data(self) -> None:
         """Stream the SHA-256 of every shard file and compare it with the manifest (DatabaseError
@@ -235,9 +237,10 @@ class ShardedMap(PlaceDatabase):
 
     # -- what PlaceDatabase's scoring reads ---------------------------------------------------
     def _snapshot(self) -> _Snapshot:
-        r, m = self._readers, self._memory
-        return _Snapshot(self._n, list(self._keys), holistic=m["holistic"], landmarks=r["landmarks"],
-                         sizes=r["sizes"], counts=m["counts"], boxes=r["boxes"], image_size=m["image_size"],
+        with self._lock:
+            r, m, n, keys = self._readers, self._memory, self._n, list(self._keys)
+        return _Snapshot(n, keys, holistic=m["holistic"], landmarks=r["landmarks"], sizes=r["sizes"],
+                         counts=m["counts"], boxes=r["boxes"], image_size=m["image_size"],
                          scales=r.get("scales"), code_sums=r.get("code_sums"))
 
     def description(self, key: str) -> ImageDescription:

@@ -322,3 +322,25 @@ def test_a_faiss_shortlist_reads_only_the_shortlisted_rows(tmp_path, monkeypatch
         q = _desc(rng)
         assert sharded.query(q, k=5) == db.query(q, k=5)
     assert read == [8, 8, 8]      # the shortlist's rows, never the map's 60
+
+
+def test_int8_storage_shards_score_as_the_in_memory_map(tmp_path):
+    from landmarks.config import CropConfig
+
+    rec = PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=12),
+                                           crops=CropConfig(centre=False), matching=MatchConfig(shortlist=8,
+                                                                                                storage="int8")))
+    rng = np.random.default_rng(2)
+    db = PlaceDatabase(rec)
+    for i in range(30):
+        d = _desc(rng)
+        db.add(f"i{i}", ImageDescription(boxes=d.boxes, landmarks=np.abs(d.landmarks), holistic=d.holistic,
+                                         image_size=d.image_size))
+    write_sharded(db, tmp_path / "map", shard_size=7)
+    sharded = ShardedMap.open(tmp_path / "map", rec)
+    assert sharded.storage == "int8" and len(sharded.shards) == 5
+    for _ in range(3):
+        q = _desc(rng)
+        q = ImageDescription(boxes=q.boxes, landmarks=np.abs(q.landmarks), holistic=q.holistic, image_size=q.image_size)
+        np.testing.assert_array_equal(db.score_images(q).scores, sharded.score_images(q).scores)
+    np.testing.assert_array_equal(db.description("i4").landmarks, sharded.description("i4").landmarks)
