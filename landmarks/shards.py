@@ -103,6 +103,11 @@ def _npy_rows(path: Path, n: int, row_shape: tuple, dtype, size: int) -> _RowFil
     return rows
 
 
+def _all_finite(block: np.ndarray) -> bool:
+    """No NaN or infinity in ``block`` (integer arrays always pass)."""
+    return block.dtype.kind != "f" or bool(np.isfinite(block).all())
+
+
 class RowReader:
     """One per-landmark array over all shards, read by rows on indexing (``reader[rows]``).
 
@@ -142,8 +147,7 @@ class RowReader:
                     fh.seek(f.offset + int(run[0]) * f.row_bytes)
                     if fh.readinto(memoryview(block).cast("B")) != block.nbytes:
                         raise DatabaseError(f"{f.path}: shorter than its header says (truncated shard)")
-                    if block.dtype.kind == "f" and not np.isfinite(
-                            block.reshape(len(run), -1).sum(axis=1, dtype=np.float32)).all():
+                    if not _all_finite(block):
                         raise DatabaseError(f"{f.path}: {self.name} contain NaN or infinity (corrupt shard; "
                                             f"check it with `db info --verify`)")
                     at += len(run)
