@@ -33,6 +33,10 @@ def test_benchmark_page_is_made_from_the_json(tiny_run):
     page = report(as_json, "bench.json")
     assert page.startswith("# Benchmarks") and "do not edit by hand" in page
     assert format_table(tiny_run).splitlines()[2] in page
+    # tiny_run's sizes are neither preset's: the page names the flag that set them
+    assert "`python -m eval.bench --shortlist-sizes 300 --json bench.json`" in page
+    quick = dict(as_json, quick=True, params=dict(as_json["params"], shortlist_scale_sizes=[10_000, 100_000]))
+    assert "`python -m eval.bench --quick --json bench.json`" in report(quick, "bench.json")
 
 
 def test_rows_beside_the_port_give_raw_ms_and_the_ratio(tiny_run):
