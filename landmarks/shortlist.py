@@ -59,7 +59,7 @@ class IndexSettings:
 
     kind: str                   # "faiss_flat" or "faiss_hnsw"
     hnsw_m: int = 32            # graph neighbours per image
-    hnsw_ef_search: int = 128   # candidates kept while searching (FAISS keeps at least k)
+    hnsw_ef_search: int = 512   # candidates kept while searching (FAISS keeps at least k)
 
 
 class HolisticIndex:

@@ -37,7 +37,7 @@ class BenchParams:
     # the holistic shortlist at scale (shortlist_scale.py): synthetic maps of these sizes, timed queries per size
     shortlist_scale_sizes: tuple[int, ...] = (10_000, 100_000, 1_000_000)
     shortlist_scale_queries: int = 50
-    hnsw_ef_sweep: tuple[int, ...] = (256, 512, 1024)   # HNSW efSearch values beside the default (128)
+    hnsw_ef_sweep: tuple[int, ...] = (128, 256, 1024)   # HNSW efSearch values beside the default (512)
     # a sharded map queried from a fresh process (sharded.py): images (~110 KiB of landmarks each)
     sharded_images: int = 6_000
     sharded_shard_size: int = 1_000

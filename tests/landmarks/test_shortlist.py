@@ -19,7 +19,7 @@ from test_database import _database, _desc
 pytest.importorskip("faiss")   # in the test extra, so CI runs these
 
 FLAT = IndexSettings("faiss_flat")
-HNSW = IndexSettings("faiss_hnsw")   # the database's defaults: M 32, efSearch 128
+HNSW = IndexSettings("faiss_hnsw")   # the database's defaults: M 32, efSearch 512
 
 
 def unit_rows(rng: np.random.Generator, n: int, dim: int = 1064) -> np.ndarray:

@@ -30,11 +30,11 @@ def test_the_section_yields_its_keys_at_tiny_sizes():
         assert s["hnsw_build_s"] > 0 and s["flat_build_s"] > 0
         # every efSearch searched on the same graph; a larger one finds at least as much here
         by_ef = s["hnsw_by_ef_search"]
-        assert set(by_ef) == {8, 128, 256} and by_ef[8]["recall"] <= by_ef[256]["recall"]
+        assert set(by_ef) == {8, 256, 512} and by_ef[8]["recall"] <= by_ef[512]["recall"]
     for n in ("200", "400"):   # the headline: the cheapest efSearch reaching 95 %, else the largest
         by_ef = res["shortlist_scale"][int(n)]["hnsw_by_ef_search"]
         reaching = sorted(e for e in by_ef if by_ef[e]["recall"] >= 0.95)
-        assert res[f"shortlist_{n}_ef_search"] == (reaching[0] if reaching else 256)
+        assert res[f"shortlist_{n}_ef_search"] == (reaching[0] if reaching else 512)
         assert res[f"shortlist_{n}_recall"] == by_ef[res[f"shortlist_{n}_ef_search"]]["recall"]
     assert res["shortlist_isotropic_size"] == 200 and 0 <= res["shortlist_isotropic_recall"] <= 1
     assert res["shortlist_scale_k"] == 5 and res["shortlist_scale_hnsw_m"] == 32
