@@ -7,8 +7,8 @@ describe whole chunks (each loads the recogniser once), and this process writes 
 chunk order as their descriptions come back, so every engine and worker count writes the same
 map, byte for byte (describing is deterministic: the same image gives the same bytes whatever
 the number of torch threads). A chunk's shard is written atomically (shards.py), so a killed
-build keeps its finished shards, and running the same build again describes only the chunks
-that have none.
+build keeps its finished shards, and running it again describes only the images the map lacks
+(a chunk whose images were all unreadable is tried again each time).
 
 Ray (``pip install ray``): a local instance with ``workers`` CPUs, or the cluster at ``address``.
 Each worker uses one CPU and one torch thread.
@@ -39,7 +39,7 @@ Described = tuple[list[tuple[str, ImageDescription]], list[tuple[str, str]]]   #
 class BuildReport:
     added: int = 0
     shards_written: int = 0
-    chunks_done_before: int = 0                      # chunks an earlier, interrupted build had written
+    shards_before: int = 0                           # shards the map held already (an earlier, interrupted build)
     skipped: list[tuple[str, str]] = field(default_factory=list)   # (image path, why)
 
 
@@ -123,6 +123,9 @@ def build_map(config: RecognizerConfig, items: Sequence[tuple[str, str | Path]],
     folder = Path(folder)
     recognizer = recognizer or PlaceRecognizer(config)
     pairs = [(key, str(path)) for key, path in items]
+    seen: set[str] = set()
+    if twice := [k for k, _ in pairs if k in seen or seen.add(k)]:
+        raise ValueError(f"key {twice[0]!r} is given to more than one image")
     chunks = chunked(pairs, shard_size)
     keys: set[str] = set()
     names: list[str] = []
@@ -131,8 +134,10 @@ def build_map(config: RecognizerConfig, items: Sequence[tuple[str, str | Path]],
         keys, names = set(earlier.keys), [s["name"] for s in earlier.shards]
         del earlier
     report = BuildReport()
-    todo = [c for c in chunks if not any(key in keys for key, _ in c)]
-    report.chunks_done_before = len(chunks) - len(todo)
+    # per key: a chunk an earlier build wrote is skipped whole, and the keys of a chunk it wrote
+    # only in part (other items or another shard size this time) are described again
+    todo = [rest for c in chunks if (rest := [(k, p) for k, p in c if k not in keys])]
+    report.shards_before = len(names)
     if engine == "ray" and todo:
         _import_ray()   # a missing Ray is said before anything is described
         results = _ray_results(config, todo, workers, address)

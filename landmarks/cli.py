@@ -203,7 +203,7 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
                        progress=lambda it, total: progress(it, f"building {path.name}", total=total, unit="shard"))
     for item, why in report.skipped:
         print(f"warning: skipped {why}", file=sys.stderr)
-    kept = f" ({report.chunks_done_before} shard(s) kept from an earlier build)" if report.chunks_done_before else ""
+    kept = f" ({report.shards_before} shard(s) kept from an earlier build)" if report.shards_before else ""
     print(f"built {path}: added {report.added} images in {report.shards_written} shard(s){kept}, skipped "
           f"{len(report.skipped)}; {time.perf_counter() - t0:.1f} s with --engine {args.engine}"
           + (f" --workers {args.workers}" if args.engine == "ray" else ""))
@@ -243,9 +243,10 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
 
     def flush() -> None:
         nonlocal added
-        if pending:
-            added += db.append(pending, shard_size=args.shard_size)
+        if pending:   # taken out first: an interrupt inside append never writes them twice
+            batch = list(pending)
             pending.clear()
+            added += db.append(batch, shard_size=args.shard_size)
 
     try:
         from calc_core.progress import progress

@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -84,14 +85,17 @@ class _RowFile:
 
 def _npy_rows(path: Path, n: int, row_shape: tuple, dtype, size: int) -> _RowFile:
     """Check a .npy file's header against the manifest (shape, dtype, C order, exact size)."""
-    with open(path, "rb") as f:
-        version = np.lib.format.read_magic(f)
-        read_header = {(1, 0): np.lib.format.read_array_header_1_0,
-                       (2, 0): np.lib.format.read_array_header_2_0}.get(version)
-        if read_header is None:
-            raise DatabaseError(f"{path}: .npy format version {version} (corrupt shard)")
-        shape, fortran, got = read_header(f)
-        offset = f.tell()
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                           (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+            if read_header is None:
+                raise DatabaseError(f"{path}: .npy format version {version} (corrupt shard)")
+            shape, fortran, got = read_header(f)
+            offset = f.tell()
+    except (ValueError, SyntaxError, EOFError, TypeError) as exc:   # numpy's header parser on damage
+        raise DatabaseError(f"{path}: not a readable .npy header (corrupt shard: {type(exc).__name__})") from None
     want = np.dtype(dtype)
     if fortran or got != want or tuple(shape) != (n, *row_shape):
         raise DatabaseError(f"{path}: holds {got} {tuple(shape)}, the manifest says {want} {(n, *row_shape)} "
@@ -145,8 +149,12 @@ class RowReader:
                 for run in np.split(local, breaks):
                     block = out[at:at + len(run)]
                     fh.seek(f.offset + int(run[0]) * f.row_bytes)
-                    if fh.readinto(memoryview(block).cast("B")) != block.nbytes:
-                        raise DatabaseError(f"{f.path}: shorter than its header says (truncated shard)")
+                    view, got = memoryview(block).cast("B"), 0
+                    while got < block.nbytes:   # one read returns at most ~2 GiB on Linux
+                        n = fh.readinto(view[got:])
+                        if not n:
+                            raise DatabaseError(f"{f.path}: shorter than its header says (truncated shard)")
+                        got += n
                     if not _all_finite(block):
                         raise DatabaseError(f"{f.path}: {self.name} contain NaN or infinity (corrupt shard; "
                                             f"check it with `db info --verify`)")
@@ -168,8 +176,8 @@ class ShardedMap(PlaceDatabase):
         super().__init__(recognizer, storage)
         self.folder = Path(folder)
         self.shards: list[dict] = []
-        self._readers: dict[str, RowReader] = {}
         self._pad = recognizer.config.proposals.n_landmarks
+        self._attach([])   # an empty map until shards are attached
 
     # -- opening ----------------------------------------------------------------------------
     @classmethod
@@ -187,11 +195,19 @@ class ShardedMap(PlaceDatabase):
         return db
 
     def _attach(self, shards: list[dict]) -> None:
+        """Take the manifest's shard records: the ones not attached yet are checked and read (the
+        attached ones are the manifest's first ones; a map only ever grows by appended shards)."""
         layout = _layout(self.storage, self._pad)
-        files: dict[str, list[_RowFile]] = {name: [] for name in layout if name in PER_LANDMARK}
-        memory: dict[str, list[np.ndarray]] = {name: [] for name in IN_MEMORY}
-        keys: list[str] = []
-        for shard in shards:
+        if not shards or [s["name"] for s in shards[:len(self.shards)]] != [s["name"] for s in self.shards]:
+            self.shards, self._keys = [], []    # (re)start from the first shard
+            self._files = {name: [] for name in layout if name in PER_LANDMARK}
+            self._parts = {name: [] for name in IN_MEMORY}
+        new = shards[len(self.shards):]
+        files = {name: list(parts) for name, parts in self._files.items()}
+        parts = {name: list(p) for name, p in self._parts.items()}
+        keys = list(self._keys)
+        seen = set(keys)
+        for shard in new:
             base = self.folder / "shards" / shard["name"]
             n = shard["n_images"]
             listed = shard["files"]
@@ -202,29 +218,26 @@ class ShardedMap(PlaceDatabase):
                 if name in IN_MEMORY:
                     _check_hash(path, record)
                     _npy_rows(path, n, tail, dtype, size)     # header and size as the manifest says
-                    memory[name].append(np.load(path, allow_pickle=False))
+                    parts[name].append(np.load(path, allow_pickle=False))
                 else:
                     files[name].append(_npy_rows(path, n, tail, dtype, size))
-            path = base / "keys.json"
-            _checked_size(path, listed.get("keys.json"))
-            _check_hash(path, listed.get("keys.json"))
-            shard_keys = json.loads(path.read_text())
-            if not (isinstance(shard_keys, list) and len(shard_keys) == n
-                    and all(isinstance(k, str) and k for k in shard_keys)):
-                raise DatabaseError(f"{path}: not {n} keys (corrupt shard)")
+            shard_keys = _read_keys(base / "keys.json", listed.get("keys.json"), n)
+            if seen.intersection(shard_keys) or len(set(shard_keys)) != n:
+                raise DatabaseError(f"{base}: keys also in another shard or twice in this one (corrupt map)")
+            seen.update(shard_keys)
             keys.extend(shard_keys)
-        if len(set(keys)) != len(keys):
-            raise DatabaseError(f"{self.folder}: duplicate keys across shards (corrupt map)")
-        arrays = {name: (np.concatenate(parts) if parts else np.zeros((0, *layout[name][0]), layout[name][1]))
-                  for name, parts in memory.items()}
-        if not np.isfinite(arrays["holistic"]).all() or len(off_unit_norms(arrays["holistic"])):
+        arrays = {name: (np.concatenate(p) if p else np.zeros((0, *layout[name][0]), layout[name][1]))
+                  for name, p in parts.items()}
+        fresh = slice(len(self._keys), None)
+        if not np.isfinite(arrays["holistic"][fresh]).all() or len(off_unit_norms(arrays["holistic"][fresh])):
             raise DatabaseError(f"{self.folder}: holistic descriptors not finite and L2-normalised (corrupt map)")
-        counts = arrays["counts"]
+        counts = arrays["counts"][fresh]
         if len(counts) and (counts.min() < 0 or counts.max() > self._pad):
             raise DatabaseError(f"{self.folder}: landmark counts outside 0..{self._pad} (corrupt map)")
-        readers = {name: RowReader(name, parts, *layout[name]) for name, parts in files.items()}
+        readers = {name: RowReader(name, p, *layout[name]) for name, p in files.items()}
         with self._lock:   # a query running meanwhile takes its snapshot before or after, never between
             self.shards = list(shards)
+            self._files, self._parts = files, {name: [arrays[name]] for name in arrays}
             self._readers = readers
             self._memory = arrays
             self._keys = keys
@@ -236,8 +249,8 @@ class ShardedMap(PlaceDatabase):
         """Stream the SHA-256 of every shard file and compare it with the manifest (DatabaseError
         naming the first file that differs)."""
         for shard in self.shards:
-            for fname, record in shard["files"].items():
-                _check_hash(self.folder / "shards" / shard["name"] / fname, record)
+            for fname in _shard_files(self.storage):   # only the files a shard has: never a listed path
+                _check_hash(self.folder / "shards" / shard["name"] / fname, shard["files"][fname])
 
     # -- what PlaceDatabase's scoring reads ---------------------------------------------------
     def _snapshot(self) -> _Snapshot:
@@ -282,6 +295,23 @@ class ShardedMap(PlaceDatabase):
         return len(batch)
 
 
+def _shard_files(storage: str) -> list[str]:
+    """The file names of one shard of this storage."""
+    return [f"{name}.npy" for name in _layout(storage, 1)] + ["keys.json"]
+
+
+def _read_keys(path: Path, record, n: int) -> list[str]:
+    _checked_size(path, record)
+    _check_hash(path, record)
+    try:
+        keys = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        keys = None
+    if not (isinstance(keys, list) and len(keys) == n and all(isinstance(k, str) and k for k in keys)):
+        raise DatabaseError(f"{path}: not a list of {n} keys (corrupt shard)")
+    return keys
+
+
 def _checked_size(path: Path, record) -> int:
     if not isinstance(record, dict) or not isinstance(record.get("bytes"), int):
         raise DatabaseError(f"{path}: not listed in the manifest (corrupt map)")
@@ -300,13 +330,24 @@ def _check_hash(path: Path, record: dict) -> None:
         raise DatabaseError(f"{path}: its SHA-256 differs from the manifest's (corrupt shard)")
 
 
+SHARD_NAME = re.compile(r"[0-9]{5}", re.ASCII)
+
+
+def _records_ok(files, storage: str) -> bool:
+    """A shard's file records: exactly its files, each with an int size and a hex SHA-256."""
+    return (isinstance(files, dict) and sorted(files) == sorted(_shard_files(storage))
+            and all(isinstance(r, dict) and isinstance(r.get("bytes"), int) and not isinstance(r["bytes"], bool)
+                    and r["bytes"] >= 0 and isinstance(r.get("sha256"), str) and len(r["sha256"]) == 64
+                    for r in files.values()))
+
+
 def _read_manifest(folder: Path) -> dict:
     path = folder / MANIFEST
     try:
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
         raise DatabaseError(f"{folder}: not a sharded map (no {MANIFEST})") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise DatabaseError(f"{path}: not a readable manifest ({type(exc).__name__})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != SHARDED_FORMAT:
         raise DatabaseError(f"{path}: not a sharded landmarks map")
@@ -314,11 +355,12 @@ def _read_manifest(folder: Path) -> dict:
         raise DatabaseError(f"{path}: sharded map version {manifest.get('version')!r}; this version of "
                             f"landmarks reads version {SHARDED_VERSION}")
     shards, pad = manifest.get("shards"), manifest.get("pad")
-    ok = (manifest.get("storage") in ("float16", "int8") and isinstance(pad, int) and 0 < pad <= MAX_PAD
-          and isinstance(shards, list)
-          and all(isinstance(s, dict) and isinstance(s.get("name"), str) and s["name"].isdigit()
-                  and isinstance(s.get("n_images"), int) and s["n_images"] > 0 and isinstance(s.get("files"), dict)
-                  for s in shards))
+    storage = manifest.get("storage")
+    ok = (storage in ("float16", "int8") and isinstance(pad, int) and 0 < pad <= MAX_PAD and isinstance(shards, list)
+          and all(isinstance(s, dict) and isinstance(s.get("name"), str) and SHARD_NAME.fullmatch(s["name"])
+                  and isinstance(s.get("n_images"), int) and s["n_images"] > 0 and _records_ok(s.get("files"), storage)
+                  for s in shards)
+          and len({s["name"] for s in shards}) == len(shards))
     if not ok:
         raise DatabaseError(f"{path}: corrupt manifest")
     return manifest
@@ -344,18 +386,50 @@ def _write_shard(folder: Path, snap: _Snapshot, storage: str, pad: int) -> dict:
             np.save(f, np.ascontiguousarray(array), allow_pickle=False)
             f.flush()
             os.fsync(f.fileno())
-    (folder / "keys.json").write_text(json.dumps(list(snap.keys)))
+    with open(folder / "keys.json", "w", encoding="utf-8") as f:
+        json.dump(list(snap.keys), f)
+        f.flush()
+        os.fsync(f.fileno())
+    _fsync_dir(folder)   # the files' names too, before the folder is renamed into the map
     for fname in [*files, "keys.json"]:
         path = folder / fname
         records[fname] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
     return {"n_images": snap.n, "files": records}
 
 
+def _umask_mode(mode: int) -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return mode & ~umask
+
+
+def _write_manifest(folder: Path, manifest: dict) -> None:
+    """Replace the manifest atomically (temp file, fsync, rename), readable as the umask allows."""
+    manifest["n_images"] = sum(s["n_images"] for s in manifest["shards"])
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{MANIFEST}.", suffix=".tmp", dir=folder)
+        os.fchmod(fd, _umask_mode(0o666))
+        with os.fdopen(fd, "w") as f:
+            json.dump(manifest, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, folder / MANIFEST)
+    except BaseException as exc:
+        if tmp:
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OSError(f"cannot write the map {folder}: {exc.strerror or exc}") from None
+        raise
+    _fsync_dir(folder)
+
+
 def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DEFAULT_SHARD_SIZE,
                   expect_shards: list[str] | None = None) -> list[dict]:
     """Write the in-memory map ``batch`` as new shards of the sharded map ``folder`` (made if it
     is new or empty) and return the manifest's shard records. ``expect_shards``: the shard names
-    the caller last saw; if the map has others, another writer changed it (DatabaseError)."""
+    the caller last saw; if the map has others, another writer changed it (DatabaseError). A key
+    the map already holds is refused before anything is written."""
     folder = Path(folder)
     if shard_size < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
@@ -374,34 +448,39 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
                 raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
             manifest = {"format": SHARDED_FORMAT, "version": SHARDED_VERSION, **batch.provenance(),
                         "pad": batch._arrays["landmarks"].shape[1], "shards": []}
+            # a map with no shards first: a first append killed midway leaves a map to retry, not debris
+            _write_manifest(folder, manifest)
+        for stale in folder.glob(f".{MANIFEST}.*.tmp"):   # under the lock: nobody is writing them
+            stale.unlink(missing_ok=True)
         pad = manifest["pad"]
-        if batch._arrays["landmarks"].shape[1] > pad and int(batch._snapshot().counts.max(initial=0)) > pad:
+        snap = batch._snapshot()
+        if int(snap.counts.max(initial=0)) > pad:
             raise DatabaseError(f"{folder}: images with more than the map's {pad} landmarks per image")
+        if expect_shards is None:   # the caller knows nothing of the map: check its keys here
+            held = {k for s in manifest["shards"]
+                    for k in _read_keys(folder / "shards" / s["name"] / "keys.json", s["files"]["keys.json"],
+                                        s["n_images"])}
+            if clash := sorted(held.intersection(snap.keys)):
+                raise DatabaseError(f"{folder}: key {clash[0]!r} is already in the map")
         shard_root = folder / "shards"
         shard_root.mkdir(exist_ok=True)
+        os.chmod(shard_root, _umask_mode(0o777))
         listed = {s["name"] for s in manifest["shards"]}
         for stale in shard_root.iterdir():    # left by a killed append: not in the manifest
             if stale.name not in listed:
                 shutil.rmtree(stale, ignore_errors=True)
-        snap = batch._snapshot()
         next_index = 1 + max((int(s["name"]) for s in manifest["shards"]), default=-1)
         for start in range(0, snap.n, shard_size):
             part = snap.rows(np.arange(start, min(start + shard_size, snap.n)))
             tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=shard_root))
+            os.chmod(tmp, _umask_mode(0o777))   # mkdtemp's folder is private; the map's readers need it
             record = _write_shard(tmp, part, batch.storage, pad)
             name = f"{next_index:05d}"
             next_index += 1
             os.replace(tmp, shard_root / name)
             manifest["shards"].append({"name": name, **record})
         _fsync_dir(shard_root)
-        manifest["n_images"] = sum(s["n_images"] for s in manifest["shards"])
-        fd, tmp_manifest = tempfile.mkstemp(prefix=".manifest.", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "w") as f:
-            json.dump(manifest, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_manifest, folder / MANIFEST)
-        _fsync_dir(folder)
+        _write_manifest(folder, manifest)
     return manifest["shards"]
 
 

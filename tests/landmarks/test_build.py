@@ -77,7 +77,7 @@ def test_a_killed_build_resumes_into_the_same_map(tmp_path, monkeypatch):
     assert len(ShardedMap.open(tmp_path / "resumed", rec).shards) == 2
     monkeypatch.setattr(build, "describe_chunk", real)
     report = build_map(cfg, items, tmp_path / "resumed", shard_size=6, recognizer=rec)
-    assert report.chunks_done_before == 2 and report.shards_written == 2 and report.added == 8   # 6 + 3 images, one broken
+    assert report.shards_before == 2 and report.shards_written == 2 and report.added == 8   # 6 + 3 images, one broken
     assert _tree(tmp_path / "resumed") == _tree(tmp_path / "whole")
 
 
@@ -121,7 +121,7 @@ def _cli(capsys, *args):
 @needs_bing
 def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, monkeypatch):
     monkeypatch.setenv("LANDMARKS_BING_DIR", str(BING_DIR))
-    items = _files(tmp_path)
+    _files(tmp_path)
     folder = tmp_path / "images"
     rc, out, err = _cli(capsys, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8)
     assert rc == 0, err
@@ -135,4 +135,34 @@ def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, 
     (tmp_path / "file").write_text("mine")
     rc, out, err = _cli(capsys, "db", "build", tmp_path / "file", folder / "day")
     assert rc == 2 and "sharded map folder" in err and (tmp_path / "file").read_text() == "mine"
-    assert len(items) == 21
+
+
+def test_a_resume_with_another_shard_size_adds_every_missing_image(tmp_path, monkeypatch):
+    import landmarks.build as build
+
+    items = _files(tmp_path)
+    cfg = RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8))
+    rec = PlaceRecognizer(cfg)
+    real, calls = build.describe_chunk, []
+
+    def killed_at_third_chunk(recognizer, chunk):
+        calls.append(chunk)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(recognizer, chunk)
+
+    monkeypatch.setattr(build, "describe_chunk", killed_at_third_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        build_map(cfg, items, tmp_path / "map", shard_size=6, recognizer=rec)
+    monkeypatch.setattr(build, "describe_chunk", real)
+    report = build_map(cfg, items, tmp_path / "map", shard_size=8, recognizer=rec)   # chunks cut otherwise
+    assert report.shards_before == 2 and report.added == 8
+    assert sorted(ShardedMap.open(tmp_path / "map", rec).keys) == sorted(k for k, _ in items if "broken" not in k)
+
+
+def test_two_images_with_one_key_are_refused_before_describing(tmp_path):
+    rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid")))
+    with pytest.raises(ValueError, match="'a' is given to more than one image"):
+        build_map(rec.config, [("a", tmp_path / "1.jpg"), ("b", tmp_path / "2.jpg"), ("a", tmp_path / "3.jpg")],
+                  tmp_path / "map", recognizer=rec)
+    assert not (tmp_path / "map").exists()

@@ -344,3 +344,107 @@ def test_int8_storage_shards_score_as_the_in_memory_map(tmp_path):
         q = ImageDescription(boxes=q.boxes, landmarks=np.abs(q.landmarks), holistic=q.holistic, image_size=q.image_size)
         np.testing.assert_array_equal(db.score_images(q).scores, sharded.score_images(q).scores)
     np.testing.assert_array_equal(db.description("i4").landmarks, sharded.description("i4").landmarks)
+
+
+# -- found in review: hostile or damaged files, crashes, permissions, duplicate keys --------------
+
+def test_hostile_manifests_and_damaged_small_files_are_one_database_error(rec, tmp_path):
+    _maps(rec, tmp_path)
+    folder = tmp_path / "map"
+    good = (folder / "manifest.json").read_text()
+
+    def refused(manifest_text, match):
+        (folder / "manifest.json").write_text(manifest_text)
+        with pytest.raises(DatabaseError, match=match):
+            ShardedMap.open(folder, rec).verify_data()
+        (folder / "manifest.json").write_text(good)
+
+    refused("[" * 200_000, "not a readable manifest")             # nesting deep enough for a RecursionError
+    for change in ({"name": "../../x"}, {"name": "\u00b2\u00b2\u00b2\u00b2\u00b2"}, {"name": "00000"}):
+        m = json.loads(good)
+        m["shards"][1].update(change)                              # outside the folder, non-ASCII digits, twice
+        refused(json.dumps(m), "corrupt manifest")
+    m = json.loads(good)
+    m["shards"][0]["files"]["../../../etc/hostname"] = {"bytes": 1, "sha256": "0" * 64}
+    refused(json.dumps(m), "corrupt manifest")                     # verify never reads a listed path
+    header = folder / "shards" / "00000" / "sizes.npy"
+    data = bytearray(header.read_bytes())
+    data[12] = ord("!")                                            # inside the header's dict
+    header.write_bytes(bytes(data))
+    with pytest.raises(DatabaseError, match=r"00000/sizes.npy: not a readable .npy header"):
+        ShardedMap.open(folder, rec)
+
+
+def test_a_first_append_killed_midway_leaves_a_map_to_retry(rec, tmp_path, monkeypatch):
+    import landmarks.shards as shards
+
+    rng = np.random.default_rng(4)
+    db = PlaceDatabase(rec)
+    for i in range(5):
+        db.add(f"k{i}", _desc(rng))
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(shards, "_write_shard", killed)
+    with pytest.raises(KeyboardInterrupt):
+        write_sharded(db, tmp_path / "map")
+    monkeypatch.undo()
+    empty = ShardedMap.open(tmp_path / "map", rec)                 # an empty map, not a dead folder
+    assert len(empty) == 0 and empty.query(_desc(rng)) == []
+    assert empty.append([(k, db.description(k)) for k in db.keys]) == 5
+    assert len(ShardedMap.open(tmp_path / "map", rec)) == 5
+    assert not list((tmp_path / "map").glob(".manifest.json.*.tmp"))
+
+
+def test_maps_are_readable_as_the_umask_allows(rec, tmp_path):
+    old = os.umask(0o022)
+    try:
+        _maps(rec, tmp_path)
+    finally:
+        os.umask(old)
+    folder = tmp_path / "map"
+    assert (folder / "manifest.json").stat().st_mode & 0o777 == 0o644
+    assert (folder / "shards" / "00000").stat().st_mode & 0o777 == 0o755
+
+
+def test_a_key_the_map_holds_is_refused_before_writing(rec, tmp_path):
+    from landmarks.shards import append_shards
+
+    _, sharded, rng = _maps(rec, tmp_path)
+    batch = PlaceDatabase(rec)
+    batch.add("img003", _desc(rng))
+    with pytest.raises(DatabaseError, match="'img003' is already in the map"):
+        append_shards(tmp_path / "map", batch)
+    assert len(ShardedMap.open(tmp_path / "map", rec)) == 60
+
+
+def test_reads_are_completed_when_the_system_returns_part_of_a_block(rec, tmp_path, monkeypatch):
+    import io
+
+    db, sharded, rng = _maps(rec, tmp_path, shard_size=60)
+    real_open = open
+
+    class Trickle(io.FileIO):
+        def readinto(self, b):   # as a read over ~2 GiB does on Linux: part of what was asked
+            return super().readinto(memoryview(b)[:max(1, len(b) // 3)])
+
+    def opener(path, mode="r", *args, **kw):
+        return Trickle(path, "rb") if str(path).endswith("landmarks.npy") and mode == "rb" else real_open(path, mode, *args, **kw)
+
+    import builtins
+    monkeypatch.setattr(builtins, "open", opener)
+    q = _desc(rng)
+    np.testing.assert_array_equal(sharded.score_images(q, "landmarks").scores, db.score_images(q, "landmarks").scores)
+
+
+def test_an_append_reads_only_the_new_shard(rec, tmp_path, monkeypatch):
+    import landmarks.shards as shards
+
+    _, sharded, rng = _maps(rec, tmp_path)
+    hashed = []
+    real = shards._check_hash
+    monkeypatch.setattr(shards, "_check_hash", lambda path, record: hashed.append(path.parent.name) or real(path, record))
+    sharded.append([("one_more", _desc(rng))])
+    assert set(hashed) == {"00004"}               # not the four shards it had
+    assert "one_more" in sharded and len(sharded) == 61
