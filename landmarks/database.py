@@ -268,6 +268,17 @@ MAX_PAD = 10_000                  # the most landmarks per image a config allows
 MEMBERS = ("header", "keys", "landmarks", "sizes", "boxes", "scales", "holistic", "counts", "image_size")
 
 
+def read_npy_header(f, what: str) -> tuple[tuple, bool, np.dtype]:
+    """(shape, fortran order, dtype) from the header of the .npy stream ``f``, left at its data;
+    a format version numpy's readers do not know is a ValueError naming ``what``."""
+    version = np.lib.format.read_magic(f)
+    read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                   (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+    if read_header is None:
+        raise ValueError(f"{what}: .npy format version {version}")
+    return read_header(f)
+
+
 def _read_members(path: Path) -> dict[str, np.ndarray]:
     """The known arrays of a database file, each checked before it is read: a regular file; a
     plain .npy member of no object dtype; no more bytes declared than the member stores; no
@@ -287,12 +298,7 @@ def _read_members(path: Path) -> dict[str, np.ndarray]:
             if info.file_size > max(100 * info.compress_size, 2**20):
                 raise ValueError(f"member {member} inflates {info.compress_size:,} to {info.file_size:,} bytes")
             with zf.open(info) as f:
-                version = np.lib.format.read_magic(f)
-                read_header = {(1, 0): np.lib.format.read_array_header_1_0,
-                               (2, 0): np.lib.format.read_array_header_2_0}.get(version)
-                if read_header is None:
-                    raise ValueError(f"member {member}: .npy format version {version}")
-                shape, fortran, dtype = read_header(f)
+                shape, fortran, dtype = read_npy_header(f, f"member {member}")
                 if dtype.hasobject:
                     raise ValueError(f"member {member} holds Python objects")
                 declared = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize

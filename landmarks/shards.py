@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _Snapshot, check_compatible,
-                       map_lock, off_unit_norms)
+                       map_lock, off_unit_norms, read_npy_header)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -87,15 +87,10 @@ def _npy_rows(path: Path, n: int, row_shape: tuple, dtype, size: int) -> _RowFil
     """Check a .npy file's header against the manifest (shape, dtype, C order, exact size)."""
     try:
         with open(path, "rb") as f:
-            version = np.lib.format.read_magic(f)
-            read_header = {(1, 0): np.lib.format.read_array_header_1_0,
-                           (2, 0): np.lib.format.read_array_header_2_0}.get(version)
-            if read_header is None:
-                raise DatabaseError(f"{path}: .npy format version {version} (corrupt shard)")
-            shape, fortran, got = read_header(f)
+            shape, fortran, got = read_npy_header(f, str(path))
             offset = f.tell()
     except (ValueError, SyntaxError, EOFError, TypeError) as exc:   # numpy's header parser on damage
-        raise DatabaseError(f"{path}: not a readable .npy header (corrupt shard: {type(exc).__name__})") from None
+        raise DatabaseError(f"{path}: not a readable .npy header (corrupt shard: {exc})") from None
     want = np.dtype(dtype)
     if fortran or got != want or tuple(shape) != (n, *row_shape):
         raise DatabaseError(f"{path}: holds {got} {tuple(shape)}, the manifest says {want} {(n, *row_shape)} "

@@ -24,6 +24,22 @@ def _files(tmp_path: Path) -> list[tuple[str, Path]]:
     return [(f"{p.parent.name}/{p.name}", p) for p in sorted(src.rglob("*.jpg"))]
 
 
+def _kill_at_third_chunk(monkeypatch):
+    """Make build_map's third chunk raise KeyboardInterrupt, as a killed build; returns the real describe_chunk."""
+    import landmarks.build as build
+
+    real, calls = build.describe_chunk, []
+
+    def killed(recognizer, chunk):
+        calls.append(chunk)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(recognizer, chunk)
+
+    monkeypatch.setattr(build, "describe_chunk", killed)
+    return real
+
+
 def _config() -> RecognizerConfig:
     return RecognizerConfig(proposals=ProposalConfig(bing_dir=str(BING_DIR), allow_download=False))
 
@@ -63,15 +79,7 @@ def test_a_killed_build_resumes_into_the_same_map(tmp_path, monkeypatch):
     cfg = _config()
     rec = PlaceRecognizer(cfg)
     build_map(cfg, items, tmp_path / "whole", shard_size=6, recognizer=rec)
-    real, calls = build.describe_chunk, []
-
-    def killed_at_third_chunk(recognizer, chunk):
-        calls.append(chunk)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(recognizer, chunk)
-
-    monkeypatch.setattr(build, "describe_chunk", killed_at_third_chunk)
+    real = _kill_at_third_chunk(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         build_map(cfg, items, tmp_path / "resumed", shard_size=6, recognizer=rec)
     assert len(ShardedMap.open(tmp_path / "resumed", rec).shards) == 2
@@ -143,15 +151,7 @@ def test_a_resume_with_another_shard_size_adds_every_missing_image(tmp_path, mon
     items = _files(tmp_path)
     cfg = RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8))
     rec = PlaceRecognizer(cfg)
-    real, calls = build.describe_chunk, []
-
-    def killed_at_third_chunk(recognizer, chunk):
-        calls.append(chunk)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(recognizer, chunk)
-
-    monkeypatch.setattr(build, "describe_chunk", killed_at_third_chunk)
+    real = _kill_at_third_chunk(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         build_map(cfg, items, tmp_path / "map", shard_size=6, recognizer=rec)
     monkeypatch.setattr(build, "describe_chunk", real)
