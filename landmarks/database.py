@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Literal
+from typing import IO, Literal
 
 import numpy as np
 from filelock import FileLock, Timeout
@@ -217,6 +217,48 @@ def map_lock(path: str | Path, on_wait: Callable[[Path], None] | None = None) ->
         yield lock
     finally:
         lock.release()
+
+
+def umask_mode(mode: int) -> int:
+    """``mode`` as the process's umask lets a new file have it."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return mode & ~umask
+
+
+def fsync_dir(path: Path) -> None:
+    """Make the names in folder ``path`` durable (renames, new files); a no-op where folders cannot be synced."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def replace_atomically(target: Path, write: Callable[[IO[bytes]], object], mode: int, what: str) -> None:
+    """Replace ``target`` with what ``write(f)`` writes: a temp file beside it (``.<name>.*.tmp``,
+    permissions ``mode``), fsynced, renamed over it, the rename made durable. A crash leaves the
+    old file; a failure removes the temp file, and an OSError becomes one naming ``what`` (not
+    the hidden temp file)."""
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException as exc:
+        if tmp:
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OSError(f"{what}: {exc.strerror or exc}") from None
+        raise
+    fsync_dir(target.parent)
 
 
 def _file_signature(path: Path) -> tuple[int, int, int] | None:
@@ -639,33 +681,9 @@ class PlaceDatabase:
             try:
                 mode = stat.S_IMODE(os.stat(target).st_mode)
             except FileNotFoundError:
-                umask = os.umask(0)
-                os.umask(umask)
-                mode = 0o666 & ~umask
-            tmp = None
-            try:   # errors name the map, not the hidden temp file
-                fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-                os.fchmod(fd, mode)
-                with os.fdopen(fd, "wb") as f:
-                    np.savez(f, **arrays)
-                    f.flush()
-                    os.fsync(f.fileno())
-                os.replace(tmp, target)
-            except BaseException as exc:
-                if tmp:
-                    Path(tmp).unlink(missing_ok=True)
-                if isinstance(exc, OSError):
-                    raise OSError(f"cannot save the map {path}: {exc.strerror or exc}") from None
-                raise
+                mode = umask_mode(0o666)
+            replace_atomically(target, lambda f: np.savez(f, **arrays), mode, f"cannot save the map {path}")
             self._origin = (target.resolve(), _file_signature(target))
-        try:  # make the rename itself durable
-            dfd = os.open(target.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-        except OSError:
-            pass
 
     @classmethod
     def load(cls, path: str | Path, recognizer: PlaceRecognizer, allow_config_change: bool = False

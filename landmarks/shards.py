@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _Snapshot, check_compatible,
-                       map_lock, off_unit_norms, read_npy_header)
+                       fsync_dir, map_lock, off_unit_norms, read_npy_header, replace_atomically, umask_mode)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -56,17 +56,6 @@ def _sha256(path: Path, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             digest.update(block)
     return digest.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
 
 
 @dataclass(frozen=True)
@@ -385,38 +374,18 @@ def _write_shard(folder: Path, snap: _Snapshot, storage: str, pad: int) -> dict:
         json.dump(list(snap.keys), f)
         f.flush()
         os.fsync(f.fileno())
-    _fsync_dir(folder)   # the files' names too, before the folder is renamed into the map
+    fsync_dir(folder)   # the files' names too, before the folder is renamed into the map
     for fname in [*files, "keys.json"]:
         path = folder / fname
         records[fname] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
     return {"n_images": snap.n, "files": records}
 
 
-def _umask_mode(mode: int) -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return mode & ~umask
-
-
 def _write_manifest(folder: Path, manifest: dict) -> None:
-    """Replace the manifest atomically (temp file, fsync, rename), readable as the umask allows."""
+    """Replace the manifest atomically, readable as the umask allows."""
     manifest["n_images"] = sum(s["n_images"] for s in manifest["shards"])
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{MANIFEST}.", suffix=".tmp", dir=folder)
-        os.fchmod(fd, _umask_mode(0o666))
-        with os.fdopen(fd, "w") as f:
-            json.dump(manifest, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, folder / MANIFEST)
-    except BaseException as exc:
-        if tmp:
-            Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise OSError(f"cannot write the map {folder}: {exc.strerror or exc}") from None
-        raise
-    _fsync_dir(folder)
+    replace_atomically(folder / MANIFEST, lambda f: f.write(json.dumps(manifest, indent=1).encode()),
+                       umask_mode(0o666), f"cannot write the map {folder}")
 
 
 def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DEFAULT_SHARD_SIZE,
@@ -459,7 +428,7 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
                 raise DatabaseError(f"{folder}: key {clash[0]!r} is already in the map")
         shard_root = folder / "shards"
         shard_root.mkdir(exist_ok=True)
-        os.chmod(shard_root, _umask_mode(0o777))
+        os.chmod(shard_root, umask_mode(0o777))
         listed = {s["name"] for s in manifest["shards"]}
         for stale in shard_root.iterdir():    # left by a killed append: not in the manifest
             if stale.name not in listed:
@@ -468,13 +437,13 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
         for start in range(0, snap.n, shard_size):
             part = snap.rows(np.arange(start, min(start + shard_size, snap.n)))
             tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=shard_root))
-            os.chmod(tmp, _umask_mode(0o777))   # mkdtemp's folder is private; the map's readers need it
+            os.chmod(tmp, umask_mode(0o777))   # mkdtemp's folder is private; the map's readers need it
             record = _write_shard(tmp, part, batch.storage, pad)
             name = f"{next_index:05d}"
             next_index += 1
             os.replace(tmp, shard_root / name)
             manifest["shards"].append({"name": name, **record})
-        _fsync_dir(shard_root)
+        fsync_dir(shard_root)
         _write_manifest(folder, manifest)
     return manifest["shards"]
 

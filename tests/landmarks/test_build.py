@@ -11,6 +11,7 @@ from landmarks.recognizer import PlaceRecognizer
 from landmarks.shards import ShardedMap
 
 from shared_data import BING_DIR, GP_MINI, needs_bing
+from test_cli import in_process
 
 
 def _files(tmp_path: Path) -> list[tuple[str, Path]]:
@@ -115,33 +116,21 @@ def test_ray_missing_is_one_clear_error(tmp_path, monkeypatch):
 
 # -- the command line ----------------------------------------------------------------------------
 
-def _cli(capsys, *args):
-    from landmarks.cli import main
-
-    try:
-        rc = main([str(a) for a in args])
-    except SystemExit as exc:
-        rc = exc.code
-    out = capsys.readouterr()
-    return rc, out.out, out.err
-
-
 @needs_bing
 def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, monkeypatch):
-    monkeypatch.setenv("LANDMARKS_BING_DIR", str(BING_DIR))
     _files(tmp_path)
     folder = tmp_path / "images"
-    rc, out, err = _cli(capsys, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8)
     assert rc == 0, err
     assert "added 20 images in 3 shard(s)" in out and "skipped 1" in out and "zz_broken.jpg" in out
     assert "warning: skipped" in err
-    rc, out, err = _cli(capsys, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8)
     assert rc == 2 and "--resume" in err
-    rc, out, err = _cli(capsys, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8,
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8,
                         "--resume")
     assert rc == 0 and "added 0 images" in out and "3 shard(s) kept" in out
     (tmp_path / "file").write_text("mine")
-    rc, out, err = _cli(capsys, "db", "build", tmp_path / "file", folder / "day")
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "file", folder / "day")
     assert rc == 2 and "sharded map folder" in err and (tmp_path / "file").read_text() == "mine"
 
 

@@ -13,6 +13,7 @@ from landmarks.config import MatchConfig, ProposalConfig, RecognizerConfig
 from landmarks.database import DatabaseError, PlaceDatabase
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
 from landmarks.shards import ShardedMap, is_sharded_map, write_sharded
+from test_cli import in_process
 
 
 def _config(**matching):
@@ -214,17 +215,6 @@ def test_a_query_succeeds_with_memory_far_below_the_maps_landmark_data(tmp_path)
 
 # -- the command line: db add --sharded, db shard, db info --verify, query and relocalise ---------
 
-def _cli(capsys, *args):
-    from landmarks.cli import main
-
-    try:
-        rc = main([str(a) for a in args])
-    except SystemExit as exc:   # argparse
-        rc = exc.code
-    out = capsys.readouterr()
-    return rc, out.out, out.err
-
-
 @pytest.fixture
 def grid_config(tmp_path):
     path = tmp_path / "grid.toml"   # grid proposals: no BING model needed
@@ -241,26 +231,26 @@ def _mini(kind):
     return folder
 
 
-def test_cli_builds_queries_and_verifies_a_sharded_map_like_a_map_file(capsys, tmp_path, grid_config):
+def test_cli_builds_queries_and_verifies_a_sharded_map_like_a_map_file(capsys, monkeypatch, tmp_path, grid_config):
     day, night = _mini("day"), _mini("night")
     query = sorted(night.iterdir())[3]
-    rc, out, err = _cli(capsys, "db", "add", tmp_path / "map", day, "--sharded", "--shard-size", 4,
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "map", day, "--sharded", "--shard-size", 4,
                         "--config", grid_config)
     assert rc == 0, err
     assert "added 10 images" in out
-    rc, out, _ = _cli(capsys, "db", "info", tmp_path / "map", "--verify", "--config", grid_config)
+    rc, out, _ = in_process(capsys, monkeypatch, "db", "info", tmp_path / "map", "--verify", "--config", grid_config)
     info = json.loads(out)
     assert rc == 0 and info["n_images"] == 10 and info["shard_images"] == [4, 4, 2]
     assert info["verified"] == "every file's SHA-256"
-    assert _cli(capsys, "db", "add", tmp_path / "map.npz", day, "--config", grid_config)[0] == 0
-    rc, out, err = _cli(capsys, "db", "shard", tmp_path / "map.npz", tmp_path / "copy", "--shard-size", 3,
+    assert in_process(capsys, monkeypatch, "db", "add", tmp_path / "map.npz", day, "--config", grid_config)[0] == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "shard", tmp_path / "map.npz", tmp_path / "copy", "--shard-size", 3,
                         "--config", grid_config)
     assert rc == 0 and "10 images in 4 shard(s)" in out, err
-    answers = [_cli(capsys, "db", "query", m, query, "-k", 4, "--config", grid_config)
+    answers = [in_process(capsys, monkeypatch, "db", "query", m, query, "-k", 4, "--config", grid_config)
                for m in (tmp_path / "map.npz", tmp_path / "map", tmp_path / "copy")]
     assert all(a[0] == 0 for a in answers) and answers[0][1] == answers[1][1] == answers[2][1]
     best = float(answers[0][1].split()[0])
-    rc, out, _ = _cli(capsys, "relocalise", tmp_path / "map", query, "--threshold", best, "--config", grid_config)
+    rc, out, _ = in_process(capsys, monkeypatch, "relocalise", tmp_path / "map", query, "--threshold", best, "--config", grid_config)
     assert rc == 0 and out.split()[0] == answers[0][1].split()[1]
 
 
@@ -269,7 +259,7 @@ def test_cli_appends_to_a_sharded_map_and_keeps_full_shards_when_interrupted(cap
     from landmarks.recognizer import PlaceRecognizer
 
     day, night = _mini("day"), _mini("night")
-    assert _cli(capsys, "db", "add", tmp_path / "map", day, "--sharded", "--config", grid_config)[0] == 0
+    assert in_process(capsys, monkeypatch, "db", "add", tmp_path / "map", day, "--sharded", "--config", grid_config)[0] == 0
     real = PlaceRecognizer.describe_many
     calls = []
 
@@ -280,10 +270,10 @@ def test_cli_appends_to_a_sharded_map_and_keeps_full_shards_when_interrupted(cap
         return real(self, items, on_error)
 
     monkeypatch.setattr(PlaceRecognizer, "describe_many", stop_at_sixth)
-    rc, out, err = _cli(capsys, "db", "add", tmp_path / "map", night, "--key", "path", "--shard-size", 4,
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "map", night, "--key", "path", "--shard-size", 4,
                         "--config", grid_config)
     assert rc == 130 and "saved the 5 image(s)" in err
-    rc, out, _ = _cli(capsys, "db", "info", tmp_path / "map", "--config", grid_config)
+    rc, out, _ = in_process(capsys, monkeypatch, "db", "info", tmp_path / "map", "--config", grid_config)
     assert json.loads(out)["shard_images"] == [10, 4, 1]
 
 
@@ -292,12 +282,12 @@ def test_cli_appends_to_a_sharded_map_and_keeps_full_shards_when_interrupted(cap
     (["db", "query", "DIR", "IMAGE"], "not a sharded map"),
     (["db", "add", "DIR/map", "IMAGES", "--sharded", "--shard-size", "0"], "--shard-size"),
 ])
-def test_cli_sharded_map_mistakes_fail_in_one_line(capsys, tmp_path, grid_config, args, mentions):
+def test_cli_sharded_map_mistakes_fail_in_one_line(capsys, monkeypatch, tmp_path, grid_config, args, mentions):
     day = _mini("day")
     (tmp_path / "file.npz").write_bytes(b"x")
     image = sorted(day.iterdir())[0]
     subst = {"FILE": tmp_path / "file.npz", "IMAGES": day, "DIR": tmp_path, "IMAGE": image, "DIR/map": tmp_path / "m"}
-    rc, out, err = _cli(capsys, *[subst.get(a, a) for a in args], "--config", grid_config)
+    rc, out, err = in_process(capsys, monkeypatch, *[subst.get(a, a) for a in args], "--config", grid_config)
     assert rc == 2 and "Traceback" not in err and mentions in err
     assert (tmp_path / "file.npz").read_bytes() == b"x"
 
