@@ -89,14 +89,17 @@ class CalcEncoder:
 
     ``equalize`` (histogram equalisation before resizing) is stored with the weights, so an
     encoder always preprocesses the way it was trained; so are the whole-image descriptor's
-    ``holistic_power`` and optional whitening (see :meth:`holistic`).
+    ``holistic_power`` and optional whitening (see :meth:`holistic`), and the optional
+    ``landmark_whitening`` that the landmark pipeline applies to its centred crop descriptors.
     """
 
     def __init__(self, net: CalcEncoder3, *, equalize: bool, weights_hash: str,
                  precision: Precision = "auto", device: str | torch.device | None = None,
-                 meta: dict | None = None, whitening: "Whitening | None" = None, holistic_power: float = 1.0):
+                 meta: dict | None = None, whitening: "Whitening | None" = None, holistic_power: float = 1.0,
+                 landmark_whitening: "Whitening | None" = None):
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.whitening = whitening
+        self.landmark_whitening = landmark_whitening
         self.holistic_power = check_holistic_power(holistic_power, "holistic_power")
         self.net = net.to(self.device).eval()
         self.equalize = bool(equalize)
@@ -131,13 +134,14 @@ class CalcEncoder:
             raise WeightsError(f"{path}: not a readable CALC weights file (corrupt, not a torch file, or it holds "
                                f"objects other than tensors; {type(exc).__name__})") from None
         state, equalize, meta = _unpack(blob, path)
-        whitening = _unpack_whitening(blob, path)
+        whitening = _unpack_whitening(blob, path, "whitening")
+        landmark_whitening = _unpack_whitening(blob, path, "landmark_whitening")
         power = _unpack_holistic_power(blob, path)
         net = CalcEncoder3()
         net.load_state_dict(state)
         digest = hashlib.sha256(raw).hexdigest()[:16]
         return cls(net, equalize=equalize, weights_hash=digest, meta=meta, whitening=whitening,
-                   holistic_power=power, **kw)
+                   holistic_power=power, landmark_whitening=landmark_whitening, **kw)
 
     @classmethod
     def pretrained(cls, kind: Literal["crops", "holistic"] = "crops", **kw) -> "CalcEncoder":
@@ -199,18 +203,18 @@ class CalcEncoder:
 
 
 def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict, whitening: "Whitening | None" = None,
-                 holistic_power: float = 1.0) -> dict:
+                 holistic_power: float = 1.0, landmark_whitening: "Whitening | None" = None) -> dict:
     """The deploy-only weights blob: encoder tensors plus the preprocessing flag and provenance,
-    and optionally the holistic power and whitening (optional keys: files without them load as
-    power 1, no whitening)."""
+    and optionally the holistic power, the holistic whitening and the landmark whitening
+    (optional keys: files without them load as power 1, no whitening)."""
     state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
     blob = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "equalize": bool(equalize),
             "meta": meta, "state_dict": state}
     if check_holistic_power(holistic_power, "holistic_power") != 1.0:
         blob["holistic_power"] = float(holistic_power)
-    if whitening is not None:
-        blob["whitening"] = {"mean": torch.from_numpy(whitening.mean.copy()),
-                             "matrix": torch.from_numpy(whitening.matrix.copy())}
+    for key, w in (("whitening", whitening), ("landmark_whitening", landmark_whitening)):
+        if w is not None:
+            blob[key] = {"mean": torch.from_numpy(w.mean.copy()), "matrix": torch.from_numpy(w.matrix.copy())}
     return blob
 
 
@@ -247,7 +251,8 @@ def with_holistic_power(weights: str | Path, out: str | Path, power: float) -> C
         raise WeightsError(f"{weights} carries a whitening fitted at holistic power {enc.holistic_power}; "
                            f"set the power on the unwhitened weights, then run `python -m calc_core whiten`")
     meta = {**enc.meta, "holistic_power_from": enc.weights_hash}
-    save_weights(pack_weights(enc.net, enc.equalize, meta, enc.whitening, check_holistic_power(power, "power")), out)
+    save_weights(pack_weights(enc.net, enc.equalize, meta, enc.whitening, check_holistic_power(power, "power"),
+                              enc.landmark_whitening), out)
     return CalcEncoder.from_file(out)
 
 
@@ -258,18 +263,22 @@ def _unpack_holistic_power(blob: dict, path: Path) -> float:
         raise WeightsError(f"{path}: {exc}") from None
 
 
-def _unpack_whitening(blob: dict, path: Path) -> "Whitening | None":
-    w = blob.get("whitening")
+def _unpack_whitening(blob: dict, path: Path, key: str) -> "Whitening | None":
+    w = blob.get(key)
     if w is None:
         return None
     if not isinstance(w, dict) or not all(isinstance(w.get(k), torch.Tensor) for k in ("mean", "matrix")):
-        raise WeightsError(f"{path}: 'whitening' must hold the tensors 'mean' and 'matrix'")
+        raise WeightsError(f"{path}: '{key}' must hold the tensors 'mean' and 'matrix'")
     mean, matrix = w["mean"].float().numpy(), w["matrix"].float().numpy()
-    if mean.shape != (DESCRIPTOR_DIM,) or matrix.shape != (DESCRIPTOR_DIM, DESCRIPTOR_DIM):
-        raise WeightsError(f"{path}: whitening shapes {tuple(mean.shape)} and {tuple(matrix.shape)}, "
-                           f"expected ({DESCRIPTOR_DIM},) and ({DESCRIPTOR_DIM}, {DESCRIPTOR_DIM})")
+    # the holistic whitening keeps the descriptor's length; the landmark one may project to fewer dims
+    dims_ok = (matrix.shape[1] == DESCRIPTOR_DIM if key == "whitening" else 1 <= matrix.shape[1] <= DESCRIPTOR_DIM
+               ) if matrix.ndim == 2 and matrix.shape[0] == DESCRIPTOR_DIM else False
+    if mean.shape != (DESCRIPTOR_DIM,) or not dims_ok:
+        expected = f"{DESCRIPTOR_DIM}" if key == "whitening" else f"d <= {DESCRIPTOR_DIM}"
+        raise WeightsError(f"{path}: {key} shapes {tuple(mean.shape)} and {tuple(matrix.shape)}, "
+                           f"expected ({DESCRIPTOR_DIM},) and ({DESCRIPTOR_DIM}, {expected})")
     if not (np.isfinite(mean).all() and np.isfinite(matrix).all()):
-        raise WeightsError(f"{path}: whitening holds NaN or infinity")
+        raise WeightsError(f"{path}: {key} holds NaN or infinity")
     return Whitening(mean, matrix)
 
 

@@ -112,6 +112,8 @@ def preprocessing_spec(encoder: CalcEncoder, model_file: str, opset: int = OPSET
         "format": SPEC_FORMAT, "version": SPEC_VERSION, "model": model_file, "opset": opset,
         "weights_hash": encoder.weights_hash, "equalize": encoder.equalize, "holistic_power": p,
         "whitening": None,
+        # the landmarks package's step after centring crops; not exported (in the .pt file only)
+        "landmark_whitening": encoder.landmark_whitening is not None,
         "input": {"name": INPUT_NAME, "dtype": "float32", "shape": [BATCH_AXIS, 1, INPUT_HEIGHT, INPUT_WIDTH],
                   "layout": "NCHW: one gray channel, 120 rows of 160 pixels, row-major", "range": [0.0, 1.0]},
         "output": {"name": OUTPUT_NAME, "dtype": "float32", "shape": [BATCH_AXIS, DESCRIPTOR_DIM],
@@ -133,7 +135,8 @@ def preprocessing_spec(encoder: CalcEncoder, model_file: str, opset: int = OPSET
         ],
         "postprocessing": {
             "landmark_crops": "the output as is (each crop cut from the equalised full-resolution gray image "
-                              "and resized as above; the landmarks package may then centre them per image)",
+                              "and resized as above; the landmarks package may then centre them per image and apply the "
+                              "weights file's landmark whitening, which is not exported)",
             "whole_images": whole_image_steps(p),
             "similarity": "cosine = dot product of two descriptors",
         },

@@ -9,8 +9,11 @@ generic photos and stored with the weights; here it is a full-rank ZCA, so the d
 its 1,064 dimensions, with a regularising ``eps`` added to every eigenvalue (a fraction of the
 mean eigenvalue) so that directions of almost no variance are not blown up.
 
-Only whole-image descriptors are whitened: on landmark crops it lost matches (measured in
-MODEL_CARD.md).
+The holistic whitening (``whitening`` in a weights file) applies to whole-image descriptors.
+Landmark crops have their own (``landmark_whitening``), fitted by ``python -m landmarks
+whiten-crops`` on the centred crop descriptors of BING boxes of training photos, and kept to the
+leading ``dims`` principal directions (a D x dims projection): the rest carry little but noise
+under condition change (measured in MODEL_CARD.md).
 """
 from __future__ import annotations
 
@@ -22,27 +25,38 @@ import numpy as np
 @dataclass(frozen=True)
 class Whitening:
     mean: np.ndarray     # (D,) float32
-    matrix: np.ndarray   # (D, D) float32, symmetric
+    matrix: np.ndarray   # (D, D) float32, symmetric (full rank); or (D, d): a projection to d dims
 
     def apply(self, descriptors: np.ndarray) -> np.ndarray:
-        """L2-normalised ``(x - mean) @ matrix`` of each row (an all-zero result stays zero)."""
-        x = (np.asarray(descriptors, np.float32) - self.mean) @ self.matrix
-        return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), np.float32(1e-12))
+        """L2-normalised ``(x - mean) @ matrix`` of each row, as float32 (an all-zero result stays
+        zero). Computed in float64: a float32 product's rounding depends on how the BLAS splits
+        it over threads, and a map built by parallel workers must hold the same bytes as one
+        built in one process."""
+        x = (np.asarray(descriptors, np.float64) - self.mean) @ np.asarray(self.matrix, np.float64)
+        return (x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
 
 
-def fit_whitening(descriptors: np.ndarray, eps: float = 0.01) -> Whitening:
+def fit_whitening(descriptors: np.ndarray, eps: float = 0.01, dims: int | None = None) -> Whitening:
     """ZCA whitening of the rows of ``descriptors`` (N, D), N > 1: mean, then
-    V diag((lambda + eps * mean(lambda))^-1/2) V^T from the covariance's eigendecomposition."""
+    V diag((lambda + eps * mean(lambda))^-1/2) V^T from the covariance's eigendecomposition.
+
+    ``dims``: PCA-whitening to the leading ``dims`` principal directions instead: the matrix is
+    the (D, dims) projection V diag(...) with V and lambda cut to them (and the mean taken over
+    the kept eigenvalues), so whitened descriptors have ``dims`` entries."""
     x = np.asarray(descriptors, np.float64)
     if x.ndim != 2 or len(x) < 2:
         raise ValueError(f"fit_whitening needs (N, D) descriptors with N >= 2, got shape {x.shape}")
     if eps <= 0:
         raise ValueError(f"eps must be > 0, got {eps}")
+    if dims is not None and not 1 <= dims <= x.shape[1]:
+        raise ValueError(f"dims must be in [1, {x.shape[1]}], got {dims}")
     mean = x.mean(axis=0)
-    lam, vec = np.linalg.eigh(np.cov((x - mean).T))
-    lam = np.maximum(lam, 0.0)
+    lam, vec = np.linalg.eigh(np.cov((x - mean).T))      # ascending eigenvalues
+    lam, vec = np.maximum(lam[::-1], 0.0), vec[:, ::-1]
+    if dims is not None:
+        lam, vec = lam[:dims], vec[:, :dims]
     scale = (lam + eps * max(lam.mean(), 1e-12)) ** -0.5
-    matrix = (vec * scale) @ vec.T
+    matrix = vec * scale if dims is not None else (vec * scale) @ vec.T
     return Whitening(mean.astype(np.float32), matrix.astype(np.float32))
 
 
@@ -66,5 +80,5 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
     meta = {**enc.meta, "whitening": {"photos": len(photos), "eps": eps, "data_dir": str(data_dir),
                                       "held_out_fraction": held_out_fraction, "seed": seed,
                                       "from_weights": enc.weights_hash}}
-    save_weights(pack_weights(enc.net, enc.equalize, meta, whitening, enc.holistic_power), out)
+    save_weights(pack_weights(enc.net, enc.equalize, meta, whitening, enc.holistic_power, enc.landmark_whitening), out)
     return whitening

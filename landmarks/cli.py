@@ -525,13 +525,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=float, help="score a match needs, on the method's scale (default: "
-                   "0.25 for landmarks, 3.5 for fusion z-scores; required for holistic)")
+                   "0.2 for landmarks, 3.5 for fusion z-scores; required for holistic)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
     p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4)")
     p.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help="(default landmarks)")
     _add_recognizer_options(p)
+
+    p = sub.add_parser("whiten-crops", help="learn the landmark whitening of a crop weights file on training photos")
+    p.add_argument("weights", help="CALC crop weights file (e.g. calc_core/weights/calc_encoder.pt)")
+    p.add_argument("--out", required=True, help="where to write the weights with the landmark whitening")
+    p.add_argument("--data-dir", default="../shared/data/train_images",
+                   help="training photos (default ../shared/data/train_images); never evaluation images")
+    p.add_argument("--photos", type=_positive_int, default=1000, help="training photos to fit on (default 1000)")
+    p.add_argument("--dims", type=_positive_int, default=128, help="principal directions kept (default 128)")
+    p.add_argument("--eps", type=float, default=1.0, help="eigenvalue regulariser, x mean kept eigenvalue (default 1)")
+    p.add_argument("--config", help="recogniser TOML for the proposal and crop options (default: the defaults)")
+    p.add_argument("--bing-dir", help="folder holding the BING model files")
     return parser
+
+
+def cmd_whiten_crops(args) -> int:
+    from .config import RecognizerConfig
+    from .whiten import whiten_crop_weights
+
+    if not Path(args.data_dir).is_dir():
+        raise OSError(f"--data-dir {args.data_dir}: no such folder of training photos")
+    cfg = RecognizerConfig.from_toml(args.config) if args.config else RecognizerConfig()
+    if args.bing_dir:
+        cfg.proposals.bing_dir = args.bing_dir
+    try:
+        whiten_crop_weights(args.weights, args.out, args.data_dir, cfg, args.photos, args.dims, args.eps)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: {args.weights} with a landmark whitening ({args.dims} principal directions) "
+          f"fitted on up to {args.photos} training photos of {args.data_dir}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -553,7 +583,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"argument -k: must be >= 1, got {args.k}")
     retain_freed_memory()   # an application may set process-wide malloc policy (calc_core/runtime.py)
     handlers = {"eval": run_eval_command, "describe": cmd_describe, "match": cmd_match, "db": cmd_db,
-                "relocalise": cmd_relocalise, "loops": cmd_loops}
+                "relocalise": cmd_relocalise, "loops": cmd_loops,
+                "whiten-crops": cmd_whiten_crops}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)

@@ -56,6 +56,10 @@ class CropConfig:
     # subtract the image's mean landmark descriptor from each (then re-normalise): what all of an
     # image's crops share is largely its condition (night, season), not its place
     centre: bool = True
+    # then apply the crop weights' landmark whitening, when they carry one fitted on crops centred
+    # as these are (`python -m landmarks whiten-crops`; the bundled file does, on centred crops):
+    # a fixed linear map learned on training photos' crops
+    whiten: bool = True
 
     def validate(self) -> None:
         pass

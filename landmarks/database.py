@@ -171,6 +171,13 @@ def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_conf
         raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(centred).lower()}, but the "
                             f"recogniser uses centre = {str(recognizer.config.crops.centre).lower()}: set it "
                             f"to match or re-add the images")
+    # maps from before the option were unwhitened; a map records whether whitening took effect
+    stored_whitened = bool(header.get("landmarks_whitened", False))
+    if stored_whitened != recognizer.whitens_landmarks:
+        raise DatabaseError(f"{path}: landmarks were stored {'with' if stored_whitened else 'without'} the crop "
+                            f"weights' landmark whitening, but the recogniser "
+                            f"{'applies' if recognizer.whitens_landmarks else 'does not apply'} it: set "
+                            f"[crops] whiten = {str(stored_whitened).lower()} or re-add the images")
     stored_describing = describing_options(stored_config)
     changed = {k: (v, now) for k, now in describing_options(recognizer.config.to_dict()).items()
                if k in stored_describing and (v := stored_describing[k]) != now}
@@ -651,7 +658,8 @@ class PlaceDatabase:
         """What a saved map records of how its descriptors were made (checked by check_compatible)."""
         config = self.recognizer.config.to_dict()
         config["matching"]["storage"] = self.storage      # what the map holds, whatever the recogniser says
-        return {"storage": self.storage, "weights_hash": self.recognizer.weights_hash, "config": config}
+        return {"storage": self.storage, "weights_hash": self.recognizer.weights_hash, "config": config,
+                "landmarks_whitened": self.recognizer.whitens_landmarks}
 
     def save(self, path: str | Path) -> None:
         """Write atomically: temp file in the same folder, fsync, rename. A crash mid-save

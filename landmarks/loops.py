@@ -21,7 +21,7 @@ from .recognizer import ImageDescription, PlaceRecognizer
 
 
 # thresholds with no false closure on the Gardens Point revisit of eval.loop_check (docs/runs/loop_check.txt)
-DEFAULT_THRESHOLDS = {"landmarks": 0.25, "fusion": 3.5}
+DEFAULT_THRESHOLDS = {"landmarks": 0.2, "fusion": 3.5}
 
 
 @dataclass

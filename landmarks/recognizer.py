@@ -25,6 +25,18 @@ def centre_landmarks(landmarks: np.ndarray) -> np.ndarray:
     return l2_normalize(landmarks - landmarks.mean(axis=0, keepdims=True))
 
 
+def whiten_landmarks(landmarks: np.ndarray, whitening) -> np.ndarray:
+    """The crop weights' landmark whitening of each descriptor (L2-normalised again), padded with
+    zeros to the descriptor's length when the whitening projects to fewer dimensions (cosines are
+    those of the projection, and maps keep one layout); an all-zero descriptor (a lone centred
+    landmark) stays all zeros, so it still matches nothing."""
+    out = np.zeros(landmarks.shape, np.float32)
+    projected = whitening.apply(landmarks)
+    out[:, :projected.shape[1]] = projected
+    out[~np.any(landmarks, axis=1)] = 0.0
+    return out
+
+
 @dataclass
 class ImageDescription:
     """Everything the matcher needs about one image."""
@@ -72,6 +84,17 @@ class PlaceRecognizer:
         self.holistic_encoder = holistic_encoder   # whole images
         self._bing: BingProposer | None = None
         self._bing_lock = threading.Lock()
+
+    @property
+    def whitens_landmarks(self) -> bool:
+        """Whether crop descriptors get the crop weights' landmark whitening: ``[crops] whiten``,
+        and the weights carry one fitted on crops centred as these are (``[crops] centre``; so
+        uncentred crops, which int8 maps need, stay unwhitened)."""
+        w = self.encoder.landmark_whitening
+        if not self.config.crops.whiten or w is None:
+            return False
+        fitted_centred = (self.encoder.meta.get("landmark_whitening") or {}).get("centre", True)
+        return bool(fitted_centred) == self.config.crops.centre
 
     @property
     def weights_hash(self) -> str:
@@ -123,6 +146,8 @@ class PlaceRecognizer:
         holistic = hol_enc.holistic(whole)[0]
         if self.config.crops.centre and len(landmarks):
             landmarks = centre_landmarks(landmarks)
+        if self.whitens_landmarks and len(landmarks):
+            landmarks = whiten_landmarks(landmarks, self.encoder.landmark_whitening)
         t4 = time.perf_counter()
         ms = lambda a, b: round((b - a) * 1000, 2)
         return ImageDescription(boxes=boxes.astype(np.float32), landmarks=landmarks, holistic=holistic,

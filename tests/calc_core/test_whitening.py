@@ -21,6 +21,31 @@ def test_whitening_makes_the_covariance_diagonal_with_the_regulariser_by_hand():
     np.testing.assert_allclose(np.linalg.norm(rows, axis=1), 1.0, rtol=1e-5)
 
 
+def test_kept_dims_whiten_the_leading_directions_and_drop_the_rest_by_hand():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(20000, 3)) * [3.0, 2.0, 1.0]               # variances 9, 4, 1 on the axes
+    w = fit_whitening(x, eps=1.0, dims=2)
+    assert w.matrix.shape == (3, 2)
+    y = (x - w.mean) @ w.matrix
+    # kept eigenvalues ~9 and ~4, their mean 6.5 = eps * mean: variances 9/15.5 and 4/10.5
+    np.testing.assert_allclose(np.cov(y.T), np.diag([9 / 15.5, 4 / 10.5]), atol=0.02)
+    # cosines are those of the 2-D whitened projection onto the leading axes
+    a, b = x[:2] - w.mean
+    pa, pb = a[:2] / np.sqrt([15.5, 10.5]), b[:2] / np.sqrt([15.5, 10.5])
+    np.testing.assert_allclose(w.apply(x[:1]) @ w.apply(x[1:2]).T,
+                               pa @ pb / np.linalg.norm(pa) / np.linalg.norm(pb), atol=0.02)
+    with pytest.raises(ValueError, match="dims"):
+        fit_whitening(x, dims=4)
+    with pytest.raises(ValueError, match="dims"):
+        fit_whitening(x, dims=0)
+
+
+def test_full_dims_give_the_cosines_of_the_full_rank_whitening():
+    x = np.random.default_rng(4).normal(size=(500, 6))
+    a, b = fit_whitening(x, 0.1, dims=6).apply(x[:20]), fit_whitening(x, 0.1).apply(x[:20])
+    np.testing.assert_allclose(a @ a.T, b @ b.T, atol=1e-5)
+
+
 def test_fit_refuses_too_few_rows_and_a_bad_eps():
     with pytest.raises(ValueError, match="N >= 2"):
         fit_whitening(np.zeros((1, 4)))
@@ -28,12 +53,24 @@ def test_fit_refuses_too_few_rows_and_a_bad_eps():
         fit_whitening(np.zeros((3, 4)), eps=0)
 
 
-def _weights(tmp_path, whitening=None, name="w.pt"):
+def _weights(tmp_path, whitening=None, name="w.pt", landmark_whitening=None):
     net = CalcEncoder3()
     init_weights(net, 0)
     path = tmp_path / name
-    torch.save(pack_weights(net, True, {"steps": 0}, whitening), path)
+    torch.save(pack_weights(net, True, {"steps": 0}, whitening, landmark_whitening=landmark_whitening), path)
     return path
+
+
+def test_a_landmark_whitening_loads_beside_the_holistic_one_and_leaves_whole_images_alone(tmp_path):
+    rng = np.random.default_rng(5)
+    lw = Whitening(rng.normal(size=1064).astype(np.float32), rng.normal(size=(1064, 128)).astype(np.float32))
+    enc = CalcEncoder.from_file(_weights(tmp_path, landmark_whitening=lw), precision="fp32")
+    plain = CalcEncoder.from_file(_weights(tmp_path, name="plain.pt"), precision="fp32")
+    assert enc.whitening is None and plain.landmark_whitening is None
+    np.testing.assert_array_equal(enc.landmark_whitening.mean, lw.mean)
+    np.testing.assert_array_equal(enc.landmark_whitening.matrix, lw.matrix)
+    images = [rng.integers(0, 256, (120, 160)).astype(np.uint8) for _ in range(2)]
+    np.testing.assert_array_equal(enc.encode(images), plain.encode(images))
 
 
 def test_a_whitened_encoder_whitens_whole_images_only(tmp_path):
@@ -51,15 +88,31 @@ def test_a_whitened_encoder_whitens_whole_images_only(tmp_path):
 
 @pytest.mark.parametrize("bad, message", [
     ({"mean": torch.zeros(10), "matrix": torch.eye(1064)}, "shapes"),
+    ({"mean": torch.zeros(1064), "matrix": torch.zeros(1064, 1065)}, "shapes"),
+    ({"mean": torch.zeros(1064), "matrix": torch.zeros(1000, 64)}, "shapes"),
     ({"mean": torch.full((1064,), float("nan")), "matrix": torch.eye(1064)}, "NaN"),
     ({"mean": torch.zeros(1064)}, "must hold"),
 ])
-def test_a_bad_whitening_in_a_weights_file_is_refused(tmp_path, bad, message):
+@pytest.mark.parametrize("key", ["whitening", "landmark_whitening"])
+def test_a_bad_whitening_in_a_weights_file_is_refused(tmp_path, bad, message, key):
+    """(the holistic whitening must keep 1064 dims; a landmark one may project to fewer)"""
     path = _weights(tmp_path)
     blob = torch.load(path, weights_only=True)
-    blob["whitening"] = bad
+    blob[key] = bad
     torch.save(blob, path)
-    with pytest.raises(WeightsError, match=message):
+    with pytest.raises(WeightsError, match=f"{key}.*{message}|{message}.*{key}|{key} {message}"):
+        CalcEncoder.from_file(path)
+
+
+def test_a_projecting_whitening_is_a_landmark_whitening_only(tmp_path):
+    path = _weights(tmp_path)
+    blob = torch.load(path, weights_only=True)
+    blob["landmark_whitening"] = {"mean": torch.zeros(1064), "matrix": torch.zeros(1064, 128)}
+    torch.save(blob, path)
+    assert CalcEncoder.from_file(path).landmark_whitening.matrix.shape == (1064, 128)
+    blob["whitening"] = blob.pop("landmark_whitening")
+    torch.save(blob, path)
+    with pytest.raises(WeightsError, match="whitening shapes"):
         CalcEncoder.from_file(path)
 
 

@@ -97,7 +97,7 @@ def test_without_verification_a_match_needs_min_inliers_zero(recognizer):
 
 
 def test_thresholds_default_per_method():
-    assert LoopConfig().score_threshold == 0.25 and LoopConfig(method="fusion").score_threshold == 3.5
+    assert LoopConfig().score_threshold == 0.2 and LoopConfig(method="fusion").score_threshold == 3.5
     assert LoopConfig(threshold=0.1).score_threshold == 0.1
     with pytest.raises(ValueError, match="no measured default"):
         LoopConfig(method="holistic").validate()

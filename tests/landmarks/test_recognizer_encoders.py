@@ -100,7 +100,7 @@ def test_centring_removes_what_all_landmarks_share_by_hand():
 
 
 def test_describe_centres_landmarks_by_default():
-    plain = PlaceRecognizer(_config(crops=CropConfig(centre=False))).describe(_image(4))
-    centred = PlaceRecognizer(_config()).describe(_image(4))
+    plain = PlaceRecognizer(_config(crops=CropConfig(centre=False, whiten=False))).describe(_image(4))
+    centred = PlaceRecognizer(_config(crops=CropConfig(whiten=False))).describe(_image(4))
     np.testing.assert_allclose(centred.landmarks, centre_landmarks(plain.landmarks), atol=1e-5)
     np.testing.assert_allclose(centred.holistic, plain.holistic)

@@ -1,0 +1,114 @@
+"""Landmark whitening (landmarks.whiten): fitted on training photos' crops, stored in the crop
+weights, applied after centring, and recorded in maps."""
+import numpy as np
+import pytest
+import torch
+
+from calc_core import CalcEncoder
+from calc_core.encoder import pack_weights
+from calc_core.model import CalcEncoder3, init_weights
+from calc_core.whitening import Whitening
+from landmarks.cli import main
+from landmarks.config import CropConfig, ProposalConfig, RecognizerConfig
+from landmarks.database import DatabaseError, PlaceDatabase
+from landmarks.recognizer import PlaceRecognizer, whiten_landmarks
+from landmarks.whiten import whiten_crop_weights
+
+
+def _config(**crops):
+    return RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=12),
+                            crops=CropConfig(**crops))
+
+
+@pytest.fixture(scope="module")
+def plain_weights(tmp_path_factory):
+    net = CalcEncoder3()
+    init_weights(net, 3)
+    path = tmp_path_factory.mktemp("w") / "plain.pt"
+    torch.save(pack_weights(net, True, {"steps": 0}), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def fitted(plain_weights, train_dir, tmp_path_factory):
+    """The plain weights with a landmark whitening fitted on 6 real training photos (grid crops)."""
+    out = tmp_path_factory.mktemp("w") / "whitened.pt"
+    whiten_crop_weights(plain_weights, out, train_dir, _config(), n_photos=6, dims=16, eps=1.0)
+    return out
+
+
+def test_fitting_stores_a_whitening_of_the_asked_rank_and_keeps_the_network(plain_weights, fitted):
+    src, enc = CalcEncoder.from_file(plain_weights), CalcEncoder.from_file(fitted)
+    assert src.landmark_whitening is None and enc.whitening is None
+    assert enc.landmark_whitening.matrix.shape == (1064, 16)
+    for k, v in src.net.state_dict().items():
+        assert torch.equal(v, enc.net.state_dict()[k])
+    meta = enc.meta["landmark_whitening"]
+    assert meta["photos"] == 6 and meta["crops"] == 6 * 12 and meta["dims"] == 16 and meta["centre"] is True
+    assert meta["from_weights"] == src.weights_hash
+
+
+def test_the_recogniser_whitens_its_centred_crop_descriptors_only(fitted, mini_dir):
+    image = next((mini_dir / "day").iterdir())
+    on = PlaceRecognizer(_config(), encoder=CalcEncoder.from_file(fitted, precision="fp32"))
+    off = PlaceRecognizer(_config(whiten=False), encoder=CalcEncoder.from_file(fitted, precision="fp32"))
+    assert on.whitens_landmarks and not off.whitens_landmarks
+    a, b = on.describe(image), off.describe(image)
+    expected = on.encoder.landmark_whitening.apply(b.landmarks)          # (n, 16), then zeros
+    np.testing.assert_allclose(a.landmarks[:, :16], expected, atol=1e-5)
+    assert a.landmarks.shape == b.landmarks.shape and not a.landmarks[:, 16:].any()
+    np.testing.assert_allclose(np.linalg.norm(a.landmarks, axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(a.holistic, b.holistic)
+    np.testing.assert_array_equal(a.boxes, b.boxes)
+
+
+def test_weights_without_a_whitening_leave_descriptors_as_they_were(plain_weights, mini_dir):
+    image = next((mini_dir / "day").iterdir())
+    rec = PlaceRecognizer(_config(), encoder=CalcEncoder.from_file(plain_weights, precision="fp32"))
+    off = PlaceRecognizer(_config(whiten=False), encoder=rec.encoder)
+    assert not rec.whitens_landmarks
+    np.testing.assert_array_equal(rec.describe(image).landmarks, off.describe(image).landmarks)
+
+
+def test_an_all_zero_descriptor_stays_zero_by_hand():
+    w = Whitening(np.ones(3, np.float32), np.array([[2.0, 0.0], [0.0, 1.0], [0.0, 0.0]], np.float32))
+    out = whiten_landmarks(np.array([[0, 0, 0], [3, 1, 5]], np.float32), w)
+    # (x - 1) @ [[2, 0], [0, 1], [0, 0]] = (4, 0) -> (1, 0), padded to (1, 0, 0); the zero row
+    # would be (-2, -1), kept at 0
+    np.testing.assert_allclose(out, [[0, 0, 0], [1, 0, 0]], atol=1e-6)
+
+
+def test_a_map_records_whether_its_landmarks_were_whitened(fitted, mini_dir, tmp_path):
+    enc = CalcEncoder.from_file(fitted, precision="fp32")
+    rec = PlaceRecognizer(_config(), encoder=enc)
+    db = PlaceDatabase(rec)
+    db.add("a", rec.describe(next((mini_dir / "day").iterdir())))
+    path = tmp_path / "map.npz"
+    db.save(path)
+    assert len(PlaceDatabase.load(path, rec)) == 1
+    for allow in (False, True):
+        with pytest.raises(DatabaseError, match=r"map\.npz.*whiten = true"):
+            PlaceDatabase.load(path, PlaceRecognizer(_config(whiten=False), encoder=enc), allow_config_change=allow)
+
+
+def test_a_whitening_fitted_on_centred_crops_leaves_uncentred_ones_alone(fitted, mini_dir):
+    enc = CalcEncoder.from_file(fitted, precision="fp32")
+    uncentred = PlaceRecognizer(_config(centre=False), encoder=enc)
+    assert PlaceRecognizer(_config(), encoder=enc).whitens_landmarks and not uncentred.whitens_landmarks
+    image = next((mini_dir / "day").iterdir())
+    np.testing.assert_array_equal(uncentred.describe(image).landmarks,
+                                  PlaceRecognizer(_config(centre=False, whiten=False), encoder=enc).describe(image).landmarks)
+
+
+def test_cli_names_a_missing_photo_folder_and_a_bad_output(plain_weights, tmp_path, capsys):
+    assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt"),
+                 "--data-dir", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "no" / "o.pt"),
+                 "--data-dir", str(empty)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt"), "--data-dir", str(empty)]) == 2
+    assert "training photos" in capsys.readouterr().err
+    assert not (tmp_path / "o.pt").exists()
