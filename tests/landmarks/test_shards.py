@@ -249,7 +249,7 @@ def test_cli_builds_queries_and_verifies_a_sharded_map_like_a_map_file(capsys, m
     answers = [in_process(capsys, monkeypatch, "db", "query", m, query, "-k", 4, "--config", grid_config)
                for m in (tmp_path / "map.npz", tmp_path / "map", tmp_path / "copy")]
     assert all(a[0] == 0 for a in answers) and answers[0][1] == answers[1][1] == answers[2][1]
-    best = float(answers[0][1].split()[0])
+    best = float(answers[0][1].split()[0]) - 0.0001   # printed to 4 places: just below the score itself
     rc, out, _ = in_process(capsys, monkeypatch, "relocalise", tmp_path / "map", query, "--threshold", best, "--config", grid_config)
     assert rc == 0 and out.split()[0] == answers[0][1].split()[1]
 
