@@ -64,6 +64,33 @@ def fit_whitening(descriptors: np.ndarray, eps: float = 0.01, dims: int | None =
     return Whitening(mean.astype(np.float32), matrix.astype(np.float32))
 
 
+def fit_learned_whitening(descriptors: np.ndarray, pairs_a: np.ndarray, pairs_b: np.ndarray, dims: int,
+                          eps: float = 1.0) -> Whitening:
+    """Whitening learned from matching pairs (Radenović et al., TPAMI 2018): rows ``pairs_a[k]``
+    and ``pairs_b[k]`` describe the same thing under two conditions. Subtract the mean of
+    ``descriptors``, whiten by the covariance of the pairs' differences, C_S^-1/2 (``eps`` x its
+    mean eigenvalue added to each eigenvalue), then rotate to the principal directions of the
+    result and keep the leading ``dims``: directions along which a condition change moves a
+    descriptor are shrunk, those that tell things apart kept. Returns the (D, dims) projection."""
+    x = np.asarray(descriptors, np.float64)
+    a, b = np.asarray(pairs_a, np.float64), np.asarray(pairs_b, np.float64)
+    if x.ndim != 2 or len(x) < 2 or a.shape != b.shape or a.ndim != 2 or len(a) < 2 or a.shape[1] != x.shape[1]:
+        raise ValueError(f"fit_learned_whitening needs (N, D) descriptors and two equal (M, D) pair arrays, "
+                         f"N, M >= 2; got {x.shape}, {a.shape} and {b.shape}")
+    if eps <= 0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    if not 1 <= dims <= x.shape[1]:
+        raise ValueError(f"dims must be in [1, {x.shape[1]}], got {dims}")
+    mean = x.mean(axis=0)
+    diff = a - b
+    lam, vec = np.linalg.eigh(diff.T @ diff / len(diff))
+    lam = np.maximum(lam, 0.0)
+    inv_sqrt = vec * (lam + eps * max(lam.mean(), 1e-12)) ** -0.5        # columns span C_S^-1/2
+    lam2, rot = np.linalg.eigh(np.cov(((x - mean) @ inv_sqrt).T))
+    matrix = inv_sqrt @ rot[:, ::-1][:, :dims]
+    return Whitening(mean.astype(np.float32), matrix.astype(np.float32))
+
+
 def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: float = 0.05,
                    n_photos: int = 2000, eps: float = 0.01, max_side: int = 320, seed: int = 0) -> Whitening:
     """Fit the holistic whitening of ``weights`` on ``n_photos`` training photos (the training

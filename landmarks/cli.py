@@ -537,6 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="where to write the weights with the landmark whitening")
     p.add_argument("--data-dir", default="../shared/data/train_images",
                    help="training photos (default ../shared/data/train_images); never evaluation images")
+    p.add_argument("--method", choices=["learned", "pca"], default="learned",
+                   help="learned from appearance-changed pairs of crops (default, as shipped) or plain PCA-whitening")
     p.add_argument("--photos", type=_positive_int, default=1000, help="training photos to fit on (default 1000)")
     p.add_argument("--dims", type=_positive_int, default=128, help="principal directions kept (default 128)")
     p.add_argument("--eps", type=float, default=1.0, help="eigenvalue regulariser, x mean kept eigenvalue (default 1)")
@@ -555,11 +557,12 @@ def cmd_whiten_crops(args) -> int:
     if args.bing_dir:
         cfg.proposals.bing_dir = args.bing_dir
     try:
-        whiten_crop_weights(args.weights, args.out, args.data_dir, cfg, args.photos, args.dims, args.eps)
+        whiten_crop_weights(args.weights, args.out, args.data_dir, cfg, args.photos, args.dims, args.eps,
+                            method=args.method)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {args.out}: {args.weights} with a landmark whitening ({args.dims} principal directions) "
+    print(f"wrote {args.out}: {args.weights} with a landmark whitening ({args.method}, {args.dims} directions) "
           f"fitted on up to {args.photos} training photos of {args.data_dir}")
     return 0
 

@@ -6,7 +6,7 @@ import torch
 from calc_core import CalcEncoder, WeightsError
 from calc_core.encoder import pack_weights
 from calc_core.model import CalcEncoder3, init_weights
-from calc_core.whitening import Whitening, fit_whitening, whiten_weights
+from calc_core.whitening import Whitening, fit_learned_whitening, fit_whitening, whiten_weights
 
 
 def test_whitening_makes_the_covariance_diagonal_with_the_regulariser_by_hand():
@@ -44,6 +44,22 @@ def test_full_dims_give_the_cosines_of_the_full_rank_whitening():
     x = np.random.default_rng(4).normal(size=(500, 6))
     a, b = fit_whitening(x, 0.1, dims=6).apply(x[:20]), fit_whitening(x, 0.1).apply(x[:20])
     np.testing.assert_allclose(a @ a.T, b @ b.T, atol=1e-5)
+
+
+def test_learned_whitening_keeps_the_direction_a_condition_change_does_not_move_by_hand():
+    rng = np.random.default_rng(6)
+    x = rng.normal(size=(20000, 2)) * [2.0, 1.0]          # axis 0 has the larger spread: PCA keeps it
+    b = x + rng.normal(size=x.shape) * [3.0, 0.1]          # but the "condition" moves descriptors along it
+    assert abs(fit_whitening(x, 0.01, dims=1).matrix[0, 0]) > abs(fit_whitening(x, 0.01, dims=1).matrix[1, 0])
+    w = fit_learned_whitening(np.concatenate([x, b]), x, b, dims=1, eps=0.01)
+    assert w.matrix.shape == (2, 1)
+    # C_S = diag(9, 0.01), + 0.01 x its mean 4.505: whitened spreads 4 / 9.045 and ~1 / 0.055, so the
+    # kept direction is axis 1, scaled by (0.01 + 0.045)^-1/2 = 4.26
+    np.testing.assert_allclose(np.abs(w.matrix[:, 0]), [0.0, 0.055 ** -0.5], atol=0.1)
+    with pytest.raises(ValueError, match="pair arrays"):
+        fit_learned_whitening(x, x[:5], b[:6], dims=1)
+    with pytest.raises(ValueError, match="dims"):
+        fit_learned_whitening(x, x, b, dims=3)
 
 
 def test_fit_refuses_too_few_rows_and_a_bad_eps():

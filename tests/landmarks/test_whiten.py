@@ -12,7 +12,7 @@ from landmarks.cli import main
 from landmarks.config import CropConfig, ProposalConfig, RecognizerConfig
 from landmarks.database import DatabaseError, PlaceDatabase
 from landmarks.recognizer import PlaceRecognizer, whiten_landmarks
-from landmarks.whiten import whiten_crop_weights
+from landmarks.whiten import appearance_pairs, whiten_crop_weights
 
 
 def _config(**crops):
@@ -44,8 +44,31 @@ def test_fitting_stores_a_whitening_of_the_asked_rank_and_keeps_the_network(plai
     for k, v in src.net.state_dict().items():
         assert torch.equal(v, enc.net.state_dict()[k])
     meta = enc.meta["landmark_whitening"]
-    assert meta["photos"] == 6 and meta["crops"] == 6 * 12 and meta["dims"] == 16 and meta["centre"] is True
-    assert meta["from_weights"] == src.weights_hash
+    assert meta["photos"] == 6 and meta["crops"] == 2 * 6 * 12 and meta["dims"] == 16 and meta["centre"] is True
+    assert meta["method"] == "learned" and meta["from_weights"] == src.weights_hash
+
+
+def test_plain_pca_is_the_other_method(plain_weights, train_dir, tmp_path):
+    out = tmp_path / "pca.pt"
+    whiten_crop_weights(plain_weights, out, train_dir, _config(), n_photos=4, dims=8, method="pca")
+    meta = CalcEncoder.from_file(out).meta["landmark_whitening"]
+    assert meta["method"] == "pca" and meta["crops"] == 4 * 12
+    with pytest.raises(ValueError, match="method"):
+        whiten_crop_weights(plain_weights, out, train_dir, _config(), n_photos=4, method="lda")
+
+
+def test_appearance_pairs_are_the_same_boxes_under_another_light(plain_weights, train_dir):
+    from calc_core.data import split_images
+
+    rec = PlaceRecognizer(_config(whiten=False), encoder=CalcEncoder.from_file(plain_weights, precision="fp32"))
+    photos = split_images(train_dir, 0.05)[0][:3]
+    a, b = appearance_pairs(rec, photos, seed=0)
+    assert a.shape == b.shape == (3 * 12, 1064)
+    np.testing.assert_allclose(a, np.concatenate([rec.describe(p).landmarks for p in photos]), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, rtol=1e-5)
+    assert not np.allclose(a, b, atol=1e-3)                        # the copies were changed
+    again = appearance_pairs(rec, photos, seed=0)[1]
+    np.testing.assert_array_equal(b, again)                        # and by the seed alone
 
 
 def test_the_recogniser_whitens_its_centred_crop_descriptors_only(fitted, mini_dir):
