@@ -30,12 +30,13 @@ class Whitening:
 
     def apply(self, descriptors: np.ndarray) -> np.ndarray:
         """L2-normalised ``(x - mean) @ matrix`` of each row, as float32 (an all-zero result stays
-        zero). Computed in float64, so that the float32 result does not depend on how the product
-        is split over threads (a map built by parallel workers holds the same bytes as one built
-        in one process); and by torch, whose threads are the encoder's: after a numpy (OpenBLAS)
-        product its idle threads keep spinning and slowed the next CALC forward by ~60 ms."""
-        x = torch.from_numpy(np.asarray(descriptors, np.float64) - self.mean) @ torch.from_numpy(
-            np.asarray(self.matrix, np.float64))
+        zero). Computed in float64, so that the float32 result practically never depends on how
+        the product is split over threads (a map built by parallel workers holds the same bytes as
+        one built in one process; tested); and by torch, whose threads are the encoder's: after a
+        numpy (OpenBLAS) product its idle threads keep spinning and slowed the next CALC forward
+        by ~60 ms."""
+        x = torch.from_numpy(np.ascontiguousarray(np.asarray(descriptors, np.float64) - self.mean)) @ torch.from_numpy(
+            np.ascontiguousarray(self.matrix, np.float64))
         x = x.numpy()
         return (x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
 

@@ -413,7 +413,8 @@ def cmd_loops(args) -> int:
         return 2
     closures = detector.closures()
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
-          f"(threshold {cfg.score_threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} frames excluded)")
+          f"(threshold {detector.config.score_threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} "
+          f"frames excluded)")
     if args.out:
         _write_loops(Path(args.out), detector)
     return 0
@@ -525,7 +526,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=float, help="score a match needs, on the method's scale (default: "
-                   "0.2 for landmarks, 3.5 for fusion z-scores; required for holistic)")
+                   "0.2 for landmarks (0.25 unwhitened), 3.5 for fusion z-scores; required for holistic)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
     p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4)")
@@ -541,7 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learned from appearance-changed pairs of crops (default, as shipped) or plain PCA-whitening")
     p.add_argument("--photos", type=_positive_int, default=1000, help="training photos to fit on (default 1000)")
     p.add_argument("--dims", type=_positive_int, default=128, help="principal directions kept (default 128)")
-    p.add_argument("--eps", type=float, default=1.0, help="eigenvalue regulariser, x mean kept eigenvalue (default 1)")
+    p.add_argument("--eps", type=float, default=1.0, help="eigenvalue regulariser, x the mean eigenvalue it is added to (default 1)")
     p.add_argument("--config", help="recogniser TOML for the proposal and crop options (default: the defaults)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
     return parser

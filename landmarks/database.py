@@ -429,6 +429,9 @@ class PlaceDatabase:
         if self.storage == "int8" and recognizer.config.crops.centre:
             raise ValueError("int8 storage needs non-negative landmark descriptors: the recogniser centres "
                              "them ([crops] centre = true); set it to false for int8 storage")
+        if self.storage == "int8" and recognizer.whitens_landmarks:
+            raise ValueError("int8 storage needs non-negative landmark descriptors: the recogniser whitens "
+                             "them (the crop weights' landmark whitening); set [crops] whiten = false for int8 storage")
         self._lock = threading.Lock()
         self._keys: list[str] = []
         self._index: dict[str, int] = {}

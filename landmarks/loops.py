@@ -22,6 +22,17 @@ from .recognizer import ImageDescription, PlaceRecognizer
 
 # thresholds with no false closure on the Gardens Point revisit of eval.loop_check (docs/runs/loop_check.txt)
 DEFAULT_THRESHOLDS = {"landmarks": 0.2, "fusion": 3.5}
+# landmark scores of unwhitened crops ([crops] whiten off, or weights without a landmark whitening)
+# run higher: the same check at commit da9d073 gave 4 false closures at 0.2, none from 0.25
+UNWHITENED_LANDMARK_THRESHOLD = 0.25
+
+
+def default_threshold(method: str, whitened_landmarks: bool = True) -> float:
+    """The measured default threshold of ``method`` for a recogniser that does (or does not)
+    whiten its landmark descriptors."""
+    if method == "landmarks" and not whitened_landmarks:
+        return UNWHITENED_LANDMARK_THRESHOLD
+    return DEFAULT_THRESHOLDS[method]
 
 
 @dataclass
@@ -43,8 +54,9 @@ class LoopConfig:
 
     @property
     def score_threshold(self) -> float:
-        """``threshold``, or the method's measured default when it is None."""
-        return DEFAULT_THRESHOLDS[self.method] if self.threshold is None else self.threshold
+        """``threshold``, or the method's measured default when it is None (for whitened landmark
+        descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
+        return default_threshold(self.method) if self.threshold is None else self.threshold
 
     def validate(self) -> None:
         if self.method not in ("landmarks", "fusion", "holistic"):
@@ -116,6 +128,9 @@ class LoopDetector:
         self.record_scores = record_scores
         self.config = config or LoopConfig()
         self.config.validate()
+        if self.config.threshold is None:   # the measured default for this recogniser's descriptors
+            self.config = replace(self.config, threshold=default_threshold(self.config.method,
+                                                                           recognizer.whitens_landmarks))
         self.database = PlaceDatabase(recognizer)   # frames old enough to be candidates
         self._recent: deque[tuple[str, ImageDescription]] = deque()
         self._keys: list[str] = []

@@ -93,7 +93,8 @@ class PlaceRecognizer:
         w = self.encoder.landmark_whitening
         if not self.config.crops.whiten or w is None:
             return False
-        fitted_centred = (self.encoder.meta.get("landmark_whitening") or {}).get("centre", True)
+        fitted = self.encoder.meta.get("landmark_whitening")
+        fitted_centred = fitted.get("centre", True) if isinstance(fitted, dict) else True
         return bool(fitted_centred) == self.config.crops.centre
 
     @property

@@ -47,13 +47,15 @@ APPEARANCE_PAIRS, APPEARANCE_P = ("tone_curve", "illumination", "night", "haze")
 
 def crop_descriptors(recognizer: PlaceRecognizer, photos: list[Path]) -> np.ndarray:
     """The (N, 1064) landmark descriptors of the photos, as the recogniser makes them; photos
-    that cannot be read are skipped."""
+    that cannot be read are skipped, and so are all-zero descriptors (a photo's lone centred
+    crop), as :func:`appearance_pairs` skips photos with fewer than 2 boxes."""
     rows = []
     for path in progress(photos, "describing whitening photos", unit="photo"):
         try:
-            rows.append(recognizer.describe(path).landmarks)
+            landmarks = recognizer.describe(path).landmarks
         except InvalidImageError:
             continue
+        rows.append(landmarks[np.any(landmarks, axis=1)])
     return np.concatenate(rows) if rows else np.zeros((0, 1064), np.float32)
 
 
@@ -97,6 +99,10 @@ def whiten_crop_weights(weights: str | Path, out: str | Path, data_dir: str | Pa
         raise ValueError(f"--photos must be >= 2, got {n_photos}")
     if method not in ("learned", "pca"):
         raise ValueError(f"--method must be 'learned' or 'pca', got {method!r}")
+    if not 1 <= dims <= 1064:
+        raise ValueError(f"--dims must be in [1, 1064], got {dims}")
+    if not (np.isfinite(eps) and eps > 0):     # checked before describing a thousand photos
+        raise ValueError(f"--eps must be a finite number > 0, got {eps}")
     enc = CalcEncoder.from_file(weights, precision="fp32")
     config = config or RecognizerConfig()
     config = replace(config, crops=replace(config.crops, whiten=False))
@@ -115,6 +121,9 @@ def whiten_crop_weights(weights: str | Path, out: str | Path, data_dir: str | Pa
         raise ValueError(f"the photos of {data_dir} gave {len(descriptors)} landmark crops; need at least 4")
     whitening = fit_whitening(descriptors, eps, dims) if method == "pca" else fit_learned_whitening(
         descriptors, a, b, dims, eps)
+    if not (np.isfinite(whitening.matrix).all() and np.isfinite(whitening.mean).all() and whitening.matrix.any()):
+        raise ValueError(f"the landmark whitening fitted on {data_dir} is degenerate (NaN, infinite or all zero); "
+                         f"nothing written")
     meta = {**enc.meta, "landmark_whitening": {
         "method": method, "photos": len(pick), "crops": len(descriptors), "dims": dims, "eps": eps, "seed": seed,
         "data_dir": str(data_dir), "held_out_fraction": held_out_fraction, "centre": config.crops.centre,

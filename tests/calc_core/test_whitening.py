@@ -40,6 +40,14 @@ def test_kept_dims_whiten_the_leading_directions_and_drop_the_rest_by_hand():
         fit_whitening(x, dims=0)
 
 
+def test_apply_takes_any_memory_layout_by_hand():
+    m = np.arange(6, dtype=np.float32).reshape(3, 2)[::-1, ::-1]          # a negative-stride view
+    w = Whitening(np.zeros(3, np.float32), m)
+    x = np.array([[1.0, 0.0, 0.0]], np.float32)[:, ::-1]                  # (0, 0, 1) as a view
+    # (0, 0, 1) @ [[5, 4], [3, 2], [1, 0]] = (1, 0)
+    np.testing.assert_allclose(w.apply(x), [[1.0, 0.0]], atol=1e-7)
+
+
 def test_full_dims_give_the_cosines_of_the_full_rank_whitening():
     x = np.random.default_rng(4).normal(size=(500, 6))
     a, b = fit_whitening(x, 0.1, dims=6).apply(x[:20]), fit_whitening(x, 0.1).apply(x[:20])

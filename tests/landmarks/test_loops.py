@@ -96,6 +96,19 @@ def test_without_verification_a_match_needs_min_inliers_zero(recognizer):
         recognizer.config.verification.enabled = True
 
 
+def test_the_landmark_default_follows_whether_the_recogniser_whitens():
+    from landmarks.config import CropConfig
+
+    whitened = PlaceRecognizer(RecognizerConfig(precision="fp32"))          # the bundled crop file has one
+    plain = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False)), encoder=whitened.encoder)
+    assert whitened.whitens_landmarks and not plain.whitens_landmarks
+    assert LoopDetector(whitened).config.threshold == 0.2
+    assert LoopDetector(plain).config.threshold == 0.25          # measured on unwhitened scores at da9d073
+    assert LoopDetector(plain, LoopConfig(method="fusion")).config.threshold == 3.5
+    mine = LoopConfig(threshold=0.3)
+    assert LoopDetector(plain, mine).config.threshold == 0.3 and mine.threshold == 0.3
+
+
 def test_thresholds_default_per_method():
     assert LoopConfig().score_threshold == 0.2 and LoopConfig(method="fusion").score_threshold == 3.5
     assert LoopConfig(threshold=0.1).score_threshold == 0.1

@@ -134,4 +134,19 @@ def test_cli_names_a_missing_photo_folder_and_a_bad_output(plain_weights, tmp_pa
     assert "does not exist" in capsys.readouterr().err
     assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt"), "--data-dir", str(empty)]) == 2
     assert "training photos" in capsys.readouterr().err
+    for flag, value in (("--eps", "nan"), ("--eps", "inf"), ("--eps", "0"), ("--dims", "1065")):
+        assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt"), "--data-dir", str(empty),
+                     flag, value]) == 2
+        assert flag in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
+
+
+def test_int8_maps_refuse_whitened_descriptors_with_a_clear_error(plain_weights, train_dir, tmp_path):
+    out = tmp_path / "uncentred.pt"        # a whitening fitted on uncentred crops applies to them
+    whiten_crop_weights(plain_weights, out, train_dir, _config(centre=False), n_photos=3, dims=8, method="pca")
+    rec = PlaceRecognizer(_config(centre=False), encoder=CalcEncoder.from_file(out, precision="fp32"))
+    assert rec.whitens_landmarks
+    with pytest.raises(ValueError, match=r"whiten = false for int8"):
+        PlaceDatabase(rec, storage="int8")
+    assert PlaceDatabase(PlaceRecognizer(_config(centre=False, whiten=False), encoder=rec.encoder),
+                         storage="int8").storage == "int8"
