@@ -271,8 +271,8 @@ def _unpack_whitening(blob: dict, path: Path, key: str) -> "Whitening | None":
         raise WeightsError(f"{path}: '{key}' must hold the tensors 'mean' and 'matrix'")
     mean, matrix = w["mean"].float().numpy(), w["matrix"].float().numpy()
     # the holistic whitening keeps the descriptor's length; the landmark one may project to fewer dims
-    dims_ok = (matrix.shape[1] == DESCRIPTOR_DIM if key == "whitening" else 1 <= matrix.shape[1] <= DESCRIPTOR_DIM
-               ) if matrix.ndim == 2 and matrix.shape[0] == DESCRIPTOR_DIM else False
+    fewest = DESCRIPTOR_DIM if key == "whitening" else 1
+    dims_ok = matrix.ndim == 2 and matrix.shape[0] == DESCRIPTOR_DIM and fewest <= matrix.shape[1] <= DESCRIPTOR_DIM
     if mean.shape != (DESCRIPTOR_DIM,) or not dims_ok:
         expected = f"{DESCRIPTOR_DIM}" if key == "whitening" else f"d <= {DESCRIPTOR_DIM}"
         raise WeightsError(f"{path}: {key} shapes {tuple(mean.shape)} and {tuple(matrix.shape)}, "

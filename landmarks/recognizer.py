@@ -119,6 +119,15 @@ class PlaceRecognizer:
         mode = self.config.crops.equalize
         return self.encoder.equalize if mode == "encoder" else mode == "on"
 
+    def finish_landmarks(self, landmarks: np.ndarray) -> np.ndarray:
+        """Crop descriptors as the network gives them -> as a description holds them: centred per
+        image (``[crops] centre``), then whitened (:attr:`whitens_landmarks`)."""
+        if self.config.crops.centre and len(landmarks):
+            landmarks = centre_landmarks(landmarks)
+        if self.whitens_landmarks and len(landmarks):
+            landmarks = whiten_landmarks(landmarks, self.encoder.landmark_whitening)
+        return landmarks
+
     def describe(self, image: np.ndarray | str | Path) -> ImageDescription:
         """Describe an image array (uint8/uint16 gray, BGR or BGRA) or an image file."""
         name = "image"
@@ -145,10 +154,7 @@ class PlaceRecognizer:
             landmarks = self.encoder.encode_prepared(crops)
             whole = hol_enc.encode_prepared(whole_input[None])
         holistic = hol_enc.holistic(whole)[0]
-        if self.config.crops.centre and len(landmarks):
-            landmarks = centre_landmarks(landmarks)
-        if self.whitens_landmarks and len(landmarks):
-            landmarks = whiten_landmarks(landmarks, self.encoder.landmark_whitening)
+        landmarks = self.finish_landmarks(landmarks)
         t4 = time.perf_counter()
         ms = lambda a, b: round((b - a) * 1000, 2)
         return ImageDescription(boxes=boxes.astype(np.float32), landmarks=landmarks, holistic=holistic,

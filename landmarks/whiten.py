@@ -29,6 +29,7 @@ from calc_core import InvalidImageError
 from calc_core.appearance import apply_changes, to_gray_random
 from calc_core.data import split_images
 from calc_core.encoder import CalcEncoder, check_weights_out, pack_weights, save_weights
+from calc_core.model import DESCRIPTOR_DIM
 from calc_core.progress import progress
 from calc_core.preprocess import to_gray
 from calc_core.whitening import Whitening, fit_learned_whitening, fit_whitening
@@ -36,7 +37,7 @@ from calc_core.whitening import Whitening, fit_learned_whitening, fit_whitening
 from .config import RecognizerConfig
 from .crops import crop_landmarks
 from .images import load_image
-from .recognizer import PlaceRecognizer, centre_landmarks
+from .recognizer import PlaceRecognizer
 
 DEFAULT_PHOTOS, DEFAULT_DIMS, DEFAULT_EPS = 1000, 128, 1.0
 # the appearance changes (calc_core.appearance) of a pair's second copy, each with probability 0.5,
@@ -46,7 +47,7 @@ APPEARANCE_PAIRS, APPEARANCE_P = ("tone_curve", "illumination", "night", "haze")
 
 
 def crop_descriptors(recognizer: PlaceRecognizer, photos: list[Path]) -> np.ndarray:
-    """The (N, 1064) landmark descriptors of the photos, as the recogniser makes them; photos
+    """The (N, D) landmark descriptors of the photos, as the recogniser makes them; photos
     that cannot be read are skipped, and so are all-zero descriptors (a photo's lone centred
     crop), as :func:`appearance_pairs` skips photos with fewer than 2 boxes."""
     rows = []
@@ -56,7 +57,7 @@ def crop_descriptors(recognizer: PlaceRecognizer, photos: list[Path]) -> np.ndar
         except InvalidImageError:
             continue
         rows.append(landmarks[np.any(landmarks, axis=1)])
-    return np.concatenate(rows) if rows else np.zeros((0, 1064), np.float32)
+    return np.concatenate(rows) if rows else np.zeros((0, DESCRIPTOR_DIM), np.float32)
 
 
 def appearance_pairs(recognizer: PlaceRecognizer, photos: list[Path], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -80,9 +81,9 @@ def appearance_pairs(recognizer: PlaceRecognizer, photos: list[Path], seed: int 
             gray = cv2.equalizeHist(gray)
         changed = recognizer.encoder.encode_prepared(crop_landmarks(gray, d.boxes, recognizer.config.crops.aspect))
         rows_a.append(d.landmarks)
-        rows_b.append(centre_landmarks(changed) if recognizer.config.crops.centre else changed)
+        rows_b.append(recognizer.finish_landmarks(changed))
     if not rows_a:
-        return np.zeros((0, 1064), np.float32), np.zeros((0, 1064), np.float32)
+        return np.zeros((0, DESCRIPTOR_DIM), np.float32), np.zeros((0, DESCRIPTOR_DIM), np.float32)
     return np.concatenate(rows_a), np.concatenate(rows_b)
 
 
@@ -99,8 +100,8 @@ def whiten_crop_weights(weights: str | Path, out: str | Path, data_dir: str | Pa
         raise ValueError(f"--photos must be >= 2, got {n_photos}")
     if method not in ("learned", "pca"):
         raise ValueError(f"--method must be 'learned' or 'pca', got {method!r}")
-    if not 1 <= dims <= 1064:
-        raise ValueError(f"--dims must be in [1, 1064], got {dims}")
+    if not 1 <= dims <= DESCRIPTOR_DIM:
+        raise ValueError(f"--dims must be in [1, {DESCRIPTOR_DIM}], got {dims}")
     if not (np.isfinite(eps) and eps > 0):     # checked before describing a thousand photos
         raise ValueError(f"--eps must be a finite number > 0, got {eps}")
     enc = CalcEncoder.from_file(weights, precision="fp32")
