@@ -131,15 +131,16 @@ def cmd_match(args) -> int:
     terms, keep = pair.terms, pair.consistent
     norm = float(normaliser(da.n_landmarks, db.n_landmarks, cfg.normalization))
     score, n = float(terms.sum()) * norm, len(terms)
+    verified = pair.verified_term_sum(rec.config.verification) * norm
     holistic = float(da.holistic @ db.holistic)
     print(f"landmark score {score:.4f} ({n} matched pairs of {da.n_landmarks} x {db.n_landmarks} landmarks); "
-          f"verified {float(terms[keep].sum()) * norm:.4f} ({int(keep.sum())} spatially consistent); "
+          f"verified {verified:.4f} ({int(keep.sum())} spatially consistent); "
           f"holistic cosine {holistic:.4f}")
     if args.out:
         pic = draw_matches(a, b, da, db, cfg, verify=rec.config.verification, pair=pair,
                            names=tuple(f"{Path(p).parent.name}/{Path(p).name}" for p in (args.image_a, args.image_b)),
                            title=f"landmark score {score:.3f} ({n} mutual matches), verified "
-                                 f"{float(terms[keep].sum()) * norm:.3f} ({int(keep.sum())} consistent), "
+                                 f"{verified:.3f} ({int(keep.sum())} consistent), "
                                  f"holistic {holistic:.3f}")
         try:
             written = cv2.imwrite(args.out, pic)

@@ -117,17 +117,22 @@ class MatchConfig:
 
 @dataclass
 class VerifyConfig:
-    # spatial verification (verify.py): a pair's landmark score counts only the matches that agree
-    # on one shift-and-scale placement of the boxes; off = every mutual match counts (ablation)
+    # spatial verification (verify.py): a pair's landmark score counts in full only the matches that
+    # agree on one shift-and-scale placement of the boxes; off = every mutual match counts (ablation)
     enabled: bool = True
     position_tolerance: float = 0.1  # box centre error allowed, as a fraction of the image diagonal
     scale_tolerance: float = 2.0     # a match's box size ratio must differ from the model's by less than this factor
+    # what a match that disagrees with the placement still counts, as a fraction of its score term:
+    # 0 = nothing (hard verification), 1 = in full (as if verification were off)
+    inconsistent_weight: float = 0.1
 
     def validate(self) -> None:
         if not self.position_tolerance > 0:
             raise ValueError("option 'position_tolerance' must be > 0")
         if not self.scale_tolerance > 1:
             raise ValueError("option 'scale_tolerance' must be > 1")
+        if not 0 <= self.inconsistent_weight <= 1:
+            raise ValueError("option 'inconsistent_weight' must be in [0, 1]")
 
 
 @dataclass

@@ -13,6 +13,11 @@ is consistent with a model when the model places its box centre within ``positio
 (a fraction of the diagonal) of where it is, and its own size ratio differs from the model's by
 less than a factor ``scale_tolerance``. No rotation: cameras of VPR data hardly roll, and a loose
 translation tolerance absorbs the rest.
+
+The verified score counts each consistent match's score term in full and each inconsistent one's
+times ``inconsistent_weight`` (0 by default: hard verification; 1: every match counts, as with
+verification off). Between the two, a true pair whose matches the one placement explains only in
+part (parallax, forward motion, few landmarks kept across a condition change) keeps some credit.
 """
 from __future__ import annotations
 
@@ -56,6 +61,12 @@ def position_limit(cfg: VerifyConfig) -> float:
     return cfg.position_tolerance + 1e-5
 
 
+def match_weights(consistent: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
+    """What each match counts in the verified score: 1 when consistent, else
+    ``inconsistent_weight``; float64, the shape of ``consistent``."""
+    return np.where(consistent, 1.0, cfg.inconsistent_weight)
+
+
 def consistent_matches(boxes_a: np.ndarray, size_a, boxes_b: np.ndarray, size_b,
                        weights: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
     """Which of m matches agree on the best shift-and-scale model; (m,) bool.
@@ -86,7 +97,8 @@ def consistent_matches(boxes_a: np.ndarray, size_a, boxes_b: np.ndarray, size_b,
 def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, db_image_sizes: np.ndarray,
                     matches: LandmarkMatches, normalisers: np.ndarray, cfg: VerifyConfig, chunk: int = 128
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Landmark scores counting only the spatially consistent matches, and their number.
+    """Landmark scores with each match weighted by :func:`match_weights`, and the number of
+    spatially consistent matches.
 
     One query against B images at once, equal to :func:`consistent_matches` image by image:
     db_boxes (B, P, 4) and db_image_sizes (B, 2) as stored, ``matches`` from
@@ -131,7 +143,8 @@ def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, d
         support = np.einsum("bhk,bk->bh", agree.astype(np.float64), np.maximum(terms, 0.0))   # as the reference
         support[~valid] = -np.inf                                               # no model from padding
         keep = agree[np.arange(stop - start), np.argmax(support, axis=1)] & valid
-        scores[start:stop] = (terms * keep).sum(axis=1) * normalisers[start:stop]
+        weights = np.where(valid, match_weights(keep, cfg), 0.0)
+        scores[start:stop] = (terms * weights).sum(axis=1) * normalisers[start:stop]
         inliers[start:stop] = keep.sum(axis=1)
     return scores, inliers
 
@@ -145,6 +158,10 @@ class PairMatches:
     j: np.ndarray
     terms: np.ndarray
     consistent: np.ndarray   # bool, one per match
+
+    def verified_term_sum(self, cfg: VerifyConfig) -> float:
+        """The pair's verified score before normalisation: the terms weighted by :func:`match_weights`."""
+        return float((self.terms * match_weights(self.consistent, cfg)).sum())
 
 
 def verify_pair(desc_a: ImageDescription, desc_b: ImageDescription, match_cfg: MatchConfig,

@@ -6,11 +6,11 @@ import pytest
 
 from landmarks.config import RecognizerConfig, VerifyConfig
 from landmarks.score import LandmarkMatches
-from landmarks.verify import consistent_matches, normalised_geometry, verified_scores
+from landmarks.verify import consistent_matches, match_weights, normalised_geometry, verified_scores
 from shared_data import SHARED, needs_bing
 
 SIZE = (300, 400)          # width, height: diagonal 500 pixels
-CFG = VerifyConfig()       # position_tolerance 0.1 (50 px here), scale_tolerance 2
+CFG = VerifyConfig(inconsistent_weight=0.0)   # hard; position_tolerance 0.1 (50 px here), scale_tolerance 2
 
 
 def _boxes(centres, sides):
@@ -86,11 +86,27 @@ def test_verified_scores_by_hand():
     assert inliers.tolist() == [3, 0]
 
 
+def test_an_inconsistent_match_counts_its_weight_by_hand():
+    # as above: box 3 of image 0 is displaced, so match 3 (term 0.6) is the one inconsistent match
+    db_boxes = A.copy()[None]
+    db_boxes[0, 3, [0, 2]] += 200
+    matches = LandmarkMatches(np.ones((4, 1), bool), np.arange(4)[:, None], np.array([[0.9], [0.8], [0.7], [0.6]]))
+    for weight, expected in [(0.0, 2.4), (0.25, 2.4 + 0.15), (1.0, 3.0)]:
+        cfg = VerifyConfig(inconsistent_weight=weight)
+        scores, inliers = verified_scores(A, SIZE, db_boxes, np.array([SIZE]), matches, np.array([0.5]), cfg)
+        assert scores[0] == pytest.approx(expected * 0.5) and inliers.tolist() == [3]   # inliers do not change
+    np.testing.assert_array_equal(match_weights(np.array([True, False]), VerifyConfig(inconsistent_weight=0.3)),
+                                  [1.0, 0.3])
+
+
 def test_config_rejects_bad_tolerances():
     with pytest.raises(Exception, match="position_tolerance"):
         RecognizerConfig.from_dict({"verification": {"position_tolerance": 0.0}})
     with pytest.raises(Exception, match="scale_tolerance"):
         RecognizerConfig.from_dict({"verification": {"scale_tolerance": 1.0}})
+    for bad in (-0.1, 1.5):
+        with pytest.raises(Exception, match="inconsistent_weight"):
+            RecognizerConfig.from_dict({"verification": {"inconsistent_weight": bad}})
 
 
 # -- through the database -------------------------------------------------------------------
@@ -125,6 +141,7 @@ def test_database_reports_inliers_and_ranks_the_consistent_layout_first(recogniz
     db.add("scrambled", scrambled)
     query = _description(rng, boxes)
     query.landmarks, query.holistic = stored.landmarks.copy(), stored.holistic.copy()
+    recognizer.config.verification.inconsistent_weight = 0.0    # hard verification first
     best, second = db.query(query, k=2, method="landmarks")
     assert best.key == "same layout" and best.n_mutual == best.inliers == 8
     assert best.verified_score == pytest.approx(best.score) and best.score == pytest.approx(1.0, abs=1e-5)
@@ -138,6 +155,18 @@ def test_database_reports_inliers_and_ranks_the_consistent_layout_first(recogniz
     # unverified, the two tie: every mutual match counts whatever its place
     assert [m.inliers for m in unverified] == [0, 0] and unverified[0].verified_score is None
     assert unverified[0].score == pytest.approx(unverified[1].score)
+    # soft verification: the scrambled layout gets back a share of its inconsistent matches
+    recognizer.config.verification.inconsistent_weight = 1.0
+    try:
+        every = {m.key: m for m in db.query(query, k=2, method="landmarks")}
+        recognizer.config.verification.inconsistent_weight = 0.5
+        half = {m.key: m for m in db.query(query, k=2, method="landmarks")}
+    finally:
+        recognizer.config.verification.inconsistent_weight = VerifyConfig().inconsistent_weight
+    assert every["scrambled"].score == pytest.approx(unverified[1].score)      # weight 1 = verification off
+    assert every["scrambled"].inliers == second.inliers                        # still counted as verified
+    assert half["scrambled"].score == pytest.approx((second.score + every["scrambled"].score) / 2)
+    assert half["same layout"].score == pytest.approx(best.score)              # nothing inconsistent to add
 
 
 @needs_bing
@@ -182,13 +211,14 @@ def test_batched_verification_equals_the_per_pair_reference():
     terms = np.where(matched, np.round(rng.uniform(0.2, 1.0, (n, B)), 1), 0.0)   # rounded: ties happen
     m = LandmarkMatches(matched, j, terms)
     norm = rng.uniform(0.1, 1.0, B)
-    for chunk in (1, 3, 128):
-        scores, inliers = verified_scores(query_boxes, SIZE, db_boxes, sizes, m, norm, CFG, chunk=chunk)
+    for chunk, cfg in [(1, CFG), (3, CFG), (128, CFG), (3, VerifyConfig(inconsistent_weight=0.2))]:
+        scores, inliers = verified_scores(query_boxes, SIZE, db_boxes, sizes, m, norm, cfg, chunk=chunk)
         for b in range(B):
             i, jj, t = m.pairs(b)
-            keep = consistent_matches(query_boxes[i], SIZE, db_boxes[b][jj], sizes[b], t, CFG)
+            keep = consistent_matches(query_boxes[i], SIZE, db_boxes[b][jj], sizes[b], t, cfg)
             assert inliers[b] == keep.sum()
-            assert scores[b] == pytest.approx(t[keep].sum() * norm[b])
+            weighted = t[keep].sum() + cfg.inconsistent_weight * t[~keep].sum()
+            assert scores[b] == pytest.approx(weighted * norm[b])
     assert inliers[5] == 0 and inliers[2] >= 3
 
 
