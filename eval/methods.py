@@ -40,7 +40,7 @@ class LandmarkMethod:
 
     def score(self, queries: list[ImageDescription], database: list[ImageDescription]) -> np.ndarray:
         """(Q, D) scores. With spatial verification on it also records, per query, the best match
-        by the unverified landmark score, how many of its mutual matches verification kept, and
+        by the unverified landmark score, how many of its mutual matches are spatially consistent, and
         whether verification moved it off the top of the landmark ranking (``verification_check``)."""
         db = self.database(database)
         out = np.zeros((len(queries), len(database)))

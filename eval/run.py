@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from landmarks.sequence import PATH_SCORES
+
 from .metrics import evaluate_scores
 from .methods import ALL_METHODS, OPTIONAL_METHODS, make_method
 
@@ -63,6 +65,10 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                         "(SeqSLAM; queries and database in frame order); 1 = single frames (default)")
     p.add_argument("--sequence-velocity", default="0.8:1.25", metavar="MIN:MAX",
                    help="database images per query frame that sequence paths may take (default 0.8:1.25)")
+    p.add_argument("--sequence-score", choices=PATH_SCORES, default=PATH_SCORES[0],
+                   help="a path's score: sum of its z-scores / sqrt(frames) (stouffer, the default: a longer "
+                        "agreeing path is more confident) or their mean; the same ranking within a query, so "
+                        "R@k is the same, PR-AUC and R@100P differ")
     p.add_argument("--no-cache", action="store_true", help="recompute every descriptor")
 
 
@@ -258,9 +264,9 @@ def parse_velocity_range(text: str) -> np.ndarray:
 
 
 def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, sequence_length: int = 1,
-             path_velocities=None) -> dict:
+             path_velocities=None, path_score: str = "stouffer") -> dict:
     """Every method on ``dataset``; with ``sequence_length`` > 1 each method's score matrix is
-    sequence-matched (landmarks.sequence) before the metrics."""
+    sequence-matched (landmarks.sequence, paths scored by ``path_score``) before the metrics."""
     from landmarks.sequence import sequence_scores
 
     skipped: list[str] = []
@@ -289,7 +295,7 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
             filler = ~getattr(method, "scored", np.ones(scores.shape, bool))
             runs = None if dataset.query_runs is None else dataset.query_runs[qs.keep]
             scores = sequence_scores(np.where(filler, np.nan, scores), sequence_length, path_velocities,
-                                     query_runs=runs)
+                                     query_runs=runs, path_score=path_score)
         n_total = len(db.images) + len(qs.images)
         extract_ms = (db_ms * len(db.images) + q_ms * len(qs.images)) / max(n_total, 1)
         extra = {}
@@ -301,7 +307,7 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         if name in ("landmarks", "fusion"):
             memo["_landmark_descs"] = (db_desc, q_desc)
     return {"db": db, "queries": qs, "ground_truth": gt, "skipped": skipped, "results": results, "memo": memo,
-            "sequence_length": sequence_length,
+            "sequence_length": sequence_length, "sequence_score": path_score if sequence_length > 1 else None,
             "sequence_velocities": None if path_velocities is None else [float(v) for v in path_velocities]}
 
 
@@ -309,6 +315,7 @@ def results_json(dataset, recognizer, run: dict) -> dict:
     out = {"dataset": dataset.name, "pair": dataset.pair, "tolerance": dataset.tolerance,
            "n_queries": len(run["queries"].images), "n_database": len(run["db"].images),
            "sequence_length": run.get("sequence_length", 1), "sequence_velocities": run.get("sequence_velocities"),
+           "sequence_score": run.get("sequence_score"),
            "skipped_files": run["skipped"], "config": recognizer.config.to_dict(),
            "recall_convention": "recall = correct accepted / queries with a true match (Schubert et al.; not VPR-Bench)",
            "methods": {}}
@@ -329,7 +336,8 @@ def format_table(res: dict) -> str:
     truth = "ground truth CSV" if res["tolerance"] is None else f"tolerance {res['tolerance']}"
     lines = [f"dataset {res['dataset']}  pair {res['pair']}  {truth}  "
              f"queries {res['n_queries']}  database {res['n_database']}  skipped {len(res['skipped_files'])}"
-             + (f"  sequence length {res['sequence_length']}" if res.get("sequence_length", 1) > 1 else ""),
+             + (f"  sequence length {res['sequence_length']} ({res.get('sequence_score', 'stouffer')})"
+                if res.get("sequence_length", 1) > 1 else ""),
              f"{'method':10s} {'PR-AUC':>7s} {'R@100P':>7s} {'R@1':>6s} {'R@5':>6s} {'R@10':>6s} "
              f"{'extract ms':>10s} {'query ms':>9s}"]
     for name, m in res["methods"].items():
@@ -345,9 +353,9 @@ def format_table(res: dict) -> str:
         def share(x):
             return "-" if x is None else f"{x:.0%}"
         lines.append(f"spatial verification, of the best landmark matches before it: moved {v['right_rejected']} of "
-                     f"{v['right_best']} right ones off the top ({v['right_lost']} for a wrong match; kept "
-                     f"{share(v['right_kept_share'])} of their mutual matches), {v['wrong_rejected']} of "
-                     f"{v['wrong_best']} wrong ones (kept {share(v['wrong_kept_share'])})")
+                     f"{v['right_best']} right ones off the top ({v['right_lost']} for a wrong match; "
+                     f"{share(v['right_kept_share'])} of their mutual matches consistent), {v['wrong_rejected']} of "
+                     f"{v['wrong_best']} wrong ones ({share(v['wrong_kept_share'])} consistent)")
     open_set = {name: m["open_set"] for name, m in res["methods"].items() if "open_set" in m}
     if open_set:
         n = next(iter(open_set.values()))["n_unmatched"]
@@ -380,7 +388,9 @@ def format_summary(results: list[dict]) -> str:
     """One table over several runs (the Gardens Point pairs): R@1 / PR-AUC / R@100P per method."""
     pairs = [r["pair"] for r in results]
     head = f"{'method':10s}" + "".join(f" {p + ' (' + GP_PAIRS.get(p, '') + ')':>34s}" for p in pairs)
-    lines = [f"summary: recall@1 / PR-AUC / R@100P, {results[0]['n_queries']} queries per pair", head]
+    seq = results[0].get("sequence_length", 1)
+    how = f", sequence length {seq} ({results[0].get('sequence_score')})" if seq > 1 else ""
+    lines = [f"summary: recall@1 / PR-AUC / R@100P, {results[0]['n_queries']} queries per pair{how}", head]
     for name in results[0]["methods"]:
         cells = []
         for r in results:
@@ -423,7 +433,8 @@ def run_eval_command(args) -> int:
     results = []
     for dataset in datasets:
         try:
-            run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities)
+            run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities,
+                           args.sequence_score)
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -439,7 +450,9 @@ def run_eval_command(args) -> int:
     if several:
         print(format_summary(results))
         if args.out:
-            summary = {"pairs": {r["pair"]: {"change": GP_PAIRS[r["pair"]], "methods": r["methods"]} for r in results}}
+            summary = {"sequence_length": results[0].get("sequence_length", 1),
+                       "sequence_score": results[0].get("sequence_score"),
+                       "pairs": {r["pair"]: {"change": GP_PAIRS[r["pair"]], "methods": r["methods"]} for r in results}}
             write_or_remove(Path(args.out) / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
             print(f"wrote {args.out}/summary.json")
     return 0

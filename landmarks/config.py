@@ -123,7 +123,8 @@ class VerifyConfig:
     position_tolerance: float = 0.1  # box centre error allowed, as a fraction of the image diagonal
     scale_tolerance: float = 2.0     # a match's box size ratio must differ from the model's by less than this factor
     # what a match that disagrees with the placement still counts, as a fraction of its score term:
-    # 0 = nothing (hard verification), 1 = in full (as if verification were off)
+    # 0 = nothing (hard verification), 1 = in full (the scores of verification off; inliers are
+    # still counted, and loops still need LoopConfig.min_inliers of them)
     inconsistent_weight: float = 0.1
 
     def validate(self) -> None:
@@ -132,7 +133,7 @@ class VerifyConfig:
         if not self.scale_tolerance > 1:
             raise ValueError("option 'scale_tolerance' must be > 1")
         if not 0 <= self.inconsistent_weight <= 1:
-            raise ValueError("option 'inconsistent_weight' must be in [0, 1]")
+            raise ValueError(f"option 'inconsistent_weight' must be in [0, 1], got {self.inconsistent_weight}")
 
 
 @dataclass

@@ -66,7 +66,8 @@ class Match:
     method: str      # what was actually used: "holistic" when the landmark fallback fired
     n_mutual: int    # matched landmark pairs (0 for holistic)
     inliers: int = 0                      # matched pairs that passed spatial verification
-    verified_score: float | None = None   # landmark score over those pairs only; None: not verified
+    verified_score: float | None = None   # landmark score, those pairs in full, the others at
+    #                                       verification.inconsistent_weight; None: not verified
 
 
 @dataclass(frozen=True)
@@ -535,7 +536,8 @@ class PlaceDatabase:
         landmarks is scored by :func:`fallback_scores`: holistic cosine on the landmark scale
         (under fusion, a query without landmarks thus fuses two holistic cues, one scaled by
         each stored image's landmark count). With ``verification.enabled`` a landmark-matched
-        pair's score counts only its spatially consistent matches (verify.py). Fusion z-scores
+        pair's score counts its spatially consistent matches in full and the others at
+        ``verification.inconsistent_weight`` (verify.py). Fusion z-scores
         are taken over the shortlisted images, so with a shortlist shorter than the map they
         depend on the shortlist.
 

@@ -4,10 +4,18 @@ A robot sees its frames in order, and so were the database's images taken. A sin
 match may be wrong; a run of frames rarely agrees on a wrong place. So query frame q is scored
 against database image d by the best straight path through the last ``length`` query frames
 that ends at (q, d): frame q - k is compared with database image d - v * k (rounded), for a
-constant velocity v (database images per query frame) from a range, and the path's score is the
-mean of its single-frame scores. Near the start of the queries a path is shorter (the frames
-that exist); a step before the database's first image scores 0, the mean of a normalised row,
-so that short paths near the database's start do not win by their noise alone.
+constant velocity v (database images per query frame) from a range. Near the start of the
+queries a path is shorter (the frames that exist); a step before the database's first image
+scores 0, the mean of a normalised row, so that short paths near the database's start do not win
+by their noise alone.
+
+A path's score is the sum of its k single-frame z-scores divided by sqrt(k) (``path_score =
+"stouffer"``, Stouffer's combination of z-scores: a path of chance matches scores about as high
+whatever its length, and a path of true ones the higher the more frames agree), or their mean
+(``"mean"``). The two rank a query's candidates alike, since all its paths have the same k; they
+differ across queries: by the mean, a query's first frame, its path only itself, is as confident
+as a query with a full path of agreeing frames, and one wrong first frame ends recall at 100 %
+precision.
 
 Each query's row is first turned into z-scores over the database (``normalise``, SeqSLAM's
 local contrast enhancement in spirit), so that every frame of a path weighs the same whatever
@@ -42,15 +50,21 @@ def row_zscores(scores: np.ndarray) -> np.ndarray:
     return out
 
 
+PATH_SCORES = ("stouffer", "mean")
+
+
 def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, normalise: bool = True,
-                    query_runs=None) -> np.ndarray:
+                    query_runs=None, path_score: str = "stouffer") -> np.ndarray:
     """(Q, D) single-frame scores -> (Q, D) sequence scores, queries and database in frame order.
 
     ``length`` 1 returns the (normalised) scores unchanged. ``path_velocities`` default to
     :func:`velocities`' 0.8-1.25. ``query_runs`` (Q,) labels which run of consecutive frames each
     query belongs to (e.g. matched queries, then a separate stream of unmatched ones): a path never
     reaches back across a change of label, so each run starts afresh. None: one run.
+    ``path_score``: "stouffer" (sum / sqrt(frames)) or "mean", see the module.
     """
+    if path_score not in PATH_SCORES:
+        raise ValueError(f"path_score must be one of {', '.join(PATH_SCORES)}; got {path_score!r}")
     if query_runs is not None:
         runs = np.asarray(query_runs).reshape(-1)
         if runs.shape != (len(scores),):
@@ -58,8 +72,8 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
         starts = np.flatnonzero(np.r_[True, runs[1:] != runs[:-1]])
         if len(starts) > 1:   # each run on its own rows: no path reaches into the run before it
             ends = np.r_[starts[1:], len(runs)]
-            return np.concatenate([sequence_scores(np.asarray(scores)[a:b], length, path_velocities, normalise)
-                                   for a, b in zip(starts, ends)])
+            return np.concatenate([sequence_scores(np.asarray(scores)[a:b], length, path_velocities, normalise,
+                                                   path_score=path_score) for a, b in zip(starts, ends)])
     scores = np.asarray(scores, np.float64)
     if scores.ndim != 2:
         raise ValueError(f"scores must be a (queries, database) matrix, got shape {scores.shape}")
@@ -82,5 +96,5 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
             # path step k of (q, d) is (q - k, d - shift): it exists for q >= k and d >= shift
             total[k:, shift:] += s[:Q - k, :D - shift]
         frames = np.minimum(np.arange(1, Q + 1), length)[:, None]   # query frames a path spans
-        best = np.maximum(best, total / frames)
+        best = np.maximum(best, total / (np.sqrt(frames) if path_score == "stouffer" else frames))
     return best

@@ -15,9 +15,10 @@ less than a factor ``scale_tolerance``. No rotation: cameras of VPR data hardly 
 translation tolerance absorbs the rest.
 
 The verified score counts each consistent match's score term in full and each inconsistent one's
-times ``inconsistent_weight`` (0 by default: hard verification; 1: every match counts, as with
-verification off). Between the two, a true pair whose matches the one placement explains only in
-part (parallax, forward motion, few landmarks kept across a condition change) keeps some credit.
+times ``inconsistent_weight`` (0.1 by default; 0: hard verification; 1: every match in full, the
+scores of verification off, though the consistent ones are still counted as inliers). Between the
+two, a true pair whose matches the one placement explains only in part (parallax, forward motion,
+few landmarks kept across a condition change) keeps some credit.
 """
 from __future__ import annotations
 
@@ -61,8 +62,8 @@ def position_limit(cfg: VerifyConfig) -> float:
     return cfg.position_tolerance + 1e-5
 
 
-def match_weights(consistent: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
-    """What each match counts in the verified score: 1 when consistent, else
+def verification_factors(consistent: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
+    """The factor each match's score term gets in the verified score: 1 when consistent, else
     ``inconsistent_weight``; float64, the shape of ``consistent``."""
     return np.where(consistent, 1.0, cfg.inconsistent_weight)
 
@@ -97,7 +98,7 @@ def consistent_matches(boxes_a: np.ndarray, size_a, boxes_b: np.ndarray, size_b,
 def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, db_image_sizes: np.ndarray,
                     matches: LandmarkMatches, normalisers: np.ndarray, cfg: VerifyConfig, chunk: int = 128
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Landmark scores with each match weighted by :func:`match_weights`, and the number of
+    """Landmark scores with each match weighted by :func:`verification_factors`, and the number of
     spatially consistent matches.
 
     One query against B images at once, equal to :func:`consistent_matches` image by image:
@@ -143,7 +144,7 @@ def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, d
         support = np.einsum("bhk,bk->bh", agree.astype(np.float64), np.maximum(terms, 0.0))   # as the reference
         support[~valid] = -np.inf                                               # no model from padding
         keep = agree[np.arange(stop - start), np.argmax(support, axis=1)] & valid
-        weights = np.where(valid, match_weights(keep, cfg), 0.0)
+        weights = np.where(valid, verification_factors(keep, cfg), 0.0)
         scores[start:stop] = (terms * weights).sum(axis=1) * normalisers[start:stop]
         inliers[start:stop] = keep.sum(axis=1)
     return scores, inliers
@@ -160,8 +161,8 @@ class PairMatches:
     consistent: np.ndarray   # bool, one per match
 
     def verified_term_sum(self, cfg: VerifyConfig) -> float:
-        """The pair's verified score before normalisation: the terms weighted by :func:`match_weights`."""
-        return float((self.terms * match_weights(self.consistent, cfg)).sum())
+        """The pair's verified score before normalisation: the terms weighted by :func:`verification_factors`."""
+        return float((self.terms * verification_factors(self.consistent, cfg)).sum())
 
 
 def verify_pair(desc_a: ImageDescription, desc_b: ImageDescription, match_cfg: MatchConfig,

@@ -32,7 +32,8 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
     """Side-by-side BGR picture of two images' mutual landmark matches.
 
     Only matched boxes are drawn: the spatially consistent pairs (``verify``, default the
-    recogniser's defaults) in colour joined by lines, the others as thin grey boxes; the
+    recogniser's defaults) in colour joined by lines, the others (off the placement, counted at
+    ``inconsistent_weight``) as thin grey boxes; the
     ``n_labels`` best consistent pairs carry their score term (1 = identical descriptors and box
     shapes). ``names`` label the two images; ``title`` replaces the summary line at the top;
     ``pair`` is :func:`verify_pair`'s result when the caller has it already."""
@@ -75,7 +76,7 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
         text((4, height - 6), names[0])
         text((off + 4, height - 6), names[1])
     text((4, 18), title if title is not None else
-         f"{n_pairs} mutual landmark matches, {n_kept} spatially consistent (colour; grey: rejected)")
+         f"{n_pairs} mutual landmark matches, {n_kept} spatially consistent (colour; grey: off the placement)")
     return canvas
 
 

@@ -79,13 +79,18 @@ def test_eval_with_sequences_and_unmatched_queries(mini_dir, tmp_path, untrained
               "--methods", "holistic,pixels", "--weights", str(untrained_weights), "--no-cache"]
     assert main(common + ["--out", str(tmp_path / "one")]) == 0
     assert main(common + ["--sequence-length", "3", "--out", str(tmp_path / "seq")]) == 0
+    assert main(common + ["--sequence-length", "3", "--sequence-score", "mean", "--out", str(tmp_path / "mean")]) == 0
     printed = capsys.readouterr().out
-    assert "sequence length 3" in printed
-    one, seq = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "seq"))
+    assert "sequence length 3 (stouffer)" in printed and "sequence length 3 (mean)" in printed
+    one, seq, mean = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "seq", "mean"))
     assert seq["sequence_length"] == 3 and one["sequence_length"] == 1
-    with np.load(tmp_path / "one" / "scores.npz") as a, np.load(tmp_path / "seq" / "scores.npz") as b:
+    assert seq["sequence_score"] == "stouffer" and mean["sequence_score"] == "mean"
+    with np.load(tmp_path / "one" / "scores.npz") as a, np.load(tmp_path / "seq" / "scores.npz") as b, \
+            np.load(tmp_path / "mean" / "scores.npz") as c:
         from landmarks.sequence import sequence_scores
         np.testing.assert_allclose(b["pixels"], sequence_scores(a["pixels"], 3))
+        np.testing.assert_allclose(c["pixels"], sequence_scores(a["pixels"], 3, path_score="mean"))
+        assert not np.allclose(b["pixels"], c["pixels"])
     assert main(common + ["--unmatched-queries", str(other), "--out", str(tmp_path / "open")]) == 0
     printed = capsys.readouterr().out
     assert "open set: 2 queries without a true match" in printed

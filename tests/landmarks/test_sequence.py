@@ -16,7 +16,7 @@ def test_velocities():
 
 def test_velocity_one_averages_the_diagonal_by_hand():
     s = np.arange(12, dtype=float).reshape(4, 3)     # s[q, d] = 3q + d
-    got = sequence_scores(s, length=3, path_velocities=[1.0], normalise=False)
+    got = sequence_scores(s, length=3, path_velocities=[1.0], normalise=False, path_score="mean")
     # (3, 2): mean of s[3,2], s[2,1], s[1,0] = (11 + 7 + 3) / 3; (1, 2): s[1,2], s[0,1] = (5 + 1) / 2
     assert got[3, 2] == pytest.approx(7.0) and got[1, 2] == pytest.approx(3.0)
     # q = 0: one frame, its own score; d = 0: the steps before the database's start score 0
@@ -27,19 +27,44 @@ def test_velocity_one_averages_the_diagonal_by_hand():
 def test_the_best_velocity_wins_and_velocity_zero_stays_in_one_column():
     s = np.zeros((3, 4))
     s[0, 0], s[1, 1], s[2, 3] = 1.0, 1.0, 1.0          # the place advanced by 1.5 per frame
-    two = sequence_scores(s, 3, path_velocities=[1.0, 1.5], normalise=False)
+    two = sequence_scores(s, 3, path_velocities=[1.0, 1.5], normalise=False, path_score="mean")
     # v = 1.5 from (2, 3): steps (2, 3), (1, 3 - 2), (0, 3 - 3) (1.5 rounds half up) all hit 1.0
     assert two[2, 3] == pytest.approx(1.0)
-    assert sequence_scores(s, 3, path_velocities=[1.0], normalise=False)[2, 3] == pytest.approx(1 / 3)
-    still = sequence_scores(s, 2, path_velocities=[0.0], normalise=False)
+    assert sequence_scores(s, 3, path_velocities=[1.0], normalise=False, path_score="mean")[2, 3] == pytest.approx(1 / 3)
+    still = sequence_scores(s, 2, path_velocities=[0.0], normalise=False, path_score="mean")
     assert still[2, 3] == pytest.approx(0.5)              # s[2, 3] and s[1, 3]
+
+
+def test_stouffer_divides_a_path_sum_by_the_root_of_its_frames_by_hand():
+    s = np.arange(12, dtype=float).reshape(4, 3)     # s[q, d] = 3q + d
+    got = sequence_scores(s, length=3, path_velocities=[1.0], normalise=False)   # the default
+    assert got[3, 2] == pytest.approx((11 + 7 + 3) / np.sqrt(3)) and got[1, 2] == pytest.approx((5 + 1) / np.sqrt(2))
+    np.testing.assert_allclose(got[0], s[0])                       # one frame: its own score
+    # within a query every path spans the same frames, so the two scores rank candidates alike
+    mean = sequence_scores(s, 3, [1.0], normalise=False, path_score="mean")
+    np.testing.assert_array_equal(np.argsort(got, axis=1), np.argsort(mean, axis=1))
+    with pytest.raises(ValueError, match="path_score"):
+        sequence_scores(s, 3, path_score="median")
+
+
+def test_a_lone_first_frame_is_less_confident_than_a_run_of_agreeing_frames():
+    """The first query has only itself as its path: by the mean its chance match (z 3) beats a
+    later query whose 4 frames all agree at z 2.5; by Stouffer it does not."""
+    s = np.zeros((5, 5))
+    s[0, 3] = 3.0                                   # query 0: one strong chance match
+    s[1:, 0:4] += 2.5 * np.eye(4)                   # queries 1-4 follow database 0-3
+    for score, first_wins in (("mean", True), ("stouffer", False)):
+        got = sequence_scores(s, 4, [1.0], normalise=False, path_score=score)
+        assert (got[0].max() > got[4].max()) == first_wins
 
 
 def test_a_path_never_reaches_back_into_the_run_before_it():
     s = np.arange(12, dtype=float).reshape(4, 3)     # s[q, d] = 3q + d, as above
     got = sequence_scores(s, length=3, path_velocities=[1.0], normalise=False, query_runs=[0, 0, 1, 1])
     # query 2 starts a new run: its path is itself alone, not (2, 2), (1, 1), (0, 0)
-    assert got[2, 2] == pytest.approx(8.0) and got[3, 2] == pytest.approx((11 + 7) / 2)
+    assert got[2, 2] == pytest.approx(8.0) and got[3, 2] == pytest.approx((11 + 7) / np.sqrt(2))
+    mean = sequence_scores(s, 3, [1.0], normalise=False, query_runs=[0, 0, 1, 1], path_score="mean")
+    assert mean[3, 2] == pytest.approx((11 + 7) / 2)            # each run keeps the path score asked for
     np.testing.assert_allclose(got[:2], sequence_scores(s[:2], 3, [1.0], normalise=False))
     # one label throughout is one run
     np.testing.assert_allclose(sequence_scores(s, 3, [1.0], False, query_runs=[5] * 4),
@@ -87,6 +112,7 @@ def test_unscored_pairs_count_as_the_row_mean():
     s = np.array([[1.0, 3.0, np.nan, np.nan]])
     np.testing.assert_allclose(row_zscores(s), [[-1.0, 1.0, 0.0, 0.0]])
     np.testing.assert_allclose(row_zscores(np.full((1, 3), np.nan)), 0.0)
-    got = sequence_scores(np.array([[1.0, 3.0, np.nan], [np.nan, 2.0, 4.0]]), 2, path_velocities=[1.0])
+    got = sequence_scores(np.array([[1.0, 3.0, np.nan], [np.nan, 2.0, 4.0]]), 2, path_velocities=[1.0],
+                          path_score="mean")
     # (1, 2): mean of z(row 1)[2] = 1 and z(row 0)[1] = 1
     assert got[1, 2] == pytest.approx(1.0)

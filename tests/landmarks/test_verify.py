@@ -6,7 +6,7 @@ import pytest
 
 from landmarks.config import RecognizerConfig, VerifyConfig
 from landmarks.score import LandmarkMatches
-from landmarks.verify import consistent_matches, match_weights, normalised_geometry, verified_scores
+from landmarks.verify import consistent_matches, verification_factors, normalised_geometry, verified_scores
 from shared_data import SHARED, needs_bing
 
 SIZE = (300, 400)          # width, height: diagonal 500 pixels
@@ -95,7 +95,7 @@ def test_an_inconsistent_match_counts_its_weight_by_hand():
         cfg = VerifyConfig(inconsistent_weight=weight)
         scores, inliers = verified_scores(A, SIZE, db_boxes, np.array([SIZE]), matches, np.array([0.5]), cfg)
         assert scores[0] == pytest.approx(expected * 0.5) and inliers.tolist() == [3]   # inliers do not change
-    np.testing.assert_array_equal(match_weights(np.array([True, False]), VerifyConfig(inconsistent_weight=0.3)),
+    np.testing.assert_array_equal(verification_factors(np.array([True, False]), VerifyConfig(inconsistent_weight=0.3)),
                                   [1.0, 0.3])
 
 
@@ -191,6 +191,41 @@ def test_a_true_real_pair_keeps_more_inliers_than_a_wrong_one(bing_dir):
     assert matches["100"].score > matches["160"].score
 
 
+@needs_bing
+def test_the_default_counts_a_tenth_of_the_inconsistent_matches_and_match_prints_it(bing_dir, capsys, monkeypatch):
+    """A real true pair (Gardens Point frame 100 from both sides of the path) has inconsistent
+    matches: its default verified score lies a tenth of the way from the hard one to the
+    unverified one, and ``match A B`` prints the database's verified score."""
+    from landmarks.cli import main
+    from landmarks.database import PlaceDatabase
+    from landmarks.images import load_image
+    from landmarks.recognizer import PlaceRecognizer
+
+    root = SHARED / "data" / "GardensPoint"
+    if not (root / "day_right").is_dir():
+        pytest.skip(f"Gardens Point not found at {root}")
+    a, b = root / "day_left" / "Image100.jpg", root / "day_right" / "Image100.jpg"
+    cfg = RecognizerConfig()
+    cfg.proposals.bing_dir = str(bing_dir)
+    rec = PlaceRecognizer(cfg)
+    db = PlaceDatabase(rec)
+    db.add("b", load_image(b))
+    query = rec.describe(load_image(a))
+    soft = db.query(query, k=1, method="landmarks")[0]
+    rec.config.verification.inconsistent_weight = 0.0
+    hard = db.query(query, k=1, method="landmarks")[0]
+    rec.config.verification.enabled = False
+    every = db.query(query, k=1, method="landmarks")[0]
+    assert soft.n_mutual > soft.inliers == hard.inliers > 0                  # some matches are off the placement
+    assert hard.verified_score < soft.verified_score < every.score
+    assert soft.verified_score == pytest.approx(hard.verified_score + 0.1 * (every.score - hard.verified_score))
+    monkeypatch.setenv("LANDMARKS_BING_DIR", str(bing_dir))
+    assert main(["match", str(a), str(b)]) == 0
+    printed = capsys.readouterr().out
+    assert f"verified {soft.verified_score:.4f} ({soft.inliers} spatially consistent)" in printed
+    assert f"landmark score {every.score:.4f} ({every.n_mutual} matched pairs" in printed
+
+
 def test_batched_verification_equals_the_per_pair_reference():
     """verified_scores over many images at once = consistent_matches image by image, including
     images without matches, ties, and chunk boundaries."""
@@ -210,9 +245,12 @@ def test_batched_verification_equals_the_per_pair_reference():
     matched[:3, 2] = True
     terms = np.where(matched, np.round(rng.uniform(0.2, 1.0, (n, B)), 1), 0.0)   # rounded: ties happen
     m = LandmarkMatches(matched, j, terms)
+    # junk in the unmatched entries (their terms are 0 by contract): padding must count for nothing
+    junk = LandmarkMatches(matched, j, np.where(matched, terms, rng.uniform(0.2, 1.0, (n, B))))
     norm = rng.uniform(0.1, 1.0, B)
-    for chunk, cfg in [(1, CFG), (3, CFG), (128, CFG), (3, VerifyConfig(inconsistent_weight=0.2))]:
-        scores, inliers = verified_scores(query_boxes, SIZE, db_boxes, sizes, m, norm, cfg, chunk=chunk)
+    for chunk, cfg, given in [(1, CFG, m), (3, CFG, m), (128, CFG, m), (3, VerifyConfig(inconsistent_weight=0.2), m),
+                              (3, VerifyConfig(inconsistent_weight=0.2), junk)]:
+        scores, inliers = verified_scores(query_boxes, SIZE, db_boxes, sizes, given, norm, cfg, chunk=chunk)
         for b in range(B):
             i, jj, t = m.pairs(b)
             keep = consistent_matches(query_boxes[i], SIZE, db_boxes[b][jj], sizes[b], t, cfg)
