@@ -106,16 +106,35 @@ def _ray_results(config: RecognizerConfig, chunks: list[Chunk], workers: int, ad
             ray.shutdown()
 
 
+@dataclass(frozen=True)
+class EarlierBuild:
+    """What a build needs of the map already in its folder: its keys (in order) and shard names."""
+
+    keys: list[str]
+    shard_names: list[str]
+
+
+def earlier_build(folder: str | Path, recognizer: PlaceRecognizer) -> EarlierBuild:
+    """The map at ``folder`` (opened, so checked against ``recognizer``), or an empty one when
+    there is none; its descriptors are not kept."""
+    if not is_sharded_map(folder):
+        return EarlierBuild([], [])
+    opened = ShardedMap.open(folder, recognizer)
+    return EarlierBuild(list(opened.keys), [s["name"] for s in opened.shards])
+
+
 def build_map(config: RecognizerConfig, items: Sequence[tuple[str, str | Path]], folder: str | Path, *,
               engine: Engine = "local", workers: int = 2, shard_size: int = DEFAULT_SHARD_SIZE,
               address: str | None = None, recognizer: PlaceRecognizer | None = None,
-              progress: Callable[[Iterator[Described], int], Iterator[Described]] = lambda it, total: it
-              ) -> BuildReport:
+              progress: Callable[[Iterator[Described], int], Iterator[Described]] = lambda it, total: it,
+              earlier: EarlierBuild | None = None) -> BuildReport:
     """Describe (key, image path) pairs into the sharded map ``folder`` (module docstring).
 
     ``progress(results, n_chunks)`` may wrap the described chunks (a progress bar); ``recognizer``
     (local engine) saves loading one when the caller has it. A map already at ``folder`` must come from the same
-    recogniser options; chunks with a key in it are not described again."""
+    recogniser options; chunks with a key in it are not described again. ``earlier``:
+    :func:`earlier_build` of ``folder`` when the caller has it (opening a map checks the SHA-256
+    of its in-memory files: once is enough)."""
     if engine not in ("local", "ray"):
         raise ValueError(f"unknown engine {engine!r}; accepted: 'local', 'ray'")
     if workers < 1:
@@ -127,12 +146,8 @@ def build_map(config: RecognizerConfig, items: Sequence[tuple[str, str | Path]],
     if twice := [k for k, _ in pairs if k in seen or seen.add(k)]:
         raise ValueError(f"key {twice[0]!r} is given to more than one image")
     chunks = chunked(pairs, shard_size)
-    keys: set[str] = set()
-    names: list[str] = []
-    if is_sharded_map(folder):   # an earlier build's shards: checked, then only their keys are kept
-        earlier = ShardedMap.open(folder, recognizer)
-        keys, names = set(earlier.keys), [s["name"] for s in earlier.shards]
-        del earlier
+    earlier = earlier if earlier is not None else earlier_build(folder, recognizer)   # checked, keys kept
+    keys, names = set(earlier.keys), list(earlier.shard_names)
     report = BuildReport()
     # per key: a chunk an earlier build wrote is skipped whole, and the keys of a chunk it wrote
     # only in part (other items or another shard size this time) are described again

@@ -183,24 +183,24 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
 
     from calc_core.progress import progress
 
-    from .build import build_map
-    from .shards import ShardedMap, is_sharded_map
+    from .build import build_map, earlier_build
+    from .shards import is_sharded_map
 
     if path.exists() and not is_sharded_map(path) and not (path.is_dir() and not any(path.iterdir())):
         raise NotADirectoryError(f"{path}: db build writes a sharded map folder; this is a file or a folder "
                                  f"that is not one")
-    existing = ShardedMap.open(path, rec).keys if is_sharded_map(path) else []
-    keys = _keys_for(files, args.key, existing)
+    earlier = earlier_build(path, rec)
+    keys = _keys_for(files, args.key, earlier.keys)
     if keys is None:
         return 2
-    present = set(existing)
+    present = set(earlier.keys)
     if not args.resume and present:
         print(f"error: {path} already holds {len(present)} image(s); --resume continues an interrupted build "
               f"of the same images (db add appends others)", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     report = build_map(rec.config, list(zip(keys, files)), path, engine=args.engine, workers=args.workers,
-                       shard_size=args.shard_size, address=args.address, recognizer=rec,
+                       shard_size=args.shard_size, address=args.address, recognizer=rec, earlier=earlier,
                        progress=lambda it, total: progress(it, f"building {path.name}", total=total, unit="shard"))
     for item, why in report.skipped:
         print(f"warning: skipped {why}", file=sys.stderr)

@@ -126,9 +126,15 @@ def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, 
     assert "warning: skipped" in err
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8)
     assert rc == 2 and "--resume" in err
+    import landmarks.build as build
+
+    opened = []
+    real_open = build.ShardedMap.open
+    monkeypatch.setattr(build.ShardedMap, "open", lambda *a, **kw: opened.append(a[0]) or real_open(*a, **kw))
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8,
                         "--resume")
     assert rc == 0 and "added 0 images" in out and "3 shard(s) kept" in out
+    assert len(opened) == 1      # the map is opened (and its files hashed) once, not once more by build_map
     (tmp_path / "file").write_text("mine")
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "file", folder / "day")
     assert rc == 2 and "sharded map folder" in err and (tmp_path / "file").read_text() == "mine"
