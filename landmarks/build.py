@@ -15,6 +15,7 @@ Each worker uses one CPU and one torch thread.
 """
 from __future__ import annotations
 
+import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Literal, Sequence
@@ -88,6 +89,18 @@ def _import_ray():
     return ray
 
 
+def check_ray_address(address: str, timeout: float = 5.0) -> None:
+    """Refuse a HOST:PORT (or ray://HOST:PORT) cluster address that nothing answers at: Ray itself
+    retries an unreachable address for minutes. "auto" and other forms are left to Ray."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise BuildError(f"--address {address}: no Ray cluster answers there ({exc.strerror or exc})") from None
+
+
 def _ray_results(config: RecognizerConfig, chunks: list[Chunk], workers: int, address: str | None):
     """Described chunks from Ray actors, yielded in chunk order (as ``ActorPool.map`` returns them)."""
     ray = _import_ray()
@@ -95,6 +108,8 @@ def _ray_results(config: RecognizerConfig, chunks: list[Chunk], workers: int, ad
 
     started = not ray.is_initialized()
     if started:
+        if address:
+            check_ray_address(address)
         kw = {"address": address} if address else {"num_cpus": workers, "object_store_memory": 200 * 2**20}
         ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kw)
     try:

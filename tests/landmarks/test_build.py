@@ -114,7 +114,57 @@ def test_ray_missing_is_one_clear_error(tmp_path, monkeypatch):
     assert not (tmp_path / "m").exists()
 
 
+def _grid_config(tmp_path: Path) -> Path:
+    path = tmp_path / "grid.toml"
+    path.write_text('[proposals]\nsource = "grid"\n')
+    return path
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_cluster_address_goes_to_ray_init_instead_of_a_local_instance(tmp_path, monkeypatch):
+    """--address: Ray joins that cluster (no num_cpus of its own); something must answer there."""
+    import socket
+
+    ray = pytest.importorskip("ray")
+    seen = {}
+
+    def fake_init(**kw):
+        seen.update(kw)
+        raise RuntimeError("stop here: no cluster in a test")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", fake_init)
+    rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid")))
+    with socket.socket() as server:          # a port that answers, standing in for a cluster's head
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        address = f"127.0.0.1:{server.getsockname()[1]}"
+        with pytest.raises(RuntimeError, match="stop here"):
+            build_map(rec.config, [("a", tmp_path / "a.jpg")], tmp_path / "m", engine="ray", address=address,
+                      recognizer=rec)
+    assert seen["address"] == address and "num_cpus" not in seen
+
+
 # -- the command line ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("address", ["127.0.0.1:{port}", "ray://127.0.0.1:{port}"])
+def test_cli_build_refuses_an_address_nothing_answers_at(capsys, tmp_path, monkeypatch, address):
+    pytest.importorskip("ray")
+    from test_cli import assert_clean_failure
+
+    _files(tmp_path)
+    address = address.format(port=_free_port())
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", tmp_path / "images" / "day",
+                              "--engine", "ray", "--address", address, "--config", _grid_config(tmp_path))
+    assert_clean_failure(rc, err, address, "no Ray cluster answers there")
+    assert not (tmp_path / "map").exists()      # nothing described, nothing written
 
 @needs_bing
 def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, monkeypatch):
