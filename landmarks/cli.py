@@ -132,16 +132,19 @@ def cmd_match(args) -> int:
     norm = float(normaliser(da.n_landmarks, db.n_landmarks, cfg.normalization))
     score, n = float(terms.sum()) * norm, len(terms)
     verified = pair.verified_term_sum(rec.config.verification) * norm
+    # with verification off a map scores the pair by every match: say so rather than a verified score
+    checked = (f"verified {verified:.4f} ({int(keep.sum())} spatially consistent)" if rec.config.verification.enabled
+               else f"verification off ({int(keep.sum())} would be spatially consistent)")
     holistic = float(da.holistic @ db.holistic)
     print(f"landmark score {score:.4f} ({n} matched pairs of {da.n_landmarks} x {db.n_landmarks} landmarks); "
-          f"verified {verified:.4f} ({int(keep.sum())} spatially consistent); "
-          f"holistic cosine {holistic:.4f}")
+          f"{checked}; holistic cosine {holistic:.4f}")
     if args.out:
         pic = draw_matches(a, b, da, db, cfg, verify=rec.config.verification, pair=pair,
                            names=tuple(f"{Path(p).parent.name}/{Path(p).name}" for p in (args.image_a, args.image_b)),
-                           title=f"landmark score {score:.3f} ({n} mutual matches), verified "
-                                 f"{verified:.3f} ({int(keep.sum())} consistent), "
-                                 f"holistic {holistic:.3f}")
+                           title=f"landmark score {score:.3f} ({n} mutual matches), "
+                                 + (f"verified {verified:.3f} ({int(keep.sum())} consistent), "
+                                    if rec.config.verification.enabled else "verification off, ")
+                                 + f"holistic {holistic:.3f}")
         try:
             written = cv2.imwrite(args.out, pic)
         except cv2.error:  # OpenCV raises for an extension it has no writer for

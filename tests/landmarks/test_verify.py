@@ -192,7 +192,8 @@ def test_a_true_real_pair_keeps_more_inliers_than_a_wrong_one(bing_dir):
 
 
 @needs_bing
-def test_the_default_counts_a_tenth_of_the_inconsistent_matches_and_match_prints_it(bing_dir, capsys, monkeypatch):
+def test_the_default_counts_a_tenth_of_the_inconsistent_matches_and_match_prints_it(bing_dir, capsys, monkeypatch,
+                                                                                     tmp_path):
     """A real true pair (Gardens Point frame 100 from both sides of the path) has inconsistent
     matches: its default verified score lies a tenth of the way from the hard one to the
     unverified one, and ``match A B`` prints the database's verified score."""
@@ -224,6 +225,11 @@ def test_the_default_counts_a_tenth_of_the_inconsistent_matches_and_match_prints
     printed = capsys.readouterr().out
     assert f"verified {soft.verified_score:.4f} ({soft.inliers} spatially consistent)" in printed
     assert f"landmark score {every.score:.4f} ({every.n_mutual} matched pairs" in printed
+    off = tmp_path / "off.toml"
+    off.write_text("[verification]\nenabled = false\n")
+    assert main(["match", str(a), str(b), "--config", str(off)]) == 0
+    printed = capsys.readouterr().out
+    assert "verification off" in printed and "verified" not in printed
 
 
 def test_batched_verification_equals_the_per_pair_reference():
