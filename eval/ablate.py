@@ -37,7 +37,7 @@ options, values of the wrong type or range, empty or duplicated value lists. The
 file and the option, and the command exits with status 2 without a traceback.
 
 Reuse. All points share one descriptor cache (``--cache-dir``, default
-``<data root>/descriptor_cache`` like ``python -m landmarks eval``; with ``--no-cache`` a
+``descriptor_cache`` in the user cache, like ``python -m landmarks eval``; with ``--no-cache`` a
 temporary folder for this run only), whose key covers the proposals and crops options and the
 weights, so points differing only in matching options describe the images once. Beyond that, a
 method whose result cannot depend on the varied options (``holistic`` and the baselines under a
@@ -464,7 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="write <name>.csv, <name>.png and <name>.json here")
     p.add_argument("--weights", help="CALC weights file for every point (default: [base] weights, else bundled)")
     p.add_argument("--bing-dir", help="folder holding the BING model files (else $LANDMARKS_BING_DIR, cache)")
-    p.add_argument("--cache-dir", help="descriptor cache (default <data root>/descriptor_cache)")
+    p.add_argument("--cache-dir", help="descriptor cache (default: descriptor_cache in the user cache, "
+                   "~/.cache/landmarks on Linux)")
     p.add_argument("--no-cache", action="store_true", help="use a temporary descriptor cache for this run only")
     return p
 

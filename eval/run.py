@@ -59,7 +59,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                    "holistic weights)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
     p.add_argument("--out", help="write results.json, pr_curves.png, matches.png and scores.npz here")
-    p.add_argument("--cache-dir", help="descriptor cache (default <data root>/descriptor_cache)")
+    p.add_argument("--cache-dir", help="descriptor cache (default: descriptor_cache in the user cache, "
+                   "~/.cache/landmarks on Linux)")
     p.add_argument("--sequence-length", type=int, default=1, metavar="L",
                    help="score each query by the best constant-velocity path through its last L frames "
                         "(SeqSLAM; queries and database in frame order); 1 = single frames (default)")
@@ -134,8 +135,11 @@ def build_dataset(args, pair: str | None = None):
 # -- descriptor cache -------------------------------------------------------------------------
 def _describe_key(method, recognizer) -> str:
     if method.name in ("landmarks", "fusion"):
-        cfg = recognizer.config.to_dict()
-        return "landmarks:" + json.dumps([cfg["proposals"], cfg["crops"], recognizer.weights_hash], sort_keys=True)
+        from landmarks.database import describing_options
+
+        # the options that change a description (not where the BING files lie), as maps record them
+        options = describing_options(recognizer.config.to_dict())
+        return "landmarks:" + json.dumps([options, recognizer.weights_hash], sort_keys=True)
     if method.name == "holistic":
         return "holistic:" + recognizer.holistic_encoder.weights_hash
     return method.name + ":" + json.dumps(getattr(method, "cache_params", {}), sort_keys=True)
@@ -459,10 +463,14 @@ def run_eval_command(args) -> int:
 
 
 def _default_cache_dir(args) -> Path:
+    """The descriptor cache without --cache-dir: in the user cache, not inside the data root (a
+    dataset folder may be shared or read-only). A data root that is a file is refused here, before
+    any work, rather than by the first read below it."""
+    from landmarks.download import user_cache_dir
+
     from .datasets import ENV_DATA_ROOT, data_root
 
     root = data_root(args.data_root)
-    if root.is_file():   # else the first cache write says only "[Errno 20] Not a directory"
-        raise NotADirectoryError(f"data root {root} (--data-root or {ENV_DATA_ROOT}, where the descriptor cache "
-                                 f"goes) is a file, not a folder")
-    return root / "descriptor_cache"
+    if root.is_file():
+        raise NotADirectoryError(f"data root {root} (--data-root or {ENV_DATA_ROOT}) is a file, not a folder")
+    return user_cache_dir() / "descriptor_cache"

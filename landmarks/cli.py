@@ -241,7 +241,7 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         skipped.append(str(item))
         print(f"warning: skipped {exc}", file=sys.stderr)
 
-    added = 0
+    added = already = 0
     interrupted = False
     pending: list = []    # a sharded map: described images not yet in a shard
 
@@ -256,9 +256,8 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         from calc_core.progress import progress
 
         for f, key in progress(list(zip(files, keys)), f"adding to {path.name}"):
-            if key in db:
-                print(f"warning: skipped {f}: key {key!r} already in the database", file=sys.stderr)
-                skipped.append(str(f))
+            if key in db:   # --skip-existing asked for it: counted, not listed image by image
+                already += 1
                 continue
             desc = rec.describe_many([f], on_error=warn)[0]
             if desc is None:
@@ -278,9 +277,10 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         db.save(path)
     if interrupted:
         print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
-              f"({len(files) - added - len(skipped)} not added)", file=sys.stderr)
+              f"({len(files) - added - len(skipped) - already} not added)", file=sys.stderr)
         return 130
-    print(f"added {added} images, skipped {len(skipped)}; {len(db)} in {path}")
+    print(f"added {added} images, skipped {len(skipped)}" + (f", {already} already in the map" if already else "")
+          + f"; {len(db)} in {path}")
     for s in skipped:
         print(f"  skipped: {s}")
     return 0
@@ -316,6 +316,9 @@ def cmd_db(args) -> int:
             info.update(shards=len(db.shards), shard_images=[s["n_images"] for s in db.shards],
                         data_mib=round(db.data_bytes / 2**20, 1),
                         verified="every file's SHA-256" if args.verify else "sizes, headers, small files' SHA-256")
+        else:   # one .npz, read whole and checked when opened: --verify has nothing more to do
+            info.update(file_mib=round(path.stat().st_size / 2**20, 1),
+                        verified="read in full and checked when opened (every array's shape, type and values)")
         print(json.dumps(info, indent=2))
         return 0
     matches = db.query(args.image, k=args.k, method=args.method)
@@ -392,14 +395,28 @@ def cmd_loops(args) -> int:
 
     rec = _recognizer(args)
     cfg = LoopConfig()
-    for name in ("method", "threshold", "exclude_recent", "consecutive", "min_inliers"):
+    options = ("method", "threshold", "exclude_recent", "consecutive", "min_inliers")
+    for name in options:
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
     try:
         cfg.validate()
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except ValueError as exc:   # LoopConfig names its fields; here they are flags
+        message = str(exc).replace("option ", "")
+        for name in options:
+            message = message.replace(f"'{name}'", "--" + name.replace("_", "-"))
+        print(f"error: {message}", file=sys.stderr)
         return 2
+    if args.out:   # before the stream, not after it: a bad --out must not cost the whole run
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            print(f"error: --out {out}: is a file, not a folder", file=sys.stderr)
+            return 2
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            print(f"error: --out {out}: cannot create the folder ({exc.strerror or exc})", file=sys.stderr)
+            return 2
     detector = LoopDetector(rec, cfg, record_scores=args.out is not None)
     start = time.perf_counter()
     n = 0

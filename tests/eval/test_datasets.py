@@ -92,6 +92,13 @@ def write_csv(tmp_path: Path, text: str) -> Path:
     return path
 
 
+def test_a_missing_or_folder_ground_truth_is_one_line_naming_it(tmp_path: Path):
+    with pytest.raises(ValueError, match="nope.csv: no such file"):
+        csv_ground_truth(tmp_path / "nope.csv", QUERIES, DATABASE)
+    with pytest.raises(ValueError, match="a folder, not a CSV file"):
+        csv_ground_truth(tmp_path, QUERIES, DATABASE)
+
+
 def test_csv_ground_truth_plain_rows(tmp_path: Path):
     path = write_csv(tmp_path, "q1.jpg,d2.jpg\nq3.jpg,d1.jpg\n")
     expected = np.array([[0, 1], [0, 0], [1, 0]], dtype=bool)

@@ -51,9 +51,11 @@ def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tm
         gt = z["ground_truth"]
         r1 = gt[np.arange(10), z["holistic"].argmax(1)].mean()
         assert r1 == pytest.approx(res["methods"]["holistic"]["recall_at_1"])
-    # a second run reads the descriptor cache and gives the same numbers
-    rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir),
-               "--methods", "landmarks,holistic", "--out", str(tmp_path / "again"), "--cache-dir", str(tmp_path / "cache")])
+    # a second run reads the descriptor cache and gives the same numbers, however the BING files
+    # are found (where they lie and whether downloads are allowed do not change a description)
+    rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir) + "/",
+               "--no-download", "--methods", "landmarks,holistic", "--out", str(tmp_path / "again"),
+               "--cache-dir", str(tmp_path / "cache")])
     again = json.loads((tmp_path / "again" / "results.json").read_text())
     assert rc == 0 and again["methods"]["landmarks"]["auc"] == res["methods"]["landmarks"]["auc"]
     assert again["methods"]["landmarks"]["extract_ms_from_cache"] is True
@@ -213,6 +215,17 @@ def test_a_damaged_but_readable_cache_entry_is_recomputed(tmp_path, capsys):
     np.savez(entry, kind=np.array("array"), desc=np.zeros((1, 5)), extract_ms=np.array(1.0))   # wrong shape
     again, _, _ = describe_cached(method, None, images, paths, "d", "queries", tmp_path / "cache", {})
     np.testing.assert_array_equal(again, first)
+
+
+def test_the_default_cache_is_in_the_user_cache_not_in_the_data_root(mini_dir, tmp_path, monkeypatch):
+    """A data root may be a shared or read-only dataset folder: descriptors are cached elsewhere."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    data = tmp_path / "data"
+    data.mkdir()
+    assert main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--data-root", str(data),
+                 "--methods", "pixels"]) == 0
+    assert list((tmp_path / "xdg" / "landmarks" / "descriptor_cache").glob("*pixels*.npz"))
+    assert not any(data.iterdir())
 
 
 def test_out_data_root_or_cache_pointing_at_a_file_say_so(tmp_path, capsys):

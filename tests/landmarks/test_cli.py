@@ -267,11 +267,11 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["image"], *common)
     assert rc == 2 and "1 key(s) already in" in err and "--skip-existing" in err     # nothing added
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["image"], "--skip-existing", *common)
-    assert rc == 0 and "already in the database" in err and "added 0 images, skipped 1" in out
+    assert rc == 0 and "added 0 images, skipped 0, 1 already in the map" in out and "skipped:" not in out
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, files["image"], "-k", "2", *common)
     assert rc == 0 and out.splitlines()[0].split()[1] == "place0.png" and len(out.splitlines()) == 2
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
-    assert rc == 0 and '"n_images": 3' in out and '"storage": "float16"' in out
+    assert rc == 0 and '"n_images": 3' in out and '"storage": "float16"' in out and '"file_mib"' in out
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
                               *common)
     assert rc == 0 and out.startswith("place0.png")

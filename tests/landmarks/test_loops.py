@@ -175,12 +175,18 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert main(["loops", str(tmp_path / "clip.mp4")]) == 2
     assert "clip.mp4: OpenCV cannot read it as a video" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
-    assert "consecutive" in capsys.readouterr().err
+    assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     assert main(["loops", str(tmp_path), "--method", "holistic"]) == 2
-    assert "no measured default threshold" in capsys.readouterr().err
+    assert "no measured default threshold: set --threshold" in capsys.readouterr().err
     (tmp_path / "frames").mkdir()
     assert main(["loops", str(tmp_path / "frames")]) == 2
     assert "frames: no frames" in capsys.readouterr().err
+    # a bad --out is refused before any frame is described, naming the flag
+    (tmp_path / "frames" / "0.png").write_bytes(b"never read")
+    (tmp_path / "taken").write_text("a file")
+    assert main(["loops", str(tmp_path / "frames"), "--out", str(tmp_path / "taken")]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "taken: is a file, not a folder" in err and "0.png" not in err
 
 
 @needs_bing
