@@ -62,23 +62,25 @@ def _describe(annotation: Any) -> str:
     return getattr(annotation, "__name__", str(annotation))
 
 
-def from_dict(cls: type[T], data: dict[str, Any], source: str = "config") -> T:
-    """Build dataclass ``cls`` from ``data``; nested dataclasses come from nested tables."""
+def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table: str = "") -> T:
+    """Build dataclass ``cls`` from ``data``; nested dataclasses come from nested tables. Errors
+    name ``source`` (the file) and the TOML table (``table``, as "[matching]")."""
+    place = f"{source}: [{table}]" if table else source
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}: expected a table, got {type(data).__name__}")
+        raise ConfigError(f"{place}: expected a table, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(
-            f"{source}: unknown option(s) {', '.join(unknown)}; accepted: {', '.join(sorted(fields))}"
+            f"{place}: unknown option(s) {', '.join(unknown)}; accepted: {', '.join(sorted(fields))}"
         )
     kwargs = {}
     for name, value in data.items():
         annotation = hints[name]
-        where = f"{source}: option '{name}'"
+        where = f"{place} option '{name}'" if table else f"{place}: option '{name}'"
         if dataclasses.is_dataclass(annotation):
-            kwargs[name] = from_dict(annotation, value, f"{source}.{name}")
+            kwargs[name] = from_dict(annotation, value, source, f"{table}.{name}" if table else name)
             continue
         if not _type_ok(value, annotation):
             raise ConfigError(f"{where} = {value!r} is invalid; expected {_describe(annotation)}")
@@ -91,7 +93,7 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config") -> T:
         try:
             validate()
         except ValueError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+            raise ConfigError(f"{place}: {exc}" if not table else f"{place} {exc}") from None
     return obj
 
 
@@ -122,7 +124,7 @@ def load_toml(cls: type[T], path: str | Path, table: str | None = None) -> T:
     data = read_toml(path)
     if table is not None:
         data = data.get(table, {})
-    return from_dict(cls, data, str(path) if table is None else f"{path} [{table}]")
+    return from_dict(cls, data, str(path), table or "")
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

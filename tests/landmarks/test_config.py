@@ -36,3 +36,18 @@ def test_int8_storage_with_centred_landmarks_is_refused_naming_both_options():
 
     with pytest.raises(ConfigError, match="centre = false"):
         RecognizerConfig.from_dict({"matching": {"storage": "int8"}})
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[matching]\nmethod = "fusoin"\n', "bad.toml: [matching] option 'method' = 'fusoin' is invalid"),
+    ("[verification]\ninconsistent_weight = 2\n", "bad.toml: [verification] option 'inconsistent_weight' must be in [0, 1], got 2"),
+    ("[proposals]\nn_landmarkz = 1\n", "bad.toml: [proposals]: unknown option(s) n_landmarkz"),
+    ("[proposalz]\nx = 1\n", "bad.toml: unknown option(s) proposalz"),
+])
+def test_config_errors_name_the_file_and_the_table(tmp_path: Path, text: str, message: str):
+    """As a user reads them: the file, then the TOML table, then the option (not "bad.toml.matching")."""
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ValueError) as info:
+        RecognizerConfig.from_toml(path)
+    assert message in str(info.value)
