@@ -259,6 +259,17 @@ def test_match_out_that_cannot_be_written(capsys, monkeypatch, files, tmp_path: 
 
 
 @needs_bing
+def test_describe_prints_json_with_one_line_per_box(capsys, monkeypatch, files):
+    import json
+
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"])
+    got = json.loads(out)
+    assert rc == 0 and got["n_landmarks"] == len(got["boxes"]) > 0
+    assert all(len(b) == 4 and b[0] < b[2] and b[1] < b[3] for b in got["boxes"])
+    assert len(out.splitlines()) < len(got["boxes"]) + 20       # not four lines a box
+
+
+@needs_bing
 def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: Path):
     db_path = tmp_path / "db.npz"
     common = ["--weights", files["weights"], "--config", files["small"]]
