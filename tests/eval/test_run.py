@@ -235,3 +235,20 @@ def test_out_data_root_or_cache_pointing_at_a_file_say_so(tmp_path, capsys):
     assert "is a file, not a folder" in capsys.readouterr().err
     assert main(["eval", "gardens_point_mini", "--methods", "pixels", "--out", str(f)]) == 2
     assert f"--out {f}: is a file, not a folder" in capsys.readouterr().err
+
+
+def test_open_set_table_leaves_precision_blank_without_a_threshold():
+    from eval.run import format_table
+
+    metrics = {"auc": 0.5, "recall_at_100p": 0.0, "recall_at_1": 0.5, "recall_at_5": 1.0, "recall_at_10": 1.0,
+               "extract_ms_per_image": 1.0, "query_ms": 1.0}
+    res = {"dataset": "d", "pair": "a:b", "tolerance": None, "n_queries": 4, "n_database": 4, "skipped_files": [],
+           "methods": {
+               "holistic": {**metrics, "open_set": {"n_unmatched": 2, "threshold": None, "unmatched_accepted": 0,
+                                                     "precision": 0.0, "recall": 0.0}},
+               "pixels": {**metrics, "open_set": {"n_unmatched": 2, "threshold": 0.75, "unmatched_accepted": 1,
+                                                   "precision": 0.5, "recall": 0.25}}}}
+    rows = {line.split()[0]: line.split() for line in format_table(res).splitlines() if line.startswith(("holistic ", "pixels "))
+            and "of" in line.split()}
+    assert rows["holistic"][1:] == ["none", "0", "of", "2", "-", "0.000"]
+    assert rows["pixels"][1:] == ["0.7500", "1", "of", "2", "0.500", "0.250"]
