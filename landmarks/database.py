@@ -706,6 +706,11 @@ class PlaceDatabase:
         from those the map's descriptors were made with: its queries and additions would not be
         comparable with what is stored."""
         path = Path(path)
+        if path.is_dir():   # the one-file map's reader would say only "ValueError: a folder"
+            from .shards import is_sharded_map
+
+            raise DatabaseError(f"{path}: a folder, not a map file" + (
+                " (a sharded map: open it with ShardedMap.open)" if is_sharded_map(path) else ""))
         signature = _file_signature(path)
         try:
             data = _read_members(path)

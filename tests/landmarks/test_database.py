@@ -105,6 +105,19 @@ def test_load_refuses_other_weights(recognizer, tmp_path):
         PlaceDatabase.load(tmp_path / "db.npz", other)
 
 
+def test_load_of_a_folder_says_so_and_points_at_shardedmap(recognizer, tmp_path):
+    from landmarks import write_sharded
+
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(DatabaseError, match=r"plain: a folder, not a map file$"):
+        PlaceDatabase.load(tmp_path / "plain", recognizer)
+    db = PlaceDatabase(recognizer)
+    db.add("a", _desc(np.random.default_rng(5), 4))
+    write_sharded(db, tmp_path / "sharded")
+    with pytest.raises(DatabaseError, match="a sharded map: open it with ShardedMap.open"):
+        PlaceDatabase.load(tmp_path / "sharded", recognizer)
+
+
 def test_relocalise_threshold(recognizer):
     rng = np.random.default_rng(6)
     db = PlaceDatabase(recognizer)
