@@ -83,7 +83,8 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
 def draw_score_matrix(scores: np.ndarray, closures: list[tuple[int, int]], min_side: int = 400) -> np.ndarray:
     """A (frames, frames) score matrix as a BGR picture: brighter = more similar, grey where a
     frame had no score (itself, recent frames, the future), a red dot per accepted closure
-    (row = the frame that closed the loop, column = the frame it matched)."""
+    (row = the frame that closed the loop, column = the frame it matched), in a white margin that
+    says so, with the first and last frame numbers on both axes."""
     scores = np.asarray(scores, np.float64)
     n = max(scores.shape[0], 1)
     finite = np.isfinite(scores)
@@ -97,4 +98,17 @@ def draw_score_matrix(scores: np.ndarray, closures: list[tuple[int, int]], min_s
     pic = cv2.resize(pic, (pic.shape[1] * scale, pic.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
     for i, j in closures:
         cv2.circle(pic, (int(j * scale + scale // 2), int(i * scale + scale // 2)), max(2, scale), (0, 0, 255), -1)
-    return pic
+    top, left, bottom = 44, 48, 8
+    side = pic.shape[0]
+    canvas = np.full((side + top + bottom, pic.shape[1] + left + 8, 3), 255, np.uint8)
+    canvas[top:top + side, left:left + pic.shape[1]] = pic
+
+    def text(xy, s, size=0.45):
+        cv2.putText(canvas, s, xy, cv2.FONT_HERSHEY_SIMPLEX, size, (0, 0, 0), 1, cv2.LINE_AA)
+
+    text((4, 16), f"rows: frames, columns: earlier frames, red: {len(closures)} closures", 0.4)
+    text((left, top - 8), "0")
+    text((left + pic.shape[1] - 30, top - 8), str(n - 1))
+    text((4, top + 12), "0")
+    text((4, top + side - 4), str(n - 1))
+    return canvas

@@ -42,3 +42,19 @@ def test_the_picture_shows_what_the_pair_says(pair_of_views):
     assert drawn.any()
     assert (np.ptp(grey[drawn].astype(int), axis=1) == 0).all()
     assert not np.array_equal(grey, coloured)
+
+
+def test_the_score_matrix_picture_marks_closures_inside_a_labelled_margin():
+    from landmarks.viz import draw_score_matrix
+
+    scores = np.full((10, 10), np.nan)
+    scores[5:, :3] = np.linspace(0, 1, 15).reshape(5, 3)
+    pic = draw_score_matrix(scores, [(7, 1)], min_side=100)
+    assert pic.dtype == np.uint8 and pic.ndim == 3
+    h, w = pic.shape[:2]
+    assert h > 100 and w > 100                           # the 10 x 10 matrix at 10 px a frame, plus the margin
+    assert (pic[:10, :] == 255).mean() < 1 and (pic[-4:, :] == 255).all()   # a white margin, written in at the top
+    # frame 7 closing on frame 1: a red dot at row 7, column 1 of the matrix (10 px cells, 48 / 44 px margin)
+    b, g, r = pic[44 + 75, 48 + 15].astype(int)
+    assert r > 200 and g < 50 and b < 50
+    assert tuple(pic[44 + 15, 48 + 95]) == (96, 96, 96)  # unscored: grey
