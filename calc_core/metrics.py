@@ -116,7 +116,7 @@ class OpenSetMetrics:
     n_unmatched: int               # queries whose place is not in the database
     threshold: float | None        # None: even the best-scoring matched query is wrong
     unmatched_accepted: int        # unmatched queries at or above the threshold: false relocalisations
-    precision: float               # correct accepted / accepted, over all queries
+    precision: float | None        # correct accepted / accepted, over all queries; None: nothing accepted
     recall: float                  # correct accepted / queries with a true match
 
 
@@ -132,7 +132,7 @@ def open_set_metrics(scores: np.ndarray, ground_truth: np.ndarray) -> OpenSetMet
     correct = gt[np.arange(len(idx)), idx]
     _, threshold = recall_at_full_precision(pr_curve(best[has_match], correct[has_match], int(has_match.sum())))
     if threshold is None:
-        return OpenSetMetrics(n_unmatched, None, 0, 0.0, 0.0)
+        return OpenSetMetrics(n_unmatched, None, 0, None, 0.0)
     accepted = best >= threshold
     n_correct = int((accepted & correct).sum())
     return OpenSetMetrics(n_unmatched, threshold, int((accepted & ~has_match).sum()),

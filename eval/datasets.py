@@ -117,7 +117,7 @@ def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
     path = Path(path)
     rows: list[tuple[int, str, str]] = []
     header_allowed = True
-    if not path.is_file():   # one line naming the file, not a bare "[Errno 2]"
+    if path.is_dir() or not path.exists():   # one line naming it, not a bare "[Errno 2]" (a pipe is fine)
         raise ValueError(f"ground truth {path}: {'a folder, not a CSV file' if path.is_dir() else 'no such file'}")
     with open(path, newline="", encoding="utf-8-sig") as f:
         reader = csv.reader(f)

@@ -368,8 +368,7 @@ def format_table(res: dict) -> str:
         lines.append(f"{'method':10s} {'threshold':>10s} {'unmatched accepted':>19s} {'precision':>9s} {'recall':>7s}")
         for name, o in open_set.items():
             t = "none" if o["threshold"] is None else f"{o['threshold']:.4f}"
-            # no threshold: nothing is accepted, so precision is undefined, not 0
-            p = "-" if o["threshold"] is None else f"{o['precision']:.3f}"
+            p = "-" if o["precision"] is None else f"{o['precision']:.3f}"   # None: nothing accepted
             lines.append(f"{name:10s} {t:>10s} {o['unmatched_accepted']:>12d} of {n:<4d} {p:>9s} "
                          f"{o['recall']:7.3f}")
     return "\n".join(lines)

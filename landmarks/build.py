@@ -93,8 +93,10 @@ def check_ray_address(address: str, timeout: float = 5.0) -> None:
     """Refuse a HOST:PORT (or ray://HOST:PORT) cluster address that nothing answers at: Ray itself
     retries an unreachable address for minutes. "auto" and other forms are left to Ray."""
     host, sep, port = address.removeprefix("ray://").rpartition(":")
-    if not sep or not host or not port.isdigit():
+    if not sep or not host:
         return
+    if not (port.isascii() and port.isdigit() and 1 <= int(port) <= 65535):
+        raise BuildError(f"--address {address}: the port must be a number from 1 to 65535")
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
     except OSError as exc:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -280,7 +281,7 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         db.save(path)
     if interrupted:
         print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
-              f"({len(files) - added - len(skipped) - already} not added)", file=sys.stderr)
+              f"({len(files) - added - len(skipped) - len(present)} not added)", file=sys.stderr)
         return 130
     print(f"added {added} images, skipped {len(skipped)}" + (f", {already} already in the map" if already else "")
           + f"; {len(db)} in {path}")
@@ -411,14 +412,9 @@ def cmd_loops(args) -> int:
         print(f"error: {message}", file=sys.stderr)
         return 2
     if args.out:   # before the stream, not after it: a bad --out must not cost the whole run
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            print(f"error: --out {out}: is a file, not a folder", file=sys.stderr)
-            return 2
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            print(f"error: --out {out}: cannot create the folder ({exc.strerror or exc})", file=sys.stderr)
+        problem = _unwritable_folder(Path(args.out))
+        if problem:
+            print(f"error: --out {args.out}: {problem}", file=sys.stderr)
             return 2
     detector = LoopDetector(rec, cfg, record_scores=args.out is not None)
     start = time.perf_counter()
@@ -442,6 +438,17 @@ def cmd_loops(args) -> int:
     if args.out:
         _write_loops(Path(args.out), detector)
     return 0
+
+
+def _unwritable_folder(folder: Path) -> str | None:
+    """Why ``folder`` cannot be written into (created if need be), or None; creates nothing."""
+    if folder.exists():
+        return None if folder.is_dir() and os.access(folder, os.W_OK) else (
+            "is a file, not a folder" if not folder.is_dir() else "is not writable")
+    parent = next((p for p in folder.parents if p.exists()), None)
+    if parent is None or not parent.is_dir():
+        return f"cannot be created ({parent} is a file, not a folder)"
+    return None if os.access(parent, os.W_OK) else f"cannot be created ({parent} is not writable)"
 
 
 def _write_loops(out: Path, detector) -> None:

@@ -99,6 +99,20 @@ def test_a_missing_or_folder_ground_truth_is_one_line_naming_it(tmp_path: Path):
         csv_ground_truth(tmp_path, QUERIES, DATABASE)
 
 
+def test_a_ground_truth_from_a_pipe_is_read(tmp_path: Path):
+    """--ground-truth <(make_csv): a named pipe is not a regular file, and still a CSV to read."""
+    import os
+    import threading
+
+    fifo = tmp_path / "gt.fifo"
+    os.mkfifo(fifo)
+    writer = threading.Thread(target=lambda: fifo.write_text("q1.jpg,d2.jpg\n"))
+    writer.start()
+    got = csv_ground_truth(fifo, QUERIES, DATABASE)
+    writer.join()
+    assert got.sum() == 1 and got[QUERIES.index("q1.jpg"), DATABASE.index("d2.jpg")]
+
+
 def test_csv_ground_truth_plain_rows(tmp_path: Path):
     path = write_csv(tmp_path, "q1.jpg,d2.jpg\nq3.jpg,d1.jpg\n")
     expected = np.array([[0, 1], [0, 0], [1, 0]], dtype=bool)

@@ -42,5 +42,5 @@ def test_open_set_without_a_threshold_and_without_unmatched_queries():
     scores = SCORES.copy()
     scores[0] = [0.1, 0.95, 0.0]         # the top matched query is now wrong: no 100 % threshold
     o = open_set_metrics(scores, GT)
-    assert o.threshold is None and (o.unmatched_accepted, o.precision, o.recall) == (0, 0.0, 0.0)
+    assert o.threshold is None and (o.unmatched_accepted, o.precision, o.recall) == (0, None, 0.0)   # not 0: undefined
     assert open_set_metrics(SCORES[:3], GT[:3]) is None and evaluate_scores(SCORES[:3], GT[:3]).open_set is None

@@ -245,7 +245,7 @@ def test_open_set_table_leaves_precision_blank_without_a_threshold():
     res = {"dataset": "d", "pair": "a:b", "tolerance": None, "n_queries": 4, "n_database": 4, "skipped_files": [],
            "methods": {
                "holistic": {**metrics, "open_set": {"n_unmatched": 2, "threshold": None, "unmatched_accepted": 0,
-                                                     "precision": 0.0, "recall": 0.0}},
+                                                     "precision": None, "recall": 0.0}},
                "pixels": {**metrics, "open_set": {"n_unmatched": 2, "threshold": 0.75, "unmatched_accepted": 1,
                                                    "precision": 0.5, "recall": 0.25}}}}
     rows = {line.split()[0]: line.split() for line in format_table(res).splitlines() if line.startswith(("holistic ", "pixels "))

@@ -154,6 +154,15 @@ def test_a_cluster_address_goes_to_ray_init_instead_of_a_local_instance(tmp_path
 
 # -- the command line ----------------------------------------------------------------------------
 
+@pytest.mark.parametrize("port", ["0", "65536", "99999999999999999999", "\u00b2"])
+def test_an_address_with_an_impossible_port_is_refused_in_one_line(port):
+    from landmarks.build import check_ray_address
+
+    with pytest.raises(BuildError, match="port must be a number from 1 to 65535"):
+        check_ray_address(f"127.0.0.1:{port}")
+    check_ray_address("auto")            # not HOST:PORT: left to Ray
+
+
 @pytest.mark.parametrize("address", ["127.0.0.1:{port}", "ray://127.0.0.1:{port}"])
 def test_cli_build_refuses_an_address_nothing_answers_at(capsys, tmp_path, monkeypatch, address):
     pytest.importorskip("ray")

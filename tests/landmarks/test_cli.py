@@ -373,6 +373,7 @@ def test_interrupted_db_add_saves_what_was_described(capsys, monkeypatch, files,
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"],
                               "--weights", files["weights"], "--config", files["small"])
     assert rc == 130 and "interrupted: saved the 1 image(s) described so far" in err
+    assert "(2 not added)" in err            # 4 images: place0 added, corrupt.jpg skipped, two never reached
     monkeypatch.setattr(PlaceRecognizer, "describe_many", real)
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, "--weights", files["weights"],
                               "--config", files["small"])

@@ -187,6 +187,11 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert main(["loops", str(tmp_path / "frames"), "--out", str(tmp_path / "taken")]) == 2
     err = capsys.readouterr().err
     assert "--out" in err and "taken: is a file, not a folder" in err and "0.png" not in err
+    assert main(["loops", str(tmp_path / "frames"), "--out", str(tmp_path / "taken" / "below")]) == 2
+    assert "cannot be created" in capsys.readouterr().err
+    # a run that fails leaves no --out folder behind
+    assert main(["loops", str(tmp_path / "missing"), "--out", str(tmp_path / "new" / "out")]) == 2
+    assert not (tmp_path / "new").exists()
 
 
 @needs_bing
