@@ -139,9 +139,11 @@ def _describe_key(method, recognizer) -> str:
 
         # the options that change a description (not where the BING files lie), as maps record them
         options = describing_options(recognizer.config.to_dict())
-        return "landmarks:" + json.dumps([options, recognizer.weights_hash], sort_keys=True)
+        # fp32 and bf16 forwards give (slightly) different descriptors
+        precisions = [recognizer.encoder.precision, recognizer.holistic_encoder.precision]
+        return "landmarks:" + json.dumps([options, recognizer.weights_hash, precisions], sort_keys=True)
     if method.name == "holistic":
-        return "holistic:" + recognizer.holistic_encoder.weights_hash
+        return f"holistic:{recognizer.holistic_encoder.weights_hash}:{recognizer.holistic_encoder.precision}"
     return method.name + ":" + json.dumps(getattr(method, "cache_params", {}), sort_keys=True)
 
 

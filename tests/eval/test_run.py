@@ -252,3 +252,23 @@ def test_open_set_table_leaves_precision_blank_without_a_threshold():
             and "of" in line.split()}
     assert rows["holistic"][1:] == ["none", "0", "of", "2", "-", "0.000"]
     assert rows["pixels"][1:] == ["0.7500", "1", "of", "2", "0.500", "0.250"]
+
+
+def test_the_cache_key_follows_what_changes_a_description_and_nothing_else(tmp_path):
+    from eval.methods import make_method
+    from eval.run import _describe_key
+    from landmarks.config import RecognizerConfig
+    from landmarks.recognizer import PlaceRecognizer
+
+    def key(method="landmarks", **sections):
+        cfg = RecognizerConfig.from_dict(sections)
+        rec = PlaceRecognizer(cfg, encoder=CalcEncoder.untrained(0, precision=cfg.precision))
+        return _describe_key(make_method(method, rec), rec)
+
+    base = key()
+    assert key(proposals={"bing_dir": str(tmp_path), "allow_download": False}) == base   # where BING lies
+    assert key(matching={"shortlist": 7}) == base                                          # scoring only
+    for changed in ({"proposals": {"n_landmarks": 10}}, {"crops": {"centre": False}}, {"crops": {"whiten": False}}):
+        assert key(**changed) != base, changed
+    for method in ("landmarks", "holistic"):   # fp32 and bf16 forwards differ slightly
+        assert key(method, precision="fp32") != key(method, precision="bf16")
