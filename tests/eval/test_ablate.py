@@ -208,7 +208,8 @@ def test_landmarks_and_fusion_share_one_cache_file(tmp_path):
     from eval.run import describe_cached
     from landmarks.config import RecognizerConfig
 
-    recognizer = SimpleNamespace(config=RecognizerConfig(), weights_hash="h+g")
+    encoder = SimpleNamespace(precision="fp32")
+    recognizer = SimpleNamespace(config=RecognizerConfig(), weights_hash="h+g", encoder=encoder, holistic_encoder=encoder)
     image = tmp_path / "0.png"
     image.write_bytes(b"x")
     calls = []
