@@ -474,6 +474,14 @@ METHOD_HELP = ("how images are scored: landmarks (matched landmark regions), hol
                "descriptor) or fusion (both); default: the config's matching.method (fusion)")
 
 
+def _add_command(subparsers, name: str, **kw) -> argparse.ArgumentParser:
+    """A subcommand's parser that knows itself: an unknown option is then reported with this
+    command's usage (``db query``), not the top-level one."""
+    p = subparsers.add_parser(name, **kw)
+    p.set_defaults(command_parser=p)
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .shards import DEFAULT_SHARD_SIZE
 
@@ -483,21 +491,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     from eval.run import add_eval_arguments
-    add_eval_arguments(sub.add_parser("eval", help="evaluate on a dataset (gardens_point, gardens_point_mini, folders)"))
+    add_eval_arguments(_add_command(sub, "eval", help="evaluate on a dataset (gardens_point, gardens_point_mini, folders)"))
 
-    p = sub.add_parser("describe", help="proposals and timings for one image")
+    p = _add_command(sub, "describe", help="proposals and timings for one image")
     p.add_argument("image", help="image file")
     _add_recognizer_options(p)
 
-    p = sub.add_parser("match", help="score two images and draw their landmark matches")
+    p = _add_command(sub, "match", help="score two images and draw their landmark matches")
     p.add_argument("image_a", help="first image file")
     p.add_argument("image_b", help="second image file")
     p.add_argument("--out", help="write the side-by-side picture (PNG/JPEG)")
     _add_recognizer_options(p)
 
-    p = sub.add_parser("db", help="build and query a place database (.npz file or sharded folder)")
+    p = _add_command(sub, "db", help="build and query a place database (.npz file or sharded folder)")
     dbs = p.add_subparsers(dest="db_command", required=True)
-    a = dbs.add_parser("add", help="add image files or folders (bad files are skipped and listed)")
+    a = _add_command(dbs, "add", help="add image files or folders (bad files are skipped and listed)")
     a.add_argument("database", help="database file (.npz) or sharded map folder; created when missing")
     a.add_argument("images", nargs="+", help="image files and/or folders of images")
     a.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",
@@ -510,21 +518,21 @@ def build_parser() -> argparse.ArgumentParser:
                    "on disk; queries read only the images they score)")
     a.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
                    help=f"images per shard of a sharded map (default {DEFAULT_SHARD_SIZE})")
-    q = dbs.add_parser("query", help="best matches of an image")
+    q = _add_command(dbs, "query", help="best matches of an image")
     q.add_argument("database", help="database file (.npz) or sharded map folder")
     q.add_argument("image", help="query image")
     q.add_argument("-k", type=int, default=5, help="how many matches to print (default 5)")
     q.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help=METHOD_HELP)
-    i = dbs.add_parser("info", help="size and provenance of a database")
+    i = _add_command(dbs, "info", help="size and provenance of a database")
     i.add_argument("database", help="database file (.npz) or sharded map folder")
     i.add_argument("--verify", action="store_true", help="sharded maps: check every shard file's SHA-256 (reads "
                    "all of them; opening checks sizes, headers and the small files only)")
-    sh = dbs.add_parser("shard", help="write a database file as a sharded map folder")
+    sh = _add_command(dbs, "shard", help="write a database file as a sharded map folder")
     sh.add_argument("database", help="database file (.npz) to read")
     sh.add_argument("out", help="new folder for the sharded map")
     sh.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
                     help=f"images per shard (default {DEFAULT_SHARD_SIZE})")
-    b = dbs.add_parser("build", help="describe image folders into a new sharded map, in parallel (Ray) or "
+    b = _add_command(dbs, "build", help="describe image folders into a new sharded map, in parallel (Ray) or "
                        "in this process; the result is the same map either way")
     b.add_argument("database", help="new sharded map folder (or one an interrupted build left, with --resume)")
     b.add_argument("images", nargs="+", help="image files and/or folders of images")
@@ -543,7 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     for s in (a, q, sh):
         _add_config_change_option(s)
 
-    p = sub.add_parser("relocalise", help="high-precision mode: a match only above a threshold")
+    p = _add_command(sub, "relocalise", help="high-precision mode: a match only above a threshold")
     p.add_argument("database", help="database file (.npz) or sharded map folder")
     p.add_argument("image", help="query image")
     p.add_argument("--threshold", type=float, required=True,
@@ -553,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_recognizer_options(p)
     _add_config_change_option(p)
 
-    p = sub.add_parser("loops", help="online loop closure over a video or an image folder (frames in order)")
+    p = _add_command(sub, "loops", help="online loop closure over a video or an image folder (frames in order)")
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=float, help="score a match needs, on the method's scale (default: "
@@ -564,7 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help="(default landmarks)")
     _add_recognizer_options(p)
 
-    p = sub.add_parser("whiten-crops", help="learn the landmark whitening of a crop weights file on training photos")
+    p = _add_command(sub, "whiten-crops", help="learn the landmark whitening of a crop weights file on training photos")
     p.add_argument("weights", help="CALC crop weights file (e.g. calc_core/weights/calc_encoder.pt)")
     p.add_argument("--out", required=True, help="where to write the weights with the landmark whitening")
     p.add_argument("--data-dir", default="../shared/data/train_images",
@@ -613,7 +621,9 @@ def main(argv: list[str] | None = None) -> int:
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:   # said by the command's own parser, with its usage
+        getattr(args, "command_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command == "db" and args.db_command == "query" and args.k < 1:
         parser.error(f"argument -k: must be >= 1, got {args.k}")
     retain_freed_memory()   # an application may set process-wide malloc policy (calc_core/runtime.py)

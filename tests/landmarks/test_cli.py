@@ -140,12 +140,19 @@ def test_db_add_skips_warns_counts_and_lists_a_corrupt_file(files, tmp_path: Pat
     (["db", "add", "DB"], "images"),
     (["db", "add", "DB", "IMG", "--key", "colour"], "--key"),
     (["teleport"], "teleport"),
+    (["db", "query", "DB", "IMG", "--k", "3"], "unrecognized arguments: --k 3"),
 ])
 def test_bad_arguments_are_usage_errors(capsys, monkeypatch, files, args, mention):
     args = [str(files["root"] / "db.npz") if a == "DB" else str(files["image"]) if a == "IMG" else a
             for a in args]
     rc, out, err = in_process(capsys, monkeypatch, *args)
     assert_clean_failure(rc, err, mention)
+
+
+def test_an_unknown_option_comes_with_its_commands_usage(capsys, monkeypatch, files):
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", "DB", "IMG", "--k", "3")
+    assert rc == 2 and err.startswith("usage: python -m landmarks db query")
+    assert "landmarks db query: error: unrecognized arguments: --k 3" in err
 
 
 @pytest.mark.parametrize("config,mentions", [
