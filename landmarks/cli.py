@@ -377,6 +377,8 @@ def _frames(source: str):
         return
     if not path.is_file():
         raise OSError(f"{source}: no such folder or video file")
+    # FFmpeg's own complaints about a file it cannot decode go to stderr; our one line says it
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     video = cv2.VideoCapture(str(path))
     if not video.isOpened():
         raise OSError(f"{source}: OpenCV cannot read it as a video (or give a folder of images)")
@@ -388,6 +390,8 @@ def _frames(source: str):
                 break
             yield f"frame{index:06d}", frame
             index += 1
+        if index == 0:
+            raise OSError(f"{source}: OpenCV read no frame from it (not a readable video; for images, give a folder)")
     finally:
         video.release()
 

@@ -174,6 +174,9 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     (tmp_path / "clip.mp4").write_bytes(b"not a video")
     assert main(["loops", str(tmp_path / "clip.mp4")]) == 2
     assert "clip.mp4: OpenCV cannot read it as a video" in capsys.readouterr().err
+    (tmp_path / "notes.jpg").write_text("not an image")     # OpenCV opens it, then reads nothing
+    assert main(["loops", str(tmp_path / "notes.jpg")]) == 2
+    assert "notes.jpg: OpenCV read no frame from it" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     assert main(["loops", str(tmp_path), "--method", "holistic"]) == 2
