@@ -245,7 +245,7 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         skipped.append(str(item))
         print(f"warning: skipped {exc}", file=sys.stderr)
 
-    added = already = 0
+    added = 0
     interrupted = False
     pending: list = []    # a sharded map: described images not yet in a shard
 
@@ -260,8 +260,7 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         from calc_core.progress import progress
 
         for f, key in progress(list(zip(files, keys)), f"adding to {path.name}"):
-            if key in db:   # --skip-existing asked for it: counted, not listed image by image
-                already += 1
+            if key in db:   # one of `present`: --skip-existing asked for it, counted below, not listed
                 continue
             desc = rec.describe_many([f], on_error=warn)[0]
             if desc is None:
@@ -283,7 +282,7 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
               f"({len(files) - added - len(skipped) - len(present)} not added)", file=sys.stderr)
         return 130
-    print(f"added {added} images, skipped {len(skipped)}" + (f", {already} already in the map" if already else "")
+    print(f"added {added} images, skipped {len(skipped)}" + (f", {len(present)} already in the map" if present else "")
           + f"; {len(db)} in {path}")
     for s in skipped:
         print(f"  skipped: {s}")
