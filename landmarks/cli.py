@@ -76,14 +76,17 @@ def _image_files(items: list[str]) -> list[Path]:
     return files
 
 
+def _nearest_existing_parent(path: Path) -> Path | None:
+    """The closest folder above ``path`` that exists (or a file there, which blocks creating it)."""
+    return next((p for p in path.parents if p.exists()), None)
+
+
 def _check_new_map_folder(path: Path) -> None:
     """``db add`` creates a missing map and its folders; under a file it cannot, and saying so
     here beats the OSError of a mkdir deep inside the map lock."""
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise NotADirectoryError(f"{path}: cannot create the map there: {parent} is a file, not a folder")
-            return
+    parent = _nearest_existing_parent(path)
+    if parent is not None and not parent.is_dir():
+        raise NotADirectoryError(f"{path}: cannot create the map there: {parent} is a file, not a folder")
 
 
 def auto_key_mode(existing_keys: list[str], n_folders: int) -> str:
@@ -448,7 +451,7 @@ def _unwritable_folder(folder: Path) -> str | None:
     if folder.exists():
         return None if folder.is_dir() and os.access(folder, os.W_OK) else (
             "is a file, not a folder" if not folder.is_dir() else "is not writable")
-    parent = next((p for p in folder.parents if p.exists()), None)
+    parent = _nearest_existing_parent(folder)
     if parent is None or not parent.is_dir():
         return f"cannot be created ({parent} is a file, not a folder)"
     return None if os.access(parent, os.W_OK) else f"cannot be created ({parent} is not writable)"
