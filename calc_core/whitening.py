@@ -41,6 +41,12 @@ class Whitening:
         return (x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
 
 
+def regularised_inverse_sqrt(eigenvalues: np.ndarray, eps: float) -> np.ndarray:
+    """(lambda + eps * mean(lambda))^-1/2 of non-negative eigenvalues: both fits' regulariser, so
+    that directions of almost no variance are not blown up."""
+    return (eigenvalues + eps * max(eigenvalues.mean(), 1e-12)) ** -0.5
+
+
 def fit_whitening(descriptors: np.ndarray, eps: float = 0.01, dims: int | None = None) -> Whitening:
     """ZCA whitening of the rows of ``descriptors`` (N, D), N > 1: mean, then
     V diag((lambda + eps * mean(lambda))^-1/2) V^T from the covariance's eigendecomposition.
@@ -60,7 +66,7 @@ def fit_whitening(descriptors: np.ndarray, eps: float = 0.01, dims: int | None =
     lam, vec = np.maximum(lam[::-1], 0.0), vec[:, ::-1]
     if dims is not None:
         lam, vec = lam[:dims], vec[:, :dims]
-    scale = (lam + eps * max(lam.mean(), 1e-12)) ** -0.5
+    scale = regularised_inverse_sqrt(lam, eps)
     matrix = vec * scale if dims is not None else (vec * scale) @ vec.T
     return Whitening(mean.astype(np.float32), matrix.astype(np.float32))
 
@@ -86,8 +92,8 @@ def fit_learned_whitening(descriptors: np.ndarray, pairs_a: np.ndarray, pairs_b:
     diff = a - b
     lam, vec = np.linalg.eigh(diff.T @ diff / len(diff))
     lam = np.maximum(lam, 0.0)
-    inv_sqrt = vec * (lam + eps * max(lam.mean(), 1e-12)) ** -0.5        # columns span C_S^-1/2
-    lam2, rot = np.linalg.eigh(np.cov(((x - mean) @ inv_sqrt).T))
+    inv_sqrt = vec * regularised_inverse_sqrt(lam, eps)                  # columns span C_S^-1/2
+    _, rot = np.linalg.eigh(np.cov(((x - mean) @ inv_sqrt).T))
     matrix = inv_sqrt @ rot[:, ::-1][:, :dims]
     return Whitening(mean.astype(np.float32), matrix.astype(np.float32))
 
