@@ -15,7 +15,6 @@ import argparse
 import sys
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
 from calc_core import CalcEncoder, l2_normalize
@@ -43,8 +42,7 @@ def image_landmarks(recognizer: PlaceRecognizer, path) -> Landmarks:
     """The recogniser's boxes and crops of one image file (the same steps as ``describe``:
     BING sees the colour image, the crops come from the equalised gray one)."""
     image = load_image(path)
-    gray = to_gray(image, str(path))
-    equalised = cv2.equalizeHist(gray) if recognizer.equalize else gray
+    equalised = recognizer.equalised(to_gray(image, str(path)))
     boxes = propose(to_uint8(image), recognizer.config.proposals, recognizer.bing())
     return Landmarks(box_sizes(boxes), crop_landmarks(equalised, boxes, recognizer.config.crops.aspect))
 

@@ -119,6 +119,11 @@ class PlaceRecognizer:
         mode = self.config.crops.equalize
         return self.encoder.equalize if mode == "encoder" else mode == "on"
 
+    def equalised(self, gray: np.ndarray) -> np.ndarray:
+        """The gray image that crops and the whole image are cut from: histogram-equalised when
+        the recogniser equalises (:attr:`equalize`)."""
+        return cv2.equalizeHist(gray) if self.equalize else gray
+
     def finish_landmarks(self, landmarks: np.ndarray) -> np.ndarray:
         """Crop descriptors as the network gives them -> as a description holds them: centred per
         image (``[crops] centre``), then whitened (:attr:`whitens_landmarks`)."""
@@ -135,9 +140,7 @@ class PlaceRecognizer:
             name = str(image)
             image = load_image(image)
         t0 = time.perf_counter()
-        gray = to_gray(image, name)
-        if self.equalize:
-            gray = cv2.equalizeHist(gray)
+        gray = self.equalised(to_gray(image, name))
         h, w = gray.shape
         t1 = time.perf_counter()
         boxes = propose(to_uint8(image, name), self.config.proposals, self.bing())

@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from calc_core import InvalidImageError
@@ -76,9 +75,7 @@ def appearance_pairs(recognizer: PlaceRecognizer, photos: list[Path], seed: int 
             continue
         bgr = image if image.ndim == 3 and image.shape[2] == 3 else None
         gray = to_gray_random(bgr, rng) if bgr is not None and rng.random() < 0.5 else to_gray(image, str(path))
-        gray = apply_changes(gray, rng, APPEARANCE_PAIRS, APPEARANCE_P)
-        if recognizer.equalize:
-            gray = cv2.equalizeHist(gray)
+        gray = recognizer.equalised(apply_changes(gray, rng, APPEARANCE_PAIRS, APPEARANCE_P))
         changed = recognizer.encoder.encode_prepared(crop_landmarks(gray, d.boxes, recognizer.config.crops.aspect))
         rows_a.append(d.landmarks)
         rows_b.append(recognizer.finish_landmarks(changed))

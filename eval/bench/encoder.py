@@ -8,7 +8,6 @@ import subprocess
 import sys
 from typing import Sequence
 
-import cv2
 import numpy as np
 import torch
 
@@ -41,9 +40,7 @@ def real_crops(recognizer: PlaceRecognizer, images: Sequence[np.ndarray],
     """Per image: its landmark crops plus the whole image, exactly the batch describe() encodes."""
     out = []
     for image, desc in zip(images, descriptions):
-        gray = to_gray(image)
-        if recognizer.equalize:
-            gray = cv2.equalizeHist(gray)
+        gray = recognizer.equalised(to_gray(image))
         crops = crop_landmarks(gray, desc.boxes, recognizer.config.crops.aspect)
         out.append(np.concatenate([crops, resize(gray)[None]], axis=0))
     return out
