@@ -90,8 +90,8 @@ class MatchConfig:
     # FAISS ones need faiss-cpu; an index is built on the first query and after additions
     shortlist_index: Literal["numpy", "faiss_flat", "faiss_hnsw"] = "numpy"
     hnsw_m: int = 32                 # graph neighbours per image: more = higher recall, memory, build time
-    # candidates kept while searching (at least `shortlist`): more = higher recall, slower; 512 finds
-    # 98 % of the exact shortlist of 100 at 1M images in 8 ms (docs/scale.md), 128 only 86 %
+    # candidates kept while searching (at least `shortlist`): more = higher recall, slower; at 1M
+    # synthetic images 512 finds 98 % of the exact shortlist of 100, 128 only 86 % (docs/scale.md)
     hnsw_ef_search: int = 512
     # how the database stores landmark descriptors: "float16" (scored in float32: exact) or
     # "int8" with one scale per descriptor (half the memory and a faster integer product; the
