@@ -78,23 +78,53 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table:
     kwargs = {}
     for name, value in data.items():
         annotation = hints[name]
-        where = f"{place} option '{name}'" if table else f"{place}: option '{name}'"
         if dataclasses.is_dataclass(annotation):
             kwargs[name] = from_dict(annotation, value, source, f"{table}.{name}" if table else name)
             continue
-        if not _type_ok(value, annotation):
-            raise ConfigError(f"{where} = {value!r} is invalid; expected {_describe(annotation)}")
+        _check_value(value, annotation, _option(place, table, name))
         if typing.get_origin(annotation) is tuple:
             value = tuple(value)
         kwargs[name] = value
     obj = cls(**kwargs)
+    _validate(obj, place, table)
+    return obj
+
+
+def check(obj: Any, source: str = "config", table: str = "") -> None:
+    """Check a config dataclass built in Python as :func:`from_dict` checks a file's: every
+    option's type and allowed values, nested configs, then ``validate()``; ConfigError names
+    the option. (A dataclass does not check what it is constructed with, so
+    ``CropConfig(equalize=True)`` would otherwise be taken silently.)"""
+    place = f"{source}: [{table}]" if table else source
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value, annotation = getattr(obj, f.name), hints[f.name]
+        if dataclasses.is_dataclass(annotation):
+            if not isinstance(value, annotation):
+                raise ConfigError(f"{_option(place, table, f.name)} must be a {annotation.__name__}, "
+                                  f"got {type(value).__name__}")
+            check(value, source, f"{table}.{f.name}" if table else f.name)
+        else:
+            _check_value(value, annotation, _option(place, table, f.name))
+    _validate(obj, place, table)
+
+
+def _option(place: str, table: str, name: str) -> str:
+    return f"{place} option '{name}'" if table else f"{place}: option '{name}'"
+
+
+def _check_value(value: Any, annotation: Any, where: str) -> None:
+    if not _type_ok(value, annotation):
+        raise ConfigError(f"{where} = {value!r} is invalid; expected {_describe(annotation)}")
+
+
+def _validate(obj: Any, place: str, table: str) -> None:
     validate = getattr(obj, "validate", None)
     if validate is not None:
         try:
             validate()
         except ValueError as exc:
             raise ConfigError(f"{place}: {exc}" if not table else f"{place} {exc}") from None
-    return obj
 
 
 MAX_TOML_BYTES = 4 * 2**20   # a config is a few hundred bytes; anything near this is not one

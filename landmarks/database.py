@@ -91,7 +91,11 @@ def calibrate_threshold(scores, correct) -> float | None:
     None when even the top-scoring match is wrong (no threshold gives 100 % precision).
     """
     s = np.asarray(scores, np.float64).reshape(-1)
-    c = np.asarray(correct, bool).reshape(-1)
+    c = np.asarray(correct)
+    # labels read as text ("False") would all be truthy: only booleans or 0/1 say right or wrong
+    if c.size and c.dtype != bool and not (np.issubdtype(c.dtype, np.integer) and np.isin(c, (0, 1)).all()):
+        raise ValueError(f"correct must hold booleans (or 0/1), got {c.dtype} values")
+    c = c.astype(bool).reshape(-1)
     if s.shape != c.shape:
         raise ValueError(f"scores ({s.size}) and correct ({c.size}) differ in length")
     if not np.isfinite(s).all():
@@ -289,10 +293,11 @@ def off_unit_norms(holistic: np.ndarray) -> np.ndarray:
     return norms[(norms != 0) & (np.abs(norms - 1) > HOLISTIC_NORM_TOLERANCE)]
 
 
-def check_description(desc: ImageDescription, key: str, storage: str) -> None:
-    """Refuse a description that the database could not store faithfully (and ``load`` would refuse)."""
+def check_description(desc: ImageDescription, key: str, storage: str | None, action: str = "add") -> None:
+    """Refuse a description that the database could not store faithfully (and ``load`` would
+    refuse), or, as ``action`` "score" with ``storage`` None, one a query could not be scored with."""
     def bad(what: str) -> ValueError:
-        return ValueError(f"cannot add {key!r}: {what}")
+        return ValueError(f"cannot {action} {key!r}: {what}")
 
     n = len(desc.boxes)
     lm, boxes, hol = (np.asarray(x) for x in (desc.landmarks, desc.boxes, desc.holistic))
@@ -304,8 +309,10 @@ def check_description(desc: ImageDescription, key: str, storage: str) -> None:
             raise bad(f"{name} hold NaN, infinity or non-numbers")
     if len(norm := off_unit_norms(hol)):
         raise bad(f"its holistic descriptor has L2 norm {norm[0]:.6g}, not 1 (CALC's descriptors are L2-normalised)")
-    # float16 holds up to 65504; an 8-bit scale (max / 255) must stay <= 1, as load checks
-    limit = float(np.finfo(np.float16).max) if storage == "float16" else 255.0
+    if storage is None:
+        limit = np.inf
+    else:   # float16 holds up to 65504; an 8-bit scale (max / 255) must stay <= 1, as load checks
+        limit = float(np.finfo(np.float16).max) if storage == "float16" else 255.0
     if lm.size and np.abs(lm).max() > limit:
         raise bad(f"landmark values up to {np.abs(lm).max():.4g} exceed what {storage} storage holds "
                   f"({limit:g}; CALC's descriptors are L2-normalised)")
@@ -467,6 +474,8 @@ class PlaceDatabase:
 
     def description(self, key: str) -> ImageDescription:
         """The stored description of ``key`` (landmarks come back as float32)."""
+        if key not in self._index:
+            raise KeyError(f"no image {key!r} in the database")
         i = self._index[key]
         a = self._arrays
         n = int(a["counts"][i])
@@ -552,11 +561,15 @@ class PlaceDatabase:
         method = method or cfg.method
         if method not in ("landmarks", "holistic", "fusion"):
             raise ValueError(f"unknown method {method!r}; accepted: 'landmarks', 'holistic', 'fusion'")
+        if not isinstance(query, ImageDescription):
+            raise TypeError(f"query must be an ImageDescription (recognizer.describe(image)), "
+                            f"got {type(query).__name__}; query() also takes images")
         if not np.isfinite(np.asarray(query.holistic, np.float64)).all():
             raise ValueError("the query's holistic descriptor contains NaN or infinity")
         if len(norm := off_unit_norms(query.holistic)):
             raise ValueError(f"the query's holistic descriptor has L2 norm {norm[0]:.6g}, not 1 "
                              f"(CALC's descriptors are L2-normalised)")
+        check_description(query, "query", None, action="score")
         snap = self._snapshot()
         # when the code below shortlists (a landmark method, a query with landmarks, a large map)
         two_stage = method != "holistic" and 0 < cfg.shortlist < snap.n \
@@ -639,8 +652,8 @@ class PlaceDatabase:
 
     def query(self, image, k: int = 5, method: Method | None = None) -> list[Match]:
         """The k best matches, best first. An empty database gives an empty list."""
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+        if not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 1:
+            raise ValueError(f"k must be a positive integer, got {k!r}")
         desc = image if isinstance(image, ImageDescription) else self.recognizer.describe(image)
         # images outside the shortlist rank below it: k within it needs no ranking of the rest
         s = self.score_images(desc, method, shortlist_only=k <= self.recognizer.config.matching.shortlist)

@@ -16,6 +16,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from calc_core.config import check as check_config
+
 from .database import PlaceDatabase
 from .recognizer import ImageDescription, PlaceRecognizer
 
@@ -127,7 +129,7 @@ class LoopDetector:
         self.recognizer = recognizer
         self.record_scores = record_scores
         self.config = config or LoopConfig()
-        self.config.validate()
+        check_config(self.config, "LoopConfig")
         if self.config.threshold is None:   # the measured default for this recogniser's descriptors
             self.config = replace(self.config, threshold=default_threshold(self.config.method,
                                                                            recognizer.whitens_landmarks))

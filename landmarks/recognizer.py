@@ -1,15 +1,16 @@
 """Step 3 (encode) and the recogniser that runs proposals -> crops -> encode on one image."""
 from __future__ import annotations
 
+import os
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from calc_core import CalcEncoder, l2_normalize
+from calc_core.config import check as check_config
 from calc_core.preprocess import InvalidImageError, resize, to_gray, to_uint8
 
 from .config import RecognizerConfig
@@ -67,6 +68,7 @@ class PlaceRecognizer:
     def __init__(self, config: RecognizerConfig | None = None, encoder: CalcEncoder | None = None,
                  holistic_encoder: CalcEncoder | None = None):
         self.config = config or RecognizerConfig()
+        check_config(self.config, "RecognizerConfig")   # one built in Python is checked as a file's is
         precision = self.config.precision
         crops_chosen = encoder is not None or bool(self.config.weights)
         if encoder is None:
@@ -133,12 +135,12 @@ class PlaceRecognizer:
             landmarks = whiten_landmarks(landmarks, self.encoder.landmark_whitening)
         return landmarks
 
-    def describe(self, image: np.ndarray | str | Path) -> ImageDescription:
+    def describe(self, image: np.ndarray | str | os.PathLike) -> ImageDescription:
         """Describe an image array (uint8/uint16 gray, BGR or BGRA) or an image file."""
         name = "image"
-        if isinstance(image, (str, Path)):
-            name = str(image)
-            image = load_image(image)
+        if isinstance(image, (str, bytes, os.PathLike)):
+            name = os.fsdecode(image)
+            image = load_image(name)
         t0 = time.perf_counter()
         gray = self.equalised(to_gray(image, name))
         h, w = gray.shape

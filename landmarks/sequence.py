@@ -77,11 +77,14 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
     scores = np.asarray(scores, np.float64)
     if scores.ndim != 2:
         raise ValueError(f"scores must be a (queries, database) matrix, got shape {scores.shape}")
-    if length < 1:
-        raise ValueError(f"sequence length must be >= 1, got {length}")
+    if not isinstance(length, (int, np.integer)) or isinstance(length, bool) or length < 1:
+        raise ValueError(f"sequence length must be an integer >= 1, got {length!r}")
     if np.isinf(scores).any() or (not normalise and np.isnan(scores).any()):
         raise ValueError("scores contain infinity (or NaN, which only normalise=True accepts)")
-    vs = velocities() if path_velocities is None else np.asarray(path_velocities, np.float64).reshape(-1)
+    try:
+        vs = velocities() if path_velocities is None else np.asarray(path_velocities, np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"path velocities must be numbers, got {path_velocities!r}") from None
     if vs.size == 0 or not np.isfinite(vs).all() or (vs < 0).any():
         raise ValueError("path velocities must be a non-empty list of finite values >= 0")
     s = row_zscores(scores) if normalise else scores

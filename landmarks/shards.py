@@ -269,6 +269,12 @@ class ShardedMap(PlaceDatabase):
     def append(self, items, shard_size: int = DEFAULT_SHARD_SIZE) -> int:
         """Add (key, image or ImageDescription) pairs as new shards; returns how many were added.
         Each is checked as :meth:`PlaceDatabase.add` checks it before anything is written."""
+        pairs = "append takes (key, image or ImageDescription) pairs"
+        if isinstance(items, (dict, ImageDescription)):
+            raise TypeError(pairs + ("; for a dict pass its .items()" if isinstance(items, dict) else ""))
+        items = list(items)
+        if not all(isinstance(pair, (tuple, list)) and len(pair) == 2 for pair in items):
+            raise TypeError(pairs)
         batch = PlaceDatabase(self.recognizer, storage=self.storage)
         for key, item in items:
             if key in self._index:
@@ -395,8 +401,8 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
     the caller last saw; if the map has others, another writer changed it (DatabaseError). A key
     the map already holds is refused before anything is written."""
     folder = Path(folder)
-    if shard_size < 1:
-        raise ValueError(f"shard_size must be >= 1, got {shard_size}")
+    if not isinstance(shard_size, (int, np.integer)) or isinstance(shard_size, bool) or shard_size < 1:
+        raise ValueError(f"shard_size must be a positive integer, got {shard_size!r}")
     folder.mkdir(parents=True, exist_ok=True)
     with map_lock(folder / MANIFEST):
         if is_sharded_map(folder):

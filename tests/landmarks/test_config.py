@@ -6,7 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from landmarks import RecognizerConfig
+from calc_core import CalcEncoder
+from landmarks import ConfigError, PlaceRecognizer, RecognizerConfig
+from landmarks.config import CropConfig, MatchConfig, ProposalConfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
@@ -51,3 +53,26 @@ def test_config_errors_name_the_file_and_the_table(tmp_path: Path, text: str, me
     with pytest.raises(ValueError) as info:
         RecognizerConfig.from_toml(path)
     assert message in str(info.value)
+
+
+@pytest.mark.parametrize("build, mentions", [
+    (lambda: RecognizerConfig(crops=CropConfig(equalize=True)), "[crops] option 'equalize' = True"),
+    (lambda: RecognizerConfig(crops=CropConfig(aspect="Expand")), "[crops] option 'aspect'"),
+    (lambda: RecognizerConfig(precision="fp16"), "option 'precision' = 'fp16'"),
+    (lambda: RecognizerConfig(proposals=ProposalConfig(source="BING")), "[proposals] option 'source'"),
+    (lambda: RecognizerConfig(proposals=ProposalConfig(n_landmarks=0)), "[proposals] option 'n_landmarks'"),
+    (lambda: RecognizerConfig(matching=MatchConfig(fusion_weight=5)), "[matching] option 'fusion_weight'"),
+    (lambda: RecognizerConfig(proposals={"n_landmarks": 10}), "option 'proposals' must be a ProposalConfig, got dict"),
+])
+def test_a_config_built_in_python_is_checked_like_a_file(build, mentions):
+    # a dataclass takes whatever it is given: CropConfig(equalize=True) would silently turn
+    # equalisation off, n_landmarks=0 would send every query to the holistic fallback
+    with pytest.raises(ConfigError) as err:
+        PlaceRecognizer(build(), encoder=CalcEncoder.untrained(0, precision="fp32"))
+    assert mentions in str(err.value) and str(err.value).startswith("RecognizerConfig: ")
+
+
+def test_a_valid_config_built_in_python_is_kept_as_given():
+    cfg = RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=7), crops=CropConfig(aspect="expand"))
+    rec = PlaceRecognizer(cfg, encoder=CalcEncoder.untrained(0, precision="fp32"))
+    assert rec.config is cfg and rec.config.proposals.n_landmarks == 7

@@ -310,3 +310,40 @@ def test_query_norm_standardises_the_shortlisted_scores_not_the_filler(recognize
     top = np.sort(scores)[-5:]                 # the 5 shortlisted images rank above the other 7
     assert top.mean() == pytest.approx(0.0, abs=1e-9) and top.std() == pytest.approx(1.0)
     assert np.sort(scores)[:7].max() < top.min()
+
+
+def test_calibrate_threshold_refuses_labels_that_are_not_booleans():
+    # "no" and "False" (labels read from a CSV) are truthy: taken as right, they would lower tau
+    for labels in (["yes", "no"], ["False", "True"], [0.0, 1.0], [2, 1]):
+        with pytest.raises(ValueError, match="correct must hold booleans"):
+            calibrate_threshold([0.9, 0.5], labels)
+    assert calibrate_threshold([0.9, 0.5], [1, 0]) == 0.9 and calibrate_threshold([0.9, 0.5], np.array([1, 1])) == 0.5
+
+
+def test_query_mistakes_are_refused_naming_the_argument(recognizer):
+    rng = np.random.default_rng(11)
+    descs = [_desc(rng, 8) for _ in range(3)]
+    db = _database(recognizer, descs)
+    for k in (2.5, "3", None, True, 0):
+        with pytest.raises(ValueError, match="k must be a positive integer"):
+            db.query(descs[0], k=k)
+    assert [m.key for m in db.query(descs[0], k=np.int64(2))][0] == "0"
+    with pytest.raises(KeyError, match="no image 'nope' in the database"):
+        db.description("nope")
+    with pytest.raises(TypeError, match="query must be an ImageDescription"):
+        db.scores(np.zeros((48, 64), np.uint8))
+
+
+@pytest.mark.parametrize("change, mentions", [
+    (lambda d: {"landmarks": d.landmarks[:, :500]}, "do not fit"),        # reached torch as a shape error
+    (lambda d: {"boxes": d.boxes[:3]}, "do not fit"),
+    (lambda d: {"image_size": (0, 0)}, "image_size must be two positive integers"),
+    (lambda d: {"boxes": np.full_like(d.boxes, np.nan)}, "boxes hold NaN"),
+])
+def test_a_damaged_query_description_is_refused_before_scoring(recognizer, change, mentions):
+    from dataclasses import replace
+    rng = np.random.default_rng(12)
+    descs = [_desc(rng, 8) for _ in range(3)]
+    db = _database(recognizer, descs)
+    with pytest.raises(ValueError, match=f"cannot score 'query': .*{mentions}"):
+        db.query(replace(descs[0], **change(descs[0])))

@@ -1,5 +1,6 @@
 """Online loop closure: hand-made streams with known revisits, then a real Gardens Point revisit."""
 import csv
+import re
 import shutil
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 
 from calc_core import CalcEncoder
 from landmarks.cli import main
-from landmarks.config import RecognizerConfig
+from landmarks.config import ConfigError, RecognizerConfig
 from landmarks.loops import LoopConfig, LoopDetector
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
 from shared_data import SHARED, needs_bing
@@ -125,6 +126,17 @@ def test_keys_must_be_unique_and_config_is_checked(recognizer):
         det.process(_place(np.random.default_rng(5)), "a")
     with pytest.raises(ValueError, match="consecutive"):
         LoopDetector(recognizer, LoopConfig(consecutive=0))
+
+
+@pytest.mark.parametrize("cfg, mentions", [
+    (LoopConfig(threshold=float("nan")), "option 'threshold' = nan"),   # would never match, silently
+    (LoopConfig(threshold="0.3"), "option 'threshold' = '0.3'"),      # failed only at the second frame
+    (LoopConfig(exclude_recent=2.5), "option 'exclude_recent' = 2.5"),
+    (LoopConfig(max_jump=True), "option 'max_jump' = True"),
+])
+def test_a_loop_config_of_the_wrong_type_is_refused_up_front(recognizer, cfg, mentions):
+    with pytest.raises(ConfigError, match=re.escape(mentions)):
+        LoopDetector(recognizer, cfg)
 
 
 def test_score_matrix_holds_each_frames_candidates_only(recognizer):

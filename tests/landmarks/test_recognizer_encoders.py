@@ -104,3 +104,20 @@ def test_describe_centres_landmarks_by_default():
     centred = PlaceRecognizer(_config(crops=CropConfig(whiten=False))).describe(_image(4))
     np.testing.assert_allclose(centred.landmarks, centre_landmarks(plain.landmarks), atol=1e-5)
     np.testing.assert_allclose(centred.holistic, plain.holistic)
+
+
+def test_describe_takes_any_path_like(tmp_path):
+    class Located:   # an os.PathLike that is neither str nor Path (e.g. a cloud-path wrapper)
+        def __init__(self, p):
+            self.p = p
+
+        def __fspath__(self):
+            return str(self.p)
+
+    path = tmp_path / "scene.png"
+    cv2.imwrite(str(path), _image(3))
+    rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=6)),
+                          encoder=CalcEncoder.untrained(0, precision="fp32"))
+    want = rec.describe(path).holistic
+    for given in (str(path).encode(), Located(path)):
+        np.testing.assert_array_equal(rec.describe(given).holistic, want)

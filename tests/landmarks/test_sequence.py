@@ -116,3 +116,13 @@ def test_unscored_pairs_count_as_the_row_mean():
                           path_score="mean")
     # (1, 2): mean of z(row 1)[2] = 1 and z(row 0)[1] = 1
     assert got[1, 2] == pytest.approx(1.0)
+
+
+def test_sequence_arguments_of_the_wrong_type_are_named():
+    s = np.zeros((4, 4))
+    for length in (2.5, "3", True, 0):
+        with pytest.raises(ValueError, match="sequence length must be an integer >= 1"):
+            sequence_scores(s, length)
+    with pytest.raises(ValueError, match="path velocities must be numbers"):
+        sequence_scores(s, 2, path_velocities=["a"])
+    np.testing.assert_allclose(sequence_scores(s, np.int64(2)), 0.0)

@@ -438,3 +438,24 @@ def test_an_append_reads_only_the_new_shard(rec, tmp_path, monkeypatch):
     sharded.append([("one_more", _desc(rng))])
     assert set(hashed) == {"00004"}               # not the four shards it had
     assert "one_more" in sharded and len(sharded) == 61
+
+
+def test_append_refuses_what_is_not_key_image_pairs(rec, tmp_path):
+    _, sm, rng = _maps(rec, tmp_path, n=5)
+    desc = _desc(rng)
+    for items, mentions in ((desc, "pairs$"), ([desc], "pairs$"), ({"ab": desc}, "pass its .items()")):
+        # a dict iterated its keys: "ab" became key "a" with image path "b"
+        with pytest.raises(TypeError, match=mentions):
+            sm.append(items)
+    assert len(sm) == 5 and sm.append([("new", desc)]) == 1 and len(ShardedMap.open(tmp_path / "map", rec)) == 6
+
+
+def test_a_bad_shard_size_writes_nothing(rec, tmp_path):
+    db = PlaceDatabase(rec)
+    db.add("a", _desc(np.random.default_rng(3)))
+    for size in (2.5, "4", 0):
+        with pytest.raises(ValueError, match="shard_size must be a positive integer"):
+            write_sharded(db, tmp_path / "new", shard_size=size)
+        assert not (tmp_path / "new").exists()    # so a retry with a good size is not refused
+    write_sharded(db, tmp_path / "new", shard_size=4)
+    assert len(ShardedMap.open(tmp_path / "new", rec)) == 1
