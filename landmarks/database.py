@@ -212,6 +212,8 @@ def map_lock(path: str | Path, on_wait: Callable[[Path], None] | None = None) ->
             lock = _map_locks.get(resolved)
             if lock is None:
                 resolved.parent.mkdir(parents=True, exist_ok=True)
+                # made here first: filelock retries some failures to create it (on /proc, say) for ever
+                os.close(os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666))
                 try:   # keep the file: deleting it on release lets two writers lock two different inodes
                     lock = FileLock(lock_path, preserve_lock_file=True)
                 except TypeError:   # filelock 3, which never deletes it

@@ -896,6 +896,27 @@ def test_map_lock_makes_writers_take_turns(tmp_path: Path):
     assert order == ["holder", "other"]
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc")
+def test_a_lock_file_that_cannot_be_made_on_proc_fails_instead_of_waiting_for_ever(grid_rec):
+    # filelock retries the ENOENT that /proc gives for a new file without end: the save hung
+    db = PlaceDatabase(grid_rec)
+    db.add("a", random_description(np.random.default_rng(0), 3))
+    result = {}
+    worker = threading.Thread(target=lambda: result.setdefault("error", _raised(db.save, "/proc/map.npz")), daemon=True)
+    worker.start()
+    worker.join(20)
+    assert not worker.is_alive(), "save on /proc still waiting after 20 s"
+    assert isinstance(result["error"], OSError) and "cannot lock map /proc/map.npz" in str(result["error"])
+
+
+def _raised(fn, *args):
+    try:
+        fn(*args)
+    except Exception as exc:   # the test inspects it
+        return exc
+    return None
+
+
 def test_a_writer_that_must_wait_is_told_once_and_an_uncontended_one_never(tmp_path: Path):
     import threading
     from landmarks.database import map_lock
