@@ -126,7 +126,9 @@ class CalcEncoder:
                 raise WeightsError(f"CALC weights {path}: {problem}")
             raw = path.read_bytes()
         except OSError as exc:
-            raise WeightsError(f"cannot read CALC weights {path}: {exc.strerror or exc}") from None
+            # a relative path (from a config file, say) is read from the working directory: show where
+            where = "" if path.is_absolute() else f" (looked for {Path.cwd() / path})"
+            raise WeightsError(f"cannot read CALC weights {path}: {exc.strerror or exc}{where}") from None
         try:
             blob = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises several types for corrupt/unsafe files

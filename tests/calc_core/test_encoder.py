@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -75,8 +77,16 @@ def test_not_weights_files_are_refused(tmp_path):
     torch.save({"something": torch.zeros(1)}, tmp_path / "other.pt")
     with pytest.raises(WeightsError, match="format tag"):
         CalcEncoder.from_file(tmp_path / "other.pt")
-    with pytest.raises(WeightsError, match="missing.pt"):
+    with pytest.raises(WeightsError, match="missing.pt") as err:
         CalcEncoder.from_file(tmp_path / "missing.pt")
+    assert "looked for" not in str(err.value)          # absolute: the path says where
+
+
+def test_a_missing_relative_weights_path_says_where_it_was_looked_for(tmp_path, monkeypatch):
+    # from a config file, "weights/x.pt" is read from the working directory, not the file's folder
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(WeightsError, match=re.escape(f"(looked for {tmp_path / 'weights' / 'x.pt'})")):
+        CalcEncoder.from_file("weights/x.pt")
 
 
 def test_bf16_path_stays_close_to_fp32():
