@@ -86,20 +86,23 @@ def main(argv=None) -> int:
         return 2
     recognizer = PlaceRecognizer(RecognizerConfig())
     method = make_method("landmarks", recognizer)
-    described = {}
+    frames = range(0, len(ds.database), args.step)
+    described = {}   # side -> {frame: description}, only the frames of the stream
     for side, paths, split in (("day_left", ds.database, "database"), ("day_right", ds.queries, "queries")):
-        loaded = load_images(paths, [])
-        described[side], _, _ = describe_cached(method, recognizer, loaded.images, paths, ds.name, split,
-                                             args.cache_dir, {})
-    n = len(ds.database)
-    labels = [(side, i) for side in ("day_left", "day_right") for i in range(0, n, args.step)]
+        used = [paths[i] for i in frames]
+        loaded = load_images(used, [])
+        descs, _, _ = describe_cached(method, recognizer, loaded.images, used, ds.name, split, args.cache_dir, {})
+        described[side] = dict(zip(frames, descs))
+    labels = [(side, i) for side in ("day_left", "day_right") for i in frames]
     print(f"stream: Gardens Point day_left then day_right, every {args.step} frame(s): {len(labels)} frames, "
           f"{len(labels) // 2} revisit frames; true closure = within {TOLERANCE} frames of the revisited one")
     print(f"{'method':10s} {'threshold':>9s} {'closures':>8s} {'true':>5s} {'false':>5s} "
           f"{'(near)':>6s} {'recall':>6s}")
     for name in methods:
         base = LoopConfig(method=name, threshold=thresholds[0] if thresholds else None)
-        det = LoopDetector(recognizer, replace(base, threshold=float("-inf"), min_inliers=0, consecutive=1))
+        # every frame's best candidate recorded, whatever its score: the thresholds are replayed below
+        accept_all = -sys.float_info.max
+        det = LoopDetector(recognizer, replace(base, threshold=accept_all, min_inliers=0, consecutive=1))
         start = time.perf_counter()
         for k, (side, i) in enumerate(labels):
             det.step(described[side][i], f"{side}/{i}")

@@ -401,6 +401,8 @@ def _frames(source: str):
 def cmd_loops(args) -> int:
     import time
 
+    from calc_core.config import check as check_config
+
     from .loops import LoopConfig, LoopDetector
 
     rec = _recognizer(args)
@@ -410,9 +412,9 @@ def cmd_loops(args) -> int:
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
     try:
-        cfg.validate()
+        check_config(cfg, "LoopConfig")
     except ValueError as exc:   # LoopConfig names its fields; here they are flags
-        message = str(exc).replace("option ", "")
+        message = str(exc).removeprefix("LoopConfig: ").replace("option ", "")
         for name in options:
             message = message.replace(f"'{name}'", "--" + name.replace("_", "-"))
         print(f"error: {message}", file=sys.stderr)

@@ -93,7 +93,7 @@ def calibrate_threshold(scores, correct) -> float | None:
     s = np.asarray(scores, np.float64).reshape(-1)
     c = np.asarray(correct)
     # labels read as text ("False") would all be truthy: only booleans or 0/1 say right or wrong
-    if c.size and c.dtype != bool and not (np.issubdtype(c.dtype, np.integer) and np.isin(c, (0, 1)).all()):
+    if c.size and c.dtype != bool and not (np.issubdtype(c.dtype, np.number) and np.isin(c, (0, 1)).all()):
         raise ValueError(f"correct must hold booleans (or 0/1), got {c.dtype} values")
     c = c.astype(bool).reshape(-1)
     if s.shape != c.shape:

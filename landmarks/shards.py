@@ -245,6 +245,8 @@ class ShardedMap(PlaceDatabase):
                          scales=r.get("scales"), code_sums=r.get("code_sums"))
 
     def description(self, key: str) -> ImageDescription:
+        if key not in self._index:
+            raise KeyError(f"no image {key!r} in the map {self.folder}")
         i = self._index[key]
         snap = self._snapshot()
         n = int(snap.counts[i])
@@ -272,11 +274,11 @@ class ShardedMap(PlaceDatabase):
         pairs = "append takes (key, image or ImageDescription) pairs"
         if isinstance(items, (dict, ImageDescription)):
             raise TypeError(pairs + ("; for a dict pass its .items()" if isinstance(items, dict) else ""))
-        items = list(items)
-        if not all(isinstance(pair, (tuple, list)) and len(pair) == 2 for pair in items):
-            raise TypeError(pairs)
         batch = PlaceDatabase(self.recognizer, storage=self.storage)
-        for key, item in items:
+        for pair in items:   # one at a time: a stream of images is not held in memory
+            if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
+                raise TypeError(pairs)
+            key, item = pair
             if key in self._index:
                 raise DatabaseError(f"key {key!r} is already in the map {self.folder}")
             batch.add(key, item)

@@ -1,8 +1,10 @@
 """eval.loop_check's replay of a detector's decisions, by hand."""
 import numpy as np
+import pytest
 
-from eval.loop_check import replay
+from eval.loop_check import main, replay
 from landmarks.loops import FrameResult, LoopConfig
+from shared_data import BING_DIR, SHARED, needs_bing
 
 
 def frame(index, best, score, inliers=10):
@@ -24,3 +26,15 @@ def test_replay_counts_true_false_and_near_closures():
     assert r["true"] == 5 and r["false"] == 1 and r["near_misses"] == 0     # right 9 -> left 0 is far
     assert r["recall"] == 5 / 10
     assert replay(history, LoopConfig(threshold=0.6, consecutive=3, min_candidates=1), labels)["closures"] == 0
+
+
+@needs_bing
+@pytest.mark.skipif(not (SHARED / "data" / "GardensPoint").is_dir(), reason="needs ../shared/data/GardensPoint")
+def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
+    # every 40th frame: 5 per traversal, too few candidates to close, but the whole command runs
+    # (its record-everything detector once tripped the config check with threshold -inf)
+    monkeypatch.setenv("LANDMARKS_BING_DIR", str(BING_DIR))   # the command has no --bing-dir
+    rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1

@@ -314,10 +314,11 @@ def test_query_norm_standardises_the_shortlisted_scores_not_the_filler(recognize
 
 def test_calibrate_threshold_refuses_labels_that_are_not_booleans():
     # "no" and "False" (labels read from a CSV) are truthy: taken as right, they would lower tau
-    for labels in (["yes", "no"], ["False", "True"], [0.0, 1.0], [2, 1]):
+    for labels in (["yes", "no"], ["False", "True"], [0.5, 1.0], [2, 1]):
         with pytest.raises(ValueError, match="correct must hold booleans"):
             calibrate_threshold([0.9, 0.5], labels)
     assert calibrate_threshold([0.9, 0.5], [1, 0]) == 0.9 and calibrate_threshold([0.9, 0.5], np.array([1, 1])) == 0.5
+    assert calibrate_threshold([0.9, 0.5], [1.0, 0.0]) == 0.9
 
 
 def test_query_mistakes_are_refused_naming_the_argument(recognizer):

@@ -191,6 +191,8 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert "notes.jpg: OpenCV read no frame from it" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
+    assert main(["loops", str(tmp_path), "--threshold", "nan"]) == 2       # never matches: refused
+    assert capsys.readouterr().err.strip() == "error: --threshold = nan is invalid; expected float or none"
     assert main(["loops", str(tmp_path), "--method", "holistic"]) == 2
     assert "no measured default threshold: set --threshold" in capsys.readouterr().err
     (tmp_path / "frames").mkdir()
