@@ -41,7 +41,8 @@ def to_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
         lo, hi = float(image.min(initial=0.0)), float(image.max(initial=0.0))
         if lo < -1e-3 or hi > 1 + 1e-3:
             raise InvalidImageError(f"{name}: float image values span [{lo:.4g}, {hi:.4g}]; float images must lie "
-                                    f"in [0, 1] (divide 0..255 data by 255, or pass uint8)")
+                                    f"in [0, 1] (divide a 0..255 array by 255 or pass uint8; save a float image file "
+                                    f"scaled to [0, 1], or as 8- or 16-bit)")
         return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
     raise InvalidImageError(f"{name}: unsupported dtype {image.dtype}; expected uint8, uint16 or float")
 
