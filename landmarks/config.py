@@ -9,6 +9,7 @@ Load from TOML with ``RecognizerConfig.from_toml(path)``; a file sets only what 
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -16,6 +17,11 @@ from typing import Literal
 from calc_core.config import ConfigError, from_dict, load_toml, to_dict
 
 __all__ = ["ProposalConfig", "CropConfig", "MatchConfig", "VerifyConfig", "RecognizerConfig", "ConfigError"]
+
+
+def _path_text(value):
+    """A path option given as a Path (or any os.PathLike) as the text a TOML file would give."""
+    return os.fspath(value) if isinstance(value, os.PathLike) else value
 
 
 @dataclass
@@ -30,6 +36,9 @@ class ProposalConfig:
     max_aspect: float = 4.0          # drop boxes more elongated than this
     nms_iou: float = 0.5             # non-maximum suppression overlap (IoU) threshold
     seed: int = 0                    # for source = "random"
+
+    def __post_init__(self) -> None:   # a Path is a path too (stored as text, as a TOML file gives it)
+        self.bing_dir = _path_text(self.bing_dir)
 
     def validate(self) -> None:
         # upper bounds: beyond them a value is a typo that would exhaust memory, not a setting
@@ -148,6 +157,9 @@ class RecognizerConfig:
     crops: CropConfig = field(default_factory=CropConfig)
     matching: MatchConfig = field(default_factory=MatchConfig)
     verification: VerifyConfig = field(default_factory=VerifyConfig)
+
+    def __post_init__(self) -> None:
+        self.weights, self.holistic_weights = _path_text(self.weights), _path_text(self.holistic_weights)
 
     def validate(self) -> None:
         if self.matching.storage == "int8" and self.crops.centre:

@@ -76,3 +76,12 @@ def test_a_valid_config_built_in_python_is_kept_as_given():
     cfg = RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=7), crops=CropConfig(aspect="expand"))
     rec = PlaceRecognizer(cfg, encoder=CalcEncoder.untrained(0, precision="fp32"))
     assert rec.config is cfg and rec.config.proposals.n_landmarks == 7
+
+
+def test_path_options_take_a_path_and_keep_it_as_text(tmp_path):
+    from calc_core.encoder import BUNDLED_WEIGHTS
+    cfg = RecognizerConfig(weights=Path(BUNDLED_WEIGHTS), holistic_weights=Path(BUNDLED_WEIGHTS),
+                           proposals=ProposalConfig(source="grid", bing_dir=tmp_path))
+    assert (cfg.weights, cfg.proposals.bing_dir) == (str(BUNDLED_WEIGHTS), str(tmp_path))
+    assert RecognizerConfig.from_dict(cfg.to_dict()).to_dict() == cfg.to_dict()   # saved with a map as text
+    PlaceRecognizer(cfg)    # and checked as text: a Path is not refused as "expected str"
