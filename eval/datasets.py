@@ -30,6 +30,13 @@ from landmarks.download import (NO_DOWNLOAD_ENV, DownloadError, checksum_matches
 
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def beside_repo_data() -> Path:
+    """A development checkout's data folder, ../shared/data beside the repository."""
+    return REPO_ROOT.parent / "shared" / "data"
+
+
 ENV_DATA_ROOT = "LANDMARKS_DATA_ROOT"
 ENV_GP_MINI = "LANDMARKS_GP_MINI"
 ENV_NO_DOWNLOAD = NO_DOWNLOAD_ENV  # "1"/"true"/"yes"/"on": never download (landmarks.download)
@@ -254,7 +261,7 @@ def gp_mini_candidates(root: str | os.PathLike | None = None,
     if from_env:
         return [Path(from_env).expanduser()]
     return [_resolve_data_root(data_root) / GP_MINI_NAME,
-            REPO_ROOT.parent / "shared" / "data" / GP_MINI_NAME]
+            beside_repo_data() / GP_MINI_NAME]
 
 
 # The sample set of Schubert et al.'s VPR tutorial (public repository MubarizZaffar/VPR_Tutorial):
@@ -548,19 +555,28 @@ def fetch_gardens_point(root: Path) -> Path:
 
 
 def gardens_point(data_root: str | os.PathLike | None = None, pair: str = "day_left:night_right",
-                  tolerance: int = 2, download: bool = True) -> Dataset:
+                  tolerance: int = 2, download: bool = True, log=None) -> Dataset:
     """Gardens Point Walking, one traversal as database and another as queries.
 
     Looked for under the data root (see :func:`data_root`); when absent it is downloaded there
     unless ``download=False`` or $LANDMARKS_NO_DOWNLOAD is set (a zip placed by hand at
-    ``<data root>/GardensPoint_Walking.zip`` is unpacked without network). Query i and database
-    j are the same place when |i - j| <= ``tolerance`` (the traversals are frame-aligned).
+    ``<data root>/GardensPoint_Walking.zip`` is unpacked without network). With no data root
+    named (no ``data_root``, no $LANDMARKS_DATA_ROOT), a complete copy in ``../shared/data``
+    beside the repository is used before downloading, as for gardens_point_mini; ``log`` gets
+    one line saying so. Query i and database j are the same place when |i - j| <= ``tolerance``
+    (the traversals are frame-aligned).
     """
     database_name, query_name = parse_gp_pair(pair)
     root = _resolve_data_root(data_root)
     if root.exists() and not root.is_dir():
         raise NotADirectoryError(f"data root {root} (--data-root or {ENV_DATA_ROOT}) is a file, not a folder")
     gp_dir = find_gardens_point_dir(root)
+    if gp_dir is None and data_root is None and not os.environ.get(ENV_DATA_ROOT, "").strip():
+        beside = find_gardens_point_dir(beside_repo_data())
+        if beside is not None and not gp_layout_problem(beside):
+            gp_dir = beside
+            if log:
+                log(f"gardens_point: not in the data root {root}; using the copy beside the checkout, {beside}")
     if gp_dir is None:
         if not (downloads_allowed(download) or placed_gp_archive(root) is not None):
             raise FileNotFoundError(

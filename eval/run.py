@@ -123,7 +123,7 @@ def build_dataset(args, pair: str | None = None):
     if args.dataset == "gardens_point":
         return datasets.gardens_point(args.data_root, pair=pair or args.pair or "day_left:night_right",
                                       tolerance=2 if args.tolerance is None else args.tolerance,
-                                      download=not args.no_download)
+                                      download=not args.no_download, log=lambda line: print(line, file=sys.stderr))
     if not args.database or not args.queries:
         raise ValueError("eval folders needs --database DIR and --queries DIR")
     if (args.tolerance is None) == (args.ground_truth is None):

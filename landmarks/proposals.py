@@ -43,8 +43,13 @@ def _has_models(folder: Path) -> bool:
     return all((folder / name).is_file() for name in BING_MODEL_FILES)
 
 
+# a development checkout beside ../shared (as the evaluation data is found): used before a download
+BESIDE_REPO_BING = Path(__file__).resolve().parents[2] / "shared" / "models" / "bing"
+
+
 def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> Path:
-    """The BING model folder: explicit path, $LANDMARKS_BING_DIR, the user cache, else a download."""
+    """The BING model folder: explicit path, $LANDMARKS_BING_DIR, the user cache,
+    ``../shared/models/bing`` beside the repository, else a download into the user cache."""
     if explicit:
         folder = Path(explicit).expanduser()
         if not _has_models(folder):
@@ -64,6 +69,8 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
     cache = user_cache_dir() / "bing"
     if _has_models(cache):
         return cache
+    if _has_models(BESIDE_REPO_BING):
+        return BESIDE_REPO_BING
     if not allow_download or downloads_vetoed():
         raise BingModelError(_where_to_put(cache))
     try:   # a failed first fetch removes the folders it made; files already verified stay

@@ -50,3 +50,11 @@ def train_dir() -> Path:
     if not TRAIN_IMAGES.is_dir():
         pytest.skip(f"training images not found at {TRAIN_IMAGES}")
     return TRAIN_IMAGES
+
+
+@pytest.fixture(autouse=True)
+def no_bing_beside_the_checkout(monkeypatch, tmp_path_factory):
+    """Tests find BING only where they say (a folder, $LANDMARKS_BING_DIR, a cache they set up):
+    the ../shared/models/bing fallback of a development checkout would hide a missing one."""
+    import landmarks.proposals as proposals
+    monkeypatch.setattr(proposals, "BESIDE_REPO_BING", tmp_path_factory.getbasetemp() / "no-bing-beside")

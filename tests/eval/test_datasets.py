@@ -650,3 +650,22 @@ def test_a_named_mini_folder_that_is_not_one_is_one_line(monkeypatch, tmp_path: 
     monkeypatch.setenv(ds.ENV_GP_MINI, str(tmp_path / "elsewhere"))
     with pytest.raises(FileNotFoundError, match=r"^gardens_point_mini not found at \S+elsewhere \(\$LANDMARKS_GP_MINI\): "):
         gardens_point_mini()
+
+
+def test_gardens_point_beside_the_checkout_is_used_only_when_no_data_root_is_named(tmp_path: Path, monkeypatch):
+    # a development checkout beside ../shared (as gardens_point_mini is found): the quick start's
+    # `eval gardens_point` then runs offline; a named data root or $LANDMARKS_DATA_ROOT never falls back
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
+    make_gp_layout(tmp_path / "shared" / "data" / "GardensPoint", 2)
+    monkeypatch.delenv(ds.ENV_DATA_ROOT, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))   # the default data root: empty
+    said = []
+    dataset = gardens_point(download=False, log=said.append)
+    assert dataset.database[0].parent == tmp_path / "shared" / "data" / "GardensPoint" / "day_left"
+    assert len(said) == 1 and "using the copy beside the checkout" in said[0]
+    with pytest.raises(FileNotFoundError, match="not under"):
+        gardens_point(tmp_path / "named", download=False)
+    monkeypatch.setenv(ds.ENV_DATA_ROOT, str(tmp_path / "from-env"))
+    with pytest.raises(FileNotFoundError, match="not under"):
+        gardens_point(download=False)

@@ -139,3 +139,14 @@ def test_the_no_download_variable_stops_the_bing_fetch_in_every_command(monkeypa
     monkeypatch.setenv("LANDMARKS_NO_DOWNLOAD", "no")
     with pytest.raises(AssertionError, match="must not reach"):
         find_bing_dir()          # not a veto: the (patched) fetch is tried
+
+
+def test_bing_is_found_beside_the_checkout_before_a_download(bing_dir, tmp_path, monkeypatch):
+    import landmarks.proposals as proposals
+    monkeypatch.delenv("LANDMARKS_BING_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setattr(proposals, "BESIDE_REPO_BING", bing_dir)      # ../shared/models/bing, say
+    assert find_bing_dir(None, allow_download=False) == bing_dir
+    monkeypatch.setenv("LANDMARKS_BING_DIR", str(tmp_path / "nowhere"))  # a named place still wins
+    with pytest.raises(BingModelError, match="LANDMARKS_BING_DIR"):
+        find_bing_dir(None, allow_download=False)
