@@ -283,7 +283,8 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         db.save(path)
     if interrupted:
         print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
-              f"({len(files) - added - len(skipped) - len(present)} not added)", file=sys.stderr)
+              f"({len(files) - added - len(skipped) - len(present)} not added; rerun with --skip-existing "
+              f"to add them)", file=sys.stderr)
         return 130
     print(f"added {added} images, skipped {len(skipped)}" + (f", {len(present)} already in the map" if present else "")
           + f"; {len(db)} in {path}")
@@ -349,9 +350,12 @@ def _db_shard(args, rec, source: Path) -> int:
 def cmd_relocalise(args) -> int:
     rec = _recognizer(args)
     db = _open_map(Path(args.database), rec, args.allow_config_change)
-    m = db.relocalise(args.image, args.threshold, method=args.method)
-    if m is None:
-        print(f"no match at threshold {args.threshold}")
+    query = rec.describe(args.image)
+    m = db.relocalise(query, args.threshold, method=args.method)
+    if m is None:   # say how far off the best was: the threshold may not fit this map's scale
+        best = db.query(query, k=1, method=args.method)
+        print(f"no match at threshold {args.threshold}"
+              + (f" (best: {best[0].key}, score {best[0].score:.4f})" if best else " (the map is empty)"))
         return 1
     print(f"{m.key}  score {m.score:.4f}  ({m.method}, {m.n_mutual} pairs)")
     return 0
@@ -443,6 +447,9 @@ def cmd_loops(args) -> int:
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
           f"(threshold {detector.config.score_threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} "
           f"frames excluded)")
+    if n <= cfg.exclude_recent + cfg.min_candidates:
+        print(f"note: with {n} frames none could close a loop: a frame's candidates are the frames before "
+              f"the last {cfg.exclude_recent} (--exclude-recent), and at least {cfg.min_candidates} are needed")
     if args.out:
         _write_loops(Path(args.out), detector)
     return 0

@@ -7,6 +7,7 @@ of importing torch); the rest call ``landmarks.cli.main`` in-process, which is t
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -295,7 +296,7 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     assert rc == 0 and out.startswith("place0.png")
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "99",
                               *common)
-    assert rc == 1 and "no match" in out
+    assert rc == 1 and re.fullmatch(r"no match at threshold 99.0 \(best: place0.png, score [0-9.]+\)\n", out)
     empty = tmp_path / "empty.npz"
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", empty, files["corrupt"], *common)
     assert rc == 0
@@ -380,7 +381,8 @@ def test_interrupted_db_add_saves_what_was_described(capsys, monkeypatch, files,
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, files["images"],
                               "--weights", files["weights"], "--config", files["small"])
     assert rc == 130 and "interrupted: saved the 1 image(s) described so far" in err
-    assert "(2 not added)" in err            # 4 images: place0 added, corrupt.jpg skipped, two never reached
+    assert "(2 not added; rerun with --skip-existing to add them)" in err   # 4 images: place0 added,
+    # corrupt.jpg skipped, two never reached
     monkeypatch.setattr(PlaceRecognizer, "describe_many", real)
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, "--weights", files["weights"],
                               "--config", files["small"])

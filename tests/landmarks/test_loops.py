@@ -3,6 +3,7 @@ import csv
 import re
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -177,7 +178,18 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
         assert (q_side, m_side) == ("day_right", "day_left"), row
         assert abs(int(q_frame) - int(m_frame)) <= 2, row
     assert (tmp_path / "out" / "score_matrix.png").stat().st_size > 0
-    assert "60 frames" in printed and "frames/s" in printed
+    assert "60 frames" in printed and "frames/s" in printed and "none could close" not in printed
+
+
+def test_loops_cli_says_when_a_stream_is_too_short_to_close_a_loop(tmp_path, capsys):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(4):
+        cv2.imwrite(str(frames / f"{k}.png"), np.random.default_rng(k).integers(0, 255, (60, 80), np.uint8))
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')   # no BING needed
+    args = ["loops", str(frames), "--config", str(tmp_path / "grid.toml")]
+    assert main(args + ["--exclude-recent", "2"]) == 0       # 4 frames: at most 1 candidate, 10 needed
+    assert "note: with 4 frames none could close a loop" in capsys.readouterr().out
 
 
 def test_loops_cli_errors_name_the_source(tmp_path, capsys):
