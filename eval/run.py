@@ -236,6 +236,9 @@ def describe_cached(method, recognizer, images, paths, dataset_name, split, cach
         if loaded is not None:
             memo[key] = (*loaded, True)
             return memo[key]
+    # minutes for a large set on first use: say what the silence is (stderr; results stay on stdout)
+    print(f"{dataset_name} {split}: describing {len(images)} images ({kind})"
+          + ("; cached for later runs" if path is not None else ""), file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     descs = method.describe(images)
     ms = (time.perf_counter() - t0) * 1000 / max(len(images), 1)

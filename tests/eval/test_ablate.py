@@ -198,7 +198,7 @@ matching.shortlist = 0
     assert len(list(cache.glob("*.npz"))) == 4
 
 
-def test_landmarks_and_fusion_share_one_cache_file(tmp_path):
+def test_landmarks_and_fusion_share_one_cache_file(tmp_path, capsys):
     """A grid point that evaluates only fusion finds the descriptions an earlier point's
     landmarks method wrote (the ablation runner relies on it across evaluate() calls)."""
     from types import SimpleNamespace
@@ -223,3 +223,5 @@ def test_landmarks_and_fusion_share_one_cache_file(tmp_path):
     first, _, _ = describe_cached(method("landmarks"), recognizer, [None], [image], "d", "queries", tmp_path, {})
     again, _, _ = describe_cached(method("fusion"), recognizer, [None], [image], "d", "queries", tmp_path, {})
     assert calls == ["landmarks"] and np.array_equal(first, again)
+    # the minutes a large set takes the first time are announced, once, on stderr; a cache hit is silent
+    assert capsys.readouterr().err == "d queries: describing 1 images (landmarks); cached for later runs\n"
