@@ -343,8 +343,11 @@ def results_json(dataset, recognizer, run: dict) -> dict:
 
 def format_table(res: dict) -> str:
     truth = "ground truth CSV" if res["tolerance"] is None else f"tolerance {res['tolerance']}"
-    lines = [f"dataset {res['dataset']}  pair {res['pair']}  {truth}  "
-             f"queries {res['n_queries']}  database {res['n_database']}  skipped {len(res['skipped_files'])}"
+    # queries without a true match count in every metric below (an accepted one is a false positive)
+    unmatched = next((m["open_set"]["n_unmatched"] for m in res["methods"].values() if "open_set" in m), 0)
+    lines = [f"dataset {res['dataset']}  pair {res['pair']}  {truth}  queries {res['n_queries']}"
+             + (f" ({unmatched} without a true match)" if unmatched else "")
+             + f"  database {res['n_database']}  skipped {len(res['skipped_files'])}"
              + (f"  sequence length {res['sequence_length']} ({res.get('sequence_score', 'stouffer')})"
                 if res.get("sequence_length", 1) > 1 else ""),
              f"{'method':10s} {'PR-AUC':>7s} {'R@100P':>7s} {'R@1':>6s} {'R@5':>6s} {'R@10':>6s} "

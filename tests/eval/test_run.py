@@ -96,6 +96,7 @@ def test_eval_with_sequences_and_unmatched_queries(mini_dir, tmp_path, untrained
     assert main(common + ["--unmatched-queries", str(other), "--out", str(tmp_path / "open")]) == 0
     printed = capsys.readouterr().out
     assert "open set: 2 queries without a true match" in printed
+    assert "queries 8 (2 without a true match)  database" in printed     # the table's metrics include them
     res = json.loads((tmp_path / "open" / "results.json").read_text())
     assert res["n_queries"] == 8 and res["methods"]["pixels"]["open_set"]["n_unmatched"] == 2
     # with sequences the unmatched queries are a run of their own: no path starts among the matched
