@@ -108,6 +108,12 @@ def calibrate_threshold(scores, correct) -> float | None:
     return tau
 
 
+def is_positive_int(value) -> bool:
+    """Whether ``value`` is a count >= 1: a Python or numpy integer, not a bool (k, a sequence
+    length, a shard size; 2.5 or "3" would fail later with a bare TypeError)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
+
+
 def zscore(scores: np.ndarray) -> np.ndarray:
     """(s - mean) / std over one query's database scores; a constant row becomes zeros."""
     std = scores.std()
@@ -654,7 +660,7 @@ class PlaceDatabase:
 
     def query(self, image, k: int = 5, method: Method | None = None) -> list[Match]:
         """The k best matches, best first. An empty database gives an empty list."""
-        if not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 1:
+        if not is_positive_int(k):
             raise ValueError(f"k must be a positive integer, got {k!r}")
         desc = image if isinstance(image, ImageDescription) else self.recognizer.describe(image)
         # images outside the shortlist rank below it: k within it needs no ranking of the rest

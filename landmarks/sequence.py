@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .database import zscore
+from .database import is_positive_int, zscore
 
 
 def velocities(min_velocity: float = 0.8, max_velocity: float = 1.25, n: int = 5) -> np.ndarray:
@@ -77,7 +77,7 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
     scores = np.asarray(scores, np.float64)
     if scores.ndim != 2:
         raise ValueError(f"scores must be a (queries, database) matrix, got shape {scores.shape}")
-    if not isinstance(length, (int, np.integer)) or isinstance(length, bool) or length < 1:
+    if not is_positive_int(length):
         raise ValueError(f"sequence length must be an integer >= 1, got {length!r}")
     if np.isinf(scores).any() or (not normalise and np.isnan(scores).any()):
         raise ValueError("scores contain infinity (or NaN, which only normalise=True accepts)")

@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _Snapshot, check_compatible,
-                       fsync_dir, map_lock, off_unit_norms, read_npy_header, replace_atomically, umask_mode)
+                       fsync_dir, is_positive_int, map_lock, off_unit_norms, read_npy_header, replace_atomically,
+                       umask_mode)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -403,7 +404,7 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
     the caller last saw; if the map has others, another writer changed it (DatabaseError). A key
     the map already holds is refused before anything is written."""
     folder = Path(folder)
-    if not isinstance(shard_size, (int, np.integer)) or isinstance(shard_size, bool) or shard_size < 1:
+    if not is_positive_int(shard_size):
         raise ValueError(f"shard_size must be a positive integer, got {shard_size!r}")
     folder.mkdir(parents=True, exist_ok=True)
     with map_lock(folder / MANIFEST):
