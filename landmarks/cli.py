@@ -405,8 +405,6 @@ def _frames(source: str):
 def cmd_loops(args) -> int:
     import time
 
-    from calc_core.config import check as check_config
-
     from .loops import LoopConfig, LoopDetector
 
     rec = _recognizer(args)
@@ -415,8 +413,8 @@ def cmd_loops(args) -> int:
     for name in options:
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
-    try:
-        check_config(cfg, "LoopConfig")
+    try:   # the detector checks its config
+        detector = LoopDetector(rec, cfg, record_scores=args.out is not None)
     except ValueError as exc:   # LoopConfig names its fields; here they are flags
         message = str(exc).removeprefix("LoopConfig: ").replace("option ", "")
         for name in options:
@@ -428,7 +426,6 @@ def cmd_loops(args) -> int:
         if problem:
             print(f"error: --out {args.out}: {problem}", file=sys.stderr)
             return 2
-    detector = LoopDetector(rec, cfg, record_scores=args.out is not None)
     start = time.perf_counter()
     n = 0
     from calc_core.progress import progress
