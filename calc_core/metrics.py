@@ -24,10 +24,13 @@ class PRCurve:
     thresholds: np.ndarray
 
 
-def best_matches(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def best_matches(scores: np.ndarray, ground_truth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Index and score of each query's best database match; (Q, D) -> (Q,), (Q,).
 
-    A query with no database entries (D == 0) gets index -1 and score -inf.
+    Among equal best scores the first index wins; given the ground truth, a wrong match wins
+    instead, so that a tie (a blank query scoring 0 everywhere) never counts in the method's
+    favour, as in :func:`recall_at_k`. A query with no database entries (D == 0) gets index -1
+    and score -inf.
     """
     scores = np.asarray(scores, dtype=np.float64)
     if scores.ndim != 2:
@@ -35,7 +38,11 @@ def best_matches(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if scores.shape[1] == 0:
         return np.full(scores.shape[0], -1), np.full(scores.shape[0], -np.inf)
     idx = np.argmax(scores, axis=1)
-    return idx, scores[np.arange(scores.shape[0]), idx]
+    best = scores[np.arange(scores.shape[0]), idx]
+    if ground_truth is not None:
+        wrong_tied = (scores == best[:, None]) & ~np.asarray(ground_truth, dtype=bool)
+        idx = np.where(wrong_tied.any(axis=1), np.argmax(wrong_tied, axis=1), idx)
+    return idx, best
 
 
 def pr_curve(best_scores: np.ndarray, correct: np.ndarray, n_positive_queries: int) -> PRCurve:
@@ -53,8 +60,11 @@ def pr_curve(best_scores: np.ndarray, correct: np.ndarray, n_positive_queries: i
     s, c = s[order], c[order]
     tp = np.cumsum(c)
     accepted = np.arange(1, s.size + 1)
+    if np.isnan(s).any():
+        raise ValueError("best_scores contain NaN")
     # the last index of each run of equal scores: the point where that threshold's queries all count
-    last_of_run = np.r_[np.nonzero(np.diff(s))[0], s.size - 1]
+    # (compared, not differenced: -inf - -inf is NaN and would split a run of -inf)
+    last_of_run = np.r_[np.nonzero(s[1:] != s[:-1])[0], s.size - 1]
     return PRCurve(precision=tp[last_of_run] / accepted[last_of_run],
                    recall=tp[last_of_run] / n_positive_queries,
                    thresholds=s[last_of_run])
@@ -81,7 +91,11 @@ def recall_at_full_precision(curve: PRCurve) -> tuple[float, float | None]:
 
 
 def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int) -> float:
-    """Fraction of queries with a true match whose top-k database entries contain one."""
+    """Fraction of queries with a true match whose top-k database entries contain one.
+
+    Ties count against the method: a true match's rank is the number of entries scoring above
+    it plus the wrong ones scoring the same (one rule with :func:`best_matches`, so R@1 is where
+    the PR curve ends)."""
     scores = np.asarray(scores, dtype=np.float64)
     gt = np.asarray(ground_truth, dtype=bool)
     if scores.shape != gt.shape:
@@ -89,11 +103,9 @@ def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int) -> float:
     has_match = gt.any(axis=1)
     if not has_match.any():
         return 0.0
-    k = min(k, scores.shape[1])
-    top = np.argpartition(-scores, k - 1, axis=1)[:, :k] if k < scores.shape[1] else \
-        np.broadcast_to(np.arange(scores.shape[1]), scores.shape)
-    hit = np.take_along_axis(gt, top, axis=1).any(axis=1)
-    return float(hit[has_match].mean())
+    best_true = np.where(gt, scores, -np.inf).max(axis=1, keepdims=True)
+    rank = (scores > best_true).sum(axis=1) + ((scores == best_true) & ~gt).sum(axis=1)
+    return float((rank < k)[has_match].mean())
 
 
 @dataclass(frozen=True)
@@ -128,7 +140,7 @@ def open_set_metrics(scores: np.ndarray, ground_truth: np.ndarray) -> OpenSetMet
     n_unmatched = int((~has_match).sum())
     if n_unmatched == 0 or scores.shape[1] == 0:
         return None
-    idx, best = best_matches(scores)
+    idx, best = best_matches(scores, gt)
     correct = gt[np.arange(len(idx)), idx]
     _, threshold = recall_at_full_precision(pr_curve(best[has_match], correct[has_match], int(has_match.sum())))
     if threshold is None:
@@ -152,7 +164,7 @@ def evaluate_scores(scores: np.ndarray, ground_truth: np.ndarray) -> RetrievalMe
     if scores.shape[1] == 0:
         curve = PRCurve(np.zeros(0), np.zeros(0), np.zeros(0))
         return RetrievalMetrics(0.0, 0.0, None, 0.0, 0.0, 0.0, curve)
-    idx, best = best_matches(scores)
+    idx, best = best_matches(scores, gt)
     correct = gt[np.arange(len(idx)), idx]
     curve = pr_curve(best, correct, n_pos)
     r100, t100 = recall_at_full_precision(curve)

@@ -44,3 +44,32 @@ def test_open_set_without_a_threshold_and_without_unmatched_queries():
     o = open_set_metrics(scores, GT)
     assert o.threshold is None and (o.unmatched_accepted, o.precision, o.recall) == (0, None, 0.0)   # not 0: undefined
     assert open_set_metrics(SCORES[:3], GT[:3]) is None and evaluate_scores(SCORES[:3], GT[:3]).open_set is None
+
+
+def test_a_tie_never_counts_for_the_method():
+    """A blank query scores the same everywhere: its best match is wrong, for R@k and the PR curve alike."""
+    blank = evaluate_scores(np.zeros((1, 4)), np.array([[1, 0, 0, 0]], bool))
+    assert blank.recall_at_1 == 0 and blank.recall_at_100p == 0 and blank.auc == 0
+    assert blank.recall_at_5 == 1            # 4 entries: any top 4 holds the true one
+    # the true match ties a wrong one at the top: rank 2, so R@1 0 and R@100P 0 (R@100P <= R@1)
+    tied = evaluate_scores(np.array([[0.0, 0.0, 1.0, 1.0]]), np.array([[0, 0, 1, 0]], bool))
+    assert (tied.recall_at_1, tied.recall_at_100p, tied.recall_at_5) == (0.0, 0.0, 1.0)
+    # ties below the true match do not matter; two true matches tied at the top count as right
+    assert evaluate_scores(np.array([[1.0, 0.5, 0.5]]), np.array([[1, 0, 0]], bool)).recall_at_1 == 1
+    assert evaluate_scores(np.array([[1.0, 1.0, 0.0]]), np.array([[1, 1, 0]], bool)).recall_at_100p == 1
+
+
+def test_recall_at_k_counts_wrong_entries_tied_with_the_true_one():
+    from eval.metrics import recall_at_k
+    scores = np.array([[0.9, 0.5, 0.5, 0.5, 0.1]])
+    gt = np.array([[0, 0, 0, 1, 0]], bool)      # the true one ties two wrong ones: rank 1 + 2 = 3
+    assert [recall_at_k(scores, gt, k) for k in (1, 3, 4)] == [0.0, 0.0, 1.0]
+
+
+def test_pr_curve_keeps_a_run_of_minus_infinity_together_and_refuses_nan():
+    from eval.metrics import pr_curve
+    curve = pr_curve(np.array([1.0, -np.inf, -np.inf]), np.array([True, True, False]), 3)
+    np.testing.assert_allclose(curve.precision, [1, 2 / 3])       # -inf accepts both at once
+    np.testing.assert_allclose(curve.recall, [1 / 3, 2 / 3])
+    with pytest.raises(ValueError, match="NaN"):
+        pr_curve(np.array([1.0, np.nan]), np.array([True, False]), 2)
