@@ -6,8 +6,8 @@ against database image d by the best straight path through the last ``length`` q
 that ends at (q, d): frame q - k is compared with database image d - v * k (rounded), for a
 constant velocity v (database images per query frame) from a range. Near the start of the
 queries a path is shorter (the frames that exist); a step before the database's first image
-scores 0, the mean of a normalised row, so that short paths near the database's start do not win
-by their noise alone.
+scores its row's mean (0 when rows are normalised), so that short paths near the database's
+start do not win by their noise alone.
 
 A path's score is the sum of its k single-frame z-scores divided by sqrt(k) (``path_score =
 "stouffer"``, Stouffer's combination of z-scores: a path of chance matches scores about as high
@@ -88,6 +88,7 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
     if vs.size == 0 or not np.isfinite(vs).all() or (vs < 0).any():
         raise ValueError("path velocities must be a non-empty list of finite values >= 0")
     s = row_zscores(scores) if normalise else scores
+    row_mean = s.mean(axis=1)
     Q, D = s.shape
     best = np.full((Q, D), -np.inf)
     for v in vs:
@@ -98,6 +99,8 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
                 break
             # path step k of (q, d) is (q - k, d - shift): it exists for q >= k and d >= shift
             total[k:, shift:] += s[:Q - k, :D - shift]
+            if not normalise:   # a step before the database's first frame counts as its row's mean
+                total[k:, :shift] += row_mean[:Q - k, None]
         frames = np.minimum(np.arange(1, Q + 1), length)[:, None]   # query frames a path spans
         best = np.maximum(best, total / (np.sqrt(frames) if path_score == "stouffer" else frames))
     return best

@@ -19,9 +19,10 @@ def test_velocity_one_averages_the_diagonal_by_hand():
     got = sequence_scores(s, length=3, path_velocities=[1.0], normalise=False, path_score="mean")
     # (3, 2): mean of s[3,2], s[2,1], s[1,0] = (11 + 7 + 3) / 3; (1, 2): s[1,2], s[0,1] = (5 + 1) / 2
     assert got[3, 2] == pytest.approx(7.0) and got[1, 2] == pytest.approx(3.0)
-    # q = 0: one frame, its own score; d = 0: the steps before the database's start score 0
+    # q = 0: one frame, its own score; d = 0: a step before the database's start scores its
+    # row's mean (row q's mean is 3q + 1): (3 + 1) / 2, (6 + 4 + 1) / 3, (9 + 7 + 4) / 3
     np.testing.assert_allclose(got[0], s[0])
-    np.testing.assert_allclose(got[:, 0], s[:, 0] / [1, 2, 3, 3])
+    np.testing.assert_allclose(got[:, 0], [0.0, 2.0, 11 / 3, 20 / 3])
 
 
 def test_the_best_velocity_wins_and_velocity_zero_stays_in_one_column():
@@ -105,6 +106,15 @@ def test_bad_arguments_are_refused(kwargs, message):
         velocities(0.0, np.inf)
     with pytest.raises(ValueError, match="matrix"):
         sequence_scores(np.zeros(3), 2)
+
+
+def test_raw_scores_below_zero_pad_with_their_row_mean_not_zero():
+    """Unnormalised negative scores (pixels' -distance): padding with 0 would make the path that
+    leaves the database early the best one."""
+    s = np.full((8, 16), -10.0)
+    s[np.arange(8), np.arange(5, 13)] = -3.0          # the true route: query q at database 5 + q
+    got = sequence_scores(s, 8, path_velocities=[1.0], normalise=False, path_score="mean")
+    assert np.argmax(got[7]) == 12
 
 
 def test_unscored_pairs_count_as_the_row_mean():
