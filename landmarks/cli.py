@@ -444,9 +444,12 @@ def cmd_loops(args) -> int:
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
           f"(threshold {detector.config.score_threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} "
           f"frames excluded)")
-    if n <= cfg.exclude_recent + cfg.min_candidates:
+    # the first frame with enough candidates is frame exclude_recent + min_candidates (0-based),
+    # and a closure needs `consecutive` matching frames from there
+    if n < cfg.exclude_recent + cfg.min_candidates + cfg.consecutive:
         print(f"note: with {n} frames none could close a loop: a frame's candidates are the frames before "
-              f"the last {cfg.exclude_recent} (--exclude-recent), and at least {cfg.min_candidates} are needed")
+              f"the last {cfg.exclude_recent} (--exclude-recent), at least {cfg.min_candidates} are needed, "
+              f"and {cfg.consecutive} frames in a row must match (--consecutive)")
     if args.out:
         _write_loops(Path(args.out), detector)
     return 0

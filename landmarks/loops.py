@@ -147,9 +147,11 @@ class LoopDetector:
         """``process`` with the whole per-frame result (best candidate, score, inliers)."""
         cfg = self.config
         index = len(self._keys)
-        key = str(index) if key is None else str(key)
+        generated = key is None
+        key = str(index) if generated else str(key)
         if key in self._seen:
-            raise ValueError(f"frame key {key!r} was already processed; keys must be unique")
+            origin = " (key=None gives a frame its index as key)" if generated else ""
+            raise ValueError(f"frame key {key!r}{origin} was already processed; keys must be unique")
         desc = image if isinstance(image, ImageDescription) else self.recognizer.describe(image)
         result = self._match(desc, key, index)
         self._keys.append(key)

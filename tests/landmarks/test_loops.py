@@ -125,6 +125,9 @@ def test_keys_must_be_unique_and_config_is_checked(recognizer):
     det.process(_place(np.random.default_rng(4)), "a")
     with pytest.raises(ValueError, match="'a' was already processed"):
         det.process(_place(np.random.default_rng(5)), "a")
+    det.process(_place(np.random.default_rng(6)), "2")
+    with pytest.raises(ValueError, match=r"'2' \(key=None gives a frame its index as key\) was already"):
+        det.process(_place(np.random.default_rng(7)))      # the third frame: index 2
     with pytest.raises(ValueError, match="consecutive"):
         LoopDetector(recognizer, LoopConfig(consecutive=0))
 
@@ -190,6 +193,14 @@ def test_loops_cli_says_when_a_stream_is_too_short_to_close_a_loop(tmp_path, cap
     args = ["loops", str(frames), "--config", str(tmp_path / "grid.toml")]
     assert main(args + ["--exclude-recent", "2"]) == 0       # 4 frames: at most 1 candidate, 10 needed
     assert "note: with 4 frames none could close a loop" in capsys.readouterr().out
+    # 2 excluded + 10 candidates: frame 12 is the first that can match, 3 in a row end at frame 14
+    for k in range(4, 15):
+        cv2.imwrite(str(frames / f"{k}.png"), np.random.default_rng(k).integers(0, 255, (60, 80), np.uint8))
+    assert main(args + ["--exclude-recent", "2"]) == 0
+    assert "none could close" not in capsys.readouterr().out          # 15 frames
+    (frames / "14.png").unlink()
+    assert main(args + ["--exclude-recent", "2"]) == 0
+    assert "note: with 14 frames none could close a loop" in capsys.readouterr().out
 
 
 def test_loops_cli_errors_name_the_source(tmp_path, capsys):
