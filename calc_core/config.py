@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 import types
 import typing
@@ -62,9 +63,27 @@ def _describe(annotation: Any) -> str:
     return getattr(annotation, "__name__", str(annotation))
 
 
-def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table: str = "") -> T:
+# field metadata of an option that names a file or folder (see resolve_path_option)
+PATH_OPTION = {"path": True}
+
+
+def resolve_path_option(cls: type, name: str, value: Any, folder: str | Path | None) -> Any:
+    """``value`` of option ``name`` of dataclass ``cls`` as read from a file in ``folder``: a relative
+    path option (PATH_OPTION) is taken from that folder, as the file's author sees it, not from
+    wherever the program runs. Absolute and ``~`` paths, "", other options and ``folder`` None
+    (not from a file) stay as given."""
+    if folder is None or not isinstance(value, str) or not value or value.startswith("~") or os.path.isabs(value):
+        return value
+    if not any(f.name == name and f.metadata.get("path") for f in dataclasses.fields(cls)):
+        return value
+    return os.path.abspath(os.path.join(folder, value))
+
+
+def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table: str = "",
+              folder: str | Path | None = None) -> T:
     """Build dataclass ``cls`` from ``data``; nested dataclasses come from nested tables. Errors
-    name ``source`` (the file) and the TOML table (``table``, as "[matching]")."""
+    name ``source`` (the file) and the TOML table (``table``, as "[matching]"). ``folder``: the
+    file's folder, which relative path options resolve against (resolve_path_option)."""
     place = f"{source}: [{table}]" if table else source
     if not isinstance(data, dict):
         raise ConfigError(f"{place}: expected a table, got {type(data).__name__}")
@@ -79,12 +98,12 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table:
     for name, value in data.items():
         annotation = hints[name]
         if dataclasses.is_dataclass(annotation):
-            kwargs[name] = from_dict(annotation, value, source, f"{table}.{name}" if table else name)
+            kwargs[name] = from_dict(annotation, value, source, f"{table}.{name}" if table else name, folder)
             continue
         _check_value(value, annotation, _option(place, table, name))
         if typing.get_origin(annotation) is tuple:
             value = tuple(value)
-        kwargs[name] = value
+        kwargs[name] = resolve_path_option(cls, name, value, folder)
     obj = cls(**kwargs)
     _validate(obj, place, table)
     return obj
@@ -149,12 +168,13 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
 
 
 def load_toml(cls: type[T], path: str | Path, table: str | None = None) -> T:
-    """Load dataclass ``cls`` from a TOML file (optionally from one of its tables)."""
+    """Load dataclass ``cls`` from a TOML file (optionally from one of its tables); relative path
+    options resolve against the file's folder."""
     path = Path(path)
     data = read_toml(path)
     if table is not None:
         data = data.get(table, {})
-    return from_dict(cls, data, str(path), table or "")
+    return from_dict(cls, data, str(path), table or "", path.parent)
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

@@ -60,7 +60,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calc_core.config import ConfigError, read_toml
+from calc_core.config import ConfigError, read_toml, resolve_path_option
 from landmarks.config import RecognizerConfig
 
 from .methods import ALL_METHODS, OPTIONAL_METHODS
@@ -180,8 +180,10 @@ def _check_value(key: str, value: Any, where: str) -> None:
     from_dict(cls, {leaf: value}, source=f"{where} '{key}'")
 
 
-def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ablation") -> Ablation:
-    """Validate a parsed ablation TOML document; every problem is a ConfigError naming ``source``."""
+def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ablation",
+                   folder: str | Path | None = None) -> Ablation:
+    """Validate a parsed ablation TOML document; every problem is a ConfigError naming ``source``.
+    ``folder``: the file's folder, which relative path options resolve against, as in any config."""
     def fail(msg: str):
         raise ConfigError(f"{source}: {msg}")
 
@@ -236,6 +238,11 @@ def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ab
         for v in values:
             _check_value(key, v, f"{source} [grid]")
 
+    def resolved(key: str, value: Any) -> Any:
+        return resolve_path_option(*_resolve_option(key), value, folder)
+
+    base = {k: resolved(k, v) for k, v in base.items()}
+    grid = {k: [resolved(k, v) for v in values] for k, values in grid.items()}
     ab = Ablation(name=name, description=description, methods=list(methods), base=base, grid=grid, source=source)
     for i, point in enumerate(ab.points()):  # cross-option validation of every combination
         ab.config(point, index=i)
@@ -245,7 +252,7 @@ def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ab
 def load_ablation(path: str | Path) -> Ablation:
     path = Path(path)
     data = read_toml(path, "ablation")
-    return parse_ablation(data, source=str(path), default_name=path.stem)
+    return parse_ablation(data, source=str(path), default_name=path.stem, folder=path.parent)
 
 
 # -- running ---------------------------------------------------------------------------------------

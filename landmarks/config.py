@@ -1,6 +1,7 @@
 """Typed configuration of the place recogniser; every field is an ablation knob or a user need.
 
-Load from TOML with ``RecognizerConfig.from_toml(path)``; a file sets only what it changes, e.g.
+Load from TOML with ``RecognizerConfig.from_toml(path)``; a file sets only what it changes (a
+relative path in it is read from the file's folder), e.g.
 
     [proposals]
     n_landmarks = 100
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from calc_core.config import ConfigError, from_dict, load_toml, to_dict
+from calc_core.config import PATH_OPTION, ConfigError, from_dict, load_toml, to_dict
 
 __all__ = ["ProposalConfig", "CropConfig", "MatchConfig", "VerifyConfig", "RecognizerConfig", "ConfigError"]
 
@@ -27,7 +28,8 @@ def _path_text(value):
 @dataclass
 class ProposalConfig:
     source: Literal["bing", "grid", "random"] = "bing"  # grid/random: does BING matter? (ablation)
-    bing_dir: str | None = None      # folder with ObjNessB2W8*.yml.gz; else LANDMARKS_BING_DIR, cache, download
+    # folder with ObjNessB2W8*.yml.gz; else LANDMARKS_BING_DIR, cache, download
+    bing_dir: str | None = field(default=None, metadata=PATH_OPTION)
     allow_download: bool = True      # fetch the BING model once when found nowhere
     working_side: int = 320          # BING runs on the image shrunk so its longer side is this (speed)
     n_landmarks: int = 50            # boxes kept per image, best BING rank first
@@ -148,10 +150,10 @@ class VerifyConfig:
 @dataclass
 class RecognizerConfig:
     # CALC weights for the landmark crops; None = the bundled crop weights
-    weights: str | None = None
+    weights: str | None = field(default=None, metadata=PATH_OPTION)
     # CALC weights for whole images. None: the bundled holistic weights when `weights` is unset too,
     # else `weights` (one file describes both, as an experiment with one network expects)
-    holistic_weights: str | None = None
+    holistic_weights: str | None = field(default=None, metadata=PATH_OPTION)
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     crops: CropConfig = field(default_factory=CropConfig)

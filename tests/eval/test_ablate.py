@@ -225,3 +225,20 @@ def test_landmarks_and_fusion_share_one_cache_file(tmp_path, capsys):
     assert calls == ["landmarks"] and np.array_equal(first, again)
     # the minutes a large set takes the first time are announced, once, on stderr; a cache hit is silent
     assert capsys.readouterr().err == "d queries: describing 1 images (landmarks); cached for later runs\n"
+
+
+def test_relative_paths_in_an_ablation_file_are_read_from_its_folder(tmp_path, monkeypatch):
+    from eval.ablate import load_ablation
+
+    folder = tmp_path / "grids"
+    folder.mkdir()
+    (folder / "w.toml").write_text('[base]\n"proposals.bing_dir" = "bing"\n'
+                                   '[grid]\nweights = ["a.pt", "/abs/b.pt"]\n')
+    monkeypatch.chdir(tmp_path.parent)
+    ab = load_ablation(f"{tmp_path.name}/grids/w.toml")
+    assert [c.weights for c in ab.configs()] == [str(folder / "a.pt"), "/abs/b.pt"]
+    assert ab.configs()[0].proposals.bing_dir == str(folder / "bing")
+    # --weights and --bing-dir from the command line stay relative to the current folder
+    (folder / "n.toml").write_text('[grid]\n"proposals.n_landmarks" = [10, 20]\n')
+    cfg = load_ablation(folder / "n.toml").config({"proposals.n_landmarks": 10}, weights="cli.pt", bing_dir="b")
+    assert (cfg.weights, cfg.proposals.bing_dir) == ("cli.pt", "b")

@@ -85,3 +85,32 @@ def test_path_options_take_a_path_and_keep_it_as_text(tmp_path):
     assert (cfg.weights, cfg.proposals.bing_dir) == (str(BUNDLED_WEIGHTS), str(tmp_path))
     assert RecognizerConfig.from_dict(cfg.to_dict()).to_dict() == cfg.to_dict()   # saved with a map as text
     PlaceRecognizer(cfg)    # and checked as text: a Path is not refused as "expected str"
+
+
+def test_relative_paths_in_a_toml_file_are_read_from_its_folder(tmp_path: Path, monkeypatch):
+    folder = tmp_path / "site"
+    folder.mkdir()
+    home = str(Path("~/bing").expanduser())
+    (folder / "landmarks.toml").write_text(
+        f'weights = "w/crops.pt"\nholistic_weights = "{tmp_path}/hol.pt"\n[proposals]\nbing_dir = "~/bing"\n')
+    monkeypatch.chdir(tmp_path.parent)   # elsewhere: the file is named from here
+    cfg = RecognizerConfig.from_toml(Path(tmp_path.name) / "site" / "landmarks.toml")
+    assert cfg.weights == str(folder / "w" / "crops.pt")
+    assert cfg.holistic_weights == f"{tmp_path}/hol.pt"             # absolute: as given
+    assert cfg.proposals.bing_dir == "~/bing" != home                # ~: as given, expanded where it is used
+    # built in Python (or from a dict), a relative path stays relative to the current folder
+    assert RecognizerConfig(weights="w/crops.pt").weights == "w/crops.pt"
+    assert RecognizerConfig.from_dict({"weights": "w/crops.pt"}).weights == "w/crops.pt"
+
+
+def test_the_shipped_configs_point_where_they_did(monkeypatch, tmp_path: Path):
+    from calc_core.train import TrainConfig, load_config
+
+    repo = CONFIGS.parent
+    monkeypatch.chdir(tmp_path)   # what a recipe names does not depend on where training starts
+    for path in sorted(CONFIGS.glob("calc_recipes/*.toml")) + [CONFIGS / "calc_train.toml"]:
+        cfg = load_config(path)
+        # set: the repository's runs/ as from its root before; unset: the defaults, as before
+        assert Path(cfg.out_dir).is_relative_to(repo / "runs") or cfg.out_dir == TrainConfig().out_dir, path
+        assert cfg.data_dir == TrainConfig().data_dir
+    assert load_config(CONFIGS / "calc_recipes" / "v2_long.toml").out_dir == str(repo / "runs" / "v2" / "long")
