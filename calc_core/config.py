@@ -16,6 +16,8 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
+
 from .files import unreadable_reason
 
 T = TypeVar("T")
@@ -100,7 +102,7 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table:
         if dataclasses.is_dataclass(annotation):
             kwargs[name] = from_dict(annotation, value, source, f"{table}.{name}" if table else name, folder)
             continue
-        _check_value(value, annotation, _option(place, table, name))
+        value = _check_value(value, annotation, _option(place, table, name))
         if typing.get_origin(annotation) is tuple:
             value = tuple(value)
         kwargs[name] = resolve_path_option(cls, name, value, folder)
@@ -113,7 +115,8 @@ def check(obj: Any, source: str = "config", table: str = "") -> None:
     """Check a config dataclass built in Python as :func:`from_dict` checks a file's: every
     option's type and allowed values, nested configs, then ``validate()``; ConfigError names
     the option. (A dataclass does not check what it is constructed with, so
-    ``CropConfig(equalize=True)`` would otherwise be taken silently.)"""
+    ``CropConfig(equalize=True)`` would otherwise be taken silently.) A numpy scalar is taken as
+    the Python value it holds and stored as that."""
     place = f"{source}: [{table}]" if table else source
     hints = typing.get_type_hints(type(obj))
     for f in dataclasses.fields(obj):
@@ -124,7 +127,9 @@ def check(obj: Any, source: str = "config", table: str = "") -> None:
                                   f"got {type(value).__name__}")
             check(value, source, f"{table}.{f.name}" if table else f.name)
         else:
-            _check_value(value, annotation, _option(place, table, f.name))
+            plain = _check_value(value, annotation, _option(place, table, f.name))
+            if plain is not value:   # a numpy scalar: kept as the Python value, as a file gives it
+                setattr(obj, f.name, plain)
     _validate(obj, place, table)
 
 
@@ -132,9 +137,14 @@ def _option(place: str, table: str, name: str) -> str:
     return f"{place} option '{name}'" if table else f"{place}: option '{name}'"
 
 
-def _check_value(value: Any, annotation: Any, where: str) -> None:
+def _check_value(value: Any, annotation: Any, where: str) -> Any:
+    """``value``, a numpy scalar as the Python number or bool it holds (what a value computed with
+    numpy is), after checking it fits ``annotation``."""
+    if isinstance(value, (np.bool_, np.integer, np.floating)):
+        value = value.item()   # then typed as that: np.float64 stays refused for an int option
     if not _type_ok(value, annotation):
         raise ConfigError(f"{where} = {value!r} is invalid; expected {_describe(annotation)}")
+    return value
 
 
 def _validate(obj: Any, place: str, table: str) -> None:

@@ -2,6 +2,7 @@
 what they say they change."""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -114,3 +115,34 @@ def test_the_shipped_configs_point_where_they_did(monkeypatch, tmp_path: Path):
         assert Path(cfg.out_dir).is_relative_to(repo / "runs") or cfg.out_dir == TrainConfig().out_dir, path
         assert cfg.data_dir == TrainConfig().data_dir
     assert load_config(CONFIGS / "calc_recipes" / "v2_long.toml").out_dir == str(repo / "runs" / "v2" / "long")
+
+
+def test_numpy_scalars_are_taken_as_the_python_values_they_hold():
+    import numpy as np
+
+    cfg = RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=np.int64(7)),
+                           matching=MatchConfig(fusion_weight=np.float64(0.25), cross_check=np.bool_(False),
+                                                shortlist=np.int32(3)),
+                           crops=CropConfig(centre=np.True_))
+    cfg.verification.position_tolerance = np.int64(1)      # an integer is a number where a float goes
+    PlaceRecognizer(cfg, encoder=CalcEncoder.untrained(0, precision="fp32"))
+    got = (cfg.proposals.n_landmarks, cfg.matching.fusion_weight, cfg.matching.cross_check, cfg.matching.shortlist,
+           cfg.crops.centre, cfg.verification.position_tolerance)
+    assert got == (7, 0.25, False, 3, True, 1)
+    assert [type(v) for v in got] == [int, float, bool, int, bool, int]
+    from_dict = RecognizerConfig.from_dict({"proposals": {"n_landmarks": np.int16(9)}})
+    assert type(from_dict.proposals.n_landmarks) is int and from_dict.proposals.n_landmarks == 9
+
+
+@pytest.mark.parametrize("build, mentions", [
+    (lambda np: ProposalConfig(source="grid", n_landmarks=np.float64(50)), "option 'n_landmarks' = 50.0"),
+    (lambda np: ProposalConfig(source="grid", n_landmarks=np.bool_(True)), "option 'n_landmarks' = True"),
+    (lambda np: ProposalConfig(source="grid", allow_download=np.int64(1)), "option 'allow_download' = 1"),
+    (lambda np: ProposalConfig(source="grid", min_side=np.bool_(False)), "option 'min_side' = False"),
+    (lambda np: ProposalConfig(source="grid", min_side=np.float64("nan")), "option 'min_side' = nan"),
+])
+def test_numpy_scalars_of_the_wrong_kind_stay_refused(build, mentions):
+    import numpy as np
+
+    with pytest.raises(ConfigError, match=re.escape(mentions)):
+        PlaceRecognizer(RecognizerConfig(proposals=build(np)), encoder=CalcEncoder.untrained(0, precision="fp32"))
