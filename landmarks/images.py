@@ -20,6 +20,9 @@ MAX_FILE_BYTES = 512 * 2**20   # no image file of a camera comes near this
 MAX_DECODED_BYTES = 2**30
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_CHANNELS = {0: 1, 2: 3, 3: 4, 4: 2, 6: 4}   # by colour type; a palette may expand to BGRA
+# a JPEG's end-of-image marker is searched for in this many last bytes: padding or trailer data
+# after it is common, and libjpeg decodes a cut-off file with only a warning (grey lower rows)
+JPEG_TAIL_BYTES = 64 * 2**10
 
 
 def _png_size(data: bytes) -> tuple[int, int, int, int] | None:
@@ -160,13 +163,16 @@ def decode_image(data: bytes, name: str = "image") -> np.ndarray:
     """Encoded bytes -> uint8 gray (H, W), BGR (H, W, 3) or BGRA (H, W, 4).
 
     16-bit images keep their top 8 bits; palette images arrive expanded to BGR(A).
-    Raises InvalidImageError naming ``name`` for anything OpenCV cannot decode.
+    Raises InvalidImageError naming ``name`` for anything OpenCV cannot decode, and for a JPEG
+    without its end-of-image marker (truncated), which OpenCV would decode.
     """
     if not data:
         raise InvalidImageError(f"{name}: empty file")
     declared = declared_size(data)
     if declared:   # formats without a parsed header rely on OpenCV's cap and the check after decoding
         check_image_size(name, *declared)
+    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-JPEG_TAIL_BYTES:]:
+        raise InvalidImageError(f"{name}: truncated or damaged JPEG (no end-of-image marker)")
     buf = np.frombuffer(data, dtype=np.uint8)
     try:
         image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)

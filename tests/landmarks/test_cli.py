@@ -23,7 +23,7 @@ from landmarks import PlaceDatabase, PlaceRecognizer, ProposalConfig, Recognizer
 from landmarks.cli import main
 from landmarks.proposals import BING_MODEL_FILES
 
-from shared_data import BING_DIR, GP_MINI, HAVE_BING, REPO, needs_bing  # noqa: E402
+from shared_data import BING_DIR, GP_MINI, HAVE_BING, REPO, SHARED, needs_bing  # noqa: E402
 
 
 def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
@@ -412,3 +412,29 @@ def test_auto_keys_follow_the_map(existing, n_folders, mode):
     from landmarks.cli import auto_key_mode
 
     assert auto_key_mode(existing, n_folders) == mode
+
+
+@needs_bing
+def test_db_add_skips_and_lists_a_truncated_jpeg_with_skip_existing_too(capsys, monkeypatch, files, tmp_path: Path):
+    frame = SHARED / "data" / "GardensPoint" / "day_left" / "Image000.jpg"
+    if not frame.is_file():
+        pytest.skip(f"no Gardens Point frame at {frame}")
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    data = frame.read_bytes()
+    (folder / "a.jpg").write_bytes(data)
+    (folder / "b.jpg").write_bytes(data[: len(data) // 2])
+    real = cv2.imdecode
+
+    def opencv4_imdecode(buf, flags):   # as OpenCV 4 does, a cut-off JPEG decodes (libjpeg only warns)
+        image = real(buf, flags)
+        return real(np.append(buf, np.array([0xFF, 0xD9], np.uint8)), flags) if image is None else image
+
+    monkeypatch.setattr(cv2, "imdecode", opencv4_imdecode)
+    db_path = tmp_path / "map.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    for extra, said in (([], "added 1 images, skipped 1; 1 in"),
+                        (["--skip-existing"], "added 0 images, skipped 1, 1 already in the map; 1 in")):
+        rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, folder, *extra, *common)
+        assert rc == 0 and said in out and f"skipped: {folder / 'b.jpg'}" in out, (out, err)
+        assert f"warning: skipped {folder / 'b.jpg'}: truncated or damaged JPEG" in err

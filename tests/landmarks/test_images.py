@@ -88,3 +88,29 @@ def test_header_sizes_agree_with_what_opencv_decodes(suffix, shape, dtype, param
     width, height, channels, sample_bytes = declared_size(data)
     assert (height, width) == decoded.shape[:2]
     assert channels * sample_bytes >= (decoded.shape[2] if decoded.ndim == 3 else 1) * decoded.itemsize
+
+
+GP_FRAME = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "GardensPoint" / "day_left" / "Image000.jpg"
+needs_gp_frame = pytest.mark.skipif(not GP_FRAME.is_file(), reason=f"no Gardens Point frame at {GP_FRAME}")
+
+
+@needs_gp_frame
+def test_a_truncated_jpeg_is_refused_naming_the_file(tmp_path: Path, monkeypatch):
+    from landmarks import InvalidImageError
+    from landmarks.images import load_image
+
+    data = GP_FRAME.read_bytes()
+    half = tmp_path / "half.jpg"
+    half.write_bytes(data[: len(data) // 2])
+    # OpenCV 4 (the project takes >= 4.8) decodes the half file, with only libjpeg's warning
+    # "Premature end of JPEG file" and grey lower rows; OpenCV 5 refuses it. Refused either way:
+    frame = cv2.imread(str(GP_FRAME), cv2.IMREAD_UNCHANGED)
+    with monkeypatch.context() as m:
+        m.setattr(cv2, "imdecode", lambda buf, flags: frame.copy())
+        with pytest.raises(InvalidImageError, match=f"{half}: truncated or damaged JPEG"):
+            load_image(half)
+    with pytest.raises(InvalidImageError, match=f"{half}: truncated or damaged JPEG"):
+        load_image(half)
+    padded = tmp_path / "padded.jpg"   # bytes after the end-of-image marker are common and harmless
+    padded.write_bytes(data + bytes(4096) + b"trailer")
+    assert np.array_equal(load_image(padded), frame)
