@@ -351,11 +351,10 @@ def cmd_relocalise(args) -> int:
     rec = _recognizer(args)
     db = _open_map(Path(args.database), rec, args.allow_config_change)
     query = rec.describe(args.image)
-    m = db.relocalise(query, args.threshold, method=args.method)
+    m, best = db.relocalise_with_best(query, args.threshold, method=args.method)
     if m is None:   # say how far off the best was: the threshold may not fit this map's scale
-        best = db.query(query, k=1, method=args.method)
         print(f"no match at threshold {args.threshold}"
-              + (f" (best: {best[0].key}, score {best[0].score:.4f})" if best else " (the map is empty)"))
+              + (f" (best: {best.key}, score {best.score:.4f})" if best else " (the map is empty)"))
         return 1
     print(f"{m.key}  score {m.score:.4f}  ({m.method}, {m.n_mutual} pairs)")
     return 0

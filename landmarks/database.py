@@ -673,11 +673,18 @@ class PlaceDatabase:
 
     def relocalise(self, image, threshold: float, method: Method | None = None) -> Match | None:
         """High-precision mode: the best match only when its score reaches ``threshold``."""
+        return self.relocalise_with_best(image, threshold, method)[0]
+
+    def relocalise_with_best(self, image, threshold: float, method: Method | None = None
+                             ) -> tuple[Match | None, Match | None]:
+        """(what :meth:`relocalise` gives, the best match whatever its score or None for an empty
+        map), from one scoring: a miss can say how far off the best was without scoring again."""
         if threshold is None or not isinstance(threshold, (int, float, np.floating)) or not np.isfinite(threshold):
             raise ValueError(f"relocalise needs a finite threshold, got {threshold!r} (calibrate_threshold "
                              f"returns None when no threshold gives 100 % precision on its queries)")
         best = self.query(image, k=1, method=method)
-        return best[0] if best and best[0].score >= threshold else None
+        best = best[0] if best else None
+        return (best if best is not None and best.score >= threshold else None), best
 
     # -- persistence ------------------------------------------------------------------------
     def provenance(self) -> dict:

@@ -294,12 +294,22 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
                               *common)
     assert rc == 0 and out.startswith("place0.png")
+    scorings = []   # a miss scores the query once, not again to report the best
+    score_images = PlaceDatabase.score_images
+    monkeypatch.setattr(PlaceDatabase, "score_images", lambda *a, **kw: scorings.append(1) or score_images(*a, **kw))
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "99",
                               *common)
     assert rc == 1 and re.fullmatch(r"no match at threshold 99.0 \(best: place0.png, score [0-9.]+\)\n", out)
+    assert len(scorings) == 1
+    best = float(re.search(r"score ([0-9.]+)", out).group(1))
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
+                              *common)
+    assert rc == 0 and f"score {best:.4f}" in out and len(scorings) == 2   # the best the miss named
     empty = tmp_path / "empty.npz"
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", empty, files["corrupt"], *common)
     assert rc == 0
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", empty, files["image"], "--threshold", "0.5", *common)
+    assert rc == 1 and out == "no match at threshold 0.5 (the map is empty)\n"
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", empty, files["image"], *common)
     assert rc == 0 and "database is empty" in out
 

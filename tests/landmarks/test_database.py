@@ -124,7 +124,13 @@ def test_relocalise_threshold(recognizer):
     d = _desc(rng, 8)
     db.add("home", d)
     assert db.relocalise(d, threshold=0.99).key == "home"
-    assert db.relocalise(_desc(rng, 8), threshold=0.99) is None
+    other = _desc(rng, 8)
+    assert db.relocalise(other, threshold=0.99) is None
+    # a miss with the best match all the same, as query gives it; a hit is both
+    assert db.relocalise_with_best(other, threshold=0.99) == (None, db.query(other, k=1)[0])
+    hit, best = db.relocalise_with_best(d, threshold=0.99)
+    assert hit == best and best.key == "home"
+    assert PlaceDatabase(recognizer).relocalise_with_best(d, threshold=0.99) == (None, None)
 
 
 def test_fusion_mixes_landmark_and_holistic(recognizer):
