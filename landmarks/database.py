@@ -572,12 +572,7 @@ class PlaceDatabase:
         if not isinstance(query, ImageDescription):
             raise TypeError(f"query must be an ImageDescription (recognizer.describe(image)), "
                             f"got {type(query).__name__}; query() also takes images")
-        if not np.isfinite(np.asarray(query.holistic, np.float64)).all():
-            raise ValueError("the query's holistic descriptor contains NaN or infinity")
-        if len(norm := off_unit_norms(query.holistic)):
-            raise ValueError(f"the query's holistic descriptor has L2 norm {norm[0]:.6g}, not 1 "
-                             f"(CALC's descriptors are L2-normalised)")
-        check_description(query, "query", None, action="score")
+        check_description(query, "query", None, action="score")   # shapes, NaN, the holistic norm
         snap = self._snapshot()
         # when the code below shortlists (a landmark method, a query with landmarks, a large map)
         two_stage = method != "holistic" and 0 < cfg.shortlist < snap.n \

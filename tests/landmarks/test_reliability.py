@@ -1196,10 +1196,13 @@ def test_float_images_outside_0_1_are_refused_not_clipped():
 
 
 @pytest.mark.parametrize("spoil, message", [
-    (lambda h: np.full_like(h, np.nan), "contains NaN or infinity"),
-    (lambda h: h * 1000, "has L2 norm 1000, not 1"),     # was clamped: a score of 1.0 for every image
+    (lambda h: np.full_like(h, np.nan), "cannot score 'query': holistic hold NaN, infinity"),
+    # was clamped: a score of 1.0 for every image
+    (lambda h: h * 1000, "cannot score 'query': its holistic descriptor has L2 norm 1000, not 1"),
 ])
-def test_a_query_with_a_nan_or_unnormalised_holistic_descriptor_is_refused(grid_rec, spoil, message):
+def test_a_query_with_a_nan_or_unnormalised_holistic_descriptor_is_refused(grid_rec, spoil, message, monkeypatch):
+    import landmarks.database as database
+
     rng = np.random.default_rng(7)
     db = _filled_db(grid_rec, n=3)
     query = random_description(rng, 4)
@@ -1207,6 +1210,11 @@ def test_a_query_with_a_nan_or_unnormalised_holistic_descriptor_is_refused(grid_
     for method in ("landmarks", "holistic", "fusion"):
         with pytest.raises(ValueError, match=message):
             db.query(query, k=2, method=method)
+    checks = []   # one check of the query per scoring, not the same one twice
+    norms = database.off_unit_norms
+    monkeypatch.setattr(database, "off_unit_norms", lambda h: checks.append(1) or norms(h))
+    db.scores(random_description(rng, 4), "fusion")
+    assert len(checks) == 1
     black = random_description(rng, 0)
     black.holistic = np.zeros_like(black.holistic)      # an all-black image's descriptor is all zero
     assert np.isfinite(db.scores(black, "fusion")[0]).all()
