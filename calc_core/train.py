@@ -21,7 +21,7 @@ import torch
 from torch.nn import functional as F
 
 from .appearance import NAMES as APPEARANCE_NAMES
-from .config import PATH_OPTION, load_toml, to_dict
+from .config import load_toml, to_dict
 from .data import load_gray, sample_batch, split_images
 from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights, save_weights
 from .model import CalcAutoencoder, data_dependent_init, init_weights
@@ -30,10 +30,9 @@ from .synthetic import make_synthetic_set, score_matrix
 
 @dataclass
 class TrainConfig:
-    # path options: in a TOML file relative to its folder; these defaults relative to the current one
-    data_dir: str = field(default="../shared/data/train_images", metadata=PATH_OPTION)
+    data_dir: str = "../shared/data/train_images"
     data_subsets: tuple[str, ...] = ()  # only these top-level folders of data_dir; () = all photos
-    out_dir: str = field(default="runs/calc", metadata=PATH_OPTION)
+    out_dir: str = "runs/calc"
     seed: int = 0
     held_out_fraction: float = 0.05   # photos never trained on; the synthetic check uses them
     check_size: int = 200             # places in the synthetic retrieval check
@@ -67,7 +66,7 @@ class TrainConfig:
     # real development sets (eval.encoder_check) scored at every evaluation for the log; never
     # trained on. "" = synthetic check only. Read by `python -m calc_core train`, which hands
     # train() the check (calc_core itself never imports eval)
-    real_data_root: str = field(default="../shared/data", metadata=PATH_OPTION)
+    real_data_root: str = "../shared/data"
     log_every: int = 20
     eval_every: int = 250
     checkpoint_every: int = 250

@@ -312,9 +312,9 @@ def check_description(desc: ImageDescription, key: str, storage: str | None, act
     if lm.shape != (n, DESCRIPTOR_DIM) or boxes.shape != (n, 4) or hol.shape != (DESCRIPTOR_DIM,):
         raise bad(f"landmarks {lm.shape}, boxes {boxes.shape} and holistic {hol.shape} do not fit "
                   f"({n}, {DESCRIPTOR_DIM}), ({n}, 4) and ({DESCRIPTOR_DIM},)")
-    for name, x in (("landmarks", lm), ("boxes", boxes), ("holistic", hol)):
+    for name, x in (("landmark descriptors hold", lm), ("boxes hold", boxes), ("holistic descriptor holds", hol)):
         if not np.issubdtype(x.dtype, np.number) or not np.isfinite(x).all():
-            raise bad(f"{name} hold NaN, infinity or non-numbers")
+            raise bad(f"its {name} NaN, infinity or non-numbers")
     if len(norm := off_unit_norms(hol)):
         raise bad(f"its holistic descriptor has L2 norm {norm[0]:.6g}, not 1 (CALC's descriptors are L2-normalised)")
     if storage is None:

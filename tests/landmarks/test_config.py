@@ -104,17 +104,11 @@ def test_relative_paths_in_a_toml_file_are_read_from_its_folder(tmp_path: Path, 
     assert RecognizerConfig.from_dict({"weights": "w/crops.pt"}).weights == "w/crops.pt"
 
 
-def test_the_shipped_configs_point_where_they_did(monkeypatch, tmp_path: Path):
-    from calc_core.train import TrainConfig, load_config
+def test_training_recipes_keep_their_paths_from_where_training_runs():
+    """Recipes are run from the repository root (their headers say so): out_dir stays as written."""
+    from calc_core.train import load_config
 
-    repo = CONFIGS.parent
-    monkeypatch.chdir(tmp_path)   # what a recipe names does not depend on where training starts
-    for path in sorted(CONFIGS.glob("calc_recipes/*.toml")) + [CONFIGS / "calc_train.toml"]:
-        cfg = load_config(path)
-        # set: the repository's runs/ as from its root before; unset: the defaults, as before
-        assert Path(cfg.out_dir).is_relative_to(repo / "runs") or cfg.out_dir == TrainConfig().out_dir, path
-        assert cfg.data_dir == TrainConfig().data_dir
-    assert load_config(CONFIGS / "calc_recipes" / "v2_long.toml").out_dir == str(repo / "runs" / "v2" / "long")
+    assert load_config(CONFIGS / "calc_recipes" / "v2_long.toml").out_dir == "runs/v2/long"
 
 
 def test_numpy_scalars_are_taken_as_the_python_values_they_hold():

@@ -1196,7 +1196,7 @@ def test_float_images_outside_0_1_are_refused_not_clipped():
 
 
 @pytest.mark.parametrize("spoil, message", [
-    (lambda h: np.full_like(h, np.nan), "cannot score 'query': holistic hold NaN, infinity"),
+    (lambda h: np.full_like(h, np.nan), "cannot score 'query': its holistic descriptor holds NaN, infinity"),
     # was clamped: a score of 1.0 for every image
     (lambda h: h * 1000, "cannot score 'query': its holistic descriptor has L2 norm 1000, not 1"),
 ])
