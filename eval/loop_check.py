@@ -1,12 +1,14 @@
 """How often does online loop closure close, and how often falsely, on a real revisit?
 
-``python -m eval.loop_check [--data-root DIR] [--step S] [--thresholds T,...] [--cache-dir DIR]``
-builds a stream from Gardens Point: day_left frames 0, S, 2S, ... (one traversal), then day_right
-over the same frames (a revisit from the other side of the path). It runs ``LoopDetector`` over
-it once per method and replays the detector's decisions at each threshold (the other options at
-their defaults). A closure is *true* when a revisit frame closes on the first traversal within
-Gardens Point's 2-frame tolerance; every other closure is false, and those within 6 frames are
-counted apart as near misses. Recall = revisit frames with a true closure / revisit frames.
+``python -m eval.loop_check [--data-root DIR] [--step S] [--traversals A,B,...] [--thresholds T,...]
+[--cache-dir DIR]`` builds a stream from Gardens Point: day_left frames 0, S, 2S, ... (one
+traversal), then day_right over the same frames (a revisit from the other side of the path), or
+the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
+night). It runs ``LoopDetector`` over it once per method and replays the detector's decisions at
+each threshold (the other options at their defaults). A closure is *true* when a revisit frame
+closes on an earlier traversal within Gardens Point's 2-frame tolerance; every other closure is
+false, and those within 6 frames are counted apart as near misses. Recall = revisit frames with
+a true closure / revisit frames.
 """
 from __future__ import annotations
 
@@ -26,24 +28,26 @@ SWEPT_THRESHOLDS = {"landmarks": (0.15, 0.2, 0.25, 0.3), "fusion": (3.0, 3.5, 4.
 def replay(history, cfg, labels) -> dict:
     """Closures the detector would report with ``cfg`` from its recorded per-frame results.
 
-    ``labels[index]`` = (traversal, frame) of each stream position."""
+    ``labels[index]`` = (traversal, frame) of each stream position; the traversals follow one
+    another, so every frame after the first traversal is a revisit."""
     from landmarks.loops import ClosureRun, is_match
 
     run = ClosureRun(cfg)
     true = false = near = 0
-    revisits = {i for i, (side, _) in enumerate(labels) if side == "day_right"}
+    first = labels[0][0] if labels else None
+    revisits = {i for i, (side, _) in enumerate(labels) if side != first}
     closed = set()
     for r in history:
         if not run.update(r.best_index, is_match(r, cfg)):
             continue
         (q_side, q_frame), (m_side, m_frame) = labels[r.index], labels[r.best_index]
         gap = abs(q_frame - m_frame)
-        if q_side == "day_right" and m_side == "day_left" and gap <= TOLERANCE:
+        if q_side != m_side and gap <= TOLERANCE:
             true += 1
             closed.add(r.index)
         else:
             false += 1
-            near += q_side == "day_right" and m_side == "day_left" and gap <= NEAR
+            near += q_side != m_side and gap <= NEAR
     return {"closures": true + false, "true": true, "false": false, "near_misses": near,
             "recall": len(closed) / max(len(revisits), 1)}
 
@@ -52,6 +56,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval.loop_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--data-root", default=os.environ.get(ENV_DEV_DATA, str(DEFAULT_DEV_DATA)))
     p.add_argument("--step", type=int, default=1, help="every S-th frame of each traversal (default 1)")
+    p.add_argument("--traversals", default="day_left,day_right",
+                   help="Gardens Point traversals in stream order, comma-separated (default day_left,day_right)")
     p.add_argument("--methods", default="landmarks,fusion")
     p.add_argument("--thresholds", help="comma list (default per method)")
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
@@ -61,6 +67,9 @@ def main(argv=None) -> int:
         thresholds = [float(t) for t in args.thresholds.split(",")] if args.thresholds else None
         if args.step < 1:
             raise ValueError(f"--step must be >= 1, got {args.step}")
+        traversals = [t.strip() for t in args.traversals.split(",") if t.strip()]
+        if len(traversals) < 2 or len(set(traversals)) != len(traversals):
+            raise ValueError(f"--traversals: at least two different traversals, got {args.traversals!r}")
         for name in methods:
             if name not in SWEPT_THRESHOLDS and thresholds is None:
                 raise ValueError(f"--methods: {name!r} needs --thresholds (swept by default: "
@@ -79,23 +88,27 @@ def main(argv=None) -> int:
     from .methods import make_method
     from .run import describe_cached, load_images
 
+    streams = {}   # traversal -> its image files, in frame order
     try:
-        ds = datasets.gardens_point(args.data_root, pair="day_left:day_right", tolerance=TOLERANCE, download=False)
+        for a, b in zip(traversals[:1] * (len(traversals) - 1), traversals[1:]):
+            ds = datasets.gardens_point(args.data_root, pair=f"{a}:{b}", tolerance=TOLERANCE, download=False)
+            streams[a], streams[b] = ds.database, ds.queries
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     recognizer = PlaceRecognizer(RecognizerConfig())
     method = make_method("landmarks", recognizer)
-    frames = range(0, len(ds.database), args.step)
-    described = {}   # side -> {frame: description}, only the frames of the stream
-    for side, paths, split in (("day_left", ds.database, "database"), ("day_right", ds.queries, "queries")):
-        used = [paths[i] for i in frames]
+    frames = range(0, len(streams[traversals[0]]), args.step)
+    described = {}   # traversal -> {frame: description}, only the frames of the stream
+    for side in traversals:
+        used = [streams[side][i] for i in frames]
         loaded = load_images(used, [])
-        descs, _, _ = describe_cached(method, recognizer, loaded.images, used, ds.name, split, args.cache_dir, {})
+        descs, _, _ = describe_cached(method, recognizer, loaded.images, used, ds.name, side, args.cache_dir, {})
         described[side] = dict(zip(frames, descs))
-    labels = [(side, i) for side in ("day_left", "day_right") for i in frames]
-    print(f"stream: Gardens Point day_left then day_right, every {args.step} frame(s): {len(labels)} frames, "
-          f"{len(labels) // 2} revisit frames; true closure = within {TOLERANCE} frames of the revisited one")
+    labels = [(side, i) for side in traversals for i in frames]
+    n_revisit = len(labels) - len(frames)
+    print(f"stream: Gardens Point {' then '.join(traversals)}, every {args.step} frame(s): {len(labels)} frames, "
+          f"{n_revisit} revisit frames; true closure = within {TOLERANCE} frames of a revisited one")
     print(f"{'method':10s} {'threshold':>9s} {'closures':>8s} {'true':>5s} {'false':>5s} "
           f"{'(near)':>6s} {'recall':>6s}")
     for name in methods:

@@ -28,6 +28,18 @@ def test_replay_counts_true_false_and_near_closures():
     assert replay(history, LoopConfig(threshold=0.6, consecutive=3, min_candidates=1), labels)["closures"] == 0
 
 
+
+def test_replay_of_three_traversals_counts_a_closure_on_either_earlier_one():
+    # left 0-4, right 0-4, night 0-4: night frames may close on left or right, never on night
+    labels = [(side, i) for side in ("day_left", "day_right", "night_right") for i in range(5)]
+    history = [frame(i, None, None) for i in range(5)] + [frame(5 + k, k, 0.5) for k in range(5)]
+    history += [frame(10, 5, 0.5), frame(11, 1, 0.5), frame(12, 7, 0.5), frame(13, 10, 0.5), frame(14, 11, 0.5)]
+    r = replay(history, LoopConfig(threshold=0.3, consecutive=1, min_candidates=1, max_jump=9), labels)
+    # right 0-4 -> left 0-4: 5 true; night 0 -> right 0, night 1 -> left 1, night 2 -> right 2: true;
+    # night 3 -> night 0 and night 4 -> night 1: false (a traversal does not revisit itself)
+    assert (r["true"], r["false"], r["near_misses"]) == (8, 2, 0)
+    assert r["recall"] == 8 / 10
+
 @needs_bing
 @pytest.mark.skipif(not (SHARED / "data" / "GardensPoint").is_dir(), reason="needs ../shared/data/GardensPoint")
 def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
@@ -38,3 +50,5 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1
+    assert main(["--data-root", str(SHARED / "data"), "--traversals", "day_left"]) == 2
+    assert "--traversals: at least two different traversals" in capsys.readouterr().err
