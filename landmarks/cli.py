@@ -89,26 +89,48 @@ def _check_new_map_folder(path: Path) -> None:
         raise NotADirectoryError(f"{path}: cannot create the map there: {parent} is a file, not a folder")
 
 
-def auto_key_mode(existing_keys: list[str], n_folders: int) -> str:
+def _key_style(key: str) -> str:
+    """The ``--key`` style a stored key has: "path" (absolute, or more than one folder in it),
+    "folder" (folder/name) or "name"."""
+    k = key.replace("\\", "/")
+    if k.startswith("/") or (len(k) > 2 and k[1] == ":" and k[2] == "/"):   # POSIX or Windows absolute
+        return "path"
+    slashes = k.count("/")
+    return "name" if slashes == 0 else "folder" if slashes == 1 else "path"
+
+
+def auto_key_mode(existing_keys: list[str], n_folders: int) -> str | None:
     """What ``--key auto`` means: the style of the keys the map already holds (so a second
     ``db add`` of a folder finds the images the first one added), else the file name when every
     image lies in one folder and folder/name when they come from several (0.jpg of two folders
-    must not collide)."""
+    must not collide). None when the map holds keys of several styles: which one a file would
+    have been stored under cannot be told, so ``--key`` must say."""
     if existing_keys:
-        slashes = {k.replace("\\", "/").count("/") for k in existing_keys}
-        if slashes == {0}:
-            return "name"
-        return "folder" if slashes == {1} else "path"
+        styles = {_key_style(k) for k in existing_keys}
+        return styles.pop() if len(styles) == 1 else None
     return "name" if n_folders == 1 else "folder"
 
 
 def _image_key(path: Path, mode: str) -> str:
-    """The database key of an image: its file name, "folder/name", or its path."""
+    """The database key of an image: its file name, "folder/name", or its absolute path (its
+    folder resolved, so the key is the same from any working folder; the file's own name is kept,
+    as the other two keep it, even for a symbolic link)."""
     if mode == "name":
         return path.name
     if mode == "folder":
         return f"{path.parent.name}/{path.name}"
-    return str(path)
+    return str(path.absolute().parent.resolve() / path.name)
+
+
+def _stored_key(path: Path, key: str, held) -> str | None:
+    """The key under which the map ``held`` has the image file ``path`` (``key`` is the one
+    ``--key`` gives it), or None. Besides ``key``, a path key of the same file counts, however
+    ``--key`` is set: the resolved one, or the path as given (maps written before path keys
+    were resolved)."""
+    for k in dict.fromkeys((key, _image_key(path, "path"), str(path), os.path.abspath(path))):
+        if k in held:
+            return k
+    return None
 
 
 def cmd_describe(args) -> int:
@@ -174,10 +196,16 @@ def _open_map(path: Path, rec, allow_config_change: bool):
     return PlaceDatabase.load(path, rec, allow_config_change)
 
 
-def _keys_for(files: list[Path], mode: str, existing_keys: list[str]) -> list[str] | None:
-    """The key of each image (``--key``); None, said on stderr, when two images would share one."""
+def _keys_for(files: list[Path], mode: str, existing_keys: list[str], where: Path) -> tuple[list[str], str] | None:
+    """The key of each image (``--key``) and the mode that made them; None, said on stderr, when
+    two images would share one, or when ``--key auto`` cannot tell the style of the map's keys."""
     if mode == "auto":
         mode = auto_key_mode(existing_keys, len({f.parent.resolve() for f in files}))
+        if mode is None:
+            styles = sorted({_key_style(k) for k in existing_keys})
+            print(f"error: {where} holds keys of several styles ({', '.join(styles)}), so --key auto cannot tell "
+                  f"how its images were keyed; say it with --key name, --key folder or --key path", file=sys.stderr)
+            return None
     keys = [_image_key(f, mode) for f in files]
     seen: set[str] = set()
     clash = sorted({k for k in keys if k in seen or seen.add(k)})
@@ -185,7 +213,22 @@ def _keys_for(files: list[Path], mode: str, existing_keys: list[str]) -> list[st
         print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
               f"use --key path (or --key folder)", file=sys.stderr)
         return None
-    return keys
+    return keys, mode
+
+
+_KEY_ORIGIN = {"name": "the keys are the images' file names (--key name)",
+               "folder": "the keys are the images' folder/file names (--key folder)"}
+
+
+def _already_there(n: int, where: Path, example: str, mode: str) -> str:
+    """The error for images whose keys ``where`` holds: for keys made from names, these may be
+    other images that share the names of stored ones (``--skip-existing`` would drop them)."""
+    head = f"{n} key(s) already in {where}, e.g. {example!r}"
+    if mode == "path":   # the files themselves: only skipping them makes sense
+        return f"{head}; --skip-existing adds only the others"
+    other = "--key folder or --key path" if mode == "name" else "--key path"
+    return (f"{head}; {_KEY_ORIGIN[mode]}: for other images that share those names use {other}; "
+            f"if they are the same images, --skip-existing adds only the others")
 
 
 def _db_build(args, rec, path: Path, files: list[Path]) -> int:
@@ -200,10 +243,12 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
         raise NotADirectoryError(f"{path}: db build writes a sharded map folder; this is a file or a folder "
                                  f"that is not one")
     earlier = earlier_build(path, rec)
-    keys = _keys_for(files, args.key, earlier.keys)
-    if keys is None:
+    keyed = _keys_for(files, args.key, earlier.keys, path)
+    if keyed is None:
         return 2
     present = set(earlier.keys)
+    # an image the earlier build holds under another path form of it keeps that key (and is not described again)
+    keys = [_stored_key(f, k, present) or k for f, k in zip(files, keyed[0])]
     if not args.resume and present:
         print(f"error: {path} already holds {len(present)} image(s); --resume continues an interrupted build "
               f"of the same images (db add appends others)", file=sys.stderr)
@@ -234,13 +279,15 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         db = ShardedMap.open(path, rec, args.allow_config_change) if is_sharded_map(path) else ShardedMap(rec, path)
     else:
         db = _open_map(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
-    keys = _keys_for(files, args.key, db.keys)
-    if keys is None:
+    keyed = _keys_for(files, args.key, db.keys, path)
+    if keyed is None:
         return 2
-    present = [k for k in keys if k in db]
+    keys, mode = keyed
+    held = set(db.keys)
+    stored = [_stored_key(f, k, held) for f, k in zip(files, keys)]
+    present = [k for k in stored if k is not None]
     if present and not args.skip_existing:
-        print(f"error: {len(present)} key(s) already in {path}, e.g. {present[0]!r}; "
-              f"--skip-existing adds only the others", file=sys.stderr)
+        print(f"error: {_already_there(len(present), path, present[0], mode)}", file=sys.stderr)
         return 2
     skipped = []
 
@@ -262,8 +309,8 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     try:
         from calc_core.progress import progress
 
-        for f, key in progress(list(zip(files, keys)), f"adding to {path.name}"):
-            if key in db:   # one of `present`: --skip-existing asked for it, counted below, not listed
+        for f, key, there in progress(list(zip(files, keys, stored)), f"adding to {path.name}"):
+            if there is not None:   # one of `present`: --skip-existing asked for it, counted below, not listed
                 continue
             desc = rec.describe_many([f], on_error=warn)[0]
             if desc is None:
@@ -523,11 +570,11 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("database", help="database file (.npz) or sharded map folder; created when missing")
     a.add_argument("images", nargs="+", help="image files and/or folders of images")
     a.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",
-                   help="key of each image: its file name, folder/name or path (auto: the style of the keys "
-                        "the map holds; for a new map the name when all images lie in one folder, "
+                   help="key of each image: its file name, folder/name or absolute path (auto: the style of "
+                        "the keys the map holds; for a new map the name when all images lie in one folder, "
                         "folder/name when they come from several)")
-    a.add_argument("--skip-existing", action="store_true", help="skip images whose key the database already "
-                   "holds (otherwise that is an error and nothing is added)")
+    a.add_argument("--skip-existing", action="store_true", help="skip images whose key (or absolute path) the "
+                   "database already holds (otherwise that is an error and nothing is added)")
     a.add_argument("--sharded", action="store_true", help="make a new map a sharded folder (landmark data stays "
                    "on disk; queries read only the images they score)")
     a.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,

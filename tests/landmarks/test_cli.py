@@ -417,6 +417,9 @@ def test_non_utf8_file_names_print_under_a_strict_utf8_stdout(tmp_path: Path):
     ([], 1, "name"), ([], 2, "folder"),                       # a new map: by how many folders
     (["0.jpg", "1.jpg"], 2, "name"),                          # the map's style wins
     (["night/0.jpg"], 1, "folder"), (["/data/night/0.jpg"], 1, "path"), (["a\\b\\c.jpg"], 1, "path"),
+    (["/0.jpg"], 1, "path"), (["C:\\0.jpg"], 1, "path"),        # absolute, though only one slash
+    (["/data/night/0.jpg", "rel/night/1.jpg"], 1, "path"),    # path keys made before they were absolute
+    (["0.jpg", "night/0.jpg"], 1, None), (["night/0.jpg", "/data/night/0.jpg"], 2, None),   # mixed: --key must say
 ])
 def test_auto_keys_follow_the_map(existing, n_folders, mode):
     from landmarks.cli import auto_key_mode
@@ -448,3 +451,104 @@ def test_db_add_skips_and_lists_a_truncated_jpeg_with_skip_existing_too(capsys, 
         rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, folder, *extra, *common)
         assert rc == 0 and said in out and f"skipped: {folder / 'b.jpg'}" in out, (out, err)
         assert f"warning: skipped {folder / 'b.jpg'}: truncated or damaged JPEG" in err
+
+
+def _keys_of(capsys, monkeypatch, db_path, common) -> list[str]:
+    import json
+
+    rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, *common)
+    assert rc == 0, err
+    return json.loads(out)["keys_head"]
+
+
+@needs_bing
+def test_path_keys_are_absolute_and_found_from_another_working_folder(capsys, monkeypatch, files, tmp_path: Path):
+    """--key path used to store the path as typed: from another folder --skip-existing stored the images again."""
+    import shutil
+
+    day = tmp_path / "a" / "day"
+    day.mkdir(parents=True)
+    for i in range(3):
+        shutil.copy(files["images"] / f"place{i}.png", day / f"{i}.png")
+    db_path = tmp_path / "map.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "a/day/0.png", "a/day/../day/1.png",
+                              "--key", "path", *common)
+    assert rc == 0 and "added 2 images" in out, err
+    assert _keys_of(capsys, monkeypatch, db_path, common) == [str(day.resolve() / "0.png"), str(day.resolve() / "1.png")]
+    monkeypatch.chdir(tmp_path / "a")
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "day/0.png", "day/1.png", "day/2.png",
+                              "--skip-existing", *common)
+    assert rc == 0 and "added 1 images, skipped 0, 2 already in the map; 3 in" in out, (out, err)
+    assert _keys_of(capsys, monkeypatch, db_path, common)[2] == str(day.resolve() / "2.png")
+    # the file's path counts whatever --key says: the same file is not stored again under its name
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "day", "--key", "name", *common)
+    assert rc == 2 and "3 key(s) already in" in err and repr(str(day.resolve() / "0.png")) in err
+
+
+@needs_bing
+def test_path_keys_of_maps_made_before_are_still_found(capsys, monkeypatch, files, tmp_path: Path):
+    """A map whose path keys are relative (as db add wrote them before): from the same folder they are found."""
+    import shutil
+
+    cfg = RecognizerConfig.from_toml(files["small"])
+    cfg.proposals.bing_dir = str(BING_DIR)
+    rec = PlaceRecognizer(cfg, encoder=CalcEncoder.from_file(files["weights"]))
+    (tmp_path / "a" / "day").mkdir(parents=True)
+    for i in range(2):
+        shutil.copy(files["images"] / f"place{i}.png", tmp_path / "a" / "day" / f"{i}.png")
+    old = PlaceDatabase(rec)
+    old.add("a/day/0.png", rec.describe(str(tmp_path / "a" / "day" / "0.png")))
+    db_path = tmp_path / "old.npz"
+    old.save(db_path)
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "a/day/0.png", "a/day/1.png",
+                              "--skip-existing", *common)
+    assert rc == 0 and "added 1 images, skipped 0, 1 already in the map; 2 in" in out, (out, err)
+    assert _keys_of(capsys, monkeypatch, db_path, common) == ["a/day/0.png", str((tmp_path / "a" / "day" / "1.png").resolve())]
+
+
+@needs_bing
+def test_skip_existing_on_a_map_with_mixed_key_styles_asks_for_key(capsys, monkeypatch, files, tmp_path: Path):
+    """A map keyed by name and by folder/name: --key auto fell back to path keys and stored the images again."""
+    import shutil
+
+    for folder in ("day", "night"):
+        (tmp_path / folder).mkdir()
+        for i in range(2):
+            shutil.copy(files["images"] / f"place{i}.png", tmp_path / folder / f"{i}.png")
+    db_path = tmp_path / "mixed.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    assert in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "day", *common)[0] == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "night", "--key", "folder", *common)
+    assert rc == 0 and "added 2 images" in out, err
+    before = db_path.read_bytes()
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "night", "--skip-existing", *common)
+    assert_clean_failure(rc, err, str(db_path), "several styles", "--key folder")
+    assert db_path.read_bytes() == before
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "night", "--skip-existing",
+                              "--key", "folder", *common)
+    assert rc == 0 and "added 0 images, skipped 0, 2 already in the map; 4 in" in out, (out, err)
+
+
+@needs_bing
+def test_same_file_names_in_another_folder_are_told_to_use_key_folder(capsys, monkeypatch, files, tmp_path: Path):
+    """Other images with the names of stored ones: --skip-existing (the old advice) would add none of them."""
+    import shutil
+
+    for folder, first in (("day", 0), ("night", 1)):
+        (tmp_path / folder).mkdir()
+        for i in range(2):   # night/0.png is day/1.png's picture: other images under the same names
+            shutil.copy(files["images"] / f"place{first + i}.png", tmp_path / folder / f"{i}.png")
+    db_path = tmp_path / "day.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    assert in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "day", *common)[0] == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, tmp_path / "night", *common)
+    assert_clean_failure(rc, err, "2 key(s) already in", "file names", "--key folder")
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "f.npz", tmp_path / "day", "--key", "folder",
+                              *common)
+    assert rc == 0, err
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "f.npz", tmp_path / "day", *common)
+    assert_clean_failure(rc, err, "2 key(s) already in", "folder/file names", "--key path")
