@@ -53,18 +53,20 @@ def replay(history, cfg, labels) -> dict:
 
 
 def main(argv=None) -> int:
+    from landmarks.cli import finite_floats
+
     p = argparse.ArgumentParser(prog="python -m eval.loop_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--data-root", default=os.environ.get(ENV_DEV_DATA, str(DEFAULT_DEV_DATA)))
     p.add_argument("--step", type=int, default=1, help="every S-th frame of each traversal (default 1)")
     p.add_argument("--traversals", default="day_left,day_right",
                    help="Gardens Point traversals in stream order, comma-separated (default day_left,day_right)")
     p.add_argument("--methods", default="landmarks,fusion")
-    p.add_argument("--thresholds", help="comma list (default per method)")
+    p.add_argument("--thresholds", type=finite_floats, help="comma list (default per method)")
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
-        thresholds = [float(t) for t in args.thresholds.split(",")] if args.thresholds else None
+        thresholds = args.thresholds
         if args.step < 1:
             raise ValueError(f"--step must be >= 1, got {args.step}")
         traversals = [t.strip() for t in args.traversals.split(",") if t.strip()]

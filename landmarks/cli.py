@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import warnings
@@ -28,6 +29,27 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def finite_float(text: str) -> float:
+    """argparse type of a number option: nan and inf are refused while the arguments are read,
+    before a map is loaded or an image described (a nan threshold never matches, an inf one
+    matches nothing or everything)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def finite_floats(text: str) -> list[float]:
+    """argparse type of a comma list of finite numbers (:func:`finite_float` each)."""
+    parts = [t.strip() for t in text.split(",")]
+    if not all(parts):
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}")
+    return [finite_float(t) for t in parts]
 
 
 def _add_config_change_option(p: argparse.ArgumentParser) -> None:
@@ -615,7 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _add_command(sub, "relocalise", help="high-precision mode: a match only above a threshold")
     p.add_argument("database", help="database file (.npz) or sharded map folder")
     p.add_argument("image", help="query image")
-    p.add_argument("--threshold", type=float, required=True,
+    p.add_argument("--threshold", type=finite_float, required=True,
                    help="the score a match must reach, on the method's scale: calibrate it on labelled "
                         "queries (calibrate_threshold, or threshold_at_100p in eval's results.json)")
     p.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help=METHOD_HELP)
@@ -625,7 +647,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _add_command(sub, "loops", help="online loop closure over a video or an image folder (frames in order)")
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
-    p.add_argument("--threshold", type=float, help="score a match needs, on the method's scale (default: "
+    p.add_argument("--threshold", type=finite_float, help="score a match needs, on the method's scale (default: "
                    "0.2 for landmarks (0.25 unwhitened), 3.5 for fusion z-scores; required for holistic)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
@@ -642,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learned from appearance-changed pairs of crops (default, as shipped) or plain PCA-whitening")
     p.add_argument("--photos", type=_positive_int, default=1000, help="training photos to fit on (default 1000)")
     p.add_argument("--dims", type=_positive_int, default=128, help="principal directions kept (default 128)")
-    p.add_argument("--eps", type=float, default=1.0, help="eigenvalue regulariser, x the mean eigenvalue it is added to (default 1)")
+    p.add_argument("--eps", type=finite_float, default=1.0, help="eigenvalue regulariser, x the mean eigenvalue it is added to (default 1)")
     p.add_argument("--config", help="recogniser TOML for the proposal and crop options (default: the defaults)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
     return parser

@@ -52,3 +52,12 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1
     assert main(["--data-root", str(SHARED / "data"), "--traversals", "day_left"]) == 2
     assert "--traversals: at least two different traversals" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("thresholds", ["0.2,nan", "inf", "0.2,,0.3", "high"])
+def test_thresholds_must_be_finite_numbers(thresholds, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:   # refused as the flags are read, before any frame is described
+        main(["--thresholds", thresholds, "--data-root", str(tmp_path / "nowhere")])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "error: argument --thresholds:" in err

@@ -552,3 +552,15 @@ def test_same_file_names_in_another_folder_are_told_to_use_key_folder(capsys, mo
     assert rc == 0, err
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "f.npz", tmp_path / "day", *common)
     assert_clean_failure(rc, err, "2 key(s) already in", "folder/file names", "--key path")
+
+
+@pytest.mark.parametrize("flag, value", [("--threshold", "nan"), ("--threshold", "inf"), ("--threshold", "-inf"),
+                                         ("--threshold", "1e999")])
+def test_relocalise_refuses_a_non_finite_threshold_before_any_work(capsys, monkeypatch, files, flag, value):
+    """It used to load the map, describe the image, then end in a traceback with exit 1 (the 'no match' code)."""
+    import landmarks.cli as cli
+
+    monkeypatch.setattr(cli, "_recognizer", lambda args: pytest.fail("a recogniser was made"))
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", files["root"] / "no-such-map.npz", files["image"],
+                              f"{flag}={value}")
+    assert_clean_failure(rc, err, "argument --threshold", "finite", repr(value))

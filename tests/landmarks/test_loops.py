@@ -214,8 +214,11 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert "notes.jpg: OpenCV read no frame from it" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
-    assert main(["loops", str(tmp_path), "--threshold", "nan"]) == 2       # never matches: refused
-    assert capsys.readouterr().err.strip() == "error: --threshold = nan is invalid; expected float or none"
+    for bad in ("nan", "inf", "-inf"):   # never matches, or matches everything: refused as the flags are read
+        with pytest.raises(SystemExit) as stop:
+            main(["loops", str(tmp_path), f"--threshold={bad}"])
+        assert stop.value.code == 2
+        assert f"argument --threshold: must be a finite number, got '{bad}'" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--method", "holistic"]) == 2
     assert "no measured default threshold: set --threshold" in capsys.readouterr().err
     (tmp_path / "frames").mkdir()

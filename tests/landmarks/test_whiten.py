@@ -135,8 +135,12 @@ def test_cli_names_a_missing_photo_folder_and_a_bad_output(plain_weights, tmp_pa
     assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt"), "--data-dir", str(empty)]) == 2
     assert "training photos" in capsys.readouterr().err
     for flag, value in (("--eps", "nan"), ("--eps", "inf"), ("--eps", "0"), ("--dims", "1065")):
-        assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt"), "--data-dir", str(empty),
-                     flag, value]) == 2
+        try:   # nan and inf are refused as the flags are read (argparse exits), the others when checked
+            rc = main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt"), "--data-dir", str(empty),
+                       flag, value])
+        except SystemExit as exc:
+            rc = exc.code
+        assert rc == 2
         assert flag in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
 
