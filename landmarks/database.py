@@ -15,6 +15,7 @@ next such query builds a new one (one build at a time; queries arriving meanwhil
 from __future__ import annotations
 
 import json
+import numbers
 import os
 import stat
 import tempfile
@@ -674,7 +675,9 @@ class PlaceDatabase:
                              ) -> tuple[Match | None, Match | None]:
         """(what :meth:`relocalise` gives, the best match whatever its score or None for an empty
         map), from one scoring: a miss can say how far off the best was without scoring again."""
-        if threshold is None or not isinstance(threshold, (int, float, np.floating)) or not np.isfinite(threshold):
+        # any real number (numpy's integers and floats too) but a bool, which is no score
+        if not isinstance(threshold, numbers.Real) or isinstance(threshold, (bool, np.bool_)) \
+                or not np.isfinite(float(threshold)):
             raise ValueError(f"relocalise needs a finite threshold, got {threshold!r} (calibrate_threshold "
                              f"returns None when no threshold gives 100 % precision on its queries)")
         best = self.query(image, k=1, method=method)

@@ -354,3 +354,22 @@ def test_a_damaged_query_description_is_refused_before_scoring(recognizer, chang
     db = _database(recognizer, descs)
     with pytest.raises(ValueError, match=f"cannot score 'query': .*{mentions}"):
         db.query(replace(descs[0], **change(descs[0])))
+
+
+def test_relocalise_takes_any_real_threshold_but_a_bool(recognizer):
+    """numpy integers were refused with a false reason ('needs a finite threshold'); True was taken as 1."""
+    from fractions import Fraction
+
+    rng = np.random.default_rng(6)
+    db = PlaceDatabase(recognizer)
+    d = _desc(rng, 8)
+    db.add("home", d)
+    score = db.query(d, k=1)[0].score
+    assert 0.99 < score < 1000
+    for low in (np.int64(0), np.int32(0), np.uint8(0), 0, np.float32(0.99), Fraction(99, 100)):
+        assert db.relocalise(d, threshold=low).key == "home", low
+    for high in (np.int64(1000), np.int16(1000), 1000):
+        assert db.relocalise(d, threshold=high) is None, high
+    for bad in (True, False, np.bool_(True), np.float64("nan"), np.inf, -np.inf, "0.5", None, 1j):
+        with pytest.raises(ValueError, match="relocalise needs a finite threshold"):
+            db.relocalise(d, threshold=bad)
