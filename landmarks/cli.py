@@ -416,6 +416,18 @@ def _db_shard(args, rec, source: Path) -> int:
     return 0
 
 
+def score_against(score: float, threshold: float) -> str:
+    """``score`` with 4 decimals, or with as many more as it takes for the printed number to
+    compare with ``threshold`` as the score does: a miss by 4e-5 must not print as the threshold
+    itself (``threshold 3.1246 ... score 3.1246``), nor a hit as less than it."""
+    hit = score >= threshold
+    for places in range(4, 18):
+        text = f"{score:.{places}f}"
+        if (float(text) >= threshold) == hit:
+            return text
+    return repr(score)
+
+
 def cmd_relocalise(args) -> int:
     rec = _recognizer(args)
     db = _open_map(Path(args.database), rec, args.allow_config_change)
@@ -423,9 +435,10 @@ def cmd_relocalise(args) -> int:
     m, best = db.relocalise_with_best(query, args.threshold, method=args.method)
     if m is None:   # say how far off the best was: the threshold may not fit this map's scale
         print(f"no match at threshold {args.threshold}"
-              + (f" (best: {best.key}, score {best.score:.4f})" if best else " (the map is empty)"))
+              + (f" (best: {best.key}, score {score_against(best.score, args.threshold)})" if best
+                 else " (the map is empty)"))
         return 1
-    print(f"{m.key}  score {m.score:.4f}  ({m.method}, {m.n_mutual} pairs)")
+    print(f"{m.key}  score {score_against(m.score, args.threshold)}  ({m.method}, {m.n_mutual} pairs)")
     return 0
 
 

@@ -564,3 +564,37 @@ def test_relocalise_refuses_a_non_finite_threshold_before_any_work(capsys, monke
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", files["root"] / "no-such-map.npz", files["image"],
                               f"{flag}={value}")
     assert_clean_failure(rc, err, "argument --threshold", "finite", repr(value))
+
+
+@pytest.mark.parametrize("score, threshold, shown", [
+    (3.124559, 3.1246, "3.12456"),          # the review's miss: "score 3.1246" at "threshold 3.1246"
+    (3.1246, 3.1246, "3.1246"), (0.9, 99.0, "0.9000"), (1.0, 1.0, "1.0000"),
+    (3.12455, 3.124549, "3.1246"),          # a hit may round up, never down below the threshold
+    (0.50004, 0.50005, "0.5000"), (0.49996, 0.49995, "0.5000"), (0.50005, 0.50005, "0.50005"),
+    (3.124599999999, 3.1246, "3.124599999999"),
+])
+def test_relocalise_prints_scores_that_compare_with_the_threshold_as_they_do(score, threshold, shown):
+    from landmarks.cli import score_against
+
+    assert score_against(score, threshold) == shown
+    assert (float(shown) >= threshold) == (score >= threshold)
+
+
+@needs_bing
+def test_relocalise_near_the_threshold_does_not_print_a_miss_as_a_hit(capsys, monkeypatch, files, tmp_path: Path):
+    db_path = tmp_path / "db.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    assert in_process(capsys, monkeypatch, "db", "add", db_path, files["images"], *common)[0] == 0
+    cfg = RecognizerConfig.from_toml(files["small"])
+    cfg.proposals.bing_dir = str(BING_DIR)
+    rec = PlaceRecognizer(cfg, encoder=CalcEncoder.from_file(files["weights"]))
+    best = PlaceDatabase.load(db_path, rec).query(str(files["image"]), k=1)[0].score
+    rounded = float(f"{best:.4f}")
+    if rounded == best:
+        pytest.skip(f"the best score {best!r} has 4 decimals")
+    threshold = (best + rounded) / 2   # strictly between: 4 decimals compare with it the wrong way
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold",
+                              repr(threshold), *common)
+    printed = float(re.search(r"score (\S+?)[)\s]", out).group(1))
+    assert rc == (0 if best >= threshold else 1), (out, err)
+    assert (printed >= threshold) == (best >= threshold), (best, threshold, out)
