@@ -10,6 +10,7 @@ import json
 import math
 import os
 import sys
+import unicodedata
 import warnings
 from pathlib import Path
 
@@ -399,7 +400,7 @@ def cmd_db(args) -> int:
         return 0
     matches = db.query(args.image, k=args.k, method=args.method)
     for m in matches:
-        print(f"{m.score:.4f}  {m.key}  ({m.method}, {m.n_mutual} pairs)")
+        print(f"{m.score:.4f}  {shown_key(m.key)}  ({m.method}, {m.n_mutual} pairs)")
     if not matches:
         print("database is empty")
     return 0
@@ -414,6 +415,14 @@ def _db_shard(args, rec, source: Path) -> int:
     n_shards = -(-len(db) // args.shard_size)
     print(f"wrote {args.out}: {len(db)} images in {n_shards} shard(s) of up to {args.shard_size}")
     return 0
+
+
+def shown_key(key: str) -> str:
+    """A key as one line of output: as it is, or, if it holds a line break or another control
+    character, as a JSON string (quoted and escaped, as ``db info`` prints keys)."""
+    if any(unicodedata.category(c) in ("Cc", "Zl", "Zp") for c in key):
+        return json.dumps(key, ensure_ascii=False)
+    return key
 
 
 def score_against(score: float, threshold: float) -> str:
@@ -435,10 +444,10 @@ def cmd_relocalise(args) -> int:
     m, best = db.relocalise_with_best(query, args.threshold, method=args.method)
     if m is None:   # say how far off the best was: the threshold may not fit this map's scale
         print(f"no match at threshold {args.threshold}"
-              + (f" (best: {best.key}, score {score_against(best.score, args.threshold)})" if best
+              + (f" (best: {shown_key(best.key)}, score {score_against(best.score, args.threshold)})" if best
                  else " (the map is empty)"))
         return 1
-    print(f"{m.key}  score {score_against(m.score, args.threshold)}  ({m.method}, {m.n_mutual} pairs)")
+    print(f"{shown_key(m.key)}  score {score_against(m.score, args.threshold)}  ({m.method}, {m.n_mutual} pairs)")
     return 0
 
 
@@ -515,7 +524,7 @@ def cmd_loops(args) -> int:
         closure = detector.process(image, key)
         n += 1
         if closure is not None:
-            print(f"loop: {closure.query_key} -> {closure.match_key}  score {closure.score:.3f}  "
+            print(f"loop: {shown_key(closure.query_key)} -> {shown_key(closure.match_key)}  score {closure.score:.3f}  "
                   f"inliers {closure.inliers}", flush=True)
     seconds = time.perf_counter() - start
     if n == 0:
@@ -721,7 +730,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:   # said by the command's own parser, with its usage
         getattr(args, "command_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command == "db" and args.db_command == "query" and args.k < 1:
-        parser.error(f"argument -k: must be >= 1, got {args.k}")
+        args.command_parser.error(f"argument -k: must be >= 1, got {args.k}")
     retain_freed_memory()   # an application may set process-wide malloc policy (calc_core/runtime.py)
     handlers = {"eval": run_eval_command, "describe": cmd_describe, "match": cmd_match, "db": cmd_db,
                 "relocalise": cmd_relocalise, "loops": cmd_loops,

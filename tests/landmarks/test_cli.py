@@ -598,3 +598,36 @@ def test_relocalise_near_the_threshold_does_not_print_a_miss_as_a_hit(capsys, mo
     printed = float(re.search(r"score (\S+?)[)\s]", out).group(1))
     assert rc == (0 if best >= threshold else 1), (out, err)
     assert (printed >= threshold) == (best >= threshold), (best, threshold, out)
+
+
+def test_k_zero_comes_with_db_querys_usage(capsys, monkeypatch, files):
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", "DB", "IMG", "-k", "0")
+    assert rc == 2 and err.startswith("usage: python -m landmarks db query")
+    assert "landmarks db query: error: argument -k: must be >= 1, got 0" in err
+
+
+@needs_bing
+def test_keys_with_line_breaks_print_escaped_on_one_line(capsys, monkeypatch, files, tmp_path: Path):
+    import json
+    import shutil
+
+    folder = tmp_path / "odd"
+    folder.mkdir()
+    shutil.copy(files["image"], folder / "new\nline.png")
+    shutil.copy(files["images"] / "place1.png", folder / "tab\tand space.png")
+    shutil.copy(files["images"] / "place2.png", folder / "plain café.png")
+    db_path = tmp_path / "odd.npz"
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    assert in_process(capsys, monkeypatch, "db", "add", db_path, folder, *common)[0] == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", db_path, folder / "new\nline.png", "-k", "3", *common)
+    assert rc == 0 and len(out.splitlines()) == 3, out
+    first = out.splitlines()[0].split("  ")
+    assert first[1] == '"new\\nline.png"' and json.loads(first[1]) == "new\nline.png"
+    assert any(line.split("  ")[1] == '"tab\\tand space.png"' for line in out.splitlines())
+    assert any(line.split("  ")[1] == "plain café.png" for line in out.splitlines())   # printable: as it is
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, folder / "new\nline.png",
+                              "--threshold", "-1000", *common)
+    assert rc == 0 and out.count("\n") == 1 and out.startswith('"new\\nline.png"  score ')
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, folder / "new\nline.png",
+                              "--threshold", "1000", *common)
+    assert rc == 1 and out.count("\n") == 1 and '(best: "new\\nline.png", score ' in out
