@@ -282,6 +282,12 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
                        progress=lambda it, total: progress(it, f"building {path.name}", total=total, unit="shard"))
     for item, why in report.skipped:
         print(f"warning: skipped {why}", file=sys.stderr)
+    if not report.added and not is_sharded_map(path):   # nothing described, nothing written: no map to speak of
+        for item, _ in report.skipped:
+            print(f"  skipped: {item}")
+        print(f"error: no map was built at {path}: none of the {len(files)} image(s) could be described "
+              f"({len(report.skipped)} skipped, listed on stdout)", file=sys.stderr)
+        return 2
     kept = f" ({report.shards_before} shard(s) kept from an earlier build)" if report.shards_before else ""
     print(f"built {path}: added {report.added} images in {report.shards_written} shard(s){kept}, skipped "
           f"{len(report.skipped)}; {time.perf_counter() - t0:.1f} s with --engine {args.engine}"
@@ -298,10 +304,11 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     sharded = args.sharded or is_sharded_map(path)
     if sharded and path.exists() and not is_sharded_map(path) and not path.is_dir():
         raise NotADirectoryError(f"{path}: --sharded needs a folder, and this is a file")
+    existed = is_sharded_map(path) if sharded else path.exists()
     if sharded:
-        db = ShardedMap.open(path, rec, args.allow_config_change) if is_sharded_map(path) else ShardedMap(rec, path)
+        db = ShardedMap.open(path, rec, args.allow_config_change) if existed else ShardedMap(rec, path)
     else:
-        db = _open_map(path, rec, args.allow_config_change) if path.exists() else PlaceDatabase(rec)
+        db = _open_map(path, rec, args.allow_config_change) if existed else PlaceDatabase(rec)
     keyed = _keys_for(files, args.key, db.keys, path)
     if keyed is None:
         return 2
@@ -349,8 +356,17 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
         interrupted = True
     if sharded:
         flush()
-    else:
+    elif added:   # nothing added: a map is left as it was (not even rewritten), a new one is not made
         db.save(path)
+    if not existed and not added:   # "a typo must not save an empty map": nor should a folder of bad files
+        for s in skipped:
+            print(f"  skipped: {s}")
+        if interrupted:
+            print(f"interrupted: no image was added, so no map was made at {path}", file=sys.stderr)
+            return 130
+        print(f"error: no map was made at {path}: none of the {len(files)} image(s) could be added "
+              f"({len(skipped)} skipped, listed on stdout)", file=sys.stderr)
+        return 2
     if interrupted:
         print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
               f"({len(files) - added - len(skipped) - len(present)} not added; rerun with --skip-existing "

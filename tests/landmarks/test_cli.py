@@ -306,8 +306,9 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
                               *common)
     assert rc == 0 and f"score {best:.4f}" in out and len(scorings) == 2   # the best the miss named
     empty = tmp_path / "empty.npz"
-    rc, out, err = in_process(capsys, monkeypatch, "db", "add", empty, files["corrupt"], *common)
-    assert rc == 0
+    cfg = RecognizerConfig.from_toml(files["small"])
+    cfg.proposals.bing_dir = str(BING_DIR)
+    PlaceDatabase(PlaceRecognizer(cfg, encoder=CalcEncoder.from_file(files["weights"]))).save(empty)
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", empty, files["image"], "--threshold", "0.5", *common)
     assert rc == 1 and out == "no match at threshold 0.5 (the map is empty)\n"
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", empty, files["image"], *common)
@@ -631,3 +632,28 @@ def test_keys_with_line_breaks_print_escaped_on_one_line(capsys, monkeypatch, fi
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, folder / "new\nline.png",
                               "--threshold", "1000", *common)
     assert rc == 1 and out.count("\n") == 1 and '(best: "new\\nline.png", score ' in out
+
+
+@needs_bing
+def test_db_add_and_build_of_nothing_make_no_map_and_leave_a_map_untouched(capsys, monkeypatch, files,
+                                                                           tmp_path: Path):
+    """Every input skipped: db add wrote an empty map (exit 0), db build said "built" a map that did not exist."""
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    for command, target, extra in (("add", tmp_path / "new.npz", []), ("add", tmp_path / "new_sharded", ["--sharded"]),
+                                   ("build", tmp_path / "built", [])):
+        rc, out, err = in_process(capsys, monkeypatch, "db", command, target, files["corrupt"], *extra, *common)
+        assert rc == 2 and not target.exists(), (command, out, err)
+        assert f"error: no map was {'built' if command == 'build' else 'made'} at {target}: none of the 1 image(s)" in err
+        assert f"  skipped: {files['corrupt']}" in out and "added" not in out and "built" not in out
+        assert [line for line in err.splitlines() if not line.startswith("warning: skipped")] == [err.splitlines()[-1]]
+    # an existing map that gains nothing is not rewritten (same file, same time), and that is no error
+    for name, extra in (("map.npz", []), ("map_sharded", ["--sharded"])):
+        target = tmp_path / name
+        assert in_process(capsys, monkeypatch, "db", "add", target, files["image"], *extra, *common)[0] == 0
+        touched = target / "manifest.json" if target.is_dir() else target
+        before = touched.stat()
+        for images, flags in (([files["corrupt"]], []), ([files["image"]], ["--skip-existing"])):
+            rc, out, err = in_process(capsys, monkeypatch, "db", "add", target, *images, *flags, *common)
+            assert rc == 0 and "added 0 images" in out and f"; 1 in {target}" in out, (out, err)
+            after = touched.stat()
+            assert (after.st_ino, after.st_mtime_ns, after.st_size) == (before.st_ino, before.st_mtime_ns, before.st_size)

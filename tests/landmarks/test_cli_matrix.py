@@ -100,12 +100,15 @@ def test_db_add_refuses_an_argument_that_names_no_image(kind, bad_inputs, good_i
 @pytest.mark.parametrize("kind", ["garbage", "huge"])
 def test_db_add_skips_an_image_file_whose_content_is_bad(kind, bad_inputs, tmp_path, capsys):
     """The other side of the line: a file that exists but holds no usable image is skipped,
-    warned about and listed (a batch of photos must survive one bad file)."""
+    warned about and listed (a batch of photos must survive one bad file). With nothing else to
+    add, no map is made (an error: a map of nothing is no map)."""
     rc = run_main(main, ["db", "add", tmp_path / "map.npz", bad_inputs[kind]])
     captured = capsys.readouterr()
-    assert rc == 0 and "error:" not in captured.err, captured.err
+    assert rc == 2 and [line for line in captured.err.splitlines() if line.startswith("error:")] == [
+        f"error: no map was made at {tmp_path / 'map.npz'}: none of the 1 image(s) could be added (1 skipped, "
+        f"listed on stdout)"], captured.err
     assert f"warning: skipped {bad_inputs[kind]}" in captured.err
-    assert "added 0 images, skipped 1" in captured.out
+    assert f"  skipped: {bad_inputs[kind]}" in captured.out and not (tmp_path / "map.npz").exists()
 
 
 DB_ADD_MAP_ERRORS = {"garbage": "not a readable database file", "huge": "not a readable database file",
