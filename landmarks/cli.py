@@ -422,12 +422,34 @@ def cmd_db(args) -> int:
     return 0
 
 
+def _new_map_folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` cannot become a new sharded map (it must be missing or empty, and
+    creatable or writable), or None; creates nothing."""
+    from .shards import MANIFEST, is_sharded_map
+
+    if folder.is_dir():
+        if is_sharded_map(folder):
+            return "already a sharded map; db shard writes a new folder (db add appends to a map)"
+        if any(not p.name.startswith(f".{MANIFEST}") for p in folder.iterdir()):   # its lock file aside
+            return "a folder that is not empty and not a sharded map; choose a new folder"
+    elif folder.exists():
+        return "a file, not a folder; db shard writes a new folder"
+    problem = _unwritable_folder(folder)
+    return None if problem is None else f"the folder {problem}"
+
+
 def _db_shard(args, rec, source: Path) -> int:
     from .database import PlaceDatabase
     from .shards import write_sharded
 
+    out = Path(args.out)
+    if problem := _new_map_folder_problem(out):   # before the map is read: that may take a while
+        raise OSError(f"{out}: {problem}")
     db = PlaceDatabase.load(source, rec, args.allow_config_change)
-    write_sharded(db, args.out, shard_size=args.shard_size)
+    try:
+        write_sharded(db, out, shard_size=args.shard_size)
+    except OSError as exc:   # a folder that refuses writes in a way the check above cannot see
+        raise OSError(f"cannot write the sharded map {out}: {exc.strerror or exc}") from None
     n_shards = -(-len(db) // args.shard_size)
     print(f"wrote {args.out}: {len(db)} images in {n_shards} shard(s) of up to {args.shard_size}")
     return 0

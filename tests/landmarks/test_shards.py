@@ -459,3 +459,42 @@ def test_a_bad_shard_size_writes_nothing(rec, tmp_path):
         assert not (tmp_path / "new").exists()    # so a retry with a good size is not refused
     write_sharded(db, tmp_path / "new", shard_size=4)
     assert len(ShardedMap.open(tmp_path / "new", rec)) == 1
+
+
+@pytest.mark.parametrize("case, said", [
+    ("file", "a file, not a folder; db shard writes a new folder"),
+    ("under_file", "the folder cannot be created ({blocker} is a file, not a folder)"),
+    ("not_empty", "a folder that is not empty and not a sharded map"),
+    ("sharded", "already a sharded map"),
+    ("immutable", "the folder cannot be created ({parent} is not writable)"),
+])
+def test_db_shard_checks_its_output_folder_before_reading_the_map(case, said, capsys, monkeypatch, tmp_path,
+                                                                  grid_config):
+    """It used to read the map, then fail with a bare '[Errno 17] File exists' or '[Errno 1] ...'."""
+    import subprocess
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    parent = tmp_path / "locked"
+    parent.mkdir()
+    out = {"file": blocker, "under_file": blocker / "sharded", "not_empty": tmp_path / "full",
+           "sharded": tmp_path / "map", "immutable": parent / "sharded"}[case]
+    if case == "not_empty":
+        out.mkdir()
+        (out / "notes.txt").write_text("keep me")
+    if case == "sharded":
+        db = PlaceDatabase(PlaceRecognizer(_config()))
+        db.add("a", _desc(np.random.default_rng(0), 4))
+        write_sharded(db, out)
+    if case == "immutable" and subprocess.run(["chattr", "+i", str(parent)], capture_output=True).returncode:
+        pytest.skip("chattr +i is not available here")
+    monkeypatch.setattr(PlaceDatabase, "load", lambda *a, **kw: pytest.fail("the map was read first"))
+    try:
+        rc, out_text, err = in_process(capsys, monkeypatch, "db", "shard", tmp_path / "map.npz", out,
+                                       "--config", grid_config)
+    finally:
+        if case == "immutable":
+            subprocess.run(["chattr", "-i", str(parent)], check=True)
+    assert rc == 2 and err.startswith(f"error: {out}: {said.format(blocker=blocker, parent=parent)}"), err
+    assert len(err.splitlines()) == 1 and "Errno" not in err
+    assert blocker.read_text() == "not a folder" and not (parent / "sharded").exists()
