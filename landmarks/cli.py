@@ -202,9 +202,28 @@ def cmd_match(args) -> int:
         except cv2.error:  # OpenCV raises for an extension it has no writer for
             written = False
         if not written:
-            raise OSError(f"cannot write {args.out} (does its folder exist? use a .png or .jpg name)")
+            raise OSError(f"cannot write {args.out}: {_unwritten_picture_reason(Path(args.out), pic)}")
         print(f"wrote {args.out}")
     return 0
+
+
+def _unwritten_picture_reason(out: Path, pic) -> str:
+    """Why OpenCV's imwrite of ``pic`` to ``out`` may have failed, as far as can be told."""
+    import cv2
+
+    if not out.parent.is_dir():
+        return f"its folder {out.parent} does not exist"
+    try:
+        known = cv2.haveImageWriter(str(out))
+    except cv2.error:
+        known = False
+    if not known:
+        return f"OpenCV cannot write {out.suffix or 'a name without an extension'} pictures; use a .png or .jpg name"
+    if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        return f"{out if out.exists() else out.parent} is not writable"
+    height, width = pic.shape[:2]
+    return (f"OpenCV could not encode or store the {width} x {height} picture in it (too large for the format, "
+            f"or the disk full?)")
 
 
 def _open_map(path: Path, rec, allow_config_change: bool):

@@ -25,11 +25,34 @@ def _colour(k: int) -> tuple[int, int, int]:
     return tuple(int(c) for c in cv2.cvtColor(np.uint8([[[hue, 220, 255]]]), cv2.COLOR_HSV2BGR)[0, 0])
 
 
+def _panel(image: np.ndarray, height: int, max_width: int, min_width: int) -> tuple[np.ndarray, float, int, int]:
+    """``image`` scaled to ``height`` rows, or less when that would make it wider than
+    ``max_width``, centred on a black panel ``height`` tall and ``min_width`` to ``max_width``
+    wide (letterboxed); with the scale and the offset (dx, dy) of the image in the panel."""
+    h, w = image.shape[:2]
+    scale = min(height / h, max_width / w)
+    nw, nh = max(1, min(max_width, round(w * scale))), max(1, min(height, round(h * scale)))
+    scaled = cv2.resize(image, (nw, nh))
+    if nh == height and nw >= min_width:   # the usual case: the image is the panel
+        return scaled, scale, 0, 0
+    panel = np.zeros((height, max(nw, min_width), 3), np.uint8)
+    dx, dy = (panel.shape[1] - nw) // 2, (height - nh) // 2
+    panel[dy:dy + nh, dx:dx + nw] = scaled
+    return panel, scale, dx, dy
+
+
 def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription, desc_b: ImageDescription,
                  config: MatchConfig | None = None, height: int = 360, title: str | None = None,
                  verify: VerifyConfig | None = None, names: tuple[str, str] | None = None,
-                 n_labels: int = 5, pair: PairMatches | None = None) -> np.ndarray:
+                 n_labels: int = 5, pair: PairMatches | None = None, max_aspect: float = 3.0,
+                 min_aspect: float = 0.5) -> np.ndarray:
     """Side-by-side BGR picture of two images' mutual landmark matches.
+
+    Each image is scaled to ``height`` rows; one wider than ``max_aspect`` x ``height`` is
+    scaled to that width instead and letterboxed (black above and below), one narrower than
+    ``min_aspect`` x ``height`` is centred on a panel that wide: however odd the images, the
+    picture stays at most ``2 * max_aspect * height`` wide (a 2000 x 3 image no longer makes it
+    240640 pixels wide, past what JPEG can store) and its labels have room.
 
     Only matched boxes are drawn: the spatially consistent pairs (``verify``, default the
     recogniser's defaults) in colour joined by lines, the others (off the placement, counted at
@@ -38,17 +61,18 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
     shapes). ``names`` label the two images; ``title`` replaces the summary line at the top;
     ``pair`` is :func:`verify_pair`'s result when the caller has it already."""
     cfg = config or MatchConfig()
-    a, b = _as_bgr(img_a), _as_bgr(img_b)
-    sa, sb = height / a.shape[0], height / b.shape[0]
-    a = cv2.resize(a, (max(1, round(a.shape[1] * sa)), height))
-    b = cv2.resize(b, (max(1, round(b.shape[1] * sb)), height))
+    max_width, min_width = max(1, round(max_aspect * height)), max(1, round(min_aspect * height))
+    a, sa, ax, ay = _panel(_as_bgr(img_a), height, max_width, min_width)
+    b, sb, bx, by = _panel(_as_bgr(img_b), height, max_width, min_width)
     canvas = np.concatenate([a, b], axis=1)
     off = a.shape[1]
+    shift = {0: (ax, ay), off: (off + bx, by)}   # where each image lies in the canvas
 
-    def rect(box, scale, dx, colour, thick):
+    def rect(box, scale, side, colour, thick):
+        dx, dy = shift[side]
         x0, y0, x1, y1 = (np.asarray(box) * scale).round().astype(int)
-        cv2.rectangle(canvas, (x0 + dx, y0), (x1 + dx - 1, y1 - 1), colour, thick)
-        return (x0 + x1) // 2 + dx, (y0 + y1) // 2
+        cv2.rectangle(canvas, (x0 + dx, y0 + dy), (x1 + dx - 1, y1 + dy - 1), colour, thick)
+        return (x0 + x1) // 2 + dx, (y0 + y1) // 2 + dy
 
     def text(at, label, colour=(255, 255, 255)):
         (w, h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)

@@ -657,3 +657,30 @@ def test_db_add_and_build_of_nothing_make_no_map_and_leave_a_map_untouched(capsy
             assert rc == 0 and "added 0 images" in out and f"; 1 in {target}" in out, (out, err)
             after = touched.stat()
             assert (after.st_ino, after.st_mtime_ns, after.st_size) == (before.st_ino, before.st_mtime_ns, before.st_size)
+
+
+@needs_bing
+def test_match_out_with_a_very_wide_image_writes_a_jpeg_of_sane_width(capsys, monkeypatch, files, tmp_path: Path):
+    """A 2000 x 3 image made a 360 x 240640 picture: 'cannot write ... (does its folder exist?)' for a .jpg."""
+    wide = tmp_path / "thin.png"
+    rng = np.random.default_rng(1)
+    cv2.imwrite(str(wide), rng.integers(0, 256, (3, 2000, 3), dtype=np.uint8))
+    out_path = tmp_path / "match.jpg"
+    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], wide, "--out", out_path,
+                              "--weights", files["weights"], "--config", files["small"])
+    assert rc == 0 and f"wrote {out_path}" in out, err
+    assert cv2.imread(str(out_path)).shape == (360, 480 + 1080, 3)   # 160 x 120 -> 480 wide; 2000 x 3 -> 1080
+
+
+@needs_bing
+def test_match_out_that_opencv_fails_to_write_says_why(capsys, monkeypatch, files, tmp_path: Path):
+    monkeypatch.setattr(cv2, "imwrite", lambda *a, **kw: False)   # as for a picture too large for the format
+    out_path = tmp_path / "match.jpg"
+    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
+                              "--weights", files["weights"], "--config", files["small"])
+    assert_clean_failure(rc, err, f"cannot write {out_path}: OpenCV could not encode or store the 960 x 360 picture")
+    for name, said in (("no-such-folder/match.png", f"its folder {tmp_path / 'no-such-folder'} does not exist"),
+                       ("match.unknown-extension", "OpenCV cannot write .unknown-extension pictures")):
+        rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out",
+                                  tmp_path / name, "--weights", files["weights"], "--config", files["small"])
+        assert_clean_failure(rc, err, f"cannot write {tmp_path / name}: {said}")
