@@ -168,36 +168,112 @@ def describing_options(config: dict | None) -> dict:
     return out
 
 
-def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_config_change: bool) -> dict:
-    """Refuse a map (DatabaseError naming ``path``) whose descriptors the recogniser cannot
-    compare with its own: other CALC weights, other landmark centring, or (unless
-    ``allow_config_change``) other proposal or crop options. Returns the map's describing options."""
-    if header.get("weights_hash") != recognizer.weights_hash:
-        raise DatabaseError(f"{path}: descriptors were made with CALC weights {header.get('weights_hash')}, "
-                            f"but the recogniser uses {recognizer.weights_hash}; re-add the images")
+def _plain(value):
+    """``value`` as a JSON header holds it (tuples as lists), so it compares equal to one read back."""
+    return json.loads(json.dumps(value))
+
+
+def recorded_describing(path, header: dict) -> list[dict]:
+    """The describing option sets (flat, :func:`describing_options`) that a map's images were
+    described with, first the header config's: the header's ``describing_configs``, or for a map
+    from before that field its config's alone. More than one: the map mixes options."""
+    sets = header.get("describing_configs")
+    if sets is None:
+        return [describing_options(header.get("config"))]
+    if not (isinstance(sets, list) and sets and all(isinstance(s, dict) for s in sets)):
+        raise DatabaseError(f"{path}: corrupt header (describing_configs is not a list of option tables)")
+    return sets
+
+
+def _merged_options(old: list[dict], new: list[dict]) -> list[dict]:
+    """``old`` describing option sets and then those of ``new`` that differ from each of them in
+    an option both have (a set from an older version lacks the options added since: its images
+    were described as those options' defaults do, as :func:`check_compatible` assumes)."""
+    out = list(old)
+    for x in new:
+        if not any(all(x[k] == o[k] for k in x.keys() & o.keys()) for o in out):
+            out.append(x)
+    return out
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """How a map's header compares with a recogniser (see :func:`compare_with`); each pair is
+    (the map's, the recogniser's), None where they agree."""
+
+    weights: tuple | None
+    centre: tuple | None
+    whitened: tuple | None
+    describing_sets: list            # the map's describing option sets (more than one: mixed)
+    options: dict                    # option -> (the map's distinct values, the recogniser's), where they differ
+
+    @property
+    def mixed(self) -> bool:
+        return len(self.describing_sets) > 1
+
+    def options_text(self) -> str:
+        return "; ".join(f"{k} = {' / '.join(map(repr, old))} in the map, {new!r} now"
+                         for k, (old, new) in self.options.items())
+
+
+def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
+    """Compare a map's header (a .npz header or a sharded map's manifest) with ``recognizer``,
+    refusing nothing (DatabaseError only for a corrupt header)."""
+    weights = header.get("weights_hash")
     stored_config = header.get("config")
     stored_crops = stored_config.get("crops") if isinstance(stored_config, dict) else None
     # maps from before the option were uncentred
     centred = bool(stored_crops.get("centre", False)) if isinstance(stored_crops, dict) else False
-    if centred != recognizer.config.crops.centre:
-        raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(centred).lower()}, but the "
-                            f"recogniser uses centre = {str(recognizer.config.crops.centre).lower()}: set it "
-                            f"to match or re-add the images")
     # maps from before the option were unwhitened; a map records whether whitening took effect
-    stored_whitened = bool(header.get("landmarks_whitened", False))
-    if stored_whitened != recognizer.whitens_landmarks:
+    whitened = bool(header.get("landmarks_whitened", False))
+    sets = recorded_describing(path, header)
+    now = describing_options(recognizer.config.to_dict())
+    options = {}
+    for k, value_now in now.items():   # options a map from an older version lacks are not compared
+        values = []
+        for s in sets:
+            if k in s and s[k] not in values:
+                values.append(s[k])
+        if values and (len(values) > 1 or values[0] != value_now):
+            options[k] = (values, value_now)
+
+    def pair(stored, current):
+        return None if stored == current else (stored, current)
+
+    return Comparison(weights=pair(weights, recognizer.weights_hash),
+                      centre=pair(centred, recognizer.config.crops.centre),
+                      whitened=pair(whitened, recognizer.whitens_landmarks), describing_sets=sets, options=options)
+
+
+def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_config_change: bool) -> dict:
+    """Refuse a map (DatabaseError naming ``path``) whose descriptors the recogniser cannot
+    compare with its own: other CALC weights, other landmark centring, or (unless
+    ``allow_config_change``) other proposal or crop options, or a map whose images were
+    described with several sets of them. Returns the map's describing options (its header
+    config's)."""
+    c = compare_with(path, header, recognizer)
+    if c.weights:
+        raise DatabaseError(f"{path}: descriptors were made with CALC weights {c.weights[0]}, "
+                            f"but the recogniser uses {c.weights[1]}; re-add the images")
+    if c.centre:
+        raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(c.centre[0]).lower()}, but the "
+                            f"recogniser uses centre = {str(c.centre[1]).lower()}: set it "
+                            f"to match or re-add the images")
+    if c.whitened:
+        stored_whitened = c.whitened[0]
         raise DatabaseError(f"{path}: landmarks were stored {'with' if stored_whitened else 'without'} the crop "
                             f"weights' landmark whitening, but the recogniser "
                             f"{'applies' if recognizer.whitens_landmarks else 'does not apply'} it: set "
                             f"[crops] whiten = {str(stored_whitened).lower()} or re-add the images")
-    stored_describing = describing_options(stored_config)
-    changed = {k: (v, now) for k, now in describing_options(recognizer.config.to_dict()).items()
-               if k in stored_describing and (v := stored_describing[k]) != now}
-    if changed and not allow_config_change:
-        listed = "; ".join(f"{k} = {old!r} in the map, {new!r} now" for k, (old, new) in changed.items())
-        raise DatabaseError(f"{path}: the map was built with other describing options ({listed}): use its "
+    if c.mixed and not allow_config_change:
+        listed = f" ({c.options_text()})" if c.options else ""
+        raise DatabaseError(f"{path}: the map mixes images described with {len(c.describing_sets)} different sets "
+                            f"of describing options{listed}, whose scores are not comparable: rebuild it with one "
+                            f"config, or allow the mix explicitly (--allow-config-change)")
+    if c.options and not allow_config_change:
+        raise DatabaseError(f"{path}: the map was built with other describing options ({c.options_text()}): use its "
                             f"config, or allow the change explicitly (--allow-config-change)")
-    return stored_describing
+    return c.describing_sets[0]
 
 
 _map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entries per thread itself
@@ -440,6 +516,10 @@ class PlaceDatabase:
         # save refuses to replace that file when another writer changed it in between
         self._origin: tuple[Path, tuple | None] | None = None
         self.stored_config: dict = {}   # describing options recorded in the loaded file
+        # how the stored images were described (what save records): the full config of the first
+        # ones, and every distinct set of describing options used
+        self._first_config: dict | None = None
+        self.describing_configs: list[dict] = []
         self.storage = storage or recognizer.config.matching.storage
         if self.storage not in STORAGE_DTYPES:
             raise ValueError(f"unknown landmark storage {self.storage!r}; accepted: {', '.join(STORAGE_DTYPES)}")
@@ -505,6 +585,8 @@ class PlaceDatabase:
             raise ValueError(f"database key {key!r} contains a NUL character")
         desc = item if isinstance(item, ImageDescription) else self.recognizer.describe(item)
         check_description(desc, key, self.storage)
+        config = self.recognizer.config.to_dict()   # what described it, recorded with it below
+        options = _plain(describing_options(config))
         n_lm = desc.n_landmarks
         row = {"landmarks": desc.landmarks, "sizes": desc.box_sizes, "boxes": desc.boxes}
         if self.storage == "int8":      # quantised before any write: it refuses negative descriptors
@@ -527,6 +609,9 @@ class PlaceDatabase:
             self._keys.append(key)
             self._index[key] = i
             self._n = i + 1  # published last: a concurrent snapshot never sees a half-written row
+            if self._first_config is None:
+                self._first_config = config
+            self.describing_configs = _merged_options(self.describing_configs, [options])
             self._holistic_index = None   # it lacks the new image; the next query that needs one builds it
         return desc
 
@@ -686,11 +771,35 @@ class PlaceDatabase:
 
     # -- persistence ------------------------------------------------------------------------
     def provenance(self) -> dict:
-        """What a saved map records of how its descriptors were made (checked by check_compatible)."""
-        config = self.recognizer.config.to_dict()
+        """What a saved map records of how its descriptors were made (checked by check_compatible).
+
+        ``config``: the full config the map's first images were described with (a loaded map's
+        own, not the recogniser's); ``describing_configs``: every distinct set of describing
+        options its images were described with (more than one only when additions were allowed
+        other options: the map then says it mixes them). An empty map records the recogniser's."""
+        now = self.recognizer.config.to_dict()
+        with self._lock:
+            n, first = self._n, self._first_config
+            sets = list(self.describing_configs)
+        if n and first is not None:
+            config = json.loads(json.dumps(first))     # a copy: the storage is set below
+        else:
+            config = now
+        if not n or not sets:
+            sets = [_plain(describing_options(now))]
+        if not isinstance(config.get("matching"), dict):
+            config["matching"] = {}
         config["matching"]["storage"] = self.storage      # what the map holds, whatever the recogniser says
         return {"storage": self.storage, "weights_hash": self.recognizer.weights_hash, "config": config,
-                "landmarks_whitened": self.recognizer.whitens_landmarks}
+                "landmarks_whitened": self.recognizer.whitens_landmarks,
+                "describing_configs": sets}
+
+    def _take_provenance(self, path, header: dict, n: int) -> None:
+        """Keep what a loaded header says of how the map's ``n`` images were described (an empty
+        map holds none: it records what describes its first additions)."""
+        config = header.get("config")
+        self._first_config = config if n and isinstance(config, dict) else None
+        self.describing_configs = recorded_describing(path, header) if n else []
 
     def save(self, path: str | Path) -> None:
         """Write atomically: temp file in the same folder, fsync, rename. A crash mid-save
@@ -729,8 +838,8 @@ class PlaceDatabase:
              ) -> "PlaceDatabase":
         """Read a saved database; refuses corrupt files, other versions and other encoder weights,
         and (unless ``allow_config_change``) a recogniser whose proposal or crop options differ
-        from those the map's descriptors were made with: its queries and additions would not be
-        comparable with what is stored."""
+        from those the map's descriptors were made with, or a map that mixes such options: its
+        queries and additions would not be comparable with what is stored."""
         path = Path(path)
         if path.is_dir():   # the one-file map's reader would say only "ValueError: a folder"
             from .shards import is_sharded_map
@@ -811,4 +920,5 @@ class PlaceDatabase:
         db._n = n
         db._origin = (path.resolve(), signature)
         db.stored_config = stored_describing
+        db._take_provenance(path, header, n)
         return db

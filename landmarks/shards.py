@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _Snapshot, check_compatible,
-                       fsync_dir, is_positive_int, map_lock, off_unit_norms, read_npy_header, replace_atomically,
-                       umask_mode)
+from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _merged_options, _Snapshot,
+                       check_compatible, fsync_dir, is_positive_int, map_lock, off_unit_norms, read_npy_header,
+                       recorded_describing, replace_atomically, umask_mode)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -173,10 +173,12 @@ class ShardedMap(PlaceDatabase):
         folder = Path(folder)
         manifest = _read_manifest(folder)
         stored = check_compatible(folder, manifest, recognizer, allow_config_change)
+        n = sum(s["n_images"] for s in manifest["shards"])
         db = cls(recognizer, folder, storage=manifest["storage"])
         db.stored_config = stored
         db._pad = manifest["pad"]
         db._attach(manifest["shards"])
+        db._take_provenance(folder, manifest, n)
         return db
 
     def _attach(self, shards: list[dict]) -> None:
@@ -284,7 +286,10 @@ class ShardedMap(PlaceDatabase):
                 raise DatabaseError(f"key {key!r} is already in the map {self.folder}")
             batch.add(key, item)
         if len(batch):
-            self._attach(append_shards(self.folder, batch, shard_size, [s["name"] for s in self.shards]))
+            manifest = _append_shards(self.folder, batch, shard_size, [s["name"] for s in self.shards])
+            self._pad = manifest["pad"]   # a new map's width is set by its first append
+            self._attach(manifest["shards"])
+            self._take_provenance(self.folder, manifest, len(self))
         return len(batch)
 
 
@@ -403,10 +408,26 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
     is new or empty) and return the manifest's shard records. ``expect_shards``: the shard names
     the caller last saw; if the map has others, another writer changed it (DatabaseError). A key
     the map already holds is refused before anything is written."""
+    return _append_shards(folder, batch, shard_size, expect_shards)["shards"]
+
+
+def _pad_for(provenance: dict, snap: _Snapshot, batch: PlaceDatabase) -> int:
+    """A new sharded map's width: its images' most landmarks, and at least the most that their
+    describing options make (not a recogniser's other options)."""
+    widths = [w for s in provenance["describing_configs"] if isinstance(w := s.get("proposals.n_landmarks"), int)
+              and not isinstance(w, bool) and 0 < w <= MAX_PAD]
+    return max(1, int(snap.counts.max(initial=0)), *(widths or [batch._arrays["landmarks"].shape[1]]))
+
+
+def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int,
+                   expect_shards: list[str] | None) -> dict:
+    """:func:`append_shards`, returning the whole manifest written."""
     folder = Path(folder)
     if not is_positive_int(shard_size):
         raise ValueError(f"shard_size must be a positive integer, got {shard_size!r}")
     folder.mkdir(parents=True, exist_ok=True)
+    snap = batch._snapshot()
+    made = batch.provenance()
     with map_lock(folder / MANIFEST):
         if is_sharded_map(folder):
             manifest = _read_manifest(folder)
@@ -416,17 +437,21 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
             if expect_shards is not None and [s["name"] for s in manifest["shards"]] != list(expect_shards):
                 raise DatabaseError(f"{folder}: another writer changed this map after it was opened here; open it "
                                     f"again and repeat the additions")
+            if not manifest["shards"]:   # it holds nothing yet: it records what describes these images
+                manifest.update(made, pad=_pad_for(made, snap, batch))
+            elif snap.n:   # what described these images joins what described the map's
+                manifest["describing_configs"] = _merged_options(recorded_describing(folder, manifest),
+                                                                 made["describing_configs"])
         else:
             if any(not p.name.startswith(f".{MANIFEST}") for p in folder.iterdir()):   # its lock file aside
                 raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
-            manifest = {"format": SHARDED_FORMAT, "version": SHARDED_VERSION, **batch.provenance(),
-                        "pad": batch._arrays["landmarks"].shape[1], "shards": []}
+            manifest = {"format": SHARDED_FORMAT, "version": SHARDED_VERSION, **made,
+                        "pad": _pad_for(made, snap, batch), "shards": []}
             # a map with no shards first: a first append killed midway leaves a map to retry, not debris
             _write_manifest(folder, manifest)
         for stale in folder.glob(f".{MANIFEST}.*.tmp"):   # under the lock: nobody is writing them
             stale.unlink(missing_ok=True)
         pad = manifest["pad"]
-        snap = batch._snapshot()
         if int(snap.counts.max(initial=0)) > pad:
             raise DatabaseError(f"{folder}: images with more than the map's {pad} landmarks per image")
         if expect_shards is None:   # the caller knows nothing of the map: check its keys here
@@ -454,7 +479,7 @@ def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DE
             manifest["shards"].append({"name": name, **record})
         fsync_dir(shard_root)
         _write_manifest(folder, manifest)
-    return manifest["shards"]
+    return manifest
 
 
 def write_sharded(db: PlaceDatabase, folder: str | Path, shard_size: int = DEFAULT_SHARD_SIZE) -> None:

@@ -373,3 +373,82 @@ def test_relocalise_takes_any_real_threshold_but_a_bool(recognizer):
     for bad in (True, False, np.bool_(True), np.float64("nan"), np.inf, -np.inf, "0.5", None, 1j):
         with pytest.raises(ValueError, match="relocalise needs a finite threshold"):
             db.relocalise(d, threshold=bad)
+
+
+# -- what a map records of how its images were described -----------------------------------------
+
+def _with_landmarks(recognizer, n_landmarks, **config):
+    """The fixture's recogniser (same encoder) with ``n_landmarks`` per image."""
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=n_landmarks),
+                                            crops=CropConfig(centre=False), matching=MatchConfig(method="landmarks"),
+                                            **config), encoder=recognizer.encoder)
+
+
+def _header(path):
+    import json
+
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z["header"]))
+
+
+def _rewrite_header(path, change):
+    """Rewrite a saved map's header with ``change(header)`` (an older map, say)."""
+    import json
+
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(str(arrays["header"]))
+    change(header)
+    arrays["header"] = np.array(json.dumps(header))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def test_an_allowed_config_change_keeps_the_maps_own_options_and_records_a_mix(recognizer, tmp_path):
+    """A map of 8-landmark images saved by a 20-landmark recogniser (allowed) recorded 20: then
+    the map refused its real config and silently took the wrong one."""
+    rng = np.random.default_rng(21)
+    path = tmp_path / "m.npz"
+    _database(recognizer, [_desc(rng, 8) for _ in range(3)]).save(path)
+    wide = _with_landmarks(recognizer, 20)
+    PlaceDatabase.load(path, wide, allow_config_change=True).save(path)   # nothing added: the map's own options
+    header = _header(path)
+    assert header["config"]["proposals"]["n_landmarks"] == 8
+    assert [s["proposals.n_landmarks"] for s in header["describing_configs"]] == [8]
+    assert len(PlaceDatabase.load(path, recognizer)) == 3                  # its own config needs no flag
+    with pytest.raises(DatabaseError, match=r"other describing options \(proposals.n_landmarks = 8 in the map, 20 now"):
+        PlaceDatabase.load(path, wide)
+
+    mixed = PlaceDatabase.load(path, wide, allow_config_change=True)
+    mixed.add("wide", _desc(rng, 20))
+    mixed.save(path)
+    header = _header(path)
+    assert header["config"]["proposals"]["n_landmarks"] == 8               # the first images' config
+    assert [s["proposals.n_landmarks"] for s in header["describing_configs"]] == [8, 20]
+    for rec, now in ((recognizer, 8), (wide, 20)):    # neither describes all its images: refused, saying so
+        with pytest.raises(DatabaseError, match=rf"mixes images described with 2 different sets of describing "
+                                                rf"options \(proposals.n_landmarks = 8 / 20 in the map, {now} now\)"):
+            PlaceDatabase.load(path, rec)
+    again = PlaceDatabase.load(path, recognizer, allow_config_change=True)
+    assert len(again) == 4 and again.stored_config["proposals.n_landmarks"] == 8
+    again.save(path)                                  # a later save keeps the record of the mix
+    assert [s["proposals.n_landmarks"] for s in _header(path)["describing_configs"]] == [8, 20]
+
+
+def test_maps_saved_before_the_mix_record_still_load_and_grow_unmixed(recognizer, tmp_path):
+    rng = np.random.default_rng(22)
+    path = tmp_path / "old.npz"
+    _database(recognizer, [_desc(rng, 8) for _ in range(2)]).save(path)
+
+    def as_before(header):   # written before describing_configs, and before [crops] whiten existed
+        del header["describing_configs"], header["config"]["crops"]["whiten"]
+        header.pop("encoder_precisions", None)
+
+    _rewrite_header(path, as_before)
+    db = PlaceDatabase.load(path, recognizer)
+    assert len(db) == 2 and db.stored_config["proposals.n_landmarks"] == 8
+    db.add("new", _desc(rng, 8))                      # same options: no mix
+    db.save(path)
+    assert len(_header(path)["describing_configs"]) == 1
+    assert len(PlaceDatabase.load(path, recognizer)) == 3
+

@@ -151,6 +151,30 @@ def test_opening_checks_the_manifest_and_the_recogniser(rec, tmp_path):
     assert is_sharded_map(folder) and not is_sharded_map(tmp_path)
 
 
+def _rec_with(n_landmarks, **config):
+    return PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid",
+                                                                                       n_landmarks=n_landmarks),
+                                            matching=MatchConfig(shortlist=8), **config))
+
+
+def test_sharding_a_map_opened_with_other_options_keeps_the_maps_options(rec, tmp_path):
+    """db shard --allow-config-change wrote the recogniser's options (and width) into the new
+    manifest: a map of 12-landmark images said 30, was 30 wide, and refused its own config."""
+    rng = np.random.default_rng(31)
+    db = PlaceDatabase(rec)
+    for i in range(5):
+        db.add(f"img{i}", _desc(rng, n=12))
+    db.save(tmp_path / "m.npz")
+    wide = _rec_with(30)
+    write_sharded(PlaceDatabase.load(tmp_path / "m.npz", wide, allow_config_change=True), tmp_path / "sh")
+    manifest = json.loads((tmp_path / "sh" / "manifest.json").read_text())
+    assert manifest["config"]["proposals"]["n_landmarks"] == 12 and manifest["pad"] == 12
+    assert [s["proposals.n_landmarks"] for s in manifest["describing_configs"]] == [12]
+    assert len(ShardedMap.open(tmp_path / "sh", rec)) == 5
+    with pytest.raises(DatabaseError, match=r"proposals.n_landmarks = 12 in the map, 30 now"):
+        ShardedMap.open(tmp_path / "sh", wide)
+
+
 def test_write_sharded_refuses_a_used_folder(rec, tmp_path):
     db, _, _ = _maps(rec, tmp_path)
     with pytest.raises(DatabaseError, match="already a sharded map"):
@@ -252,6 +276,26 @@ def test_cli_builds_queries_and_verifies_a_sharded_map_like_a_map_file(capsys, m
     best = float(answers[0][1].split()[0]) - 0.0001   # printed to 4 places: just below the score itself
     rc, out, _ = in_process(capsys, monkeypatch, "relocalise", tmp_path / "map", query, "--threshold", best, "--config", grid_config)
     assert rc == 0 and out.split()[0] == answers[0][1].split()[1]
+
+
+def test_cli_an_allowed_config_change_is_recorded_as_a_mix(capsys, monkeypatch, tmp_path, grid_config):
+    """After db add --allow-config-change the map said it was built with the new options: it
+    then refused the config of 10 of its 11 images, with a false reason, and took the other."""
+    day, night = _mini("day"), _mini("night")
+    grid20 = tmp_path / "grid20.toml"
+    grid20.write_text('precision = "fp32"\n[proposals]\nsource = "grid"\nn_landmarks = 20\n')
+    query = sorted(night.iterdir())[0]
+    assert in_process(capsys, monkeypatch, "db", "add", tmp_path / "m.npz", day, "--config", grid_config)[0] == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "m.npz", query, "--key", "path",
+                              "--config", grid20, "--allow-config-change")
+    assert rc == 0 and "11 in" in out, err
+    for config, now in ((grid_config, 12), (grid20, 20)):
+        rc, out, err = in_process(capsys, monkeypatch, "db", "query", tmp_path / "m.npz", query, "--config", config)
+        assert rc == 2 and "mixes images described with 2 different sets of describing options" in err, err
+        assert f"proposals.n_landmarks = 12 / 20 in the map, {now} now" in err
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", tmp_path / "m.npz", query, "-k", 1,
+                              "--config", grid_config, "--allow-config-change")
+    assert rc == 0 and out.split()[1] == str(query), err
 
 
 def test_cli_appends_to_a_sharded_map_and_keeps_full_shards_when_interrupted(capsys, tmp_path, grid_config,
