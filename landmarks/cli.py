@@ -326,6 +326,7 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     existed = is_sharded_map(path) if sharded else path.exists()
     if sharded:
         db = ShardedMap.open(path, rec, args.allow_config_change) if existed else ShardedMap(rec, path)
+        db.check_width(rec.config.proposals.n_landmarks)   # before describing: shards cannot widen
     else:
         db = _open_map(path, rec, args.allow_config_change) if existed else PlaceDatabase(rec)
     keyed = _keys_for(files, args.key, db.keys, path)

@@ -162,6 +162,7 @@ class ShardedMap(PlaceDatabase):
         self.folder = Path(folder)
         self.shards: list[dict] = []
         self._pad = recognizer.config.proposals.n_landmarks
+        self._allow_config_change = False   # what open was told: appends are checked the same way
         self._attach([])   # an empty map until shards are attached
 
     # -- opening ----------------------------------------------------------------------------
@@ -169,17 +170,32 @@ class ShardedMap(PlaceDatabase):
     def open(cls, folder: str | Path, recognizer: PlaceRecognizer, allow_config_change: bool = False
              ) -> "ShardedMap":
         """Open a sharded map folder; refuses what :meth:`PlaceDatabase.load` refuses, and shards
-        whose files are missing or differ from the manifest (DatabaseError naming the file)."""
+        whose files are missing or differ from the manifest (DatabaseError naming the file).
+        ``allow_config_change`` holds for :meth:`append` too."""
         folder = Path(folder)
         manifest = _read_manifest(folder)
         stored = check_compatible(folder, manifest, recognizer, allow_config_change)
         n = sum(s["n_images"] for s in manifest["shards"])
         db = cls(recognizer, folder, storage=manifest["storage"])
         db.stored_config = stored
+        db._allow_config_change = allow_config_change
         db._pad = manifest["pad"]
         db._attach(manifest["shards"])
         db._take_provenance(folder, manifest, n)
         return db
+
+    @property
+    def pad(self) -> int:
+        """The most landmarks per image its shards hold (fixed when the map was made)."""
+        return self._pad
+
+    def check_width(self, n_landmarks: int) -> None:
+        """Refuse (DatabaseError) to grow a map that holds shards with images of up to
+        ``n_landmarks`` landmarks, more than its shards hold: before any image is described."""
+        if self.shards and n_landmarks > self._pad:
+            raise DatabaseError(f"{self.folder}: its shards hold up to {self._pad} landmarks per image and cannot "
+                                f"widen, but the recogniser makes up to {n_landmarks} ([proposals] n_landmarks): "
+                                f"use n_landmarks <= {self._pad} for this map, or make a new one")
 
     def _attach(self, shards: list[dict]) -> None:
         """Take the manifest's shard records: the ones not attached yet are checked and read (the
@@ -271,9 +287,14 @@ class ShardedMap(PlaceDatabase):
     def save(self, path: str | Path) -> None:
         raise DatabaseError(f"{self.folder}: a sharded map is written shard by shard (append); it has no save")
 
-    def append(self, items, shard_size: int = DEFAULT_SHARD_SIZE) -> int:
+    def append(self, items, shard_size: int = DEFAULT_SHARD_SIZE, allow_config_change: bool | None = None) -> int:
         """Add (key, image or ImageDescription) pairs as new shards; returns how many were added.
-        Each is checked as :meth:`PlaceDatabase.add` checks it before anything is written."""
+        Each is checked as :meth:`PlaceDatabase.add` checks it before anything is written, and
+        one with more landmarks than the map's shards hold is refused before the next is
+        described. ``allow_config_change`` (default: what :meth:`open` was told): a map whose
+        manifest another writer changed meanwhile is checked against the recogniser as open
+        checks it; allowed other options are recorded as a mix in the manifest."""
+        allow = self._allow_config_change if allow_config_change is None else allow_config_change
         pairs = "append takes (key, image or ImageDescription) pairs"
         if isinstance(items, (dict, ImageDescription)):
             raise TypeError(pairs + ("; for a dict pass its .items()" if isinstance(items, dict) else ""))
@@ -284,9 +305,12 @@ class ShardedMap(PlaceDatabase):
             key, item = pair
             if key in self._index:
                 raise DatabaseError(f"key {key!r} is already in the map {self.folder}")
-            batch.add(key, item)
+            desc = batch.add(key, item)
+            if self.shards and desc.n_landmarks > self._pad:
+                raise DatabaseError(f"{self.folder}: {key!r} has {desc.n_landmarks} landmarks, more than the "
+                                    f"{self._pad} per image this map's shards hold (nothing was written)")
         if len(batch):
-            manifest = _append_shards(self.folder, batch, shard_size, [s["name"] for s in self.shards])
+            manifest = _append_shards(self.folder, batch, shard_size, [s["name"] for s in self.shards], allow)
             self._pad = manifest["pad"]   # a new map's width is set by its first append
             self._attach(manifest["shards"])
             self._take_provenance(self.folder, manifest, len(self))
@@ -403,12 +427,14 @@ def _write_manifest(folder: Path, manifest: dict) -> None:
 
 
 def append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int = DEFAULT_SHARD_SIZE,
-                  expect_shards: list[str] | None = None) -> list[dict]:
+                  expect_shards: list[str] | None = None, allow_config_change: bool = False) -> list[dict]:
     """Write the in-memory map ``batch`` as new shards of the sharded map ``folder`` (made if it
     is new or empty) and return the manifest's shard records. ``expect_shards``: the shard names
     the caller last saw; if the map has others, another writer changed it (DatabaseError). A key
-    the map already holds is refused before anything is written."""
-    return _append_shards(folder, batch, shard_size, expect_shards)["shards"]
+    the map already holds is refused before anything is written. A map made with other
+    describing options is refused unless ``allow_config_change``; then the manifest records
+    that the map mixes them (``describing_configs``)."""
+    return _append_shards(folder, batch, shard_size, expect_shards, allow_config_change)["shards"]
 
 
 def _pad_for(provenance: dict, snap: _Snapshot, batch: PlaceDatabase) -> int:
@@ -419,8 +445,8 @@ def _pad_for(provenance: dict, snap: _Snapshot, batch: PlaceDatabase) -> int:
     return max(1, int(snap.counts.max(initial=0)), *(widths or [batch._arrays["landmarks"].shape[1]]))
 
 
-def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int,
-                   expect_shards: list[str] | None) -> dict:
+def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, expect_shards: list[str] | None,
+                   allow_config_change: bool) -> dict:
     """:func:`append_shards`, returning the whole manifest written."""
     folder = Path(folder)
     if not is_positive_int(shard_size):
@@ -431,7 +457,7 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int,
     with map_lock(folder / MANIFEST):
         if is_sharded_map(folder):
             manifest = _read_manifest(folder)
-            check_compatible(folder, manifest, batch.recognizer, allow_config_change=False)
+            check_compatible(folder, manifest, batch.recognizer, allow_config_change)
             if manifest["storage"] != batch.storage:
                 raise DatabaseError(f"{folder}: the map stores {manifest['storage']}, not {batch.storage}")
             if expect_shards is not None and [s["name"] for s in manifest["shards"]] != list(expect_shards):

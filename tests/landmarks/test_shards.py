@@ -175,6 +175,33 @@ def test_sharding_a_map_opened_with_other_options_keeps_the_maps_options(rec, tm
         ShardedMap.open(tmp_path / "sh", wide)
 
 
+def test_append_with_other_options_is_allowed_when_asked_and_recorded_as_a_mix(rec, tmp_path):
+    """ShardedMap.append refused other options even when the map was opened allowing them."""
+    _, _, rng = _maps(rec, tmp_path, n=20)            # 12 landmarks wide
+    folder = tmp_path / "map"
+    narrow = _rec_with(8)
+    with pytest.raises(DatabaseError, match="other describing options"):
+        ShardedMap.open(folder, narrow)
+    m = ShardedMap.open(folder, narrow, allow_config_change=True)
+    new = _desc(rng, n=8)
+    assert m.append([("new", new)]) == 1
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["config"]["proposals"]["n_landmarks"] == 12 and manifest["pad"] == 12
+    assert [s["proposals.n_landmarks"] for s in manifest["describing_configs"]] == [12, 8]
+    assert [s["proposals.n_landmarks"] for s in m.describing_configs] == [12, 8]
+    with pytest.raises(DatabaseError, match=r"mixes images described with 2 different sets"):
+        ShardedMap.open(folder, rec)
+    reopened = ShardedMap.open(folder, rec, allow_config_change=True)
+    assert len(reopened) == 21 and reopened.query(new, k=1)[0].key == "new"
+    # shards cannot widen: refused before describing (check_width) or at the first wider image
+    wide = ShardedMap.open(folder, _rec_with(30), allow_config_change=True)
+    with pytest.raises(DatabaseError, match="hold up to 12 landmarks per image and cannot widen"):
+        wide.check_width(30)
+    with pytest.raises(DatabaseError, match="'w1' has 30 landmarks, more than the 12"):
+        wide.append([("w1", _desc(rng, n=30)), ("w2", "never-described.jpg")])
+    assert len(ShardedMap.open(folder, rec, allow_config_change=True)) == 21
+
+
 def test_write_sharded_refuses_a_used_folder(rec, tmp_path):
     db, _, _ = _maps(rec, tmp_path)
     with pytest.raises(DatabaseError, match="already a sharded map"):
@@ -296,6 +323,35 @@ def test_cli_an_allowed_config_change_is_recorded_as_a_mix(capsys, monkeypatch, 
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", tmp_path / "m.npz", query, "-k", 1,
                               "--config", grid_config, "--allow-config-change")
     assert rc == 0 and out.split()[1] == str(query), err
+
+
+def test_cli_sharded_add_passes_allow_config_change_on_and_refuses_a_wider_one_first(capsys, monkeypatch, tmp_path,
+                                                                                  grid_config):
+    """Sharded db add --allow-config-change was refused after describing every image, with an
+    error asking for the flag that was passed."""
+    from landmarks.recognizer import PlaceRecognizer
+
+    day, night = _mini("day"), _mini("night")
+    narrow, wide = tmp_path / "grid8.toml", tmp_path / "grid30.toml"
+    for path, n in ((narrow, 8), (wide, 30)):
+        path.write_text(f'precision = "fp32"\n[proposals]\nsource = "grid"\nn_landmarks = {n}\n')
+    query = sorted(night.iterdir())[0]
+    assert in_process(capsys, monkeypatch, "db", "add", tmp_path / "map", day, "--sharded",
+                      "--config", grid_config)[0] == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "map", query, "--key", "path",
+                              "--config", narrow, "--allow-config-change")
+    assert rc == 0 and "added 1 images" in out and "11 in" in out, err
+    manifest = json.loads((tmp_path / "map" / "manifest.json").read_text())
+    assert [s["proposals.n_landmarks"] for s in manifest["describing_configs"]] == [12, 8]
+    described = []
+    real = PlaceRecognizer.describe_many
+    monkeypatch.setattr(PlaceRecognizer, "describe_many", lambda self, items, on_error=None:
+                        described.append(items) or real(self, items, on_error))
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "map", night, "--key", "path",
+                              "--config", wide, "--allow-config-change")
+    assert rc == 2 and "hold up to 12 landmarks per image and cannot widen" in err
+    assert "--allow-config-change" not in err
+    assert described == []                            # refused before describing any image
 
 
 def test_cli_appends_to_a_sharded_map_and_keeps_full_shards_when_interrupted(capsys, tmp_path, grid_config,
