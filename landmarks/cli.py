@@ -776,7 +776,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from .build import BuildError
     from .config import ConfigError
-    from .database import DatabaseError, DuplicateKeyError
+    from .database import DatabaseError, DuplicateKeyError, MapPrecisionWarning
     from .download import DownloadError
     from .proposals import BingModelError
 
@@ -796,6 +796,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
+            warnings.simplefilter("always", MapPrecisionWarning)   # said on stderr, one line
+            shown = warnings.showwarning
+
+            def say(message, category, *rest, **kw):
+                if issubclass(category, MapPrecisionWarning):
+                    print(f"warning: {message}", file=sys.stderr)
+                else:
+                    shown(message, category, *rest, **kw)
+
+            warnings.showwarning = say   # restored by catch_warnings
             return handlers[args.command](args)
     except (BuildError, ConfigError, InvalidImageError, DatabaseError, DuplicateKeyError, WeightsError,
             BingModelError, DownloadError, OSError) as exc:

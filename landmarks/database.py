@@ -20,6 +20,7 @@ import os
 import stat
 import tempfile
 import threading
+import warnings
 import zipfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -168,6 +169,11 @@ def describing_options(config: dict | None) -> dict:
     return out
 
 
+class MapPrecisionWarning(UserWarning):
+    """A map whose descriptors were computed at another encoder precision (bf16 or fp32) than the
+    recogniser computes at: close, but not equal (fusion z-scores differ by up to ~0.03)."""
+
+
 def _plain(value):
     """``value`` as a JSON header holds it (tuples as lists), so it compares equal to one read back."""
     return json.loads(json.dumps(value))
@@ -183,6 +189,35 @@ def recorded_describing(path, header: dict) -> list[dict]:
     if not (isinstance(sets, list) and sets and all(isinstance(s, dict) for s in sets)):
         raise DatabaseError(f"{path}: corrupt header (describing_configs is not a list of option tables)")
     return sets
+
+
+def recorded_precisions(path, header: dict) -> list[dict | None]:
+    """The resolved encoder precisions ({"crops": ..., "holistic": ...}) that a map's images were
+    described at; None stands for images of a map from before the field (not recorded)."""
+    precisions = header.get("encoder_precisions")
+    if precisions is None:
+        return [None]
+    def ok(p) -> bool:
+        return p is None or (isinstance(p, dict) and all(v is None or isinstance(v, str) for v in p.values()))
+
+    if not (isinstance(precisions, list) and precisions and all(map(ok, precisions))):
+        raise DatabaseError(f"{path}: corrupt header (encoder_precisions)")
+    return precisions
+
+
+def precision_text(precision: dict | None) -> str:
+    """ "bf16", or "bf16 crops, fp32 holistic" when the two encoders differ."""
+    if precision is None:
+        return "not recorded"
+    crops, holistic = precision.get("crops"), precision.get("holistic")
+    return str(crops) if crops == holistic else f"{crops} crops, {holistic} holistic"
+
+
+def _merged(old: list, new: list) -> list:
+    """``old`` and then the entries of ``new`` it lacks."""
+    out = list(old)
+    out.extend(x for x in new if x not in out)
+    return out
 
 
 def _merged_options(old: list[dict], new: list[dict]) -> list[dict]:
@@ -206,6 +241,7 @@ class Comparison:
     whitened: tuple | None
     describing_sets: list            # the map's describing option sets (more than one: mixed)
     options: dict                    # option -> (the map's distinct values, the recogniser's), where they differ
+    precision: tuple | None          # (the map's recorded precisions that differ, the recogniser's)
 
     @property
     def mixed(self) -> bool:
@@ -236,13 +272,16 @@ def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
                 values.append(s[k])
         if values and (len(values) > 1 or values[0] != value_now):
             options[k] = (values, value_now)
+    precision_now = recognizer.encoder_precision
+    differing = [p for p in recorded_precisions(path, header) if p is not None and p != precision_now]
 
     def pair(stored, current):
         return None if stored == current else (stored, current)
 
     return Comparison(weights=pair(weights, recognizer.weights_hash),
                       centre=pair(centred, recognizer.config.crops.centre),
-                      whitened=pair(whitened, recognizer.whitens_landmarks), describing_sets=sets, options=options)
+                      whitened=pair(whitened, recognizer.whitens_landmarks), describing_sets=sets, options=options,
+                      precision=(differing, precision_now) if differing else None)
 
 
 def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_config_change: bool) -> dict:
@@ -250,7 +289,7 @@ def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_conf
     compare with its own: other CALC weights, other landmark centring, or (unless
     ``allow_config_change``) other proposal or crop options, or a map whose images were
     described with several sets of them. Returns the map's describing options (its header
-    config's)."""
+    config's). Another encoder precision is not refused: see :func:`warn_precision`."""
     c = compare_with(path, header, recognizer)
     if c.weights:
         raise DatabaseError(f"{path}: descriptors were made with CALC weights {c.weights[0]}, "
@@ -274,6 +313,22 @@ def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_conf
         raise DatabaseError(f"{path}: the map was built with other describing options ({c.options_text()}): use its "
                             f"config, or allow the change explicitly (--allow-config-change)")
     return c.describing_sets[0]
+
+
+def warn_precision(path, header: dict, recognizer: PlaceRecognizer, n_images: int) -> None:
+    """Warn (:class:`MapPrecisionWarning`) when a map's images were described at another resolved
+    encoder precision than the recogniser's (config "auto" is bf16 on CPUs with fast bf16, fp32
+    elsewhere). Not refused: the descriptors are close. Maps without the record: no warning."""
+    c = compare_with(path, header, recognizer)
+    if not n_images or not c.precision:
+        return
+    stored, now = c.precision
+    advice = (f"set precision = \"{stored[0]['crops']}\" in the config to score as the map was built"
+              if len(stored) == 1 and len(set(stored[0].values())) == 1 else "re-add the images at one precision")
+    warnings.warn(f"{path}: the map's descriptors were computed at encoder precision "
+                  f"{' and '.join(map(precision_text, stored))}, the recogniser computes at {precision_text(now)} "
+                  f"(precision = {recognizer.config.precision!r}): scores differ slightly (fusion z-scores by "
+                  f"up to ~0.03); {advice}", MapPrecisionWarning, stacklevel=3)
 
 
 _map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entries per thread itself
@@ -517,9 +572,10 @@ class PlaceDatabase:
         self._origin: tuple[Path, tuple | None] | None = None
         self.stored_config: dict = {}   # describing options recorded in the loaded file
         # how the stored images were described (what save records): the full config of the first
-        # ones, and every distinct set of describing options used
+        # ones, and every distinct set of describing options and of encoder precisions used
         self._first_config: dict | None = None
         self.describing_configs: list[dict] = []
+        self.encoder_precisions: list[dict | None] = []
         self.storage = storage or recognizer.config.matching.storage
         if self.storage not in STORAGE_DTYPES:
             raise ValueError(f"unknown landmark storage {self.storage!r}; accepted: {', '.join(STORAGE_DTYPES)}")
@@ -586,7 +642,7 @@ class PlaceDatabase:
         desc = item if isinstance(item, ImageDescription) else self.recognizer.describe(item)
         check_description(desc, key, self.storage)
         config = self.recognizer.config.to_dict()   # what described it, recorded with it below
-        options = _plain(describing_options(config))
+        options, precision = _plain(describing_options(config)), self.recognizer.encoder_precision
         n_lm = desc.n_landmarks
         row = {"landmarks": desc.landmarks, "sizes": desc.box_sizes, "boxes": desc.boxes}
         if self.storage == "int8":      # quantised before any write: it refuses negative descriptors
@@ -612,6 +668,7 @@ class PlaceDatabase:
             if self._first_config is None:
                 self._first_config = config
             self.describing_configs = _merged_options(self.describing_configs, [options])
+            self.encoder_precisions = _merged(self.encoder_precisions, [precision])
             self._holistic_index = None   # it lacks the new image; the next query that needs one builds it
         return desc
 
@@ -776,23 +833,27 @@ class PlaceDatabase:
         ``config``: the full config the map's first images were described with (a loaded map's
         own, not the recogniser's); ``describing_configs``: every distinct set of describing
         options its images were described with (more than one only when additions were allowed
-        other options: the map then says it mixes them). An empty map records the recogniser's."""
+        other options: the map then says it mixes them); ``encoder_precisions``: the resolved
+        encoder precisions likewise (None for images of a map from before the record). An empty
+        map records the recogniser's."""
         now = self.recognizer.config.to_dict()
         with self._lock:
             n, first = self._n, self._first_config
-            sets = list(self.describing_configs)
+            sets, precisions = list(self.describing_configs), list(self.encoder_precisions)
         if n and first is not None:
             config = json.loads(json.dumps(first))     # a copy: the storage is set below
         else:
             config = now
         if not n or not sets:
             sets = [_plain(describing_options(now))]
+        if not n or not precisions:
+            precisions = [self.recognizer.encoder_precision]
         if not isinstance(config.get("matching"), dict):
             config["matching"] = {}
         config["matching"]["storage"] = self.storage      # what the map holds, whatever the recogniser says
         return {"storage": self.storage, "weights_hash": self.recognizer.weights_hash, "config": config,
                 "landmarks_whitened": self.recognizer.whitens_landmarks,
-                "describing_configs": sets}
+                "describing_configs": sets, "encoder_precisions": precisions}
 
     def _take_provenance(self, path, header: dict, n: int) -> None:
         """Keep what a loaded header says of how the map's ``n`` images were described (an empty
@@ -800,6 +861,7 @@ class PlaceDatabase:
         config = header.get("config")
         self._first_config = config if n and isinstance(config, dict) else None
         self.describing_configs = recorded_describing(path, header) if n else []
+        self.encoder_precisions = recorded_precisions(path, header) if n else []
 
     def save(self, path: str | Path) -> None:
         """Write atomically: temp file in the same folder, fsync, rename. A crash mid-save
@@ -839,7 +901,8 @@ class PlaceDatabase:
         """Read a saved database; refuses corrupt files, other versions and other encoder weights,
         and (unless ``allow_config_change``) a recogniser whose proposal or crop options differ
         from those the map's descriptors were made with, or a map that mixes such options: its
-        queries and additions would not be comparable with what is stored."""
+        queries and additions would not be comparable with what is stored. Another encoder
+        precision is warned about (:class:`MapPrecisionWarning`), not refused."""
         path = Path(path)
         if path.is_dir():   # the one-file map's reader would say only "ValueError: a folder"
             from .shards import is_sharded_map
@@ -885,6 +948,7 @@ class PlaceDatabase:
         n = header.get("n_images")
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
+        warn_precision(path, header, recognizer, n)
         wrong = [name for name, (_, dtype) in layout.items() if not _dtype_ok(data[name].dtype, np.dtype(dtype))]
         if wrong or data["keys"].dtype.kind != "U":
             raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong or ['keys'])} (corrupt file)")

@@ -105,6 +105,13 @@ class PlaceRecognizer:
         a, b = self.encoder.weights_hash, self.holistic_encoder.weights_hash
         return a if self.holistic_encoder is self.encoder else f"{a}+{b}"
 
+    @property
+    def encoder_precision(self) -> dict:
+        """The precision each encoder computes at, resolved ("bf16" or "fp32"; config "auto" is
+        bf16 on CPUs with fast bf16 and fp32 elsewhere): what a map records of its descriptors."""
+        return {"crops": getattr(self.encoder, "precision", None),
+                "holistic": getattr(self.holistic_encoder, "precision", None)}
+
     def bing(self) -> BingProposer | None:
         """The BING model, loaded (and if need be fetched) on first use: a recogniser used only
         for holistic descriptors never needs the model files."""

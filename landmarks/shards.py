@@ -34,9 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _merged_options, _Snapshot,
-                       check_compatible, fsync_dir, is_positive_int, map_lock, off_unit_norms, read_npy_header,
-                       recorded_describing, replace_atomically, umask_mode)
+from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _merged, _merged_options,
+                       _Snapshot, check_compatible, fsync_dir, is_positive_int, map_lock, off_unit_norms,
+                       read_npy_header, recorded_describing, recorded_precisions, replace_atomically, umask_mode,
+                       warn_precision)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -169,13 +170,14 @@ class ShardedMap(PlaceDatabase):
     @classmethod
     def open(cls, folder: str | Path, recognizer: PlaceRecognizer, allow_config_change: bool = False
              ) -> "ShardedMap":
-        """Open a sharded map folder; refuses what :meth:`PlaceDatabase.load` refuses, and shards
-        whose files are missing or differ from the manifest (DatabaseError naming the file).
-        ``allow_config_change`` holds for :meth:`append` too."""
+        """Open a sharded map folder; refuses what :meth:`PlaceDatabase.load` refuses (and warns
+        of what it warns of), and shards whose files are missing or differ from the manifest
+        (DatabaseError naming the file). ``allow_config_change`` holds for :meth:`append` too."""
         folder = Path(folder)
         manifest = _read_manifest(folder)
         stored = check_compatible(folder, manifest, recognizer, allow_config_change)
         n = sum(s["n_images"] for s in manifest["shards"])
+        warn_precision(folder, manifest, recognizer, n)
         db = cls(recognizer, folder, storage=manifest["storage"])
         db.stored_config = stored
         db._allow_config_change = allow_config_change
@@ -468,6 +470,8 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
             elif snap.n:   # what described these images joins what described the map's
                 manifest["describing_configs"] = _merged_options(recorded_describing(folder, manifest),
                                                                  made["describing_configs"])
+                manifest["encoder_precisions"] = _merged(recorded_precisions(folder, manifest),
+                                                         made["encoder_precisions"])
         else:
             if any(not p.name.startswith(f".{MANIFEST}") for p in folder.iterdir()):   # its lock file aside
                 raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")

@@ -315,6 +315,24 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     assert rc == 0 and "database is empty" in out
 
 
+def test_a_map_of_another_encoder_precision_is_used_with_a_warning(capsys, monkeypatch, files, tmp_path: Path):
+    grid = '[proposals]\nsource = "grid"\nn_landmarks = 8\n'
+    for precision in ("fp32", "bf16"):
+        (tmp_path / f"{precision}.toml").write_text(f'precision = "{precision}"\n' + grid)
+    common = ["--weights", files["weights"]]
+    npz = tmp_path / "map.npz"
+    assert in_process(capsys, monkeypatch, "db", "add", npz, files["images"], "--config", tmp_path / "fp32.toml",
+                      *common)[0] == 0
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", npz, files["image"], "-k", 1,
+                              "--config", tmp_path / "bf16.toml", *common)
+    assert rc == 0 and out.split()[1] == "place0.png", err
+    assert err.startswith(f"warning: {npz}: the map's descriptors were computed at encoder precision fp32, the "
+                          f"recogniser computes at bf16 (precision = 'bf16')") and len(err.splitlines()) == 1, err
+    rc, out, err = in_process(capsys, monkeypatch, "db", "query", npz, files["image"], "-k", 1,
+                              "--config", tmp_path / "fp32.toml", *common)
+    assert rc == 0 and err == ""
+
+
 @needs_bing
 def test_int8_storage_from_the_config(capsys, monkeypatch, files, tmp_path: Path):
     config = tmp_path / "int8.toml"

@@ -452,3 +452,43 @@ def test_maps_saved_before_the_mix_record_still_load_and_grow_unmixed(recognizer
     assert len(_header(path)["describing_configs"]) == 1
     assert len(PlaceDatabase.load(path, recognizer)) == 3
 
+
+def test_a_map_records_the_resolved_encoder_precision_and_warns_on_another(recognizer, tmp_path, monkeypatch):
+    """precision = "auto" is bf16 on CPUs with fast bf16 and fp32 elsewhere, and the two give
+    slightly different descriptors: a map records which one it was described at."""
+    import warnings
+
+    import calc_core.encoder as encoder_module
+    from landmarks import write_sharded
+    from landmarks.database import MapPrecisionWarning
+    from landmarks.shards import ShardedMap
+
+    rng = np.random.default_rng(23)
+    for fast_bf16, resolved in ((False, "fp32"), (True, "bf16")):
+        monkeypatch.setattr(encoder_module, "cpu_has_fast_bf16", lambda: fast_bf16)
+        auto = PlaceRecognizer(recognizer.config, encoder=CalcEncoder.untrained(0, precision="auto"))
+        _database(auto, [_desc(rng, 8)]).save(tmp_path / f"{resolved}.npz")
+        header = _header(tmp_path / f"{resolved}.npz")
+        assert header["config"]["precision"] == "auto"
+        assert header["encoder_precisions"] == [{"crops": resolved, "holistic": resolved}]
+    bf16 = PlaceRecognizer(recognizer.config, encoder=CalcEncoder.untrained(0, precision="bf16"))
+    fp32 = PlaceRecognizer(recognizer.config, encoder=CalcEncoder.untrained(0, precision="fp32"))
+    write_sharded(PlaceDatabase.load(tmp_path / "fp32.npz", fp32), tmp_path / "sharded")
+    for open_map in (lambda rec: PlaceDatabase.load(tmp_path / "fp32.npz", rec),
+                     lambda rec: ShardedMap.open(tmp_path / "sharded", rec)):
+        with pytest.warns(MapPrecisionWarning, match=r"computed at encoder precision fp32, the recogniser computes "
+                                                     r"at bf16 .*set precision = \"fp32\""):
+            assert len(open_map(bf16)) == 1           # warned, not refused: the descriptors are close
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", MapPrecisionWarning)
+            assert len(open_map(fp32)) == 1
+    # a map from before the record: nothing to compare, no warning
+    _rewrite_header(tmp_path / "fp32.npz", lambda h: h.pop("encoder_precisions"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MapPrecisionWarning)
+        old = PlaceDatabase.load(tmp_path / "fp32.npz", bf16)
+    old.add("new", _desc(rng, 8))                     # its old images' precision stays unknown
+    old.save(tmp_path / "fp32.npz")
+    assert _header(tmp_path / "fp32.npz")["encoder_precisions"] == [None, {"crops": "bf16", "holistic": "bf16"}]
+    with pytest.warns(MapPrecisionWarning, match="at encoder precision bf16, the recogniser computes at fp32"):
+        PlaceDatabase.load(tmp_path / "fp32.npz", fp32)
