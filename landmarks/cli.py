@@ -419,21 +419,9 @@ def cmd_db(args) -> int:
         files = _image_files(args.images)
         with map_lock(path):   # one build or add of this map at a time
             return _db_build(args, rec, path, files)
-    db = _open_map(path, rec, args.db_command == "info" or args.allow_config_change)
     if args.db_command == "info":
-        info = {"database": str(path), "n_images": len(db), "weights_hash": rec.weights_hash,
-                "storage": db.storage, "describing_config": db.stored_config, "keys_head": db.keys[:10]}
-        if hasattr(db, "shards"):
-            if args.verify:
-                db.verify_data()
-            info.update(shards=len(db.shards), shard_images=[s["n_images"] for s in db.shards],
-                        data_mib=round(db.data_bytes / 2**20, 1),
-                        verified="every file's SHA-256" if args.verify else "sizes, headers, small files' SHA-256")
-        else:   # one .npz, read whole and checked when opened: --verify has nothing more to do
-            info.update(file_mib=round(path.stat().st_size / 2**20, 1),
-                        verified="read in full and checked when opened (every array's shape, type and values)")
-        print(json.dumps(info, indent=2))
-        return 0
+        return _db_info(args, rec, path)
+    db = _open_map(path, rec, args.allow_config_change)
     matches = db.query(args.image, k=args.k, method=args.method)
     for m in matches:
         print(f"{m.score:.4f}  {shown_key(m.key)}  ({m.method}, {m.n_mutual} pairs)")
@@ -456,6 +444,48 @@ def _new_map_folder_problem(folder: Path) -> str | None:
         return "a file, not a folder; db shard writes a new folder"
     problem = _unwritable_folder(folder)
     return None if problem is None else f"the folder {problem}"
+
+
+def _db_info(args, rec, path: Path) -> int:
+    """How the map was built, from its own header (whatever the recogniser), and how the
+    recogniser differs from that; --verify checks every array or shard file."""
+    from .database import compare_with, inspect_map_file, recorded_describing
+    from .shards import inspect_sharded_map, is_sharded_map
+
+    sharded = is_sharded_map(path)
+    if not sharded and path.is_dir():
+        raise NotADirectoryError(f"{path}: a folder, but not a sharded map (no manifest.json)")
+    facts = inspect_sharded_map(path, args.verify) if sharded else inspect_map_file(path, args.verify)
+    header = facts["header"]
+    sets = recorded_describing(path, header)
+    differences = compare_with(path, header, rec).differences()
+    info = {"database": str(path), "n_images": facts["n_images"], "weights_hash": header.get("weights_hash"),
+            "storage": header.get("storage", "float16"),
+            "landmarks_whitened": bool(header.get("landmarks_whitened", False)),
+            "describing_config": sets[0]}
+    if len(sets) > 1:   # its images were described with several (--allow-config-change): the options that vary
+        mixed = {}
+        for k in dict.fromkeys(k for s in sets for k in s):
+            values = []
+            for s in sets:
+                if s.get(k) not in values:
+                    values.append(s.get(k))
+            if len(values) > 1:
+                mixed[k] = values
+        info["mixed_describing_options"] = mixed
+    info.update(encoder_precisions=header.get("encoder_precisions"),   # null: not recorded (an older map)
+                differs_from_recogniser="; ".join(differences) or None, keys_head=facts["keys_head"])
+    if sharded:
+        info.update(shards=len(facts["shards"]), shard_images=facts["shards"],
+                    data_mib=round(facts["data_bytes"] / 2**20, 1),
+                    verified="every file's SHA-256" if args.verify
+                    else "the manifest and the first keys files (--verify checks every shard file)")
+    else:
+        info.update(file_mib=round(path.stat().st_size / 2**20, 1),
+                    verified="read in full and checked (every array's shape, type and values)" if args.verify
+                    else "the header and keys (--verify reads and checks every array)")
+    print(json.dumps(info, indent=2))
+    return 0
 
 
 def _db_shard(args, rec, source: Path) -> int:
@@ -688,8 +718,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help=METHOD_HELP)
     i = _add_command(dbs, "info", help="size and provenance of a database")
     i.add_argument("database", help="database file (.npz) or sharded map folder")
-    i.add_argument("--verify", action="store_true", help="sharded maps: check every shard file's SHA-256 (reads "
-                   "all of them; opening checks sizes, headers and the small files only)")
+    i.add_argument("--verify", action="store_true", help="sharded maps: check every shard file's SHA-256 and "
+                   ".npy header; .npz maps: read and check every array (without it, info reads the header and keys)")
     sh = _add_command(dbs, "shard", help="write a database file as a sharded map folder")
     sh.add_argument("database", help="database file (.npz) to read")
     sh.add_argument("out", help="new folder for the sharded map")

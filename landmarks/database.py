@@ -247,9 +247,28 @@ class Comparison:
     def mixed(self) -> bool:
         return len(self.describing_sets) > 1
 
-    def options_text(self) -> str:
+    def options_text(self, skip: tuple = ()) -> str:
         return "; ".join(f"{k} = {' / '.join(map(repr, old))} in the map, {new!r} now"
-                         for k, (old, new) in self.options.items())
+                         for k, (old, new) in self.options.items() if k not in skip)
+
+    def differences(self) -> list[str]:
+        """One phrase per difference (empty when the recogniser describes as the map's images were)."""
+        out = []
+        if self.weights:
+            out.append(f"CALC weights {self.weights[0]} in the map, {self.weights[1]} now")
+        if self.centre:
+            out.append(f"[crops] centre = {str(self.centre[0]).lower()} in the map, {str(self.centre[1]).lower()} now")
+        if self.whitened:
+            out.append(f"landmark whitening {'on' if self.whitened[0] else 'off'} in the map, "
+                       f"{'on' if self.whitened[1] else 'off'} now")
+        if self.mixed:
+            out.append(f"the map mixes {len(self.describing_sets)} sets of describing options")
+        if text := self.options_text(skip=("crops.centre",) if self.centre else ()):   # said once
+            out.append(text)
+        if self.precision:
+            out.append(f"encoder precision {' and '.join(map(precision_text, self.precision[0]))} in the map, "
+                       f"{precision_text(self.precision[1])} now")
+        return out
 
 
 def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
@@ -476,18 +495,18 @@ def read_npy_header(f, what: str) -> tuple[tuple, bool, np.dtype]:
     return read_header(f)
 
 
-def _read_members(path: Path) -> dict[str, np.ndarray]:
-    """The known arrays of a database file, each checked before it is read: a regular file; a
-    plain .npy member of no object dtype; no more bytes declared than the member stores; no
-    member that inflates far beyond its compressed size. Unknown members are never read, so a
-    small file cannot make ``load`` allocate much more than its own size."""
+def _read_members(path: Path, wanted=MEMBERS) -> dict[str, np.ndarray]:
+    """The known arrays of a database file (those of ``wanted``), each checked before it is read:
+    a regular file; a plain .npy member of no object dtype; no more bytes declared than the
+    member stores; no member that inflates far beyond its compressed size. Unknown members are
+    never read, so a small file cannot make ``load`` allocate much more than its own size."""
     problem = unreadable_reason(path)   # members are size-checked one by one below
     if problem:
         raise ValueError(problem)
     out = {}
     with zipfile.ZipFile(path) as zf:
         names = set(zf.namelist())
-        for name in MEMBERS:
+        for name in wanted:
             member = f"{name}.npy"
             if member not in names:
                 continue
@@ -904,85 +923,127 @@ class PlaceDatabase:
         queries and additions would not be comparable with what is stored. Another encoder
         precision is warned about (:class:`MapPrecisionWarning`), not refused."""
         path = Path(path)
-        if path.is_dir():   # the one-file map's reader would say only "ValueError: a folder"
-            from .shards import is_sharded_map
-
-            raise DatabaseError(f"{path}: a folder, not a map file" + (
-                " (a sharded map: open it with ShardedMap.open)" if is_sharded_map(path) else ""))
         signature = _file_signature(path)
-        try:
-            data = _read_members(path)
-        except FileNotFoundError:
-            raise DatabaseError(f"{path}: no such database file") from None
-        except MemoryError:
-            raise DatabaseError(f"{path}: its arrays do not fit in memory (corrupt or hostile file)") from None
-        except Exception as exc:   # zipfile and numpy's header parser raise many types on damage
-            raise DatabaseError(f"{path}: not a readable database file (truncated or corrupt: "
-                                f"{type(exc).__name__}: {exc})") from None
-        if "header" not in data:
-            raise DatabaseError(f"{path}: not a landmarks database (missing header)")
-        try:
-            header = json.loads(str(data["header"]))
-        except json.JSONDecodeError:
-            raise DatabaseError(f"{path}: corrupt header") from None
-        if not isinstance(header, dict):
-            raise DatabaseError(f"{path}: corrupt header (not a JSON object)")
-        if header.get("format") != FORMAT_NAME:
-            raise DatabaseError(f"{path}: not a landmarks database (format {header.get('format')!r})")
-        version = header.get("version")
-        if version not in (FORMAT_VERSION, FORMAT_VERSION_INT8) or isinstance(version, bool):
-            raise DatabaseError(f"{path}: database format version {version!r}; "
-                                f"this version of landmarks reads versions {FORMAT_VERSION} and {FORMAT_VERSION_INT8}")
-        storage = header.get("storage", "float16")
-        if storage != ("int8" if version == FORMAT_VERSION_INT8 else "float16"):
-            raise DatabaseError(f"{path}: corrupt header (storage {storage!r} in a version {version} file)")
-        lm = data.get("landmarks")
-        pad = lm.shape[1] if lm is not None and lm.ndim == 3 else 0     # a wrong ndim fails the shape check
-        if pad > MAX_PAD:
-            raise DatabaseError(f"{path}: {pad} landmarks per image declared, more than the {MAX_PAD} a "
-                                f"recogniser can make (corrupt file)")
-        layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
-        if missing := ({"keys"} | set(layout)) - set(data):
-            raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
-        stored_describing = check_compatible(path, header, recognizer, allow_config_change)
-        n = header.get("n_images")
-        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-            raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
-        warn_precision(path, header, recognizer, n)
-        wrong = [name for name, (_, dtype) in layout.items() if not _dtype_ok(data[name].dtype, np.dtype(dtype))]
-        if wrong or data["keys"].dtype.kind != "U":
-            raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong or ['keys'])} (corrupt file)")
-        shapes_ok = len(data["keys"]) == n and all(data[name].shape == (n, *tail) for name, (tail, _) in layout.items())
-        if not shapes_ok or (n and (data["counts"].min() < 0 or data["counts"].max() > pad)):
-            raise DatabaseError(f"{path}: inconsistent array shapes (corrupt file)")
-        for name in (name for name in layout if data[name].dtype.kind == "f"):
-            if not np.isfinite(data[name]).all():
-                raise DatabaseError(f"{path}: {name} contain NaN or infinity (corrupt file)")
-        # a scale is max/255 of a descriptor: negative or huge ones are corruption, not data
-        if storage == "int8" and n and not (0 <= data["scales"].min() and data["scales"].max() <= 1):
-            raise DatabaseError(f"{path}: scales outside [0, 1] (corrupt file)")
-        keys = [str(k) for k in data["keys"]]
-        if len(set(keys)) != n:
-            raise DatabaseError(f"{path}: duplicate keys (corrupt file)")
+        f = _read_map_file(path)
+        stored_describing = check_compatible(path, f.header, recognizer, allow_config_change)
+        warn_precision(path, f.header, recognizer, f.n)
+        n, pad, storage = f.n, f.pad, f.storage
         db = cls(recognizer, storage=storage)   # the file's storage, whatever the config says
         db._alloc(capacity=max(n, 16), pad=max(pad, recognizer.config.proposals.n_landmarks))
-        with np.errstate(over="ignore"):   # a too-large value becomes inf here and is refused below
-            for name in layout:
-                if name in PER_LANDMARK:
-                    db._arrays[name][:n, :pad] = data[name]
-                else:
-                    db._arrays[name][:n] = data[name]
-        # float32 values above 65504 are finite in the file but infinite in float16 storage
-        if not all(np.isfinite(db._arrays[name][:n]).all() for name in layout if db._arrays[name].dtype.kind == "f"):
-            raise DatabaseError(f"{path}: values too large for {storage} storage (corrupt file)")
-        if len(norm := off_unit_norms(db._arrays["holistic"][:n])):
-            raise DatabaseError(f"{path}: a holistic descriptor of L2 norm {norm[0]:.6g}, not 1 (corrupt file)")
+        for name, array in f.arrays.items():
+            if name in PER_LANDMARK:
+                db._arrays[name][:n, :pad] = array
+            else:
+                db._arrays[name][:n] = array
         if storage == "int8":
-            db._arrays["code_sums"][:n, :pad] = code_sums(lm)
-        db._keys = keys
-        db._index = {k: i for i, k in enumerate(keys)}
+            db._arrays["code_sums"][:n, :pad] = code_sums(f.arrays["landmarks"])
+        db._keys = f.keys
+        db._index = {k: i for i, k in enumerate(f.keys)}
         db._n = n
         db._origin = (path.resolve(), signature)
         db.stored_config = stored_describing
-        db._take_provenance(path, header, n)
+        db._take_provenance(path, f.header, n)
         return db
+
+
+@dataclass(frozen=True)
+class _MapFile:
+    header: dict
+    n: int
+    pad: int
+    storage: str
+    keys: list
+    arrays: dict      # name -> (n, pad, ...) or (n, ...) array of the storage's dtype (no code sums)
+
+
+def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
+    """Read and check a map file without a recogniser: what ``load`` refuses as unreadable,
+    corrupt or of another version is refused here (DatabaseError naming ``path``). Without
+    ``arrays``: the header and the keys only (``arrays`` is then empty)."""
+    if path.is_dir():   # the one-file map's reader would say only "ValueError: a folder"
+        from .shards import is_sharded_map
+
+        raise DatabaseError(f"{path}: a folder, not a map file" + (
+            " (a sharded map: open it with ShardedMap.open)" if is_sharded_map(path) else ""))
+    try:
+        data = _read_members(path, MEMBERS if arrays else ("header", "keys"))
+    except FileNotFoundError:
+        raise DatabaseError(f"{path}: no such database file") from None
+    except MemoryError:
+        raise DatabaseError(f"{path}: its arrays do not fit in memory (corrupt or hostile file)") from None
+    except Exception as exc:   # zipfile and numpy's header parser raise many types on damage
+        raise DatabaseError(f"{path}: not a readable database file (truncated or corrupt: "
+                            f"{type(exc).__name__}: {exc})") from None
+    if "header" not in data:
+        raise DatabaseError(f"{path}: not a landmarks database (missing header)")
+    try:
+        header = json.loads(str(data["header"]))
+    except json.JSONDecodeError:
+        raise DatabaseError(f"{path}: corrupt header") from None
+    if not isinstance(header, dict):
+        raise DatabaseError(f"{path}: corrupt header (not a JSON object)")
+    if header.get("format") != FORMAT_NAME:
+        raise DatabaseError(f"{path}: not a landmarks database (format {header.get('format')!r})")
+    version = header.get("version")
+    if version not in (FORMAT_VERSION, FORMAT_VERSION_INT8) or isinstance(version, bool):
+        raise DatabaseError(f"{path}: database format version {version!r}; "
+                            f"this version of landmarks reads versions {FORMAT_VERSION} and {FORMAT_VERSION_INT8}")
+    storage = header.get("storage", "float16")
+    if storage != ("int8" if version == FORMAT_VERSION_INT8 else "float16"):
+        raise DatabaseError(f"{path}: corrupt header (storage {storage!r} in a version {version} file)")
+    recorded_describing(path, header), recorded_precisions(path, header)   # corrupt records are refused
+    n = header.get("n_images")
+    if not arrays:
+        if "keys" not in data:
+            raise DatabaseError(f"{path}: not a landmarks database (missing keys)")
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+            raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
+        if data["keys"].dtype.kind != "U" or data["keys"].shape != (n,):
+            raise DatabaseError(f"{path}: keys do not fit the header's {n} images (corrupt file)")
+        return _MapFile(header, n, 0, storage, [str(k) for k in data["keys"]], {})
+    lm = data.get("landmarks")
+    pad = lm.shape[1] if lm is not None and lm.ndim == 3 else 0     # a wrong ndim fails the shape check
+    if pad > MAX_PAD:
+        raise DatabaseError(f"{path}: {pad} landmarks per image declared, more than the {MAX_PAD} a "
+                            f"recogniser can make (corrupt file)")
+    layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
+    if missing := ({"keys"} | set(layout)) - set(data):
+        raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
+    wrong = [name for name, (_, dtype) in layout.items() if not _dtype_ok(data[name].dtype, np.dtype(dtype))]
+    if wrong or data["keys"].dtype.kind != "U":
+        raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong or ['keys'])} (corrupt file)")
+    shapes_ok = len(data["keys"]) == n and all(data[name].shape == (n, *tail) for name, (tail, _) in layout.items())
+    if not shapes_ok or (n and (data["counts"].min() < 0 or data["counts"].max() > pad)):
+        raise DatabaseError(f"{path}: inconsistent array shapes (corrupt file)")
+    for name in (name for name in layout if data[name].dtype.kind == "f"):
+        if not np.isfinite(data[name]).all():
+            raise DatabaseError(f"{path}: {name} contain NaN or infinity (corrupt file)")
+    # a scale is max/255 of a descriptor: negative or huge ones are corruption, not data
+    if storage == "int8" and n and not (0 <= data["scales"].min() and data["scales"].max() <= 1):
+        raise DatabaseError(f"{path}: scales outside [0, 1] (corrupt file)")
+    keys = [str(k) for k in data["keys"]]
+    if len(set(keys)) != n:
+        raise DatabaseError(f"{path}: duplicate keys (corrupt file)")
+    typed = {}
+    for name, (_, dtype) in layout.items():
+        array = data[name]
+        if array.dtype != np.dtype(dtype):
+            with np.errstate(over="ignore"):   # a too-large value becomes inf here and is refused below
+                array = array.astype(dtype)
+        typed[name] = array
+    # float32 values above 65504 are finite in the file but infinite in float16 storage
+    if not all(np.isfinite(a).all() for a in typed.values() if a.dtype.kind == "f"):
+        raise DatabaseError(f"{path}: values too large for {storage} storage (corrupt file)")
+    if len(norm := off_unit_norms(typed["holistic"])):
+        raise DatabaseError(f"{path}: a holistic descriptor of L2 norm {norm[0]:.6g}, not 1 (corrupt file)")
+    return _MapFile(header, n, pad, storage, keys, typed)
+
+
+def inspect_map_file(path: str | Path, verify: bool = False) -> dict:
+    """What a map file says of itself, with no recogniser (``db info``): its header, image count
+    and first keys. Reads the header and the keys only; ``verify``: every array too, checked as
+    :meth:`PlaceDatabase.load` checks them (DatabaseError naming ``path``)."""
+    f = _read_map_file(Path(path), arrays=verify)
+    return {"header": f.header, "n_images": f.n, "keys_head": f.keys[:10]}

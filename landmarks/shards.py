@@ -210,35 +210,14 @@ class ShardedMap(PlaceDatabase):
         new = shards[len(self.shards):]
         files = {name: list(parts) for name, parts in self._files.items()}
         parts = {name: list(p) for name, p in self._parts.items()}
-        keys = list(self._keys)
-        seen = set(keys)
-        for shard in new:
-            base = self.folder / "shards" / shard["name"]
-            n = shard["n_images"]
-            listed = shard["files"]
-            for name, (tail, dtype) in layout.items():
-                path = base / f"{name}.npy"
-                record = listed.get(f"{name}.npy")
-                size = _checked_size(path, record)
-                if name in IN_MEMORY:
-                    _check_hash(path, record)
-                    _npy_rows(path, n, tail, dtype, size)     # header and size as the manifest says
-                    parts[name].append(np.load(path, allow_pickle=False))
-                else:
-                    files[name].append(_npy_rows(path, n, tail, dtype, size))
-            shard_keys = _read_keys(base / "keys.json", listed.get("keys.json"), n)
-            if seen.intersection(shard_keys) or len(set(shard_keys)) != n:
-                raise DatabaseError(f"{base}: keys also in another shard or twice in this one (corrupt map)")
-            seen.update(shard_keys)
-            keys.extend(shard_keys)
+        new_files, new_parts, new_keys = _read_shards(self.folder, self.storage, self._pad, new, set(self._keys))
+        for name in files:
+            files[name].extend(new_files[name])
+        for name in parts:
+            parts[name].extend(new_parts[name])
+        keys = list(self._keys) + new_keys
         arrays = {name: (np.concatenate(p) if p else np.zeros((0, *layout[name][0]), layout[name][1]))
                   for name, p in parts.items()}
-        fresh = slice(len(self._keys), None)
-        if not np.isfinite(arrays["holistic"][fresh]).all() or len(off_unit_norms(arrays["holistic"][fresh])):
-            raise DatabaseError(f"{self.folder}: holistic descriptors not finite and L2-normalised (corrupt map)")
-        counts = arrays["counts"][fresh]
-        if len(counts) and (counts.min() < 0 or counts.max() > self._pad):
-            raise DatabaseError(f"{self.folder}: landmark counts outside 0..{self._pad} (corrupt map)")
         readers = {name: RowReader(name, p, *layout[name]) for name, p in files.items()}
         with self._lock:   # a query running meanwhile takes its snapshot before or after, never between
             self.shards = list(shards)
@@ -253,9 +232,7 @@ class ShardedMap(PlaceDatabase):
     def verify_data(self) -> None:
         """Stream the SHA-256 of every shard file and compare it with the manifest (DatabaseError
         naming the first file that differs)."""
-        for shard in self.shards:
-            for fname in _shard_files(self.storage):   # only the files a shard has: never a listed path
-                _check_hash(self.folder / "shards" / shard["name"] / fname, shard["files"][fname])
+        _verify_hashes(self.folder, self.storage, self.shards)
 
     # -- what PlaceDatabase's scoring reads ---------------------------------------------------
     def _snapshot(self) -> _Snapshot:
@@ -352,6 +329,74 @@ def _checked_size(path: Path, record) -> int:
 def _check_hash(path: Path, record: dict) -> None:
     if _sha256(path) != record.get("sha256"):
         raise DatabaseError(f"{path}: its SHA-256 differs from the manifest's (corrupt shard)")
+
+
+def _verify_hashes(folder: Path, storage: str, shards: list[dict]) -> None:
+    for shard in shards:
+        for fname in _shard_files(storage):   # only the files a shard has: never a listed path
+            _check_hash(folder / "shards" / shard["name"] / fname, shard["files"][fname])
+
+
+def _read_shards(folder: Path, storage: str, pad: int, shards: list[dict], seen: set
+                 ) -> tuple[dict, dict, list]:
+    """Check the files of the manifest's shard records ``shards`` (sizes, .npy headers, the
+    SHA-256 of the small files, keys not in ``seen``; holistic descriptors and landmark counts
+    valid) and read the small arrays: (per-landmark name -> row files, in-memory name -> arrays,
+    keys), one entry per shard."""
+    layout = _layout(storage, pad)
+    files = {name: [] for name in layout if name in PER_LANDMARK}
+    parts = {name: [] for name in IN_MEMORY}
+    keys: list[str] = []
+    seen = set(seen)
+    for shard in shards:
+        base = folder / "shards" / shard["name"]
+        n = shard["n_images"]
+        listed = shard["files"]
+        for name, (tail, dtype) in layout.items():
+            path = base / f"{name}.npy"
+            record = listed.get(f"{name}.npy")
+            size = _checked_size(path, record)
+            if name in IN_MEMORY:
+                _check_hash(path, record)
+                _npy_rows(path, n, tail, dtype, size)     # header and size as the manifest says
+                parts[name].append(np.load(path, allow_pickle=False))
+            else:
+                files[name].append(_npy_rows(path, n, tail, dtype, size))
+        shard_keys = _read_keys(base / "keys.json", listed.get("keys.json"), n)
+        if seen.intersection(shard_keys) or len(set(shard_keys)) != n:
+            raise DatabaseError(f"{base}: keys also in another shard or twice in this one (corrupt map)")
+        seen.update(shard_keys)
+        keys.extend(shard_keys)
+    if parts["holistic"]:
+        holistic = np.concatenate(parts["holistic"])
+        if not np.isfinite(holistic).all() or len(off_unit_norms(holistic)):
+            raise DatabaseError(f"{folder}: holistic descriptors not finite and L2-normalised (corrupt map)")
+        counts = np.concatenate(parts["counts"])
+        if len(counts) and (counts.min() < 0 or counts.max() > pad):
+            raise DatabaseError(f"{folder}: landmark counts outside 0..{pad} (corrupt map)")
+    return files, parts, keys
+
+
+def inspect_sharded_map(folder: str | Path, verify: bool = False) -> dict:
+    """What a sharded map says of itself, with no recogniser (``db info``): its manifest, image
+    count and first keys, from the manifest and the first shards' key files. ``verify``: every
+    shard checked as :meth:`ShardedMap.open` checks it, and every file's SHA-256."""
+    folder = Path(folder)
+    manifest = _read_manifest(folder)
+    shards = manifest["shards"]
+    recorded_describing(folder, manifest), recorded_precisions(folder, manifest)   # corrupt records are refused
+    if verify:
+        _read_shards(folder, manifest["storage"], manifest["pad"], shards, set())
+        _verify_hashes(folder, manifest["storage"], shards)
+    keys: list[str] = []
+    for shard in shards:
+        if len(keys) >= 10:
+            break
+        keys.extend(_read_keys(folder / "shards" / shard["name"] / "keys.json", shard["files"]["keys.json"],
+                               shard["n_images"]))
+    return {"header": manifest, "n_images": sum(s["n_images"] for s in shards), "keys_head": keys[:10],
+            "shards": [s["n_images"] for s in shards],
+            "data_bytes": sum(rec["bytes"] for s in shards for rec in s["files"].values())}
 
 
 SHARD_NAME = re.compile(r"[0-9]{5}", re.ASCII)

@@ -250,6 +250,13 @@ def test_missing_corrupt_and_foreign_databases(capsys, monkeypatch, files, tmp_p
         for cmd in (["db", "query", db_path, files["image"]], ["db", "info", db_path],
                     ["relocalise", db_path, files["image"], "--threshold", "0.5"]):
             rc, out, err = in_process(capsys, monkeypatch, *cmd, "--weights", files["weights"])
+            if db_path == foreign and cmd[1] == "info":   # info shows how it was built, and the difference
+                import json
+
+                info = json.loads(out)
+                assert rc == 0 and info["weights_hash"] == "untrained-seed1", err
+                assert info["differs_from_recogniser"].startswith("CALC weights untrained-seed1 in the map, ")
+                continue
             assert_clean_failure(rc, err, str(db_path), mention)
     # db add onto a corrupt file refuses too, and leaves it alone
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", junk, files["image"], "--weights", files["weights"])
@@ -313,6 +320,64 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     assert rc == 1 and out == "no match at threshold 0.5 (the map is empty)\n"
     rc, out, err = in_process(capsys, monkeypatch, "db", "query", empty, files["image"], *common)
     assert rc == 0 and "database is empty" in out
+
+
+def test_db_info_shows_how_a_map_was_built_whatever_the_recogniser(capsys, monkeypatch, files, tmp_path: Path):
+    """db info refused maps made with other weights, centring or whitening (e.g. with
+    configs/realtime.toml), though it is how one finds out how a map was built, and it showed
+    the recogniser's weights hash as the map's."""
+    import json
+
+    built = tmp_path / "built.toml"   # grid proposals (no BING), uncentred (as the realtime preset)
+    built.write_text('precision = "fp32"\n[proposals]\nsource = "grid"\nn_landmarks = 8\n[crops]\ncentre = false\n')
+    as_built = ["--weights", files["weights"], "--config", built]
+    npz, sharded = tmp_path / "map.npz", tmp_path / "sharded"
+    assert in_process(capsys, monkeypatch, "db", "add", npz, files["images"], *as_built)[0] == 0
+    assert in_process(capsys, monkeypatch, "db", "shard", npz, sharded, "--shard-size", 2, *as_built)[0] == 0
+    with np.load(npz, allow_pickle=False) as z:
+        map_hash = json.loads(str(z["header"]))["weights_hash"]
+    default_hash = PlaceRecognizer().weights_hash
+    assert map_hash != default_hash
+    for path in (npz, sharded):
+        rc, out, err = in_process(capsys, monkeypatch, "db", "info", path)   # the default recogniser
+        assert rc == 0, err
+        info = json.loads(out)
+        assert info["n_images"] == 3 and info["weights_hash"] == map_hash and info["storage"] == "float16"
+        assert info["describing_config"]["proposals.n_landmarks"] == 8
+        assert info["describing_config"]["crops.centre"] is False
+        assert info["keys_head"] == ["place0.png", "place1.png", "place2.png"]
+        assert info["differs_from_recogniser"].split("; ")[:5] == [
+            f"CALC weights {map_hash} in the map, {default_hash} now", "[crops] centre = false in the map, true now",
+            "landmark whitening off in the map, on now",   # the bundled crop weights carry one
+            "proposals.source = 'grid' in the map, 'bing' now", "proposals.n_landmarks = 8 in the map, 50 now"]
+        rc, out, err = in_process(capsys, monkeypatch, "db", "info", path, *as_built)
+        assert rc == 0 and json.loads(out)["differs_from_recogniser"] is None, err
+
+
+def test_db_info_reads_the_header_and_verify_still_checks_every_array(capsys, monkeypatch, files, tmp_path: Path):
+    import json
+
+    built = tmp_path / "built.toml"
+    built.write_text('precision = "fp32"\n[proposals]\nsource = "grid"\nn_landmarks = 8\n')
+    as_built = ["--weights", files["weights"], "--config", built]
+    npz, sharded = tmp_path / "map.npz", tmp_path / "sharded"
+    assert in_process(capsys, monkeypatch, "db", "add", npz, files["images"], *as_built)[0] == 0
+    assert in_process(capsys, monkeypatch, "db", "shard", npz, sharded, *as_built)[0] == 0
+    with np.load(npz, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["holistic"][1, 5] = np.nan                 # damage that only reading the arrays finds
+    with open(npz, "wb") as f:
+        np.savez(f, **arrays)
+    landmarks = sharded / "shards" / "00000" / "landmarks.npy"
+    data = bytearray(landmarks.read_bytes())
+    data[-100] ^= 0x10                                # a bit flip: same size, other SHA-256
+    landmarks.write_bytes(bytes(data))
+    for path, damage in ((npz, "holistic contain NaN"), (sharded, "landmarks.npy: its SHA-256 differs")):
+        rc, out, err = in_process(capsys, monkeypatch, "db", "info", path, *as_built)
+        assert rc == 0 and json.loads(out)["n_images"] == 3, err
+        assert "--verify" in json.loads(out)["verified"]
+        rc, out, err = in_process(capsys, monkeypatch, "db", "info", path, "--verify", *as_built)
+        assert_clean_failure(rc, err, str(path), damage)
 
 
 def test_a_map_of_another_encoder_precision_is_used_with_a_warning(capsys, monkeypatch, files, tmp_path: Path):
