@@ -675,6 +675,16 @@ def _add_command(subparsers, name: str, **kw) -> argparse.ArgumentParser:
     return p
 
 
+def _did_you_mean(parser: argparse.ArgumentParser, unknown: list[str]) -> str:
+    """' (did you mean --pair?)' for a misspelt flag among ``unknown``, from ``parser``'s own flags."""
+    import difflib
+
+    flags = [s for action in parser._actions for s in action.option_strings if s.startswith("--")]
+    guesses = [match[0] for u in unknown if u.startswith("--")
+               for match in [difflib.get_close_matches(u.split("=", 1)[0], flags, n=1, cutoff=0.75)] if match]
+    return f" (did you mean {' or '.join(dict.fromkeys(guesses))}?)" if guesses else ""
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .shards import DEFAULT_SHARD_SIZE
 
@@ -816,7 +826,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if unknown:   # said by the command's own parser, with its usage
-        getattr(args, "command_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
+        command_parser = getattr(args, "command_parser", parser)
+        command_parser.error(f"unrecognized arguments: {' '.join(unknown)}{_did_you_mean(command_parser, unknown)}")
     if args.command == "db" and args.db_command == "query" and args.k < 1:
         args.command_parser.error(f"argument -k: must be >= 1, got {args.k}")
     retain_freed_memory()   # an application may set process-wide malloc policy (calc_core/runtime.py)

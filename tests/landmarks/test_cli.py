@@ -156,6 +156,15 @@ def test_an_unknown_option_comes_with_its_commands_usage(capsys, monkeypatch, fi
     assert "landmarks db query: error: unrecognized arguments: --k 3" in err
 
 
+def test_a_misspelt_flag_gets_the_nearest_of_its_commands_flags(capsys, monkeypatch, files):
+    rc, out, err = in_process(capsys, monkeypatch, "loops", "FRAMES", "--treshold", "3", "--exclude-recnt=4")
+    assert rc == 2 and "(did you mean --threshold or --exclude-recent?)" in err
+    rc, out, err = in_process(capsys, monkeypatch, "eval", "gardens_point", "--pairs", "day_left:day_right")
+    assert rc == 2 and "unrecognized arguments: --pairs day_left:day_right (did you mean --pair?)" in err
+    rc, out, err = in_process(capsys, monkeypatch, "loops", "FRAMES", "--zzz")   # nothing near: no guess
+    assert rc == 2 and err.rstrip().endswith("unrecognized arguments: --zzz")
+
+
 @pytest.mark.parametrize("config,mentions", [
     ("wrong_type", ["n_landmarks", "'many'", "int"]),
     ("bad_value", ["fusion_weight"]),
