@@ -20,9 +20,6 @@ MAX_FILE_BYTES = 512 * 2**20   # no image file of a camera comes near this
 MAX_DECODED_BYTES = 2**30
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_CHANNELS = {0: 1, 2: 3, 3: 4, 4: 2, 6: 4}   # by colour type; a palette may expand to BGRA
-# a JPEG's end-of-image marker is searched for in this many last bytes: padding or trailer data
-# after it is common, and libjpeg decodes a cut-off file with only a warning (grey lower rows)
-JPEG_TAIL_BYTES = 64 * 2**10
 
 
 def _png_size(data: bytes) -> tuple[int, int, int, int] | None:
@@ -159,6 +156,29 @@ def check_image_size(name: str, width: int, height: int, channels: int, sample_b
                                 f"exceed the {MAX_DECODED_BYTES:,}-byte limit of a decoded image")
 
 
+def _jpeg_has_end(data: bytes) -> bool:
+    """Whether a JPEG's image data reaches its end-of-image marker. libjpeg decodes a cut-off file
+    with only a warning (grey lower rows). The header segments are skipped by their lengths, since
+    an EXIF thumbnail inside them has an end marker of its own; after the first scan's start the
+    marker may sit anywhere, as data after it (padding, a motion photo's video) is common. A
+    header this walk does not follow is left to the decoder."""
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return True
+        marker = data[i + 1]
+        if marker == 0xFF or marker == 0x01 or 0xD0 <= marker <= 0xD8:   # fill byte, markers without a length
+            i += 1 if marker == 0xFF else 2
+            continue
+        if marker == 0xD9:
+            return True
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if marker == 0xDA:   # start of scan: entropy-coded data, then (eventually) the end marker
+            return data.find(b"\xff\xd9", i + 2 + length) != -1
+        i += 2 + length
+    return False
+
+
 def decode_image(data: bytes, name: str = "image") -> np.ndarray:
     """Encoded bytes -> uint8 gray (H, W), BGR (H, W, 3) or BGRA (H, W, 4).
 
@@ -171,7 +191,7 @@ def decode_image(data: bytes, name: str = "image") -> np.ndarray:
     declared = declared_size(data)
     if declared:   # formats without a parsed header rely on OpenCV's cap and the check after decoding
         check_image_size(name, *declared)
-    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-JPEG_TAIL_BYTES:]:
+    if data[:2] == b"\xff\xd8" and not _jpeg_has_end(data):
         raise InvalidImageError(f"{name}: truncated or damaged JPEG (no end-of-image marker)")
     buf = np.frombuffer(data, dtype=np.uint8)
     try:

@@ -111,6 +111,18 @@ def test_a_truncated_jpeg_is_refused_naming_the_file(tmp_path: Path, monkeypatch
             load_image(half)
     with pytest.raises(InvalidImageError, match=f"{half}: truncated or damaged JPEG"):
         load_image(half)
-    padded = tmp_path / "padded.jpg"   # bytes after the end-of-image marker are common and harmless
-    padded.write_bytes(data + bytes(4096) + b"trailer")
+    padded = tmp_path / "padded.jpg"   # bytes after the end-of-image marker are common and harmless,
+    padded.write_bytes(data + bytes(200 * 1024) + b"trailer")   # however many (a motion photo's video)
     assert np.array_equal(load_image(padded), frame)
+    # a thumbnail's end marker in the header (an APP1 segment, as EXIF holds one) does not make a
+    # cut-off image whole
+    app1 = b"\xff\xe1" + (2 + 6).to_bytes(2, "big") + b"\xff\xd8\xff\xd9\x00\x00"
+    thumbed = tmp_path / "thumbed.jpg"
+    thumbed.write_bytes(data[:2] + app1 + data[2: len(data) // 2])
+    with monkeypatch.context() as m:
+        m.setattr(cv2, "imdecode", lambda buf, flags: frame.copy())
+        with pytest.raises(InvalidImageError, match="thumbed.jpg: truncated or damaged JPEG"):
+            load_image(thumbed)
+    whole = tmp_path / "whole.jpg"
+    whole.write_bytes(data[:2] + app1 + data[2:])
+    assert np.array_equal(load_image(whole), frame)
