@@ -115,6 +115,9 @@ def test_raw_scores_below_zero_pad_with_their_row_mean_not_zero():
     s[np.arange(8), np.arange(5, 13)] = -3.0          # the true route: query q at database 5 + q
     got = sequence_scores(s, 8, path_velocities=[1.0], normalise=False, path_score="mean")
     assert np.argmax(got[7]) == 12
+    # paths longer than the database: steps wholly before it count as the row mean too
+    flat = sequence_scores(np.full((6, 3), 0.5), 5, path_velocities=[1.0], normalise=False, path_score="mean")
+    np.testing.assert_allclose(flat, 0.5)
 
 
 def test_unscored_pairs_count_as_the_row_mean():
