@@ -273,6 +273,15 @@ def _already_there(n: int, where: Path, example: str, mode: str) -> str:
             f"if they are the same images, --skip-existing adds only the others")
 
 
+def _no_map_made(path: Path, made: str, n_files: int, skipped: list) -> int:
+    """Say that no map was made (or built) at ``path`` because none of the images went in: 2."""
+    for item in skipped:
+        print(f"  skipped: {item}")
+    print(f"error: no map was {made} at {path}: none of the {n_files} image(s) could be "
+          f"{'described' if made == 'built' else 'added'} ({len(skipped)} skipped, listed on stdout)", file=sys.stderr)
+    return 2
+
+
 def _db_build(args, rec, path: Path, files: list[Path]) -> int:
     import time
 
@@ -302,11 +311,7 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
     for item, why in report.skipped:
         print(f"warning: skipped {why}", file=sys.stderr)
     if not report.added and not is_sharded_map(path):   # nothing described, nothing written: no map to speak of
-        for item, _ in report.skipped:
-            print(f"  skipped: {item}")
-        print(f"error: no map was built at {path}: none of the {len(files)} image(s) could be described "
-              f"({len(report.skipped)} skipped, listed on stdout)", file=sys.stderr)
-        return 2
+        return _no_map_made(path, "built", len(files), [item for item, _ in report.skipped])
     kept = f" ({report.shards_before} shard(s) kept from an earlier build)" if report.shards_before else ""
     print(f"built {path}: added {report.added} images in {report.shards_written} shard(s){kept}, skipped "
           f"{len(report.skipped)}; {time.perf_counter() - t0:.1f} s with --engine {args.engine}"
@@ -337,7 +342,11 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     stored = [_stored_key(f, k, held) for f, k in zip(files, keys)]
     present = [k for k in stored if k is not None]
     if present and not args.skip_existing:
-        print(f"error: {_already_there(len(present), path, present[0], mode)}", file=sys.stderr)
+        # found under the file's own path rather than the key --key gives it: the same file, not a name clash
+        first = next(i for i, k in enumerate(stored) if k is not None)
+        same_file = stored[first] != keys[first]
+        print(f"error: {_already_there(len(present), path, present[0], 'path' if same_file else mode)}",
+              file=sys.stderr)
         return 2
     skipped = []
 
@@ -379,14 +388,12 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     elif added:   # nothing added: a map is left as it was (not even rewritten), a new one is not made
         db.save(path)
     if not existed and not added:   # "a typo must not save an empty map": nor should a folder of bad files
-        for s in skipped:
-            print(f"  skipped: {s}")
         if interrupted:
+            for s in skipped:
+                print(f"  skipped: {s}")
             print(f"interrupted: no image was added, so no map was made at {path}", file=sys.stderr)
             return 130
-        print(f"error: no map was made at {path}: none of the {len(files)} image(s) could be added "
-              f"({len(skipped)} skipped, listed on stdout)", file=sys.stderr)
-        return 2
+        return _no_map_made(path, "made", len(files), skipped)
     if interrupted:
         print(f"interrupted: saved the {added} image(s) described so far; {len(db)} in {path} "
               f"({len(files) - added - len(skipped) - len(present)} not added; rerun with --skip-existing "
@@ -449,7 +456,7 @@ def _new_map_folder_problem(folder: Path) -> str | None:
 def _db_info(args, rec, path: Path) -> int:
     """How the map was built, from its own header (whatever the recogniser), and how the
     recogniser differs from that; --verify checks every array or shard file."""
-    from .database import compare_with, inspect_map_file, recorded_describing
+    from .database import compare_with, inspect_map_file, recorded_describing, varying_options
     from .shards import inspect_sharded_map, is_sharded_map
 
     sharded = is_sharded_map(path)
@@ -464,15 +471,7 @@ def _db_info(args, rec, path: Path) -> int:
             "landmarks_whitened": bool(header.get("landmarks_whitened", False)),
             "describing_config": sets[0]}
     if len(sets) > 1:   # its images were described with several (--allow-config-change): the options that vary
-        mixed = {}
-        for k in dict.fromkeys(k for s in sets for k in s):
-            values = []
-            for s in sets:
-                if s.get(k) not in values:
-                    values.append(s.get(k))
-            if len(values) > 1:
-                mixed[k] = values
-        info["mixed_describing_options"] = mixed
+        info["mixed_describing_options"] = varying_options(sets)
     info.update(encoder_precisions=header.get("encoder_precisions"),   # null: not recorded (an older map)
                 differs_from_recogniser="; ".join(differences) or None, keys_head=facts["keys_head"])
     if sharded:

@@ -171,7 +171,7 @@ def describing_options(config: dict | None) -> dict:
 
 class MapPrecisionWarning(UserWarning):
     """A map whose descriptors were computed at another encoder precision (bf16 or fp32) than the
-    recogniser computes at: close, but not equal (fusion z-scores differ by up to ~0.03)."""
+    recogniser computes at: close, but not equal (fusion z-scores differ by a few hundredths)."""
 
 
 def _plain(value):
@@ -271,6 +271,22 @@ class Comparison:
         return out
 
 
+def option_values(sets: list[dict], name: str) -> list:
+    """The distinct values of option ``name`` across describing option sets, in order; a set
+    without it (a map from a version before the option) adds none."""
+    values = []
+    for s in sets:
+        if name in s and s[name] not in values:
+            values.append(s[name])
+    return values
+
+
+def varying_options(sets: list[dict]) -> dict[str, list]:
+    """The options whose values differ between describing option sets, with their values."""
+    names = dict.fromkeys(k for s in sets for k in s)
+    return {k: values for k in names if len(values := option_values(sets, k)) > 1}
+
+
 def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
     """Compare a map's header (a .npz header or a sharded map's manifest) with ``recognizer``,
     refusing nothing (DatabaseError only for a corrupt header)."""
@@ -285,14 +301,13 @@ def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
     now = describing_options(recognizer.config.to_dict())
     options = {}
     for k, value_now in now.items():   # options a map from an older version lacks are not compared
-        values = []
-        for s in sets:
-            if k in s and s[k] not in values:
-                values.append(s[k])
+        values = option_values(sets, k)
         if values and (len(values) > 1 or values[0] != value_now):
             options[k] = (values, value_now)
     precision_now = recognizer.encoder_precision
-    differing = [p for p in recorded_precisions(path, header) if p is not None and p != precision_now]
+    # all the map's precisions, said when any differs (a map of bf16 and fp32 images is not "fp32")
+    recorded = [p for p in recorded_precisions(path, header) if p is not None]
+    differs = any(p != precision_now for p in recorded)
 
     def pair(stored, current):
         return None if stored == current else (stored, current)
@@ -300,7 +315,7 @@ def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
     return Comparison(weights=pair(weights, recognizer.weights_hash),
                       centre=pair(centred, recognizer.config.crops.centre),
                       whitened=pair(whitened, recognizer.whitens_landmarks), describing_sets=sets, options=options,
-                      precision=(differing, precision_now) if differing else None)
+                      precision=(recorded, precision_now) if differs else None)
 
 
 def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_config_change: bool) -> dict:
@@ -347,7 +362,7 @@ def warn_precision(path, header: dict, recognizer: PlaceRecognizer, n_images: in
     warnings.warn(f"{path}: the map's descriptors were computed at encoder precision "
                   f"{' and '.join(map(precision_text, stored))}, the recogniser computes at {precision_text(now)} "
                   f"(precision = {recognizer.config.precision!r}): scores differ slightly (fusion z-scores by "
-                  f"up to ~0.03); {advice}", MapPrecisionWarning, stacklevel=3)
+                  f"a few hundredths); {advice}", MapPrecisionWarning, stacklevel=3)
 
 
 _map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entries per thread itself

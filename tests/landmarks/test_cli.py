@@ -578,6 +578,8 @@ def test_path_keys_are_absolute_and_found_from_another_working_folder(capsys, mo
     # the file's path counts whatever --key says: the same file is not stored again under its name
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "day", "--key", "name", *common)
     assert rc == 2 and "3 key(s) already in" in err and repr(str(day.resolve() / "0.png")) in err
+    # and it is said as the same files, not as other images that share their names
+    assert "--skip-existing adds only the others" in err and "share those names" not in err
 
 
 @needs_bing

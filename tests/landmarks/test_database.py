@@ -491,4 +491,22 @@ def test_a_map_records_the_resolved_encoder_precision_and_warns_on_another(recog
     old.save(tmp_path / "fp32.npz")
     assert _header(tmp_path / "fp32.npz")["encoder_precisions"] == [None, {"crops": "bf16", "holistic": "bf16"}]
     with pytest.warns(MapPrecisionWarning, match="at encoder precision bf16, the recogniser computes at fp32"):
-        PlaceDatabase.load(tmp_path / "fp32.npz", fp32)
+        mixed = PlaceDatabase.load(tmp_path / "fp32.npz", fp32)
+    # bf16 and fp32 images in one map: said as both, whichever the recogniser computes at, and no
+    # advice to switch to one of them (it would warn about the other)
+    mixed.add("fp32 image", _desc(rng, 8))
+    mixed.save(tmp_path / "fp32.npz")
+    for rec in (bf16, fp32):
+        with pytest.warns(MapPrecisionWarning, match="encoder precision bf16 and fp32, the recogniser .*re-add the "
+                                                     "images at one precision") as caught:
+            PlaceDatabase.load(tmp_path / "fp32.npz", rec)
+        assert "set precision" not in str(caught[0].message)
+
+
+def test_varying_options_ignore_an_option_an_older_set_lacks():
+    from landmarks.database import varying_options
+
+    sets = [{"proposals.n_landmarks": 50, "crops.equalize": "encoder"}, {"proposals.n_landmarks": 80},
+            {"proposals.n_landmarks": 50, "crops.equalize": "encoder"}]
+    assert varying_options(sets) == {"proposals.n_landmarks": [50, 80]}
+    assert varying_options(sets[:1]) == {}
