@@ -22,7 +22,8 @@ from .encoder_check import DEFAULT_DEV_DATA, ENV_DEV_DATA
 
 TOLERANCE = 2
 NEAR = 6
-SWEPT_THRESHOLDS = {"landmarks": (0.15, 0.2, 0.25, 0.3), "fusion": (3.0, 3.5, 4.0)}
+# auto: its fusion frames' threshold, its landmark frames at the landmark default
+SWEPT_THRESHOLDS = {"landmarks": (0.15, 0.2, 0.25, 0.3), "fusion": (3.0, 3.5, 4.0), "auto": (3.0, 3.5, 4.0)}
 
 
 def replay(history, cfg, labels) -> dict:
@@ -60,7 +61,7 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, default=1, help="every S-th frame of each traversal (default 1)")
     p.add_argument("--traversals", default="day_left,day_right",
                    help="Gardens Point traversals in stream order, comma-separated (default day_left,day_right)")
-    p.add_argument("--methods", default="landmarks,fusion")
+    p.add_argument("--methods", default="landmarks,fusion,auto")
     p.add_argument("--thresholds", type=finite_floats, help="comma list (default per method)")
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
     args = p.parse_args(argv)
@@ -76,14 +77,14 @@ def main(argv=None) -> int:
             if name not in SWEPT_THRESHOLDS and thresholds is None:
                 raise ValueError(f"--methods: {name!r} needs --thresholds (swept by default: "
                                  f"{', '.join(SWEPT_THRESHOLDS)})")
-            if name not in ("landmarks", "fusion", "holistic"):
-                raise ValueError(f"--methods: unknown {name!r}; accepted: landmarks, fusion, holistic")
+            if name not in ("landmarks", "fusion", "auto", "holistic"):
+                raise ValueError(f"--methods: unknown {name!r}; accepted: landmarks, fusion, auto, holistic")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
     from landmarks.config import RecognizerConfig
-    from landmarks.loops import DEFAULT_THRESHOLDS, LoopConfig, LoopDetector
+    from landmarks.loops import LoopConfig, LoopDetector, default_threshold
     from landmarks.recognizer import PlaceRecognizer
 
     from . import datasets
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
         rate = len(labels) / (time.perf_counter() - start)
         for t in thresholds or SWEPT_THRESHOLDS[name]:
             r = replay(det.history, replace(base, threshold=t), labels)
-            mark = " (default)" if t == DEFAULT_THRESHOLDS.get(name) else ""
+            mark = " (default)" if name != "holistic" and t == default_threshold(name) else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")

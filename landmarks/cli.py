@@ -579,6 +579,14 @@ def _frames(source: str):
         video.release()
 
 
+def _loop_thresholds(cfg) -> str:
+    """The threshold(s) a loop detector applies, as the summary line says them."""
+    if cfg.method != "auto":
+        return f"{cfg.score_threshold}"
+    return (f"{cfg.score_threshold} on fusion frames, {cfg.threshold_for('landmarks')} on landmark frames "
+            f"before {cfg.fusion_min_candidates} candidates")
+
+
 def cmd_loops(args) -> int:
     import time
 
@@ -586,7 +594,7 @@ def cmd_loops(args) -> int:
 
     rec = _recognizer(args)
     cfg = LoopConfig()
-    options = ("method", "threshold", "exclude_recent", "consecutive", "min_inliers")
+    options = ("method", "threshold", "landmark_threshold", "exclude_recent", "consecutive", "min_inliers")
     for name in options:
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
@@ -619,7 +627,7 @@ def cmd_loops(args) -> int:
         return 2
     closures = detector.closures()
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
-          f"(threshold {detector.config.score_threshold}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} "
+          f"(threshold {_loop_thresholds(detector.config)}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} "
           f"frames excluded)")
     # the first frame with enough candidates is frame exclude_recent + min_candidates (0-based),
     # and a closure needs `consecutive` matching frames from there
@@ -648,6 +656,9 @@ def _write_loops(out: Path, detector) -> None:
 
     import cv2
 
+    import numpy as np
+
+    from .sequence import row_zscores
     from .viz import draw_score_matrix
 
     out.mkdir(parents=True, exist_ok=True)
@@ -657,7 +668,11 @@ def _write_loops(out: Path, detector) -> None:
         for c in detector.closures():
             w.writerow([c.query_key, c.match_key, f"{c.score:.6f}", c.inliers])
     marks = [(r.index, r.best_index) for r in detector.history if r.closure is not None]
-    if not cv2.imwrite(str(out / "score_matrix.png"), draw_score_matrix(detector.score_matrix(), marks)):
+    scores = detector.score_matrix()
+    if len({r.scale for r in detector.history if r.best_index is not None}) > 1:
+        # rows on two scales (auto): each in its own standard deviations; no candidate stays NaN
+        scores = np.where(np.isnan(scores), np.nan, row_zscores(scores))
+    if not cv2.imwrite(str(out / "score_matrix.png"), draw_score_matrix(scores, marks)):
         raise OSError(f"cannot write {out / 'score_matrix.png'}")
     print(f"wrote {out}/loops.csv, score_matrix.png")
 
@@ -767,11 +782,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=finite_float, help="score a match needs, on the method's scale (default: "
-                   "0.2 for landmarks (0.25 unwhitened), 3.5 for fusion z-scores; required for holistic)")
+                   "0.2 for landmarks (0.25 unwhitened), 3.5 for fusion z-scores and auto's fusion frames; "
+                   "required for holistic)")
+    p.add_argument("--landmark-threshold", type=finite_float,
+                   help="auto: the score its frames scored by landmarks need (default as --method landmarks)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
     p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4)")
-    p.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help="(default landmarks)")
+    p.add_argument("--method", choices=["auto", "landmarks", "holistic", "fusion"],
+                   help="(default auto: fusion once a frame has 100 candidate frames, landmarks before)")
     _add_recognizer_options(p)
 
     p = _add_command(sub, "whiten-crops", help="learn the landmark whitening of a crop weights file on training photos")

@@ -30,22 +30,31 @@ UNWHITENED_LANDMARK_THRESHOLD = 0.25
 
 
 def default_threshold(method: str, whitened_landmarks: bool = True) -> float:
-    """The measured default threshold of ``method`` for a recogniser that does (or does not)
-    whiten its landmark descriptors."""
+    """The measured default threshold of ``method`` ("auto": of its fusion frames) for a
+    recogniser that does (or does not) whiten its landmark descriptors."""
     if method == "landmarks" and not whitened_landmarks:
         return UNWHITENED_LANDMARK_THRESHOLD
-    return DEFAULT_THRESHOLDS[method]
+    return DEFAULT_THRESHOLDS["fusion" if method == "auto" else method]
+
+
+METHODS = ("auto", "landmarks", "fusion", "holistic")
 
 
 @dataclass
 class LoopConfig:
-    # the score a match must reach, on the scale of `method`; None = the method's measured default
-    # (DEFAULT_THRESHOLDS; python -m eval.loop_check measures closures and false closures against
-    # it). Landmark scores (spatially verified) keep one scale however many frames are
-    # candidates; fusion's z-scores do not (with n candidates none can exceed sqrt(n - 1)), so
-    # the online default method is landmarks.
+    # how frames are scored. "auto": fusion once a frame has `fusion_min_candidates` candidates,
+    # landmarks before. Landmark scores (spatially verified) keep one scale however many frames
+    # are candidates; fusion's z-scores do not (with n candidates none can exceed sqrt(n - 1)),
+    # until the two-stage query takes them over a full shortlist (100 images by default). On the
+    # Gardens Point revisits auto closes as many frames as fusion or more, and never fewer than
+    # landmarks, at no false closure (docs/high_precision.md).
+    method: str = "auto"
+    # the score a match must reach, on the scale of `method` (auto: of its fusion frames); None =
+    # the measured default (DEFAULT_THRESHOLDS; python -m eval.loop_check measures closures and
+    # false closures against it)
     threshold: float | None = None
-    method: str = "landmarks"
+    landmark_threshold: float | None = None   # auto's landmark frames; None = the landmark default
+    fusion_min_candidates: int = 100          # auto: fusion from this many candidate frames on
     exclude_recent: int = 20      # the last N frames are never candidates
     consecutive: int = 3          # frames in a row that must match before a closure is reported
     max_jump: int = 3             # consecutive matches may advance by at most this many frames
@@ -60,12 +69,28 @@ class LoopConfig:
         descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
         return default_threshold(self.method) if self.threshold is None else self.threshold
 
+    def threshold_for(self, scale: str) -> float:
+        """The threshold of a frame scored on ``scale`` ("landmarks", "fusion", "holistic")."""
+        if self.method == "auto" and scale == "landmarks":
+            return default_threshold("landmarks") if self.landmark_threshold is None else self.landmark_threshold
+        return self.score_threshold
+
+    def scale_for(self, n_candidates: int) -> str:
+        """The method a frame with ``n_candidates`` candidates is scored by."""
+        if self.method != "auto":
+            return self.method
+        return "fusion" if n_candidates >= self.fusion_min_candidates else "landmarks"
+
     def validate(self) -> None:
-        if self.method not in ("landmarks", "fusion", "holistic"):
-            raise ValueError(f"option 'method' must be 'landmarks', 'fusion' or 'holistic', got {self.method!r}")
-        if self.threshold is None and self.method not in DEFAULT_THRESHOLDS:
+        if self.method not in METHODS:
+            raise ValueError(f"option 'method' must be one of {', '.join(map(repr, METHODS))}, got {self.method!r}")
+        if self.threshold is None and self.method == "holistic":
             raise ValueError(f"method {self.method!r} has no measured default threshold: set 'threshold'")
-        for name in ("exclude_recent", "consecutive", "max_jump", "min_inliers", "min_candidates"):
+        if self.landmark_threshold is not None and self.method != "auto":
+            raise ValueError("option 'landmark_threshold' is for method 'auto' (its frames scored by landmarks); "
+                             f"with method {self.method!r} set 'threshold'")
+        for name in ("exclude_recent", "consecutive", "max_jump", "min_inliers", "min_candidates",
+                     "fusion_min_candidates"):
             if getattr(self, name) < (1 if name == "consecutive" else 0):
                 raise ValueError(f"option {name!r} must be >= {1 if name == 'consecutive' else 0}, "
                                  f"got {getattr(self, name)}")
@@ -93,13 +118,14 @@ class FrameResult:
     matched: bool
     closure: LoopClosure | None
     candidate_scores: np.ndarray  # (n candidates,) scores of frames 0..n-1 (empty if not recorded)
+    scale: str = ""               # the method that scored it ("" = the config's)
 
 
 def is_match(result: FrameResult, cfg: LoopConfig) -> bool:
     """Whether a frame's best candidate counts as a match under ``cfg``."""
     verified_enough = result.inliers >= cfg.min_inliers if result.verified else cfg.min_inliers == 0
     return (result.best_index is not None and result.n_candidates >= cfg.min_candidates
-            and result.score >= cfg.score_threshold and verified_enough)
+            and result.score >= cfg.threshold_for(result.scale or cfg.method) and verified_enough)
 
 
 class ClosureRun:
@@ -130,9 +156,11 @@ class LoopDetector:
         self.record_scores = record_scores
         self.config = config or LoopConfig()
         check_config(self.config, "LoopConfig")
-        if self.config.threshold is None:   # the measured default for this recogniser's descriptors
-            self.config = replace(self.config, threshold=default_threshold(self.config.method,
-                                                                           recognizer.whitens_landmarks))
+        whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
+        if self.config.threshold is None:
+            self.config = replace(self.config, threshold=default_threshold(self.config.method, whitened))
+        if self.config.method == "auto" and self.config.landmark_threshold is None:
+            self.config = replace(self.config, landmark_threshold=default_threshold("landmarks", whitened))
         self.database = PlaceDatabase(recognizer)   # frames old enough to be candidates
         self._recent: deque[tuple[str, ImageDescription]] = deque()
         self._keys: list[str] = []
@@ -168,18 +196,20 @@ class LoopDetector:
         if n == 0:
             self._run.update(None, False)
             return FrameResult(key, index, None, None, 0, False, 0, False, None, np.zeros(0, np.float32))
-        scored = self.database.score_images(desc, cfg.method)
+        scale = cfg.scale_for(n)
+        scored = self.database.score_images(desc, scale)
         best = int(np.argmax(scored.scores))     # stored in frame order: position = frame index
         kept = scored.scores.astype(np.float32) if self.record_scores else np.zeros(0, np.float32)
         result = FrameResult(key, index, best, float(scored.scores[best]), int(scored.inliers[best]),
-                             bool(scored.verified[best]), n, False, None, kept)
+                             bool(scored.verified[best]), n, False, None, kept, scale)
         matched = is_match(result, cfg)
         closes = self._run.update(best, matched)
         closure = LoopClosure(key, self._keys[best], result.score, result.inliers) if closes else None
         return replace(result, matched=matched, closure=closure)
 
     def score_matrix(self) -> np.ndarray:
-        """(frames, frames) scores of every processed frame against its candidates; NaN elsewhere."""
+        """(frames, frames) scores of every processed frame against its candidates; NaN elsewhere.
+        Each row on the scale of the method that scored its frame (``FrameResult.scale``)."""
         n = len(self.history)
         out = np.full((n, n), np.nan, np.float32)
         for r in self.history:

@@ -48,6 +48,48 @@ def test_a_revisit_closes_after_three_consecutive_matches(recognizer):
     assert [c.query_key for c in det.closures()] == ["f12", "f13"]
 
 
+def test_auto_scores_by_landmarks_until_a_frame_has_enough_candidates_then_by_fusion(recognizer):
+    rng = np.random.default_rng(3)
+    places = [_place(rng) for _ in range(12)]
+    det = LoopDetector(recognizer, LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2, fusion_min_candidates=6))
+    frames = _stream(places, list(range(12)) + [1, 2, 3, 4])
+    for k, d in enumerate(frames):
+        det.process(d, f"f{k}")
+    # frame k has k - 3 candidates: landmarks up to frame 8 (5 candidates), fusion from frame 9 on
+    assert [r.scale for r in det.history[4:]] == ["landmarks"] * 5 + ["fusion"] * 7
+    revisit = det.history[12:]
+    assert [r.best_index for r in revisit] == [1, 2, 3, 4]
+    # fusion frames are judged on the z-scale (3.5: 8-12 candidates allow at most sqrt(n - 1) = 2.6-3.3)
+    assert all(r.score < 3.5 and not r.matched for r in revisit)
+    low = LoopDetector(recognizer, LoopConfig(threshold=2.0, exclude_recent=3, consecutive=3, min_candidates=2,
+                                              fusion_min_candidates=6))
+    found = [low.process(d, f"f{k}") for k, d in enumerate(frames)]
+    assert [(c.query_key, c.match_key) for c in found if c] == [("f14", "f3"), ("f15", "f4")]
+
+
+def test_the_picture_of_an_auto_stream_keeps_frames_without_candidates_blank(recognizer, tmp_path):
+    """Rows on two scales are drawn each in its own z-scores, and the cells of no candidate keep
+    the colour they have in a one-scale picture."""
+    from landmarks.cli import _write_loops
+
+    rng = np.random.default_rng(3)
+    places = [_place(rng) for _ in range(12)]
+    pictures = []
+    for name, cfg in (("one", LoopConfig(method="landmarks", exclude_recent=3)),
+                      ("two", LoopConfig(exclude_recent=3, fusion_min_candidates=6))):
+        det = LoopDetector(recognizer, cfg)
+        for k, d in enumerate(_stream(places, list(range(12)) + [1, 2, 3, 4])):
+            det.process(d, f"f{k}")
+        _write_loops(tmp_path / name, det)
+        pictures.append(cv2.imread(str(tmp_path / name / "score_matrix.png")))
+    assert {r.scale for r in det.history if r.best_index is not None} == {"landmarks", "fusion"}
+    one, two = pictures
+    assert one.shape == two.shape
+    h, w = one.shape[:2]
+    corner = (h // 4, w - 10)                       # row ~3, column ~15: no candidate
+    assert (two[corner] == one[corner]).all()
+
+
 def test_recent_frames_are_never_candidates(recognizer):
     rng = np.random.default_rng(1)
     places = [_place(rng) for _ in range(6)]
@@ -104,16 +146,26 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     whitened = PlaceRecognizer(RecognizerConfig(precision="fp32"))          # the bundled crop file has one
     plain = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False)), encoder=whitened.encoder)
     assert whitened.whitens_landmarks and not plain.whitens_landmarks
-    assert LoopDetector(whitened).config.threshold == 0.2
-    assert LoopDetector(plain).config.threshold == 0.25          # measured on unwhitened scores at da9d073
+    landmarks = LoopConfig(method="landmarks")
+    assert LoopDetector(whitened, landmarks).config.threshold == 0.2
+    assert LoopDetector(plain, landmarks).config.threshold == 0.25    # measured on unwhitened scores at da9d073
     assert LoopDetector(plain, LoopConfig(method="fusion")).config.threshold == 3.5
-    mine = LoopConfig(threshold=0.3)
+    # auto: fusion's threshold, and the landmark one that fits the recogniser for its landmark frames
+    assert [(d.config.threshold, d.config.threshold_for("landmarks")) for d in (LoopDetector(whitened), LoopDetector(plain))] \
+        == [(3.5, 0.2), (3.5, 0.25)]
+    mine = LoopConfig(method="landmarks", threshold=0.3)
     assert LoopDetector(plain, mine).config.threshold == 0.3 and mine.threshold == 0.3
 
 
 def test_thresholds_default_per_method():
-    assert LoopConfig().score_threshold == 0.2 and LoopConfig(method="fusion").score_threshold == 3.5
-    assert LoopConfig(threshold=0.1).score_threshold == 0.1
+    assert LoopConfig(method="landmarks").score_threshold == 0.2 and LoopConfig(method="fusion").score_threshold == 3.5
+    assert LoopConfig(method="landmarks", threshold=0.1).score_threshold == 0.1
+    auto = LoopConfig()      # the default: fusion frames at 3.5, landmark frames at 0.2, switching at 100
+    assert auto.method == "auto" and (auto.threshold_for("fusion"), auto.threshold_for("landmarks")) == (3.5, 0.2)
+    assert (auto.scale_for(99), auto.scale_for(100)) == ("landmarks", "fusion")
+    assert LoopConfig(landmark_threshold=0.3).threshold_for("landmarks") == 0.3
+    with pytest.raises(ValueError, match="'landmark_threshold' is for method 'auto'"):
+        LoopConfig(method="fusion", landmark_threshold=0.3).validate()
     with pytest.raises(ValueError, match="no measured default"):
         LoopConfig(method="holistic").validate()
     with pytest.raises(ValueError, match="'method'"):
