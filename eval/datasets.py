@@ -474,7 +474,8 @@ def _gp_unavailable(root: Path, reason: str) -> DownloadError:
         hint=(f"That folder should hold {', '.join(t + '/' for t in GP_TRAVERSALS)} with "
               f"{GP_IMAGES_PER_TRAVERSAL} ImageNNN.jpg each; the zip placed at "
               f"{' or '.join(str(root / n) for n in GP_ARCHIVE_NAMES)} works too. To use another data folder, pass --data-root "
-              f"or set {ENV_DATA_ROOT}. Offline, 'python -m landmarks eval {GP_MINI_NAME}' runs on the 10 local image pairs."))
+              f"or set {ENV_DATA_ROOT} (a folder that holds GardensPoint/; with no BING model files in the user cache, "
+              f"--bing-dir names the folder of ObjNessB2W8*.yml.gz too)."))
 
 
 def _make_room_for(final: Path) -> None:

@@ -56,7 +56,8 @@ def finite_floats(text: str) -> list[float]:
 def _add_config_change_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-config-change", action="store_true",
                    help="use a map built with other proposal/crop options (its descriptors and the new "
-                        "ones are then not comparable; off by default)")
+                        "ones are then not comparable; off by default). Other CALC weights, landmark centring "
+                        "or whitening are never allowed: they change what every stored descriptor means")
 
 
 def _recognizer(args):
@@ -865,7 +866,15 @@ def main(argv: list[str] | None = None) -> int:
                     shown(message, category, *rest, **kw)
 
             warnings.showwarning = say   # restored by catch_warnings
-            return handlers[args.command](args)
+            rc = handlers[args.command](args)
+            sys.stdout.flush()   # here, where a reader that went away is caught, not at exit
+            return rc
+    except BrokenPipeError:   # the reader went away (`... | head`): nothing more to say, to nobody
+        try:   # so the interpreter's last flush does not fail again
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):   # no file descriptor (output captured in-process)
+            pass
+        return 141
     except (BuildError, ConfigError, InvalidImageError, DatabaseError, DuplicateKeyError, WeightsError,
             BingModelError, DownloadError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -326,18 +326,22 @@ def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_conf
     config's). Another encoder precision is not refused: see :func:`warn_precision`."""
     c = compare_with(path, header, recognizer)
     if c.weights:
+        pair = (" (a hash a+b is the crop file's, then the whole-image file's; --weights alone makes one file "
+                "describe both)") if "+" in f"{c.weights[0]}{c.weights[1]}" else ""
         raise DatabaseError(f"{path}: descriptors were made with CALC weights {c.weights[0]}, "
-                            f"but the recogniser uses {c.weights[1]}; re-add the images")
+                            f"but the recogniser uses {c.weights[1]}{pair}; re-add the images")
     if c.centre:
         raise DatabaseError(f"{path}: landmarks were stored with [crops] centre = {str(c.centre[0]).lower()}, but the "
                             f"recogniser uses centre = {str(c.centre[1]).lower()}: set it "
-                            f"to match or re-add the images")
+                            f"to match or re-add the images (--allow-config-change does not cover this: centred and "
+                            f"uncentred descriptors do not compare)")
     if c.whitened:
         stored_whitened = c.whitened[0]
         raise DatabaseError(f"{path}: landmarks were stored {'with' if stored_whitened else 'without'} the crop "
                             f"weights' landmark whitening, but the recogniser "
                             f"{'applies' if recognizer.whitens_landmarks else 'does not apply'} it: set "
-                            f"[crops] whiten = {str(stored_whitened).lower()} or re-add the images")
+                            f"[crops] whiten = {str(stored_whitened).lower()} or re-add the images (--allow-config-change does "
+                            f"not cover this)")
     if c.mixed and not allow_config_change:
         listed = f" ({c.options_text()})" if c.options else ""
         raise DatabaseError(f"{path}: the map mixes images described with {len(c.describing_sets)} different sets "

@@ -366,7 +366,8 @@ def test_bad_pair_lists_accepted_values(tmp_path: Path, pair: str):
 def assert_clear_offline_message(message: str, root: Path):
     assert str(root / "GardensPoint") in message
     assert "--data-root" in message and ds.ENV_DATA_ROOT in message
-    assert "gardens_point_mini" in message
+    # the flags that name a local copy, not a second set that would need a download as well
+    assert "--bing-dir" in message and "gardens_point_mini" not in message
 
 
 def test_absent_with_download_false_gives_one_clear_message(tmp_path: Path):

@@ -778,3 +778,20 @@ def test_match_out_that_opencv_fails_to_write_says_why(capsys, monkeypatch, file
         rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out",
                                   tmp_path / name, "--weights", files["weights"], "--config", files["small"])
         assert_clean_failure(rc, err, f"cannot write {tmp_path / name}: {said}")
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path):
+    """`describe IMG | head -1`: the pipe closes before the output is written."""
+    import subprocess
+    import sys
+
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (120, 160), np.uint8))
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')   # no BING needed
+    proc = subprocess.Popen([sys.executable, "-m", "landmarks", "describe", str(image), "--config",
+                             str(tmp_path / "grid.toml")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            cwd=Path(__file__).resolve().parents[2])
+    proc.stdout.close()                       # the reader is gone before anything is written
+    err = proc.stderr.read().decode()
+    assert proc.wait() == 141, err
+    assert "Broken pipe" not in err and "Traceback" not in err and "Exception ignored" not in err, err
