@@ -584,8 +584,8 @@ def gardens_point(data_root: str | os.PathLike | None = None, pair: str = "day_l
                 f"Gardens Point Walking is not under {root}, and downloading is off (--no-download or "
                 f"{ENV_NO_DOWNLOAD}). Put its {', '.join(t + '/' for t in GP_TRAVERSALS)} folders in "
                 f"{root / GP_EXTRACT_DIR} or its zip ({' or '.join(GP_ARCHIVE_NAMES)}) in {root}; pass "
-                f"--data-root (or set {ENV_DATA_ROOT}) for another folder. Offline, 'python -m landmarks "
-                f"eval {GP_MINI_NAME}' runs on 10 image pairs.")
+                f"--data-root (or set {ENV_DATA_ROOT}) for another folder (the one that holds GardensPoint/; "
+                f"with no BING model files in the user cache, --bing-dir names their folder too).")
         gp_dir = fetch_gardens_point(root)
     else:
         problem = gp_layout_problem(gp_dir)
