@@ -200,6 +200,7 @@ class BowMethod:
     """DBoW2-style bag of ORB words: vocabulary-tree words, tf-idf, L1 score."""
 
     name = "bow"
+    cacheable = False   # sparse vectors, cheap to recompute: the descriptor cache does not keep them
 
     def __init__(self, vocabulary: Vocabulary | None = None, nfeatures: int = DEFAULT_NFEATURES):
         """``vocabulary=None`` uses :func:`eval.vocabulary.default_vocabulary` (cached or trained once)."""

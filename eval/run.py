@@ -223,14 +223,18 @@ def describe_cached(method, recognizer, images, paths, dataset_name, split, cach
     """(descriptors, extract ms per image, whether both came from the disk cache) from ``memo``,
     the disk cache or a fresh describe."""
     describe_key = _describe_key(method, recognizer)
-    key = f"{dataset_name}|{split}|{describe_key}|{_files_key(paths)}"
+    # by the files alone, not the set or the role they play: day_right as one pair's queries and
+    # another's database is one entry
+    key = f"{describe_key}|{_files_key(paths)}"
     if key in memo:
         return memo[key]
     digest = hashlib.sha1(key.encode()).hexdigest()[:20]
     # named by what is described, not by the method: landmarks and fusion share one file
     kind = describe_key.split(":", 1)[0]
-    safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in dataset_name)   # no ':' in file names
-    path = Path(cache_dir) / f"{safe_name}-{split}-{kind}-{digest}.npz" if cache_dir else None
+    folder = Path(paths[0]).parent.name if len(paths) else "none"    # named for whoever looks in the cache
+    safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in folder)
+    path = Path(cache_dir) / f"{safe_name}-{kind}-{digest}.npz" if cache_dir and getattr(method, "cacheable", True) \
+        else None
     if path is not None and path.exists():
         loaded = _load_descriptors(path, len(images))
         if loaded is not None:

@@ -273,3 +273,26 @@ def test_the_cache_key_follows_what_changes_a_description_and_nothing_else(tmp_p
         assert key(**changed) != base, changed
     for method in ("landmarks", "holistic"):   # fp32 and bf16 forwards differ slightly
         assert key(method, precision="fp32") != key(method, precision="bf16")
+
+
+def test_a_folder_is_described_once_whichever_side_of_a_pair_it_is(mini_dir, tmp_path, untrained_weights, capsys):
+    """The headline's day_right is one pair's queries and another's database: one cache entry."""
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    for d, side in ((a, "night"), (b, "day"), (c, "night")):
+        d.mkdir()
+        for i in range(4):
+            shutil.copy(mini_dir / side / f"{i}.jpg", d / f"{i}.jpg")
+    (c / "0.jpg").unlink()   # other files than a: its own entry
+    common = ["eval", "folders", "--tolerance", "0", "--methods", "holistic", "--weights", str(untrained_weights),
+              "--cache-dir", str(tmp_path / "cache")]
+    assert main(common + ["--database", str(a), "--queries", str(b)]) == 0
+    first = capsys.readouterr().err
+    assert first.count("describing 4 images") == 2
+    assert main(common + ["--database", str(b), "--queries", str(c), "--tolerance", "1"]) == 0
+    second = capsys.readouterr().err
+    assert "describing 4 images" not in second and second.count("describing 3 images") == 1   # b from the cache
+    # BoW vectors are not kept: the log does not promise it
+    assert main(["eval", "folders", "--tolerance", "0", "--methods", "bow", "--cache-dir", str(tmp_path / "cache"),
+                 "--database", str(a), "--queries", str(b)]) == 0
+    bow = capsys.readouterr().err
+    assert bow.count("describing 4 images (bow)") == 2 and "cached for later runs" not in bow
