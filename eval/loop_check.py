@@ -123,6 +123,7 @@ def main(argv=None) -> int:
         for k, (side, i) in enumerate(labels):
             det.step(described[side][i], f"{side}/{i}")
         rate = len(labels) / (time.perf_counter() - start)
+        base = replace(base, landmark_threshold=det.config.landmark_threshold)   # auto: as the detector's
         for t in thresholds or SWEPT_THRESHOLDS[name]:
             r = replay(det.history, replace(base, threshold=t), labels)
             mark = " (default)" if name != "holistic" and t == default_threshold(name) else ""

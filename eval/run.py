@@ -231,7 +231,7 @@ def describe_cached(method, recognizer, images, paths, dataset_name, split, cach
     digest = hashlib.sha1(key.encode()).hexdigest()[:20]
     # named by what is described, not by the method: landmarks and fusion share one file
     kind = describe_key.split(":", 1)[0]
-    folder = Path(paths[0]).parent.name if len(paths) else "none"    # named for whoever looks in the cache
+    folder = Path(paths[0]).resolve().parent.name if len(paths) else "none"   # named for whoever looks in the cache
     safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in folder)
     path = Path(cache_dir) / f"{safe_name}-{kind}-{digest}.npz" if cache_dir and getattr(method, "cacheable", True) \
         else None

@@ -86,6 +86,11 @@ class LoopConfig:
             raise ValueError(f"option 'method' must be one of {', '.join(map(repr, METHODS))}, got {self.method!r}")
         if self.threshold is None and self.method == "holistic":
             raise ValueError(f"method {self.method!r} has no measured default threshold: set 'threshold'")
+        if self.method == "auto" and self.threshold is not None and 0 <= self.threshold <= 1:
+            # landmark scores lie in [0, 1]: such a value was meant for them (landmarks was the default)
+            raise ValueError(f"option 'threshold' = {self.threshold} is on the landmark scale, but method 'auto' "
+                             f"applies it to fusion's z-scores (default 3.5): set 'landmark_threshold' for its "
+                             f"landmark frames, or method 'landmarks'")
         if self.landmark_threshold is not None and self.method != "auto":
             raise ValueError("option 'landmark_threshold' is for method 'auto' (its frames scored by landmarks); "
                              f"with method {self.method!r} set 'threshold'")

@@ -117,7 +117,8 @@ def test_an_unverified_placement_is_not_a_match(recognizer):
         d = places[i]
         moved.append(ImageDescription(boxes=rng.permutation(d.boxes), landmarks=d.landmarks.copy(),
                                       holistic=d.holistic.copy(), image_size=d.image_size))
-    det = LoopDetector(recognizer, LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2, threshold=0.5))
+    det = LoopDetector(recognizer, LoopConfig(method="landmarks", exclude_recent=3, consecutive=3, min_candidates=2,
+                                              threshold=0.5))
     for k, d in enumerate(places + moved):
         assert det.process(d, str(k)) is None
 
@@ -166,6 +167,11 @@ def test_thresholds_default_per_method():
     assert LoopConfig(landmark_threshold=0.3).threshold_for("landmarks") == 0.3
     with pytest.raises(ValueError, match="'landmark_threshold' is for method 'auto'"):
         LoopConfig(method="fusion", landmark_threshold=0.3).validate()
+    # a landmark-scale threshold (landmarks was the default before auto) is not taken as a z-score
+    with pytest.raises(ValueError, match="'threshold' = 0.25 is on the landmark scale.*'landmark_threshold'"):
+        LoopConfig(threshold=0.25).validate()
+    LoopConfig(threshold=3.0).validate()
+    LoopConfig(method="landmarks", threshold=0.25).validate()
     with pytest.raises(ValueError, match="no measured default"):
         LoopConfig(method="holistic").validate()
     with pytest.raises(ValueError, match="'method'"):
