@@ -21,6 +21,7 @@ import numpy as np
 from .files import unreadable_reason
 
 T = TypeVar("T")
+REPO_ROOT = Path(__file__).resolve().parents[1]   # where a checkout keeps configs/ (not in an installed wheel)
 
 
 class ConfigError(ValueError):
@@ -170,7 +171,11 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
         with path.open("rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
-        raise ConfigError(f"{what} file not found: {path}") from None
+        # `--config configs/realtime.toml` from outside the checkout: name the shipped file
+        shipped = REPO_ROOT / path
+        hint = f" (relative to the current folder; the repository's is {shipped})" \
+            if not path.is_absolute() and shipped.is_file() else ""
+        raise ConfigError(f"{what} file not found: {path}{hint}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not UTF-8 text (TOML files are UTF-8)") from None
     except tomllib.TOMLDecodeError as exc:

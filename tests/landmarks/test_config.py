@@ -140,3 +140,12 @@ def test_numpy_scalars_of_the_wrong_kind_stay_refused(build, mentions):
 
     with pytest.raises(ConfigError, match=re.escape(mentions)):
         PlaceRecognizer(RecognizerConfig(proposals=build(np)), encoder=CalcEncoder.untrained(0, precision="fp32"))
+
+
+def test_a_shipped_preset_named_from_elsewhere_is_pointed_to(monkeypatch, tmp_path: Path):
+    monkeypatch.chdir(tmp_path)   # configs/realtime.toml is the repository's, not this folder's
+    with pytest.raises(ConfigError, match=r"not found: configs/realtime.toml \(relative to the current folder; "
+                                          rf"the repository's is {re.escape(str(CONFIGS / 'realtime.toml'))}\)"):
+        RecognizerConfig.from_toml("configs/realtime.toml")
+    with pytest.raises(ConfigError, match=r"not found: configs/nothing.toml$"):   # no such preset: no hint
+        RecognizerConfig.from_toml("configs/nothing.toml")
