@@ -695,9 +695,23 @@ def _did_you_mean(parser: argparse.ArgumentParser, unknown: list[str]) -> str:
     import difflib
 
     flags = [s for action in parser._actions for s in action.option_strings if s.startswith("--")]
-    guesses = [match[0] for u in unknown if u.startswith("--")
+    guesses = [match[0] for u in unknown if u.startswith("--") and u.split("=", 1)[0] not in flags
                for match in [difflib.get_close_matches(u.split("=", 1)[0], flags, n=1, cutoff=0.75)] if match]
     return f" (did you mean {' or '.join(dict.fromkeys(guesses))}?)" if guesses else ""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a missing required flag beside a misspelt one says which was meant
+    (``relocalise MAP IMG --treshold 3``: argparse stops at the missing ``--threshold`` first)."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._given = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
+
+    def error(self, message):
+        if message.startswith("the following arguments are required"):
+            message += _did_you_mean(self, getattr(self, "_given", []))
+        super().error(message)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -705,7 +719,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     invoked = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
     prog = "python -m landmarks" if invoked in ("", "__main__.py", "-c") else invoked
-    parser = argparse.ArgumentParser(prog=prog, description="CALC landmark place recognition")
+    parser = _Parser(prog=prog, description="CALC landmark place recognition")
     sub = parser.add_subparsers(dest="command", required=True)
 
     from eval.run import add_eval_arguments

@@ -163,6 +163,11 @@ def test_a_misspelt_flag_gets_the_nearest_of_its_commands_flags(capsys, monkeypa
     assert rc == 2 and "unrecognized arguments: --pairs day_left:day_right (did you mean --pair?)" in err
     rc, out, err = in_process(capsys, monkeypatch, "loops", "FRAMES", "--zzz")   # nothing near: no guess
     assert rc == 2 and err.rstrip().endswith("unrecognized arguments: --zzz")
+    # argparse stops at the required flag the misspelt one was meant to be
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", "MAP", "IMG", "--treshold", "3")
+    assert rc == 2 and "required: --threshold (did you mean --threshold?)" in err
+    rc, out, err = in_process(capsys, monkeypatch, "relocalise", "MAP", "IMG", "--method", "fusion")
+    assert rc == 2 and err.rstrip().endswith("required: --threshold")   # a right flag is no misspelling
 
 
 @pytest.mark.parametrize("config,mentions", [
