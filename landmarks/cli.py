@@ -457,7 +457,7 @@ def _new_map_folder_problem(folder: Path) -> str | None:
 def _db_info(args, rec, path: Path) -> int:
     """How the map was built, from its own header (whatever the recogniser), and how the
     recogniser differs from that; --verify checks every array or shard file."""
-    from .database import compare_with, inspect_map_file, recorded_describing, varying_options
+    from .database import compare_with, inspect_map_file, varying_options
     from .shards import inspect_sharded_map, is_sharded_map
 
     sharded = is_sharded_map(path)
@@ -465,8 +465,8 @@ def _db_info(args, rec, path: Path) -> int:
         raise NotADirectoryError(f"{path}: a folder, but not a sharded map (no manifest.json)")
     facts = inspect_sharded_map(path, args.verify) if sharded else inspect_map_file(path, args.verify)
     header = facts["header"]
-    sets = recorded_describing(path, header)
-    differences = compare_with(path, header, rec).differences()
+    comparison = compare_with(path, header, rec)
+    sets, differences = comparison.describing_sets, comparison.differences()
     info = {"database": str(path), "n_images": facts["n_images"], "weights_hash": header.get("weights_hash"),
             "storage": header.get("storage", "float16"),
             "landmarks_whitened": bool(header.get("landmarks_whitened", False)),

@@ -318,12 +318,14 @@ def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
                       precision=(recorded, precision_now) if differs else None)
 
 
-def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_config_change: bool) -> dict:
+def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_config_change: bool,
+                     n_images: int = 0) -> dict:
     """Refuse a map (DatabaseError naming ``path``) whose descriptors the recogniser cannot
     compare with its own: other CALC weights, other landmark centring, or (unless
     ``allow_config_change``) other proposal or crop options, or a map whose images were
     described with several sets of them. Returns the map's describing options (its header
-    config's). Another encoder precision is not refused: see :func:`warn_precision`."""
+    config's). Another encoder precision is not refused: a map of ``n_images`` images warns of
+    it (:func:`warn_precision`)."""
     c = compare_with(path, header, recognizer)
     if c.weights:
         pair = (" (a hash a+b is the crop file's, then the whole-image file's; --weights alone makes one file "
@@ -350,14 +352,15 @@ def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_conf
     if c.options and not allow_config_change:
         raise DatabaseError(f"{path}: the map was built with other describing options ({c.options_text()}): use its "
                             f"config, or allow the change explicitly (--allow-config-change)")
+    warn_precision(path, c, recognizer, n_images)
     return c.describing_sets[0]
 
 
-def warn_precision(path, header: dict, recognizer: PlaceRecognizer, n_images: int) -> None:
+def warn_precision(path, c: Comparison, recognizer: PlaceRecognizer, n_images: int) -> None:
     """Warn (:class:`MapPrecisionWarning`) when a map's images were described at another resolved
     encoder precision than the recogniser's (config "auto" is bf16 on CPUs with fast bf16, fp32
-    elsewhere). Not refused: the descriptors are close. Maps without the record: no warning."""
-    c = compare_with(path, header, recognizer)
+    elsewhere), as the comparison ``c`` of its header says. Not refused: the descriptors are
+    close. Maps without the record: no warning."""
     if not n_images or not c.precision:
         return
     stored, now = c.precision
@@ -366,7 +369,7 @@ def warn_precision(path, header: dict, recognizer: PlaceRecognizer, n_images: in
     warnings.warn(f"{path}: the map's descriptors were computed at encoder precision "
                   f"{' and '.join(map(precision_text, stored))}, the recogniser computes at {precision_text(now)} "
                   f"(precision = {recognizer.config.precision!r}): scores differ slightly (fusion z-scores by "
-                  f"a few hundredths); {advice}", MapPrecisionWarning, stacklevel=3)
+                  f"a few hundredths); {advice}", MapPrecisionWarning, stacklevel=4)
 
 
 _map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entries per thread itself
@@ -944,8 +947,7 @@ class PlaceDatabase:
         path = Path(path)
         signature = _file_signature(path)
         f = _read_map_file(path)
-        stored_describing = check_compatible(path, f.header, recognizer, allow_config_change)
-        warn_precision(path, f.header, recognizer, f.n)
+        stored_describing = check_compatible(path, f.header, recognizer, allow_config_change, f.n)
         n, pad, storage = f.n, f.pad, f.storage
         db = cls(recognizer, storage=storage)   # the file's storage, whatever the config says
         db._alloc(capacity=max(n, 16), pad=max(pad, recognizer.config.proposals.n_landmarks))

@@ -36,8 +36,7 @@ import numpy as np
 
 from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _merged, _merged_options,
                        _Snapshot, check_compatible, fsync_dir, is_positive_int, map_lock, off_unit_norms,
-                       read_npy_header, recorded_describing, recorded_precisions, replace_atomically, umask_mode,
-                       warn_precision)
+                       read_npy_header, recorded_describing, recorded_precisions, replace_atomically, umask_mode)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -175,9 +174,8 @@ class ShardedMap(PlaceDatabase):
         (DatabaseError naming the file). ``allow_config_change`` holds for :meth:`append` too."""
         folder = Path(folder)
         manifest = _read_manifest(folder)
-        stored = check_compatible(folder, manifest, recognizer, allow_config_change)
         n = sum(s["n_images"] for s in manifest["shards"])
-        warn_precision(folder, manifest, recognizer, n)
+        stored = check_compatible(folder, manifest, recognizer, allow_config_change, n)
         db = cls(recognizer, folder, storage=manifest["storage"])
         db.stored_config = stored
         db._allow_config_change = allow_config_change
