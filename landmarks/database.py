@@ -205,6 +205,12 @@ def recorded_precisions(path, header: dict) -> list[dict | None]:
     return precisions
 
 
+def check_provenance_records(path, header: dict) -> None:
+    """Refuse (DatabaseError) a header whose records of how its images were described are corrupt."""
+    recorded_describing(path, header)
+    recorded_precisions(path, header)
+
+
 def precision_text(precision: dict | None) -> str:
     """ "bf16", or "bf16 crops, fp32 holistic" when the two encoders differ."""
     if precision is None:
@@ -882,7 +888,7 @@ class PlaceDatabase:
             n, first = self._n, self._first_config
             sets, precisions = list(self.describing_configs), list(self.encoder_precisions)
         if n and first is not None:
-            config = json.loads(json.dumps(first))     # a copy: the storage is set below
+            config = _plain(first)     # a copy: the storage is set below
         else:
             config = now
         if not n or not sets:
@@ -977,6 +983,11 @@ class _MapFile:
     arrays: dict      # name -> (n, pad, ...) or (n, ...) array of the storage's dtype (no code sums)
 
 
+def _check_n_images(path, n) -> None:
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
+
+
 def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     """Read and check a map file without a recogniser: what ``load`` refuses as unreadable,
     corrupt or of another version is refused here (DatabaseError naming ``path``). Without
@@ -1012,13 +1023,12 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     storage = header.get("storage", "float16")
     if storage != ("int8" if version == FORMAT_VERSION_INT8 else "float16"):
         raise DatabaseError(f"{path}: corrupt header (storage {storage!r} in a version {version} file)")
-    recorded_describing(path, header), recorded_precisions(path, header)   # corrupt records are refused
+    check_provenance_records(path, header)
     n = header.get("n_images")
     if not arrays:
         if "keys" not in data:
             raise DatabaseError(f"{path}: not a landmarks database (missing keys)")
-        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-            raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
+        _check_n_images(path, n)
         if data["keys"].dtype.kind != "U" or data["keys"].shape != (n,):
             raise DatabaseError(f"{path}: keys do not fit the header's {n} images (corrupt file)")
         return _MapFile(header, n, 0, storage, [str(k) for k in data["keys"]], {})
@@ -1030,8 +1040,7 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
     if missing := ({"keys"} | set(layout)) - set(data):
         raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
-    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-        raise DatabaseError(f"{path}: corrupt header (n_images = {n!r})")
+    _check_n_images(path, n)
     wrong = [name for name, (_, dtype) in layout.items() if not _dtype_ok(data[name].dtype, np.dtype(dtype))]
     if wrong or data["keys"].dtype.kind != "U":
         raise DatabaseError(f"{path}: unexpected data type of {', '.join(wrong or ['keys'])} (corrupt file)")

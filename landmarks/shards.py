@@ -35,8 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _merged, _merged_options,
-                       _Snapshot, check_compatible, fsync_dir, is_positive_int, map_lock, off_unit_norms,
-                       read_npy_header, recorded_describing, recorded_precisions, replace_atomically, umask_mode)
+                       _Snapshot, check_compatible, check_provenance_records, fsync_dir, is_positive_int, map_lock,
+                       off_unit_norms, read_npy_header, recorded_describing, recorded_precisions, replace_atomically,
+                       umask_mode)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -382,7 +383,7 @@ def inspect_sharded_map(folder: str | Path, verify: bool = False) -> dict:
     folder = Path(folder)
     manifest = _read_manifest(folder)
     shards = manifest["shards"]
-    recorded_describing(folder, manifest), recorded_precisions(folder, manifest)   # corrupt records are refused
+    check_provenance_records(folder, manifest)
     if verify:
         _read_shards(folder, manifest["storage"], manifest["pad"], shards, set())
         _verify_hashes(folder, manifest["storage"], shards)
