@@ -94,11 +94,7 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
     for v in vs:
         total = np.zeros((Q, D))
         for k in range(min(length, Q)):
-            shift = int(np.floor(v * k + 0.5))
-            if shift >= D:   # the whole step lies before the database's first frame
-                if not normalise:
-                    total[k:] += row_mean[:Q - k, None]
-                continue
+            shift = min(int(np.floor(v * k + 0.5)), D)   # D: the whole step lies before the database
             # path step k of (q, d) is (q - k, d - shift): it exists for q >= k and d >= shift
             total[k:, shift:] += s[:Q - k, :D - shift]
             if not normalise:   # a step before the database's first frame counts as its row's mean
