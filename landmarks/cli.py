@@ -701,15 +701,16 @@ def _did_you_mean(parser: argparse.ArgumentParser, unknown: list[str]) -> str:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a missing required flag beside a misspelt one says which was meant
-    (``relocalise MAP IMG --treshold 3``: argparse stops at the missing ``--threshold`` first)."""
+    """argparse, but an unknown flag, or a missing required one beside a misspelt one, says
+    which was meant (``relocalise MAP IMG --treshold 3``: argparse stops at the missing
+    ``--threshold`` first)."""
 
     def parse_known_args(self, args=None, namespace=None):
         self._given = list(sys.argv[1:] if args is None else args)
         return super().parse_known_args(args, namespace)
 
     def error(self, message):
-        if message.startswith("the following arguments are required"):
+        if message.startswith(("the following arguments are required", "unrecognized arguments")):
             message += _did_you_mean(self, getattr(self, "_given", []))
         super().error(message)
 
@@ -859,8 +860,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if unknown:   # said by the command's own parser, with its usage
-        command_parser = getattr(args, "command_parser", parser)
-        command_parser.error(f"unrecognized arguments: {' '.join(unknown)}{_did_you_mean(command_parser, unknown)}")
+        getattr(args, "command_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command == "db" and args.db_command == "query" and args.k < 1:
         args.command_parser.error(f"argument -k: must be >= 1, got {args.k}")
     retain_freed_memory()   # an application may set process-wide malloc policy (calc_core/runtime.py)
