@@ -441,12 +441,12 @@ def cmd_db(args) -> int:
 def _new_map_folder_problem(folder: Path) -> str | None:
     """Why ``folder`` cannot become a new sharded map (it must be missing or empty, and
     creatable or writable), or None; creates nothing."""
-    from .shards import MANIFEST, is_sharded_map
+    from .shards import holds_other_files, is_sharded_map
 
     if folder.is_dir():
         if is_sharded_map(folder):
             return "already a sharded map; db shard writes a new folder (db add appends to a map)"
-        if any(not p.name.startswith(f".{MANIFEST}") for p in folder.iterdir()):   # its lock file aside
+        if holds_other_files(folder):
             return "a folder that is not empty and not a sharded map; choose a new folder"
     elif folder.exists():
         return "a file, not a folder; db shard writes a new folder"

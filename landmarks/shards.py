@@ -52,6 +52,12 @@ def is_sharded_map(path: str | Path) -> bool:
     return (Path(path) / MANIFEST).is_file()
 
 
+def holds_other_files(folder: Path) -> bool:
+    """Whether the folder ``folder`` holds anything besides a map's lock and temporary manifest
+    files (what a new sharded map may be made in: nothing else)."""
+    return any(not p.name.startswith(f".{MANIFEST}") for p in folder.iterdir())
+
+
 def _sha256(path: Path, chunk: int = 1 << 20) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -517,7 +523,7 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
                 manifest["encoder_precisions"] = _merged(recorded_precisions(folder, manifest),
                                                          made["encoder_precisions"])
         else:
-            if any(not p.name.startswith(f".{MANIFEST}") for p in folder.iterdir()):   # its lock file aside
+            if holds_other_files(folder):
                 raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
             manifest = {"format": SHARDED_FORMAT, "version": SHARDED_VERSION, **made,
                         "pad": _pad_for(made, snap, batch), "shards": []}
