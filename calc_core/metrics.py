@@ -90,8 +90,24 @@ def recall_at_full_precision(curve: PRCurve) -> tuple[float, float | None]:
     return float(curve.recall[i]), float(curve.thresholds[i])
 
 
-def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int) -> float:
-    """Fraction of queries with a true match whose top-k database entries contain one.
+def matched_queries(ground_truth: np.ndarray, has_match: np.ndarray | None = None) -> np.ndarray:
+    """Which queries have a true match: ``has_match`` when given (it may flag queries whose true
+    matches are missing from ``ground_truth``'s columns, e.g. unreadable database images: they
+    count as misses), else the rows of ``ground_truth`` with a true entry."""
+    gt = np.asarray(ground_truth, dtype=bool)
+    if has_match is None:
+        return gt.any(axis=1)
+    has_match = np.asarray(has_match, dtype=bool)
+    if has_match.shape != gt.shape[:1]:
+        raise ValueError(f"has_match {has_match.shape} must have one entry per query ({gt.shape[0]})")
+    if (gt.any(axis=1) & ~has_match).any():
+        raise ValueError("has_match must include every query with a true entry in the ground truth")
+    return has_match
+
+
+def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int, has_match: np.ndarray | None = None) -> float:
+    """Fraction of queries with a true match whose top-k database entries contain one
+    (``has_match``: see :func:`matched_queries`).
 
     Ties count against the method: a true match's rank is the number of entries scoring above
     it plus the wrong ones scoring the same (one rule with :func:`best_matches`, so R@1 is where
@@ -100,12 +116,13 @@ def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int) -> float:
     gt = np.asarray(ground_truth, dtype=bool)
     if scores.shape != gt.shape:
         raise ValueError(f"scores {scores.shape} and ground truth {gt.shape} differ in shape")
-    has_match = gt.any(axis=1)
+    has_match = matched_queries(gt, has_match)
     if not has_match.any():
         return 0.0
     best_true = np.where(gt, scores, -np.inf).max(axis=1, keepdims=True)
     rank = (scores > best_true).sum(axis=1) + ((scores == best_true) & ~gt).sum(axis=1)
-    return float((rank < k)[has_match].mean())
+    found = (rank < k) & gt.any(axis=1)      # a query whose true match is not among the columns: a miss
+    return float(found[has_match].mean())
 
 
 @dataclass(frozen=True)
@@ -132,11 +149,13 @@ class OpenSetMetrics:
     recall: float                  # correct accepted / queries with a true match
 
 
-def open_set_metrics(scores: np.ndarray, ground_truth: np.ndarray) -> OpenSetMetrics | None:
-    """How a calibrated relocaliser treats queries without a true match; None when every query has one."""
+def open_set_metrics(scores: np.ndarray, ground_truth: np.ndarray,
+                     has_match: np.ndarray | None = None) -> OpenSetMetrics | None:
+    """How a calibrated relocaliser treats queries without a true match; None when every query has
+    one (``has_match``: see :func:`matched_queries`)."""
     scores = np.asarray(scores, dtype=np.float64)
     gt = np.asarray(ground_truth, dtype=bool)
-    has_match = gt.any(axis=1)
+    has_match = matched_queries(gt, has_match)
     n_unmatched = int((~has_match).sum())
     if n_unmatched == 0 or scores.shape[1] == 0:
         return None
@@ -152,15 +171,19 @@ def open_set_metrics(scores: np.ndarray, ground_truth: np.ndarray) -> OpenSetMet
                           recall=n_correct / max(int(has_match.sum()), 1))
 
 
-def evaluate_scores(scores: np.ndarray, ground_truth: np.ndarray) -> RetrievalMetrics:
-    """All metrics from a (Q, D) score matrix (higher = more similar) and a boolean GT matrix."""
+def evaluate_scores(scores: np.ndarray, ground_truth: np.ndarray,
+                    has_match: np.ndarray | None = None) -> RetrievalMetrics:
+    """All metrics from a (Q, D) score matrix (higher = more similar) and a boolean GT matrix;
+    ``has_match`` (see :func:`matched_queries`) flags queries whose true match is not among the
+    columns, which then count as misses."""
     scores = np.asarray(scores, dtype=np.float64)
     gt = np.asarray(ground_truth, dtype=bool)
     if scores.shape != gt.shape:
         raise ValueError(f"scores {scores.shape} and ground truth {gt.shape} differ in shape")
     if not np.isfinite(scores).all():
         raise ValueError("scores contain NaN or infinity")
-    n_pos = int(gt.any(axis=1).sum())
+    has_match = matched_queries(gt, has_match)
+    n_pos = int(has_match.sum())
     if scores.shape[1] == 0:
         curve = PRCurve(np.zeros(0), np.zeros(0), np.zeros(0))
         return RetrievalMetrics(0.0, 0.0, None, 0.0, 0.0, 0.0, curve)
@@ -169,8 +192,9 @@ def evaluate_scores(scores: np.ndarray, ground_truth: np.ndarray) -> RetrievalMe
     curve = pr_curve(best, correct, n_pos)
     r100, t100 = recall_at_full_precision(curve)
     return RetrievalMetrics(auc=pr_auc(curve), recall_at_100p=r100, threshold_at_100p=t100,
-                            recall_at_1=recall_at_k(scores, gt, 1), recall_at_5=recall_at_k(scores, gt, 5),
-                            recall_at_10=recall_at_k(scores, gt, 10), curve=curve,
-                            open_set=open_set_metrics(scores, gt))
+                            recall_at_1=recall_at_k(scores, gt, 1, has_match),
+                            recall_at_5=recall_at_k(scores, gt, 5, has_match),
+                            recall_at_10=recall_at_k(scores, gt, 10, has_match), curve=curve,
+                            open_set=open_set_metrics(scores, gt, has_match))
 
 

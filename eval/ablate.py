@@ -6,13 +6,16 @@ point) is evaluated with :func:`eval.run.evaluate` on one dataset, and the resul
 * ``DIR/<name>.csv``  — one row per grid point x method: ``point``, the varied option values,
   ``method``, ``auc``, ``recall_at_100p``, ``recall_at_1``, ``recall_at_5``, ``recall_at_10``,
   ``extract_ms_per_image``, ``query_ms``, then ``holistic_fallback_rate`` (landmarks/fusion only)
-  and ``reused`` (see below);
+  and ``reused`` (see below); when some queries have no true match (``--unmatched-queries``, or
+  empty database cells of a ground-truth CSV), also ``unmatched_accepted``,
+  ``open_set_precision`` and ``open_set_recall`` (metrics.open_set_metrics);
 * ``DIR/<name>.png``  — PR-AUC and recall@1 against the varied option, one line per method (a
   grouped bar chart when the first varied option is not numeric);
 * ``DIR/<name>.json`` — the same numbers plus the full configuration of every point, the dataset
   and the weights hash, for reproducing a row;
 
-and the table is printed.
+and the table is printed. Interrupted (Ctrl-C), the command writes the points that finished and
+exits with status 130.
 
 Ablation file format (TOML)::
 
@@ -232,7 +235,8 @@ def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ab
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
             fail(f"[grid] '{key}' = {values!r} must be a non-empty list of values")
-        reprs = [json.dumps(v) if not isinstance(v, (list, dict)) else repr(v) for v in values]
+        reprs = [json.dumps(float(v)) if _is_number(v) else json.dumps(v) if not isinstance(v, (list, dict))
+                 else repr(v) for v in values]   # 1 and 1.0 are one value
         if len(set(reprs)) != len(reprs):
             fail(f"[grid] '{key}' lists a value twice: {values!r}")
         for v in values:
@@ -265,6 +269,7 @@ class Row:
     holistic_fallback_rate: float | None = None
     reused: bool = False
     config: dict = field(default_factory=dict)
+    open_set: dict | None = None         # metrics.OpenSetMetrics as a dict, when some queries have no match
 
 
 def _result_key(method: str, cfg: RecognizerConfig, weights_hash: str) -> str:
@@ -285,7 +290,6 @@ def run_ablation(ablation: Ablation, dataset, *, weights: str | None = None, bin
                  cache_dir: str, log=None, allow_download: bool = True) -> tuple[list[Row], dict]:
     """Evaluate every grid point; returns the rows (point-major, methods in file order) and run info."""
     from calc_core import CalcEncoder
-    from landmarks.recognizer import PlaceRecognizer
 
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     points = ablation.points()
@@ -295,41 +299,56 @@ def run_ablation(ablation: Ablation, dataset, *, weights: str | None = None, bin
     done: dict[str, Row] = {}
     rows: list[Row] = []
     info: dict[str, Any] = {"weights_hash": set()}
-    for i, (point, cfg) in enumerate(zip(points, configs)):
-        t0 = time.perf_counter()
-        ekey = (cfg.weights, cfg.holistic_weights, cfg.precision)
-        if ekey not in encoders:   # both encoders loaded once per (weights, holistic weights, precision)
-            loaded = PlaceRecognizer(cfg)
-            encoders[ekey] = (loaded.encoder, loaded.holistic_encoder)
-        recognizer = PlaceRecognizer(cfg, *encoders[ekey])
-        info["weights_hash"].add(recognizer.weights_hash)
-        keys = {m: _result_key(m, cfg, recognizer.weights_hash) for m in ablation.methods}
-        todo = [m for m in ablation.methods if keys[m] not in done]
-        fresh: dict[str, Row] = {}
-        if todo:
-            run = evaluate(dataset, recognizer, todo, cache_dir)
-            info.setdefault("n_queries", len(run["queries"].images))
-            info.setdefault("n_database", len(run["db"].images))
-            info.setdefault("skipped_files", run["skipped"])
-            for r in run["results"]:
-                m = r.metrics
-                fresh[r.name] = Row(i, point, r.name,
-                                    {"auc": m.auc, "recall_at_100p": m.recall_at_100p, "recall_at_1": m.recall_at_1,
-                                     "recall_at_5": m.recall_at_5, "recall_at_10": m.recall_at_10,
-                                     "extract_ms_per_image": r.extract_ms, "query_ms": r.query_ms},
-                                    r.extra.get("holistic_fallback_rate"), False, cfg.to_dict())
-                done[keys[r.name]] = fresh[r.name]
-        for m in ablation.methods:
-            if m in fresh:
-                rows.append(fresh[m])
-            else:
-                prev = done[keys[m]]
-                rows.append(dataclasses.replace(prev, point=i, params=point, reused=True, config=cfg.to_dict()))
-        summary = ", ".join(f"{r.method}{'*' if r.reused else ''} AUC {r.metrics['auc']:.3f}"
-                            for r in rows[-len(ablation.methods):])
-        log(f"[{i + 1}/{len(points)}] {point_label(point) or 'base'}: {summary}  ({time.perf_counter() - t0:.1f} s)")
+    try:
+        for i, (point, cfg) in enumerate(zip(points, configs)):
+            _run_point(i, point, cfg, ablation, dataset, cache_dir, encoders, done, rows, info, log)
+    except KeyboardInterrupt:   # the finished points are still written
+        del rows[len(rows) - len(rows) % len(ablation.methods):]
+        info["interrupted"] = f"after {len(rows) // len(ablation.methods)} of {len(points)} points"
+        log(f"interrupted {info['interrupted']}")
     info["weights_hash"] = sorted(info["weights_hash"])
     return rows, info
+
+
+def _run_point(i: int, point: dict, cfg: RecognizerConfig, ablation: Ablation, dataset, cache_dir: str,
+               encoders: dict, done: dict, rows: list, info: dict, log) -> None:
+    """Evaluate grid point i, appending one row per method (reused where nothing it depends on changed)."""
+    from landmarks.recognizer import PlaceRecognizer
+
+    t0 = time.perf_counter()
+    ekey = (cfg.weights, cfg.holistic_weights, cfg.precision)
+    if ekey not in encoders:   # both encoders loaded once per (weights, holistic weights, precision)
+        loaded = PlaceRecognizer(cfg)
+        encoders[ekey] = (loaded.encoder, loaded.holistic_encoder)
+    recognizer = PlaceRecognizer(cfg, *encoders[ekey])
+    info["weights_hash"].add(recognizer.weights_hash)
+    keys = {m: _result_key(m, cfg, recognizer.weights_hash) for m in ablation.methods}
+    todo = [m for m in ablation.methods if keys[m] not in done]
+    fresh: dict[str, Row] = {}
+    if todo:
+        run = evaluate(dataset, recognizer, todo, cache_dir)
+        info.setdefault("n_queries", len(run["queries"].images))
+        info.setdefault("n_database", len(run["db"].images))
+        info.setdefault("skipped_files", run["skipped"])
+        for r in run["results"]:
+            m = r.metrics
+            fresh[r.name] = Row(i, point, r.name,
+                                {"auc": m.auc, "recall_at_100p": m.recall_at_100p, "recall_at_1": m.recall_at_1,
+                                 "recall_at_5": m.recall_at_5, "recall_at_10": m.recall_at_10,
+                                 "extract_ms_per_image": r.extract_ms, "query_ms": r.query_ms},
+                                r.extra.get("holistic_fallback_rate"), False, cfg.to_dict(),
+                                dataclasses.asdict(m.open_set) if m.open_set else None)
+            done[keys[r.name]] = fresh[r.name]
+    for m in ablation.methods:
+        if m in fresh:
+            rows.append(fresh[m])
+        else:
+            prev = done[keys[m]]
+            rows.append(dataclasses.replace(prev, point=i, params=point, reused=True, config=cfg.to_dict()))
+    summary = ", ".join(f"{r.method}{'*' if r.reused else ''} AUC {r.metrics['auc']:.3f}"
+                        for r in rows[-len(ablation.methods):])
+    log(f"[{i + 1}/{len(ablation.points())}] {point_label(point) or 'base'}: {summary}  "
+        f"({time.perf_counter() - t0:.1f} s)")
 
 
 # -- output ----------------------------------------------------------------------------------------
@@ -353,19 +372,31 @@ def _short_names(keys: list[str]) -> dict[str, str]:
     return {k: (leaf if leaves.count(leaf) == 1 else k) for k, leaf in zip(keys, leaves)}
 
 
-def csv_columns(ablation: Ablation) -> list[str]:
-    return ["point", *ablation.params, "method", *METRICS, *TIMINGS, "holistic_fallback_rate", "reused"]
+OPEN_SET_COLUMNS = ("unmatched_accepted", "open_set_precision", "open_set_recall")
+
+
+def csv_columns(ablation: Ablation, open_set: bool = False) -> list[str]:
+    return ["point", *ablation.params, "method", *METRICS, *TIMINGS, "holistic_fallback_rate", "reused",
+            *(OPEN_SET_COLUMNS if open_set else ())]
+
+
+def _open_set_cells(o: dict | None) -> list[str]:
+    if o is None:
+        return ["", "", ""]
+    return [str(o["unmatched_accepted"]), "" if o["precision"] is None else f"{o['precision']:.6g}",
+            f"{o['recall']:.6g}"]
 
 
 def write_csv(path: Path, ablation: Ablation, rows: list[Row]) -> None:
+    open_set = any(r.open_set for r in rows)   # queries without a true match: the relocaliser's counts too
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(csv_columns(ablation))
+        w.writerow(csv_columns(ablation, open_set))
         for r in rows:
             w.writerow([r.point, *(format_value(r.params[k]) for k in ablation.params), r.method,
                         *(f"{r.metrics[k]:.6g}" for k in METRICS), *(f"{r.metrics[k]:.4g}" for k in TIMINGS),
                         "" if r.holistic_fallback_rate is None else f"{r.holistic_fallback_rate:.4g}",
-                        format_value(r.reused)])
+                        format_value(r.reused), *(_open_set_cells(r.open_set) if open_set else ())])
 
 
 def write_json(path: Path, ablation: Ablation, rows: list[Row], dataset, info: dict, args_info: dict) -> None:
@@ -374,7 +405,8 @@ def write_json(path: Path, ablation: Ablation, rows: list[Row], dataset, info: d
            "dataset": dataset.name, "pair": dataset.pair, "tolerance": dataset.tolerance, **info, **args_info,
            "recall_convention": "recall = correct accepted / queries with a true match (Schubert et al.; not VPR-Bench)",
            "rows": [{"point": r.point, "params": r.params, "method": r.method, **r.metrics,
-                     "holistic_fallback_rate": r.holistic_fallback_rate, "reused": r.reused, "config": r.config}
+                     "holistic_fallback_rate": r.holistic_fallback_rate, "reused": r.reused,
+                     **({"open_set": r.open_set} if r.open_set else {}), "config": r.config}
                     for r in rows]}
     path.write_text(json.dumps(out, indent=2))
 
@@ -400,6 +432,19 @@ def format_table(ablation: Ablation, rows: list[Row]) -> str:
     if any(r.reused for r in rows):
         lines.append("* result reused: this method cannot depend on what changed since its first evaluation")
     lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
+    open_set = [(r, c) for r, c in zip(rows, cells) if r.open_set]
+    if open_set:
+        n = open_set[0][0].open_set["n_unmatched"]
+        lines.append(f"open set: {n} queries without a true match; threshold = lowest with 100 % precision "
+                     "on the matched queries")
+        lines.append((head + " " if head else "") + f"{'method':{mw}s} {'unmatched accepted':>19s} "
+                     f"{'precision':>9s} {'recall':>7s}")
+        for r, c in open_set:
+            params = " ".join(v.ljust(w) for v, w in zip(c, widths))
+            o = r.open_set
+            precision = "-" if o["precision"] is None else f"{o['precision']:.3f}"   # None: nothing accepted
+            lines.append((params + " " if params else "") + f"{r.method + ('*' if r.reused else ''):{mw}s} "
+                         f"{o['unmatched_accepted']:>12d} of {n:<4d} {precision:>9s} {o['recall']:7.3f}")
     return "\n".join(lines)
 
 
@@ -484,12 +529,15 @@ def preflight(configs: list[RecognizerConfig]) -> None:
     from calc_core.files import unreadable_reason
     from landmarks.proposals import find_bing_dir
 
-    for w in sorted({c.weights for c in configs if c.weights}):
+    from calc_core import CalcEncoder
+
+    for w in sorted({w for c in configs for w in (c.weights, c.holistic_weights) if w}):
         path = Path(w).expanduser()
         if not path.exists():
             raise FileNotFoundError(f"CALC weights file not found: {w}")
         if problem := unreadable_reason(path, MAX_WEIGHTS_BYTES):   # the reason calc_core would give at load
             raise WeightsError(f"CALC weights {w}: {problem}")
+        CalcEncoder.from_file(path)   # a file that is not CALC weights fails now, not at its grid point
     for d, allow in sorted({(c.proposals.bing_dir or "", c.proposals.allow_download)
                             for c in configs if c.proposals.source == "bing"}):
         find_bing_dir(d or None, allow)
@@ -500,7 +548,7 @@ def main(argv: list[str] | None = None) -> int:
     from landmarks.download import DownloadError
 
     from .datasets import downloads_allowed
-    from .run import _default_cache_dir
+    from .run import _default_cache_dir, check_out_folder, usable_cache_dir
 
     args = build_parser().parse_args(argv)
     retain_freed_memory()   # process-wide malloc policy, as the CLI sets it (calc_core/runtime.py)
@@ -512,8 +560,9 @@ def main(argv: list[str] | None = None) -> int:
         out_dir = Path(args.out)
         if out_dir.exists() and not out_dir.is_dir():   # found now, not after the last grid point
             raise NotADirectoryError(f"--out {out_dir} is a file, not a folder")
+        check_out_folder(args.out, [dataset], note_stale_summary=False)
         tmp = tempfile.TemporaryDirectory(prefix="landmarks-ablate-") if args.no_cache else None
-        cache_dir = tmp.name if tmp else (args.cache_dir or str(_default_cache_dir(args)))
+        cache_dir = tmp.name if tmp else usable_cache_dir(args.cache_dir or str(_default_cache_dir(args)))
     except (ConfigError, ValueError, OSError, DownloadError) as exc:   # OSError: e.g. a data root that is a file
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -522,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rows, info = run_ablation(ablation, dataset, weights=args.weights, bing_dir=args.bing_dir, cache_dir=cache_dir,
                                   allow_download=allow_download)
-    except (ConfigError, WeightsError, OSError, DownloadError) as exc:
+    except (ConfigError, WeightsError, ValueError, OSError, DownloadError) as exc:   # ValueError: unreadable images
         print(f"error: {exc}", file=sys.stderr)
         return 2
     finally:
@@ -537,14 +586,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f"dataset {dataset.name}  pair {dataset.pair}  tolerance {dataset.tolerance}  "
           f"queries {info.get('n_queries')}  database {info.get('n_database')}  "
           f"weights {','.join(info['weights_hash'])}  {len(ablation.points())} points  {elapsed:.1f} s")
+    if not rows:
+        print("error: interrupted before the first point finished; nothing written", file=sys.stderr)
+        return 130
     print(format_table(ablation, rows))
-    out_dir.mkdir(parents=True, exist_ok=True)
     stem = out_dir / ablation.name
-    write_csv(stem.with_suffix(".csv"), ablation, rows)
-    plot_ablation(stem.with_suffix(".png"), ablation, rows, title)
-    write_json(stem.with_suffix(".json"), ablation, rows, dataset, info,
-               {"weights_file": args.weights, "elapsed_s": round(elapsed, 2)})
+    try:
+        write_csv(stem.with_suffix(".csv"), ablation, rows)
+        plot_ablation(stem.with_suffix(".png"), ablation, rows, title)
+        write_json(stem.with_suffix(".json"), ablation, rows, dataset, info,
+                   {"weights_file": args.weights, "elapsed_s": round(elapsed, 2)})
+    except OSError as exc:
+        print(f"error: writing the results into {out_dir}: {exc}", file=sys.stderr)
+        return 2
     print(f"wrote {stem}.csv, {stem}.png, {stem}.json")
+    if "interrupted" in info:
+        print(f"interrupted {info['interrupted']}: the files hold the finished points only", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -128,19 +128,24 @@ def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
         raise ValueError(f"ground truth {path}: {'a folder, not a CSV file' if path.is_dir() else 'no such file'}")
     with open(path, newline="", encoding="utf-8-sig") as f:
         reader = csv.reader(f)
-        for raw in reader:
-            cells = [c.strip() for c in raw]
-            if not any(cells):
-                continue
-            if header_allowed and [c.lower() for c in cells] in (["query", "database"],
-                                                                  ["query_filename", "database_filename"]):
+        try:
+            for raw in reader:
+                cells = [c.strip() for c in raw]
+                if not any(cells):
+                    continue
+                if header_allowed and [c.lower() for c in cells] in (["query", "database"],
+                                                                      ["query_filename", "database_filename"]):
+                    header_allowed = False
+                    continue
                 header_allowed = False
-                continue
-            header_allowed = False
-            if len(cells) != 2 or not cells[0]:
-                raise ValueError(f"{path}, line {reader.line_num}: expected "
-                                 f"'query_filename,database_filename', got {','.join(raw)!r}")
-            rows.append((reader.line_num, cells[0], cells[1]))
+                if len(cells) != 2 or not cells[0]:
+                    raise ValueError(f"{path}, line {reader.line_num}: expected "
+                                     f"'query_filename,database_filename', got {','.join(raw)!r}")
+                rows.append((reader.line_num, cells[0], cells[1]))
+        except (csv.Error, UnicodeDecodeError) as exc:   # an unbalanced quote; a file that is not UTF-8
+            raise ValueError(f"{path}, after line {reader.line_num}: not a readable CSV ({exc})") from None
+    if not rows:
+        raise ValueError(f"ground truth {path}: no 'query_filename,database_filename' rows")
     return rows
 
 
@@ -173,6 +178,8 @@ def csv_ground_truth(path: str | os.PathLike, query_names: Sequence[str | os.Pat
         if gt[q_index[q_name]].any():
             raise ValueError(f"{path}, line {line}: query {q_name!r} is declared without a match "
                              f"but another row gives it one")
+    if not gt.any():   # every metric would be 0 and no threshold could be calibrated
+        raise ValueError(f"ground truth {path}: no query has a true match among the database images")
     return gt
 
 
@@ -397,6 +404,8 @@ def parse_gp_pair(pair: str) -> tuple[str, str]:
     if len(parts) != 2 or not all(p in GP_TRAVERSALS for p in parts):
         raise ValueError(f"Gardens Point pair must be 'database:query' with both names among "
                          f"{accepted} (e.g. 'day_left:night_right'), got {pair!r}")
+    if parts[0] == parts[1]:   # every query would be its own database image
+        raise ValueError(f"Gardens Point pair {pair!r}: database and queries must be different traversals")
     return parts[0], parts[1]
 
 

@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,12 +112,19 @@ def load_images(paths, skipped: list[str]) -> LoadedSet:
     return LoadedSet(names, images, np.asarray(keep, dtype=np.int64))
 
 
+# the dataset options (add_dataset_options) each dataset reads
+DATASET_OPTIONS = {"gardens_point": ("pair", "tolerance"), "gardens_point_mini": ("mini_dir",),
+                   "folders": ("database", "queries", "ground_truth", "unmatched_queries", "tolerance")}
+
+
 def build_dataset(args, pair: str | None = None):
     """The dataset the arguments name; ``pair`` overrides ``args.pair`` (Gardens Point)."""
     from . import datasets
 
-    if args.dataset != "folders" and getattr(args, "unmatched_queries", None):
-        raise ValueError(f"--unmatched-queries is for eval folders, not {args.dataset}")
+    for option in sorted(set().union(*DATASET_OPTIONS.values()) - set(DATASET_OPTIONS[args.dataset])):
+        if getattr(args, option, None) is not None:   # refused, not silently ignored
+            readers = " / ".join(name for name, names in DATASET_OPTIONS.items() if option in names)
+            raise ValueError(f"--{option.replace('_', '-')} is for eval {readers}, not {args.dataset}")
     if args.dataset == "gardens_point_mini":
         return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download, data_root=args.data_root,
                                            log=lambda line: print(line, file=sys.stderr))
@@ -147,11 +155,26 @@ def _describe_key(method, recognizer) -> str:
     return method.name + ":" + json.dumps(getattr(method, "cache_params", {}), sort_keys=True)
 
 
+# bump when describing code changes what a cache entry would hold for the same files and options
+CACHE_FORMAT = 2
+_file_digests: dict[tuple, str] = {}   # (path, size, mtime) -> content digest, within one process
+
+
+def _file_digest(path) -> str:
+    """The file's content digest: a cache entry follows what the image holds, not its size and time
+    (copies made with ``cp -p`` or unpacked from an archive keep both)."""
+    st = os.stat(path)
+    stat_key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+    if stat_key not in _file_digests:
+        with open(path, "rb") as f:
+            _file_digests[stat_key] = hashlib.file_digest(f, "sha1").hexdigest()
+    return _file_digests[stat_key]
+
+
 def _files_key(paths) -> str:
-    h = hashlib.sha1()
+    h = hashlib.sha1(f"cache format {CACHE_FORMAT}\n".encode())
     for p in paths:
-        st = os.stat(p)
-        h.update(f"{Path(p).resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+        h.update(f"{Path(p).resolve()}|{_file_digest(p)}\n".encode())
     return h.hexdigest()
 
 
@@ -289,6 +312,14 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         if not loaded.images:
             raise ValueError(f"none of the {len(paths)} {what} images of {dataset.name} could be read")
     gt = dataset.ground_truth[np.ix_(qs.keep, db.keep)]
+    # a query whose only true matches were unreadable still has its place in the map: a miss,
+    # not a query "without a true match"
+    has_match = dataset.ground_truth[qs.keep].any(axis=1)
+    unanswerable = [dataset.queries[i].name for i in qs.keep[has_match & ~gt.any(axis=1)]]
+    if unanswerable:
+        print(f"warning: the true matches of {len(unanswerable)} queries could not be read "
+              f"({', '.join(unanswerable[:5])}{', ...' if len(unanswerable) > 5 else ''}); "
+              "they count as misses", file=sys.stderr)
     memo: dict = {}
     results: list[MethodResult] = []
     for name in methods:
@@ -316,10 +347,11 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
             extra["holistic_fallback_rate"] = method.fallback_rate(q_desc)
         if name == "landmarks" and getattr(method, "checked", None):
             extra["verification"] = method.verification_check(gt)
-        results.append(MethodResult(name, scores, evaluate_scores(scores, gt), extract_ms, query_ms, extra, from_cache))
+        results.append(MethodResult(name, scores, evaluate_scores(scores, gt, has_match), extract_ms, query_ms, extra, from_cache))
         if name in ("landmarks", "fusion"):
             memo["_landmark_descs"] = (db_desc, q_desc)
-    return {"db": db, "queries": qs, "ground_truth": gt, "skipped": skipped, "results": results, "memo": memo,
+    return {"db": db, "queries": qs, "ground_truth": gt, "has_match": has_match, "unanswerable": unanswerable,
+            "skipped": skipped, "results": results, "memo": memo,
             "sequence_length": sequence_length, "sequence_score": path_score if sequence_length > 1 else None,
             "sequence_velocities": None if path_velocities is None else [float(v) for v in path_velocities]}
 
@@ -329,7 +361,8 @@ def results_json(dataset, recognizer, run: dict) -> dict:
            "n_queries": len(run["queries"].images), "n_database": len(run["db"].images),
            "sequence_length": run.get("sequence_length", 1), "sequence_velocities": run.get("sequence_velocities"),
            "sequence_score": run.get("sequence_score"),
-           "skipped_files": run["skipped"], "config": recognizer.config.to_dict(),
+           "skipped_files": run["skipped"], "unanswerable_queries": run.get("unanswerable", []),
+           "config": recognizer.config.to_dict(),
            "recall_convention": "recall = correct accepted / queries with a true match (Schubert et al.; not VPR-Bench)",
            "methods": {}}
     out["config"]["weights_hash"] = recognizer.weights_hash
@@ -352,6 +385,8 @@ def format_table(res: dict) -> str:
     lines = [f"dataset {res['dataset']}  pair {res['pair']}  {truth}  queries {res['n_queries']}"
              + (f" ({unmatched} without a true match)" if unmatched else "")
              + f"  database {res['n_database']}  skipped {len(res['skipped_files'])}"
+             + (f" ({len(res['unanswerable_queries'])} queries' true matches among them: misses)"
+                if res.get("unanswerable_queries") else "")
              + (f"  sequence length {res['sequence_length']} ({res.get('sequence_score', 'stouffer')})"
                 if res.get("sequence_length", 1) > 1 else ""),
              f"{'method':10s} {'PR-AUC':>7s} {'R@100P':>7s} {'R@1':>6s} {'R@5':>6s} {'R@10':>6s} "
@@ -395,7 +430,7 @@ def write_outputs(out_dir: Path, res: dict, run: dict, dataset, recognizer) -> N
     write_or_remove(out_dir / "results.json", lambda p: p.write_text(json.dumps(res, indent=2)))
     arrays = {r.name: r.scores for r in run["results"]}
     write_or_remove(out_dir / "scores.npz", lambda p: np.savez(
-        p, ground_truth=run["ground_truth"], query_files=np.array(run["queries"].names, dtype=np.str_),
+        p, ground_truth=run["ground_truth"], has_match=run["has_match"], query_files=np.array(run["queries"].names, dtype=np.str_),
         database_files=np.array(run["db"].names, dtype=np.str_), **arrays))
     plot_pr_curves(run["results"], out_dir / "pr_curves.png", title=f"{res['dataset']} ({res['pair'] or ''})")
     plot_matches(run, recognizer, out_dir / "matches.png")
@@ -447,6 +482,12 @@ def run_eval_command(args) -> int:
         if folder and Path(folder).exists() and not Path(folder).is_dir():
             print(f"error: {flag} {folder}: is a file, not a folder", file=sys.stderr)
             return 2
+    try:
+        check_out_folder(args.out, datasets)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    cache_dir = usable_cache_dir(cache_dir)
     results = []
     for dataset in datasets:
         try:
@@ -469,10 +510,46 @@ def run_eval_command(args) -> int:
         if args.out:
             summary = {"sequence_length": results[0].get("sequence_length", 1),
                        "sequence_score": results[0].get("sequence_score"),
-                       "pairs": {r["pair"]: {"change": GP_PAIRS[r["pair"]], "methods": r["methods"]} for r in results}}
+                       "pairs": {r["pair"]: {"change": GP_PAIRS[r["pair"]], "tolerance": r["tolerance"],
+                                             "methods": r["methods"]} for r in results}}
             write_or_remove(Path(args.out) / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
             print(f"wrote {args.out}/summary.json")
     return 0
+
+
+def check_out_folder(out: str | None, datasets, note_stale_summary: bool = True) -> None:
+    """Make ``--out`` now, not after the describing, and refuse one among the input images (the
+    pictures written there would be read as images by the next run)."""
+    if not out:
+        return
+    out_dir = Path(out).resolve()
+    for dataset in datasets:
+        for folder in {Path(p).resolve().parent for p in [*dataset.database, *dataset.queries]}:
+            if out_dir == folder or folder in out_dir.parents:
+                raise ValueError(f"--out {out}: inside the image folder {folder}; write the results elsewhere")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(f"--out {out}: cannot make the folder ({exc.strerror or exc})") from None
+    if note_stale_summary and len(datasets) == 1 and (out_dir / "summary.json").exists():
+        print(f"note: {out}/summary.json is from an earlier run over all three pairs; this run writes "
+              "results.json beside it", file=sys.stderr)
+
+
+def usable_cache_dir(cache_dir: str | None) -> str | None:
+    """``cache_dir`` when descriptors can be written there, else None with a warning: a cache that
+    cannot be written costs the next run time, not this run its results."""
+    if cache_dir is None:
+        return None
+    try:
+        Path(cache_dir).mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=cache_dir, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        print(f"warning: --cache-dir {cache_dir}: cannot write there ({exc.strerror or exc}); "
+              "descriptors are not cached this run", file=sys.stderr)
+        return None
+    return cache_dir
 
 
 def _default_cache_dir(args) -> Path:

@@ -77,6 +77,7 @@ def test_weights_grid_wins_over_command_line():
     ('[grid]\n"matching.cross_check" = true', ["matching.cross_check", "list"]),
     ('[grid]\n"matching.cross_check" = []', ["matching.cross_check", "non-empty"]),
     ('[grid]\n"matching.cross_check" = [true, true]', ["matching.cross_check", "twice"]),
+    ('[grid]\n"matching.fusion_weight" = [1, 1.0]', ["matching.fusion_weight", "twice"]),   # one number
     ('[grid]\n"proposals" = [1]', ["'proposals' is a section"]),
     ('[grid]\n"matching.method" = ["fusion"]', ["matching.method", "methods"]),
     ('methods = ["landmark"]', ["methods", "'landmark'"]),
@@ -242,3 +243,79 @@ def test_relative_paths_in_an_ablation_file_are_read_from_its_folder(tmp_path, m
     (folder / "n.toml").write_text('[grid]\n"proposals.n_landmarks" = [10, 20]\n')
     cfg = load_ablation(folder / "n.toml").config({"proposals.n_landmarks": 10}, weights="cli.pt", bing_dir="b")
     assert (cfg.weights, cfg.proposals.bing_dir) == ("cli.pt", "b")
+
+
+def tiny_folders(root: Path, unmatched: int = 0) -> list[str]:
+    """db/ and q/ with three distinct images each (query i is database i), and ``unmatched``
+    more queries in other/ whose places are not in the database; the dataset arguments."""
+    import cv2
+    import numpy as np
+
+    for sub in ("db", "q", "other"):
+        (root / sub).mkdir(parents=True)
+    for i in range(3 + unmatched):
+        image = np.zeros((48, 64, 3), np.uint8)
+        image[:, 12 * i:12 * i + 12] = 255
+        if i < 3:
+            cv2.imwrite(str(root / "db" / f"{i}.png"), image)
+        cv2.imwrite(str(root / ("q" if i < 3 else "other") / f"{i}.png"), image)
+    args = ["--dataset", "folders", "--database", str(root / "db"), "--queries", str(root / "q"), "--tolerance", "0"]
+    return args + (["--unmatched-queries", str(root / "other")] if unmatched else [])
+
+
+PIXELS = 'methods = ["pixels"]\n[base]\nproposals.source = "grid"\n'
+
+
+def test_bad_weights_and_an_unmakeable_out_are_found_before_the_first_point(tmp_path, capsys):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not weights" * 100)
+    args = tiny_folders(tmp_path / "data")
+    shipped = REPO / "calc_core" / "weights" / "calc_encoder.pt"
+    bad = write(tmp_path, f'methods = ["pixels"]\n[grid]\nweights = ["{shipped}", "{garbage}"]\n', name="w.toml")
+    rc = ablate.main([str(bad), *args, "--out", str(tmp_path / "out"), "--no-cache"])
+    err = capsys.readouterr().err
+    assert rc == 2 and str(garbage) in err and "[1/2]" not in err and "Traceback" not in err
+    (tmp_path / "a_file").write_text("x")
+    seeds = write(tmp_path, PIXELS + '[grid]\n"proposals.seed" = [0, 1]\n')
+    rc = ablate.main([str(seeds), *args, "--out", str(tmp_path / "a_file" / "sub"), "--no-cache"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--out" in err and "[1/2]" not in err and "Traceback" not in err
+
+
+def test_an_interrupted_ablation_writes_the_points_that_finished(tmp_path, monkeypatch, capsys):
+    path = write(tmp_path, PIXELS + '[grid]\n"proposals.seed" = [0, 1, 2]\n', name="seeds.toml")
+    real, calls = ablate.evaluate, []
+
+    def evaluate_then_ctrl_c(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(ablate, "evaluate", evaluate_then_ctrl_c)
+    # pixels cannot depend on the seed: reuse would skip evaluate, so each point must differ for it
+    monkeypatch.setattr(ablate, "_result_key", lambda method, cfg, h: f"{method}:{cfg.proposals.seed}")
+    out = tmp_path / "out"
+    rc = ablate.main([str(path), *tiny_folders(tmp_path / "data"), "--out", str(out), "--no-cache"])
+    captured = capsys.readouterr()
+    assert rc == 130 and "interrupted after 1 of 3 points" in captured.err and "Traceback" not in captured.err
+    with (out / "seeds.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["point"], r["proposals.seed"], r["recall_at_1"]) for r in rows] == [("0", "0", "1")]
+    assert json.loads((out / "seeds.json").read_text())["interrupted"] == "after 1 of 3 points"
+
+
+def test_unmatched_queries_are_reported_in_the_table_csv_and_json(tmp_path, capsys):
+    path = write(tmp_path, PIXELS, name="open.toml")
+    out = tmp_path / "out"
+    rc = ablate.main([str(path), *tiny_folders(tmp_path / "data", unmatched=2), "--out", str(out), "--no-cache"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    # every query finds itself (score 0 distance): the calibrated threshold is the lowest matched
+    # score, and the two unmatched queries score below or at it: each row says how many got in
+    assert "open set: 2 queries without a true match" in captured.out
+    with (out / "open.csv").open() as f:
+        row = next(csv.DictReader(f))
+    meta = json.loads((out / "open.json").read_text())["rows"][0]["open_set"]
+    assert meta["n_unmatched"] == 2 and int(row["unmatched_accepted"]) == meta["unmatched_accepted"]
+    assert float(row["open_set_recall"]) == pytest.approx(meta["recall"]) and meta["recall"] == 1.0

@@ -162,6 +162,23 @@ def test_csv_empty_database_cell_declares_a_query_without_a_match(tmp_path: Path
         csv_ground_truth(unknown, QUERIES, DATABASE)
 
 
+@pytest.mark.parametrize("content, message", [
+    (b"", "no 'query_filename,database_filename' rows"),
+    (b"query,database\n\n", "no 'query_filename,database_filename' rows"),
+    (b"q1.jpg,\nq2.jpg,\n", "no query has a true match"),
+    (b"\xff\xfeq\x001\x00", "not a readable CSV"),                           # UTF-16
+    (b"q1.jpg,d1.jpg\n\"q2.jpg,d1.jpg\n" + b"q3.jpg,d2.jpg\n" * 12000, "not a readable CSV"),
+], ids=["empty", "header only", "all unmatched", "utf-16", "unbalanced quote"])
+def test_a_csv_that_cannot_give_a_ground_truth_is_one_line_naming_it(tmp_path: Path, content: bytes, message: str):
+    """Empty, header-only, all-unmatched, not UTF-8, or an unbalanced quote that swallows the rest
+    of the file (past csv's field limit): a ValueError naming the file, never a csv.Error."""
+    path = tmp_path / "gt.csv"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=message) as info:
+        csv_ground_truth(path, QUERIES, DATABASE)
+    assert str(path) in str(info.value)
+
+
 def test_folders_appends_unmatched_queries_without_a_match(tmp_path: Path):
     for i in range(3):
         write_image(tmp_path / "db" / f"{i}.png", value=10 * i)

@@ -73,3 +73,23 @@ def test_pr_curve_keeps_a_run_of_minus_infinity_together_and_refuses_nan():
     np.testing.assert_allclose(curve.recall, [1 / 3, 2 / 3])
     with pytest.raises(ValueError, match="NaN"):
         pr_curve(np.array([1.0, np.nan]), np.array([True, False]), 2)
+
+
+def test_a_query_whose_true_match_is_missing_counts_as_a_miss_not_as_unmatched():
+    """q1's true database image (say unreadable) is not among the columns: has_match keeps q1
+    among the matched queries, so every recall is over 3 queries and the open set holds q3 alone."""
+    keep = [0, 2]                                    # d1 dropped
+    scores, gt = SCORES[:, keep], GT[:, keep]
+    has_match = np.array([1, 1, 1, 0], bool)
+    m = evaluate_scores(scores, gt, has_match)
+    # best: q0 0.9 right, q1 0.5 wrong, q2 0.7 right, q3 0.8 wrong (no match)
+    assert m.recall_at_1 == pytest.approx(2 / 3) and m.recall_at_5 == pytest.approx(2 / 3)   # 2 columns: still a miss
+    np.testing.assert_allclose(m.curve.recall, [1 / 3, 1 / 3, 2 / 3, 2 / 3])
+    assert (m.open_set.n_unmatched, m.open_set.threshold, m.open_set.unmatched_accepted) == (1, 0.7, 1)
+    # without has_match q1 would look unmatched: recall over 2 queries, 2 unmatched
+    plain = evaluate_scores(scores, gt)
+    assert plain.recall_at_1 == 1.0 and plain.open_set.n_unmatched == 2
+    with pytest.raises(ValueError, match="one entry per query"):
+        evaluate_scores(scores, gt, has_match[:3])
+    with pytest.raises(ValueError, match="every query with a true entry"):
+        evaluate_scores(scores, gt, np.array([0, 1, 1, 0], bool))

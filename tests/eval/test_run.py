@@ -129,6 +129,29 @@ def test_eval_folders_with_csv_ground_truth_skips_bad_files(mini_dir, tmp_path, 
     assert res["tolerance"] is None
 
 
+def test_an_unreadable_database_image_makes_its_query_a_miss(tmp_path, capsys):
+    """Place 1's database image is damaged: query 1 still has a place in the map, so recall is
+    over 3 queries (not 2) and no query is reported as being without a true match."""
+    db, q = tmp_path / "db", tmp_path / "q"
+    db.mkdir(), q.mkdir()
+    for i in range(3):   # distinct flat images: pixels matches each query to its own place
+        image = np.zeros((48, 64, 3), np.uint8)
+        image[:, 20 * i:20 * i + 20] = 255
+        cv2.imwrite(str(db / f"{i}.png"), image)
+        cv2.imwrite(str(q / f"{i}.png"), image)
+    (db / "1.png").write_bytes((db / "1.png").read_bytes()[:40])
+    rc = main(["eval", "folders", "--database", str(db), "--queries", str(q), "--tolerance", "0",
+               "--methods", "pixels", "--no-cache", "--out", str(tmp_path / "o")])
+    captured = capsys.readouterr()
+    assert rc == 0 and "true matches of 1 queries could not be read (1.png)" in captured.err
+    assert "without a true match" not in captured.out and "misses" in captured.out
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert res["methods"]["pixels"]["recall_at_1"] == pytest.approx(2 / 3)
+    assert res["unanswerable_queries"] == ["1.png"] and "open_set" not in res["methods"]["pixels"]
+    with np.load(tmp_path / "o" / "scores.npz") as saved:
+        assert saved["has_match"].tolist() == [True, True, True] and saved["ground_truth"].shape == (3, 2)
+
+
 def test_eval_argument_errors_exit_2(tmp_path, capsys):
     assert main(["eval", "folders", "--database", str(tmp_path)]) == 2
     assert "--queries" in capsys.readouterr().err
