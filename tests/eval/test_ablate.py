@@ -311,8 +311,8 @@ def test_unmatched_queries_are_reported_in_the_table_csv_and_json(tmp_path, caps
     rc = ablate.main([str(path), *tiny_folders(tmp_path / "data", unmatched=2), "--out", str(out), "--no-cache"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    # every query finds itself (score 0 distance): the calibrated threshold is the lowest matched
-    # score, and the two unmatched queries score below or at it: each row says how many got in
+    # each matched query finds its own image, so the relocaliser recalls all three; the table,
+    # the CSV and the JSON agree on how many of the two unmatched ones it accepted
     assert "open set: 2 queries without a true match" in captured.out
     with (out / "open.csv").open() as f:
         row = next(csv.DictReader(f))
