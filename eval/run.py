@@ -157,14 +157,15 @@ def _describe_key(method, recognizer) -> str:
 
 # bump when describing code changes what a cache entry would hold for the same files and options
 CACHE_FORMAT = 2
-_file_digests: dict[tuple, str] = {}   # (path, size, mtime) -> content digest, within one process
+_file_digests: dict[tuple, str] = {}   # (path, inode, size, mtime, ctime) -> content digest, this process
 
 
 def _file_digest(path) -> str:
     """The file's content digest: a cache entry follows what the image holds, not its size and time
     (copies made with ``cp -p`` or unpacked from an archive keep both)."""
     st = os.stat(path)
-    stat_key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+    # ctime changes with every write and cannot be set back (utime sets mtime only)
+    stat_key = (str(Path(path).resolve()), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     if stat_key not in _file_digests:
         with open(path, "rb") as f:
             _file_digests[stat_key] = hashlib.file_digest(f, "sha1").hexdigest()

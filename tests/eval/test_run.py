@@ -241,6 +241,52 @@ def test_a_damaged_but_readable_cache_entry_is_recomputed(tmp_path, capsys):
     np.testing.assert_array_equal(again, first)
 
 
+def test_the_cache_follows_file_contents_not_size_and_time(tmp_path):
+    """A copy that keeps size and modification time (cp -p, an unpacked archive) but holds
+    another picture is described again, not served from the cache."""
+    import os
+
+    from eval.baselines import PixelsMethod
+    from eval.run import describe_cached
+
+    a, b = (np.random.default_rng(seed).integers(0, 256, (32, 32), dtype=np.uint8) for seed in (0, 1))
+    path = tmp_path / "0.bmp"                       # BMP: the same size whatever the picture
+    cv2.imwrite(str(path), a)
+    first, _, _ = describe_cached(PixelsMethod(), None, [a], [path], "d", "queries", tmp_path / "cache", {})
+    stat = path.stat()
+    cv2.imwrite(str(path), b)
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert path.stat().st_size == stat.st_size and path.stat().st_mtime_ns == stat.st_mtime_ns
+    again, _, cached = describe_cached(PixelsMethod(), None, [b], [path], "d", "queries", tmp_path / "cache", {})
+    assert not cached and not np.array_equal(again, first)
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2
+
+
+def test_a_cache_folder_that_cannot_be_written_warns_and_the_run_goes_on(tmp_path, capsys):
+    db, q = tmp_path / "db", tmp_path / "q"
+    db.mkdir(), q.mkdir()
+    for i in range(2):
+        for folder in (db, q):
+            cv2.imwrite(str(folder / f"{i}.png"), np.full((32, 32, 3), 100 * i, np.uint8))
+    args = ["eval", "folders", "--database", str(db), "--queries", str(q), "--tolerance", "0", "--methods", "pixels"]
+    assert main(args + ["--cache-dir", "/proc/no-such-cache"]) == 0
+    captured = capsys.readouterr()
+    assert "--cache-dir /proc/no-such-cache: cannot write there" in captured.err and "pixels" in captured.out
+    # --out inside an image folder: the pictures written there would become images of the next run
+    assert main(args + ["--no-cache", "--out", str(db / "results")]) == 2
+    assert f"inside the image folder {db}" in capsys.readouterr().err and not (db / "results").exists()
+
+
+def test_options_the_dataset_does_not_read_are_refused(tmp_path, capsys):
+    assert main(["eval", "gardens_point_mini", "--tolerance", "3", "--methods", "pixels"]) == 2
+    assert "--tolerance is for eval gardens_point / folders, not gardens_point_mini" in capsys.readouterr().err
+    assert main(["eval", "folders", "--database", str(tmp_path), "--queries", str(tmp_path), "--tolerance", "0",
+                 "--pair", "day_left:day_right"]) == 2
+    assert "--pair is for eval gardens_point, not folders" in capsys.readouterr().err
+    assert main(["eval", "gardens_point", "--pair", "day_left:day_left", "--no-download"]) == 2
+    assert "must be different traversals" in capsys.readouterr().err
+
+
 def test_the_default_cache_is_in_the_user_cache_not_in_the_data_root(mini_dir, tmp_path, monkeypatch):
     """A data root may be a shared or read-only dataset folder: descriptors are cached elsewhere."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
