@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -21,10 +22,11 @@ import torch
 from torch.nn import functional as F
 
 from .appearance import NAMES as APPEARANCE_NAMES
-from .config import load_toml, to_dict
+from .config import ConfigError, check as check_config, load_toml, to_dict
 from .data import load_gray, sample_batch, split_images
+from .files import unreadable_reason
 from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights, save_weights
-from .model import CalcAutoencoder, data_dependent_init, init_weights
+from .model import INPUT_WIDTH, CalcAutoencoder, data_dependent_init, init_weights
 from .synthetic import make_synthetic_set, score_matrix
 
 
@@ -90,10 +92,168 @@ class TrainConfig:
             raise ValueError("options 'appearance_p' and 'box_crops' must be in [0, 1]")
         if self.contrastive_weight > 0 and self.batch_size < 2:
             raise ValueError("option 'contrastive_weight' > 0 needs batch_size >= 2")
+        # 0 would stop before the first step (or divide by zero in the schedule); nan/inf would
+        # switch the budget off. A file's nan/inf is refused by type, an override's here too.
+        if not (self.max_minutes > 0 and math.isfinite(self.max_minutes)):
+            raise ValueError(f"option 'max_minutes' must be a finite number > 0, got {self.max_minutes}")
+        if not self.contrastive_temperature > 0:   # InfoNCE divides by it: 0 gives a NaN loss
+            raise ValueError("option 'contrastive_temperature' must be > 0")
+        if not self.lr > 0:
+            raise ValueError("option 'lr' must be > 0")
+        if not 0 <= self.momentum < 1:
+            raise ValueError("option 'momentum' must be in [0, 1)")
+        for name in ("weight_decay", "photometric", "noise_sigma", "contrastive_weight", "seed"):
+            if getattr(self, name) < 0:   # taken silently (or as "all cores") otherwise
+                raise ValueError(f"option '{name}' must be >= 0")
+        if self.threads < 0:
+            raise ValueError("option 'threads' must be >= 0 (0 = torch's default, all cores)")
+        if self.max_side < INPUT_WIDTH:   # every view is resized to 160x120: smaller photos are only blown up
+            raise ValueError(f"option 'max_side' must be >= {INPUT_WIDTH}, the encoder's input width")
+        for name in ("data_dir", "out_dir"):   # "" is the current folder: every image under it, or its files
+            if not getattr(self, name).strip():
+                raise ValueError(f"option '{name}' must name a folder, got an empty string")
 
 
 def load_config(path: str | Path) -> TrainConfig:
     return load_toml(TrainConfig, path)
+
+
+class CheckpointError(ValueError):
+    """out_dir/checkpoint.pt is not a training checkpoint this code can resume; names the file."""
+
+
+class TrainingDiverged(ArithmeticError):
+    """The loss became NaN or infinite; nothing was saved for that step."""
+
+
+# What a resume may change: budgets, where the run writes, how often it logs, evaluates and saves,
+# and what shapes only the machine (threads, bf16) or the logged evaluations (real_data_root; the
+# holistic power, which every evaluation record carries). Every other option defines the run: its
+# data and held-out split, objective, augmentations, optimizer and the synthetic check it is judged
+# by. Continued under another value, the checkpoint would be recorded with a config it was not
+# trained with (and an optimizer's state may not even fit the new one).
+RESUMABLE_OPTIONS = frozenset({"max_steps", "max_minutes", "out_dir", "log_every", "eval_every",
+                               "checkpoint_every", "threads", "bf16", "real_data_root", "holistic_power"})
+# the files of a run in out_dir: a fresh run would overwrite or mix with each
+RUN_FILES = ("checkpoint.pt", "train_log.jsonl", "calc_encoder.pt", "summary.json")
+CHECKPOINT_KEYS = ("model", "optimizer", "step", "elapsed_s", "rng_state", "config")
+MAX_CHECKPOINT_BYTES = 2**30   # a checkpoint is ~80 MB (the net and Adam's two moments)
+
+
+def prepare_out_dir(out: Path, resume: bool) -> None:
+    """Checked before any photo is loaded: ``out`` is a folder that can be written into; a resume
+    has a checkpoint there; a fresh run finds no earlier run there to mix with or overwrite."""
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"out_dir {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):   # a real write: os.access says yes to root even on a read-only mount
+            pass
+    except OSError as exc:
+        raise OSError(f"out_dir {out}: cannot write there ({exc.strerror or exc})") from None
+    if resume and not (out / "checkpoint.pt").exists():
+        raise FileNotFoundError(f"cannot resume: no checkpoint in {out} ({out / 'checkpoint.pt'} not found)")
+    found = [name for name in RUN_FILES if (out / name).exists()]
+    if not resume and found:
+        raise FileExistsError(f"out_dir {out} already holds a run ({', '.join(found)}); pass --resume to "
+                              f"continue it or choose another out_dir")
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
+
+
+def read_checkpoint(path: Path) -> dict:
+    """The training checkpoint at ``path``, loaded to the CPU and checked before any photo is read;
+    an empty, truncated, text or weights file under this name is a CheckpointError naming it."""
+    problem = unreadable_reason(path, MAX_CHECKPOINT_BYTES)   # a FIFO would block torch.load
+    if problem:
+        raise CheckpointError(f"{path}: not a training checkpoint ({problem})")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except OSError:
+        raise   # cannot be read at all: the OSError names the file
+    except Exception as exc:   # a damaged file: EOFError, UnpicklingError, KeyError, RuntimeError ...
+        raise CheckpointError(f"{path}: not a training checkpoint ({_first_line(exc)})") from None
+    missing = [k for k in CHECKPOINT_KEYS if k not in ck] if isinstance(ck, dict) else list(CHECKPOINT_KEYS)
+    if missing:
+        raise CheckpointError(f"{path}: not a training checkpoint (no {', '.join(missing)}; a calc_encoder.pt "
+                              f"holds only the encoder)")
+    try:
+        ck["config"] = json.loads(ck["config"])
+        ck["rng_state"] = json.loads(ck["rng_state"])
+        ck["step"], ck["elapsed_s"] = int(ck["step"]), float(ck["elapsed_s"])
+        if not all(isinstance(ck[k], dict) for k in ("config", "model", "optimizer")):
+            raise TypeError("config, model or optimizer is not a mapping")
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a training checkpoint ({_first_line(exc)})") from None
+    expected = {k: v.shape for k, v in CalcAutoencoder().state_dict().items()}
+    got = {k: getattr(v, "shape", None) for k, v in ck["model"].items()}
+    if got != expected:
+        bad = sorted(set(expected) ^ set(got) | {k for k in set(expected) & set(got) if expected[k] != got[k]})
+        raise CheckpointError(f"{path}: its model is not a CALC autoencoder (tensors {', '.join(bad[:4])} differ)")
+    if ck["config"].get("target_norm") == "standard" and not {"target_mean", "target_std"} <= set(ck):
+        raise CheckpointError(f"{path}: target_norm 'standard' but no target statistics")
+    return ck
+
+
+def _same_value(name: str, old, new) -> bool:
+    if old == new:
+        return True
+    # the same photo folder, written relative to the current folder or absolute
+    return name == "data_dir" and isinstance(old, str) and Path(old).resolve() == Path(new).resolve()
+
+
+def check_resumable(stored: dict, cfg: TrainConfig, path: Path) -> None:
+    """Refuse to resume the checkpoint at ``path`` (its config ``stored``) under ``cfg`` when an
+    option that defines the run differs (RESUMABLE_OPTIONS may change). An option the checkpoint
+    does not record was added since: the run had its default."""
+    defaults, now = to_dict(TrainConfig()), to_dict(cfg)
+    changes = [f"{name} {stored.get(name, defaults[name])!r} -> {new!r}" for name, new in now.items()
+               if name not in RESUMABLE_OPTIONS and not _same_value(name, stored.get(name, defaults[name]), new)]
+    if changes:
+        raise ConfigError(f"cannot resume {path} with other options: {'; '.join(changes)} (a resume may change "
+                          f"only {', '.join(sorted(RESUMABLE_OPTIONS))})")
+
+
+def _record_step(line: bytes) -> int | None:
+    """The step a train_log.jsonl line records (a final record: its step count); None if unknown."""
+    try:
+        rec = json.loads(line)
+        return int(rec["final"]["steps"]) if "final" in rec else int(rec["step"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def cut_log(log_path: Path, step: int) -> int:
+    """Drop the records of steps after ``step`` (the checkpoint's) from the log, keeping the others
+    byte for byte, and return how many were dropped: a killed run logged steps past its last
+    checkpoint, which the resumed run logs again. A last line without its newline is a write the
+    kill cut short (every record up to a checkpoint was flushed before it was saved): dropped."""
+    if not log_path.exists():
+        return 0
+    def later(line: bytes) -> bool:   # a record of a later step, or a write cut short
+        recorded = _record_step(line)
+        return not line.endswith(b"\n") or (recorded is not None and recorded > step)
+
+    lines = log_path.read_bytes().splitlines(keepends=True)
+    keep = [line for line in lines if not later(line)]
+    if len(keep) < len(lines):
+        tmp = log_path.with_suffix(".tmp")
+        tmp.write_bytes(b"".join(keep))
+        tmp.replace(log_path)
+    return len(lines) - len(keep)
+
+
+def check_loss(loss: torch.Tensor, step: int, saved_step: int | None, ckpt_path: Path) -> None:
+    """Stop a diverged run before its backward pass and optimizer step, so that no NaN weights
+    replace the last good checkpoint (saved checkpoints are not rewritten)."""
+    if not torch.isfinite(loss):
+        last = (f"the last checkpoint, {ckpt_path}, is of step {saved_step}" if saved_step is not None
+                else "no checkpoint was saved")
+        raise TrainingDiverged(f"training diverged: the loss is {loss.item()} at step {step}; nothing saved for "
+                               f"it, {last}")
 
 
 def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -165,10 +325,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     ``cfg.real_data_root``) is logged at every evaluation. Returns the run's metadata."""
     from tqdm import tqdm
 
+    check_config(cfg, "train config")   # a config built in Python, or changed by replace(), as a file's
     out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_out_dir(out, resume)
     ckpt_path = out / "checkpoint.pt"
     log_path = out / "train_log.jsonl"
+    ck, dropped = None, 0
+    if resume:   # all said before the photos load (minutes for the full set)
+        ck = read_checkpoint(ckpt_path)
+        check_resumable(ck["config"], cfg, ckpt_path)
+        dropped = cut_log(log_path, ck["step"])
     torch.manual_seed(cfg.seed)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -177,11 +343,15 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     use_bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and (device.type == "cuda" or cpu_has_fast_bf16()))
 
     train_paths, held_paths = split_images(cfg.data_dir, cfg.held_out_fraction, cfg.data_subsets)
+    if not train_paths:
+        held = f" ({len(held_paths)} held out by held_out_fraction {cfg.held_out_fraction})" if held_paths else ""
+        raise FileNotFoundError(f"no training image files under {cfg.data_dir}{held}")
     images = load_gray(train_paths, cfg.max_side, color="color_gray" in cfg.appearance,
                        label="loading training photos")
-    check = make_synthetic_set(load_gray(held_paths[: cfg.check_size], cfg.max_side, label="loading check photos"))
     if not images:
-        raise FileNotFoundError(f"no readable training images under {cfg.data_dir}")
+        raise FileNotFoundError(f"no readable training images under {cfg.data_dir}: none of the "
+                                f"{len(train_paths)} image files tried could be read (first: {train_paths[0]})")
+    check = make_synthetic_set(load_gray(held_paths[: cfg.check_size], cfg.max_side, label="loading check photos"))
 
     model = CalcAutoencoder()
     init_weights(model, cfg.seed)
@@ -194,21 +364,25 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     else:
         opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
 
-    step, elapsed_before = 0, 0.0
+    step, elapsed_before, saved_step = 0, 0.0, None
     stats = target_statistics(images, cfg, rng) if cfg.target_norm == "standard" else None
-    if resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        step, elapsed_before = int(ck["step"]), float(ck["elapsed_s"])
-        rng.bit_generator.state = json.loads(ck["rng_state"])
+    if ck is not None:
+        try:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as exc:
+            raise CheckpointError(f"{ckpt_path}: does not fit this model or optimizer ({_first_line(exc)})") from None
+        step = saved_step = ck["step"]
+        elapsed_before = ck["elapsed_s"]
+        rng.bit_generator.state = ck["rng_state"]
         if stats is not None:
             stats = (ck["target_mean"].numpy(), ck["target_std"].numpy())
-        print(f"resumed from {ckpt_path} at step {step} ({elapsed_before / 60:.1f} min)")
-    elif log_path.exists():
-        log_path.unlink()
+        print(f"resumed from {ckpt_path} at step {step} ({elapsed_before / 60:.1f} min)"
+              + (f"; dropped {dropped} log records of later steps" if dropped else ""))
 
     def save_checkpoint():
+        nonlocal saved_step
+        saved_step = step
         blob = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
                 "elapsed_s": elapsed_before + (time.time() - t0),
                 "rng_state": json.dumps(rng.bit_generator.state), "config": json.dumps(to_dict(cfg))}
@@ -228,7 +402,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     bar = tqdm(total=cfg.max_steps, initial=step, disable=not progress, dynamic_ncols=True)
     last: dict = {}
     model.train()
-    if step == 0:  # where training starts from, for the log and the model card
+    if ck is None:  # where training starts from, for the log and the model card
         log.write(json.dumps(evaluation_record(0, model.encoder, cfg, check, real_check)) + "\n")
     while step < cfg.max_steps:
         elapsed = elapsed_before + time.time() - t0
@@ -251,6 +425,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
                 z_other = model.encoder(torch.from_numpy(b.others).to(device).contiguous(memory_format=torch.channels_last))
                 con = info_nce(z.float(), z_other.float(), cfg.contrastive_temperature)
                 loss = rec + cfg.contrastive_weight * con
+        try:
+            check_loss(loss, step + 1, saved_step, ckpt_path)
+        except TrainingDiverged:
+            bar.close()
+            log.close()
+            raise
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

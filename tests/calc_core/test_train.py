@@ -8,7 +8,7 @@ import torch
 from calc_core.config import ConfigError, from_dict
 from calc_core.data import sample_batch, split_images
 from calc_core.model import CalcAutoencoder, init_weights
-from calc_core.train import TrainConfig, info_nce, reconstruction_loss, train
+from calc_core.train import CheckpointError, TrainConfig, TrainingDiverged, info_nce, reconstruction_loss, train
 
 
 def _photos(n=6, seed=0):
@@ -206,3 +206,234 @@ def test_training_photos_load_through_the_progress_bar(tmp_path, monkeypatch):
     with pytest.raises(Loaded):
         train(TrainConfig(data_dir=str(data), out_dir=str(tmp_path / "run"), held_out_fraction=0.2), progress=False)
     assert labels == ["loading training photos", "loading check photos"]
+
+
+# -- resuming, refusing, diverging: runs of a few steps on 20 synthetic photos ----------------------
+def _photo_folder(path, n=20, seed=3):
+    import cv2
+
+    path.mkdir()
+    for k, img in enumerate(_photos(n, seed)):
+        cv2.imwrite(str(path / f"{k}.png"), img)
+    return path
+
+
+def _small(tmp_path, **changes) -> TrainConfig:
+    """A run of two steps, one CPU thread, no real sets: cheap enough for a test."""
+    base = dict(data_dir=str(tmp_path / "photos"), out_dir=str(tmp_path / "run"), held_out_fraction=0.2,
+                check_size=3, batch_size=2, max_steps=2, eval_every=100, checkpoint_every=2, log_every=1,
+                threads=1, bf16="off", real_data_root="")
+    return TrainConfig(**{**base, **changes})
+
+
+def _strict_json_lines(path):
+    """Each line of a log as JSON; NaN and Infinity (which Python's json writes) are refused."""
+    def refuse(name):
+        raise ValueError(f"{name} in {path}")
+    return [json.loads(line, parse_constant=refuse) for line in path.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    """A finished two-step run (adam, batch 2): its folder, and the config it ran with."""
+    root = tmp_path_factory.mktemp("first_run")
+    _photo_folder(root / "photos")
+    cfg = _small(root)
+    train(cfg, progress=False)
+    return root / "run", cfg
+
+
+def _copy_run(run, to):
+    import shutil
+
+    shutil.copytree(run, to)
+    return to
+
+
+def _no_photos_loaded(monkeypatch):
+    import calc_core.train as train_module
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the photos were loaded before the refusal")
+    monkeypatch.setattr(train_module, "load_gray", refuse)
+
+
+class Killed(Exception):
+    pass
+
+
+def test_a_resume_after_a_kill_logs_each_step_once_and_keeps_the_earlier_records(tmp_path):
+    _photo_folder(tmp_path / "photos")
+    cfg = _small(tmp_path, max_steps=4, eval_every=3)
+    evaluations = []
+
+    def killed_at_the_second_evaluation(encoder):   # step 3: one step after the checkpoint of step 2
+        evaluations.append(1)
+        if len(evaluations) == 2:
+            raise Killed
+        return {}
+    with pytest.raises(Killed):
+        train(cfg, progress=False, real_check=killed_at_the_second_evaluation)
+    log = tmp_path / "run" / "train_log.jsonl"
+    with log.open("ab") as f:
+        f.write(b'{"step": 4, "minu')             # and a write the kill cut short
+    kept = b"".join(log.read_bytes().splitlines(keepends=True)[:3])   # evaluation 0, steps 1 and 2
+    assert [json.loads(line).get("step") for line in kept.splitlines()] == [0, 1, 2]
+    meta = train(cfg, resume=True, progress=False)
+    assert meta["steps"] == 4
+    assert log.read_bytes().startswith(kept)      # the records up to the checkpoint, byte for byte
+    lines = _strict_json_lines(log)
+    assert [r["step"] for r in lines if "loss" in r] == [1, 2, 3, 4]
+    assert [r["step"] for r in lines if "check" in r] == [0, 3]
+    assert "final" in lines[-1] and sum("final" in r for r in lines) == 1
+
+
+def test_resume_without_a_checkpoint_is_refused_and_the_log_kept(tmp_path):
+    _photo_folder(tmp_path / "photos")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train_log.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
+    with pytest.raises(FileNotFoundError, match=f"cannot resume: no checkpoint in {run} "):
+        train(_small(tmp_path, max_steps=1), resume=True, progress=False)
+    assert (run / "train_log.jsonl").read_text() == '{"step": 1, "loss": 1.0}\n'
+    assert sorted(p.name for p in run.iterdir()) == ["train_log.jsonl"]
+
+
+@pytest.mark.parametrize("name", ["checkpoint.pt", "train_log.jsonl"])
+def test_a_fresh_run_into_a_folder_holding_a_run_is_refused_and_nothing_deleted(tmp_path, name):
+    _photo_folder(tmp_path / "photos")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / name).write_bytes(b"an earlier run's")
+    with pytest.raises(FileExistsError, match=f"{run} already holds a run \\({name}\\); pass --resume to "
+                                              f"continue it or choose another out_dir"):
+        train(_small(tmp_path, max_steps=1), progress=False)
+    assert [(p.name, p.read_bytes()) for p in run.iterdir()] == [(name, b"an earlier run's")]
+
+
+@pytest.mark.parametrize("option, value, says", [
+    ("optimizer", "sgd", "optimizer 'adam' -> 'sgd'"),                  # was a KeyError in opt.step()
+    ("target_norm", "standard", "target_norm 'none' -> 'standard'"),    # was a KeyError on the statistics
+    ("weight_decay", 0.5, "weight_decay 0.0 -> 0.5"),                   # the optimizer kept 0.0
+    ("batch_size", 3, "batch_size 2 -> 3"),
+    ("held_out_fraction", 0.5, "held_out_fraction 0.2 -> 0.5"),         # check photos may have been trained on
+    ("check_size", 2, "check_size 3 -> 2"),                             # the logged check would change
+    ("data_init", True, "data_init False -> True"),
+])
+def test_a_resume_that_changes_what_defines_the_run_is_refused_naming_the_change(
+        first_run, tmp_path, monkeypatch, option, value, says):
+    run, cfg = first_run
+    run = _copy_run(run, tmp_path / "run")
+    before = (run / "checkpoint.pt").read_bytes(), (run / "train_log.jsonl").read_bytes()
+    _no_photos_loaded(monkeypatch)
+    with pytest.raises(ConfigError, match=f"cannot resume {run / 'checkpoint.pt'} with other options: "
+                                          f"{says} \\(a resume may change only"):
+        train(replace(cfg, out_dir=str(run), max_steps=3, **{option: value}), resume=True, progress=False)
+    assert ((run / "checkpoint.pt").read_bytes(), (run / "train_log.jsonl").read_bytes()) == before
+
+
+def test_a_resume_names_every_changed_option_and_another_photo_folder(first_run, tmp_path, monkeypatch):
+    run, cfg = first_run
+    run = _copy_run(run, tmp_path / "run")
+    _no_photos_loaded(monkeypatch)
+    with pytest.raises(ConfigError) as refused:
+        train(replace(cfg, out_dir=str(run), data_dir=str(tmp_path / "other"), lr=1e-4, flip=True),
+              resume=True, progress=False)
+    assert f"data_dir {cfg.data_dir!r} -> {str(tmp_path / 'other')!r}; lr 0.001 -> 0.0001; flip False -> True" \
+        in str(refused.value)
+
+
+def test_budgets_intervals_output_and_logging_may_change_on_resume_and_the_photo_folder_as_written():
+    import os
+
+    from calc_core.config import to_dict
+    from calc_core.train import check_resumable
+
+    stored = to_dict(TrainConfig(data_dir="photos"))
+    check_resumable(stored, TrainConfig(data_dir=os.path.abspath("photos"), max_steps=7, max_minutes=1.5,
+                                        out_dir="elsewhere", log_every=3, eval_every=4, checkpoint_every=5,
+                                        threads=2, bf16="on", real_data_root="", holistic_power=0.5), "ck.pt")
+    with pytest.raises(ConfigError, match="data_dir 'photos' -> 'photos2'"):
+        check_resumable(stored, TrainConfig(data_dir="photos2"), "ck.pt")
+    # an option a checkpoint does not record (added since) is taken as its default, what that run had
+    del stored["box_crops"]
+    check_resumable(stored, TrainConfig(data_dir="photos"), "ck.pt")
+    with pytest.raises(ConfigError, match="box_crops 0.0 -> 0.5"):
+        check_resumable(stored, TrainConfig(data_dir="photos", box_crops=0.5), "ck.pt")
+
+
+def test_the_recipes_that_resume_another_change_only_what_a_resume_may_change():
+    from pathlib import Path
+
+    from calc_core.config import to_dict
+    from calc_core.train import check_resumable, load_config
+
+    root = Path(__file__).resolve().parents[2] / "configs" / "calc_recipes"
+    standard, long, longer = (load_config(root / f"{name}.toml") for name in ("v2_standard", "v2_long", "v2_longer"))
+    # v2_longer resumes v2_long's checkpoint with a new budget and folder, nothing else
+    assert replace(longer, max_minutes=long.max_minutes, out_dir=long.out_dir) == long
+    assert (longer.max_minutes, longer.out_dir) == (295, "runs/v2/longer")
+    check_resumable(to_dict(long), longer, "runs/v2/longer/checkpoint.pt")
+    check_resumable(to_dict(standard), long, "runs/v2/long/checkpoint.pt")   # and v2_long v2_standard's
+
+
+@pytest.mark.parametrize("kind", ["empty", "text", "truncated", "a calc_encoder.pt renamed"])
+def test_a_bad_checkpoint_is_one_error_naming_it_before_the_photos_load(first_run, tmp_path, monkeypatch, kind):
+    run, cfg = first_run
+    good = (run / "checkpoint.pt").read_bytes()
+    content = {"empty": b"", "text": b"step = 30\n", "truncated": good[: len(good) // 2],
+               "a calc_encoder.pt renamed": (run / "calc_encoder.pt").read_bytes()}[kind]
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(content)
+    _no_photos_loaded(monkeypatch)
+    with pytest.raises(CheckpointError, match=f"^{out / 'checkpoint.pt'}: not a training checkpoint \\(") as refused:
+        train(replace(cfg, out_dir=str(out), max_steps=3), resume=True, progress=False)
+    assert "\n" not in str(refused.value)
+
+
+def test_a_nan_loss_stops_training_before_its_step_and_keeps_the_last_checkpoint(tmp_path, monkeypatch):
+    import calc_core.train as train_module
+    from calc_core import CalcEncoder
+
+    losses = []
+
+    def nan_at_step_3(pred, target):
+        losses.append(1)
+        loss = reconstruction_loss(pred, target)
+        return loss * float("nan") if len(losses) == 3 else loss
+    monkeypatch.setattr(train_module, "reconstruction_loss", nan_at_step_3)
+    _photo_folder(tmp_path / "photos")
+    run = tmp_path / "run"
+    with pytest.raises(TrainingDiverged, match=f"the loss is nan at step 3; nothing saved for it, the last "
+                                               f"checkpoint, {run / 'checkpoint.pt'}, is of step 2"):
+        train(_small(tmp_path, max_steps=4), progress=False)
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 2
+    assert CalcEncoder.from_file(run / "calc_encoder.pt").meta["steps"] == 2   # it refuses NaN weights
+    assert [r["step"] for r in _strict_json_lines(run / "train_log.jsonl")] == [0, 1, 2]
+
+
+@pytest.mark.parametrize("option, value", [
+    ("max_minutes", 0), ("max_minutes", -1.0), ("contrastive_temperature", 0.0), ("lr", -1.0), ("lr", 0.0),
+    ("momentum", -1.0), ("momentum", 1.0), ("weight_decay", -1.0), ("noise_sigma", -0.5), ("photometric", -0.5),
+    ("contrastive_weight", -1.0), ("threads", -3), ("seed", -1), ("max_side", 1), ("data_dir", ""), ("out_dir", ""),
+])
+def test_config_refuses_values_that_cannot_mean_anything_naming_the_option(option, value):
+    with pytest.raises(ConfigError, match=f"option '{option}' must"):
+        from_dict(TrainConfig, {option: value})
+
+
+def test_train_checks_a_config_built_in_python_before_anything_else(tmp_path):
+    with pytest.raises(ConfigError, match="option 'max_minutes' must be a finite number > 0, got 0"):
+        train(_small(tmp_path, max_minutes=0), progress=False)   # was a ZeroDivisionError after loading
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_folder_of_unreadable_photos_says_how_many_files_were_tried(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for k in range(3):
+        (photos / f"{k}.png").write_bytes(b"not a png" * k)
+    with pytest.raises(FileNotFoundError, match=f"no readable training images under {photos}: none of the "
+                                                f"3 image files tried could be read \\(first: {photos / '0.png'}\\)"):
+        train(_small(tmp_path, held_out_fraction=0.01), progress=False)   # 0.01: none of the three held out
