@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,16 +50,29 @@ def load_gray(paths: list[Path], max_side: int, color: bool = False, label: str 
     """Grayscale (or, with ``color``, BGR) photos, shrunk so the longer side is at most
     ``max_side`` (keeps memory small); ``label`` names the progress bar (thousands of photos
     take minutes to read)."""
-    out = []
+    out, skipped = [], []
     for p in progress(paths, label, unit="photo"):
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE)
+        img = _imread(p, cv2.IMREAD_COLOR if color else cv2.IMREAD_GRAYSCALE)
         if img is None:
+            skipped.append(p)
             continue
         s = max_side / max(img.shape)
         if s < 1:
             img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         out.append(img)
+    if skipped:   # one line for the lot: a dataset may hold thousands of broken files
+        print(f"warning: {label}: skipped {len(skipped)} unreadable photo(s) of {len(paths)} "
+              f"(first: {skipped[0]})", file=sys.stderr, flush=True)
     return out
+
+
+def _imread(path: Path, flags: int) -> np.ndarray | None:
+    """The decoded photo, or None where OpenCV cannot read it: not an image, damaged, or more
+    pixels than OpenCV accepts (which it refuses from the header with a cv2.error)."""
+    try:
+        return cv2.imread(str(path), flags)
+    except cv2.error:
+        return None
 
 
 def random_box(w: int, h: int, rng: np.random.Generator) -> tuple[float, float, float, float]:

@@ -17,6 +17,7 @@ under condition change (measured in MODEL_CARD.md).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,8 +58,8 @@ def fit_whitening(descriptors: np.ndarray, eps: float = 0.01, dims: int | None =
     x = np.asarray(descriptors, np.float64)
     if x.ndim != 2 or len(x) < 2:
         raise ValueError(f"fit_whitening needs (N, D) descriptors with N >= 2, got shape {x.shape}")
-    if eps <= 0:
-        raise ValueError(f"eps must be > 0, got {eps}")
+    if not (eps > 0 and math.isfinite(eps)):   # nan writes a NaN matrix, inf an all-zero one
+        raise ValueError(f"eps must be a finite number > 0, got {eps}")
     if dims is not None and not 1 <= dims <= x.shape[1]:
         raise ValueError(f"dims must be in [1, {x.shape[1]}], got {dims}")
     mean = x.mean(axis=0)
@@ -84,8 +85,8 @@ def fit_learned_whitening(descriptors: np.ndarray, pairs_a: np.ndarray, pairs_b:
     if x.ndim != 2 or len(x) < 2 or a.shape != b.shape or a.ndim != 2 or len(a) < 2 or a.shape[1] != x.shape[1]:
         raise ValueError(f"fit_learned_whitening needs (N, D) descriptors and two equal (M, D) pair arrays, "
                          f"N, M >= 2; got {x.shape}, {a.shape} and {b.shape}")
-    if eps <= 0:
-        raise ValueError(f"eps must be > 0, got {eps}")
+    if not (eps > 0 and math.isfinite(eps)):
+        raise ValueError(f"eps must be a finite number > 0, got {eps}")
     if not 1 <= dims <= x.shape[1]:
         raise ValueError(f"dims must be in [1, {x.shape[1]}], got {dims}")
     mean = x.mean(axis=0)
@@ -113,6 +114,9 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
         raise FileNotFoundError(f"whitening needs training photos; found {len(train)} under {data_dir}")
     pick = np.random.default_rng(seed).choice(len(train), min(n_photos, len(train)), replace=False)
     photos = load_gray([train[i] for i in sorted(pick)], max_side, label="loading whitening photos")
+    if len(photos) < 2:
+        raise FileNotFoundError(f"whitening needs at least 2 readable training photos; {len(photos)} of the "
+                                f"{len(pick)} tried under {data_dir} could be read")
     raw = enc.encode_prepared(np.stack([enc.prepare(p) for p in photos]))
     whitening = fit_whitening(power_normalize(raw, enc.holistic_power), eps)   # whitening follows the power
     meta = {**enc.meta, "whitening": {"photos": len(photos), "eps": eps, "data_dir": str(data_dir),

@@ -40,6 +40,16 @@ def test_kept_dims_whiten_the_leading_directions_and_drop_the_rest_by_hand():
         fit_whitening(x, dims=0)
 
 
+@pytest.mark.parametrize("eps", [0.0, -1.0, float("nan"), float("inf")])
+def test_both_fits_refuse_an_eps_that_is_not_a_finite_positive_number(eps):
+    # nan gave a NaN matrix that no weights file may hold, inf an all-zero one
+    x = np.random.default_rng(0).normal(size=(10, 3))
+    with pytest.raises(ValueError, match="eps must be a finite number > 0"):
+        fit_whitening(x, eps=eps)
+    with pytest.raises(ValueError, match="eps must be a finite number > 0"):
+        fit_learned_whitening(x, x[:5], x[5:], dims=2, eps=eps)
+
+
 def test_apply_takes_any_memory_layout_by_hand():
     m = np.arange(6, dtype=np.float32).reshape(3, 2)[::-1, ::-1]          # a negative-stride view
     w = Whitening(np.zeros(3, np.float32), m)
