@@ -6,6 +6,7 @@ of training and ``evaluate``'s report); the calc_core library modules never impo
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -18,9 +19,58 @@ def _require_photo_folder(data_dir: str, config: str) -> None:
         raise FileNotFoundError(f"training photos not found: no folder {data_dir} ({DATA_DIR_HINT.format(config=config)})")
 
 
+def _positive_number(text: str) -> float:
+    """argparse type of --eps: nan writes a whitening that cannot be loaded, inf an all-zero one."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _at_least_two(text: str) -> int:
+    """argparse type of --photos: a covariance needs two photos."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be >= 2, got {value}")
+    return value
+
+
+def _os_error_line(exc: OSError) -> str:
+    """An OSError as one line naming its path ("[Errno 13] ..." names it only in quotes, if at all)."""
+    if exc.filename is not None and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}"
+    return str(exc)
+
+
+def _train_config(args):
+    """The config file with the command line's overrides, checked again as a file's is: an
+    override is refused as the value in the file would be (``--max-minutes 0`` included)."""
+    from dataclasses import replace
+
+    from .config import check
+    from .train import load_config
+
+    cfg = load_config(args.config)
+    flags = []
+    if args.out_dir is not None:
+        cfg, flags = replace(cfg, out_dir=args.out_dir), flags + [f"--out-dir {args.out_dir!r}"]
+    if args.max_minutes is not None:
+        cfg, flags = replace(cfg, max_minutes=args.max_minutes), flags + [f"--max-minutes {args.max_minutes}"]
+    if flags:
+        check(cfg, f"{args.config} with {' '.join(flags)}")
+    return cfg
+
+
 def main(argv: list[str] | None = None) -> int:
     from .config import ConfigError
     from .encoder import WeightsError
+    from .train import TrainingDiverged
 
     parser = argparse.ArgumentParser(prog="python -m calc_core", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -33,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("evaluate", help="compare encoders and baselines on real condition change "
                                          "(Gardens Point, nordland_sw20, mini) and the synthetic check")
     e.add_argument("weights", nargs="*", help="weights files to evaluate (default: the bundled ones)")
-    e.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
+    e.add_argument("--config", help="for data_dir and the held-out split (default: configs/calc_train.toml "
+                                     "where the current folder has it, else the defaults)")
     e.add_argument("--data-root", help="folder holding GardensPoint/, nordland_sw20/, gardens_point_mini/ "
                                        "(default: $LANDMARKS_DEV_DATA or ../shared/data); a set not there is "
                                        "left out, except gardens_point_mini: taken from the data cache, "
@@ -46,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("weights", help="CALC weights file to whiten")
     w.add_argument("--out", required=True, help="where to write the weights with the whitening")
     w.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
-    w.add_argument("--photos", type=int, default=2000, help="training photos to fit on (default 2000)")
-    w.add_argument("--eps", type=float, default=0.01, help="eigenvalue regulariser, x mean eigenvalue")
+    w.add_argument("--photos", type=_at_least_two, default=2000, help="training photos to fit on (default 2000)")
+    w.add_argument("--eps", type=_positive_number, default=0.01, help="eigenvalue regulariser, x mean eigenvalue")
     pw = sub.add_parser("power", help="set the holistic power normalisation of a weights file")
     pw.add_argument("weights", help="CALC weights file (without a whitening)")
     pw.add_argument("--power", type=float, required=True, help="exponent in (0, 1]; 1 = off (the shipped file: 0.5)")
@@ -62,14 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     retain_freed_memory()   # process-wide malloc policy for this application (see runtime.py)
     try:
         if args.command == "train":
-            from dataclasses import replace
-            from .train import load_config, train
-            cfg = load_config(args.config)
+            from .train import train
+            cfg = _train_config(args)
             _require_photo_folder(cfg.data_dir, args.config)
-            if args.out_dir:
-                cfg = replace(cfg, out_dir=args.out_dir)
-            if args.max_minutes:
-                cfg = replace(cfg, max_minutes=args.max_minutes)
             real_check = None
             if cfg.real_data_root:
                 from eval.encoder_check import real_set_check
@@ -97,8 +143,11 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from eval.encoder_report import run_evaluate
             run_evaluate(args)
-    except (ConfigError, FileNotFoundError, WeightsError, ValueError) as exc:
+    except (ConfigError, WeightsError, ValueError, TrainingDiverged) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:   # a missing input, an output folder that is a file or not writable, ...
+        print(f"error: {_os_error_line(exc)}", file=sys.stderr)
         return 2
     return 0
 

@@ -18,26 +18,35 @@ import numpy as np
 from calc_core.data import load_gray, split_images
 from calc_core.encoder import BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS, CalcEncoder
 from calc_core.synthetic import make_synthetic_set
-from calc_core.train import load_config
+from calc_core.train import TrainConfig, load_config
 
 SYNTHETIC_KEY = "synthetic"
 # the training photos default to ../shared/data/train_images, which only a checkout beside the
 # project's data has: a missing folder names the option that points elsewhere
 DATA_DIR_HINT = "set data_dir in {config} or pass --config FILE"
+DEFAULT_CONFIG = "configs/calc_train.toml"
 
 
-def _synthetic_set(args):
+def evaluation_config(path: str | None) -> TrainConfig:
+    """The training config whose held-out photos make the synthetic check: ``--config``'s (a
+    missing or bad file is an error, said before any set is loaded, never the defaults in its
+    place), else the checkout's configs/calc_train.toml where the current folder has it, else the
+    defaults (an installed package run from anywhere)."""
+    if path is not None:
+        return load_config(path)
+    return load_config(DEFAULT_CONFIG) if Path(DEFAULT_CONFIG).is_file() else TrainConfig()
+
+
+def _synthetic_set(cfg: TrainConfig, config_name: str):
     """The held-back synthetic check as a HolisticSet, or None when the training photos are absent."""
     from .encoder_check import HolisticSet
 
-    cfg = load_config(args.config) if Path(args.config).exists() else None
-    data_dir = cfg.data_dir if cfg else "../shared/data/train_images"
     try:
-        _, held = split_images(data_dir, cfg.held_out_fraction if cfg else 0.05)
+        _, held = split_images(cfg.data_dir, cfg.held_out_fraction)
     except FileNotFoundError as exc:
-        print(f"synthetic check left out: {exc} ({DATA_DIR_HINT.format(config=args.config)})")
+        print(f"synthetic check left out: {exc} ({DATA_DIR_HINT.format(config=config_name)})")
         return None
-    rs = make_synthetic_set(load_gray(held[: cfg.check_size if cfg else 200], cfg.max_side if cfg else 320))
+    rs = make_synthetic_set(load_gray(held[: cfg.check_size], cfg.max_side))
     return HolisticSet(SYNTHETIC_KEY, "synthetic check (homography + tone change, held-back photos)",
                        rs.database, rs.queries, rs.ground_truth)
 
@@ -67,19 +76,35 @@ def markdown_table(results: dict, sets) -> str:
     return "\n".join(lines)
 
 
+def check_json_out(json_out: Path) -> None:
+    """Said before the long run, not after it, with the figures lost: ``--json`` must be a file
+    this process can write (it is opened for appending, and removed again if it was not there)."""
+    if json_out.is_dir() or not json_out.parent.is_dir():
+        raise ValueError(f"--json {json_out}: " + ("is a folder" if json_out.is_dir() else
+                                                   f"no folder {json_out.parent} to write into"))
+    if json_out.exists() and not json_out.is_file():   # opening a FIFO would wait for a reader
+        raise ValueError(f"--json {json_out}: not a regular file (a FIFO or device?)")
+    existed = json_out.exists()
+    try:
+        json_out.open("a").close()
+    except OSError as exc:
+        raise OSError(f"--json {json_out}: cannot write it ({exc.strerror or exc})") from None
+    if not existed:
+        json_out.unlink()
+
+
 def run_evaluate(args) -> dict:
     from .encoder_check import evaluate_descriptor, load_real_sets
 
     if args.data_root and Path(args.data_root).is_file():
         raise ValueError(f"--data-root {args.data_root}: is a file, not a folder")
-    json_out = Path(args.json) if args.json else None
-    if json_out and (json_out.is_dir() or not json_out.parent.is_dir()):   # said before the long run, not after
-        raise ValueError(f"--json {json_out}: " + ("is a folder" if json_out.is_dir() else
-                                                   f"no folder {json_out.parent} to write into"))
+    if args.json:
+        check_json_out(Path(args.json))
+    cfg = evaluation_config(args.config)
     weights = [Path(w) for w in args.weights] or [BUNDLED_HOLISTIC_WEIGHTS, BUNDLED_WEIGHTS]
     rows = descriptors(weights)          # a bad weights file fails before any image is read
     sets = load_real_sets(args.data_root, download=not args.no_download)
-    synthetic = _synthetic_set(args)
+    synthetic = _synthetic_set(cfg, args.config or DEFAULT_CONFIG)
     if synthetic is not None:
         sets.append(synthetic)
     if not sets:
