@@ -42,7 +42,7 @@ def _synthetic_set(cfg: TrainConfig, config_name: str):
     from .encoder_check import HolisticSet
 
     try:
-        _, held = split_images(cfg.data_dir, cfg.held_out_fraction)
+        _, held = split_images(cfg.data_dir, cfg.held_out_fraction, cfg.data_subsets)   # the check training logged
     except FileNotFoundError as exc:
         print(f"synthetic check left out: {exc} ({DATA_DIR_HINT.format(config=config_name)})")
         return None

@@ -236,3 +236,25 @@ def test_reading_and_describing_go_through_the_progress_bar(tmp_path, no_shared_
     assert len(mini.database) == len(mini.queries) == 2
     hog_descriptor_rows(False).describe(mini)
     assert labels == ["reading gp_mini", "HOG of gp_mini", "HOG of gp_mini"]
+
+
+def test_the_synthetic_check_takes_the_photos_training_held_out(tmp_path):
+    """data_subsets limits the check, as it limits training: evaluate's synthetic column is the
+    check the training log shows."""
+    from dataclasses import replace
+
+    import cv2
+    import numpy as np
+
+    from calc_core.data import split_images
+    from calc_core.train import TrainConfig
+    from eval.encoder_report import _synthetic_set
+
+    rng = np.random.default_rng(0)
+    for sub in ("a", "b"):
+        (tmp_path / sub).mkdir()
+        for k in range(10):
+            cv2.imwrite(str(tmp_path / sub / f"{k}.png"), rng.integers(0, 256, (120, 160), dtype=np.uint8))
+    cfg = replace(TrainConfig(), data_dir=str(tmp_path), held_out_fraction=0.3, data_subsets=("a",))
+    held_a = split_images(tmp_path, 0.3, ("a",))[1]
+    assert 0 < len(_synthetic_set(cfg, "x.toml").queries) == len(held_a) < len(split_images(tmp_path, 0.3)[1])
