@@ -261,7 +261,11 @@ def test_a_query_succeeds_with_memory_far_below_the_maps_landmark_data(tmp_path)
     got = json.loads(run.stdout.strip().splitlines()[-1])
     assert got[-1] == "limit holds"
     want = [[[r.key, r.score] for r in db.query(d, k=3)] for d in queries]
-    assert got[:-1] == want
+    # the same answers; scores equal up to summation order (a loaded machine has been seen to
+    # split a product across threads differently in the two processes: 1e-8 apart)
+    assert [[key for key, _ in q] for q in got[:-1]] == [[key for key, _ in q] for q in want]
+    np.testing.assert_allclose([[score for _, score in q] for q in got[:-1]],
+                               [[score for _, score in q] for q in want], rtol=1e-6)
 
 
 # -- the command line: db add --sharded, db shard, db info --verify, query and relocalise ---------
