@@ -261,8 +261,8 @@ def test_a_query_succeeds_with_memory_far_below_the_maps_landmark_data(tmp_path)
     got = json.loads(run.stdout.strip().splitlines()[-1])
     assert got[-1] == "limit holds"
     want = [[[r.key, r.score] for r in db.query(d, k=3)] for d in queries]
-    # the same answers; scores equal up to summation order (a loaded machine has been seen to
-    # split a product across threads differently in the two processes: 1e-8 apart)
+    # the same answers; the scores once differed by 1e-8 on a loaded machine (float rounding of
+    # another summation order, we suppose), so they are compared to 1e-6
     assert [[key for key, _ in q] for q in got[:-1]] == [[key for key, _ in q] for q in want]
     np.testing.assert_allclose([[score for _, score in q] for q in got[:-1]],
                                [[score for _, score in q] for q in want], rtol=1e-6)
