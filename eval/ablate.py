@@ -583,7 +583,8 @@ def main(argv: list[str] | None = None) -> int:
         f"\n{dataset.name} {dataset.pair or ''}, {info.get('n_queries', '?')} queries x " \
         f"{info.get('n_database', '?')} database, weights {','.join(info['weights_hash'])}"
     print(f"{ablation.name}: {ablation.description}".rstrip(": "))
-    print(f"dataset {dataset.name}  pair {dataset.pair}  tolerance {dataset.tolerance}  "
+    truth = "ground truth CSV" if dataset.tolerance is None else f"tolerance {dataset.tolerance}"   # as eval says it
+    print(f"dataset {dataset.name}  pair {dataset.pair}  {truth}  "
           f"queries {info.get('n_queries')}  database {info.get('n_database')}  "
           f"weights {','.join(info['weights_hash'])}  {len(ablation.points())} points  {elapsed:.1f} s")
     if not rows:
