@@ -204,7 +204,8 @@ def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
     else:
         return False  # e.g. sparse BoW vectors: cheap enough to recompute
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
+    # a temp name of this process's own: two runs sharing a cache never rename each other's half-written file
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
     write_or_remove(tmp, lambda p: np.savez(p, extract_ms=np.array(extract_ms), **arrays))
     tmp.replace(path)
     return True
@@ -300,12 +301,26 @@ def parse_velocity_range(text: str) -> np.ndarray:
         raise ValueError(f"--sequence-velocity: expected MIN:MAX with 0 <= MIN <= MAX, got {text!r}{detail}") from None
 
 
+def sequence_scores_over_gaps(scores: np.ndarray, query_keep: np.ndarray, db_keep: np.ndarray, n_database: int,
+                              query_runs, length: int, path_velocities, path_score: str) -> np.ndarray:
+    """Sequence scores of the readable frames, as if the unreadable ones were there: a skipped
+    database frame keeps its place (a column of filler, which sequence matching counts as the row
+    mean), so paths keep their velocity across it; a skipped query frame ends a run of frames, so
+    no path joins the frames on either side of it as if they were consecutive."""
+    from landmarks.sequence import sequence_scores
+
+    full = np.full((len(scores), n_database), np.nan)
+    full[:, db_keep] = scores
+    runs = np.zeros(len(query_keep), np.int64) if query_runs is None else np.asarray(query_runs)[query_keep]
+    starts = np.r_[True, (np.diff(query_keep) > 1) | (runs[1:] != runs[:-1])]
+    return sequence_scores(full, length, path_velocities, query_runs=np.cumsum(starts),
+                           path_score=path_score)[:, db_keep]
+
+
 def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, sequence_length: int = 1,
              path_velocities=None, path_score: str = "stouffer") -> dict:
     """Every method on ``dataset``; with ``sequence_length`` > 1 each method's score matrix is
     sequence-matched (landmarks.sequence, paths scored by ``path_score``) before the metrics."""
-    from landmarks.sequence import sequence_scores
-
     skipped: list[str] = []
     db = load_images(dataset.database, skipped)
     qs = load_images(dataset.queries, skipped)
@@ -338,9 +353,9 @@ def evaluate(dataset, recognizer, methods: list[str], cache_dir: str | None, seq
         if sequence_length > 1:
             # shortlist filler is not a score: sequence matching counts it as the row's mean
             filler = ~getattr(method, "scored", np.ones(scores.shape, bool))
-            runs = None if dataset.query_runs is None else dataset.query_runs[qs.keep]
-            scores = sequence_scores(np.where(filler, np.nan, scores), sequence_length, path_velocities,
-                                     query_runs=runs, path_score=path_score)
+            scores = sequence_scores_over_gaps(np.where(filler, np.nan, scores), qs.keep, db.keep,
+                                               len(dataset.database), dataset.query_runs, sequence_length,
+                                               path_velocities, path_score)
         n_total = len(db.images) + len(qs.images)
         extract_ms = (db_ms * len(db.images) + q_ms * len(qs.images)) / max(n_total, 1)
         extra = {}

@@ -365,3 +365,26 @@ def test_a_folder_is_described_once_whichever_side_of_a_pair_it_is(mini_dir, tmp
                  "--database", str(a), "--queries", str(b)]) == 0
     bow = capsys.readouterr().err
     assert bow.count("describing 4 images (bow)") == 2 and "cached for later runs" not in bow
+
+
+def test_sequences_neither_join_frames_across_a_skipped_query_nor_lose_a_database_frame():
+    """Frame 2 of each side unreadable: the database keeps frame 2's place (paths keep their
+    velocity over it), and the queries after the gap start a run of their own."""
+    from eval.run import sequence_scores_over_gaps
+    from landmarks.sequence import sequence_scores
+
+    rng = np.random.default_rng(0)
+    full = rng.normal(size=(6, 6)) + 3 * np.eye(6)              # query i is database i
+    keep = np.array([0, 1, 3, 4, 5])
+    got = sequence_scores_over_gaps(full[np.ix_(keep, keep)], keep, keep, 6, None, 3, None, "stouffer")
+    # by hand: database column 2 as filler (NaN); queries 0-1 one run, 3-5 another
+    padded = full.copy()
+    padded[:, 2] = np.nan
+    want = np.concatenate([sequence_scores(padded[[0, 1]], 3), sequence_scores(padded[[3, 4, 5]], 3)])[:, keep]
+    np.testing.assert_allclose(got, want)
+    # the frames after the gap: query 3's path does not reach back into queries 0-1
+    assert not np.allclose(got[2], sequence_scores(padded[keep], 3)[2, keep])
+    # nothing skipped: the plain sequence scores
+    every = np.arange(6)
+    np.testing.assert_allclose(sequence_scores_over_gaps(full, every, every, 6, None, 3, None, "stouffer"),
+                               sequence_scores(full, 3))
