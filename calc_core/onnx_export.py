@@ -72,6 +72,9 @@ def check_output_path(out: Path) -> None:
         raise OnnxExportError(f"{out}: the output must end in .onnx (the spec is written beside it as .json)")
     if not out.parent.is_dir():
         raise OnnxExportError(f"{out}: no folder {out.parent} to write into")
+    for path in (out, spec_path(out)):   # found now, not after the model was written without its spec
+        if path.is_dir():
+            raise OnnxExportError(f"{path}: a folder is in the way of the {'model' if path == out else 'spec'}")
 
 
 def fp32_network(encoder: CalcEncoder) -> NormalisedEncoder:

@@ -180,13 +180,18 @@ def _files_key(paths) -> str:
 
 
 def write_or_remove(path: Path, write) -> None:
-    """``write(path)``; where it fails (a full disk) the partial file is removed, and the OSError
-    names the file in one line instead of a bare "[Errno 28] No space left on device"."""
+    """``write`` into a temp file beside ``path`` (named per process, ending as ``path`` does, as
+    np.savez wants), then renamed over it: an interrupted or failed write leaves the old file or
+    none, never half of one. Where it fails (a full disk) the OSError names ``path`` in one line
+    instead of a bare "[Errno 28] No space left on device"."""
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
-        write(path)
+        write(tmp)
+        tmp.replace(path)
     except OSError as exc:
-        path.unlink(missing_ok=True)
         raise OSError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
@@ -204,10 +209,9 @@ def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
     else:
         return False  # e.g. sparse BoW vectors: cheap enough to recompute
     path.parent.mkdir(parents=True, exist_ok=True)
-    # a temp name of this process's own: two runs sharing a cache never rename each other's half-written file
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    write_or_remove(tmp, lambda p: np.savez(p, extract_ms=np.array(extract_ms), **arrays))
-    tmp.replace(path)
+    # through a temp file of this process's own: two runs sharing a cache never rename each
+    # other's half-written entry
+    write_or_remove(path, lambda p: np.savez(p, extract_ms=np.array(extract_ms), **arrays))
     return True
 
 

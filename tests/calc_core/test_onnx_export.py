@@ -140,7 +140,7 @@ def _one_error_line(capsys) -> str:
 
 
 @pytest.mark.parametrize("case", ["missing weights", "whitened weights", "not .onnx", "no folder",
-                                  "output is a folder"])
+                                  "output is a folder", "spec is a folder"])
 def test_cli_refuses_with_one_error_line(tmp_path, capsys, case):
     out, args = tmp_path / "x.onnx", []
     if case == "missing weights":
@@ -152,9 +152,12 @@ def test_cli_refuses_with_one_error_line(tmp_path, capsys, case):
         out, expect = tmp_path / "x.json", "must end in .onnx"
     elif case == "no folder":
         out, expect = tmp_path / "nowhere" / "x.onnx", "no folder"
-    else:
+    elif case == "output is a folder":
         out.mkdir()
-        expect = "cannot write"
+        expect = "a folder is in the way of the model"
+    else:   # before, the model was written and left there without its spec
+        (tmp_path / "x.json").mkdir()
+        expect = "a folder is in the way of the spec"
     before = sorted(tmp_path.rglob("*"))
     assert main(["export-onnx", str(out), *args]) == 2
     assert expect in _one_error_line(capsys)

@@ -388,3 +388,20 @@ def test_sequences_neither_join_frames_across_a_skipped_query_nor_lose_a_databas
     every = np.arange(6)
     np.testing.assert_allclose(sequence_scores_over_gaps(full, every, every, 6, None, 3, None, "stouffer"),
                                sequence_scores(full, 3))
+
+
+def test_an_interrupted_write_leaves_the_old_results_whole(tmp_path):
+    from eval.run import write_or_remove
+
+    results = tmp_path / "results.json"
+    results.write_text('{"old": true}')
+
+    def half_then_ctrl_c(path):
+        path.write_text('{"new": tr')
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_or_remove(results, half_then_ctrl_c)
+    assert results.read_text() == '{"old": true}' and sorted(tmp_path.iterdir()) == [results]
+    write_or_remove(results, lambda p: p.write_text('{"new": true}'))
+    assert results.read_text() == '{"new": true}' and sorted(tmp_path.iterdir()) == [results]
