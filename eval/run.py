@@ -417,7 +417,8 @@ def format_table(res: dict) -> str:
                      f"{m['recall_at_5']:6.3f} {m['recall_at_10']:6.3f} {m['extract_ms_per_image']:9.1f}{mark} "
                      f"{m['query_ms']:9.2f}")
     if any(m.get("extract_ms_from_cache") for m in res["methods"].values()):
-        lines.append("* descriptors from the cache: extract ms as measured when it was filled (--no-cache to re-time)")
+        lines.append("* descriptors of the database, the queries or both from the cache: their extract ms as measured "
+                     "when it was filled (--no-cache to re-time)")
     lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
     v = res["methods"].get("landmarks", {}).get("verification")
     if v:

@@ -59,7 +59,7 @@ def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tm
     again = json.loads((tmp_path / "again" / "results.json").read_text())
     assert rc == 0 and again["methods"]["landmarks"]["auc"] == res["methods"]["landmarks"]["auc"]
     assert again["methods"]["landmarks"]["extract_ms_from_cache"] is True
-    assert "* descriptors from the cache" in capsys.readouterr().out
+    assert "* descriptors of the database, the queries or both from the cache" in capsys.readouterr().out
     # spatial verification's check of the unverified best matches, filled by the real scoring
     v = res["methods"]["landmarks"]["verification"]
     assert v["right_best"] + v["wrong_best"] == 10 and 0 <= v["right_lost"] <= v["right_rejected"] <= v["right_best"]
