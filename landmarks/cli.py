@@ -567,6 +567,7 @@ def _frames(source: str):
     if not video.isOpened():
         raise OSError(f"{source}: OpenCV cannot read it as a video (or give a folder of images)")
     try:
+        declared = int(video.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         index = 0
         while True:
             ok, frame = video.read()
@@ -576,6 +577,9 @@ def _frames(source: str):
             index += 1
         if index == 0:
             raise OSError(f"{source}: OpenCV read no frame from it (not a readable video; for images, give a folder)")
+        if index < declared:   # a failed read ends the stream: say so when the file promised more
+            print(f"warning: {source}: OpenCV read {index} of the {declared} frames it declares "
+                  "(truncated or damaged?)", file=sys.stderr)
     finally:
         video.release()
 
@@ -607,25 +611,28 @@ def cmd_loops(args) -> int:
             message = message.replace(f"'{name}'", "--" + name.replace("_", "-"))
         print(f"error: {message}", file=sys.stderr)
         return 2
-    if args.out:   # before the stream, not after it: a bad --out must not cost the whole run
-        problem = _unwritable_folder(Path(args.out))
+    if args.out is not None:   # before the stream, not after it: a bad --out must not cost the whole run
+        problem = _loops_out_problem(Path(args.out)) if args.out else "an empty path"
         if problem:
             print(f"error: --out {args.out}: {problem}", file=sys.stderr)
             return 2
     start = time.perf_counter()
-    n = 0
+    n, interrupted = 0, False
     from calc_core.progress import progress
 
-    for key, image in progress(_frames(args.source), "frames", unit="frame"):
-        closure = detector.process(image, key)
-        n += 1
-        if closure is not None:
-            print(f"loop: {shown_key(closure.query_key)} -> {shown_key(closure.match_key)}  score {closure.score:.3f}  "
-                  f"inliers {closure.inliers}", flush=True)
+    try:
+        for key, image in progress(_frames(args.source), "frames", unit="frame"):
+            closure = detector.process(image, key)
+            n += 1
+            if closure is not None:
+                print(f"loop: {shown_key(closure.query_key)} -> {shown_key(closure.match_key)}  "
+                      f"score {closure.score:.3f}  inliers {closure.inliers}", flush=True)
+    except KeyboardInterrupt:   # the closures found so far are still written
+        interrupted = True
     seconds = time.perf_counter() - start
     if n == 0:
-        print(f"error: {args.source}: no frames", file=sys.stderr)
-        return 2
+        print("interrupted" if interrupted else f"error: {args.source}: no frames", file=sys.stderr)
+        return 130 if interrupted else 2
     closures = detector.closures()
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
           f"(threshold {_loop_thresholds(detector.config)}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} "
@@ -638,7 +645,31 @@ def cmd_loops(args) -> int:
               f"and {cfg.consecutive} frames in a row must match (--consecutive)")
     if args.out:
         _write_loops(Path(args.out), detector)
+    if interrupted:
+        print(f"interrupted after {n} frames: the closures above are those of the frames read", file=sys.stderr)
+        return 130
     return 0
+
+
+LOOPS_OUTPUTS = ("loops.csv", "score_matrix.png")
+
+
+def _loops_out_problem(folder: Path) -> str | None:
+    """Why the loops outputs cannot be written into ``folder``, or None; creates nothing. A test
+    file is written in the folder, or in the nearest one it would be made in: os.access says yes
+    to root even on /proc or a read-only mount."""
+    import tempfile
+
+    problem = _unwritable_folder(folder)
+    if problem:
+        return problem
+    try:
+        with tempfile.TemporaryFile(dir=folder if folder.is_dir() else _nearest_existing_parent(folder)):
+            pass
+    except OSError as exc:
+        return f"cannot write there ({exc.strerror or exc})"
+    in_the_way = [name for name in LOOPS_OUTPUTS if (folder / name).is_dir()]
+    return f"a folder is in the way of {', '.join(in_the_way)}" if in_the_way else None
 
 
 def _unwritable_folder(folder: Path) -> str | None:
@@ -663,18 +694,32 @@ def _write_loops(out: Path, detector) -> None:
     from .viz import draw_score_matrix
 
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "loops.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["query", "match", "score", "inliers"])
-        for c in detector.closures():
-            w.writerow([c.query_key, c.match_key, f"{c.score:.6f}", c.inliers])
     marks = [(r.index, r.best_index) for r in detector.history if r.closure is not None]
     scores = detector.score_matrix()
     if len({r.scale for r in detector.history if r.best_index is not None}) > 1:
         # rows on two scales (auto): each in its own standard deviations; no candidate stays NaN
         scores = np.where(np.isnan(scores), np.nan, row_zscores(scores))
-    if not cv2.imwrite(str(out / "score_matrix.png"), draw_score_matrix(scores, marks)):
-        raise OSError(f"cannot write {out / 'score_matrix.png'}")
+    picture = draw_score_matrix(scores, marks)
+    # both files to temp names of this process, renamed together: a failure or Ctrl-C leaves the
+    # previous run's pair, never this run's CSV beside the last run's picture
+    csv_tmp, png_tmp = (out / f"{Path(name).stem}.{os.getpid()}.tmp{Path(name).suffix}" for name in LOOPS_OUTPUTS)
+    try:
+        with open(csv_tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            # method: the scale of the score (under auto, landmark scores and fusion z-scores)
+            w.writerow(["query", "match", "score", "inliers", "method"])
+            for r in detector.history:
+                if r.closure is not None:
+                    c = r.closure
+                    w.writerow([c.query_key, c.match_key, f"{c.score:.6f}", c.inliers, r.scale or detector.config.method])
+        if not cv2.imwrite(str(png_tmp), picture):
+            raise OSError(f"cannot write {out / 'score_matrix.png'}: "
+                          f"{_unwritten_picture_reason(out / 'score_matrix.png', picture)}")
+        csv_tmp.replace(out / "loops.csv")
+        png_tmp.replace(out / "score_matrix.png")
+    finally:
+        csv_tmp.unlink(missing_ok=True)
+        png_tmp.unlink(missing_ok=True)
     print(f"wrote {out}/loops.csv, score_matrix.png")
 
 
@@ -804,7 +849,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto: the score its frames scored by landmarks need (default as --method landmarks)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
-    p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4)")
+    p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4; "
+                   "0 with --method holistic or [verification] enabled = false, where no match is verified)")
     p.add_argument("--method", choices=["auto", "landmarks", "holistic", "fusion"],
                    help="(default auto: fusion once a frame has 100 candidate frames, landmarks before)")
     _add_recognizer_options(p)

@@ -166,6 +166,15 @@ class LoopDetector:
             self.config = replace(self.config, threshold=default_threshold(self.config.method, whitened))
         if self.config.method == "auto" and self.config.landmark_threshold is None:
             self.config = replace(self.config, landmark_threshold=default_threshold("landmarks", whitened))
+        # no match can be verified (verification off, or whole-image scores): with min_inliers > 0
+        # no frame could ever close a loop, so say so now rather than find nothing
+        if self.config.min_inliers > 0 and (not recognizer.config.verification.enabled
+                                            or self.config.method == "holistic"):
+            why = "method 'holistic' scores whole images" if self.config.method == "holistic" \
+                else "spatial verification is off ([verification] enabled = false)"
+            raise ValueError(f"LoopConfig: {why}, so no match has inliers and option 'min_inliers' "
+                             f"({self.config.min_inliers}) lets no frame close a loop; set it to 0 to accept "
+                             "unverified closures")
         self.database = PlaceDatabase(recognizer)   # frames old enough to be candidates
         self._recent: deque[tuple[str, ImageDescription]] = deque()
         self._keys: list[str] = []

@@ -125,14 +125,15 @@ def test_an_unverified_placement_is_not_a_match(recognizer):
 
 def test_without_verification_a_match_needs_min_inliers_zero(recognizer):
     """Verification off (as configs/realtime.toml sets it): a revisit cannot show consistent
-    matches, so it closes only when the config asks for none."""
+    matches, so it closes only when the config asks for none, and a config that asks for some is
+    refused up front (before, it silently found nothing)."""
     rng = np.random.default_rng(7)
     places = [_place(rng) for _ in range(10)]
     recognizer.config.verification.enabled = False
     try:
         frames = _stream(places, list(range(10)) + [2, 3, 4, 5])
-        strict = LoopDetector(recognizer, CFG)
-        assert all(strict.process(d, str(k)) is None for k, d in enumerate(frames))
+        with pytest.raises(ValueError, match="spatial verification is off.*'min_inliers' \\(4\\) lets no frame"):
+            LoopDetector(recognizer, CFG)   # said now, not found out by a stream without closures
         loose = LoopDetector(recognizer, LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2, min_inliers=0))
         found = [c for c in (loose.process(d, str(k)) for k, d in enumerate(frames)) if c]
         # the revisit closes; unverified random frames (cosines ~0.75) close on each other too
@@ -293,6 +294,54 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     # a run that fails leaves no --out folder behind
     assert main(["loops", str(tmp_path / "missing"), "--out", str(tmp_path / "new" / "out")]) == 2
     assert not (tmp_path / "new").exists()
+    # where os.access says yes to root but nothing can be written; an empty --out; a folder in the way
+    assert main(["loops", str(tmp_path / "frames"), "--out", "/proc/loops-out"]) == 2
+    assert "--out /proc/loops-out: cannot write there" in capsys.readouterr().err
+    assert main(["loops", str(tmp_path / "frames"), "--out", ""]) == 2
+    assert "--out : an empty path" in capsys.readouterr().err
+    (tmp_path / "out" / "loops.csv").mkdir(parents=True)
+    assert main(["loops", str(tmp_path / "frames"), "--out", str(tmp_path / "out")]) == 2
+    assert "a folder is in the way of loops.csv" in capsys.readouterr().err
+    # no match can be verified: min_inliers > 0 would find nothing, so it is refused up front
+    (tmp_path / "nover.toml").write_text("[verification]\nenabled = false\n")
+    assert main(["loops", str(tmp_path / "frames"), "--config", str(tmp_path / "nover.toml")]) == 2
+    assert "spatial verification is off" in capsys.readouterr().err
+
+
+def test_loops_cli_interrupted_writes_the_closures_found_so_far(tmp_path, capsys, monkeypatch):
+    """Ctrl-C after 12 frames of a stream that revisits itself: the closures printed so far are
+    in loops.csv (not the last run's), with the picture beside it, and the exit code is 130."""
+    from landmarks import loops
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(24):   # frames 12-23 revisit 0-11 (grid proposals: no BING needed)
+        image = np.random.default_rng(k % 12).integers(0, 255, (120, 160), np.uint8)
+        cv2.imwrite(str(frames / f"{k:02d}.png"), image)
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "loops.csv").write_text("query,match,score,inliers\nOLD,OLD,1,1\n")
+    real, seen = loops.LoopDetector.process, []
+
+    def process_then_ctrl_c(self, image, key=None):
+        if len(seen) == 20:
+            raise KeyboardInterrupt
+        seen.append(key)
+        return real(self, image, key)
+
+    monkeypatch.setattr(loops.LoopDetector, "process", process_then_ctrl_c)
+    args = ["loops", str(frames), "--config", str(tmp_path / "grid.toml"), "--exclude-recent", "2",
+            "--method", "landmarks", "--out", str(out)]
+    assert main(args) == 130
+    captured = capsys.readouterr()
+    assert "interrupted after 20 frames" in captured.err
+    with open(out / "loops.csv") as f:
+        rows = list(csv.DictReader(f))
+    printed = re.findall(r"loop: (\S+) -> (\S+)", captured.out)
+    assert printed and [(r["query"], r["match"]) for r in rows] == printed
+    assert all(r["method"] == "landmarks" for r in rows) and (out / "score_matrix.png").stat().st_size > 0
+    assert sorted(p.name for p in out.iterdir()) == ["loops.csv", "score_matrix.png"]   # no temp file left
 
 
 @needs_bing
@@ -312,4 +361,19 @@ def test_loops_reads_a_video_file_frame_by_frame(bing_dir, tmp_path, capsys):
     assert main(["loops", str(video), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir)]) == 0
     assert "6 frames" in capsys.readouterr().out
     with open(tmp_path / "out" / "loops.csv") as f:
-        assert next(csv.reader(f)) == ["query", "match", "score", "inliers"]
+        assert next(csv.reader(f)) == ["query", "match", "score", "inliers", "method"]
+
+
+def test_a_truncated_video_says_it_ended_early(tmp_path, capsys):
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (160, 120))
+    for k in range(12):
+        writer.write(np.random.default_rng(k).integers(0, 255, (120, 160, 3), np.uint8))
+    writer.release()
+    whole = video.read_bytes()
+    video.write_bytes(whole[:len(whole) // 2])     # the header still declares 12 frames
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')
+    assert main(["loops", str(video), "--config", str(tmp_path / "grid.toml")]) == 0
+    captured = capsys.readouterr()
+    read = int(re.search(r"(\d+) frames, ", captured.out).group(1))
+    assert 0 < read < 12 and f"OpenCV read {read} of the 12 frames it declares" in captured.err
