@@ -688,18 +688,15 @@ def _write_loops(out: Path, detector) -> None:
 
     import cv2
 
-    import numpy as np
-
-    from .sequence import row_zscores
     from .viz import draw_score_matrix
 
     out.mkdir(parents=True, exist_ok=True)
-    marks = [(r.index, r.best_index) for r in detector.history if r.closure is not None]
-    scores = detector.score_matrix()
-    if len({r.scale for r in detector.history if r.best_index is not None}) > 1:
-        # rows on two scales (auto): each in its own standard deviations; no candidate stays NaN
-        scores = np.where(np.isnan(scores), np.nan, row_zscores(scores))
-    picture = draw_score_matrix(scores, marks)
+    # rows on two scales (auto): each in its own standard deviations. A long stream is drawn
+    # max-pooled over blocks of frames, so the picture needs no frames x frames matrix
+    two_scales = len({r.scale for r in detector.history if r.best_index is not None}) > 1
+    scores, step = detector.pooled_score_matrix(zscore_rows=two_scales)
+    marks = [(r.index // step, r.best_index // step) for r in detector.history if r.closure is not None]
+    picture = draw_score_matrix(scores, marks, frames=len(detector.history))
     # both files to temp names of this process, renamed together: a failure or Ctrl-C leaves the
     # previous run's pair, never this run's CSV beside the last run's picture
     csv_tmp, png_tmp = (out / f"{Path(name).stem}.{os.getpid()}.tmp{Path(name).suffix}" for name in LOOPS_OUTPUTS)

@@ -230,5 +230,27 @@ class LoopDetector:
             out[r.index, :len(r.candidate_scores)] = r.candidate_scores
         return out
 
+    def pooled_score_matrix(self, max_side: int = 2048, zscore_rows: bool = False) -> tuple[np.ndarray, int]:
+        """:meth:`score_matrix` max-pooled over blocks of ``step`` x ``step`` frames, so that its
+        side is at most ``max_side``, and ``step``; built row by row, so a long stream needs
+        max_side² floats, not frames². ``zscore_rows``: each frame's scores in its own standard
+        deviations first (rows on two scales, method auto). step 1 is score_matrix itself."""
+        from .database import zscore
+
+        n = len(self.history)
+        step = max(1, -(-n // max_side))
+        side = -(-n // step)
+        out = np.full((side, side), np.nan, np.float32)
+        for r in self.history:
+            row = np.asarray(r.candidate_scores, np.float64)
+            if not len(row):
+                continue
+            if zscore_rows:
+                row = zscore(row)
+            pooled = np.maximum.reduceat(row, np.arange(0, len(row), step)).astype(np.float32)
+            block = out[r.index // step, :len(pooled)]
+            block[:] = np.fmax(block, pooled)   # fmax: a NaN (no score yet) gives way to a score
+        return out, step
+
     def closures(self) -> list[LoopClosure]:
         return [r.closure for r in self.history if r.closure is not None]

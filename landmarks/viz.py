@@ -104,13 +104,16 @@ def draw_matches(img_a: np.ndarray, img_b: np.ndarray, desc_a: ImageDescription,
     return canvas
 
 
-def draw_score_matrix(scores: np.ndarray, closures: list[tuple[int, int]], min_side: int = 400) -> np.ndarray:
+def draw_score_matrix(scores: np.ndarray, closures: list[tuple[int, int]], min_side: int = 400,
+                      frames: int | None = None) -> np.ndarray:
     """A (frames, frames) score matrix as a BGR picture: brighter = more similar, grey where a
     frame had no score (itself, recent frames, the future), a red dot per accepted closure
     (row = the frame that closed the loop, column = the frame it matched), in a white margin that
-    says so, with the first and last frame numbers on both axes."""
+    says so, with the first and last frame numbers on both axes. ``frames``: how many frames the
+    rows stand for, when the matrix is pooled over blocks of frames (the axis labels)."""
     scores = np.asarray(scores, np.float64)
     n = max(scores.shape[0], 1)
+    last = (frames if frames is not None else n) - 1
     finite = np.isfinite(scores)
     pic = np.full(scores.shape + (3,), 96, np.uint8)
     if finite.any():
@@ -132,7 +135,7 @@ def draw_score_matrix(scores: np.ndarray, closures: list[tuple[int, int]], min_s
 
     text((4, 16), f"rows: frames, columns: earlier frames, red: {len(closures)} closures", 0.4)
     text((left, top - 8), "0")
-    text((left + pic.shape[1] - 30, top - 8), str(n - 1))
+    text((left + pic.shape[1] - 30, top - 8), str(last))
     text((4, top + 12), "0")
-    text((4, top + side - 4), str(n - 1))
+    text((4, top + side - 4), str(last))
     return canvas

@@ -377,3 +377,30 @@ def test_a_truncated_video_says_it_ended_early(tmp_path, capsys):
     captured = capsys.readouterr()
     read = int(re.search(r"(\d+) frames, ", captured.out).group(1))
     assert 0 < read < 12 and f"OpenCV read {read} of the 12 frames it declares" in captured.err
+
+
+def test_the_pooled_score_matrix_is_the_score_matrix_max_pooled(recognizer):
+    """A long stream's picture is drawn from blocks of frames: each block's best score, and with
+    step 1 the score matrix itself (z-scored per row where asked, as auto's two scales are)."""
+    from landmarks.sequence import row_zscores
+
+    rng = np.random.default_rng(11)
+    places = [_place(rng) for _ in range(9)]
+    det = LoopDetector(recognizer, CFG)
+    for k, d in enumerate(_stream(places, list(range(9)) + [1, 2, 3, 4])):
+        det.process(d, str(k))
+    full = det.score_matrix().astype(np.float64)
+    same, step = det.pooled_score_matrix()
+    assert step == 1
+    np.testing.assert_array_equal(np.isnan(same), np.isnan(full))
+    np.testing.assert_allclose(same[~np.isnan(same)], full[~np.isnan(full)], rtol=1e-6)
+    pooled, step = det.pooled_score_matrix(max_side=5)          # 13 frames -> blocks of 3, side 5
+    assert (step, pooled.shape) == (3, (5, 5))
+    for bi in range(5):
+        for bj in range(5):
+            block = full[3 * bi:3 * bi + 3, 3 * bj:3 * bj + 3]
+            want = np.nanmax(block) if np.isfinite(block).any() else np.nan
+            np.testing.assert_allclose(pooled[bi, bj], want, rtol=1e-6)
+    z, _ = det.pooled_score_matrix(zscore_rows=True)
+    scored = ~np.isnan(full)
+    np.testing.assert_allclose(z[scored], row_zscores(full)[scored], rtol=1e-5, atol=1e-6)
