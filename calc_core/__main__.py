@@ -10,6 +10,8 @@ import math
 import sys
 from pathlib import Path
 
+from .config import whole_number_at_least
+
 
 def _require_photo_folder(data_dir: str, config: str) -> None:
     """Training photos are needed: say in one line which option points elsewhere."""
@@ -27,17 +29,6 @@ def _positive_number(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not (value > 0 and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
-
-
-def _at_least_two(text: str) -> int:
-    """argparse type of --photos: a covariance needs two photos."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"must be >= 2, got {value}")
     return value
 
 
@@ -97,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("weights", help="CALC weights file to whiten")
     w.add_argument("--out", required=True, help="where to write the weights with the whitening")
     w.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
-    w.add_argument("--photos", type=_at_least_two, default=2000, help="training photos to fit on (default 2000)")
+    w.add_argument("--photos", type=whole_number_at_least(2), default=2000,   # a covariance needs two
+                   help="training photos to fit on (default 2000)")
     w.add_argument("--eps", type=_positive_number, default=0.01, help="eigenvalue regulariser, x mean eigenvalue")
     pw = sub.add_parser("power", help="set the holistic power normalisation of a weights file")
     pw.add_argument("weights", help="CALC weights file (without a whitening)")

@@ -201,3 +201,19 @@ def to_dict(obj: Any) -> dict[str, Any]:
             return [convert(x) for x in v]
         return v
     return convert(obj)
+
+
+def whole_number_at_least(minimum: int):
+    """An argparse ``type`` for a whole-number flag of at least ``minimum`` (one message for all)."""
+    import argparse
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse

@@ -14,6 +14,8 @@ import unicodedata
 import warnings
 from pathlib import Path
 
+from calc_core.config import whole_number_at_least
+
 
 def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="recogniser TOML (see configs/landmarks.toml)")
@@ -22,14 +24,7 @@ def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bing-dir", help="folder holding the BING model files")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+_positive_int = whole_number_at_least(1)
 
 
 def finite_float(text: str) -> float:
