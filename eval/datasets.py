@@ -190,8 +190,9 @@ def csv_ground_truth(path: str | os.PathLike, query_names: Sequence[str | os.Pat
 def _non_empty_images(directory: Path, role: str) -> list[Path]:
     images = list_images(directory)
     if not images:
-        raise ValueError(f"the {role} folder {directory} holds no images "
-                         f"({', '.join(sorted(IMAGE_SUFFIXES))})")
+        below = Path(directory).is_dir() and any(p.is_dir() for p in Path(directory).iterdir())
+        raise ValueError(f"the {role} folder {directory} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})"
+                         + ("; its subfolders are not searched" if below else ""))
     return images
 
 

@@ -626,7 +626,10 @@ def cmd_loops(args) -> int:
         interrupted = True
     seconds = time.perf_counter() - start
     if n == 0:
-        print("interrupted" if interrupted else f"error: {args.source}: no frames", file=sys.stderr)
+        source = Path(args.source)
+        below = source.is_dir() and any(p.is_dir() for p in source.iterdir())
+        print("interrupted" if interrupted else f"error: {args.source}: no frames"
+              + ("; its subfolders are not searched" if below else ""), file=sys.stderr)
         return 130 if interrupted else 2
     closures = detector.closures()
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "

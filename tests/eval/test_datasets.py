@@ -244,7 +244,10 @@ def test_folders_needs_exactly_one_ground_truth_source(tmp_path: Path, kwargs):
 def test_folders_rejects_empty_folder(tmp_path: Path):
     (tmp_path / "db").mkdir()
     write_image(tmp_path / "q" / "0.jpg")
-    with pytest.raises(ValueError, match="holds no images"):
+    with pytest.raises(ValueError, match=r"holds no images \([^)]*\)$"):
+        folders(tmp_path / "db", tmp_path / "q", tolerance=0)
+    write_image(tmp_path / "db" / "night" / "0.jpg")     # images one level down are not found
+    with pytest.raises(ValueError, match="holds no images .*; its subfolders are not searched"):
         folders(tmp_path / "db", tmp_path / "q", tolerance=0)
 
 

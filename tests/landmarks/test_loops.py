@@ -282,7 +282,11 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert "no measured default threshold: set --threshold" in capsys.readouterr().err
     (tmp_path / "frames").mkdir()
     assert main(["loops", str(tmp_path / "frames")]) == 2
-    assert "frames: no frames" in capsys.readouterr().err
+    assert "frames: no frames\n" in capsys.readouterr().err
+    (tmp_path / "frames" / "walk").mkdir()
+    assert main(["loops", str(tmp_path / "frames")]) == 2
+    assert "frames: no frames; its subfolders are not searched" in capsys.readouterr().err
+    (tmp_path / "frames" / "walk").rmdir()
     # a bad --out is refused before any frame is described, naming the flag
     (tmp_path / "frames" / "0.png").write_bytes(b"never read")
     (tmp_path / "taken").write_text("a file")
