@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = load_config(args.config)
             _require_photo_folder(cfg.data_dir, args.config)
             whiten_weights(args.weights, args.out, cfg.data_dir, cfg.held_out_fraction, args.photos, args.eps,
-                           cfg.max_side)
+                           cfg.max_side, data_subsets=cfg.data_subsets)
             print(f"wrote {args.out}: {args.weights} with a holistic whitening fitted on up to "
                   f"{args.photos} training photos of {cfg.data_dir}")
         elif args.command == "export-onnx":

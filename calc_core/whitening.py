@@ -100,16 +100,17 @@ def fit_learned_whitening(descriptors: np.ndarray, pairs_a: np.ndarray, pairs_b:
 
 
 def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: float = 0.05,
-                   n_photos: int = 2000, eps: float = 0.01, max_side: int = 320, seed: int = 0) -> Whitening:
+                   n_photos: int = 2000, eps: float = 0.01, max_side: int = 320, seed: int = 0,
+                   data_subsets: tuple[str, ...] = ()) -> Whitening:
     """Fit the holistic whitening of ``weights`` on ``n_photos`` training photos (the training
-    split of ``data_dir``: held-back photos and evaluation images are never used) and write the
-    weights with it to ``out``."""
+    split of ``data_dir``, limited to ``data_subsets`` as the training config limits it:
+    held-back photos and evaluation images are never used) and write the weights with it to ``out``."""
     from .data import load_gray, split_images
     from .encoder import CalcEncoder, check_weights_out, pack_weights, power_normalize, save_weights
 
     check_weights_out(out)
     enc = CalcEncoder.from_file(weights, precision="fp32")
-    train, _ = split_images(data_dir, held_out_fraction)
+    train, _ = split_images(data_dir, held_out_fraction, data_subsets)
     if len(train) < 2:
         raise FileNotFoundError(f"whitening needs training photos; found {len(train)} under {data_dir}")
     pick = np.random.default_rng(seed).choice(len(train), min(n_photos, len(train)), replace=False)
@@ -121,6 +122,7 @@ def whiten_weights(weights: str, out: str, data_dir: str, held_out_fraction: flo
     whitening = fit_whitening(power_normalize(raw, enc.holistic_power), eps)   # whitening follows the power
     meta = {**enc.meta, "whitening": {"photos": len(photos), "eps": eps, "data_dir": str(data_dir),
                                       "held_out_fraction": held_out_fraction, "seed": seed,
+                                      **({"data_subsets": list(data_subsets)} if data_subsets else {}),
                                       "from_weights": enc.weights_hash}}
     save_weights(pack_weights(enc.net, enc.equalize, meta, whitening, enc.holistic_power, enc.landmark_whitening), out)
     return whitening

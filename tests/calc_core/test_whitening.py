@@ -208,3 +208,32 @@ def test_whitening_photos_load_through_the_progress_bar(tmp_path, monkeypatch):
     whiten_weights(str(_weights(tmp_path)), str(tmp_path / "w.pt"), str(photos), held_out_fraction=0.2,
                    n_photos=4, eps=0.1)
     assert labels == ["loading whitening photos"]
+
+
+def test_whiten_weights_fits_on_the_subsets_training_used(tmp_path, monkeypatch):
+    """data_subsets limits the photos the whitening is fitted on, as it limits training (photos of
+    another subset may be what that run held out); the weights record it."""
+    from pathlib import Path
+
+    import cv2
+
+    from calc_core import data
+    from calc_core.encoder import BUNDLED_WEIGHTS
+
+    rng = np.random.default_rng(0)
+    for sub in ("a", "b"):
+        (tmp_path / sub).mkdir()
+        for k in range(6):
+            cv2.imwrite(str(tmp_path / sub / f"{k}.png"), rng.integers(0, 256, (120, 160), dtype=np.uint8))
+    read, original = [], data.load_gray
+
+    def load_gray_noting_paths(paths, *args, **kwargs):
+        read.extend(paths)
+        return original(paths, *args, **kwargs)
+
+    monkeypatch.setattr(data, "load_gray", load_gray_noting_paths)   # whiten_weights imports it when called
+    out = tmp_path / "w.pt"
+    whiten_weights(str(BUNDLED_WEIGHTS), str(out), str(tmp_path), 0.2, n_photos=100, data_subsets=("a",))
+    assert read and all(Path(p).parent.name == "a" for p in read)
+    meta = torch.load(out, weights_only=True)["meta"]["whitening"]
+    assert meta["data_subsets"] == ["a"] and meta["photos"] == len(read)
