@@ -151,9 +151,18 @@ def prepare_out_dir(out: Path, resume: bool) -> None:
             pass
     except OSError as exc:
         raise OSError(f"out_dir {out}: cannot write there ({exc.strerror or exc})") from None
-    if resume and not (out / "checkpoint.pt").exists():
-        raise FileNotFoundError(f"cannot resume: no checkpoint in {out} ({out / 'checkpoint.pt'} not found)")
     found = [name for name in RUN_FILES if (out / name).exists()]
+    # a run stopped before its first checkpoint leaves only its log: nothing can resume it, and a
+    # fresh run would overwrite it, so say which file to move aside
+    only_a_log = found == ["train_log.jsonl"]
+    if resume and not (out / "checkpoint.pt").exists():
+        hint = (f"; {out / 'train_log.jsonl'} is the log of a run stopped before its first checkpoint: move it "
+                "aside to start afresh" if only_a_log else "")
+        raise FileNotFoundError(f"cannot resume: no checkpoint in {out} ({out / 'checkpoint.pt'} not found){hint}")
+    if not resume and only_a_log:
+        raise FileExistsError(f"out_dir {out} holds the log of a run stopped before its first checkpoint "
+                              f"(train_log.jsonl, nothing to resume): move it aside to start afresh, or choose "
+                              "another out_dir")
     if not resume and found:
         raise FileExistsError(f"out_dir {out} already holds a run ({', '.join(found)}); pass --resume to "
                               f"continue it or choose another out_dir")

@@ -548,7 +548,7 @@ def main(argv: list[str] | None = None) -> int:
     from landmarks.download import DownloadError
 
     from .datasets import downloads_allowed
-    from .run import _default_cache_dir, check_out_folder, usable_cache_dir
+    from .run import _default_cache_dir, check_out_folder, usable_cache_dir, write_or_remove
 
     args = build_parser().parse_args(argv)
     retain_freed_memory()   # process-wide malloc policy, as the CLI sets it (calc_core/runtime.py)
@@ -593,10 +593,11 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(ablation, rows))
     stem = out_dir / ablation.name
     try:
-        write_csv(stem.with_suffix(".csv"), ablation, rows)
-        plot_ablation(stem.with_suffix(".png"), ablation, rows, title)
-        write_json(stem.with_suffix(".json"), ablation, rows, dataset, info,
-                   {"weights_file": args.weights, "elapsed_s": round(elapsed, 2)})
+        # each through a temp file renamed into place: Ctrl-C leaves a whole old or new file
+        write_or_remove(stem.with_suffix(".csv"), lambda p: write_csv(p, ablation, rows))
+        write_or_remove(stem.with_suffix(".png"), lambda p: plot_ablation(p, ablation, rows, title))
+        write_or_remove(stem.with_suffix(".json"), lambda p: write_json(
+            p, ablation, rows, dataset, info, {"weights_file": args.weights, "elapsed_s": round(elapsed, 2)}))
     except OSError as exc:
         print(f"error: writing the results into {out_dir}: {exc}", file=sys.stderr)
         return 2

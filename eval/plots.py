@@ -73,4 +73,5 @@ def plot_matches(run: dict, recognizer, path: Path, n_queries: int = 4) -> None:
     else:
         width = max(r.shape[1] for r in rows)
         canvas = np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
-    cv2.imwrite(str(path), canvas)
+    if not cv2.imwrite(str(path), canvas):   # OpenCV says False, never why
+        raise OSError(f"cannot write {path}")

@@ -453,8 +453,9 @@ def write_outputs(out_dir: Path, res: dict, run: dict, dataset, recognizer) -> N
     write_or_remove(out_dir / "scores.npz", lambda p: np.savez(
         p, ground_truth=run["ground_truth"], has_match=run["has_match"], query_files=np.array(run["queries"].names, dtype=np.str_),
         database_files=np.array(run["db"].names, dtype=np.str_), **arrays))
-    plot_pr_curves(run["results"], out_dir / "pr_curves.png", title=f"{res['dataset']} ({res['pair'] or ''})")
-    plot_matches(run, recognizer, out_dir / "matches.png")
+    write_or_remove(out_dir / "pr_curves.png",
+                    lambda p: plot_pr_curves(run["results"], p, title=f"{res['dataset']} ({res['pair'] or ''})"))
+    write_or_remove(out_dir / "matches.png", lambda p: plot_matches(run, recognizer, p))
 
 
 def format_summary(results: list[dict]) -> str:

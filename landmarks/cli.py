@@ -844,8 +844,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto: the score its frames scored by landmarks need (default as --method landmarks)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
-    p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4; "
-                   "0 with --method holistic or [verification] enabled = false, where no match is verified)")
+    p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4); "
+                   "--method holistic and [verification] enabled = false verify no match, so they need 0")
     p.add_argument("--method", choices=["auto", "landmarks", "holistic", "fusion"],
                    help="(default auto: fusion once a frame has 100 candidate frames, landmarks before)")
     _add_recognizer_options(p)

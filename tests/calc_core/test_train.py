@@ -293,13 +293,18 @@ def test_resume_without_a_checkpoint_is_refused_and_the_log_kept(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     (run / "train_log.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
-    with pytest.raises(FileNotFoundError, match=f"cannot resume: no checkpoint in {run} "):
+    with pytest.raises(FileNotFoundError, match=f"cannot resume: no checkpoint in {run} .*a run stopped before "
+                                                "its first checkpoint: move it aside to start afresh"):
         train(_small(tmp_path, max_steps=1), resume=True, progress=False)
     assert (run / "train_log.jsonl").read_text() == '{"step": 1, "loss": 1.0}\n'
     assert sorted(p.name for p in run.iterdir()) == ["train_log.jsonl"]
+    # nor can a fresh run take the folder: the message says what to move (the log is all there is)
+    with pytest.raises(FileExistsError, match="holds the log of a run stopped before its first checkpoint"):
+        train(_small(tmp_path, max_steps=1), progress=False)
+    assert sorted(p.name for p in run.iterdir()) == ["train_log.jsonl"]
 
 
-@pytest.mark.parametrize("name", ["checkpoint.pt", "train_log.jsonl"])
+@pytest.mark.parametrize("name", ["checkpoint.pt", "summary.json"])
 def test_a_fresh_run_into_a_folder_holding_a_run_is_refused_and_nothing_deleted(tmp_path, name):
     _photo_folder(tmp_path / "photos")
     run = tmp_path / "run"
