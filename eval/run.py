@@ -571,7 +571,22 @@ def usable_cache_dir(cache_dir: str | None) -> str | None:
         print(f"warning: --cache-dir {cache_dir}: cannot write there ({exc.strerror or exc}); "
               "descriptors are not cached this run", file=sys.stderr)
         return None
+    remove_stale_temp_files(Path(cache_dir))
     return cache_dir
+
+
+STALE_TEMP_SECONDS = 24 * 3600   # no entry takes a day to write: an older temp file is a killed run's
+
+
+def remove_stale_temp_files(cache_dir: Path) -> None:
+    """Temp files of killed runs (write_or_remove names them by process) would stay for ever."""
+    cutoff = time.time() - STALE_TEMP_SECONDS
+    for tmp in cache_dir.glob("*.tmp.npz"):
+        try:
+            if tmp.stat().st_mtime < cutoff:
+                tmp.unlink()
+        except OSError:   # another run removed or renamed it meanwhile
+            pass
 
 
 def _default_cache_dir(args) -> Path:

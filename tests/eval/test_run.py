@@ -405,3 +405,19 @@ def test_an_interrupted_write_leaves_the_old_results_whole(tmp_path):
     assert results.read_text() == '{"old": true}' and sorted(tmp_path.iterdir()) == [results]
     write_or_remove(results, lambda p: p.write_text('{"new": true}'))
     assert results.read_text() == '{"new": true}' and sorted(tmp_path.iterdir()) == [results]
+
+
+def test_a_killed_runs_temp_file_in_the_cache_is_removed_a_day_later(tmp_path):
+    import os
+    import time
+
+    from eval.run import usable_cache_dir
+
+    old, fresh, entry = (tmp_path / name for name in ("a.123.tmp.npz", "b.456.tmp.npz", "day_left-x.npz"))
+    for f in (old, fresh, entry):
+        f.write_bytes(b"x")
+    day_ago = time.time() - 25 * 3600
+    os.utime(old, (day_ago, day_ago))
+    os.utime(entry, (day_ago, day_ago))          # an entry is kept however old
+    assert usable_cache_dir(str(tmp_path)) == str(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.456.tmp.npz", "day_left-x.npz"]
