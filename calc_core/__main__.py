@@ -6,11 +6,10 @@ of training and ``evaluate``'s report); the calc_core library modules never impo
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
-from .config import whole_number_at_least
+from .config import finite_number, whole_number_at_least
 
 
 def _require_photo_folder(data_dir: str, config: str) -> None:
@@ -19,17 +18,6 @@ def _require_photo_folder(data_dir: str, config: str) -> None:
 
     if not Path(data_dir).is_dir():
         raise FileNotFoundError(f"training photos not found: no folder {data_dir} ({DATA_DIR_HINT.format(config=config)})")
-
-
-def _positive_number(text: str) -> float:
-    """argparse type of --eps: nan writes a whitening that cannot be loaded, inf an all-zero one."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
 def _os_error_line(exc: OSError) -> str:
@@ -90,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--config", default="configs/calc_train.toml", help="for data_dir and the held-out split")
     w.add_argument("--photos", type=whole_number_at_least(2), default=2000,   # a covariance needs two
                    help="training photos to fit on (default 2000)")
-    w.add_argument("--eps", type=_positive_number, default=0.01, help="eigenvalue regulariser, x mean eigenvalue")
+    # nan would write a whitening that cannot be loaded, inf an all-zero one
+    w.add_argument("--eps", type=finite_number(above=0), default=0.01, help="eigenvalue regulariser, x mean eigenvalue")
     pw = sub.add_parser("power", help="set the holistic power normalisation of a weights file")
     pw.add_argument("weights", help="CALC weights file (without a whitening)")
     pw.add_argument("--power", type=float, required=True, help="exponent in (0, 1]; 1 = off (the shipped file: 0.5)")

@@ -217,3 +217,22 @@ def whole_number_at_least(minimum: int):
         return value
 
     return parse
+
+
+def finite_number(above: float | None = None):
+    """An argparse ``type`` for a number flag: nan and inf are refused as the arguments are read
+    (a nan threshold never matches, an inf one matches nothing or everything), and with ``above``
+    so is any value not greater than it."""
+    import argparse
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not math.isfinite(value) or (above is not None and not value > above):
+            bound = "" if above is None else f" > {above:g}"
+            raise argparse.ArgumentTypeError(f"must be a finite number{bound}, got {text!r}")
+        return value
+
+    return parse

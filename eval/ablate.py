@@ -301,7 +301,7 @@ def run_ablation(ablation: Ablation, dataset, *, weights: str | None = None, bin
     info: dict[str, Any] = {"weights_hash": set()}
     try:
         for i, (point, cfg) in enumerate(zip(points, configs)):
-            _run_point(i, point, cfg, ablation, dataset, cache_dir, encoders, done, rows, info, log)
+            _run_point(i, len(points), point, cfg, ablation, dataset, cache_dir, encoders, done, rows, info, log)
     except KeyboardInterrupt:   # the finished points are still written
         del rows[len(rows) - len(rows) % len(ablation.methods):]
         info["interrupted"] = f"after {len(rows) // len(ablation.methods)} of {len(points)} points"
@@ -310,9 +310,10 @@ def run_ablation(ablation: Ablation, dataset, *, weights: str | None = None, bin
     return rows, info
 
 
-def _run_point(i: int, point: dict, cfg: RecognizerConfig, ablation: Ablation, dataset, cache_dir: str,
-               encoders: dict, done: dict, rows: list, info: dict, log) -> None:
-    """Evaluate grid point i, appending one row per method (reused where nothing it depends on changed)."""
+def _run_point(i: int, n_points: int, point: dict, cfg: RecognizerConfig, ablation: Ablation, dataset,
+               cache_dir: str, encoders: dict, done: dict, rows: list, info: dict, log) -> None:
+    """Evaluate grid point i of n_points, appending one row per method (reused where nothing it
+    depends on changed)."""
     from landmarks.recognizer import PlaceRecognizer
 
     t0 = time.perf_counter()
@@ -347,7 +348,7 @@ def _run_point(i: int, point: dict, cfg: RecognizerConfig, ablation: Ablation, d
             rows.append(dataclasses.replace(prev, point=i, params=point, reused=True, config=cfg.to_dict()))
     summary = ", ".join(f"{r.method}{'*' if r.reused else ''} AUC {r.metrics['auc']:.3f}"
                         for r in rows[-len(ablation.methods):])
-    log(f"[{i + 1}/{len(ablation.points())}] {point_label(point) or 'base'}: {summary}  "
+    log(f"[{i + 1}/{n_points}] {point_label(point) or 'base'}: {summary}  "
         f"({time.perf_counter() - t0:.1f} s)")
 
 
@@ -524,20 +525,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def preflight(configs: list[RecognizerConfig]) -> None:
     """Fail before the first point, not after an hour: weights files exist, BING models are found."""
-    from calc_core import WeightsError
-    from calc_core.encoder import MAX_WEIGHTS_BYTES
-    from calc_core.files import unreadable_reason
-    from landmarks.proposals import find_bing_dir
-
     from calc_core import CalcEncoder
+    from landmarks.proposals import find_bing_dir
 
     for w in sorted({w for c in configs for w in (c.weights, c.holistic_weights) if w}):
         path = Path(w).expanduser()
         if not path.exists():
             raise FileNotFoundError(f"CALC weights file not found: {w}")
-        if problem := unreadable_reason(path, MAX_WEIGHTS_BYTES):   # the reason calc_core would give at load
-            raise WeightsError(f"CALC weights {w}: {problem}")
-        CalcEncoder.from_file(path)   # a file that is not CALC weights fails now, not at its grid point
+        # loaded as each point will load it (a FIFO, an oversized or a foreign file is a
+        # WeightsError naming it): found now, not at its grid point
+        CalcEncoder.from_file(path)
     for d, allow in sorted({(c.proposals.bing_dir or "", c.proposals.allow_download)
                             for c in configs if c.proposals.source == "bing"}):
         find_bing_dir(d or None, allow)

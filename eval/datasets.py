@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from calc_core.data import IMAGE_SUFFIXES
-from landmarks.images import list_images, natural_key   # noqa: F401  (part of this module's API)
+from landmarks.images import list_images, natural_key, subfolder_note   # noqa: F401  (part of this module's API)
 from landmarks.download import (NO_DOWNLOAD_ENV, DownloadError, checksum_matches, download, downloads_vetoed,
                                 missing_folders, remove_empty, safe_extract, user_cache_dir)
 
@@ -190,9 +190,8 @@ def csv_ground_truth(path: str | os.PathLike, query_names: Sequence[str | os.Pat
 def _non_empty_images(directory: Path, role: str) -> list[Path]:
     images = list_images(directory)
     if not images:
-        below = Path(directory).is_dir() and any(p.is_dir() for p in Path(directory).iterdir())
         raise ValueError(f"the {role} folder {directory} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})"
-                         + ("; its subfolders are not searched" if below else ""))
+                         + subfolder_note(directory))
     return images
 
 

@@ -160,12 +160,12 @@ CACHE_FORMAT = 2
 _file_digests: dict[tuple, str] = {}   # (path, inode, size, mtime, ctime) -> content digest, this process
 
 
-def _file_digest(path) -> str:
-    """The file's content digest: a cache entry follows what the image holds, not its size and time
-    (copies made with ``cp -p`` or unpacked from an archive keep both)."""
+def _file_digest(path: Path) -> str:
+    """The content digest of the (resolved) ``path``: a cache entry follows what the image holds,
+    not its size and time (copies made with ``cp -p`` or unpacked from an archive keep both)."""
     st = os.stat(path)
     # ctime changes with every write and cannot be set back (utime sets mtime only)
-    stat_key = (str(Path(path).resolve()), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    stat_key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     if stat_key not in _file_digests:
         with open(path, "rb") as f:
             _file_digests[stat_key] = hashlib.file_digest(f, "sha1").hexdigest()
@@ -175,16 +175,19 @@ def _file_digest(path) -> str:
 def _files_key(paths) -> str:
     h = hashlib.sha1(f"cache format {CACHE_FORMAT}\n".encode())
     for p in paths:
-        h.update(f"{Path(p).resolve()}|{_file_digest(p)}\n".encode())
+        resolved = Path(p).resolve()
+        h.update(f"{resolved}|{_file_digest(resolved)}\n".encode())
     return h.hexdigest()
 
 
 def write_or_remove(path: Path, write) -> None:
-    """``write`` into a temp file beside ``path`` (named per process, ending as ``path`` does, as
-    np.savez wants), then renamed over it: an interrupted or failed write leaves the old file or
-    none, never half of one. Where it fails (a full disk) the OSError names ``path`` in one line
-    instead of a bare "[Errno 28] No space left on device"."""
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    """``write`` into a temp file beside ``path`` (calc_core.files.temp_path_beside), then renamed
+    over it: an interrupted or failed write leaves the old file or none, never half of one. Where
+    it fails (a full disk) the OSError names ``path`` in one line instead of a bare "[Errno 28] No
+    space left on device"."""
+    from calc_core.files import temp_path_beside
+
+    tmp = temp_path_beside(path)
     try:
         write(tmp)
         tmp.replace(path)

@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import unicodedata
 import warnings
 from pathlib import Path
 
-from calc_core.config import whole_number_at_least
+from calc_core.config import finite_number, whole_number_at_least
 
 
 def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
@@ -27,17 +26,8 @@ def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
 _positive_int = whole_number_at_least(1)
 
 
-def finite_float(text: str) -> float:
-    """argparse type of a number option: nan and inf are refused while the arguments are read,
-    before a map is loaded or an image described (a nan threshold never matches, an inf one
-    matches nothing or everything)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-    return value
+# every number flag: nan and inf refused before a map is loaded or an image described
+finite_float = finite_number()
 
 
 def finite_floats(text: str) -> list[float]:
@@ -626,10 +616,10 @@ def cmd_loops(args) -> int:
         interrupted = True
     seconds = time.perf_counter() - start
     if n == 0:
-        source = Path(args.source)
-        below = source.is_dir() and any(p.is_dir() for p in source.iterdir())
-        print("interrupted" if interrupted else f"error: {args.source}: no frames"
-              + ("; its subfolders are not searched" if below else ""), file=sys.stderr)
+        from .images import subfolder_note
+
+        print("interrupted" if interrupted else f"error: {args.source}: no frames{subfolder_note(args.source)}",
+              file=sys.stderr)
         return 130 if interrupted else 2
     closures = detector.closures()
     print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
@@ -686,6 +676,8 @@ def _write_loops(out: Path, detector) -> None:
 
     import cv2
 
+    from calc_core.files import temp_path_beside
+
     from .viz import draw_score_matrix
 
     out.mkdir(parents=True, exist_ok=True)
@@ -697,7 +689,7 @@ def _write_loops(out: Path, detector) -> None:
     picture = draw_score_matrix(scores, marks, frames=len(detector.history))
     # both files to temp names of this process, renamed together: a failure or Ctrl-C leaves the
     # previous run's pair, never this run's CSV beside the last run's picture
-    csv_tmp, png_tmp = (out / f"{Path(name).stem}.{os.getpid()}.tmp{Path(name).suffix}" for name in LOOPS_OUTPUTS)
+    csv_tmp, png_tmp = (temp_path_beside(out / name) for name in LOOPS_OUTPUTS)
     try:
         with open(csv_tmp, "w", newline="") as f:
             w = csv.writer(f)

@@ -245,3 +245,11 @@ def list_images(directory: str | os.PathLike) -> list[Path]:
     images = [p for p in directory.iterdir()
               if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
     return sorted(images, key=lambda p: natural_key(p.name))
+
+
+def subfolder_note(directory: str | os.PathLike) -> str:
+    """The clause to add to "holds no images" for a folder that holds folders (list_images does
+    not look one level down, which is where such a folder's images may be), else ""."""
+    directory = Path(directory)
+    below = directory.is_dir() and any(p.is_dir() for p in directory.iterdir())
+    return "; its subfolders are not searched" if below else ""

@@ -224,11 +224,7 @@ class LoopDetector:
     def score_matrix(self) -> np.ndarray:
         """(frames, frames) scores of every processed frame against its candidates; NaN elsewhere.
         Each row on the scale of the method that scored its frame (``FrameResult.scale``)."""
-        n = len(self.history)
-        out = np.full((n, n), np.nan, np.float32)
-        for r in self.history:
-            out[r.index, :len(r.candidate_scores)] = r.candidate_scores
-        return out
+        return self.pooled_score_matrix(max_side=max(len(self.history), 1))[0]   # blocks of one frame
 
     def pooled_score_matrix(self, max_side: int = 2048, zscore_rows: bool = False) -> tuple[np.ndarray, int]:
         """:meth:`score_matrix` max-pooled over blocks of ``step`` x ``step`` frames, so that its
