@@ -589,7 +589,9 @@ def cmd_loops(args) -> int:
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
     try:   # the detector checks its config
-        detector = LoopDetector(rec, cfg, record_scores=args.out is not None)
+        # --out's picture from blocks kept as the stream goes: memory bounded however long it is
+        detector = LoopDetector(rec, cfg, record_scores=False,
+                                pooled_side=2048 if args.out is not None else None)
     except ValueError as exc:   # LoopConfig names its fields; here they are flags
         message = str(exc).removeprefix("LoopConfig: ").replace("option ", "")
         for name in options:

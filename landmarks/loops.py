@@ -18,7 +18,7 @@ import numpy as np
 
 from calc_core.config import check as check_config
 
-from .database import PlaceDatabase
+from .database import PlaceDatabase, zscore
 from .recognizer import ImageDescription, PlaceRecognizer
 
 
@@ -150,15 +150,73 @@ class ClosureRun:
         return len(self.matches) >= self.cfg.consecutive
 
 
+def _row_zscores(scores: np.ndarray) -> np.ndarray:
+    return zscore(np.asarray(scores, np.float64)) if len(scores) else np.zeros(0)
+
+
+class PooledScoreMatrix:
+    """A (frames x frames) score matrix max-pooled over blocks of ``step`` x ``step`` frames, built
+    one frame's row at a time in at most ``max_side``² floats. When the stream outgrows
+    ``max_side`` blocks, ``step`` doubles and the blocks so far are pooled 2 x 2: a block's best
+    score is the best of its four halves', so this equals pooling the full matrix at that step."""
+
+    def __init__(self, max_side: int = 2048):
+        if max_side < 1:
+            raise ValueError(f"max_side must be >= 1, got {max_side}")
+        self.max_side = max_side
+        self.step = 1
+        self.frames = 0
+        self._blocks = np.full((0, 0), np.nan, np.float32)   # grown as frames arrive, <= max_side
+
+    def add(self, index: int, row: np.ndarray) -> None:
+        """Frame ``index``'s scores against frames 0..len(row)-1 (len(row) <= index + 1)."""
+        self.frames = max(self.frames, index + 1)
+        while index // self.step >= self.max_side:
+            self._coarsen()
+        side = index // self.step + 1
+        if side > len(self._blocks):   # double the room (bounded): no copy per frame
+            self._resize(min(max(side, 2 * len(self._blocks)), self.max_side))
+        if len(row):
+            pooled = np.maximum.reduceat(np.asarray(row, np.float64), np.arange(0, len(row), self.step))
+            target = self._blocks[index // self.step, :len(pooled)]
+            target[:] = np.fmax(target, pooled)   # fmax: a NaN (no score yet) gives way to a score
+
+    def matrix(self) -> np.ndarray:
+        """The blocks that hold frames so far: ceil(frames / step) on each side."""
+        side = -(-self.frames // self.step)
+        return self._blocks[:side, :side].copy()
+
+    def _resize(self, side: int) -> None:
+        grown = np.full((side, side), np.nan, np.float32)
+        n = min(side, len(self._blocks))
+        grown[:n, :n] = self._blocks[:n, :n]
+        self._blocks = grown
+
+    def _coarsen(self) -> None:
+        half = -(-len(self._blocks) // 2)
+        self._resize(2 * half)    # an even side, NaN-padded
+        q = self._blocks.reshape(half, 2, half, 2)
+        pooled = np.fmax(np.fmax(q[:, 0, :, 0], q[:, 0, :, 1]), np.fmax(q[:, 1, :, 0], q[:, 1, :, 1]))
+        self._blocks = np.full((self.max_side, self.max_side), np.nan, np.float32)
+        self._blocks[:half, :half] = pooled
+        self.step *= 2
+
+
 class LoopDetector:
     """``process(image, key=None)`` per frame, in order; returns a ``LoopClosure`` or None."""
 
     def __init__(self, recognizer: PlaceRecognizer, config: LoopConfig | None = None,
-                 record_scores: bool = True):
+                 record_scores: bool = True, pooled_side: int | None = None):
         """``record_scores`` keeps every frame's candidate scores for :meth:`score_matrix`
-        (memory grows with the square of the stream's length: turn it off for long streams)."""
+        (memory grows with the square of the stream's length: turn it off for long streams).
+        ``pooled_side`` keeps, as the stream goes, the score matrix max-pooled to at most that
+        many blocks a side (raw and per-row z-scored, :meth:`pooled_score_matrix`): what a long
+        stream's picture needs, in 2 x pooled_side² floats whatever the stream's length."""
         self.recognizer = recognizer
         self.record_scores = record_scores
+        # (raw, z-scored rows), filled as frames arrive
+        self._pooled = None if pooled_side is None else (PooledScoreMatrix(pooled_side),
+                                                         PooledScoreMatrix(pooled_side))
         self.config = config or LoopConfig()
         check_config(self.config, "LoopConfig")
         whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
@@ -209,11 +267,13 @@ class LoopDetector:
         n = len(self.database)
         if n == 0:
             self._run.update(None, False)
+            self._pool(index, np.zeros(0))
             return FrameResult(key, index, None, None, 0, False, 0, False, None, np.zeros(0, np.float32))
         scale = cfg.scale_for(n)
         scored = self.database.score_images(desc, scale)
         best = int(np.argmax(scored.scores))     # stored in frame order: position = frame index
         kept = scored.scores.astype(np.float32) if self.record_scores else np.zeros(0, np.float32)
+        self._pool(index, scored.scores)
         result = FrameResult(key, index, best, float(scored.scores[best]), int(scored.inliers[best]),
                              bool(scored.verified[best]), n, False, None, kept, scale)
         matched = is_match(result, cfg)
@@ -221,32 +281,33 @@ class LoopDetector:
         closure = LoopClosure(key, self._keys[best], result.score, result.inliers) if closes else None
         return replace(result, matched=matched, closure=closure)
 
+    def _pool(self, index: int, scores: np.ndarray) -> None:
+        if self._pooled is not None:
+            self._pooled[0].add(index, scores)
+            self._pooled[1].add(index, _row_zscores(scores))
+
     def score_matrix(self) -> np.ndarray:
         """(frames, frames) scores of every processed frame against its candidates; NaN elsewhere.
         Each row on the scale of the method that scored its frame (``FrameResult.scale``)."""
         return self.pooled_score_matrix(max_side=max(len(self.history), 1))[0]   # blocks of one frame
 
-    def pooled_score_matrix(self, max_side: int = 2048, zscore_rows: bool = False) -> tuple[np.ndarray, int]:
-        """:meth:`score_matrix` max-pooled over blocks of ``step`` x ``step`` frames, so that its
-        side is at most ``max_side``, and ``step``; built row by row, so a long stream needs
-        max_side² floats, not frames². ``zscore_rows``: each frame's scores in its own standard
-        deviations first (rows on two scales, method auto). step 1 is score_matrix itself."""
-        from .database import zscore
-
-        n = len(self.history)
-        step = max(1, -(-n // max_side))
-        side = -(-n // step)
-        out = np.full((side, side), np.nan, np.float32)
+    def pooled_score_matrix(self, max_side: int | None = None,
+                            zscore_rows: bool = False) -> tuple[np.ndarray, int]:
+        """:meth:`score_matrix` max-pooled over blocks of ``step`` x ``step`` frames (a power of
+        two), so that its side is at most ``max_side``, and ``step``. ``zscore_rows``: each frame's
+        scores in its own standard deviations first (rows on two scales, method auto). From what
+        ``pooled_side`` kept when ``max_side`` is None or that side; otherwise from the recorded
+        scores (``record_scores``); ``max_side`` None then means 2048."""
+        if self._pooled is not None and max_side in (None, self._pooled[0].max_side):
+            kept = self._pooled[int(zscore_rows)]
+            return kept.matrix(), kept.step
+        if not self.record_scores:
+            raise ValueError("this LoopDetector records no candidate scores (record_scores=False"
+                             + (f", pooled_side={self._pooled[0].max_side}" if self._pooled else "") + ")")
+        pooled = PooledScoreMatrix(max_side or 2048)
         for r in self.history:
-            row = np.asarray(r.candidate_scores, np.float64)
-            if not len(row):
-                continue
-            if zscore_rows:
-                row = zscore(row)
-            pooled = np.maximum.reduceat(row, np.arange(0, len(row), step)).astype(np.float32)
-            block = out[r.index // step, :len(pooled)]
-            block[:] = np.fmax(block, pooled)   # fmax: a NaN (no score yet) gives way to a score
-        return out, step
+            pooled.add(r.index, _row_zscores(r.candidate_scores) if zscore_rows else r.candidate_scores)
+        return pooled.matrix(), pooled.step
 
     def closures(self) -> list[LoopClosure]:
         return [r.closure for r in self.history if r.closure is not None]

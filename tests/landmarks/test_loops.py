@@ -398,13 +398,48 @@ def test_the_pooled_score_matrix_is_the_score_matrix_max_pooled(recognizer):
     assert step == 1
     np.testing.assert_array_equal(np.isnan(same), np.isnan(full))
     np.testing.assert_allclose(same[~np.isnan(same)], full[~np.isnan(full)], rtol=1e-6)
-    pooled, step = det.pooled_score_matrix(max_side=5)          # 13 frames -> blocks of 3, side 5
-    assert (step, pooled.shape) == (3, (5, 5))
-    for bi in range(5):
-        for bj in range(5):
-            block = full[3 * bi:3 * bi + 3, 3 * bj:3 * bj + 3]
-            want = np.nanmax(block) if np.isfinite(block).any() else np.nan
-            np.testing.assert_allclose(pooled[bi, bj], want, rtol=1e-6)
+    pooled, step = det.pooled_score_matrix(max_side=5)   # 13 frames -> blocks of 4 (a power of 2)
+    assert (step, pooled.shape) == (4, (4, 4))
+    np.testing.assert_array_equal(pooled, _max_pooled(full, 4))
     z, _ = det.pooled_score_matrix(zscore_rows=True)
     scored = ~np.isnan(full)
     np.testing.assert_allclose(z[scored], row_zscores(full)[scored], rtol=1e-5, atol=1e-6)
+    # kept as the stream goes (what `loops --out` draws, no rows recorded): the same blocks
+    live = LoopDetector(recognizer, CFG, record_scores=False, pooled_side=5)
+    for k, d in enumerate(_stream(places, list(range(9)) + [1, 2, 3, 4])):
+        live.process(d, str(k))
+    np.testing.assert_allclose(live.pooled_score_matrix()[0], pooled, rtol=1e-6)
+    np.testing.assert_allclose(live.pooled_score_matrix(zscore_rows=True)[0],
+                               det.pooled_score_matrix(max_side=5, zscore_rows=True)[0], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="records no candidate scores"):
+        live.score_matrix()
+
+
+def _max_pooled(full: np.ndarray, step: int) -> np.ndarray:
+    side = -(-len(full) // step)
+    out = np.full((side, side), np.nan, np.float32)
+    for bi in range(side):
+        for bj in range(side):
+            block = full[step * bi:step * (bi + 1), step * bj:step * (bj + 1)]
+            if np.isfinite(block).any():
+                out[bi, bj] = np.nanmax(block)
+    return out
+
+
+@pytest.mark.parametrize("frames, max_side", [(1, 1), (7, 7), (13, 5), (40, 3), (33, 2), (100, 16)])
+def test_a_score_matrix_pooled_row_by_row_equals_the_full_one_pooled(frames, max_side):
+    """Blocks double as the stream outgrows max_side; each is its frames' best score all the same."""
+    from landmarks.loops import PooledScoreMatrix
+
+    rng = np.random.default_rng(frames)
+    full = np.full((frames, frames), np.nan)
+    pooled = PooledScoreMatrix(max_side)
+    for i in range(frames):
+        row = rng.normal(size=int(rng.integers(0, i + 1)))   # candidates: earlier frames only
+        full[i, :len(row)] = row
+        pooled.add(i, row)
+    step = 1
+    while -(-frames // step) > max_side:
+        step *= 2
+    assert pooled.step == step
+    np.testing.assert_allclose(pooled.matrix(), _max_pooled(full, step), rtol=1e-6)
