@@ -49,6 +49,11 @@ def _recognizer(args):
     from .config import RecognizerConfig
     from .recognizer import PlaceRecognizer
 
+    from .config import ConfigError
+
+    for flag in ("weights", "bing_dir"):   # an empty path (an unset shell variable) is not "the default"
+        if getattr(args, flag) is not None and not getattr(args, flag).strip():
+            raise ConfigError(f"--{flag.replace('_', '-')}: an empty path")
     cfg = RecognizerConfig.from_toml(args.config) if args.config else RecognizerConfig()
     if args.weights:
         cfg.weights = args.weights
@@ -156,12 +161,16 @@ def cmd_describe(args) -> int:
 def cmd_match(args) -> int:
     import cv2
 
+    from calc_core.files import temp_path_beside
+
     from .images import load_image
     from .score import normaliser
     from .verify import verify_pair
     from .viz import draw_matches
 
     rec = _recognizer(args)
+    if args.out and (problem := _unwritten_picture_reason(Path(args.out), None)):
+        raise OSError(f"cannot write {args.out}: {problem}")   # before describing, not after
     a, b = load_image(args.image_a), load_image(args.image_b)
     da, db = rec.describe(a), rec.describe(b)
     cfg = rec.config.matching
@@ -183,18 +192,25 @@ def cmd_match(args) -> int:
                                  + (f"verified {verified:.3f} ({int(keep.sum())} consistent), "
                                     if rec.config.verification.enabled else "verification off, ")
                                  + f"holistic {holistic:.3f}")
+        # to a temp file, renamed over --out: a failed write (a full disk) keeps the old picture
+        tmp = temp_path_beside(args.out)
         try:
-            written = cv2.imwrite(args.out, pic)
-        except cv2.error:  # OpenCV raises for an extension it has no writer for
-            written = False
-        if not written:
-            raise OSError(f"cannot write {args.out}: {_unwritten_picture_reason(Path(args.out), pic)}")
+            try:
+                written = cv2.imwrite(str(tmp), pic)
+            except cv2.error:  # OpenCV raises for an extension it has no writer for
+                written = False
+            if not written:
+                raise OSError(f"cannot write {args.out}: {_unwritten_picture_reason(Path(args.out), pic)}")
+            tmp.replace(args.out)
+        finally:
+            tmp.unlink(missing_ok=True)
         print(f"wrote {args.out}")
     return 0
 
 
-def _unwritten_picture_reason(out: Path, pic) -> str:
-    """Why OpenCV's imwrite of ``pic`` to ``out`` may have failed, as far as can be told."""
+def _unwritten_picture_reason(out: Path, pic) -> str | None:
+    """Why OpenCV's imwrite of ``pic`` to ``out`` may have failed, as far as can be told; with
+    ``pic`` None, why it would fail before anything is drawn, or None."""
     import cv2
 
     if not out.parent.is_dir():
@@ -207,6 +223,10 @@ def _unwritten_picture_reason(out: Path, pic) -> str:
         return f"OpenCV cannot write {out.suffix or 'a name without an extension'} pictures; use a .png or .jpg name"
     if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
         return f"{out if out.exists() else out.parent} is not writable"
+    if out.is_dir():
+        return "a folder is in the way"
+    if pic is None:
+        return None
     height, width = pic.shape[:2]
     return (f"OpenCV could not encode or store the {width} x {height} picture in it (too large for the format, "
             f"or the disk full?)")
@@ -215,7 +235,7 @@ def _unwritten_picture_reason(out: Path, pic) -> str:
 def _open_map(path: Path, rec, allow_config_change: bool):
     """A map file (.npz) or a sharded map folder, whichever ``path`` is."""
     from .database import PlaceDatabase
-    from .shards import ShardedMap, is_sharded_map
+    from .shards import DEFAULT_SHARD_SIZE, ShardedMap, is_sharded_map
 
     if is_sharded_map(path):
         return ShardedMap.open(path, rec, allow_config_change)
@@ -274,9 +294,15 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
     from calc_core.progress import progress
 
     from .build import build_map, earlier_build
-    from .shards import is_sharded_map
+    from .shards import holds_other_files, is_sharded_map
 
-    if path.exists() and not is_sharded_map(path) and not (path.is_dir() and not any(path.iterdir())):
+    if args.engine != "ray" and (args.workers is not None or args.address is not None):
+        print(f"error: {'--workers' if args.workers is not None else '--address'} applies to --engine ray "
+              f"(the local engine describes in this process)", file=sys.stderr)
+        return 2
+    args.workers = args.workers or 2
+    # a folder empty but for a map's lock files (a first write that failed) is a new map's folder
+    if path.exists() and not is_sharded_map(path) and not (path.is_dir() and not holds_other_files(path)):
         raise NotADirectoryError(f"{path}: db build writes a sharded map folder; this is a file or a folder "
                                  f"that is not one")
     earlier = earlier_build(path, rec)
@@ -309,11 +335,16 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
 
 def _db_add(args, rec, path: Path, files: list[Path]) -> int:
     from .database import PlaceDatabase
-    from .shards import ShardedMap, is_sharded_map
+    from .shards import DEFAULT_SHARD_SIZE, ShardedMap, is_sharded_map
 
     sharded = args.sharded or is_sharded_map(path)
     if sharded and path.exists() and not is_sharded_map(path) and not path.is_dir():
         raise NotADirectoryError(f"{path}: --sharded needs a folder, and this is a file")
+    if args.shard_size is not None and not sharded:
+        print(f"error: --shard-size applies to sharded maps (--sharded, or a map folder); {path} is a "
+              f"single-file map", file=sys.stderr)
+        return 2
+    args.shard_size = args.shard_size or DEFAULT_SHARD_SIZE
     existed = is_sharded_map(path) if sharded else path.exists()
     if sharded:
         db = ShardedMap.open(path, rec, args.allow_config_change) if existed else ShardedMap(rec, path)
@@ -783,7 +814,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "database already holds (otherwise that is an error and nothing is added)")
     a.add_argument("--sharded", action="store_true", help="make a new map a sharded folder (landmark data stays "
                    "on disk; queries read only the images they score)")
-    a.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
+    a.add_argument("--shard-size", type=_positive_int,
                    help=f"images per shard of a sharded map (default {DEFAULT_SHARD_SIZE})")
     q = _add_command(dbs, "query", help="best matches of an image")
     q.add_argument("database", help="database file (.npz) or sharded map folder")
@@ -805,8 +836,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("images", nargs="+", help="image files and/or folders of images")
     b.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="local: this process; ray: Ray workers (pip install ray), one CPU each (default local)")
-    b.add_argument("--workers", type=_positive_int, default=2, help="Ray workers (default 2)")
-    b.add_argument("--address", help="an existing Ray cluster (default: start a local one with --workers CPUs)")
+    b.add_argument("--workers", type=_positive_int, help="Ray workers (--engine ray; default 2)")
+    b.add_argument("--address", help="an existing Ray cluster (--engine ray; default: start a local one with "
+                   "--workers CPUs)")
     b.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
                    help=f"images per shard (default {DEFAULT_SHARD_SIZE}); each shard is one task")
     b.add_argument("--key", choices=["auto", "name", "folder", "path"], default="auto",

@@ -14,6 +14,7 @@ next such query builds a new one (one build at a time; queries arriving meanwhil
 """
 from __future__ import annotations
 
+import glob
 import json
 import numbers
 import os
@@ -154,8 +155,10 @@ def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, c
     return holistic * normaliser(max(int(n_query), 1), counts, cfg.normalization)
 
 
-# options that change what a stored description holds (where the BING files lie does not)
-_NOT_DESCRIBING = {"proposals.bing_dir", "proposals.allow_download"}
+# options that change what a stored description holds (where the BING files lie does not).
+# crops.whiten is compared by its effect, the header's landmarks_whitened: int8 maps are never
+# whitened whatever it says, so the option alone must not make two int8 configs differ
+_NOT_DESCRIBING = {"proposals.bing_dir", "proposals.allow_download", "crops.whiten"}
 
 
 def describing_options(config: dict | None) -> dict:
@@ -188,7 +191,9 @@ def recorded_describing(path, header: dict) -> list[dict]:
         return [describing_options(header.get("config"))]
     if not (isinstance(sets, list) and sets and all(isinstance(s, dict) for s in sets)):
         raise DatabaseError(f"{path}: corrupt header (describing_configs is not a list of option tables)")
-    return sets
+    # maps written before crops.whiten left the describing options record it: not compared
+    kept = [{k: v for k, v in s.items() if k not in _NOT_DESCRIBING} for s in sets]
+    return [s for i, s in enumerate(kept) if s not in kept[:i]]
 
 
 def recorded_precisions(path, header: dict) -> list[dict | None]:
@@ -198,7 +203,8 @@ def recorded_precisions(path, header: dict) -> list[dict | None]:
     if precisions is None:
         return [None]
     def ok(p) -> bool:
-        return p is None or (isinstance(p, dict) and all(v is None or isinstance(v, str) for v in p.values()))
+        return p is None or (isinstance(p, dict) and set(p) == {"crops", "holistic"}
+                             and all(v is None or isinstance(v, str) for v in p.values()))
 
     if not (isinstance(precisions, list) and precisions and all(map(ok, precisions))):
         raise DatabaseError(f"{path}: corrupt header (encoder_precisions)")
@@ -293,6 +299,13 @@ def varying_options(sets: list[dict]) -> dict[str, list]:
     return {k: values for k in names if len(values := option_values(sets, k)) > 1}
 
 
+def _header_flag(path, name: str, value) -> bool:
+    """A header's true/false field; anything else (the string "false" is truthy) is corruption."""
+    if not isinstance(value, bool):
+        raise DatabaseError(f"{path}: corrupt header ({name} is {value!r}, not JSON true or false)")
+    return value
+
+
 def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
     """Compare a map's header (a .npz header or a sharded map's manifest) with ``recognizer``,
     refusing nothing (DatabaseError only for a corrupt header)."""
@@ -300,9 +313,10 @@ def compare_with(path, header: dict, recognizer: PlaceRecognizer) -> Comparison:
     stored_config = header.get("config")
     stored_crops = stored_config.get("crops") if isinstance(stored_config, dict) else None
     # maps from before the option were uncentred
-    centred = bool(stored_crops.get("centre", False)) if isinstance(stored_crops, dict) else False
+    centred = _header_flag(path, "crops.centre", stored_crops.get("centre", False)) \
+        if isinstance(stored_crops, dict) else False
     # maps from before the option were unwhitened; a map records whether whitening took effect
-    whitened = bool(header.get("landmarks_whitened", False))
+    whitened = _header_flag(path, "landmarks_whitened", header.get("landmarks_whitened", False))
     sets = recorded_describing(path, header)
     now = describing_options(recognizer.config.to_dict())
     options = {}
@@ -378,6 +392,15 @@ def warn_precision(path, c: Comparison, recognizer: PlaceRecognizer, n_images: i
                   f"a few hundredths); {advice}", MapPrecisionWarning, stacklevel=4)
 
 
+def resolved_path(path: str | Path) -> Path:
+    """``path`` with its symbolic links resolved; a loop of links is an OSError naming it
+    (Python 3.11's resolve() raises RuntimeError there)."""
+    try:
+        return Path(path).resolve()
+    except RuntimeError:
+        raise OSError(f"{path}: a loop of symbolic links") from None
+
+
 _map_locks: dict[Path, FileLock] = {}   # one per map: filelock counts re-entries per thread itself
 _map_locks_guard = threading.Lock()
 
@@ -390,7 +413,7 @@ def map_lock(path: str | Path, on_wait: Callable[[Path], None] | None = None) ->
     within a thread, so ``db add`` can hold it from load to save while ``save`` takes it too.
     A lock file that cannot be made (an unwritable folder) is an OSError naming the map.
     ``on_wait(lock_path)`` is called once if another writer holds the lock (say so, then wait)."""
-    resolved = Path(path).resolve()
+    resolved = resolved_path(path)
     lock_path = resolved.parent / f".{resolved.name}.lock"
     try:
         with _map_locks_guard:
@@ -919,7 +942,7 @@ class PlaceDatabase:
         symlinked path is written through to its target, the file keeps its permissions, and
         temp files of earlier saves that were killed are removed."""
         path = Path(path)
-        target = path.resolve() if path.is_symlink() else path
+        target = resolved_path(path) if path.is_symlink() else path
         snap = self._snapshot()
         n = snap.n
         header = {"format": FORMAT_NAME, "version": FORMAT_VERSION_INT8 if self.storage == "int8" else FORMAT_VERSION,
@@ -933,7 +956,8 @@ class PlaceDatabase:
                     and _file_signature(target) not in (None, self._origin[1]):
                 raise DatabaseError(f"{path}: another writer replaced this map after it was loaded here; "
                                     f"not overwriting it (load it again and repeat the additions)")
-            for stale in target.parent.glob(f".{target.name}.*.tmp"):   # under the lock: nobody is writing them
+            # under the lock: nobody is writing them (the name escaped: `m[1].npz` must not match m1's)
+            for stale in target.parent.glob(f".{glob.escape(target.name)}.*.tmp"):
                 stale.unlink(missing_ok=True)
             try:
                 mode = stat.S_IMODE(os.stat(target).st_mode)
@@ -1010,7 +1034,7 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
         raise DatabaseError(f"{path}: not a landmarks database (missing header)")
     try:
         header = json.loads(str(data["header"]))
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError):   # bad JSON, JSON nested too deep, a 4,300-digit integer
         raise DatabaseError(f"{path}: corrupt header") from None
     if not isinstance(header, dict):
         raise DatabaseError(f"{path}: corrupt header (not a JSON object)")
@@ -1031,7 +1055,7 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
         _check_n_images(path, n)
         if data["keys"].dtype.kind != "U" or data["keys"].shape != (n,):
             raise DatabaseError(f"{path}: keys do not fit the header's {n} images (corrupt file)")
-        return _MapFile(header, n, 0, storage, [str(k) for k in data["keys"]], {})
+        return _MapFile(header, n, 0, storage, _checked_keys(path, data["keys"], n), {})
     lm = data.get("landmarks")
     pad = lm.shape[1] if lm is not None and lm.ndim == 3 else 0     # a wrong ndim fails the shape check
     if pad > MAX_PAD:
@@ -1053,9 +1077,10 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     # a scale is max/255 of a descriptor: negative or huge ones are corruption, not data
     if storage == "int8" and n and not (0 <= data["scales"].min() and data["scales"].max() <= 1):
         raise DatabaseError(f"{path}: scales outside [0, 1] (corrupt file)")
-    keys = [str(k) for k in data["keys"]]
-    if len(set(keys)) != n:
-        raise DatabaseError(f"{path}: duplicate keys (corrupt file)")
+    keys = _checked_keys(path, data["keys"], n)
+    # what add() refuses (check_description): a stored size scales the verification's tolerances
+    if n and data["image_size"].min() <= 0:
+        raise DatabaseError(f"{path}: an image size of {int(data['image_size'].min())} pixels (corrupt file)")
     typed = {}
     for name, (_, dtype) in layout.items():
         array = data[name]
@@ -1069,6 +1094,16 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     if len(norm := off_unit_norms(typed["holistic"])):
         raise DatabaseError(f"{path}: a holistic descriptor of L2 norm {norm[0]:.6g}, not 1 (corrupt file)")
     return _MapFile(header, n, pad, storage, keys, typed)
+
+
+def _checked_keys(path, stored: np.ndarray, n: int) -> list[str]:
+    """A map file's keys, refused as add() refuses them: empty, holding NUL, or repeated."""
+    keys = [str(k) for k in stored]
+    if not all(keys) or any("\x00" in k for k in keys):
+        raise DatabaseError(f"{path}: an empty key or one holding a NUL character (corrupt file)")
+    if len(set(keys)) != n:
+        raise DatabaseError(f"{path}: duplicate keys (corrupt file)")
+    return keys
 
 
 def inspect_map_file(path: str | Path, verify: bool = False) -> dict:

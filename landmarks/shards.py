@@ -311,7 +311,7 @@ def _read_keys(path: Path, record, n: int) -> list[str]:
     _check_hash(path, record)
     try:
         keys = json.loads(path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+    except (ValueError, RecursionError):   # UnicodeDecodeError, JSONDecodeError, a 4,300-digit int
         keys = None
     if not (isinstance(keys, list) and len(keys) == n and all(isinstance(k, str) and k for k in keys)):
         raise DatabaseError(f"{path}: not a list of {n} keys (corrupt shard)")
@@ -379,6 +379,9 @@ def _read_shards(folder: Path, storage: str, pad: int, shards: list[dict], seen:
         counts = np.concatenate(parts["counts"])
         if len(counts) and (counts.min() < 0 or counts.max() > pad):
             raise DatabaseError(f"{folder}: landmark counts outside 0..{pad} (corrupt map)")
+        sizes = np.concatenate(parts["image_size"])
+        if len(sizes) and sizes.min() <= 0:   # what add() refuses; it scales verification's tolerances
+            raise DatabaseError(f"{folder}: an image size of {int(sizes.min())} pixels (corrupt map)")
     return files, parts, keys
 
 
@@ -421,7 +424,7 @@ def _read_manifest(folder: Path) -> dict:
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
         raise DatabaseError(f"{folder}: not a sharded map (no {MANIFEST})") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:   # ValueError: bad UTF-8 or JSON, huge ints
         raise DatabaseError(f"{path}: not a readable manifest ({type(exc).__name__})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != SHARDED_FORMAT:
         raise DatabaseError(f"{path}: not a sharded landmarks map")
@@ -548,11 +551,18 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
             if stale.name not in listed:
                 shutil.rmtree(stale, ignore_errors=True)
         next_index = 1 + max((int(s["name"]) for s in manifest["shards"]), default=-1)
+        kept = sum(s["n_images"] for s in manifest["shards"])
         for start in range(0, snap.n, shard_size):
             part = snap.rows(np.arange(start, min(start + shard_size, snap.n)))
             tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=shard_root))
-            os.chmod(tmp, umask_mode(0o777))   # mkdtemp's folder is private; the map's readers need it
-            record = _write_shard(tmp, part, batch.storage, pad)
+            try:
+                os.chmod(tmp, umask_mode(0o777))   # mkdtemp's folder is private; the map's readers need it
+                record = _write_shard(tmp, part, batch.storage, pad)
+            except OSError as exc:   # numpy's short write on a full disk names neither file nor cause
+                shutil.rmtree(tmp, ignore_errors=True)
+                why = exc.strerror or f"{exc} (the disk full?)"
+                raise OSError(f"cannot write the map {folder}: {why}; it keeps the {kept} images it "
+                              f"held before") from None
             name = f"{next_index:05d}"
             next_index += 1
             os.replace(tmp, shard_root / name)
@@ -567,4 +577,25 @@ def write_sharded(db: PlaceDatabase, folder: str | Path, shard_size: int = DEFAU
     folder = Path(folder)
     if is_sharded_map(folder):
         raise DatabaseError(f"{folder}: already a sharded map; append to it instead")
-    append_shards(folder, db, shard_size)
+    existed = folder.exists()
+    if existed and folder.is_dir() and holds_other_files(folder):
+        raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
+    try:
+        append_shards(folder, db, shard_size)
+    except BaseException:
+        # a new map that failed midway (a full disk, Ctrl-C) is no map: leave the folder as it
+        # was, so that the same command can be run again
+        _remove_new_map(folder, existed)
+        raise
+
+
+def _remove_new_map(folder: Path, existed: bool) -> None:
+    """Remove what a failed new map left: the folder, or, if it was there before (empty but for
+    lock files, as a new map's folder must be), the map's own files in it."""
+    if not existed:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    if not folder.is_dir():
+        return
+    for p in (folder / "shards", folder / MANIFEST, *folder.glob(f".{MANIFEST}.*.tmp")):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)

@@ -778,6 +778,7 @@ def test_match_out_that_opencv_fails_to_write_says_why(capsys, monkeypatch, file
     rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
                               "--weights", files["weights"], "--config", files["small"])
     assert_clean_failure(rc, err, f"cannot write {out_path}: OpenCV could not encode or store the 960 x 360 picture")
+    assert not out_path.exists() and not list(tmp_path.glob("*.tmp*"))
     for name, said in (("no-such-folder/match.png", f"its folder {tmp_path / 'no-such-folder'} does not exist"),
                        ("match.unknown-extension", "OpenCV cannot write .unknown-extension pictures")):
         rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out",
@@ -800,3 +801,57 @@ def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path):
     err = proc.stderr.read().decode()
     assert proc.wait() == 141, err
     assert "Broken pipe" not in err and "Traceback" not in err and "Exception ignored" not in err, err
+
+
+@needs_bing
+def test_a_failed_match_out_keeps_the_picture_there_before(capsys, monkeypatch, files, tmp_path: Path):
+    """OpenCV wrote straight onto --out: a full disk left no picture, or half of one."""
+    out_path = tmp_path / "match.png"
+    out_path.write_bytes(b"the previous picture")
+    real_imwrite = cv2.imwrite
+
+    def full_disk(path, pic, *a):   # writes part of the file, then fails
+        Path(path).write_bytes(b"half")
+        return False
+
+    monkeypatch.setattr(cv2, "imwrite", full_disk)
+    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
+                              "--weights", files["weights"], "--config", files["small"])
+    assert_clean_failure(rc, err, f"cannot write {out_path}")
+    assert out_path.read_bytes() == b"the previous picture" and sorted(tmp_path.iterdir()) == [out_path]
+    monkeypatch.setattr(cv2, "imwrite", real_imwrite)
+    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
+                              "--weights", files["weights"], "--config", files["small"])
+    assert rc == 0 and cv2.imread(str(out_path)) is not None, err
+
+
+def test_a_match_out_folder_in_the_way_is_refused_before_describing(capsys, monkeypatch, files, tmp_path: Path):
+    import landmarks.recognizer as recognizer
+
+    monkeypatch.setattr(recognizer.PlaceRecognizer, "describe", lambda *a, **k: pytest.fail("described"))
+    (tmp_path / "match.png").mkdir()
+    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out",
+                              tmp_path / "match.png", "--weights", files["weights"])
+    assert_clean_failure(rc, err, f"cannot write {tmp_path / 'match.png'}: a folder is in the way")
+
+
+@pytest.mark.parametrize("args, mention", [
+    (["db", "add", "{root}/m.npz", "{image}", "--shard-size", "3"], "--shard-size applies to sharded maps"),
+    (["db", "build", "{root}/b", "{image}", "--workers", "7"], "--workers applies to --engine ray"),
+    (["db", "build", "{root}/b", "{image}", "--address", "10.0.0.1:1234"], "--address applies to --engine ray"),
+    (["describe", "{image}", "--weights", ""], "--weights: an empty path"),
+    (["describe", "{image}", "--bing-dir", " "], "--bing-dir: an empty path"),
+])
+def test_options_that_cannot_apply_are_refused_not_ignored(capsys, monkeypatch, files, tmp_path, args, mention):
+    args = [a.format(root=tmp_path, image=files["image"]) for a in args]
+    rc, out, err = in_process(capsys, monkeypatch, *args, *(["--weights", files["weights"]] if
+                                                            "--weights" not in args else []))
+    assert_clean_failure(rc, err, mention)
+    assert [p for p in tmp_path.iterdir() if p.suffix != ".lock"] == []     # no map made
+
+
+def test_a_loop_of_symbolic_links_as_the_map_is_one_line(capsys, monkeypatch, files, tmp_path: Path):
+    loop = tmp_path / "loop.npz"
+    loop.symlink_to(loop.name)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", loop, files["image"], "--weights", files["weights"])
+    assert_clean_failure(rc, err, f"{loop}: a loop of symbolic links")

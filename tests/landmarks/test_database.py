@@ -510,3 +510,45 @@ def test_varying_options_ignore_an_option_an_older_set_lacks():
             {"proposals.n_landmarks": 50, "crops.equalize": "encoder"}]
     assert varying_options(sets) == {"proposals.n_landmarks": [50, 80]}
     assert varying_options(sets[:1]) == {}
+
+
+def test_the_whiten_option_alone_never_makes_a_map_refused_or_mixed(recognizer, tmp_path):
+    """Whitening is compared by its effect (the header's landmarks_whitened): where it takes no
+    effect (int8 maps, weights without a whitening) `[crops] whiten` may differ, also in maps
+    whose header still records the option, without refusal or a "mixed" map."""
+    rng = np.random.default_rng(3)
+
+    def rec(whiten: bool) -> PlaceRecognizer:
+        return PlaceRecognizer(replace_crops(recognizer.config, whiten=whiten), encoder=recognizer.encoder)
+
+    db = PlaceDatabase(rec(True), storage="int8")
+    db.add("a", _desc(rng, 8))
+    db.save(tmp_path / "m.npz")
+    # as written before the option left the comparison: the header's option tables record it
+    _rewrite_header(tmp_path / "m.npz", lambda h: [s.update({"crops.whiten": True}) for s in h["describing_configs"]])
+    other = PlaceDatabase.load(tmp_path / "m.npz", rec(False))
+    other.add("b", _desc(rng, 8))
+    other.save(tmp_path / "m.npz")
+    again = PlaceDatabase.load(tmp_path / "m.npz", rec(True))      # not "mixes two sets of options"
+    assert again.keys == ["a", "b"]
+
+
+def replace_crops(config: RecognizerConfig, **changes) -> RecognizerConfig:
+    from dataclasses import replace
+
+    return replace(config, crops=replace(config.crops, **changes))
+
+
+def test_saving_a_map_whose_name_is_a_glob_pattern_leaves_other_maps_temp_files(recognizer, tmp_path):
+    """Stale temp files are found by the map's name: `m[1].npz` once matched m1.npz's, removing
+    the file another writer was writing."""
+    theirs = tmp_path / ".m1.npz.abcd1234.tmp"
+    theirs.write_bytes(b"another writer's half-written map")
+    db = _database(recognizer, [_desc(np.random.default_rng(0), 8)])
+    db.save(tmp_path / "m[1].npz")
+    db.save(tmp_path / "*.npz")
+    assert theirs.exists()
+    stale = tmp_path / ".m[1].npz.dead0000.tmp"       # its own killed save's leftover still goes
+    stale.write_bytes(b"x")
+    db.save(tmp_path / "m[1].npz")
+    assert not stale.exists()

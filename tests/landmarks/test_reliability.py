@@ -634,6 +634,11 @@ def test_load_refuses_inconsistent_contents(tmp_path: Path, grid_rec, saved_db: 
         "counts-as-text": ({}, {"counts": good["counts"].astype(str)}),
         "counts-as-fractions": ({}, {"counts": good["counts"] + 0.5}),
         "landmarks-as-text": ({}, {"landmarks": good["landmarks"].astype("U3")}),
+        # what add() refuses, load refuses too (db shard wrote maps of them that could not be opened)
+        "empty-key": ({}, {"keys": np.array([""] + [str(k) for k in good["keys"][1:]])}),
+        "zero-image-size": ({}, {"image_size": np.zeros_like(good["image_size"])}),
+        "whitened-as-text": ({"landmarks_whitened": "false"}, {}),   # "false" is truthy
+        "precision-without-crops": ({"encoder_precisions": [{"holistic": "fp32"}]}, {}),
     }
     for name, (header, arrays) in cases.items():
         bad = _crafted(tmp_path, saved_db, f"{name}.npz", header, arrays)
@@ -641,7 +646,9 @@ def test_load_refuses_inconsistent_contents(tmp_path: Path, grid_rec, saved_db: 
             PlaceDatabase.load(bad, grid_rec)
 
 
-@pytest.mark.parametrize("header_text", ["[1, 2, 3]", "\"just a string\"", "{not json", "42"])
+@pytest.mark.parametrize("header_text", ["[1, 2, 3]", "\"just a string\"", "{not json", "42",
+                                         "[" * 100_000 + "]" * 100_000,          # RecursionError
+                                         '{"n_images": ' + "9" * 5000 + "}"])    # int too long to convert
 def test_load_refuses_header_that_is_not_a_json_object(tmp_path: Path, grid_rec, saved_db: Path,
                                                        header_text: str):
     with np.load(saved_db, allow_pickle=False) as z:

@@ -470,6 +470,7 @@ def test_hostile_manifests_and_damaged_small_files_are_one_database_error(rec, t
 
 
 def test_a_first_append_killed_midway_leaves_a_map_to_retry(rec, tmp_path, monkeypatch):
+    """Appending (db add --sharded, db build) keeps an empty map to append to again."""
     import landmarks.shards as shards
 
     rng = np.random.default_rng(4)
@@ -482,13 +483,52 @@ def test_a_first_append_killed_midway_leaves_a_map_to_retry(rec, tmp_path, monke
 
     monkeypatch.setattr(shards, "_write_shard", killed)
     with pytest.raises(KeyboardInterrupt):
-        write_sharded(db, tmp_path / "map")
+        ShardedMap(rec, tmp_path / "map").append([(k, db.description(k)) for k in db.keys])
     monkeypatch.undo()
     empty = ShardedMap.open(tmp_path / "map", rec)                 # an empty map, not a dead folder
     assert len(empty) == 0 and empty.query(_desc(rng)) == []
     assert empty.append([(k, db.description(k)) for k in db.keys]) == 5
     assert len(ShardedMap.open(tmp_path / "map", rec)) == 5
     assert not list((tmp_path / "map").glob(".manifest.json.*.tmp"))
+
+
+@pytest.mark.parametrize("existed", [False, True])
+def test_a_new_sharded_map_that_fails_midway_leaves_its_folder_as_it_was(rec, tmp_path, monkeypatch, existed):
+    """write_sharded (db shard) on a full disk: nothing of the new map stays, so the same
+    command runs again; the error names the map and how many images it keeps."""
+    import landmarks.shards as shards
+
+    rng = np.random.default_rng(4)
+    db = PlaceDatabase(rec)
+    for i in range(5):
+        db.add(f"k{i}", _desc(rng))
+    folder = tmp_path / "map"
+    if existed:
+        folder.mkdir()
+
+    def full_disk(*a, **k):
+        raise OSError("106400 requested and 28608 written")   # numpy's short write: no errno, no name
+
+    monkeypatch.setattr(shards, "_write_shard", full_disk)
+    with pytest.raises(OSError, match=r"cannot write the map .*map: .*written \(the disk full\?\); it keeps the 0"):
+        write_sharded(db, folder, shard_size=2)
+    monkeypatch.undo()
+    assert folder.exists() == existed
+    if existed:
+        assert [p.name for p in folder.iterdir() if not p.name.startswith(".manifest.json")] == []
+    write_sharded(db, folder, shard_size=2)
+    assert len(ShardedMap.open(folder, rec)) == 5
+
+
+def test_a_new_sharded_map_is_not_written_into_a_folder_with_other_files(rec, tmp_path):
+    folder = tmp_path / "notes"
+    folder.mkdir()
+    (folder / "mine.txt").write_text("keep me")
+    db = PlaceDatabase(rec)
+    db.add("k0", _desc(np.random.default_rng(0)))
+    with pytest.raises(DatabaseError, match="not empty and not a sharded map"):
+        write_sharded(db, folder)
+    assert (folder / "mine.txt").read_text() == "keep me" and sorted(p.name for p in folder.iterdir()) == ["mine.txt"]
 
 
 def test_maps_are_readable_as_the_umask_allows(rec, tmp_path):
