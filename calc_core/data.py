@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,13 @@ from .progress import progress
 from .warp import photometric_change, random_warp
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"}
+
+
+def default_train_dir() -> Path:
+    """The training photos when no folder is named: $LANDMARKS_TRAIN_DIR, else
+    ../shared/data/train_images beside the repository (not the working folder)."""
+    env = os.environ.get("LANDMARKS_TRAIN_DIR")
+    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data" / "train_images"
 
 
 def list_images(root: str | Path) -> list[Path]:

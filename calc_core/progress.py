@@ -8,6 +8,11 @@ from typing import TypeVar
 T = TypeVar("T")
 
 
+def counted(n: int, noun: str, plural: str | None = None) -> str:
+    """ "1 image", "3 images" (``plural`` where adding an s is wrong)."""
+    return f"{n} {noun if n == 1 else plural or noun + 's'}"
+
+
 def progress(items: Iterable[T], desc: str, total: int | None = None, unit: str = "image") -> Iterator[T]:
     """``items`` with a tqdm bar on stderr when stderr is a terminal; otherwise ``items`` as they are."""
     if not sys.stderr.isatty():

@@ -513,7 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="Run an ablation grid (see the module docstring for the file format).")
     p.add_argument("ablation", help="ablation TOML, e.g. configs/ablations/n_landmarks.toml")
     p.add_argument("--dataset", required=True, choices=DATASETS, help=DATASET_HELP)
-    add_dataset_options(p)
+    add_dataset_options(p, pair_default="day_left:night_right")
     p.add_argument("--out", required=True, help="write <name>.csv, <name>.png and <name>.json here")
     p.add_argument("--weights", help="CALC weights file for every point (default: [base] weights, else bundled)")
     p.add_argument("--bing-dir", help="folder holding the BING model files (else $LANDMARKS_BING_DIR, cache)")

@@ -225,7 +225,7 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
         gt = np.concatenate([gt, np.zeros((len(unmatched), len(database)), bool)])
     else:
         runs = None
-    return Dataset(name=name or f"{database_dir.name}:{queries_dir.name}", database=database,
+    return Dataset(name=name or "folders", database=database,
                    queries=queries, ground_truth=gt, pair=f"{database_dir.name}:{queries_dir.name}",
                    tolerance=tolerance, query_runs=runs)
 

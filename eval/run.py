@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calc_core.progress import counted
 from landmarks.sequence import PATH_SCORES
 
 from .metrics import evaluate_scores
@@ -32,13 +33,16 @@ GP_PAIRS = {"day_left:day_right": "viewpoint", "day_right:night_right": "day/nig
             "day_left:night_right": "viewpoint + day/night"}
 
 
-def add_dataset_options(p: argparse.ArgumentParser) -> None:
-    """Where the evaluation data is and how its ground truth is defined (eval and ablate share these)."""
-    p.add_argument("--pair", help="gardens_point traversals database:query (eval default: the three pairs "
-                   f"{', '.join(GP_PAIRS)} in one table; ablate default: day_left:night_right)")
+def add_dataset_options(p: argparse.ArgumentParser, pair_default: str | None = None) -> None:
+    """Where the evaluation data is and how its ground truth is defined (eval and ablate share
+    these); ``pair_default``: the one pair a command runs without --pair (None: eval's three)."""
+    default = pair_default or f"the three pairs {', '.join(GP_PAIRS)} in one table"
+    p.add_argument("--pair", help=f"gardens_point traversals database:query (default: {default})")
     p.add_argument("--tolerance", type=int, help="frames either side that count as the same place "
                    "(gardens_point default 2; folders: natural filename order)")
-    p.add_argument("--data-root", help="where datasets live (default $LANDMARKS_DATA_ROOT or ~/.cache/landmarks)")
+    p.add_argument("--data-root", help="where datasets live (default $LANDMARKS_DATA_ROOT, else the user cache, "
+                   "$XDG_CACHE_HOME/landmarks or ~/.cache/landmarks; a dataset missing there is taken from "
+                   "../shared/data beside the repository if it is there)")
     p.add_argument("--no-download", action="store_true", help="never download; fail with instructions instead")
     p.add_argument("--mini-dir", help="gardens_point_mini folder (default $LANDMARKS_GP_MINI, else <data root>/"
                    "gardens_point_mini, else ../shared/data/gardens_point_mini, else downloaded into the data root)")
@@ -59,7 +63,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", help="CALC weights file for crops and whole images (default: the bundled crop and "
                    "holistic weights)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
-    p.add_argument("--out", help="write results.json, pr_curves.png, matches.png and scores.npz here")
+    p.add_argument("--out", help="write results.json, pr_curves.png, matches.png and scores.npz here: for "
+                   "gardens_point without --pair into one subfolder per pair, DB_to_QUERY/, plus summary.json")
     p.add_argument("--cache-dir", help="descriptor cache (default: descriptor_cache in the user cache, "
                    "~/.cache/landmarks on Linux)")
     p.add_argument("--sequence-length", type=int, default=1, metavar="L",
@@ -149,7 +154,9 @@ def _describe_key(method, recognizer) -> str:
         options = describing_options(recognizer.config.to_dict())
         # fp32 and bf16 forwards give (slightly) different descriptors
         precisions = [recognizer.encoder.precision, recognizer.holistic_encoder.precision]
-        return "landmarks:" + json.dumps([options, recognizer.weights_hash, precisions], sort_keys=True)
+        # whitening by its effect, as maps record it (`[crops] whiten` does nothing without one)
+        return "landmarks:" + json.dumps([options, recognizer.weights_hash, precisions,
+                                          recognizer.whitens_landmarks], sort_keys=True)
     if method.name == "holistic":
         return f"holistic:{recognizer.holistic_encoder.weights_hash}:{recognizer.holistic_encoder.precision}"
     return method.name + ":" + json.dumps(getattr(method, "cache_params", {}), sort_keys=True)
@@ -273,7 +280,7 @@ def describe_cached(method, recognizer, images, paths, dataset_name, split, cach
             memo[key] = (*loaded, True)
             return memo[key]
     # minutes for a large set on first use: say what the silence is (stderr; results stay on stdout)
-    print(f"{dataset_name} {split}: describing {len(images)} images ({kind})"
+    print(f"{dataset_name} {split}: describing {counted(len(images), 'image')} ({kind})"
           + ("; cached for later runs" if path is not None else ""), file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     descs = method.describe(images)
@@ -490,6 +497,7 @@ def run_eval_command(args) -> int:
         if args.sequence_length < 1:
             raise ValueError(f"--sequence-length must be >= 1, got {args.sequence_length}")
         path_velocities = parse_velocity_range(args.sequence_velocity)
+        _note_missing_data_root(args)   # before a download into it starts
         datasets = [build_dataset(args, pair) for pair in pairs]
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -590,6 +598,18 @@ def remove_stale_temp_files(cache_dir: Path) -> None:
                 tmp.unlink()
         except OSError:   # another run removed or renamed it meanwhile
             pass
+
+
+def _note_missing_data_root(args) -> None:
+    """A data root the user named (--data-root, $LANDMARKS_DATA_ROOT) that does not exist is
+    where a download would go: say so, since it is more often a typo than a wish."""
+    from .datasets import ENV_DATA_ROOT
+
+    named = args.data_root if args.data_root is not None else os.environ.get(ENV_DATA_ROOT, "").strip() or None
+    if args.dataset == "gardens_point" and named and not Path(named).expanduser().exists():
+        source = "--data-root" if args.data_root is not None else f"${ENV_DATA_ROOT}"
+        print(f"note: data root {named} ({source}) does not exist (a typo?); the dataset would be "
+              f"downloaded into it", file=sys.stderr)
 
 
 def _default_cache_dir(args) -> Path:

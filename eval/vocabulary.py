@@ -45,7 +45,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from calc_core.data import list_images   # training photos, recursively, by path
+from calc_core.data import default_train_dir, list_images   # training photos, recursively, by path
 from calc_core.preprocess import to_gray
 from landmarks.download import user_cache_dir as default_cache_dir  # one cache for all downloads
 
@@ -405,13 +405,6 @@ def train_vocabulary(image_paths: Iterable[str | os.PathLike], branching: int = 
 # ----------------------------------------------------------------------------- default + cache
 
 
-def repo_root() -> Path:
-    return Path(__file__).resolve().parents[1]
-
-
-def default_train_dir() -> Path:
-    env = os.environ.get("LANDMARKS_TRAIN_DIR")
-    return Path(env) if env else repo_root().parent / "shared" / "data" / "train_images"
 
 
 def cache_file_name(branching: int = DEFAULT_BRANCHING, depth: int = DEFAULT_DEPTH,

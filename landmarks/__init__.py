@@ -9,6 +9,7 @@ from calc_core.preprocess import InvalidImageError
 
 from .config import ConfigError, CropConfig, MatchConfig, ProposalConfig, RecognizerConfig, VerifyConfig
 from .database import DatabaseError, DuplicateKeyError, Match, PlaceDatabase, calibrate_threshold
+from .download import DownloadError
 from .images import load_image
 from .loops import LoopClosure, LoopConfig, LoopDetector
 from .proposals import BingModelError
@@ -17,7 +18,7 @@ from .sequence import sequence_scores
 from .shards import ShardedMap, write_sharded
 
 __all__ = [
-    "InvalidImageError", "ConfigError", "DatabaseError", "DuplicateKeyError", "BingModelError",
+    "InvalidImageError", "ConfigError", "DatabaseError", "DuplicateKeyError", "BingModelError", "DownloadError",
     "RecognizerConfig", "ProposalConfig", "CropConfig", "MatchConfig", "VerifyConfig", "PlaceRecognizer",
     "ImageDescription", "PlaceDatabase", "Match", "calibrate_threshold", "load_image", "LoopDetector",
     "LoopConfig", "LoopClosure", "sequence_scores", "ShardedMap", "write_sharded",

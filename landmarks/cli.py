@@ -14,6 +14,7 @@ import warnings
 from pathlib import Path
 
 from calc_core.config import finite_number, whole_number_at_least
+from calc_core.progress import counted
 
 
 def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
@@ -325,7 +326,7 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
     if not report.added and not is_sharded_map(path):   # nothing described, nothing written: no map to speak of
         return _no_map_made(path, "built", len(files), [item for item, _ in report.skipped])
     kept = f" ({report.shards_before} shard(s) kept from an earlier build)" if report.shards_before else ""
-    print(f"built {path}: added {report.added} images in {report.shards_written} shard(s){kept}, skipped "
+    print(f"built {path}: added {counted(report.added, 'image')} in {report.shards_written} shard(s){kept}, skipped "
           f"{len(report.skipped)}; {time.perf_counter() - t0:.1f} s with --engine {args.engine}"
           + (f" --workers {args.workers}" if args.engine == "ray" else ""))
     for item, _ in report.skipped:
@@ -416,7 +417,7 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
               f"({len(files) - added - len(skipped) - len(present)} not added; rerun with --skip-existing "
               f"to add them)", file=sys.stderr)
         return 130
-    print(f"added {added} images, skipped {len(skipped)}" + (f", {len(present)} already in the map" if present else "")
+    print(f"added {counted(added, 'image')}, skipped {len(skipped)}" + (f", {len(present)} already in the map" if present else "")
           + f"; {len(db)} in {path}")
     for s in skipped:
         print(f"  skipped: {s}")
@@ -448,7 +449,7 @@ def cmd_db(args) -> int:
     db = _open_map(path, rec, args.allow_config_change)
     matches = db.query(args.image, k=args.k, method=args.method)
     for m in matches:
-        print(f"{m.score:.4f}  {shown_key(m.key)}  ({m.method}, {m.n_mutual} pairs)")
+        print(f"{m.score:.4f}  {shown_key(m.key)}  ({match_text(m)})")
     if not matches:
         print("database is empty")
     return 0
@@ -517,8 +518,16 @@ def _db_shard(args, rec, source: Path) -> int:
     except OSError as exc:   # a folder that refuses writes in a way the check above cannot see
         raise OSError(f"cannot write the sharded map {out}: {exc.strerror or exc}") from None
     n_shards = -(-len(db) // args.shard_size)
-    print(f"wrote {args.out}: {len(db)} images in {n_shards} shard(s) of up to {args.shard_size}")
+    print(f"wrote {args.out}: {counted(len(db), 'image')} in {n_shards} shard(s) of up to {args.shard_size}")
     return 0
+
+
+def match_text(m) -> str:
+    """How a match was scored, in words: "fusion, 22 mutual landmark matches, 7 consistent"."""
+    if m.method == "holistic":
+        return "holistic"
+    checked = f", {m.inliers} consistent" if m.verified_score is not None else ""
+    return f"{m.method}, {m.n_mutual} mutual landmark match{'es' if m.n_mutual != 1 else ''}{checked}"
 
 
 def shown_key(key: str) -> str:
@@ -551,7 +560,7 @@ def cmd_relocalise(args) -> int:
               + (f" (best: {shown_key(best.key)}, score {score_against(best.score, args.threshold)})" if best
                  else " (the map is empty)"))
         return 1
-    print(f"{shown_key(m.key)}  score {score_against(m.score, args.threshold)}  ({m.method}, {m.n_mutual} pairs)")
+    print(f"{shown_key(m.key)}  score {score_against(m.score, args.threshold)}  ({match_text(m)})")
     return 0
 
 
@@ -577,6 +586,11 @@ def _frames(source: str):
         return
     if not path.is_file():
         raise OSError(f"{source}: no such folder or video file")
+    from calc_core.data import IMAGE_SUFFIXES
+
+    if path.suffix.lower() in IMAGE_SUFFIXES:   # one frame of the folder, given for the folder
+        raise OSError(f"{source}: an image; loops takes a folder of frames or a video file "
+                      f"(its folder: {path.parent})")
     # FFmpeg's own complaints about a file it cannot decode go to stderr; our one line says it
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     video = cv2.VideoCapture(str(path))
@@ -655,13 +669,13 @@ def cmd_loops(args) -> int:
               file=sys.stderr)
         return 130 if interrupted else 2
     closures = detector.closures()
-    print(f"{n} frames, {len(closures)} closures, {n / seconds:.1f} frames/s "
+    print(f"{counted(n, 'frame')}, {counted(len(closures), 'closure')}, {n / seconds:.1f} frames/s "
           f"(threshold {_loop_thresholds(detector.config)}, {cfg.consecutive} consecutive, last {cfg.exclude_recent} "
           f"frames excluded)")
     # the first frame with enough candidates is frame exclude_recent + min_candidates (0-based),
     # and a closure needs `consecutive` matching frames from there
     if n < cfg.exclude_recent + cfg.min_candidates + cfg.consecutive:
-        print(f"note: with {n} frames none could close a loop: a frame's candidates are the frames before "
+        print(f"note: with {counted(n, 'frame')} none could close a loop: a frame's candidates are the frames before "
               f"the last {cfg.exclude_recent} (--exclude-recent), at least {cfg.min_candidates} are needed, "
               f"and {cfg.consecutive} frames in a row must match (--consecutive)")
     if args.out:
@@ -879,8 +893,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _add_command(sub, "whiten-crops", help="learn the landmark whitening of a crop weights file on training photos")
     p.add_argument("weights", help="CALC crop weights file (e.g. calc_core/weights/calc_encoder.pt)")
     p.add_argument("--out", required=True, help="where to write the weights with the landmark whitening")
-    p.add_argument("--data-dir", default="../shared/data/train_images",
-                   help="training photos (default ../shared/data/train_images); never evaluation images")
+    p.add_argument("--data-dir", help="training photos (default $LANDMARKS_TRAIN_DIR, else "
+                   "../shared/data/train_images beside the repository); never evaluation images")
     p.add_argument("--method", choices=["learned", "pca"], default="learned",
                    help="learned from appearance-changed pairs of crops (default, as shipped) or plain PCA-whitening")
     p.add_argument("--photos", type=_positive_int, default=1000, help="training photos to fit on (default 1000)")
@@ -895,6 +909,13 @@ def cmd_whiten_crops(args) -> int:
     from .config import RecognizerConfig
     from .whiten import whiten_crop_weights
 
+    from calc_core.data import default_train_dir
+
+    if args.data_dir is None:
+        args.data_dir = str(default_train_dir())
+        if not Path(args.data_dir).is_dir():
+            raise OSError(f"{args.data_dir}: no such folder of training photos; name one with --data-dir "
+                          f"or $LANDMARKS_TRAIN_DIR")
     if not Path(args.data_dir).is_dir():
         raise OSError(f"--data-dir {args.data_dir}: no such folder of training photos")
     cfg = RecognizerConfig.from_toml(args.config) if args.config else RecognizerConfig()

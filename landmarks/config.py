@@ -27,6 +27,9 @@ def _path_text(value):
 
 @dataclass
 class ProposalConfig:
+    """`[proposals]`: where landmark boxes come from (BING, or grid/random for ablations) and which
+    are kept. Each option is explained beside it here and in configs/landmarks.toml."""
+
     source: Literal["bing", "grid", "random"] = "bing"  # grid/random: does BING matter? (ablation)
     # folder with ObjNessB2W8*.yml.gz; else LANDMARKS_BING_DIR, cache, download
     bing_dir: str | None = field(default=None, metadata=PATH_OPTION)
@@ -60,6 +63,9 @@ class ProposalConfig:
 
 @dataclass
 class CropConfig:
+    """`[crops]`: how a box becomes a crop descriptor (aspect, equalisation, per-image centring,
+    landmark whitening). Each option is explained beside it here and in configs/landmarks.toml."""
+
     # "stretch": resize the box to 160x120 whatever its shape; "expand": grow the box to 4:3
     # first (inside the image where possible) so landmarks are not distorted.
     aspect: Literal["stretch", "expand"] = "stretch"
@@ -78,6 +84,10 @@ class CropConfig:
 
 @dataclass
 class MatchConfig:
+    """`[matching]`: how two images are scored (method, fusion, normalisation) and how a map is
+    searched (shortlist, index, storage). Each option is explained beside it here and in
+    configs/landmarks.toml."""
+
     # the default is the method best across viewpoint and appearance change (MODEL_CARD.md, README)
     method: Literal["landmarks", "holistic", "fusion"] = "fusion"
     cross_check: bool = True         # keep only mutual nearest neighbours
@@ -128,6 +138,9 @@ class MatchConfig:
 
 @dataclass
 class VerifyConfig:
+    """`[verification]`: spatial verification of landmark matches (verify.py). Each option is
+    explained beside it here and in configs/landmarks.toml."""
+
     # spatial verification (verify.py): a pair's landmark score counts in full only the matches that
     # agree on one shift-and-scale placement of the boxes; off = every mutual match counts (ablation)
     enabled: bool = True
@@ -149,6 +162,10 @@ class VerifyConfig:
 
 @dataclass
 class RecognizerConfig:
+    """The whole recogniser: weights, precision and the four sections above; ``from_toml(path)``
+    reads a TOML file (configs/landmarks.toml lists every option at its default), ``to_dict()``
+    is what a map records. Bad values are a ConfigError naming the option."""
+
     # CALC weights for the landmark crops; None = the bundled crop weights
     weights: str | None = field(default=None, metadata=PATH_OPTION)
     # CALC weights for whole images. None: the bundled holistic weights when `weights` is unset too,

@@ -633,6 +633,17 @@ class _Snapshot:
 
 
 class PlaceDatabase:
+    """A map of places in memory: described images under unique keys.
+
+    ``add(key, image_or_description)`` describes and stores one image; ``query(image, k)`` gives
+    the k best :class:`Match` es; ``relocalise(image, threshold)`` the best one only if its score
+    reaches the threshold; ``score_images`` every stored image's scores. ``save(path)`` writes
+    one ``.npz`` file atomically and ``load(path, recognizer)`` reads it back, refusing a map
+    that other weights or describing options made. Queries may run from several threads while
+    one adds; writers of one file take turns through a lock file beside it (``.NAME.lock``).
+    Maps larger than memory: :class:`landmarks.ShardedMap`.
+    """
+
     def __init__(self, recognizer: PlaceRecognizer, storage: str | None = None):
         """An empty database; ``storage`` (default: the config's ``matching.storage``) is
         "float16" or "int8"."""

@@ -210,7 +210,8 @@ def test_landmarks_and_fusion_share_one_cache_file(tmp_path, capsys):
     from landmarks.config import RecognizerConfig
 
     encoder = SimpleNamespace(precision="fp32")
-    recognizer = SimpleNamespace(config=RecognizerConfig(), weights_hash="h+g", encoder=encoder, holistic_encoder=encoder)
+    recognizer = SimpleNamespace(config=RecognizerConfig(), weights_hash="h+g", encoder=encoder, holistic_encoder=encoder,
+                                 whitens_landmarks=True)
     image = tmp_path / "0.png"
     image.write_bytes(b"x")
     calls = []
@@ -225,7 +226,7 @@ def test_landmarks_and_fusion_share_one_cache_file(tmp_path, capsys):
     again, _, _ = describe_cached(method("fusion"), recognizer, [None], [image], "d", "queries", tmp_path, {})
     assert calls == ["landmarks"] and np.array_equal(first, again)
     # the minutes a large set takes the first time are announced, once, on stderr; a cache hit is silent
-    assert capsys.readouterr().err == "d queries: describing 1 images (landmarks); cached for later runs\n"
+    assert capsys.readouterr().err == "d queries: describing 1 image (landmarks); cached for later runs\n"
 
 
 def test_relative_paths_in_an_ablation_file_are_read_from_its_folder(tmp_path, monkeypatch):

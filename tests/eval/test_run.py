@@ -307,6 +307,21 @@ def test_out_data_root_or_cache_pointing_at_a_file_say_so(tmp_path, capsys):
     assert f"--out {f}: is a file, not a folder" in capsys.readouterr().err
 
 
+def test_a_named_data_root_that_does_not_exist_is_noted_before_any_download(tmp_path, capsys, monkeypatch):
+    typo = tmp_path / "dtaa"
+    assert main(["eval", "gardens_point", "--data-root", str(typo), "--no-download", "--methods", "pixels"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"note: data root {typo} (--data-root) does not exist (a typo?)") and not typo.exists()
+    monkeypatch.setenv("LANDMARKS_DATA_ROOT", str(typo))
+    assert main(["eval", "gardens_point", "--no-download", "--methods", "pixels"]) == 2
+    assert f"note: data root {typo} ($LANDMARKS_DATA_ROOT) does not exist" in capsys.readouterr().err
+    monkeypatch.delenv("LANDMARKS_DATA_ROOT")
+    (tmp_path / "data").mkdir()
+    assert main(["eval", "gardens_point", "--data-root", str(tmp_path / "data"), "--no-download",
+                 "--methods", "pixels"]) == 2
+    assert "note: data root" not in capsys.readouterr().err
+
+
 def test_open_set_table_leaves_precision_blank_without_a_threshold():
     from eval.run import format_table
 
@@ -330,16 +345,20 @@ def test_the_cache_key_follows_what_changes_a_description_and_nothing_else(tmp_p
     from landmarks.config import RecognizerConfig
     from landmarks.recognizer import PlaceRecognizer
 
-    def key(method="landmarks", **sections):
+    def key(method="landmarks", encoder=None, **sections):
         cfg = RecognizerConfig.from_dict(sections)
-        rec = PlaceRecognizer(cfg, encoder=CalcEncoder.untrained(0, precision=cfg.precision))
+        rec = PlaceRecognizer(cfg, encoder=encoder or CalcEncoder.untrained(0, precision=cfg.precision))
         return _describe_key(make_method(method, rec), rec)
 
     base = key()
     assert key(proposals={"bing_dir": str(tmp_path), "allow_download": False}) == base   # where BING lies
     assert key(matching={"shortlist": 7}) == base                                          # scoring only
-    for changed in ({"proposals": {"n_landmarks": 10}}, {"crops": {"centre": False}}, {"crops": {"whiten": False}}):
+    for changed in ({"proposals": {"n_landmarks": 10}}, {"crops": {"centre": False}}):
         assert key(**changed) != base, changed
+    # whitening by its effect: the bundled crop weights carry one, untrained ones none
+    shipped = CalcEncoder.pretrained(precision="bf16")
+    assert key(encoder=shipped, crops={"whiten": False}) != key(encoder=shipped)
+    assert key(crops={"whiten": False}) == base
     for method in ("landmarks", "holistic"):   # fp32 and bf16 forwards differ slightly
         assert key(method, precision="fp32") != key(method, precision="bf16")
 

@@ -544,7 +544,7 @@ def test_db_add_skips_and_lists_a_truncated_jpeg_with_skip_existing_too(capsys, 
     monkeypatch.setattr(cv2, "imdecode", opencv4_imdecode)
     db_path = tmp_path / "map.npz"
     common = ["--weights", files["weights"], "--config", files["small"]]
-    for extra, said in (([], "added 1 images, skipped 1; 1 in"),
+    for extra, said in (([], "added 1 image, skipped 1; 1 in"),
                         (["--skip-existing"], "added 0 images, skipped 1, 1 already in the map; 1 in")):
         rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, folder, *extra, *common)
         assert rc == 0 and said in out and f"skipped: {folder / 'b.jpg'}" in out, (out, err)
@@ -578,7 +578,7 @@ def test_path_keys_are_absolute_and_found_from_another_working_folder(capsys, mo
     monkeypatch.chdir(tmp_path / "a")
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "day/0.png", "day/1.png", "day/2.png",
                               "--skip-existing", *common)
-    assert rc == 0 and "added 1 images, skipped 0, 2 already in the map; 3 in" in out, (out, err)
+    assert rc == 0 and "added 1 image, skipped 0, 2 already in the map; 3 in" in out, (out, err)
     assert _keys_of(capsys, monkeypatch, db_path, common)[2] == str(day.resolve() / "2.png")
     # the file's path counts whatever --key says: the same file is not stored again under its name
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "day", "--key", "name", *common)
@@ -606,7 +606,7 @@ def test_path_keys_of_maps_made_before_are_still_found(capsys, monkeypatch, file
     monkeypatch.chdir(tmp_path)
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, "a/day/0.png", "a/day/1.png",
                               "--skip-existing", *common)
-    assert rc == 0 and "added 1 images, skipped 0, 1 already in the map; 2 in" in out, (out, err)
+    assert rc == 0 and "added 1 image, skipped 0, 1 already in the map; 2 in" in out, (out, err)
     assert _keys_of(capsys, monkeypatch, db_path, common) == ["a/day/0.png", str((tmp_path / "a" / "day" / "1.png").resolve())]
 
 
@@ -855,3 +855,12 @@ def test_a_loop_of_symbolic_links_as_the_map_is_one_line(capsys, monkeypatch, fi
     loop.symlink_to(loop.name)
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", loop, files["image"], "--weights", files["weights"])
     assert_clean_failure(rc, err, f"{loop}: a loop of symbolic links")
+
+
+def test_a_match_is_printed_in_words():
+    from landmarks import Match
+    from landmarks.cli import match_text
+
+    assert match_text(Match("k", 2.1, "fusion", 22, 7, 0.31)) == "fusion, 22 mutual landmark matches, 7 consistent"
+    assert match_text(Match("k", 0.2, "landmarks", 1)) == "landmarks, 1 mutual landmark match"   # not verified
+    assert match_text(Match("k", 0.4, "holistic", 0)) == "holistic"

@@ -268,9 +268,14 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     (tmp_path / "clip.mp4").write_bytes(b"not a video")
     assert main(["loops", str(tmp_path / "clip.mp4")]) == 2
     assert "clip.mp4: OpenCV cannot read it as a video" in capsys.readouterr().err
-    (tmp_path / "notes.jpg").write_text("not an image")     # OpenCV opens it, then reads nothing
-    assert main(["loops", str(tmp_path / "notes.jpg")]) == 2
-    assert "notes.jpg: OpenCV read no frame from it" in capsys.readouterr().err
+    empty = cv2.VideoWriter(str(tmp_path / "empty.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (80, 60))
+    empty.release()                                          # OpenCV opens it, then reads nothing
+    assert main(["loops", str(tmp_path / "empty.avi")]) == 2
+    assert "empty.avi: OpenCV read no frame from it" in capsys.readouterr().err
+    (tmp_path / "Image000.jpg").write_text("one frame, given for its folder")
+    assert main(["loops", str(tmp_path / "Image000.jpg")]) == 2
+    assert f"Image000.jpg: an image; loops takes a folder of frames or a video file (its folder: {tmp_path})" \
+        in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     for bad in ("nan", "inf", "-inf"):   # never matches, or matches everything: refused as the flags are read

@@ -344,7 +344,7 @@ def test_cli_sharded_add_passes_allow_config_change_on_and_refuses_a_wider_one_f
                       "--config", grid_config)[0] == 0
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "map", query, "--key", "path",
                               "--config", narrow, "--allow-config-change")
-    assert rc == 0 and "added 1 images" in out and "11 in" in out, err
+    assert rc == 0 and "added 1 image" in out and "11 in" in out, err
     manifest = json.loads((tmp_path / "map" / "manifest.json").read_text())
     assert [s["proposals.n_landmarks"] for s in manifest["describing_configs"]] == [12, 8]
     described = []

@@ -1,5 +1,7 @@
 """Landmark whitening (landmarks.whiten): fitted on training photos' crops, stored in the crop
 weights, applied after centring, and recorded in maps."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -143,6 +145,20 @@ def test_cli_names_a_missing_photo_folder_and_a_bad_output(plain_weights, tmp_pa
         assert rc == 2
         assert flag in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
+
+
+def test_cli_finds_the_photos_as_the_other_commands_do(plain_weights, tmp_path, capsys, monkeypatch):
+    """No --data-dir: $LANDMARKS_TRAIN_DIR, else ../shared beside the repository, from any folder
+    (it was ../shared relative to the working folder)."""
+    from calc_core.data import default_train_dir
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("LANDMARKS_TRAIN_DIR", raising=False)
+    assert default_train_dir() == Path(__file__).resolve().parents[2].parent / "shared" / "data" / "train_images"
+    monkeypatch.setenv("LANDMARKS_TRAIN_DIR", str(tmp_path / "photos_here"))
+    assert main(["whiten-crops", str(plain_weights), "--out", str(tmp_path / "o.pt")]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'photos_here'}: no such folder of training photos" in err and "LANDMARKS_TRAIN_DIR" in err
 
 
 def test_int8_maps_refuse_whitened_descriptors_with_a_clear_error(plain_weights, train_dir, tmp_path):
