@@ -94,8 +94,12 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
+        # an option of a nested table written outside it (`method = ...` above `[matching]`)
+        homes = [f"[{f'{table}.' if table else ''}{name}] {key}" for key in unknown for name in fields
+                 if dataclasses.is_dataclass(hints[name]) and key in {g.name for g in dataclasses.fields(hints[name])}]
+        hint = f" (did you mean {' or '.join(homes)}?)" if homes else ""
         raise ConfigError(
-            f"{place}: unknown option(s) {', '.join(unknown)}; accepted: {', '.join(sorted(fields))}"
+            f"{place}: unknown option(s) {', '.join(unknown)}{hint}; accepted: {', '.join(sorted(fields))}"
         )
     kwargs = {}
     for name, value in data.items():

@@ -401,7 +401,10 @@ def parse_gp_pair(pair: str) -> tuple[str, str]:
     """``"database:query"`` -> (database traversal, query traversal), validated."""
     accepted = ", ".join(GP_TRAVERSALS)
     parts = [p.strip() for p in pair.split(":")]
-    if len(parts) != 2 or not all(p in GP_TRAVERSALS for p in parts):
+    if len(parts) == 2 and (unknown := [p for p in parts if p not in GP_TRAVERSALS]):
+        raise ValueError(f"Gardens Point pair {pair!r}: {unknown[0]!r} is not one of its traversals, "
+                         f"{accepted} (e.g. 'day_left:night_right')")
+    if len(parts) != 2:
         raise ValueError(f"Gardens Point pair must be 'database:query' with both names among "
                          f"{accepted} (e.g. 'day_left:night_right'), got {pair!r}")
     if parts[0] == parts[1]:   # every query would be its own database image

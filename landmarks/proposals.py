@@ -52,10 +52,12 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
     ``../shared/models/bing`` beside the repository, else a download into the user cache."""
     if explicit:
         folder = Path(explicit).expanduser()
+        where = "from --bing-dir, or the config's proposals.bing_dir, relative to the config file"
+        if not folder.is_dir():
+            raise BingModelError(f"BING model folder {folder} ({where}): no such folder")
         if not _has_models(folder):
             missing = [n for n in BING_MODEL_FILES if not (folder / n).is_file()]
-            raise BingModelError(f"BING model folder {folder} (from --bing-dir or the config's "
-                                 f"proposals.bing_dir) lacks {', '.join(missing)}")
+            raise BingModelError(f"BING model folder {folder} ({where}) lacks {', '.join(missing)}")
         return folder
     env = os.environ.get("LANDMARKS_BING_DIR")
     if env:

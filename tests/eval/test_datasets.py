@@ -381,6 +381,8 @@ def test_bad_pair_lists_accepted_values(tmp_path: Path, pair: str):
         gardens_point(tmp_path, pair=pair, download=False)
     for name in ds.GP_TRAVERSALS:
         assert name in str(info.value)
+    if pair == "day_left:night_left":
+        assert "'night_left' is not one of its traversals" in str(info.value)
 
 
 def assert_clear_offline_message(message: str, root: Path):

@@ -222,7 +222,10 @@ def test_unwritable_database_path(capsys, monkeypatch, files, tmp_path: Path):
 def test_bad_bing_dir(capsys, monkeypatch, files, tmp_path: Path):
     rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"],
                               "--bing-dir", tmp_path)
-    assert rc == 2 and "Traceback" not in err and str(tmp_path) in err
+    assert rc == 2 and "Traceback" not in err and str(tmp_path) in err and "lacks ObjNess" in err
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"],
+                              "--bing-dir", tmp_path / "models" / "bing")
+    assert_clean_failure(rc, err, f"{tmp_path / 'models' / 'bing'}", "no such folder")
 
 
 @needs_bing

@@ -46,6 +46,8 @@ def test_int8_storage_with_centred_landmarks_is_refused_naming_both_options():
     ("[verification]\ninconsistent_weight = 2\n", "bad.toml: [verification] option 'inconsistent_weight' must be in [0, 1], got 2"),
     ("[proposals]\nn_landmarkz = 1\n", "bad.toml: [proposals]: unknown option(s) n_landmarkz"),
     ("[proposalz]\nx = 1\n", "bad.toml: unknown option(s) proposalz"),
+    # an option written above its table's header
+    ('method = "landmarks"\n[crops]\n', "bad.toml: unknown option(s) method (did you mean [matching] method?)"),
 ])
 def test_config_errors_name_the_file_and_the_table(tmp_path: Path, text: str, message: str):
     """As a user reads them: the file, then the TOML table, then the option (not "bad.toml.matching")."""
