@@ -152,7 +152,9 @@ def cmd_describe(args) -> int:
     rec = _recognizer(args)
     d = rec.describe(args.image)
     text = json.dumps({"image": args.image, "image_size": d.image_size, "n_landmarks": d.n_landmarks,
-                       "timings_ms": d.timings_ms, "boxes": None}, indent=2)
+                       "timings_ms": d.timings_ms,
+                       "box_format": "x0, y0, x1, y1 in pixels of the image, best proposal first",
+                       "boxes": None}, indent=2)
     # one line per box (x0, y0, x1, y1), not four: still JSON
     boxes = ",\n".join(f"    {json.dumps(b)}" for b in d.boxes.round(1).tolist())
     print(text.replace('"boxes": null', f'"boxes": [\n{boxes}\n  ]' if boxes else '"boxes": []'))
