@@ -23,7 +23,8 @@ from .encoder_check import DEFAULT_DEV_DATA, ENV_DEV_DATA
 TOLERANCE = 2
 NEAR = 6
 # auto: its fusion frames' threshold, its landmark frames at the landmark default
-SWEPT_THRESHOLDS = {"landmarks": (0.15, 0.2, 0.25, 0.3), "fusion": (3.0, 3.5, 4.0), "auto": (3.0, 3.5, 4.0)}
+SWEPT_THRESHOLDS = {"landmarks": (0.1, 0.15, 0.2, 0.25), "fusion": (3.0, 3.5, 3.75, 4.0),
+                    "auto": (3.0, 3.5, 3.75, 4.0)}
 
 
 def replay(history, cfg, labels) -> dict:

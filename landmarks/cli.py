@@ -880,7 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=finite_float, help="score a match needs, on the method's scale (default: "
-                   "0.2 for landmarks (0.25 unwhitened), 3.5 for fusion z-scores and auto's fusion frames; "
+                   "0.15 for landmarks (0.25 unwhitened), 3.75 for fusion z-scores and auto's fusion frames; "
                    "required for holistic)")
     p.add_argument("--landmark-threshold", type=finite_float,
                    help="auto: the score its frames scored by landmarks need (default as --method landmarks)")

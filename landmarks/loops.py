@@ -23,7 +23,7 @@ from .recognizer import ImageDescription, PlaceRecognizer
 
 
 # thresholds with no false closure on the Gardens Point revisit of eval.loop_check (docs/runs/loop_check.txt)
-DEFAULT_THRESHOLDS = {"landmarks": 0.2, "fusion": 3.5}
+DEFAULT_THRESHOLDS = {"landmarks": 0.15, "fusion": 3.75}
 # landmark scores of unwhitened crops ([crops] whiten off, or weights without a landmark whitening)
 # run higher: the same check at commit da9d073 gave 4 false closures at 0.2, none from 0.25
 UNWHITENED_LANDMARK_THRESHOLD = 0.25
@@ -89,7 +89,7 @@ class LoopConfig:
         if self.method == "auto" and self.threshold is not None and 0 <= self.threshold <= 1:
             # landmark scores lie in [0, 1]: such a value was meant for them (landmarks was the default)
             raise ValueError(f"option 'threshold' = {self.threshold} is on the landmark scale, but method 'auto' "
-                             f"applies it to fusion's z-scores (default 3.5): set 'landmark_threshold' for its "
+                             f"applies it to fusion's z-scores (default 3.75): set 'landmark_threshold' for its "
                              f"landmark frames, or method 'landmarks'")
         if self.landmark_threshold is not None and self.method != "auto":
             raise ValueError("option 'landmark_threshold' is for method 'auto' (its frames scored by landmarks); "

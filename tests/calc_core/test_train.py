@@ -121,15 +121,19 @@ def test_tiny_training_run_checkpoints_and_resumes(tmp_path, mini_dir):
     assert enc.meta["steps"] == 5
 
 
-def test_shipped_recipe_is_v2_standard_plus_the_holistic_power_and_old_recipes_keep_their_photos():
+def test_shipped_recipe_is_v2_color_gray_plus_the_holistic_power_and_old_recipes_keep_their_photos():
     from pathlib import Path
 
     from calc_core.train import load_config
 
     root = Path(__file__).resolve().parents[2] / "configs"
-    shipped, v2 = load_config(root / "calc_train.toml"), load_config(root / "calc_recipes" / "v2_standard.toml")
-    # v2_standard made the network; the shipped file adds the square root of whole-image descriptors
+    shipped, v2 = load_config(root / "calc_train.toml"), load_config(root / "calc_recipes" / "v2_color_gray.toml")
+    # v2_color_gray made the network; the shipped file adds the square root of whole-image descriptors
     assert replace(shipped, out_dir=v2.out_dir, holistic_power=1.0) == v2 and shipped.holistic_power == 0.5
+    # and it is v2_standard with colour-to-gray views only, over the same steps
+    standard = load_config(root / "calc_recipes" / "v2_standard.toml")
+    assert replace(v2, appearance=(), appearance_p=standard.appearance_p, max_steps=standard.max_steps,
+                   max_minutes=standard.max_minutes, eval_every=standard.eval_every, out_dir=standard.out_dir) == standard
     v1 = load_config(root / "calc_recipes" / "contrastive_lr1e-4.toml")   # the landmark-crop encoder's
     assert v1.data_subsets == ("bsds500", "scene15", "sun_hays80") and v1.contrastive_weight == 10.0
 

@@ -149,21 +149,21 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     plain = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False)), encoder=whitened.encoder)
     assert whitened.whitens_landmarks and not plain.whitens_landmarks
     landmarks = LoopConfig(method="landmarks")
-    assert LoopDetector(whitened, landmarks).config.threshold == 0.2
+    assert LoopDetector(whitened, landmarks).config.threshold == 0.15
     assert LoopDetector(plain, landmarks).config.threshold == 0.25    # measured on unwhitened scores at da9d073
-    assert LoopDetector(plain, LoopConfig(method="fusion")).config.threshold == 3.5
+    assert LoopDetector(plain, LoopConfig(method="fusion")).config.threshold == 3.75
     # auto: fusion's threshold, and the landmark one that fits the recogniser for its landmark frames
     assert [(d.config.threshold, d.config.threshold_for("landmarks")) for d in (LoopDetector(whitened), LoopDetector(plain))] \
-        == [(3.5, 0.2), (3.5, 0.25)]
+        == [(3.75, 0.15), (3.75, 0.25)]
     mine = LoopConfig(method="landmarks", threshold=0.3)
     assert LoopDetector(plain, mine).config.threshold == 0.3 and mine.threshold == 0.3
 
 
 def test_thresholds_default_per_method():
-    assert LoopConfig(method="landmarks").score_threshold == 0.2 and LoopConfig(method="fusion").score_threshold == 3.5
+    assert LoopConfig(method="landmarks").score_threshold == 0.15 and LoopConfig(method="fusion").score_threshold == 3.75
     assert LoopConfig(method="landmarks", threshold=0.1).score_threshold == 0.1
-    auto = LoopConfig()      # the default: fusion frames at 3.5, landmark frames at 0.2, switching at 100
-    assert auto.method == "auto" and (auto.threshold_for("fusion"), auto.threshold_for("landmarks")) == (3.5, 0.2)
+    auto = LoopConfig()      # the default: fusion frames at 3.75, landmark frames at 0.15, switching at 100
+    assert auto.method == "auto" and (auto.threshold_for("fusion"), auto.threshold_for("landmarks")) == (3.75, 0.15)
     assert (auto.scale_for(99), auto.scale_for(100)) == ("landmarks", "fusion")
     assert LoopConfig(landmark_threshold=0.3).threshold_for("landmarks") == 0.3
     with pytest.raises(ValueError, match="'landmark_threshold' is for method 'auto'"):
