@@ -164,8 +164,6 @@ def cmd_describe(args) -> int:
 def cmd_match(args) -> int:
     import cv2
 
-    from calc_core.files import temp_path_beside
-
     from .images import load_image
     from .score import normaliser
     from .verify import verify_pair
@@ -195,20 +193,33 @@ def cmd_match(args) -> int:
                                  + (f"verified {verified:.3f} ({int(keep.sum())} consistent), "
                                     if rec.config.verification.enabled else "verification off, ")
                                  + f"holistic {holistic:.3f}")
-        # to a temp file, renamed over --out: a failed write (a full disk) keeps the old picture
-        tmp = temp_path_beside(args.out)
-        try:
-            try:
-                written = cv2.imwrite(str(tmp), pic)
-            except cv2.error:  # OpenCV raises for an extension it has no writer for
-                written = False
-            if not written:
-                raise OSError(f"cannot write {args.out}: {_unwritten_picture_reason(Path(args.out), pic)}")
-            tmp.replace(args.out)
-        finally:
-            tmp.unlink(missing_ok=True)
+        _write_picture(Path(args.out), pic)
         print(f"wrote {args.out}")
     return 0
+
+
+def _write_picture(out: Path, pic) -> None:
+    """``pic`` encoded by ``out``'s extension, then written as a map is saved: to a temp file
+    renamed over ``out`` (a failed write, a full disk, keeps the old picture), through a symlink
+    to its target, keeping an existing file's permissions."""
+    import stat
+
+    import cv2
+
+    from .database import replace_atomically, resolved_path, umask_mode
+
+    try:
+        ok, encoded = cv2.imencode(out.suffix, pic)
+    except cv2.error:  # OpenCV raises for an extension it has no writer for
+        ok = False
+    if not ok:
+        raise OSError(f"cannot write {out}: {_unwritten_picture_reason(out, pic)}")
+    target = resolved_path(out) if out.is_symlink() else out
+    try:
+        mode = stat.S_IMODE(os.stat(target).st_mode)
+    except FileNotFoundError:
+        mode = umask_mode(0o666)
+    replace_atomically(target, lambda f: f.write(encoded.tobytes()), mode, f"cannot write {out}")
 
 
 def _unwritten_picture_reason(out: Path, pic) -> str | None:
@@ -518,7 +529,9 @@ def _db_shard(args, rec, source: Path) -> int:
     try:
         write_sharded(db, out, shard_size=args.shard_size)
     except OSError as exc:   # a folder that refuses writes in a way the check above cannot see
-        raise OSError(f"cannot write the sharded map {out}: {exc.strerror or exc}") from None
+        said = str(exc)
+        raise OSError(said if said.startswith("cannot write the map") else
+                      f"cannot write the sharded map {out}: {exc.strerror or exc}") from None
     n_shards = -(-len(db) // args.shard_size)
     print(f"wrote {args.out}: {counted(len(db), 'image')} in {n_shards} shard(s) of up to {args.shard_size}")
     return 0

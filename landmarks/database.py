@@ -1090,8 +1090,10 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
         raise DatabaseError(f"{path}: scales outside [0, 1] (corrupt file)")
     keys = _checked_keys(path, data["keys"], n)
     # what add() refuses (check_description): a stored size scales the verification's tolerances
-    if n and data["image_size"].min() <= 0:
-        raise DatabaseError(f"{path}: an image size of {int(data['image_size'].min())} pixels (corrupt file)")
+    sizes = data["image_size"]
+    if n and not (sizes.min() > 0 and sizes.max() < 2 ** 31):   # checked before the int32 cast wraps it
+        bad = int(sizes.min()) if sizes.min() <= 0 else int(sizes.max())
+        raise DatabaseError(f"{path}: an image size of {bad} pixels (corrupt file)")
     typed = {}
     for name, (_, dtype) in layout.items():
         array = data[name]

@@ -561,8 +561,8 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
             except OSError as exc:   # numpy's short write on a full disk names neither file nor cause
                 shutil.rmtree(tmp, ignore_errors=True)
                 why = exc.strerror or f"{exc} (the disk full?)"
-                raise OSError(f"cannot write the map {folder}: {why}; it keeps the {kept} images it "
-                              f"held before") from None
+                kept_note = f"; it keeps the {kept} images it held before" if kept else ""
+                raise OSError(f"cannot write the map {folder}: {why}{kept_note}") from None
             name = f"{next_index:05d}"
             next_index += 1
             os.replace(tmp, shard_root / name)
@@ -575,27 +575,30 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
 def write_sharded(db: PlaceDatabase, folder: str | Path, shard_size: int = DEFAULT_SHARD_SIZE) -> None:
     """Write an in-memory map as a new sharded map folder (``folder`` must be new or empty)."""
     folder = Path(folder)
-    if is_sharded_map(folder):
-        raise DatabaseError(f"{folder}: already a sharded map; append to it instead")
-    existed = folder.exists()
-    if existed and folder.is_dir() and holds_other_files(folder):
-        raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
-    try:
-        append_shards(folder, db, shard_size)
-    except BaseException:
-        # a new map that failed midway (a full disk, Ctrl-C) is no map: leave the folder as it
-        # was, so that the same command can be run again
-        _remove_new_map(folder, existed)
-        raise
+
+    def check_new() -> None:
+        if not is_positive_int(shard_size):
+            raise ValueError(f"shard_size must be a positive integer, got {shard_size!r}")
+        if is_sharded_map(folder):
+            raise DatabaseError(f"{folder}: already a sharded map; append to it instead")
+        if folder.is_dir() and holds_other_files(folder):
+            raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
+
+    check_new()   # first without the lock, which would leave its file in a folder refused here
+    # then under the map's lock (append_shards takes it again, reentrantly): the check that the
+    # map is new, the write and a failed write's clean-up are one step for any other writer
+    with map_lock(folder / MANIFEST):
+        check_new()
+        try:
+            append_shards(folder, db, shard_size)
+        except BaseException:
+            # a new map that failed midway (a full disk, Ctrl-C) is no map: remove what it wrote,
+            # so that the same command can be run again (the lock file stays, as for any map)
+            _remove_new_map(folder)
+            raise
 
 
-def _remove_new_map(folder: Path, existed: bool) -> None:
-    """Remove what a failed new map left: the folder, or, if it was there before (empty but for
-    lock files, as a new map's folder must be), the map's own files in it."""
-    if not existed:
-        shutil.rmtree(folder, ignore_errors=True)
-        return
-    if not folder.is_dir():
-        return
+def _remove_new_map(folder: Path) -> None:
+    """Remove a failed new map's own files (the caller holds its lock and made it)."""
     for p in (folder / "shards", folder / MANIFEST, *folder.glob(f".{MANIFEST}.*.tmp")):
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)

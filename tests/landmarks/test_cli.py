@@ -776,7 +776,7 @@ def test_match_out_with_a_very_wide_image_writes_a_jpeg_of_sane_width(capsys, mo
 
 @needs_bing
 def test_match_out_that_opencv_fails_to_write_says_why(capsys, monkeypatch, files, tmp_path: Path):
-    monkeypatch.setattr(cv2, "imwrite", lambda *a, **kw: False)   # as for a picture too large for the format
+    monkeypatch.setattr(cv2, "imencode", lambda *a, **kw: (False, None))   # as for a picture too large for the format
     out_path = tmp_path / "match.jpg"
     rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
                               "--weights", files["weights"], "--config", files["small"])
@@ -808,24 +808,30 @@ def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path):
 
 @needs_bing
 def test_a_failed_match_out_keeps_the_picture_there_before(capsys, monkeypatch, files, tmp_path: Path):
-    """OpenCV wrote straight onto --out: a full disk left no picture, or half of one."""
+    """OpenCV wrote straight onto --out: a full disk left no picture, or half of one. Now it is
+    written as a map is saved: through a symlink to its target, keeping the file's permissions."""
+    import errno
+
+    import landmarks.database as database
+
     out_path = tmp_path / "match.png"
     out_path.write_bytes(b"the previous picture")
-    real_imwrite = cv2.imwrite
 
-    def full_disk(path, pic, *a):   # writes part of the file, then fails
-        Path(path).write_bytes(b"half")
-        return False
+    def full_disk(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(cv2, "imwrite", full_disk)
-    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
-                              "--weights", files["weights"], "--config", files["small"])
-    assert_clean_failure(rc, err, f"cannot write {out_path}")
+    monkeypatch.setattr(database.os, "fsync", full_disk)
+    args = ["match", files["image"], files["image"], "--weights", files["weights"], "--config", files["small"]]
+    rc, out, err = in_process(capsys, monkeypatch, *args, "--out", out_path)
+    assert_clean_failure(rc, err, f"cannot write {out_path}: No space left on device")
     assert out_path.read_bytes() == b"the previous picture" and sorted(tmp_path.iterdir()) == [out_path]
-    monkeypatch.setattr(cv2, "imwrite", real_imwrite)
-    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out", out_path,
-                              "--weights", files["weights"], "--config", files["small"])
-    assert rc == 0 and cv2.imread(str(out_path)) is not None, err
+    monkeypatch.undo()
+    out_path.chmod(0o600)
+    link = tmp_path / "latest.png"
+    link.symlink_to(out_path.name)
+    rc, out, err = in_process(capsys, monkeypatch, *args, "--out", link)
+    assert rc == 0 and link.is_symlink() and cv2.imread(str(out_path)) is not None, err
+    assert out_path.stat().st_mode & 0o777 == 0o600
 
 
 def test_a_match_out_folder_in_the_way_is_refused_before_describing(capsys, monkeypatch, files, tmp_path: Path):

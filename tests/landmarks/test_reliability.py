@@ -637,6 +637,7 @@ def test_load_refuses_inconsistent_contents(tmp_path: Path, grid_rec, saved_db: 
         # what add() refuses, load refuses too (db shard wrote maps of them that could not be opened)
         "empty-key": ({}, {"keys": np.array([""] + [str(k) for k in good["keys"][1:]])}),
         "zero-image-size": ({}, {"image_size": np.zeros_like(good["image_size"])}),
+        "image-size-past-int32": ({}, {"image_size": np.full(good["image_size"].shape, 2 ** 32, np.int64)}),
         "whitened-as-text": ({"landmarks_whitened": "false"}, {}),   # "false" is truthy
         "precision-without-crops": ({"encoder_precisions": [{"holistic": "fp32"}]}, {}),
     }

@@ -510,12 +510,10 @@ def test_a_new_sharded_map_that_fails_midway_leaves_its_folder_as_it_was(rec, tm
         raise OSError("106400 requested and 28608 written")   # numpy's short write: no errno, no name
 
     monkeypatch.setattr(shards, "_write_shard", full_disk)
-    with pytest.raises(OSError, match=r"cannot write the map .*map: .*written \(the disk full\?\); it keeps the 0"):
+    with pytest.raises(OSError, match=r"cannot write the map .*map: .*written \(the disk full\?\)$"):
         write_sharded(db, folder, shard_size=2)
     monkeypatch.undo()
-    assert folder.exists() == existed
-    if existed:
-        assert [p.name for p in folder.iterdir() if not p.name.startswith(".manifest.json")] == []
+    assert [p.name for p in folder.iterdir()] == [".manifest.json.lock"]     # the lock file only
     write_sharded(db, folder, shard_size=2)
     assert len(ShardedMap.open(folder, rec)) == 5
 
@@ -642,3 +640,35 @@ def test_db_shard_checks_its_output_folder_before_reading_the_map(case, said, ca
     assert rc == 2 and err.startswith(f"error: {out}: {said.format(blocker=blocker, parent=parent)}"), err
     assert len(err.splitlines()) == 1 and "Errno" not in err
     assert blocker.read_text() == "not a folder" and not (parent / "sharded").exists()
+
+
+def test_a_map_another_writer_finished_first_is_refused_and_kept(rec, tmp_path, monkeypatch):
+    """Two `db shard` runs into one new folder: the one that takes the lock second finds the
+    other's map and refuses, without removing it (its checks ran before the lock, and its
+    clean-up deleted the finished map)."""
+    import contextlib
+
+    import landmarks.shards as shards
+
+    rng = np.random.default_rng(6)
+    theirs, mine = PlaceDatabase(rec), PlaceDatabase(rec)
+    for i in range(3):
+        theirs.add(f"t{i}", _desc(rng))
+        mine.add(f"m{i}", _desc(rng))
+    folder = tmp_path / "map"
+    real_lock = shards.map_lock
+    raced = []
+
+    @contextlib.contextmanager
+    def lock_taken_after_the_other_writer(path, *a, **k):
+        if not raced:   # the other writer gets there first, between our check and our lock
+            raced.append(True)
+            monkeypatch.setattr(shards, "map_lock", real_lock)
+            write_sharded(theirs, folder)
+        with real_lock(path, *a, **k) as held:
+            yield held
+
+    monkeypatch.setattr(shards, "map_lock", lock_taken_after_the_other_writer)
+    with pytest.raises(DatabaseError, match="already a sharded map"):
+        write_sharded(mine, folder)
+    assert ShardedMap.open(folder, rec).keys == ["t0", "t1", "t2"]
