@@ -47,10 +47,8 @@ def _add_config_change_option(p: argparse.ArgumentParser) -> None:
 
 
 def _recognizer(args):
-    from .config import RecognizerConfig
+    from .config import ConfigError, RecognizerConfig
     from .recognizer import PlaceRecognizer
-
-    from .config import ConfigError
 
     for flag in ("weights", "bing_dir"):   # an empty path (an unset shell variable) is not "the default"
         if getattr(args, flag) is not None and not getattr(args, flag).strip():
@@ -202,11 +200,9 @@ def _write_picture(out: Path, pic) -> None:
     """``pic`` encoded by ``out``'s extension, then written as a map is saved: to a temp file
     renamed over ``out`` (a failed write, a full disk, keeps the old picture), through a symlink
     to its target, keeping an existing file's permissions."""
-    import stat
-
     import cv2
 
-    from .database import replace_atomically, resolved_path, umask_mode
+    from .database import kept_mode, replace_atomically, resolved_path
 
     try:
         ok, encoded = cv2.imencode(out.suffix, pic)
@@ -215,11 +211,7 @@ def _write_picture(out: Path, pic) -> None:
     if not ok:
         raise OSError(f"cannot write {out}: {_unwritten_picture_reason(out, pic)}")
     target = resolved_path(out) if out.is_symlink() else out
-    try:
-        mode = stat.S_IMODE(os.stat(target).st_mode)
-    except FileNotFoundError:
-        mode = umask_mode(0o666)
-    replace_atomically(target, lambda f: f.write(encoded.tobytes()), mode, f"cannot write {out}")
+    replace_atomically(target, lambda f: f.write(encoded.tobytes()), kept_mode(target), f"cannot write {out}")
 
 
 def _unwritten_picture_reason(out: Path, pic) -> str | None:
@@ -249,7 +241,7 @@ def _unwritten_picture_reason(out: Path, pic) -> str | None:
 def _open_map(path: Path, rec, allow_config_change: bool):
     """A map file (.npz) or a sharded map folder, whichever ``path`` is."""
     from .database import PlaceDatabase
-    from .shards import DEFAULT_SHARD_SIZE, ShardedMap, is_sharded_map
+    from .shards import ShardedMap, is_sharded_map
 
     if is_sharded_map(path):
         return ShardedMap.open(path, rec, allow_config_change)
@@ -921,10 +913,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_whiten_crops(args) -> int:
+    from calc_core.data import default_train_dir
+
     from .config import RecognizerConfig
     from .whiten import whiten_crop_weights
-
-    from calc_core.data import default_train_dir
 
     if args.data_dir is None:
         args.data_dir = str(default_train_dir())

@@ -460,6 +460,15 @@ def fsync_dir(path: Path) -> None:
         pass
 
 
+def kept_mode(target: Path) -> int:
+    """The permissions a replacement of ``target`` gets: the file's own, or for a new file what
+    the umask allows."""
+    try:
+        return stat.S_IMODE(os.stat(target).st_mode)
+    except FileNotFoundError:
+        return umask_mode(0o666)
+
+
 def replace_atomically(target: Path, write: Callable[[IO[bytes]], object], mode: int, what: str) -> None:
     """Replace ``target`` with what ``write(f)`` writes: a temp file beside it (``.<name>.*.tmp``,
     permissions ``mode``), fsynced, renamed over it, the rename made durable. A crash leaves the
@@ -970,11 +979,8 @@ class PlaceDatabase:
             # under the lock: nobody is writing them (the name escaped: `m[1].npz` must not match m1's)
             for stale in target.parent.glob(f".{glob.escape(target.name)}.*.tmp"):
                 stale.unlink(missing_ok=True)
-            try:
-                mode = stat.S_IMODE(os.stat(target).st_mode)
-            except FileNotFoundError:
-                mode = umask_mode(0o666)
-            replace_atomically(target, lambda f: np.savez(f, **arrays), mode, f"cannot save the map {path}")
+            replace_atomically(target, lambda f: np.savez(f, **arrays), kept_mode(target),
+                               f"cannot save the map {path}")
             self._origin = (target.resolve(), _file_signature(target))
 
     @classmethod
@@ -1090,10 +1096,7 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
         raise DatabaseError(f"{path}: scales outside [0, 1] (corrupt file)")
     keys = _checked_keys(path, data["keys"], n)
     # what add() refuses (check_description): a stored size scales the verification's tolerances
-    sizes = data["image_size"]
-    if n and not (sizes.min() > 0 and sizes.max() < 2 ** 31):   # checked before the int32 cast wraps it
-        bad = int(sizes.min()) if sizes.min() <= 0 else int(sizes.max())
-        raise DatabaseError(f"{path}: an image size of {bad} pixels (corrupt file)")
+    check_image_sizes(path, data["image_size"], "corrupt file")   # before the int32 cast wraps them
     typed = {}
     for name, (_, dtype) in layout.items():
         array = data[name]
@@ -1107,6 +1110,14 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     if len(norm := off_unit_norms(typed["holistic"])):
         raise DatabaseError(f"{path}: a holistic descriptor of L2 norm {norm[0]:.6g}, not 1 (corrupt file)")
     return _MapFile(header, n, pad, storage, keys, typed)
+
+
+def check_image_sizes(path, sizes: np.ndarray, what: str) -> None:
+    """Refuse stored image sizes that add() refuses (check_description): each in 1 .. 2**31 - 1.
+    A stored size scales the verification's tolerances."""
+    if len(sizes) and not (sizes.min() > 0 and sizes.max() < 2 ** 31):
+        bad = int(sizes.min()) if sizes.min() <= 0 else int(sizes.max())
+        raise DatabaseError(f"{path}: an image size of {bad} pixels ({what})")
 
 
 def _checked_keys(path, stored: np.ndarray, n: int) -> list[str]:

@@ -150,20 +150,18 @@ class ClosureRun:
         return len(self.matches) >= self.cfg.consecutive
 
 
-def _row_zscores(scores: np.ndarray) -> np.ndarray:
-    return zscore(np.asarray(scores, np.float64)) if len(scores) else np.zeros(0)
-
-
 class PooledScoreMatrix:
     """A (frames x frames) score matrix max-pooled over blocks of ``step`` x ``step`` frames, built
     one frame's row at a time in at most ``max_side``² floats. When the stream outgrows
     ``max_side`` blocks, ``step`` doubles and the blocks so far are pooled 2 x 2: a block's best
-    score is the best of its four halves', so this equals pooling the full matrix at that step."""
+    score is the best of its four halves', so this equals pooling the full matrix at that step.
+    ``zscore_rows``: each row in its own standard deviations first (rows on two scales, auto)."""
 
-    def __init__(self, max_side: int = 2048):
+    def __init__(self, max_side: int = 2048, zscore_rows: bool = False):
         if max_side < 1:
             raise ValueError(f"max_side must be >= 1, got {max_side}")
         self.max_side = max_side
+        self.zscore_rows = zscore_rows
         self.step = 1
         self.frames = 0
         self._blocks = np.full((0, 0), np.nan, np.float32)   # grown as frames arrive, <= max_side
@@ -177,7 +175,10 @@ class PooledScoreMatrix:
         if side > len(self._blocks):   # double the room (bounded): no copy per frame
             self._resize(min(max(side, 2 * len(self._blocks)), self.max_side))
         if len(row):
-            pooled = np.maximum.reduceat(np.asarray(row, np.float64), np.arange(0, len(row), self.step))
+            row = np.asarray(row, np.float64)
+            if self.zscore_rows:
+                row = zscore(row)
+            pooled = np.maximum.reduceat(row, np.arange(0, len(row), self.step))
             target = self._blocks[index // self.step, :len(pooled)]
             target[:] = np.fmax(target, pooled)   # fmax: a NaN (no score yet) gives way to a score
 
@@ -214,9 +215,8 @@ class LoopDetector:
         stream's picture needs, in 2 x pooled_side² floats whatever the stream's length."""
         self.recognizer = recognizer
         self.record_scores = record_scores
-        # (raw, z-scored rows), filled as frames arrive
-        self._pooled = None if pooled_side is None else (PooledScoreMatrix(pooled_side),
-                                                         PooledScoreMatrix(pooled_side))
+        # raw and z-scored rows (zscore_rows False / True), filled as frames arrive
+        self._pooled = None if pooled_side is None else {z: PooledScoreMatrix(pooled_side, z) for z in (False, True)}
         self.config = config or LoopConfig()
         check_config(self.config, "LoopConfig")
         whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
@@ -282,9 +282,8 @@ class LoopDetector:
         return replace(result, matched=matched, closure=closure)
 
     def _pool(self, index: int, scores: np.ndarray) -> None:
-        if self._pooled is not None:
-            self._pooled[0].add(index, scores)
-            self._pooled[1].add(index, _row_zscores(scores))
+        for pooled in (self._pooled or {}).values():
+            pooled.add(index, scores)
 
     def score_matrix(self) -> np.ndarray:
         """(frames, frames) scores of every processed frame against its candidates; NaN elsewhere.
@@ -298,15 +297,15 @@ class LoopDetector:
         scores in its own standard deviations first (rows on two scales, method auto). From what
         ``pooled_side`` kept when ``max_side`` is None or that side; otherwise from the recorded
         scores (``record_scores``); ``max_side`` None then means 2048."""
-        if self._pooled is not None and max_side in (None, self._pooled[0].max_side):
-            kept = self._pooled[int(zscore_rows)]
+        if self._pooled is not None and max_side in (None, self._pooled[zscore_rows].max_side):
+            kept = self._pooled[zscore_rows]
             return kept.matrix(), kept.step
         if not self.record_scores:
             raise ValueError("this LoopDetector records no candidate scores (record_scores=False"
-                             + (f", pooled_side={self._pooled[0].max_side}" if self._pooled else "") + ")")
-        pooled = PooledScoreMatrix(max_side or 2048)
+                             + (f", pooled_side={self._pooled[False].max_side}" if self._pooled else "") + ")")
+        pooled = PooledScoreMatrix(max_side or 2048, zscore_rows)
         for r in self.history:
-            pooled.add(r.index, _row_zscores(r.candidate_scores) if zscore_rows else r.candidate_scores)
+            pooled.add(r.index, r.candidate_scores)
         return pooled.matrix(), pooled.step
 
     def closures(self) -> list[LoopClosure]:

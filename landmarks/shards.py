@@ -35,9 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _merged, _merged_options,
-                       _Snapshot, check_compatible, check_provenance_records, fsync_dir, is_positive_int, map_lock,
-                       off_unit_norms, read_npy_header, recorded_describing, recorded_precisions, replace_atomically,
-                       umask_mode)
+                       _Snapshot, check_compatible, check_image_sizes, check_provenance_records, fsync_dir,
+                       is_positive_int, map_lock, off_unit_norms, read_npy_header, recorded_describing,
+                       recorded_precisions, replace_atomically, umask_mode)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
@@ -379,9 +379,7 @@ def _read_shards(folder: Path, storage: str, pad: int, shards: list[dict], seen:
         counts = np.concatenate(parts["counts"])
         if len(counts) and (counts.min() < 0 or counts.max() > pad):
             raise DatabaseError(f"{folder}: landmark counts outside 0..{pad} (corrupt map)")
-        sizes = np.concatenate(parts["image_size"])
-        if len(sizes) and sizes.min() <= 0:   # what add() refuses; it scales verification's tolerances
-            raise DatabaseError(f"{folder}: an image size of {int(sizes.min())} pixels (corrupt map)")
+        check_image_sizes(folder, np.concatenate(parts["image_size"]), "corrupt map")
     return files, parts, keys
 
 
