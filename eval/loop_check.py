@@ -1,7 +1,7 @@
 """How often does online loop closure close, and how often falsely, on a real revisit?
 
 ``python -m eval.loop_check [--data-root DIR] [--step S] [--traversals A,B,...] [--thresholds T,...]
-[--cache-dir DIR]`` builds a stream from Gardens Point: day_left frames 0, S, 2S, ... (one
+[--sequence-length L] [--cache-dir DIR]`` builds a stream from Gardens Point: day_left frames 0, S, 2S, ... (one
 traversal), then day_right over the same frames (a revisit from the other side of the path), or
 the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
 night). It runs ``LoopDetector`` over it once per method and replays the detector's decisions at
@@ -25,6 +25,9 @@ NEAR = 6
 # auto: its fusion frames' threshold, its landmark frames at the landmark default
 SWEPT_THRESHOLDS = {"landmarks": (0.1, 0.15, 0.2, 0.25), "fusion": (3.0, 3.5, 3.75, 4.0),
                     "auto": (3.0, 3.5, 3.75, 4.0)}
+# with --sequence-length > 1, paths of z-scores (landmark z-scores run higher: their rows are sparse)
+SWEPT_SEQUENCE_THRESHOLDS = {"landmarks": (10.0, 12.0, 13.0, 14.0, 16.0), "fusion": (7.0, 8.0, 8.5, 9.0, 10.0),
+                             "auto": (7.0, 8.0, 8.5, 9.0, 10.0)}
 
 
 def replay(history, cfg, labels) -> dict:
@@ -64,13 +67,22 @@ def main(argv=None) -> int:
                    help="Gardens Point traversals in stream order, comma-separated (default day_left,day_right)")
     p.add_argument("--methods", default="landmarks,fusion,auto")
     p.add_argument("--thresholds", type=finite_floats, help="comma list (default per method)")
+    p.add_argument("--sequence-length", type=int, default=None, metavar="L",
+                   help="score candidates by their best path through the last L frames (default: LoopConfig's, "
+                        "10; 1 = each frame alone)")
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
     args = p.parse_args(argv)
+    from landmarks.loops import LoopConfig, LoopDetector, default_threshold
+
+    if args.sequence_length is None:
+        args.sequence_length = LoopConfig().sequence_length
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
         thresholds = args.thresholds
         if args.step < 1:
             raise ValueError(f"--step must be >= 1, got {args.step}")
+        if args.sequence_length < 1:
+            raise ValueError(f"--sequence-length must be >= 1, got {args.sequence_length}")
         traversals = [t.strip() for t in args.traversals.split(",") if t.strip()]
         if len(traversals) < 2 or len(set(traversals)) != len(traversals):
             raise ValueError(f"--traversals: at least two different traversals, got {args.traversals!r}")
@@ -85,7 +97,6 @@ def main(argv=None) -> int:
         return 2
 
     from landmarks.config import RecognizerConfig
-    from landmarks.loops import LoopConfig, LoopDetector, default_threshold
     from landmarks.recognizer import PlaceRecognizer
 
     from . import datasets
@@ -112,11 +123,13 @@ def main(argv=None) -> int:
     labels = [(side, i) for side in traversals for i in frames]
     n_revisit = len(labels) - len(frames)
     print(f"stream: Gardens Point {' then '.join(traversals)}, every {args.step} frame(s): {len(labels)} frames, "
-          f"{n_revisit} revisit frames; true closure = within {TOLERANCE} frames of a revisited one")
+          f"{n_revisit} revisit frames; true closure = within {TOLERANCE} frames of a revisited one"
+          + (f"; sequences of {args.sequence_length} frames" if args.sequence_length > 1 else ""))
     print(f"{'method':10s} {'threshold':>9s} {'closures':>8s} {'true':>5s} {'false':>5s} "
           f"{'(near)':>6s} {'recall':>6s}")
     for name in methods:
-        base = LoopConfig(method=name, threshold=thresholds[0] if thresholds else None)
+        base = LoopConfig(method=name, threshold=thresholds[0] if thresholds else None,
+                          sequence_length=args.sequence_length)
         # every frame's best candidate recorded, whatever its score: the thresholds are replayed below
         accept_all = -sys.float_info.max
         det = LoopDetector(recognizer, replace(base, threshold=accept_all, min_inliers=0, consecutive=1))
@@ -125,9 +138,11 @@ def main(argv=None) -> int:
             det.step(described[side][i], f"{side}/{i}")
         rate = len(labels) / (time.perf_counter() - start)
         base = replace(base, landmark_threshold=det.config.landmark_threshold)   # auto: as the detector's
-        for t in thresholds or SWEPT_THRESHOLDS[name]:
+        sequences = args.sequence_length > 1
+        for t in thresholds or (SWEPT_SEQUENCE_THRESHOLDS if sequences else SWEPT_THRESHOLDS)[name]:
             r = replay(det.history, replace(base, threshold=t), labels)
-            mark = " (default)" if name != "holistic" and t == default_threshold(name) else ""
+            default = None if name == "holistic" else default_threshold(name, sequence_length=args.sequence_length)
+            mark = " (default)" if t == default else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")

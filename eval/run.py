@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from calc_core.progress import counted
-from landmarks.sequence import PATH_SCORES
+from landmarks.sequence import PATH_SCORES, parse_velocity_range
 
 from .metrics import evaluate_scores
 from .methods import ALL_METHODS, OPTIONAL_METHODS, make_method
@@ -299,20 +299,6 @@ def parse_methods(text: str) -> list[str]:
     if bad or not names:
         raise ValueError(f"--methods: unknown {', '.join(bad) or '(empty)'}; accepted: {', '.join(accepted)}")
     return list(dict.fromkeys(names))
-
-
-def parse_velocity_range(text: str) -> np.ndarray:
-    """'MIN:MAX' (or one value) -> the path velocities sequence matching tries."""
-    from landmarks.sequence import velocities
-
-    try:
-        parts = [float(v) for v in text.split(":")]
-        if len(parts) not in (1, 2):
-            raise ValueError
-        return velocities(parts[0], parts[-1])
-    except ValueError as exc:
-        detail = f" ({exc})" if str(exc) else ""
-        raise ValueError(f"--sequence-velocity: expected MIN:MAX with 0 <= MIN <= MAX, got {text!r}{detail}") from None
 
 
 def sequence_scores_over_gaps(scores: np.ndarray, query_keep: np.ndarray, db_keep: np.ndarray, n_database: int,

@@ -623,6 +623,8 @@ def _frames(source: str):
 
 def _loop_thresholds(cfg) -> str:
     """The threshold(s) a loop detector applies, as the summary line says them."""
+    if cfg.sequence_length > 1:
+        return f"{cfg.score_threshold} on {cfg.sequence_length}-frame sequences"
     if cfg.method != "auto":
         return f"{cfg.score_threshold}"
     return (f"{cfg.score_threshold} on fusion frames, {cfg.threshold_for('landmarks')} on landmark frames "
@@ -636,11 +638,17 @@ def cmd_loops(args) -> int:
 
     rec = _recognizer(args)
     cfg = LoopConfig()
-    options = ("method", "threshold", "landmark_threshold", "exclude_recent", "consecutive", "min_inliers")
+    options = ("method", "threshold", "landmark_threshold", "exclude_recent", "consecutive", "min_inliers",
+               "sequence_length")
     for name in options:
         if getattr(args, name) is not None:
             setattr(cfg, name, getattr(args, name))
     try:   # the detector checks its config
+        if args.sequence_velocity is not None:
+            from .sequence import parse_velocity_range
+
+            paths = parse_velocity_range(args.sequence_velocity)
+            cfg.min_velocity, cfg.max_velocity = float(paths[0]), float(paths[-1])
         # --out's picture from blocks kept as the stream goes: memory bounded however long it is
         detector = LoopDetector(rec, cfg, record_scores=False,
                                 pooled_side=2048 if args.out is not None else None)
@@ -747,12 +755,15 @@ def _write_loops(out: Path, detector) -> None:
     try:
         with open(csv_tmp, "w", newline="") as f:
             w = csv.writer(f)
-            # method: the scale of the score (under auto, landmark scores and fusion z-scores)
+            # method: the scale of the score (under auto, landmark scores and fusion z-scores; with
+            # sequences, a path's z-scores whatever scored its frames)
             w.writerow(["query", "match", "score", "inliers", "method"])
+            sequences = detector.config.sequence_length > 1
             for r in detector.history:
                 if r.closure is not None:
                     c = r.closure
-                    w.writerow([c.query_key, c.match_key, f"{c.score:.6f}", c.inliers, r.scale or detector.config.method])
+                    scale = "sequence" if sequences else r.scale or detector.config.method
+                    w.writerow([c.query_key, c.match_key, f"{c.score:.6f}", c.inliers, scale])
         if not cv2.imwrite(str(png_tmp), picture):
             raise OSError(f"cannot write {out / 'score_matrix.png'}: "
                           f"{_unwritten_picture_reason(out / 'score_matrix.png', picture)}")
@@ -884,11 +895,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = _add_command(sub, "loops", help="online loop closure over a video or an image folder (frames in order)")
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
-    p.add_argument("--threshold", type=finite_float, help="score a match needs, on the method's scale (default: "
-                   "0.15 for landmarks (0.25 unwhitened), 3.75 for fusion z-scores and auto's fusion frames; "
-                   "required for holistic)")
+    p.add_argument("--threshold", type=finite_float, help="score a match needs (default, with 10-frame sequences: "
+                   "8.5 for auto and fusion, 14 for landmarks; with --sequence-length 1: 0.15 for landmarks "
+                   "(0.25 unwhitened), 3.75 for fusion z-scores and auto's fusion frames; required for holistic "
+                   "and for other sequence lengths)")
     p.add_argument("--landmark-threshold", type=finite_float,
-                   help="auto: the score its frames scored by landmarks need (default as --method landmarks)")
+                   help="auto with --sequence-length 1: the score its frames scored by landmarks need (default as "
+                        "--method landmarks)")
+    p.add_argument("--sequence-length", type=int, help="score candidates by their best constant-velocity path "
+                   "through the last L frames (default 10; 1 = each frame alone)")
+    p.add_argument("--sequence-velocity", metavar="MIN:MAX",
+                   help="candidate frames per frame that sequence paths may take (default 0.8:1.25)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
     p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4); "

@@ -8,6 +8,11 @@ landmark matches agree on one placement. A closure is reported only when ``conse
 in a row match and their matches advance together (each within ``max_jump`` frames of the one
 before), as the CALC paper's online test asked for 3 consecutive matches: one chance match does
 not make a loop, and a false loop corrupts a map.
+
+With ``sequence_length`` L > 1 a frame's candidates are scored as sequences (SeqSLAM, as
+:mod:`landmarks.sequence` scores an evaluation's matrices): each frame's scores become z-scores,
+and a candidate scores by the best constant-velocity path through the last L frames, so that a
+revisit a run of frames agrees on stands out from one look-alike frame.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ from calc_core.config import check as check_config
 
 from .database import PlaceDatabase, zscore
 from .recognizer import ImageDescription, PlaceRecognizer
+from .sequence import sequence_scores, velocities
 
 
 # thresholds with no false closure on the Gardens Point revisit of eval.loop_check (docs/runs/loop_check.txt)
@@ -29,9 +35,17 @@ DEFAULT_THRESHOLDS = {"landmarks": 0.15, "fusion": 3.75}
 UNWHITENED_LANDMARK_THRESHOLD = 0.25
 
 
-def default_threshold(method: str, whitened_landmarks: bool = True) -> float:
+# sequence scores (sum of z-scores / sqrt(frames)), by (method, sequence length), measured the
+# same way: the lowest swept threshold with no false closure on the two day streams
+DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10): 8.5, ("fusion", 10): 8.5, ("landmarks", 10): 14.0}
+
+
+def default_threshold(method: str, whitened_landmarks: bool = True, sequence_length: int = 1) -> float | None:
     """The measured default threshold of ``method`` ("auto": of its fusion frames) for a
-    recogniser that does (or does not) whiten its landmark descriptors."""
+    recogniser that does (or does not) whiten its landmark descriptors; with sequences, of that
+    method and length (None where none was measured)."""
+    if sequence_length > 1:
+        return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length))
     if method == "landmarks" and not whitened_landmarks:
         return UNWHITENED_LANDMARK_THRESHOLD
     return DEFAULT_THRESHOLDS["fusion" if method == "auto" else method]
@@ -62,16 +76,24 @@ class LoopConfig:
     # (verification off, holistic method, too few landmarks) passes only when this is 0
     min_inliers: int = 4
     min_candidates: int = 10      # no closure while fewer frames can be candidates
+    # frames a candidate's score gathers (1: the frame alone). With L > 1 a candidate scores by
+    # its best path through the last L frames' z-scores at min_velocity to max_velocity candidate
+    # frames per frame (sum / sqrt(frames)); one threshold then serves every frame's scale
+    sequence_length: int = 10
+    min_velocity: float = 0.8
+    max_velocity: float = 1.25
 
     @property
     def score_threshold(self) -> float:
         """``threshold``, or the method's measured default when it is None (for whitened landmark
         descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
-        return default_threshold(self.method) if self.threshold is None else self.threshold
+        if self.threshold is None:
+            return default_threshold(self.method, sequence_length=self.sequence_length)
+        return self.threshold
 
     def threshold_for(self, scale: str) -> float:
         """The threshold of a frame scored on ``scale`` ("landmarks", "fusion", "holistic")."""
-        if self.method == "auto" and scale == "landmarks":
+        if self.method == "auto" and scale == "landmarks" and self.sequence_length == 1:
             return default_threshold("landmarks") if self.landmark_threshold is None else self.landmark_threshold
         return self.score_threshold
 
@@ -84,9 +106,16 @@ class LoopConfig:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"option 'method' must be one of {', '.join(map(repr, METHODS))}, got {self.method!r}")
+        for name in ("exclude_recent", "consecutive", "max_jump", "min_inliers", "min_candidates",
+                     "fusion_min_candidates", "sequence_length"):
+            least = 1 if name in ("consecutive", "sequence_length") else 0
+            if getattr(self, name) < least:
+                raise ValueError(f"option {name!r} must be >= {least}, got {getattr(self, name)}")
         if self.threshold is None and self.method == "holistic":
             raise ValueError(f"method {self.method!r} has no measured default threshold: set 'threshold'")
-        if self.method == "auto" and self.threshold is not None and 0 <= self.threshold <= 1:
+        if self.sequence_length > 1:
+            self._validate_sequence()
+        elif self.method == "auto" and self.threshold is not None and 0 <= self.threshold <= 1:
             # landmark scores lie in [0, 1]: such a value was meant for them (landmarks was the default)
             raise ValueError(f"option 'threshold' = {self.threshold} is on the landmark scale, but method 'auto' "
                              f"applies it to fusion's z-scores (default 3.75): set 'landmark_threshold' for its "
@@ -94,11 +123,20 @@ class LoopConfig:
         if self.landmark_threshold is not None and self.method != "auto":
             raise ValueError("option 'landmark_threshold' is for method 'auto' (its frames scored by landmarks); "
                              f"with method {self.method!r} set 'threshold'")
-        for name in ("exclude_recent", "consecutive", "max_jump", "min_inliers", "min_candidates",
-                     "fusion_min_candidates"):
-            if getattr(self, name) < (1 if name == "consecutive" else 0):
-                raise ValueError(f"option {name!r} must be >= {1 if name == 'consecutive' else 0}, "
-                                 f"got {getattr(self, name)}")
+
+    def _validate_sequence(self) -> None:
+        try:
+            velocities(self.min_velocity, self.max_velocity)
+        except ValueError:
+            raise ValueError(f"options 'min_velocity' and 'max_velocity' must satisfy 0 <= min <= max, got "
+                             f"{self.min_velocity} and {self.max_velocity}") from None
+        if self.landmark_threshold is not None:
+            raise ValueError("option 'landmark_threshold' does not apply with 'sequence_length' > 1: every frame's "
+                             "scores are z-scores then, and 'threshold' serves them all")
+        if self.threshold is None and self.score_threshold is None:
+            measured = ", ".join(f"{m} at {n}" for m, n in DEFAULT_SEQUENCE_THRESHOLDS)
+            raise ValueError(f"method {self.method!r} with 'sequence_length' {self.sequence_length} has no measured "
+                             f"default threshold (measured: {measured}): set 'threshold'")
 
 
 @dataclass(frozen=True)
@@ -116,7 +154,7 @@ class FrameResult:
     key: str
     index: int
     best_index: int | None       # frame index of the best candidate; None without candidates
-    score: float | None
+    score: float | None          # its score (with sequence_length > 1, its path's)
     inliers: int
     verified: bool               # whether spatial verification scored the best candidate
     n_candidates: int
@@ -221,8 +259,9 @@ class LoopDetector:
         check_config(self.config, "LoopConfig")
         whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
         if self.config.threshold is None:
-            self.config = replace(self.config, threshold=default_threshold(self.config.method, whitened))
-        if self.config.method == "auto" and self.config.landmark_threshold is None:
+            self.config = replace(self.config, threshold=default_threshold(self.config.method, whitened,
+                                                                           self.config.sequence_length))
+        if self.config.method == "auto" and self.config.landmark_threshold is None and self.config.sequence_length == 1:
             self.config = replace(self.config, landmark_threshold=default_threshold("landmarks", whitened))
         # no match can be verified (verification off, or whole-image scores): with min_inliers > 0
         # no frame could ever close a loop, so say so now rather than find nothing
@@ -239,6 +278,8 @@ class LoopDetector:
         self._seen: set[str] = set()
         self._run = ClosureRun(self.config)
         self.history: list[FrameResult] = []
+        # the last sequence_length frames' scores of their candidates (NaN: not scored), oldest first
+        self._rows: deque[np.ndarray] = deque(maxlen=self.config.sequence_length)
 
     def process(self, image, key: str | None = None) -> LoopClosure | None:
         return self.step(image, key).closure
@@ -268,18 +309,35 @@ class LoopDetector:
         if n == 0:
             self._run.update(None, False)
             self._pool(index, np.zeros(0))
+            self._rows.append(np.zeros(0))
             return FrameResult(key, index, None, None, 0, False, 0, False, None, np.zeros(0, np.float32))
         scale = cfg.scale_for(n)
         scored = self.database.score_images(desc, scale)
-        best = int(np.argmax(scored.scores))     # stored in frame order: position = frame index
+        ranking = self._sequence_scores(scored, scale) if cfg.sequence_length > 1 else scored.scores
+        best = int(np.argmax(ranking))     # stored in frame order: position = frame index
         kept = scored.scores.astype(np.float32) if self.record_scores else np.zeros(0, np.float32)
         self._pool(index, scored.scores)
-        result = FrameResult(key, index, best, float(scored.scores[best]), int(scored.inliers[best]),
+        result = FrameResult(key, index, best, float(ranking[best]), int(scored.inliers[best]),
                              bool(scored.verified[best]), n, False, None, kept, scale)
         matched = is_match(result, cfg)
         closes = self._run.update(best, matched)
         closure = LoopClosure(key, self._keys[best], result.score, result.inliers) if closes else None
         return replace(result, matched=matched, closure=closure)
+
+    def _sequence_scores(self, scored, scale: str) -> np.ndarray:
+        """This frame's candidates scored by their best path through the last frames' scores. A
+        shortlist's filler (images it left out: no landmark score) is not a score: NaN, which
+        sequence matching counts as the row's mean."""
+        cfg = self.config
+        row = scored.scores.astype(np.float64)
+        if scale != "holistic":
+            row[np.isnan(scored.landmark)] = np.nan
+        self._rows.append(row)
+        rows = np.full((len(self._rows), len(row)), np.nan)   # earlier frames had fewer candidates
+        for i, r in enumerate(self._rows):
+            rows[i, :len(r)] = r
+        paths = velocities(cfg.min_velocity, cfg.max_velocity)
+        return sequence_scores(rows, len(rows), paths)[-1]
 
     def _pool(self, index: int, scores: np.ndarray) -> None:
         for pooled in (self._pooled or {}).values():

@@ -50,6 +50,18 @@ def row_zscores(scores: np.ndarray) -> np.ndarray:
     return out
 
 
+def parse_velocity_range(text: str) -> np.ndarray:
+    """'MIN:MAX' (or one value) -> the path velocities sequence matching tries."""
+    try:
+        parts = [float(v) for v in text.split(":")]
+        if len(parts) not in (1, 2):
+            raise ValueError
+        return velocities(parts[0], parts[-1])
+    except ValueError as exc:
+        detail = f" ({exc})" if str(exc) else ""
+        raise ValueError(f"--sequence-velocity: expected MIN:MAX with 0 <= MIN <= MAX, got {text!r}{detail}") from None
+
+
 PATH_SCORES = ("stouffer", "mean")
 
 

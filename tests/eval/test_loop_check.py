@@ -50,6 +50,14 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1
+    # LoopConfig's default, 10-frame sequences, swept on their own scale
+    assert "; sequences of 10 frames" in out and "auto           8.500" in out and "(default)" in out
+    rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path),
+               "--sequence-length", "1", "--methods", "auto"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "sequences of" not in out and "auto           3.750" in out
+    assert main(["--sequence-length", "0", "--data-root", str(tmp_path)]) == 2
+    assert "--sequence-length must be >= 1, got 0" in capsys.readouterr().err
     assert main(["--data-root", str(SHARED / "data"), "--traversals", "day_left"]) == 2
     assert "--traversals: at least two different traversals" in capsys.readouterr().err
 

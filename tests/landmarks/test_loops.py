@@ -33,7 +33,13 @@ def _stream(places, order):
     return [places[i] for i in order]
 
 
-CFG = LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2)
+def single(**options) -> LoopConfig:
+    """Each frame scored alone (sequence_length 1): the rules of a closure apart from sequences,
+    which are tested on their own below."""
+    return LoopConfig(sequence_length=1, **options)
+
+
+CFG = single(exclude_recent=3, consecutive=3, min_candidates=2)
 
 
 def test_a_revisit_closes_after_three_consecutive_matches(recognizer):
@@ -51,7 +57,7 @@ def test_a_revisit_closes_after_three_consecutive_matches(recognizer):
 def test_auto_scores_by_landmarks_until_a_frame_has_enough_candidates_then_by_fusion(recognizer):
     rng = np.random.default_rng(3)
     places = [_place(rng) for _ in range(12)]
-    det = LoopDetector(recognizer, LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2, fusion_min_candidates=6))
+    det = LoopDetector(recognizer, single(exclude_recent=3, consecutive=3, min_candidates=2, fusion_min_candidates=6))
     frames = _stream(places, list(range(12)) + [1, 2, 3, 4])
     for k, d in enumerate(frames):
         det.process(d, f"f{k}")
@@ -61,7 +67,7 @@ def test_auto_scores_by_landmarks_until_a_frame_has_enough_candidates_then_by_fu
     assert [r.best_index for r in revisit] == [1, 2, 3, 4]
     # fusion frames are judged on the z-scale (3.5: 8-12 candidates allow at most sqrt(n - 1) = 2.6-3.3)
     assert all(r.score < 3.5 and not r.matched for r in revisit)
-    low = LoopDetector(recognizer, LoopConfig(threshold=2.0, exclude_recent=3, consecutive=3, min_candidates=2,
+    low = LoopDetector(recognizer, single(threshold=2.0, exclude_recent=3, consecutive=3, min_candidates=2,
                                               fusion_min_candidates=6))
     found = [low.process(d, f"f{k}") for k, d in enumerate(frames)]
     assert [(c.query_key, c.match_key) for c in found if c] == [("f14", "f3"), ("f15", "f4")]
@@ -75,8 +81,8 @@ def test_the_picture_of_an_auto_stream_keeps_frames_without_candidates_blank(rec
     rng = np.random.default_rng(3)
     places = [_place(rng) for _ in range(12)]
     pictures = []
-    for name, cfg in (("one", LoopConfig(method="landmarks", exclude_recent=3)),
-                      ("two", LoopConfig(exclude_recent=3, fusion_min_candidates=6))):
+    for name, cfg in (("one", single(method="landmarks", exclude_recent=3)),
+                      ("two", single(exclude_recent=3, fusion_min_candidates=6))):
         det = LoopDetector(recognizer, cfg)
         for k, d in enumerate(_stream(places, list(range(12)) + [1, 2, 3, 4])):
             det.process(d, f"f{k}")
@@ -134,7 +140,7 @@ def test_without_verification_a_match_needs_min_inliers_zero(recognizer):
         frames = _stream(places, list(range(10)) + [2, 3, 4, 5])
         with pytest.raises(ValueError, match="spatial verification is off.*'min_inliers' \\(4\\) lets no frame"):
             LoopDetector(recognizer, CFG)   # said now, not found out by a stream without closures
-        loose = LoopDetector(recognizer, LoopConfig(exclude_recent=3, consecutive=3, min_candidates=2, min_inliers=0))
+        loose = LoopDetector(recognizer, single(exclude_recent=3, consecutive=3, min_candidates=2, min_inliers=0))
         found = [c for c in (loose.process(d, str(k)) for k, d in enumerate(frames)) if c]
         # the revisit closes; unverified random frames (cosines ~0.75) close on each other too
         assert {("12", "4"), ("13", "5")} <= {(c.query_key, c.match_key) for c in found}
@@ -148,35 +154,101 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     whitened = PlaceRecognizer(RecognizerConfig(precision="fp32"))          # the bundled crop file has one
     plain = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False)), encoder=whitened.encoder)
     assert whitened.whitens_landmarks and not plain.whitens_landmarks
-    landmarks = LoopConfig(method="landmarks")
+    landmarks = single(method="landmarks")
     assert LoopDetector(whitened, landmarks).config.threshold == 0.15
     assert LoopDetector(plain, landmarks).config.threshold == 0.25    # measured on unwhitened scores at da9d073
-    assert LoopDetector(plain, LoopConfig(method="fusion")).config.threshold == 3.75
+    assert LoopDetector(plain, single(method="fusion")).config.threshold == 3.75
     # auto: fusion's threshold, and the landmark one that fits the recogniser for its landmark frames
-    assert [(d.config.threshold, d.config.threshold_for("landmarks")) for d in (LoopDetector(whitened), LoopDetector(plain))] \
-        == [(3.75, 0.15), (3.75, 0.25)]
-    mine = LoopConfig(method="landmarks", threshold=0.3)
+    detectors = (LoopDetector(whitened, single()), LoopDetector(plain, single()))
+    assert [(d.config.threshold, d.config.threshold_for("landmarks")) for d in detectors] == [(3.75, 0.15), (3.75, 0.25)]
+    # sequences: every frame's scores are z-scores, whitened or not
+    assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 8.5
+    mine = single(method="landmarks", threshold=0.3)
     assert LoopDetector(plain, mine).config.threshold == 0.3 and mine.threshold == 0.3
 
 
 def test_thresholds_default_per_method():
-    assert LoopConfig(method="landmarks").score_threshold == 0.15 and LoopConfig(method="fusion").score_threshold == 3.75
-    assert LoopConfig(method="landmarks", threshold=0.1).score_threshold == 0.1
-    auto = LoopConfig()      # the default: fusion frames at 3.75, landmark frames at 0.15, switching at 100
+    assert single(method="landmarks").score_threshold == 0.15 and single(method="fusion").score_threshold == 3.75
+    assert single(method="landmarks", threshold=0.1).score_threshold == 0.1
+    auto = single()      # single frames: fusion frames at 3.75, landmark frames at 0.15, switching at 100
     assert auto.method == "auto" and (auto.threshold_for("fusion"), auto.threshold_for("landmarks")) == (3.75, 0.15)
     assert (auto.scale_for(99), auto.scale_for(100)) == ("landmarks", "fusion")
-    assert LoopConfig(landmark_threshold=0.3).threshold_for("landmarks") == 0.3
+    assert single(landmark_threshold=0.3).threshold_for("landmarks") == 0.3
     with pytest.raises(ValueError, match="'landmark_threshold' is for method 'auto'"):
-        LoopConfig(method="fusion", landmark_threshold=0.3).validate()
+        single(method="fusion", landmark_threshold=0.3).validate()
     # a landmark-scale threshold (landmarks was the default before auto) is not taken as a z-score
     with pytest.raises(ValueError, match="'threshold' = 0.25 is on the landmark scale.*'landmark_threshold'"):
-        LoopConfig(threshold=0.25).validate()
-    LoopConfig(threshold=3.0).validate()
-    LoopConfig(method="landmarks", threshold=0.25).validate()
+        single(threshold=0.25).validate()
+    single(threshold=3.0).validate()
+    single(method="landmarks", threshold=0.25).validate()
     with pytest.raises(ValueError, match="no measured default"):
-        LoopConfig(method="holistic").validate()
+        single(method="holistic").validate()
     with pytest.raises(ValueError, match="'method'"):
-        LoopConfig(method="magic").validate()
+        single(method="magic").validate()
+
+
+
+def test_sequence_thresholds_default_per_method_and_length():
+    # the default scores candidates by 10-frame paths, at the thresholds eval.loop_check measured
+    assert LoopConfig().sequence_length == 10
+    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [8.5, 8.5, 14.0]
+    # one scale for every frame: auto's landmark frames have no threshold of their own
+    assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 8.5
+    with pytest.raises(ValueError, match="'landmark_threshold' does not apply with 'sequence_length' > 1"):
+        LoopConfig(landmark_threshold=0.2).validate()
+    with pytest.raises(ValueError, match="'sequence_length' 5 has no measured default threshold.*set 'threshold'"):
+        LoopConfig(sequence_length=5).validate()
+    LoopConfig(sequence_length=5, threshold=6.0).validate()
+    # a sequence threshold below 1 is not mistaken for a landmark score
+    LoopConfig(threshold=0.5).validate()
+    with pytest.raises(ValueError, match="'min_velocity' and 'max_velocity' must satisfy"):
+        LoopConfig(min_velocity=1.5, max_velocity=1.0).validate()
+    with pytest.raises(ValueError, match="'sequence_length' must be >= 1, got 0"):
+        LoopConfig(sequence_length=0).validate()
+
+
+def test_sequence_scores_are_those_of_the_stream_score_matrix(recognizer):
+    """Online, frame by frame, the detector scores each frame's candidates as landmarks.sequence
+    scores the whole stream's matrix: frames in rows, candidates in columns, NaN where a frame had
+    not yet become a candidate."""
+    from landmarks.sequence import sequence_scores, velocities
+
+    rng = np.random.default_rng(5)
+    places = [_place(rng) for _ in range(15)]
+    det = LoopDetector(recognizer, LoopConfig(method="fusion", sequence_length=4, threshold=1e9, exclude_recent=3,
+                                              min_velocity=0.5, max_velocity=1.5))
+    for k, d in enumerate(_stream(places, list(range(15)) + [3, 4, 5, 6, 7, 9, 11])):
+        det.process(d, str(k))
+    n = len(det.history)
+    matrix = np.full((n, n), np.nan)
+    for r in det.history:
+        matrix[r.index, :len(r.candidate_scores)] = r.candidate_scores
+    expected = sequence_scores(matrix, 4, velocities(0.5, 1.5))
+    for r in det.history[4:]:
+        assert r.best_index == int(np.argmax(expected[r.index, :r.n_candidates]))
+        assert r.score == pytest.approx(expected[r.index, r.best_index], rel=1e-5)
+    # the revisit's frames agree on a path: its path scores beat any single frame's z-score
+    assert [r.best_index for r in det.history[17:22]] == [5, 6, 7, 9, 11]
+    assert min(r.score for r in det.history[18:22]) > np.sqrt(det.history[18].n_candidates - 1)
+
+
+def test_a_revisit_in_order_closes_as_a_sequence_and_the_same_frames_shuffled_do_not(recognizer):
+    """Every revisit frame repeats an earlier frame exactly, so each frame's best candidate is
+    right; only frames that advance together along the earlier traversal add up over a path."""
+    rng = np.random.default_rng(6)
+    places = [_place(rng) for _ in range(30)]
+    cfg = LoopConfig(method="fusion", sequence_length=5, threshold=6.0, consecutive=1, exclude_recent=3,
+                     min_inliers=0)
+    closures = {}
+    for name, revisit in (("in order", list(range(5, 15))), ("shuffled", [12, 5, 9, 14, 7, 11, 6, 13, 8, 10])):
+        det = LoopDetector(recognizer, cfg)
+        found = [det.process(d, str(k)) for k, d in enumerate(_stream(places, list(range(30)) + revisit))]
+        alone = [int(np.argmax(r.candidate_scores)) for r in det.history[30:]]
+        assert alone == revisit   # each frame alone finds its place
+        closures[name] = [(int(c.query_key), int(c.match_key)) for c in found if c]
+    # z <= sqrt(n - 1) = 5.1 for one frame of 27 candidates: a path of agreeing frames is needed
+    assert closures["shuffled"] == []
+    assert closures["in order"] == [(30 + i, 5 + i) for i in range(2, 10)]
 
 
 def test_keys_must_be_unique_and_config_is_checked(recognizer):
@@ -278,6 +350,13 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
         in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
+    assert main(["loops", str(tmp_path), "--sequence-length", "5"]) == 2
+    assert "--sequence-length 5 has no measured default threshold (measured: auto at 10, fusion at 10, landmarks " \
+           "at 10): set --threshold" in capsys.readouterr().err
+    assert main(["loops", str(tmp_path), "--sequence-velocity", "2:1"]) == 2
+    assert "--sequence-velocity: expected MIN:MAX with 0 <= MIN <= MAX, got '2:1'" in capsys.readouterr().err
+    assert main(["loops", str(tmp_path), "--landmark-threshold", "0.2"]) == 2
+    assert "--landmark-threshold does not apply with --sequence-length > 1" in capsys.readouterr().err
     for bad in ("nan", "inf", "-inf"):   # never matches, or matches everything: refused as the flags are read
         with pytest.raises(SystemExit) as stop:
             main(["loops", str(tmp_path), f"--threshold={bad}"])
@@ -341,7 +420,7 @@ def test_loops_cli_interrupted_writes_the_closures_found_so_far(tmp_path, capsys
 
     monkeypatch.setattr(loops.LoopDetector, "process", process_then_ctrl_c)
     args = ["loops", str(frames), "--config", str(tmp_path / "grid.toml"), "--exclude-recent", "2",
-            "--method", "landmarks", "--out", str(out)]
+            "--method", "landmarks", "--sequence-length", "1", "--out", str(out)]
     assert main(args) == 130
     captured = capsys.readouterr()
     assert "interrupted after 20 frames" in captured.err
