@@ -2,8 +2,8 @@
 
 ``python -m eval.loop_check [--data-root DIR] [--step S] [--traversals A,B,...] [--thresholds T,...]
 [--sequence-length L] [--cache-dir DIR]`` builds a stream from Gardens Point: day_left frames 0, S, 2S, ... (one
-traversal), then day_right over the same frames (a revisit from the other side of the path), or
-the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
+traversal), then day_right over the same frames (a revisit from the other side of the path; with
+``--reverse`` in reverse order, a loop driven the other way), or the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
 night). It runs ``LoopDetector`` over it once per method and replays the detector's decisions at
 each threshold (the other options at their defaults). A closure is *true* when a revisit frame
 closes on an earlier traversal within Gardens Point's 2-frame tolerance; every other closure is
@@ -67,21 +67,19 @@ def main(argv=None) -> int:
                    help="Gardens Point traversals in stream order, comma-separated (default day_left,day_right)")
     p.add_argument("--methods", default="landmarks,fusion,auto")
     p.add_argument("--thresholds", type=finite_floats, help="comma list (default per method)")
+    p.add_argument("--reverse", action="store_true",
+                   help="the revisits run backwards (frames in reverse order): a loop driven the other way")
     p.add_argument("--sequence-length", type=int, default=None, metavar="L",
                    help="score candidates by their best path through the last L frames (default: LoopConfig's, "
                         "10; 1 = each frame alone)")
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
     args = p.parse_args(argv)
-    from landmarks.loops import LoopConfig, LoopDetector, default_threshold
-
-    if args.sequence_length is None:
-        args.sequence_length = LoopConfig().sequence_length
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
         thresholds = args.thresholds
         if args.step < 1:
             raise ValueError(f"--step must be >= 1, got {args.step}")
-        if args.sequence_length < 1:
+        if args.sequence_length is not None and args.sequence_length < 1:
             raise ValueError(f"--sequence-length must be >= 1, got {args.sequence_length}")
         traversals = [t.strip() for t in args.traversals.split(",") if t.strip()]
         if len(traversals) < 2 or len(set(traversals)) != len(traversals):
@@ -97,7 +95,11 @@ def main(argv=None) -> int:
         return 2
 
     from landmarks.config import RecognizerConfig
+    from landmarks.loops import LoopConfig, LoopDetector, default_threshold
     from landmarks.recognizer import PlaceRecognizer
+
+    if args.sequence_length is None:
+        args.sequence_length = LoopConfig().sequence_length
 
     from . import datasets
     from .methods import make_method
@@ -120,11 +122,13 @@ def main(argv=None) -> int:
         loaded = load_images(used, [])
         descs, _, _ = describe_cached(method, recognizer, loaded.images, used, ds.name, side, args.cache_dir, {})
         described[side] = dict(zip(frames, descs))
-    labels = [(side, i) for side in traversals for i in frames]
+    revisit_frames = list(reversed(frames)) if args.reverse else list(frames)
+    labels = [(traversals[0], i) for i in frames] + [(side, i) for side in traversals[1:] for i in revisit_frames]
     n_revisit = len(labels) - len(frames)
     print(f"stream: Gardens Point {' then '.join(traversals)}, every {args.step} frame(s): {len(labels)} frames, "
           f"{n_revisit} revisit frames; true closure = within {TOLERANCE} frames of a revisited one"
-          + (f"; sequences of {args.sequence_length} frames" if args.sequence_length > 1 else ""))
+          + (f"; sequences of {args.sequence_length} frames" if args.sequence_length > 1 else "")
+          + ("; revisits in reverse" if args.reverse else ""))
     print(f"{'method':10s} {'threshold':>9s} {'closures':>8s} {'true':>5s} {'false':>5s} "
           f"{'(near)':>6s} {'recall':>6s}")
     for name in methods:

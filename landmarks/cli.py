@@ -653,7 +653,8 @@ def cmd_loops(args) -> int:
         detector = LoopDetector(rec, cfg, record_scores=False,
                                 pooled_side=2048 if args.out is not None else None)
     except ValueError as exc:   # LoopConfig names its fields; here they are flags
-        message = str(exc).removeprefix("LoopConfig: ").replace("option ", "")
+        message = str(exc).removeprefix("LoopConfig: ").replace("options 'min_velocity' and 'max_velocity'",
+                                                                 "--sequence-velocity").replace("option ", "")
         for name in options:
             message = message.replace(f"'{name}'", "--" + name.replace("_", "-"))
         print(f"error: {message}", file=sys.stderr)
@@ -902,8 +903,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--landmark-threshold", type=finite_float,
                    help="auto with --sequence-length 1: the score its frames scored by landmarks need (default as "
                         "--method landmarks)")
-    p.add_argument("--sequence-length", type=int, help="score candidates by their best constant-velocity path "
-                   "through the last L frames (default 10; 1 = each frame alone)")
+    p.add_argument("--sequence-length", type=int, metavar="L",
+                   help="score candidates by their best constant-velocity path through the last L frames (default 10; "
+                        "1 = each frame alone)")
     p.add_argument("--sequence-velocity", metavar="MIN:MAX",
                    help="candidate frames per frame that sequence paths may take (default 0.8:1.25)")
     p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")

@@ -12,7 +12,8 @@ not make a loop, and a false loop corrupts a map.
 With ``sequence_length`` L > 1 a frame's candidates are scored as sequences (SeqSLAM, as
 :mod:`landmarks.sequence` scores an evaluation's matrices): each frame's scores become z-scores,
 and a candidate scores by the best constant-velocity path through the last L frames, so that a
-revisit a run of frames agrees on stands out from one look-alike frame.
+revisit a run of frames agrees on stands out from one look-alike frame. Paths run backwards too
+(``reverse``): a loop driven the other way meets the earlier frames in reverse order.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from calc_core.config import check as check_config
 
 from .database import PlaceDatabase, zscore
 from .recognizer import ImageDescription, PlaceRecognizer
-from .sequence import sequence_scores, velocities
+from .sequence import row_zscores, sequence_scores, velocities
 
 
 # thresholds with no false closure on the Gardens Point revisit of eval.loop_check (docs/runs/loop_check.txt)
@@ -40,15 +41,23 @@ UNWHITENED_LANDMARK_THRESHOLD = 0.25
 DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10): 8.5, ("fusion", 10): 8.5, ("landmarks", 10): 14.0}
 
 
+# below this a path threshold is taken for a single-frame one (landmarks 0.15, fusion 3.75): on a
+# stream without a revisit (Gardens Point day_left alone) half the frames' best paths score over 4.2
+MIN_SEQUENCE_THRESHOLD = 5.0
+# the velocities those sequence thresholds were measured with (other ranges end more paths off
+# the true one, so they need a threshold of their own)
+MEASURED_VELOCITIES = (0.8, 1.25)
+
+
 def default_threshold(method: str, whitened_landmarks: bool = True, sequence_length: int = 1) -> float | None:
     """The measured default threshold of ``method`` ("auto": of its fusion frames) for a
     recogniser that does (or does not) whiten its landmark descriptors; with sequences, of that
-    method and length (None where none was measured)."""
+    method and length (at the default velocities). None where none was measured."""
     if sequence_length > 1:
         return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length))
     if method == "landmarks" and not whitened_landmarks:
         return UNWHITENED_LANDMARK_THRESHOLD
-    return DEFAULT_THRESHOLDS["fusion" if method == "auto" else method]
+    return DEFAULT_THRESHOLDS.get("fusion" if method == "auto" else method)
 
 
 METHODS = ("auto", "landmarks", "fusion", "holistic")
@@ -63,11 +72,13 @@ class LoopConfig:
     # Gardens Point revisits auto closes as many frames as fusion or more, and never fewer than
     # landmarks, at no false closure (docs/high_precision.md).
     method: str = "auto"
-    # the score a match must reach, on the scale of `method` (auto: of its fusion frames); None =
-    # the measured default (DEFAULT_THRESHOLDS; python -m eval.loop_check measures closures and
-    # false closures against it)
+    # the score a match must reach: with sequences a path's score, whatever the method; with
+    # sequence_length 1 on the scale of `method` (auto: of its fusion frames). None = the measured
+    # default (DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS; python -m eval.loop_check measures
+    # closures and false closures against it)
     threshold: float | None = None
-    landmark_threshold: float | None = None   # auto's landmark frames; None = the landmark default
+    # sequence_length 1, auto: its landmark frames' threshold; None = the landmark default
+    landmark_threshold: float | None = None
     fusion_min_candidates: int = 100          # auto: fusion from this many candidate frames on
     exclude_recent: int = 20      # the last N frames are never candidates
     consecutive: int = 3          # frames in a row that must match before a closure is reported
@@ -80,16 +91,31 @@ class LoopConfig:
     # its best path through the last L frames' z-scores at min_velocity to max_velocity candidate
     # frames per frame (sum / sqrt(frames)); one threshold then serves every frame's scale
     sequence_length: int = 10
-    min_velocity: float = 0.8
-    max_velocity: float = 1.25
+    min_velocity: float = MEASURED_VELOCITIES[0]
+    max_velocity: float = MEASURED_VELOCITIES[1]
+    reverse: bool = True          # paths backwards through the candidates too: a revisit driven the other way
 
     @property
     def score_threshold(self) -> float:
         """``threshold``, or the method's measured default when it is None (for whitened landmark
         descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
-        if self.threshold is None:
-            return default_threshold(self.method, sequence_length=self.sequence_length)
-        return self.threshold
+        if self.threshold is not None:
+            return self.threshold
+        default = default_threshold(self.method, sequence_length=self.sequence_length)
+        if default is None or (self.sequence_length > 1 and self._velocities() != MEASURED_VELOCITIES):
+            measured = f" (measured: {_measured()})" if self.sequence_length > 1 else ""
+            raise ValueError(f"{self._setting()} has no measured default threshold{measured}: set 'threshold'")
+        return default
+
+    def _velocities(self) -> tuple[float, float]:
+        return (self.min_velocity, self.max_velocity)
+
+    def _setting(self) -> str:
+        if self.sequence_length == 1:
+            return f"method {self.method!r}"
+        velocities = "" if self._velocities() == MEASURED_VELOCITIES else \
+            f" and velocities {self.min_velocity}:{self.max_velocity}"
+        return f"method {self.method!r} with 'sequence_length' {self.sequence_length}{velocities}"
 
     def threshold_for(self, scale: str) -> float:
         """The threshold of a frame scored on ``scale`` ("landmarks", "fusion", "holistic")."""
@@ -111,32 +137,39 @@ class LoopConfig:
             least = 1 if name in ("consecutive", "sequence_length") else 0
             if getattr(self, name) < least:
                 raise ValueError(f"option {name!r} must be >= {least}, got {getattr(self, name)}")
-        if self.threshold is None and self.method == "holistic":
-            raise ValueError(f"method {self.method!r} has no measured default threshold: set 'threshold'")
-        if self.sequence_length > 1:
-            self._validate_sequence()
-        elif self.method == "auto" and self.threshold is not None and 0 <= self.threshold <= 1:
-            # landmark scores lie in [0, 1]: such a value was meant for them (landmarks was the default)
-            raise ValueError(f"option 'threshold' = {self.threshold} is on the landmark scale, but method 'auto' "
-                             f"applies it to fusion's z-scores (default 3.75): set 'landmark_threshold' for its "
-                             f"landmark frames, or method 'landmarks'")
-        if self.landmark_threshold is not None and self.method != "auto":
-            raise ValueError("option 'landmark_threshold' is for method 'auto' (its frames scored by landmarks); "
-                             f"with method {self.method!r} set 'threshold'")
-
-    def _validate_sequence(self) -> None:
         try:
             velocities(self.min_velocity, self.max_velocity)
         except ValueError:
             raise ValueError(f"options 'min_velocity' and 'max_velocity' must satisfy 0 <= min <= max, got "
                              f"{self.min_velocity} and {self.max_velocity}") from None
+        if self.landmark_threshold is not None and self.method != "auto":
+            raise ValueError("option 'landmark_threshold' is for method 'auto' (its frames scored by landmarks); "
+                             f"with method {self.method!r} set 'threshold'")
+        if self.threshold is None:
+            self.score_threshold   # raises where no default was measured
+        if self.sequence_length == 1:
+            if self._velocities() != MEASURED_VELOCITIES:
+                raise ValueError("options 'min_velocity' and 'max_velocity' apply to sequences only: "
+                                 "'sequence_length' is 1")
+            if self.method == "auto" and self.threshold is not None and 0 <= self.threshold <= 1:
+                # landmark scores lie in [0, 1]: such a value was meant for them (landmarks was the default)
+                raise ValueError(f"option 'threshold' = {self.threshold} is on the landmark scale, but method 'auto' "
+                                 f"applies it to fusion's z-scores (default 3.75): set 'landmark_threshold' for "
+                                 f"its landmark frames, or method 'landmarks'")
+            return
         if self.landmark_threshold is not None:
             raise ValueError("option 'landmark_threshold' does not apply with 'sequence_length' > 1: every frame's "
                              "scores are z-scores then, and 'threshold' serves them all")
-        if self.threshold is None and self.score_threshold is None:
-            measured = ", ".join(f"{m} at {n}" for m, n in DEFAULT_SEQUENCE_THRESHOLDS)
-            raise ValueError(f"method {self.method!r} with 'sequence_length' {self.sequence_length} has no measured "
-                             f"default threshold (measured: {measured}): set 'threshold'")
+        if self.threshold is not None and 0 <= self.threshold < MIN_SEQUENCE_THRESHOLD:
+            # single-frame thresholds (landmarks 0.15, fusion 3.75) set before sequences were the default
+            raise ValueError(f"option 'threshold' = {self.threshold} is on a single-frame scale, but with "
+                             f"'sequence_length' {self.sequence_length} it applies to path scores, which chance "
+                             f"paths reach (measured defaults: {_measured()}): set 'sequence_length' 1 for "
+                             f"single frames, or a path threshold of at least {MIN_SEQUENCE_THRESHOLD:g}")
+
+
+def _measured() -> str:
+    return ", ".join(f"{m} {t:g} at length {n}" for (m, n), t in DEFAULT_SEQUENCE_THRESHOLDS.items())
 
 
 @dataclass(frozen=True)
@@ -332,12 +365,14 @@ class LoopDetector:
         row = scored.scores.astype(np.float64)
         if scale != "holistic":
             row[np.isnan(scored.landmark)] = np.nan
-        self._rows.append(row)
-        rows = np.full((len(self._rows), len(row)), np.nan)   # earlier frames had fewer candidates
+        self._rows.append(row_zscores(row[None])[0])   # a frame's z-scores never change: taken once
+        rows = np.zeros((len(self._rows), len(row)))     # earlier frames had fewer candidates: 0, their mean
         for i, r in enumerate(self._rows):
             rows[i, :len(r)] = r
         paths = velocities(cfg.min_velocity, cfg.max_velocity)
-        return sequence_scores(rows, len(rows), paths)[-1]
+        if cfg.reverse:
+            paths = np.concatenate([paths, -paths])
+        return sequence_scores(rows, len(rows), paths, normalise=False, queries=[len(rows) - 1])[0]
 
     def _pool(self, index: int, scores: np.ndarray) -> None:
         for pooled in (self._pooled or {}).values():

@@ -4,7 +4,8 @@ A robot sees its frames in order, and so were the database's images taken. A sin
 match may be wrong; a run of frames rarely agrees on a wrong place. So query frame q is scored
 against database image d by the best straight path through the last ``length`` query frames
 that ends at (q, d): frame q - k is compared with database image d - v * k (rounded), for a
-constant velocity v (database images per query frame) from a range. Near the start of the
+constant velocity v (database images per query frame) from a range. A negative velocity is a
+path through the database backwards (a loop's revisit driven the other way). Near the start of the
 queries a path is shorter (the frames that exist); a step before the database's first image
 scores its row's mean (0 when rows are normalised), so that short paths near the database's
 start do not win by their noise alone.
@@ -66,8 +67,10 @@ PATH_SCORES = ("stouffer", "mean")
 
 
 def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, normalise: bool = True,
-                    query_runs=None, path_score: str = "stouffer") -> np.ndarray:
+                    query_runs=None, path_score: str = "stouffer", queries=None) -> np.ndarray:
     """(Q, D) single-frame scores -> (Q, D) sequence scores, queries and database in frame order.
+    ``queries`` (indices): the sequence scores of those query rows only, (len(queries), D), in
+    that order (an online stream needs only its newest frame's).
 
     ``length`` 1 returns the (normalised) scores unchanged. ``path_velocities`` default to
     :func:`velocities`' 0.8-1.25. ``query_runs`` (Q,) labels which run of consecutive frames each
@@ -82,6 +85,8 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
         if runs.shape != (len(scores),):
             raise ValueError(f"query_runs must hold one label per query ({len(scores)}), got shape {runs.shape}")
         starts = np.flatnonzero(np.r_[True, runs[1:] != runs[:-1]])
+        if len(starts) > 1 and queries is not None:
+            raise ValueError("query_runs and queries cannot be combined")
         if len(starts) > 1:   # each run on its own rows: no path reaches into the run before it
             ends = np.r_[starts[1:], len(runs)]
             return np.concatenate([sequence_scores(np.asarray(scores)[a:b], length, path_velocities, normalise,
@@ -97,20 +102,28 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
         vs = velocities() if path_velocities is None else np.asarray(path_velocities, np.float64).reshape(-1)
     except (TypeError, ValueError):
         raise ValueError(f"path velocities must be numbers, got {path_velocities!r}") from None
-    if vs.size == 0 or not np.isfinite(vs).all() or (vs < 0).any():
-        raise ValueError("path velocities must be a non-empty list of finite values >= 0")
-    s = row_zscores(scores) if normalise else scores
+    if vs.size == 0 or not np.isfinite(vs).all():
+        raise ValueError("path velocities must be a non-empty list of finite values")
+    Q, D = scores.shape
+    qs = np.arange(Q) if queries is None else np.asarray(queries, np.int64).reshape(-1)
+    if qs.size and (qs.min() < 0 or qs.max() >= Q):
+        raise ValueError(f"queries must be row indices in [0, {Q}), got {queries!r}")
+    # the rows any path of the chosen queries reaches, normalised once
+    reached = np.unique(np.concatenate([np.arange(max(q - length + 1, 0), q + 1) for q in qs])) if qs.size else qs
+    s = np.zeros((Q, D))
+    s[reached] = row_zscores(scores[reached]) if normalise else scores[reached]
     row_mean = s.mean(axis=1)
-    Q, D = s.shape
-    best = np.full((Q, D), -np.inf)
+    best = np.full((len(qs), D), -np.inf)
     for v in vs:
-        total = np.zeros((Q, D))
+        total = np.zeros((len(qs), D))
         for k in range(min(length, Q)):
-            shift = min(int(np.floor(v * k + 0.5)), D)   # D: the whole step lies before the database
-            # path step k of (q, d) is (q - k, d - shift): it exists for q >= k and d >= shift
-            total[k:, shift:] += s[:Q - k, :D - shift]
-            if not normalise:   # a step before the database's first frame counts as its row's mean
-                total[k:, :shift] += row_mean[:Q - k, None]
-        frames = np.minimum(np.arange(1, Q + 1), length)[:, None]   # query frames a path spans
+            # path step k of (q, d) is (q - k, d - shift); D: the whole step lies outside the database
+            shift = int(np.sign(v) * min(np.floor(abs(v) * k + 0.5), D))   # halves away from 0: symmetric
+            inside, outside = (np.s_[shift:], np.s_[:shift]) if shift >= 0 else (np.s_[:D + shift], np.s_[D + shift:])
+            rows = np.flatnonzero(qs >= k)        # queries whose path has a step k
+            total[rows, inside] += s[qs[rows] - k, max(-shift, 0):D - max(shift, 0)]
+            if not normalise:   # a step outside the database counts as its row's mean
+                total[rows, outside] += row_mean[qs[rows] - k, None]
+        frames = np.minimum(qs + 1, length)[:, None]   # query frames a path spans
         best = np.maximum(best, total / (np.sqrt(frames) if path_score == "stouffer" else frames))
     return best

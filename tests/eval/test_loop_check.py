@@ -1,4 +1,6 @@
 """eval.loop_check's replay of a detector's decisions, by hand."""
+import re
+
 import numpy as np
 import pytest
 
@@ -51,11 +53,14 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     assert rc == 0, out
     assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1
     # LoopConfig's default, 10-frame sequences, swept on their own scale
-    assert "; sequences of 10 frames" in out and "auto           8.500" in out and "(default)" in out
+    assert "; sequences of 10 frames" in out and re.search(r"^auto +8\.500 .*\(default\)$", out, re.M)
     rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path),
                "--sequence-length", "1", "--methods", "auto"])
     out = capsys.readouterr().out
-    assert rc == 0 and "sequences of" not in out and "auto           3.750" in out
+    assert rc == 0 and "sequences of" not in out and re.search(r"^auto +3\.750 .*\(default\)$", out, re.M)
+    rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path), "--reverse",
+               "--methods", "auto"])
+    assert rc == 0 and "; revisits in reverse" in capsys.readouterr().out
     assert main(["--sequence-length", "0", "--data-root", str(tmp_path)]) == 2
     assert "--sequence-length must be >= 1, got 0" in capsys.readouterr().err
     assert main(["--data-root", str(SHARED / "data"), "--traversals", "day_left"]) == 2

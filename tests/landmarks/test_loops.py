@@ -123,8 +123,8 @@ def test_an_unverified_placement_is_not_a_match(recognizer):
         d = places[i]
         moved.append(ImageDescription(boxes=rng.permutation(d.boxes), landmarks=d.landmarks.copy(),
                                       holistic=d.holistic.copy(), image_size=d.image_size))
-    det = LoopDetector(recognizer, LoopConfig(method="landmarks", exclude_recent=3, consecutive=3, min_candidates=2,
-                                              threshold=0.5))
+    det = LoopDetector(recognizer, single(method="landmarks", exclude_recent=3, consecutive=3, min_candidates=2,
+                                          threshold=0.5))
     for k, d in enumerate(places + moved):
         assert det.process(d, str(k)) is None
 
@@ -160,7 +160,8 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     assert LoopDetector(plain, single(method="fusion")).config.threshold == 3.75
     # auto: fusion's threshold, and the landmark one that fits the recogniser for its landmark frames
     detectors = (LoopDetector(whitened, single()), LoopDetector(plain, single()))
-    assert [(d.config.threshold, d.config.threshold_for("landmarks")) for d in detectors] == [(3.75, 0.15), (3.75, 0.25)]
+    assert [(d.config.threshold, d.config.threshold_for("landmarks")) for d in detectors] \
+        == [(3.75, 0.15), (3.75, 0.25)]
     # sequences: every frame's scores are z-scores, whitened or not
     assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 8.5
     mine = single(method="landmarks", threshold=0.3)
@@ -198,11 +199,27 @@ def test_sequence_thresholds_default_per_method_and_length():
         LoopConfig(landmark_threshold=0.2).validate()
     with pytest.raises(ValueError, match="'sequence_length' 5 has no measured default threshold.*set 'threshold'"):
         LoopConfig(sequence_length=5).validate()
+    with pytest.raises(ValueError, match="'sequence_length' 5 has no measured default threshold"):
+        LoopConfig(sequence_length=5).score_threshold      # not None, which a comparison would trip on
     LoopConfig(sequence_length=5, threshold=6.0).validate()
-    # a sequence threshold below 1 is not mistaken for a landmark score
-    LoopConfig(threshold=0.5).validate()
+    # the defaults were measured at velocities 0.8:1.25: wider ranges end more paths off the true one
+    with pytest.raises(ValueError, match="velocities 0.5:2.0 has no measured default threshold"):
+        LoopConfig(min_velocity=0.5, max_velocity=2.0).validate()
+    LoopConfig(min_velocity=0.5, max_velocity=2.0, threshold=9.0).validate()
+    # single-frame thresholds (documented before sequences were the default) are refused, not
+    # compared with path scores; a negative one (accept every path) is a deliberate choice
+    for old in (0.15, 0.5, 3.75):
+        with pytest.raises(ValueError, match=f"'threshold' = {old} is on a single-frame scale.*'sequence_length' 1"):
+            LoopConfig(method="fusion", threshold=old).validate()
+    LoopConfig(threshold=-1.0).validate()
     with pytest.raises(ValueError, match="'min_velocity' and 'max_velocity' must satisfy"):
         LoopConfig(min_velocity=1.5, max_velocity=1.0).validate()
+    with pytest.raises(ValueError, match="'min_velocity' and 'max_velocity' must satisfy"):
+        single(min_velocity=-3.0, max_velocity=-5.0).validate()      # checked whatever the length
+    with pytest.raises(ValueError, match="apply to sequences only"):
+        single(min_velocity=0.5).validate()
+    with pytest.raises(ValueError, match="'landmark_threshold' is for method 'auto'"):
+        LoopConfig(method="fusion", landmark_threshold=0.2).validate()   # the reason, not the length
     with pytest.raises(ValueError, match="'sequence_length' must be >= 1, got 0"):
         LoopConfig(sequence_length=0).validate()
 
@@ -216,14 +233,15 @@ def test_sequence_scores_are_those_of_the_stream_score_matrix(recognizer):
     rng = np.random.default_rng(5)
     places = [_place(rng) for _ in range(15)]
     det = LoopDetector(recognizer, LoopConfig(method="fusion", sequence_length=4, threshold=1e9, exclude_recent=3,
-                                              min_velocity=0.5, max_velocity=1.5))
+                                              min_velocity=0.5, max_velocity=1.5))   # reverse too, by default
     for k, d in enumerate(_stream(places, list(range(15)) + [3, 4, 5, 6, 7, 9, 11])):
         det.process(d, str(k))
     n = len(det.history)
     matrix = np.full((n, n), np.nan)
     for r in det.history:
         matrix[r.index, :len(r.candidate_scores)] = r.candidate_scores
-    expected = sequence_scores(matrix, 4, velocities(0.5, 1.5))
+    forward = velocities(0.5, 1.5)
+    expected = sequence_scores(matrix, 4, np.concatenate([forward, -forward]))
     for r in det.history[4:]:
         assert r.best_index == int(np.argmax(expected[r.index, :r.n_candidates]))
         assert r.score == pytest.approx(expected[r.index, r.best_index], rel=1e-5)
@@ -238,7 +256,7 @@ def test_a_revisit_in_order_closes_as_a_sequence_and_the_same_frames_shuffled_do
     rng = np.random.default_rng(6)
     places = [_place(rng) for _ in range(30)]
     cfg = LoopConfig(method="fusion", sequence_length=5, threshold=6.0, consecutive=1, exclude_recent=3,
-                     min_inliers=0)
+                     min_inliers=0, reverse=False)
     closures = {}
     for name, revisit in (("in order", list(range(5, 15))), ("shuffled", [12, 5, 9, 14, 7, 11, 6, 13, 8, 10])):
         det = LoopDetector(recognizer, cfg)
@@ -249,6 +267,22 @@ def test_a_revisit_in_order_closes_as_a_sequence_and_the_same_frames_shuffled_do
     # z <= sqrt(n - 1) = 5.1 for one frame of 27 candidates: a path of agreeing frames is needed
     assert closures["shuffled"] == []
     assert closures["in order"] == [(30 + i, 5 + i) for i in range(2, 10)]
+
+
+def test_a_revisit_in_reverse_closes_along_a_backward_path(recognizer):
+    """Frames 0-29, then places 20 down to 11: a loop driven the other way runs backwards
+    through the earlier frames, which only paths of negative velocity follow."""
+    rng = np.random.default_rng(6)
+    places = [_place(rng) for _ in range(30)]
+    found = {}
+    for reverse in (True, False):
+        det = LoopDetector(recognizer, LoopConfig(method="fusion", sequence_length=5, threshold=6.0, consecutive=1,
+                                                  exclude_recent=3, min_inliers=0, reverse=reverse))
+        stream = _stream(places, list(range(30)) + list(range(20, 10, -1)))
+        found[reverse] = [(int(c.query_key), int(c.match_key)) for c in
+                          (det.process(d, str(k)) for k, d in enumerate(stream)) if c]
+    assert found[False] == []
+    assert found[True] == [(30 + i, 20 - i) for i in range(2, 10)]
 
 
 def test_keys_must_be_unique_and_config_is_checked(recognizer):
@@ -299,13 +333,17 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
     for k, (side, i) in enumerate(frames):
         shutil.copy(root / side / f"Image{i:03d}.jpg", stream / f"{k:03d}_{side}_{i:03d}.jpg")
     (stream / "030_broken.jpg").write_bytes(b"not a jpeg")      # one bad frame is skipped, not fatal
-    assert main(["loops", str(stream), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir)]) == 0
+    # the measured velocities given explicitly keep the measured default threshold
+    assert main(["loops", str(stream), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir),
+                 "--sequence-velocity", "0.8:1.25"]) == 0
     captured = capsys.readouterr()
     printed = captured.out
     assert "030_broken.jpg" in captured.err
     with open(tmp_path / "out" / "loops.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and printed.count("loop: ") == len(rows)
+    assert {row["method"] for row in rows} == {"sequence"}     # path scores, whatever scored the frames
+    assert "threshold 8.5 on 10-frame sequences" in printed
     for row in rows:
         q_side, q_frame = row["query"][4:-4].rsplit("_", 1)
         m_side, m_frame = row["match"][4:-4].rsplit("_", 1)
@@ -351,8 +389,12 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     assert main(["loops", str(tmp_path), "--sequence-length", "5"]) == 2
-    assert "--sequence-length 5 has no measured default threshold (measured: auto at 10, fusion at 10, landmarks " \
-           "at 10): set --threshold" in capsys.readouterr().err
+    assert "--sequence-length 5 has no measured default threshold (measured: auto 8.5 at length 10, fusion 8.5 at " \
+           "length 10, landmarks 14 at length 10): set --threshold" in capsys.readouterr().err
+    assert main(["loops", str(tmp_path), "--threshold", "3.75"]) == 2     # the single-frame default before
+    assert "--threshold = 3.75 is on a single-frame scale" in capsys.readouterr().err
+    assert main(["loops", str(tmp_path), "--sequence-length", "1", "--sequence-velocity", "3:9"]) == 2
+    assert "--sequence-velocity apply to sequences only: --sequence-length is 1" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--sequence-velocity", "2:1"]) == 2
     assert "--sequence-velocity: expected MIN:MAX with 0 <= MIN <= MAX, got '2:1'" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--landmark-threshold", "0.2"]) == 2
@@ -363,7 +405,11 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
         assert stop.value.code == 2
         assert f"argument --threshold: must be a finite number, got '{bad}'" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--method", "holistic"]) == 2
-    assert "no measured default threshold: set --threshold" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "method 'holistic' with --sequence-length 10 has no measured default threshold" in err
+    assert err.rstrip().endswith("set --threshold")
+    assert main(["loops", str(tmp_path), "--method", "holistic", "--sequence-length", "1"]) == 2
+    assert "method 'holistic' has no measured default threshold: set --threshold" in capsys.readouterr().err
     (tmp_path / "frames").mkdir()
     assert main(["loops", str(tmp_path / "frames")]) == 2
     assert "frames: no frames\n" in capsys.readouterr().err

@@ -90,8 +90,21 @@ def test_sequences_recover_a_route_that_single_frames_miss():
     assert single < 0.5 and np.mean(off <= 2) > 0.85
 
 
+def test_a_negative_velocity_walks_the_database_backwards():
+    # a loop revisit driven the other way: query frames 0-5 see database images 9, 8, ..., 4
+    s = np.zeros((6, 10))
+    s[np.arange(6), 9 - np.arange(6)] = 1.0
+    back = sequence_scores(s, 4, [-1.0], normalise=False, path_score="mean")
+    assert back[5, 4] == pytest.approx(1.0) and sequence_scores(s, 4, [1.0], normalise=False)[5].max() < 0.6
+    # exactly the forward path through the database mirrored, halves rounded away from 0 both ways
+    rng = np.random.default_rng(1)
+    r = rng.random((12, 15))
+    for v in (0.8, 1.25, 3.0):
+        np.testing.assert_allclose(sequence_scores(r, 5, [-v]), sequence_scores(r[:, ::-1], 5, [v])[:, ::-1])
+
+
 @pytest.mark.parametrize("kwargs, message", [({"length": 0}, ">= 1"), ({"path_velocities": []}, "non-empty"),
-                                             ({"path_velocities": [-1.0]}, ">= 0")])
+                                             ({"path_velocities": [np.nan]}, "finite")])
 def test_bad_arguments_are_refused(kwargs, message):
     args = {"length": 2, **kwargs}
     with pytest.raises(ValueError, match=message):
