@@ -53,7 +53,9 @@ def default_threshold(method: str, whitened_landmarks: bool = True, sequence_len
     """The measured default threshold of ``method`` ("auto": of its fusion frames) for a
     recogniser that does (or does not) whiten its landmark descriptors; with sequences, of that
     method and length (at the default velocities). None where none was measured."""
-    if sequence_length > 1:
+    if sequence_length > 1:   # measured with whitened crops; landmark paths alone differ without
+        if method == "landmarks" and not whitened_landmarks:
+            return None
         return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length))
     if method == "landmarks" and not whitened_landmarks:
         return UNWHITENED_LANDMARK_THRESHOLD
@@ -292,8 +294,13 @@ class LoopDetector:
         check_config(self.config, "LoopConfig")
         whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
         if self.config.threshold is None:
-            self.config = replace(self.config, threshold=default_threshold(self.config.method, whitened,
-                                                                           self.config.sequence_length))
+            default = default_threshold(self.config.method, whitened, self.config.sequence_length)
+            if default is None:
+                raise ValueError(f"LoopConfig: method {self.config.method!r} with 'sequence_length' "
+                                 f"{self.config.sequence_length} has no measured default threshold for unwhitened "
+                                 f"landmark descriptors ([crops] whiten = false, or weights without a landmark "
+                                 f"whitening): set 'threshold'")
+            self.config = replace(self.config, threshold=default)
         if self.config.method == "auto" and self.config.landmark_threshold is None and self.config.sequence_length == 1:
             self.config = replace(self.config, landmark_threshold=default_threshold("landmarks", whitened))
         # no match can be verified (verification off, or whole-image scores): with min_inliers > 0

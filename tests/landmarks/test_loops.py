@@ -162,8 +162,13 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     detectors = (LoopDetector(whitened, single()), LoopDetector(plain, single()))
     assert [(d.config.threshold, d.config.threshold_for("landmarks")) for d in detectors] \
         == [(3.75, 0.15), (3.75, 0.25)]
-    # sequences: every frame's scores are z-scores, whitened or not
+    # sequences: every frame's scores are z-scores, whitened or not, fused with holistic ones; landmark
+    # paths alone were measured with whitened crops only
     assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 8.5
+    assert LoopDetector(whitened, LoopConfig(method="landmarks")).config.threshold == 14.0
+    with pytest.raises(ValueError, match="no measured default threshold for unwhitened landmark descriptors"):
+        LoopDetector(plain, LoopConfig(method="landmarks"))
+    assert LoopDetector(plain, LoopConfig(method="landmarks", threshold=15.0)).config.threshold == 15.0
     mine = single(method="landmarks", threshold=0.3)
     assert LoopDetector(plain, mine).config.threshold == 0.3 and mine.threshold == 0.3
 
