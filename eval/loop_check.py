@@ -1,9 +1,10 @@
 """How often does online loop closure close, and how often falsely, on a real revisit?
 
 ``python -m eval.loop_check [--data-root DIR] [--step S] [--traversals A,B,...] [--thresholds T,...]
-[--sequence-length L] [--cache-dir DIR]`` builds a stream from Gardens Point: day_left frames 0, S, 2S, ... (one
-traversal), then day_right over the same frames (a revisit from the other side of the path; with
-``--reverse`` in reverse order, a loop driven the other way), or the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
+[--reverse] [--sequence-length L] [--cache-dir DIR]`` builds a stream from Gardens Point:
+day_left frames 0, S, 2S, ... (one traversal), then day_right over the same frames (a revisit
+from the other side of the path; with ``--reverse`` in reverse order, a loop driven the other
+way), or the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
 night). It runs ``LoopDetector`` over it once per method and replays the detector's decisions at
 each threshold (the other options at their defaults). A closure is *true* when a revisit frame
 closes on an earlier traversal within Gardens Point's 2-frame tolerance; every other closure is
@@ -145,8 +146,7 @@ def main(argv=None) -> int:
         sequences = args.sequence_length > 1
         for t in thresholds or (SWEPT_SEQUENCE_THRESHOLDS if sequences else SWEPT_THRESHOLDS)[name]:
             r = replay(det.history, replace(base, threshold=t), labels)
-            default = None if name == "holistic" else default_threshold(name, sequence_length=args.sequence_length)
-            mark = " (default)" if t == default else ""
+            mark = " (default)" if t == default_threshold(name, sequence_length=args.sequence_length) else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")

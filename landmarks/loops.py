@@ -101,13 +101,23 @@ class LoopConfig:
     def score_threshold(self) -> float:
         """``threshold``, or the method's measured default when it is None (for whitened landmark
         descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
-        if self.threshold is not None:
-            return self.threshold
-        default = default_threshold(self.method, sequence_length=self.sequence_length)
-        if default is None or (self.sequence_length > 1 and self._velocities() != MEASURED_VELOCITIES):
-            measured = f" (measured: {_measured()})" if self.sequence_length > 1 else ""
-            raise ValueError(f"{self._setting()} has no measured default threshold{measured}: set 'threshold'")
-        return default
+        return self.measured_threshold() if self.threshold is None else self.threshold
+
+    def measured_threshold(self, whitened_landmarks: bool = True) -> float:
+        """The measured default threshold of this method and sequence setting for a recogniser
+        that does (or does not) whiten its landmark descriptors; ValueError where none was measured."""
+        sequences = self.sequence_length > 1
+        default = default_threshold(self.method, whitened_landmarks, self.sequence_length)
+        if default is not None and (not sequences or self._velocities() == MEASURED_VELOCITIES):
+            return default
+        if not sequences:
+            why = ""
+        elif self.method == "landmarks" and not whitened_landmarks:
+            why = (" for unwhitened landmark descriptors ([crops] whiten = false, or weights without a landmark "
+                   "whitening)")
+        else:
+            why = f" (measured: {_measured()})"
+        raise ValueError(f"{self._setting()} has no measured default threshold{why}: set 'threshold'")
 
     def _velocities(self) -> tuple[float, float]:
         return (self.min_velocity, self.max_velocity)
@@ -294,12 +304,10 @@ class LoopDetector:
         check_config(self.config, "LoopConfig")
         whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
         if self.config.threshold is None:
-            default = default_threshold(self.config.method, whitened, self.config.sequence_length)
-            if default is None:
-                raise ValueError(f"LoopConfig: method {self.config.method!r} with 'sequence_length' "
-                                 f"{self.config.sequence_length} has no measured default threshold for unwhitened "
-                                 f"landmark descriptors ([crops] whiten = false, or weights without a landmark "
-                                 f"whitening): set 'threshold'")
+            try:
+                default = self.config.measured_threshold(whitened)
+            except ValueError as exc:   # said as check_config says the others
+                raise ValueError(f"LoopConfig: {exc}") from None
             self.config = replace(self.config, threshold=default)
         if self.config.method == "auto" and self.config.landmark_threshold is None and self.config.sequence_length == 1:
             self.config = replace(self.config, landmark_threshold=default_threshold("landmarks", whitened))
@@ -318,8 +326,11 @@ class LoopDetector:
         self._seen: set[str] = set()
         self._run = ClosureRun(self.config)
         self.history: list[FrameResult] = []
-        # the last sequence_length frames' scores of their candidates (NaN: not scored), oldest first
+        # the last sequence_length frames' z-scores of their candidates, oldest first, and the
+        # velocities their paths may take
         self._rows: deque[np.ndarray] = deque(maxlen=self.config.sequence_length)
+        forward = velocities(self.config.min_velocity, self.config.max_velocity)
+        self._paths = np.concatenate([forward, -forward]) if self.config.reverse else forward
 
     def process(self, image, key: str | None = None) -> LoopClosure | None:
         return self.step(image, key).closure
@@ -368,7 +379,6 @@ class LoopDetector:
         """This frame's candidates scored by their best path through the last frames' scores. A
         shortlist's filler (images it left out: no landmark score) is not a score: NaN, which
         sequence matching counts as the row's mean."""
-        cfg = self.config
         row = scored.scores.astype(np.float64)
         if scale != "holistic":
             row[np.isnan(scored.landmark)] = np.nan
@@ -376,10 +386,7 @@ class LoopDetector:
         rows = np.zeros((len(self._rows), len(row)))     # earlier frames had fewer candidates: 0, their mean
         for i, r in enumerate(self._rows):
             rows[i, :len(r)] = r
-        paths = velocities(cfg.min_velocity, cfg.max_velocity)
-        if cfg.reverse:
-            paths = np.concatenate([paths, -paths])
-        return sequence_scores(rows, len(rows), paths, normalise=False, queries=[len(rows) - 1])[0]
+        return sequence_scores(rows, len(rows), self._paths, normalise=False, queries=[len(rows) - 1])[0]
 
     def _pool(self, index: int, scores: np.ndarray) -> None:
         for pooled in (self._pooled or {}).values():

@@ -108,10 +108,7 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
     qs = np.arange(Q) if queries is None else np.asarray(queries, np.int64).reshape(-1)
     if qs.size and (qs.min() < 0 or qs.max() >= Q):
         raise ValueError(f"queries must be row indices in [0, {Q}), got {queries!r}")
-    # the rows any path of the chosen queries reaches, normalised once
-    reached = np.unique(np.concatenate([np.arange(max(q - length + 1, 0), q + 1) for q in qs])) if qs.size else qs
-    s = np.zeros((Q, D))
-    s[reached] = row_zscores(scores[reached]) if normalise else scores[reached]
+    s = row_zscores(scores) if normalise else scores
     row_mean = s.mean(axis=1)
     best = np.full((len(qs), D), -np.inf)
     for v in vs:
