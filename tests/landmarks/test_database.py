@@ -256,10 +256,11 @@ def test_int8_storage_add_query_save_load(recognizer, tmp_path):
     with pytest.raises(ValueError, match="non-negative"):
         db.add("neg", negative)
     assert "neg" not in db and len(db) == 7               # refused before anything was written
-    # padding grows after 8-bit rows were stored: their scores do not change
+    # padding grows after 8-bit rows were stored: their scores do not change (beyond the float
+    # rounding of a product of another shape, which BLAS may block differently)
     before = db.scores(descs[0])[0]
     db.add("wide", _desc(rng, 12))
-    np.testing.assert_array_equal(db.scores(descs[0])[0][:7], before)
+    np.testing.assert_allclose(db.scores(descs[0])[0][:7], before, rtol=0, atol=1e-6)
 
 
 def test_float16_databases_are_still_written_as_version_1(recognizer, tmp_path):

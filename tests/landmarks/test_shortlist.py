@@ -91,7 +91,9 @@ def test_the_database_gives_the_same_results_with_either_exact_index(recognizer,
         got = ranked(db, q)
         assert [g[0] for g in got] == [w[0] for w in want] and [g[2:] for g in got] == [w[2:] for w in want]
         # the shortlist's holistic cosines are taken in float32 over its rows alone: equal to rounding
-        np.testing.assert_allclose([g[1] for g in got], [w[1] for w in want], rtol=1e-5, atol=1e-6)
+        # (~1e-7), which fusion's z-scores divide by the cosines' spread over the shortlist (~1e-2)
+        tol = 1e-4 if method == "fusion" else 1e-6
+        np.testing.assert_allclose([g[1] for g in got], [w[1] for w in want], rtol=1e-5, atol=tol)
         np.testing.assert_array_equal(db.score_images(q).scores, every.scores)   # ranking all: the same path
     assert ranked(db, descs[7], k=1)[0][0] == "7"
 
