@@ -163,7 +163,7 @@ def _describe_key(method, recognizer) -> str:
 
 
 # bump when describing code changes what a cache entry would hold for the same files and options
-CACHE_FORMAT = 2
+CACHE_FORMAT = 3   # 3: whitened landmark descriptors stored without their zero padding
 _file_digests: dict[tuple, str] = {}   # (path, inode, size, mtime, ctime) -> content digest, this process
 
 
@@ -213,7 +213,7 @@ def _save_descriptors(path: Path, descs, extract_ms: float) -> bool:
         arrays = {"kind": np.array("descriptions"),
                   "counts": np.array([d.n_landmarks for d in descs], np.int64),
                   "boxes": np.concatenate([d.boxes for d in descs]) if descs else np.zeros((0, 4), np.float32),
-                  "landmarks": np.concatenate([d.landmarks for d in descs]) if descs else np.zeros((0, 1064), np.float32),
+                  "landmarks": np.concatenate([d.landmarks for d in descs]) if descs else np.zeros((0, 1), np.float32),
                   "holistic": np.stack([d.holistic for d in descs]) if descs else np.zeros((0, 1064), np.float32),
                   "image_size": np.array([d.image_size for d in descs], np.int64).reshape(-1, 2)}
     else:
@@ -244,7 +244,8 @@ def _load_descriptors(path: Path, n_images: int):
                                                          ("counts", "boxes", "landmarks", "holistic", "image_size"))
             total = int(counts.sum()) if counts.ndim == 1 and (counts >= 0).all() else -1
             if not (len(counts) == len(holistic) == len(sizes) == n_images and total == len(landmarks) == len(boxes)
-                    and landmarks.shape[1:] == (DESCRIPTOR_DIM,) and holistic.shape[1:] == (DESCRIPTOR_DIM,)
+                    and landmarks.ndim == 2 and 1 <= landmarks.shape[1] <= DESCRIPTOR_DIM   # landmark_dim
+                    and holistic.shape[1:] == (DESCRIPTOR_DIM,)
                     and boxes.shape[1:] == (4,) and sizes.shape[1:] == (2,)
                     and np.isfinite(landmarks).all() and np.isfinite(holistic).all()):
                 return None

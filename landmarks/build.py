@@ -125,10 +125,13 @@ def _ray_results(config: RecognizerConfig, chunks: list[Chunk], workers: int, ad
 
 @dataclass(frozen=True)
 class EarlierBuild:
-    """What a build needs of the map already in its folder: its keys (in order) and shard names."""
+    """What a build needs of the map already in its folder: its keys (in order), shard names and
+    stored landmark descriptor length (None: the recogniser's; 1,064 in an older map that held
+    whitened ones zero-padded)."""
 
     keys: list[str]
     shard_names: list[str]
+    landmark_dim: int | None = None
 
 
 def earlier_build(folder: str | Path, recognizer: PlaceRecognizer) -> EarlierBuild:
@@ -137,7 +140,7 @@ def earlier_build(folder: str | Path, recognizer: PlaceRecognizer) -> EarlierBui
     if not is_sharded_map(folder):
         return EarlierBuild([], [])
     opened = ShardedMap.open(folder, recognizer)
-    return EarlierBuild(list(opened.keys), [s["name"] for s in opened.shards])
+    return EarlierBuild(list(opened.keys), [s["name"] for s in opened.shards], opened.landmark_dim)
 
 
 def build_map(config: RecognizerConfig, items: Sequence[tuple[str, str | Path]], folder: str | Path, *,
@@ -178,7 +181,7 @@ def build_map(config: RecognizerConfig, items: Sequence[tuple[str, str | Path]],
     for described, skipped in progress(iter(results), len(todo)):
         report.skipped.extend(skipped)
         if described:
-            batch = PlaceDatabase(recognizer)
+            batch = PlaceDatabase(recognizer, landmark_dim=earlier.landmark_dim)
             for key, desc in described:
                 batch.add(key, desc)
             names = [s["name"] for s in append_shards(folder, batch, shard_size, names)]

@@ -479,6 +479,8 @@ def _new_map_folder_problem(folder: Path) -> str | None:
 def _db_info(args, rec, path: Path) -> int:
     """How the map was built, from its own header (whatever the recogniser), and how the
     recogniser differs from that; --verify checks every array or shard file."""
+    from calc_core import DESCRIPTOR_DIM
+
     from .database import compare_with, inspect_map_file, varying_options
     from .shards import inspect_sharded_map, is_sharded_map
 
@@ -492,7 +494,8 @@ def _db_info(args, rec, path: Path) -> int:
     info = {"database": str(path), "n_images": facts["n_images"], "weights_hash": header.get("weights_hash"),
             "storage": header.get("storage", "float16"),
             "landmarks_whitened": bool(header.get("landmarks_whitened", False)),
-            "describing_config": sets[0]}
+            # as stored: 1,064 also in a map from before format 3 whose whitened descriptors were zero-padded
+            "landmark_dim": header.get("landmark_dim", DESCRIPTOR_DIM), "describing_config": sets[0]}
     if len(sets) > 1:   # its images were described with several (--allow-config-change): the options that vary
         info["mixed_describing_options"] = varying_options(sets)
     info.update(encoder_precisions=header.get("encoder_precisions"),   # null: not recorded (an older map)
@@ -511,7 +514,7 @@ def _db_info(args, rec, path: Path) -> int:
 
 
 def _db_shard(args, rec, source: Path) -> int:
-    from .database import PlaceDatabase
+    from .database import MapWriteError, PlaceDatabase
     from .shards import write_sharded
 
     out = Path(args.out)
@@ -520,10 +523,10 @@ def _db_shard(args, rec, source: Path) -> int:
     db = PlaceDatabase.load(source, rec, args.allow_config_change)
     try:
         write_sharded(db, out, shard_size=args.shard_size)
+    except MapWriteError:   # it names the map and the cause already
+        raise
     except OSError as exc:   # a folder that refuses writes in a way the check above cannot see
-        said = str(exc)
-        raise OSError(said if said.startswith("cannot write the map") else
-                      f"cannot write the sharded map {out}: {exc.strerror or exc}") from None
+        raise OSError(f"cannot write the sharded map {out}: {exc.strerror or exc}") from None
     n_shards = -(-len(db) // args.shard_size)
     print(f"wrote {args.out}: {counted(len(db), 'image')} in {n_shards} shard(s) of up to {args.shard_size}")
     return 0

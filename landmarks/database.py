@@ -1,9 +1,11 @@
 """The place database: add, query, relocalise, save and load.
 
 Storage is padded and contiguous so a query is a handful of array operations over every stored
-landmark (see score.landmark_scores): landmark descriptors (B, P, 1064) in float16 (or int8 plus
+landmark (see score.landmark_scores): landmark descriptors (B, P, D) in float16 (or int8 plus
 8-bit codes with per-descriptor scales and code sums (B, P), ``matching.storage``), box sizes (B, P, 2), real counts (B,),
-holistic descriptors (B, 1064) float32.
+holistic descriptors (B, 1064) float32. D is the recogniser's ``landmark_dim`` (128 for the bundled
+whitened crops, 1,064 unwhitened), or 1,064 in a sharded map from before sharded version 2 that
+holds whitened ones zero-padded (:meth:`PlaceDatabase.as_stored`).
 
 Concurrency: ``add`` writes only into rows past the current length and swaps in grown arrays
 under a lock, while ``query`` takes a consistent snapshot under the same lock and computes
@@ -25,7 +27,7 @@ import warnings
 import zipfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import IO, Literal
 
@@ -43,9 +45,13 @@ from .verify import verified_scores
 FORMAT_NAME = "landmarks-place-database"
 # version 1: float16 landmark storage; version 2 adds 8-bit storage ("int8": landmarks hold the
 # int8 codes, plus "scales"; the code sums are recomputed on load, see score.Quantized).
-# float16 databases are still written as version 1, so older readers keep reading them.
+# float16 databases are still written as version 1, so older readers keep reading them. Version 3
+# stores landmark descriptors shorter than 1,064 (header "landmark_dim"; whitened crops), which
+# versions 1 and 2 held zero-padded to 1,064; it is written only for such maps.
 FORMAT_VERSION = 1
 FORMAT_VERSION_INT8 = 2
+FORMAT_VERSION_DIM = 3
+READ_VERSIONS = (FORMAT_VERSION, FORMAT_VERSION_INT8, FORMAT_VERSION_DIM)
 STORAGE_DTYPES = {"float16": np.float16, "int8": np.int8}
 
 Method = Literal["landmarks", "holistic", "fusion"]
@@ -53,6 +59,11 @@ Method = Literal["landmarks", "holistic", "fusion"]
 
 class DatabaseError(ValueError):
     """A database file is unreadable, truncated, of another version or from other encoder weights."""
+
+
+class MapWriteError(OSError):
+    """A map file or folder could not be written; the message names it and says why (callers
+    need not wrap it again)."""
 
 
 class DuplicateKeyError(KeyError):
@@ -472,8 +483,8 @@ def kept_mode(target: Path) -> int:
 def replace_atomically(target: Path, write: Callable[[IO[bytes]], object], mode: int, what: str) -> None:
     """Replace ``target`` with what ``write(f)`` writes: a temp file beside it (``.<name>.*.tmp``,
     permissions ``mode``), fsynced, renamed over it, the rename made durable. A crash leaves the
-    old file; a failure removes the temp file, and an OSError becomes one naming ``what`` (not
-    the hidden temp file)."""
+    old file; a failure removes the temp file, and an OSError becomes a :class:`MapWriteError`
+    naming ``what`` (not the hidden temp file)."""
     tmp = None
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -487,7 +498,7 @@ def replace_atomically(target: Path, write: Callable[[IO[bytes]], object], mode:
         if tmp:
             Path(tmp).unlink(missing_ok=True)
         if isinstance(exc, OSError):
-            raise OSError(f"{what}: {exc.strerror or exc}") from None
+            raise MapWriteError(f"{what}: {exc.strerror or exc}") from None
         raise
     fsync_dir(target.parent)
 
@@ -512,17 +523,21 @@ def off_unit_norms(holistic: np.ndarray) -> np.ndarray:
     return norms[(norms != 0) & (np.abs(norms - 1) > HOLISTIC_NORM_TOLERANCE)]
 
 
-def check_description(desc: ImageDescription, key: str, storage: str | None, action: str = "add") -> None:
-    """Refuse a description that the database could not store faithfully (and ``load`` would
-    refuse), or, as ``action`` "score" with ``storage`` None, one a query could not be scored with."""
+def check_description(desc: ImageDescription, key: str, storage: str | None, landmark_dim: int,
+                      action: str = "add") -> None:
+    """Refuse a description that a database of ``landmark_dim`` long landmark descriptors could not
+    store faithfully (and ``load`` would refuse), or, as ``action`` "score" with ``storage`` None,
+    one a query could not be scored with."""
     def bad(what: str) -> ValueError:
         return ValueError(f"cannot {action} {key!r}: {what}")
 
     n = len(desc.boxes)
     lm, boxes, hol = (np.asarray(x) for x in (desc.landmarks, desc.boxes, desc.holistic))
-    if lm.shape != (n, DESCRIPTOR_DIM) or boxes.shape != (n, 4) or hol.shape != (DESCRIPTOR_DIM,):
+    if lm.shape != (n, landmark_dim) or boxes.shape != (n, 4) or hol.shape != (DESCRIPTOR_DIM,):
         raise bad(f"landmarks {lm.shape}, boxes {boxes.shape} and holistic {hol.shape} do not fit "
-                  f"({n}, {DESCRIPTOR_DIM}), ({n}, 4) and ({DESCRIPTOR_DIM},)")
+                  f"({n}, {landmark_dim}), ({n}, 4) and ({DESCRIPTOR_DIM},)"
+                  + (" (the map's landmark descriptors are of another length: other crop weights or whitening)"
+                     if lm.ndim == 2 and len(lm) == n and lm.shape[1] != landmark_dim else ""))
     for name, x in (("landmark descriptors hold", lm), ("boxes hold", boxes), ("holistic descriptor holds", hol)):
         if not np.issubdtype(x.dtype, np.number) or not np.isfinite(x).all():
             raise bad(f"its {name} NaN, infinity or non-numbers")
@@ -588,11 +603,11 @@ def _read_members(path: Path, wanted=MEMBERS) -> dict[str, np.ndarray]:
     return out
 
 
-def _layout(storage: str, pad: int) -> dict[str, tuple[tuple[int, ...], type]]:
+def _layout(storage: str, pad: int, landmark_dim: int) -> dict[str, tuple[tuple[int, ...], type]]:
     """Every stored array: its shape after the image axis, and its dtype. The per-landmark arrays
     (second axis = ``pad``) come first; 8-bit storage adds a scale and a code sum per landmark
     (score.Quantized; the code sums are derived from the codes, so never saved)."""
-    per_landmark = {"landmarks": ((pad, DESCRIPTOR_DIM), STORAGE_DTYPES[storage]),
+    per_landmark = {"landmarks": ((pad, landmark_dim), STORAGE_DTYPES[storage]),
                     "sizes": ((pad, 2), np.float32), "boxes": ((pad, 4), np.float32)}
     if storage == "int8":
         per_landmark.update(scales=((pad,), np.float32), code_sums=((pad,), np.int32))
@@ -653,10 +668,16 @@ class PlaceDatabase:
     Maps larger than memory: :class:`landmarks.ShardedMap`.
     """
 
-    def __init__(self, recognizer: PlaceRecognizer, storage: str | None = None):
+    def __init__(self, recognizer: PlaceRecognizer, storage: str | None = None, landmark_dim: int | None = None):
         """An empty database; ``storage`` (default: the config's ``matching.storage``) is
-        "float16" or "int8"."""
+        "float16" or "int8". ``landmark_dim``: the stored landmark descriptors' length, by default
+        the recogniser's; 1,064 for shorter ones is the layout of a map from before version 3,
+        which held whitened descriptors zero-padded (descriptions are then padded as they were)."""
         self.recognizer = recognizer
+        self.landmark_dim = recognizer.landmark_dim if landmark_dim is None else landmark_dim
+        if self.landmark_dim not in (recognizer.landmark_dim, DESCRIPTOR_DIM):
+            raise ValueError(f"landmark_dim {self.landmark_dim}: the recogniser's descriptors have "
+                             f"{recognizer.landmark_dim} values (or a map from before version 3 holds {DESCRIPTOR_DIM})")
         # (resolved path, file signature) of the file this was loaded from or last saved to:
         # save refuses to replace that file when another writer changed it in between
         self._origin: tuple[Path, tuple | None] | None = None
@@ -686,7 +707,8 @@ class PlaceDatabase:
     # -- storage ----------------------------------------------------------------------------
     def _alloc(self, capacity: int, pad: int) -> None:
         old_n = self._n
-        new = {name: np.zeros((capacity, *tail), dtype) for name, (tail, dtype) in _layout(self.storage, pad).items()}
+        new = {name: np.zeros((capacity, *tail), dtype)
+               for name, (tail, dtype) in _layout(self.storage, pad, self.landmark_dim).items()}
         if old_n:
             p = min(pad, self._arrays["landmarks"].shape[1])
             for name, array in new.items():
@@ -717,7 +739,7 @@ class PlaceDatabase:
         w, h = a["image_size"][i]
         stored = _stored_landmarks(a["landmarks"], a.get("scales"), a.get("code_sums"))[i, :n]
         landmarks = stored.dequantize() if isinstance(stored, Quantized) else stored.astype(np.float32)
-        return ImageDescription(boxes=a["boxes"][i, :n].copy(), landmarks=landmarks,
+        return ImageDescription(boxes=a["boxes"][i, :n].copy(), landmarks=self.as_described(landmarks),
                                 holistic=a["holistic"][i].copy(), image_size=(int(w), int(h)))
 
     def add(self, key: str, item) -> ImageDescription:
@@ -730,13 +752,14 @@ class PlaceDatabase:
         if "\x00" in key:   # numpy's fixed-width strings drop trailing NULs on save
             raise ValueError(f"database key {key!r} contains a NUL character")
         desc = item if isinstance(item, ImageDescription) else self.recognizer.describe(item)
-        check_description(desc, key, self.storage)
+        stored = self.as_stored(desc, key)
+        check_description(stored, key, self.storage, self.landmark_dim)
         config = self.recognizer.config.to_dict()   # what described it, recorded with it below
         options, precision = _plain(describing_options(config)), self.recognizer.encoder_precision
         n_lm = desc.n_landmarks
-        row = {"landmarks": desc.landmarks, "sizes": desc.box_sizes, "boxes": desc.boxes}
+        row = {"landmarks": stored.landmarks, "sizes": desc.box_sizes, "boxes": desc.boxes}
         if self.storage == "int8":      # quantised before any write: it refuses negative descriptors
-            q = quantize_8bit(desc.landmarks)
+            q = quantize_8bit(stored.landmarks)
             row.update(landmarks=q.codes, scales=q.scale, code_sums=q.code_sum)
         with self._lock:
             if key in self._index:
@@ -761,6 +784,25 @@ class PlaceDatabase:
             self.encoder_precisions = _merged(self.encoder_precisions, [precision])
             self._holistic_index = None   # it lacks the new image; the next query that needs one builds it
         return desc
+
+    def as_stored(self, desc: ImageDescription, key: str = "query", action: str = "add") -> ImageDescription:
+        """``desc`` as this map compares it: as it is (check_description then checks its length),
+        or, in a map from before version 3 whose whitened landmark descriptors were zero-padded to
+        1,064, padded the same way: only a description of the recogniser's length, since one of
+        1,064 values is unwhitened and would pass as padded (ValueError naming ``key``)."""
+        d = self.recognizer.landmark_dim
+        if self.landmark_dim == d:
+            return desc
+        lm = np.asarray(desc.landmarks)
+        if lm.ndim != 2 or lm.shape[1] != d:
+            raise ValueError(f"cannot {action} {key!r}: landmark descriptors {lm.shape}, but this map (from before "
+                             f"format 3, its whitened descriptors zero-padded) takes the recogniser's {d} values")
+        return replace(desc, landmarks=np.pad(lm, ((0, 0), (0, self.landmark_dim - d))))
+
+    def as_described(self, landmarks: np.ndarray) -> np.ndarray:
+        """Stored landmark descriptors (N, landmark_dim) as the recogniser makes them: without the
+        zero padding of a map from before version 3 (:meth:`as_stored`)."""
+        return landmarks[:, :self.recognizer.landmark_dim]
 
     def _snapshot(self) -> _Snapshot:
         with self._lock:
@@ -805,7 +847,8 @@ class PlaceDatabase:
         if not isinstance(query, ImageDescription):
             raise TypeError(f"query must be an ImageDescription (recognizer.describe(image)), "
                             f"got {type(query).__name__}; query() also takes images")
-        check_description(query, "query", None, action="score")   # shapes, NaN, the holistic norm
+        query = self.as_stored(query, "query", "score")
+        check_description(query, "query", None, self.landmark_dim, action="score")   # shapes, NaN, the holistic norm
         snap = self._snapshot()
         # when the code below shortlists (a landmark method, a query with landmarks, a large map)
         two_stage = method != "holistic" and 0 < cfg.shortlist < snap.n \
@@ -942,7 +985,7 @@ class PlaceDatabase:
             config["matching"] = {}
         config["matching"]["storage"] = self.storage      # what the map holds, whatever the recogniser says
         return {"storage": self.storage, "weights_hash": self.recognizer.weights_hash, "config": config,
-                "landmarks_whitened": self.recognizer.whitens_landmarks,
+                "landmarks_whitened": self.recognizer.whitens_landmarks, "landmark_dim": self.landmark_dim,
                 "describing_configs": sets, "encoder_precisions": precisions}
 
     def _take_provenance(self, path, header: dict, n: int) -> None:
@@ -965,11 +1008,13 @@ class PlaceDatabase:
         target = resolved_path(path) if path.is_symlink() else path
         snap = self._snapshot()
         n = snap.n
-        header = {"format": FORMAT_NAME, "version": FORMAT_VERSION_INT8 if self.storage == "int8" else FORMAT_VERSION,
+        version = FORMAT_VERSION_INT8 if self.storage == "int8" else FORMAT_VERSION
+        header = {"format": FORMAT_NAME, "version": FORMAT_VERSION_DIM if self.landmark_dim != DESCRIPTOR_DIM else version,
                   **self.provenance(), "n_images": n}
         arrays = {"header": np.array(json.dumps(header)),
                   "keys": np.array(snap.keys, dtype=np.str_) if n else np.zeros(0, dtype="<U1"),
-                  **{name: getattr(snap, name) for name in _layout(self.storage, 0) if name != "code_sums"}}
+                  **{name: getattr(snap, name) for name in _layout(self.storage, 0, self.landmark_dim)
+                     if name != "code_sums"}}
         target.parent.mkdir(parents=True, exist_ok=True)
         with map_lock(target):
             if self._origin is not None and self._origin[0] == target.resolve() \
@@ -996,15 +1041,23 @@ class PlaceDatabase:
         f = _read_map_file(path)
         stored_describing = check_compatible(path, f.header, recognizer, allow_config_change, f.n)
         n, pad, storage = f.n, f.pad, f.storage
+        arrays = dict(f.arrays)
+        if stored_landmark_dim(path, f.header, recognizer) != recognizer.landmark_dim:
+            # a map from before version 3: its whitened descriptors zero-padded, kept without the zeros
+            lm = arrays["landmarks"]
+            if np.any(lm[..., recognizer.landmark_dim:]):
+                raise DatabaseError(f"{path}: whitened landmark descriptors with values past the whitening's "
+                                    f"{recognizer.landmark_dim} dimensions (corrupt file)")
+            arrays["landmarks"] = lm[..., :recognizer.landmark_dim]
         db = cls(recognizer, storage=storage)   # the file's storage, whatever the config says
         db._alloc(capacity=max(n, 16), pad=max(pad, recognizer.config.proposals.n_landmarks))
-        for name, array in f.arrays.items():
+        for name, array in arrays.items():
             if name in PER_LANDMARK:
                 db._arrays[name][:n, :pad] = array
             else:
                 db._arrays[name][:n] = array
         if storage == "int8":
-            db._arrays["code_sums"][:n, :pad] = code_sums(f.arrays["landmarks"])
+            db._arrays["code_sums"][:n, :pad] = code_sums(arrays["landmarks"])
         db._keys = f.keys
         db._index = {k: i for i, k in enumerate(f.keys)}
         db._n = n
@@ -1012,6 +1065,33 @@ class PlaceDatabase:
         db.stored_config = stored_describing
         db._take_provenance(path, f.header, n)
         return db
+
+
+def stored_landmark_dim(path, header: dict, recognizer: PlaceRecognizer) -> int:
+    """The length of a map's stored landmark descriptors (its header's ``landmark_dim``; 1,064 in
+    a map from before version 3), checked against the recogniser's after check_compatible: equal,
+    or 1,064 in such an older map of whitened descriptors, which it held zero-padded. Anything
+    else is a DatabaseError naming ``path``."""
+    dim = header.get("landmark_dim", DESCRIPTOR_DIM)
+    # the older layout: whitened, 1,064 long (this version writes it too, adding to such a map)
+    padded = dim == DESCRIPTOR_DIM and header.get("landmarks_whitened") is True
+    if dim != recognizer.landmark_dim and not padded:
+        raise DatabaseError(f"{path}: landmark descriptors of {dim} values, but the recogniser makes "
+                            f"{recognizer.landmark_dim} (corrupt map, or another landmark whitening)")
+    return dim
+
+
+def header_landmark_dim(path, header: dict, dim_version: bool) -> int:
+    """A header's ``landmark_dim``: in a file of the version that stores shorter descriptors
+    (``dim_version``) required and below 1,064, else 1,064 if given at all (DatabaseError naming
+    ``path``)."""
+    dim = header.get("landmark_dim", DESCRIPTOR_DIM)
+    ok = isinstance(dim, int) and not isinstance(dim, bool) and 1 <= dim <= DESCRIPTOR_DIM
+    if not ok or (dim_version and (dim == DESCRIPTOR_DIM or "landmark_dim" not in header)) \
+            or (not dim_version and dim != DESCRIPTOR_DIM):
+        raise DatabaseError(f"{path}: corrupt header (landmark_dim {header.get('landmark_dim')!r} "
+                            f"in a version {header.get('version')!r} map)")
+    return dim
 
 
 @dataclass(frozen=True)
@@ -1058,12 +1138,13 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     if header.get("format") != FORMAT_NAME:
         raise DatabaseError(f"{path}: not a landmarks database (format {header.get('format')!r})")
     version = header.get("version")
-    if version not in (FORMAT_VERSION, FORMAT_VERSION_INT8) or isinstance(version, bool):
+    if version not in READ_VERSIONS or isinstance(version, bool):
         raise DatabaseError(f"{path}: database format version {version!r}; "
-                            f"this version of landmarks reads versions {FORMAT_VERSION} and {FORMAT_VERSION_INT8}")
+                            f"this version of landmarks reads versions {', '.join(map(str, READ_VERSIONS))}")
     storage = header.get("storage", "float16")
-    if storage != ("int8" if version == FORMAT_VERSION_INT8 else "float16"):
+    if storage != ("int8" if version == FORMAT_VERSION_INT8 else "float16"):   # int8 is never whitened
         raise DatabaseError(f"{path}: corrupt header (storage {storage!r} in a version {version} file)")
+    landmark_dim = header_landmark_dim(path, header, version == FORMAT_VERSION_DIM)
     check_provenance_records(path, header)
     n = header.get("n_images")
     if not arrays:
@@ -1078,7 +1159,7 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     if pad > MAX_PAD:
         raise DatabaseError(f"{path}: {pad} landmarks per image declared, more than the {MAX_PAD} a "
                             f"recogniser can make (corrupt file)")
-    layout = {name: spec for name, spec in _layout(storage, pad).items() if name != "code_sums"}
+    layout = {name: spec for name, spec in _layout(storage, pad, landmark_dim).items() if name != "code_sums"}
     if missing := ({"keys"} | set(layout)) - set(data):
         raise DatabaseError(f"{path}: not a landmarks database (missing {', '.join(sorted(missing))})")
     _check_n_images(path, n)

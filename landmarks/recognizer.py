@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from calc_core import CalcEncoder, l2_normalize
+from calc_core import DESCRIPTOR_DIM, CalcEncoder, l2_normalize
 from calc_core.config import check as check_config
 from calc_core.preprocess import InvalidImageError, resize, to_gray, to_uint8
 
@@ -27,13 +27,12 @@ def centre_landmarks(landmarks: np.ndarray) -> np.ndarray:
 
 
 def whiten_landmarks(landmarks: np.ndarray, whitening) -> np.ndarray:
-    """The crop weights' landmark whitening of each descriptor (L2-normalised again), padded with
-    zeros to the descriptor's length when the whitening projects to fewer dimensions (cosines are
-    those of the projection, and maps keep one layout); an all-zero descriptor (a lone centred
-    landmark) stays all zeros, so it still matches nothing."""
-    out = np.zeros(landmarks.shape, np.float32)
-    projected = whitening.apply(landmarks)
-    out[:, :projected.shape[1]] = projected
+    """The crop weights' landmark whitening of each descriptor (N, 1064) -> (N, d), L2-normalised
+    again (d = the whitening's dimensions, 128 for the bundled file); an all-zero descriptor (a
+    lone centred landmark) stays all zeros, so it still matches nothing."""
+    if not len(landmarks):
+        return np.zeros((0, whitening.matrix.shape[1]), np.float32)
+    out = whitening.apply(landmarks)
     out[~np.any(landmarks, axis=1)] = 0.0
     return out
 
@@ -43,7 +42,8 @@ class ImageDescription:
     """Everything the matcher needs about one image."""
 
     boxes: np.ndarray       # (N, 4) float32 x0, y0, x1, y1 in image pixels, best proposal first
-    landmarks: np.ndarray   # (N, 1064) float32, L2-normalised CALC descriptors of the crops
+    landmarks: np.ndarray   # (N, D) float32, L2-normalised CALC descriptors of the crops (D: the
+    #                         recogniser's landmark_dim, 1064 or the landmark whitening's 128)
     holistic: np.ndarray    # (1064,) float32, L2-normalised CALC descriptor of the whole image
     image_size: tuple[int, int]  # (width, height)
     timings_ms: dict = field(default_factory=dict, compare=False)
@@ -100,6 +100,12 @@ class PlaceRecognizer:
         return bool(fitted_centred) == self.config.crops.centre
 
     @property
+    def landmark_dim(self) -> int:
+        """The length of a crop descriptor as descriptions and maps hold it: the landmark
+        whitening's dimensions when it applies (:attr:`whitens_landmarks`), else CALC's 1,064."""
+        return int(self.encoder.landmark_whitening.matrix.shape[1]) if self.whitens_landmarks else DESCRIPTOR_DIM
+
+    @property
     def weights_hash(self) -> str:
         """Identifies both encoders: what a stored map's descriptors were made with."""
         a, b = self.encoder.weights_hash, self.holistic_encoder.weights_hash
@@ -138,7 +144,7 @@ class PlaceRecognizer:
         image (``[crops] centre``), then whitened (:attr:`whitens_landmarks`)."""
         if self.config.crops.centre and len(landmarks):
             landmarks = centre_landmarks(landmarks)
-        if self.whitens_landmarks and len(landmarks):
+        if self.whitens_landmarks:
             landmarks = whiten_landmarks(landmarks, self.encoder.landmark_whitening)
         return landmarks
 

@@ -8,7 +8,8 @@ Layout of a sharded map folder::
 
 A query needs every holistic descriptor (the shortlist ranks them all), so those, the keys and
 the landmark counts are read into memory when the map is opened (about 4 KiB per image). The
-per-landmark arrays (descriptors, box sizes and boxes: about 110 KiB per image in float16) are
+per-landmark arrays (descriptors, box sizes and boxes: in float16 about 14 KiB per image with the
+bundled whitened crop descriptors of 128 values, 110 KiB with unwhitened ones of 1,064) are
 read from the shard files only for the images a query scores, with positioned reads of the
 rows needed (no memory mapping, which would count whole files against an address-space limit).
 Scoring is :class:`~landmarks.database.PlaceDatabase`'s own, so results equal the in-memory map's.
@@ -29,21 +30,26 @@ import os
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, PlaceDatabase, _layout, _merged, _merged_options,
+from calc_core import DESCRIPTOR_DIM
+
+from .database import (MAX_PAD, PER_LANDMARK, DatabaseError, MapWriteError, PlaceDatabase, _layout, _merged, _merged_options,
                        _Snapshot, check_compatible, check_image_sizes, check_provenance_records, fsync_dir,
-                       is_positive_int, map_lock, off_unit_norms, read_npy_header, recorded_describing,
-                       recorded_precisions, replace_atomically, umask_mode)
+                       header_landmark_dim, is_positive_int, map_lock, off_unit_norms, read_npy_header,
+                       recorded_describing, recorded_precisions, replace_atomically, stored_landmark_dim, umask_mode)
 from .recognizer import ImageDescription, PlaceRecognizer
 
 SHARDED_FORMAT = "landmarks-sharded-map"
+# version 2: landmark descriptors shorter than 1,064 (manifest "landmark_dim"; whitened crops), which
+# version 1 held zero-padded to 1,064; written only for such maps, so older readers keep reading the rest
 SHARDED_VERSION = 1
+SHARDED_VERSION_DIM = 2
 MANIFEST = "manifest.json"
-DEFAULT_SHARD_SIZE = 1000          # images per shard: about 110 MB of float16 landmark data
+DEFAULT_SHARD_SIZE = 1000          # images per shard: about 14 MB of float16 landmark data (110 MB unwhitened)
 IN_MEMORY = ("holistic", "counts", "image_size")   # read whole at open; the rest is read by rows
 
 
@@ -164,8 +170,9 @@ class ShardedMap(PlaceDatabase):
 
     Open one with :meth:`open`; make one with :func:`write_sharded` or :meth:`append`."""
 
-    def __init__(self, recognizer: PlaceRecognizer, folder: str | Path, storage: str | None = None):
-        super().__init__(recognizer, storage)
+    def __init__(self, recognizer: PlaceRecognizer, folder: str | Path, storage: str | None = None,
+                 landmark_dim: int | None = None):
+        super().__init__(recognizer, storage, landmark_dim)
         self.folder = Path(folder)
         self.shards: list[dict] = []
         self._pad = recognizer.config.proposals.n_landmarks
@@ -183,7 +190,10 @@ class ShardedMap(PlaceDatabase):
         manifest = _read_manifest(folder)
         n = sum(s["n_images"] for s in manifest["shards"])
         stored = check_compatible(folder, manifest, recognizer, allow_config_change, n)
-        db = cls(recognizer, folder, storage=manifest["storage"])
+        # an older map's zero-padded whitened descriptors stay as they are on disk: queries are padded
+        # to them; an empty one takes the recogniser's length (its first shards are written so)
+        db = cls(recognizer, folder, storage=manifest["storage"],
+                 landmark_dim=stored_landmark_dim(folder, manifest, recognizer) if n else None)
         db.stored_config = stored
         db._allow_config_change = allow_config_change
         db._pad = manifest["pad"]
@@ -207,7 +217,7 @@ class ShardedMap(PlaceDatabase):
     def _attach(self, shards: list[dict]) -> None:
         """Take the manifest's shard records: the ones not attached yet are checked and read (the
         attached ones are the manifest's first ones; a map only ever grows by appended shards)."""
-        layout = _layout(self.storage, self._pad)
+        layout = _layout(self.storage, self._pad, self.landmark_dim)
         if not shards or [s["name"] for s in shards[:len(self.shards)]] != [s["name"] for s in self.shards]:
             self.shards, self._keys = [], []    # (re)start from the first shard
             self._files = {name: [] for name in layout if name in PER_LANDMARK}
@@ -215,7 +225,8 @@ class ShardedMap(PlaceDatabase):
         new = shards[len(self.shards):]
         files = {name: list(parts) for name, parts in self._files.items()}
         parts = {name: list(p) for name, p in self._parts.items()}
-        new_files, new_parts, new_keys = _read_shards(self.folder, self.storage, self._pad, new, set(self._keys))
+        new_files, new_parts, new_keys = _read_shards(self.folder, self.storage, self._pad, self.landmark_dim, new,
+                                                         set(self._keys))
         for name in files:
             files[name].extend(new_files[name])
         for name in parts:
@@ -256,7 +267,7 @@ class ShardedMap(PlaceDatabase):
         stored = snap.stored_landmarks[np.array([i])]
         stored = stored.dequantize() if hasattr(stored, "dequantize") else stored.astype(np.float32)
         w, h = snap.image_size[i]
-        return ImageDescription(boxes=snap.boxes[i][:n].copy(), landmarks=stored[0, :n],
+        return ImageDescription(boxes=snap.boxes[i][:n].copy(), landmarks=self.as_described(stored[0, :n]),
                                 holistic=snap.holistic[i].copy(), image_size=(int(w), int(h)))
 
     @property
@@ -282,7 +293,7 @@ class ShardedMap(PlaceDatabase):
         pairs = "append takes (key, image or ImageDescription) pairs"
         if isinstance(items, (dict, ImageDescription)):
             raise TypeError(pairs + ("; for a dict pass its .items()" if isinstance(items, dict) else ""))
-        batch = PlaceDatabase(self.recognizer, storage=self.storage)
+        batch = PlaceDatabase(self.recognizer, storage=self.storage, landmark_dim=self.landmark_dim)
         for pair in items:   # one at a time: a stream of images is not held in memory
             if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
                 raise TypeError(pairs)
@@ -303,7 +314,7 @@ class ShardedMap(PlaceDatabase):
 
 def _shard_files(storage: str) -> list[str]:
     """The file names of one shard of this storage."""
-    return [f"{name}.npy" for name in _layout(storage, 1)] + ["keys.json"]
+    return [f"{name}.npy" for name in _layout(storage, 1, 1)] + ["keys.json"]
 
 
 def _read_keys(path: Path, record, n: int) -> list[str]:
@@ -342,13 +353,13 @@ def _verify_hashes(folder: Path, storage: str, shards: list[dict]) -> None:
             _check_hash(folder / "shards" / shard["name"] / fname, shard["files"][fname])
 
 
-def _read_shards(folder: Path, storage: str, pad: int, shards: list[dict], seen: set
+def _read_shards(folder: Path, storage: str, pad: int, landmark_dim: int, shards: list[dict], seen: set
                  ) -> tuple[dict, dict, list]:
     """Check the files of the manifest's shard records ``shards`` (sizes, .npy headers, the
     SHA-256 of the small files, keys not in ``seen``; holistic descriptors and landmark counts
     valid) and read the small arrays: (per-landmark name -> row files, in-memory name -> arrays,
     keys), one entry per shard."""
-    layout = _layout(storage, pad)
+    layout = _layout(storage, pad, landmark_dim)
     files = {name: [] for name in layout if name in PER_LANDMARK}
     parts = {name: [] for name in IN_MEMORY}
     keys: list[str] = []
@@ -392,7 +403,7 @@ def inspect_sharded_map(folder: str | Path, verify: bool = False) -> dict:
     shards = manifest["shards"]
     check_provenance_records(folder, manifest)
     if verify:
-        _read_shards(folder, manifest["storage"], manifest["pad"], shards, set())
+        _read_shards(folder, manifest["storage"], manifest["pad"], manifest_landmark_dim(folder, manifest), shards, set())
         _verify_hashes(folder, manifest["storage"], shards)
     keys: list[str] = []
     for shard in shards:
@@ -426,9 +437,11 @@ def _read_manifest(folder: Path) -> dict:
         raise DatabaseError(f"{path}: not a readable manifest ({type(exc).__name__})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != SHARDED_FORMAT:
         raise DatabaseError(f"{path}: not a sharded landmarks map")
-    if manifest.get("version") != SHARDED_VERSION:
-        raise DatabaseError(f"{path}: sharded map version {manifest.get('version')!r}; this version of "
-                            f"landmarks reads version {SHARDED_VERSION}")
+    version = manifest.get("version")
+    if version not in (SHARDED_VERSION, SHARDED_VERSION_DIM) or isinstance(version, bool):
+        raise DatabaseError(f"{path}: sharded map version {version!r}; this version of "
+                            f"landmarks reads versions {SHARDED_VERSION} and {SHARDED_VERSION_DIM}")
+    manifest_landmark_dim(path, manifest)
     shards, pad = manifest.get("shards"), manifest.get("pad")
     storage = manifest.get("storage")
     ok = (storage in ("float16", "int8") and isinstance(pad, int) and 0 < pad <= MAX_PAD and isinstance(shards, list)
@@ -441,10 +454,20 @@ def _read_manifest(folder: Path) -> dict:
     return manifest
 
 
+def manifest_landmark_dim(path, manifest: dict) -> int:
+    """The manifest's ``landmark_dim`` (1,064 in version 1), checked as a map file's header is."""
+    return header_landmark_dim(path, manifest, manifest.get("version") == SHARDED_VERSION_DIM)
+
+
+def manifest_version(landmark_dim: int) -> int:
+    """The version a manifest of ``landmark_dim`` long descriptors is written as."""
+    return SHARDED_VERSION if landmark_dim == DESCRIPTOR_DIM else SHARDED_VERSION_DIM
+
+
 def _write_shard(folder: Path, snap: _Snapshot, storage: str, pad: int) -> dict:
     """Write one shard's files into ``folder`` (fsynced); returns their manifest record."""
     files = {}
-    for name in _layout(storage, pad):
+    for name in _layout(storage, pad, 1):   # the names only
         array = getattr(snap, name)
         if name == "code_sums" and array is None:
             continue
@@ -506,18 +529,24 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
         raise ValueError(f"shard_size must be a positive integer, got {shard_size!r}")
     folder.mkdir(parents=True, exist_ok=True)
     snap = batch._snapshot()
-    made = batch.provenance()
+    # a new map holds the recogniser's length, also when the batch is an older map's zero-padded
+    # rows (write_sharded(ShardedMap.open(older), new) thus compacts it)
+    made = dict(batch.provenance(), landmark_dim=batch.recognizer.landmark_dim)
     with map_lock(folder / MANIFEST):
         if is_sharded_map(folder):
             manifest = _read_manifest(folder)
             check_compatible(folder, manifest, batch.recognizer, allow_config_change)
             if manifest["storage"] != batch.storage:
                 raise DatabaseError(f"{folder}: the map stores {manifest['storage']}, not {batch.storage}")
+            if manifest["shards"] and (dim := manifest_landmark_dim(folder, manifest)) != batch.landmark_dim:
+                raise DatabaseError(f"{folder}: the map stores landmark descriptors of {dim} values, the images "
+                                    f"to add {batch.landmark_dim} (ShardedMap.open(...).append fits them to a map "
+                                    f"from before version 2, whose whitened ones are zero-padded)")
             if expect_shards is not None and [s["name"] for s in manifest["shards"]] != list(expect_shards):
                 raise DatabaseError(f"{folder}: another writer changed this map after it was opened here; open it "
                                     f"again and repeat the additions")
             if not manifest["shards"]:   # it holds nothing yet: it records what describes these images
-                manifest.update(made, pad=_pad_for(made, snap, batch))
+                manifest.update(made, pad=_pad_for(made, snap, batch), version=manifest_version(made["landmark_dim"]))
             elif snap.n:   # what described these images joins what described the map's
                 manifest["describing_configs"] = _merged_options(recorded_describing(folder, manifest),
                                                                  made["describing_configs"])
@@ -526,7 +555,7 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
         else:
             if holds_other_files(folder):
                 raise DatabaseError(f"{folder}: not empty and not a sharded map; choose a new folder")
-            manifest = {"format": SHARDED_FORMAT, "version": SHARDED_VERSION, **made,
+            manifest = {"format": SHARDED_FORMAT, "version": manifest_version(made["landmark_dim"]), **made,
                         "pad": _pad_for(made, snap, batch), "shards": []}
             # a map with no shards first: a first append killed midway leaves a map to retry, not debris
             _write_manifest(folder, manifest)
@@ -552,6 +581,8 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
         kept = sum(s["n_images"] for s in manifest["shards"])
         for start in range(0, snap.n, shard_size):
             part = snap.rows(np.arange(start, min(start + shard_size, snap.n)))
+            if part.landmarks.shape[-1] != (dim := manifest_landmark_dim(folder, manifest)):   # padded rows, compact map
+                part = replace(part, landmarks=part.landmarks[..., :dim])
             tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=shard_root))
             try:
                 os.chmod(tmp, umask_mode(0o777))   # mkdtemp's folder is private; the map's readers need it
@@ -560,7 +591,7 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
                 shutil.rmtree(tmp, ignore_errors=True)
                 why = exc.strerror or f"{exc} (the disk full?)"
                 kept_note = f"; it keeps the {kept} images it held before" if kept else ""
-                raise OSError(f"cannot write the map {folder}: {why}{kept_note}") from None
+                raise MapWriteError(f"cannot write the map {folder}: {why}{kept_note}") from None
             name = f"{next_index:05d}"
             next_index += 1
             os.replace(tmp, shard_root / name)

@@ -26,8 +26,8 @@ def shortlist_of(db: PlaceDatabase, value: int):
 class PerturbedStream:
     """Endless perturbed copies of real descriptions, taking the bases in turn.
 
-    Descriptors get Gaussian noise, are clipped at 0 (CALC outputs are ReLU outputs) and
-    renormalised; boxes get their corners jittered and stay inside the image. The noise comes
+    Descriptors get Gaussian noise, are clipped at 0 where they were non-negative (CALC outputs
+    are ReLU outputs; centred and whitened landmark descriptors are not) and renormalised; boxes get their corners jittered and stay inside the image. The noise comes
     from a fixed bank of rows drawn per landmark at random, so every copy differs cheaply.
     """
 
@@ -44,7 +44,9 @@ class PerturbedStream:
 
     def _noisy(self, x: np.ndarray) -> np.ndarray:
         rows = self.rng.integers(0, len(self.bank), size=x.shape[:-1])
-        return l2_normalize(np.maximum(x + self.bank[rows], 0))
+        d = x.shape[-1]   # landmark descriptors may be shorter (whitened): the same noise norm relative to them
+        noisy = x + self.bank[rows][..., :d] * np.float32(np.sqrt(self.bank.shape[1] / d))
+        return l2_normalize(np.maximum(noisy, 0) if x.size and x.min() >= 0 else noisy)
 
     def next(self) -> ImageDescription:
         base = self.bases[self.count % len(self.bases)]

@@ -161,6 +161,20 @@ def memory_rows(r: dict) -> Iterator[Row]:
            "fp32 minus fp16, % points")
 
 
+def whitened_rows(r: dict) -> Iterator[Row]:
+    """The default recogniser's whitened landmark descriptors against the uncentred 1,064-D ones
+    that the other query and storage rows use (queries.bench_whitened_landmarks)."""
+    if "whitened_query_ms_exhaustive" not in r:
+        return
+    n, d = _fmt_size(r["whitened_db_size"]), r["whitened_landmark_dim"]
+    ms, base = r["whitened_query_ms_exhaustive"], r["whitened_query_ms_exhaustive_unwhitened"]
+    yield (f"default recogniser (whitened {d}-D landmarks): query, {n} images exhaustive", f"{ms:.1f} ms",
+           f"uncentred 1,064-D landmarks (the rows above) {base:.1f} ms, interleaved -> x{ms / base:.2f}")
+    kib, base_kib = r["whitened_bytes_per_image"] / 1024, r["whitened_bytes_per_image_unwhitened"] / 1024
+    yield (f"  storage per image, whitened {d}-D landmarks", f"{kib:.1f} KiB",
+           f"1,064-D {base_kib:.1f} KiB -> x{kib / base_kib:.2f} (float16; maps of format 3)")
+
+
 def _key_size(n) -> str:
     from .shortlist_scale import size_name
 
@@ -227,7 +241,7 @@ def build_rows(r: dict) -> Iterator[Row]:
 
 
 SECTIONS = (encoder_rows, onnx_rows, describe_rows, query_rows, reference_rows, verification_rows, recall_rows,
-            memory_rows, shortlist_scale_rows, sharded_rows, build_rows)
+            memory_rows, whitened_rows, shortlist_scale_rows, sharded_rows, build_rows)
 
 
 def header_line(r: dict) -> str:

@@ -116,3 +116,30 @@ def bench_scoring_stages(db: PlaceDatabase, queries: Sequence[ImageDescription],
         [scores(snap.landmarks), scores(lm32), cycled(queries, product)], warmup, repeats)
     return {"scoring_stages_db_size": snap.n, "scoring_ms_float16": ms16, "scoring_ms_float32_copy": ms32,
             "scoring_ms_product_only": ms_prod, "scoring_float16_vs_float32_copy_max_abs_diff": float(np.abs(s16 - s32).max())}
+
+
+def bench_whitened_landmarks(unwhitened: PlaceRecognizer, whitened: PlaceRecognizer,
+                             bases: tuple[Sequence[ImageDescription], Sequence[ImageDescription]],
+                             queries: tuple[Sequence[ImageDescription], Sequence[ImageDescription]],
+                             p: BenchParams, n: int = 1_000) -> dict:
+    """The default recogniser's landmark descriptors (centred, whitened to the crop weights'
+    ``landmark_dim``, 128) against the uncentred 1,064-D ones the rest of the bench stores:
+    an ``n``-image map of each (perturbed copies of the same images, each described by its own
+    recogniser), exhaustive query times interleaved, and the bytes stored per image. ``bases``
+    and ``queries``: (unwhitened, whitened) descriptions of the same images."""
+    dbs = [PlaceDatabase(rec, storage="float16") for rec in (unwhitened, whitened)]
+    for db, base in zip(dbs, bases):
+        PerturbedStream(base, np.random.default_rng(p.seed + 1), p.descriptor_noise, p.box_jitter).fill(db, n)
+
+    def exhaustive(db: PlaceDatabase, qs: Sequence[ImageDescription]) -> Callable[[], object]:
+        def one(q):
+            with shortlist_of(db, 0):
+                return db.query(q, k=5)
+        return cycled(qs, one)
+
+    (ms_u, _), (ms_w, _) = interleaved_median_ms([exhaustive(dbs[0], queries[0]), exhaustive(dbs[1], queries[1])],
+                                                 p.query_warmup, p.query_repeats)
+    return {"whitened_db_size": n, "whitened_landmark_dim": dbs[1].landmark_dim,
+            "whitened_query_ms_exhaustive": ms_w, "whitened_query_ms_exhaustive_unwhitened": ms_u,
+            "whitened_bytes_per_image": storage_bytes_per_image(dbs[1])["bytes_per_image"],
+            "whitened_bytes_per_image_unwhitened": storage_bytes_per_image(dbs[0])["bytes_per_image"]}

@@ -11,7 +11,7 @@ from typing import Callable
 import cv2
 
 from eval.datasets import gardens_point_mini
-from landmarks import PlaceDatabase
+from landmarks import PlaceDatabase, PlaceRecognizer, RecognizerConfig
 from landmarks.images import load_image
 
 from .build import bench_ray_build
@@ -21,7 +21,7 @@ from .inputs import describe_all, load_encoder, machine_info, make_recognizer, t
 from .memory import bench_float16, peak_rss_mb, storage_bytes_per_image
 from .onnx import bench_onnx_runtimes
 from .params import BenchParams
-from .queries import bench_queries
+from .queries import bench_queries, bench_whitened_landmarks
 from .recall import recall_headline, recall_sets
 from .reference import reference_speed_section
 from .sharded import bench_sharded
@@ -81,6 +81,14 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
     res.update(q_res)
     res.update(storage_bytes_per_image(big_db))
     del big_db
+    default = PlaceRecognizer(RecognizerConfig(proposals=recognizer.config.proposals), encoder=encoder,
+                              holistic_encoder=recognizer.holistic_encoder)
+    if default.whitens_landmarks:   # crop weights with a landmark whitening (the bundled ones)
+        log("the default recogniser's whitened landmarks against uncentred ones ...")
+        bases_w = [default.describe(x) for x in night_img + day_img + train_paths]
+        res.update(bench_whitened_landmarks(recognizer, default, (night + day + train, bases_w),
+                                            (day, bases_w[len(night):len(night) + len(day)]), p,
+                                            n=min(1_000, p.exhaustive_max)))
 
     log("two-stage recall ...")
     res["recall_sets"] = sets = recall_sets(recognizer, night, day, p, train_root, log)

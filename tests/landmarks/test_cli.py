@@ -362,6 +362,7 @@ def test_db_info_shows_how_a_map_was_built_whatever_the_recogniser(capsys, monke
         assert info["n_images"] == 3 and info["weights_hash"] == map_hash and info["storage"] == "float16"
         assert info["describing_config"]["proposals.n_landmarks"] == 8
         assert info["describing_config"]["crops.centre"] is False
+        assert info["landmark_dim"] == 1064 and info["landmarks_whitened"] is False   # uncentred: unwhitened
         assert info["keys_head"] == ["place0.png", "place1.png", "place2.png"]
         assert info["differs_from_recogniser"].split("; ")[:5] == [
             f"CALC weights {map_hash} in the map, {default_hash} now", "[crops] centre = false in the map, true now",

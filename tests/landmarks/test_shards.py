@@ -9,8 +9,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from landmarks.config import MatchConfig, ProposalConfig, RecognizerConfig
-from landmarks.database import DatabaseError, PlaceDatabase
+from landmarks.config import CropConfig, MatchConfig, ProposalConfig, RecognizerConfig
+from landmarks.database import DatabaseError, MapWriteError, PlaceDatabase
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
 from landmarks.shards import ShardedMap, is_sharded_map, write_sharded
 from test_cli import in_process
@@ -26,8 +26,16 @@ def rec():
     return PlaceRecognizer(_config(shortlist=8))
 
 
-def _desc(rng, n=12, width=12):
-    lm = rng.standard_normal((n, 1064)).astype(np.float32)
+# landmark descriptors as the default recogniser makes them: centred and whitened to 128 values
+DIM = 128
+
+
+def test_the_default_recogniser_makes_landmarks_of_dim_values(rec):
+    assert rec.landmark_dim == DIM
+
+
+def _desc(rng, n=12, width=12, dim=DIM):
+    lm = rng.standard_normal((n, dim)).astype(np.float32)
     lm /= np.linalg.norm(lm, axis=1, keepdims=True)
     hol = rng.random(1064).astype(np.float32)
     hol /= np.linalg.norm(hol)
@@ -216,12 +224,12 @@ def test_write_sharded_refuses_a_used_folder(rec, tmp_path):
 CHILD = textwrap.dedent("""
     import json, resource, sys
     import numpy as np
-    from landmarks.config import MatchConfig, ProposalConfig, RecognizerConfig
+    from landmarks.config import CropConfig, MatchConfig, ProposalConfig, RecognizerConfig
     from landmarks.recognizer import ImageDescription, PlaceRecognizer
     from landmarks.shards import ShardedMap
     folder, queries, budget = sys.argv[1], sys.argv[2], int(sys.argv[3])
     rec = PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=50),
-                                           matching=MatchConfig(shortlist=20)))
+                                           crops=CropConfig(whiten=False), matching=MatchConfig(shortlist=20)))
     m = ShardedMap.open(folder, rec)
     q = dict(np.load(queries))
     descs = [ImageDescription(boxes=q["boxes"][i], landmarks=q["landmarks"][i], holistic=q["holistic"][i],
@@ -242,16 +250,16 @@ CHILD = textwrap.dedent("""
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="address-space limit and /proc are Linux's")
 def test_a_query_succeeds_with_memory_far_below_the_maps_landmark_data(tmp_path):
     rec = PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=50),
-                                           matching=MatchConfig(shortlist=20)))
+                                           crops=CropConfig(whiten=False), matching=MatchConfig(shortlist=20)))
     rng = np.random.default_rng(5)
     db = PlaceDatabase(rec)
-    for i in range(1300):                      # 1,300 x 50 x 1,064 float16: 138 MB of landmarks
-        db.add(f"p{i}", _desc(rng, n=50))
+    for i in range(1300):                      # 1,300 x 50 x 1,064 float16 (unwhitened): 138 MB of landmarks
+        db.add(f"p{i}", _desc(rng, n=50, dim=1064))
     write_sharded(db, tmp_path / "map", shard_size=250)
     data = sum(f.stat().st_size for f in (tmp_path / "map" / "shards").rglob("landmarks.npy"))
     budget = 40 * 2**20
     assert data >= 3 * budget
-    queries = [_desc(rng, n=50) for _ in range(3)]
+    queries = [_desc(rng, n=50, dim=1064) for _ in range(3)]
     np.savez(tmp_path / "q.npz", **{k: np.stack([getattr(d, k) for d in queries])
                                    for k in ("boxes", "landmarks", "holistic")})
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
@@ -419,22 +427,20 @@ def test_a_faiss_shortlist_reads_only_the_shortlisted_rows(tmp_path, monkeypatch
 
 
 def test_int8_storage_shards_score_as_the_in_memory_map(tmp_path):
-    from landmarks.config import CropConfig
-
     rec = PlaceRecognizer(RecognizerConfig(precision="fp32", proposals=ProposalConfig(source="grid", n_landmarks=12),
                                            crops=CropConfig(centre=False), matching=MatchConfig(shortlist=8,
                                                                                                 storage="int8")))
     rng = np.random.default_rng(2)
     db = PlaceDatabase(rec)
     for i in range(30):
-        d = _desc(rng)
+        d = _desc(rng, dim=1064)
         db.add(f"i{i}", ImageDescription(boxes=d.boxes, landmarks=np.abs(d.landmarks), holistic=d.holistic,
                                          image_size=d.image_size))
     write_sharded(db, tmp_path / "map", shard_size=7)
     sharded = ShardedMap.open(tmp_path / "map", rec)
     assert sharded.storage == "int8" and len(sharded.shards) == 5
     for _ in range(3):
-        q = _desc(rng)
+        q = _desc(rng, dim=1064)
         q = ImageDescription(boxes=q.boxes, landmarks=np.abs(q.landmarks), holistic=q.holistic, image_size=q.image_size)
         np.testing.assert_array_equal(db.score_images(q).scores, sharded.score_images(q).scores)
     np.testing.assert_array_equal(db.description("i4").landmarks, sharded.description("i4").landmarks)
@@ -510,7 +516,7 @@ def test_a_new_sharded_map_that_fails_midway_leaves_its_folder_as_it_was(rec, tm
         raise OSError("106400 requested and 28608 written")   # numpy's short write: no errno, no name
 
     monkeypatch.setattr(shards, "_write_shard", full_disk)
-    with pytest.raises(OSError, match=r"cannot write the map .*map: .*written \(the disk full\?\)$"):
+    with pytest.raises(MapWriteError, match=r"cannot write the map .*map: .*written \(the disk full\?\)$"):
         write_sharded(db, folder, shard_size=2)
     monkeypatch.undo()
     assert [p.name for p in folder.iterdir()] == [".manifest.json.lock"]     # the lock file only
@@ -672,3 +678,28 @@ def test_a_map_another_writer_finished_first_is_refused_and_kept(rec, tmp_path, 
     with pytest.raises(DatabaseError, match="already a sharded map"):
         write_sharded(mine, folder)
     assert ShardedMap.open(folder, rec).keys == ["t0", "t1", "t2"]
+
+
+def test_db_shard_says_once_why_a_write_failed(capsys, monkeypatch, tmp_path, grid_config):
+    """A failed write's own message (naming the map and the cause) is not wrapped again; an
+    error from elsewhere is put in the same words."""
+    import landmarks.shards as shards
+
+    rec = PlaceRecognizer(RecognizerConfig.from_toml(grid_config))
+    db = PlaceDatabase(rec)
+    db.add("a", _desc(np.random.default_rng(1), 12))
+    db.save(tmp_path / "map.npz")
+
+    def full_disk(*a, **k):
+        raise OSError("106400 requested and 28608 written")
+
+    def refused(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    for fault, said in ((full_disk, "cannot write the map {out}: 106400 requested and 28608 written (the disk full?)"),
+                        (refused, "cannot write the sharded map {out}: Permission denied")):
+        out = tmp_path / fault.__name__
+        monkeypatch.setattr(shards, "_write_shard" if fault is full_disk else "append_shards", fault)
+        rc, _, err = in_process(capsys, monkeypatch, "db", "shard", tmp_path / "map.npz", out, "--config", grid_config)
+        monkeypatch.undo()
+        assert rc == 2 and err == f"error: {said.format(out=out)}\n", err

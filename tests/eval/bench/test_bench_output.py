@@ -6,6 +6,7 @@ import json
 from eval.bench.output import format_table, jsonable
 from eval.bench.recall import recall_headline
 from eval.bench_report import report
+from landmarks import RecognizerConfig
 
 
 def test_table_formats_every_field(tiny_run):
@@ -50,3 +51,18 @@ def test_rows_beside_the_port_give_raw_ms_and_the_ratio(tiny_run):
     assert "describe 640x480" in lines[0] and "60.0 ms" in lines[0] and "x0.47" in lines[0]
     assert "400 crops/s" in lines[0] and "127.5 ms" in lines[0]
     assert "int8" in lines[1] and "14.0 ms" in lines[1] and "x0.11" in lines[1]
+
+
+def test_whitened_landmarks_are_timed_and_sized_beside_uncentred_ones(tiny_run):
+    """The bundled crop weights whiten landmarks to 128 values: the default recogniser's map
+    stores (1064 - 128) float16 values fewer per landmark slot than the uncentred one."""
+    r = tiny_run
+    assert r["whitened_landmark_dim"] == 128 and r["whitened_db_size"] == 10
+    pad = RecognizerConfig().proposals.n_landmarks        # both maps allocate the config's width
+    assert r["whitened_bytes_per_image_unwhitened"] - r["whitened_bytes_per_image"] == pad * (1064 - 128) * 2
+    assert r["whitened_query_ms_exhaustive"] > 0 and r["whitened_query_ms_exhaustive_unwhitened"] > 0
+    table = format_table(r)
+    row = table.split("default recogniser (whitened 128-D landmarks): query, 10 images exhaustive")[1].split("\n")[0]
+    ratio = r["whitened_query_ms_exhaustive"] / r["whitened_query_ms_exhaustive_unwhitened"]
+    assert f"-> x{ratio:.2f}" in row and "interleaved" in row
+    assert "storage per image, whitened 128-D landmarks" in table
