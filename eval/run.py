@@ -122,6 +122,17 @@ DATASET_OPTIONS = {"gardens_point": ("pair", "tolerance"), "gardens_point_mini":
                    "folders": ("database", "queries", "ground_truth", "unmatched_queries", "tolerance")}
 
 
+_said: set[str] = set()
+
+
+def say_once(line: str) -> None:
+    """A dataset's note on stderr, once per process: `eval gardens_point` loads three pairs from
+    one folder, and "using the copy beside the checkout" is news the first time only."""
+    if line not in _said:
+        _said.add(line)
+        print(line, file=sys.stderr)
+
+
 def build_dataset(args, pair: str | None = None):
     """The dataset the arguments name; ``pair`` overrides ``args.pair`` (Gardens Point)."""
     from . import datasets
@@ -132,11 +143,11 @@ def build_dataset(args, pair: str | None = None):
             raise ValueError(f"--{option.replace('_', '-')} is for eval {readers}, not {args.dataset}")
     if args.dataset == "gardens_point_mini":
         return datasets.gardens_point_mini(args.mini_dir, download=not args.no_download, data_root=args.data_root,
-                                           log=lambda line: print(line, file=sys.stderr))
+                                           log=say_once)
     if args.dataset == "gardens_point":
         return datasets.gardens_point(args.data_root, pair=pair or args.pair or "day_left:night_right",
                                       tolerance=2 if args.tolerance is None else args.tolerance,
-                                      download=not args.no_download, log=lambda line: print(line, file=sys.stderr))
+                                      download=not args.no_download, log=say_once)
     if not args.database or not args.queries:
         raise ValueError("eval folders needs --database DIR and --queries DIR")
     if (args.tolerance is None) == (args.ground_truth is None):

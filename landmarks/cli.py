@@ -514,13 +514,14 @@ def _db_info(args, rec, path: Path) -> int:
 
 
 def _db_shard(args, rec, source: Path) -> int:
-    from .database import MapWriteError, PlaceDatabase
+    from .database import MapWriteError
     from .shards import write_sharded
 
     out = Path(args.out)
     if problem := _new_map_folder_problem(out):   # before the map is read: that may take a while
         raise OSError(f"{out}: {problem}")
-    db = PlaceDatabase.load(source, rec, args.allow_config_change)
+    # a sharded map too: a copy at another shard size, and compact if it is of the older padded layout
+    db = _open_map(source, rec, args.allow_config_change)
     try:
         write_sharded(db, out, shard_size=args.shard_size)
     except MapWriteError:   # it names the map and the cause already
@@ -861,8 +862,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("database", help="database file (.npz) or sharded map folder")
     i.add_argument("--verify", action="store_true", help="sharded maps: check every shard file's SHA-256 and "
                    ".npy header; .npz maps: read and check every array (without it, info reads the header and keys)")
-    sh = _add_command(dbs, "shard", help="write a database file as a sharded map folder")
-    sh.add_argument("database", help="database file (.npz) to read")
+    sh = _add_command(dbs, "shard", help="write a database file (or a sharded map) as a new sharded map folder")
+    sh.add_argument("database", help="database file (.npz) or sharded map folder to read")
     sh.add_argument("out", help="new folder for the sharded map")
     sh.add_argument("--shard-size", type=_positive_int, default=DEFAULT_SHARD_SIZE,
                     help=f"images per shard (default {DEFAULT_SHARD_SIZE})")

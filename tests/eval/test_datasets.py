@@ -675,6 +675,25 @@ def test_a_named_mini_folder_that_is_not_one_is_one_line(monkeypatch, tmp_path: 
         gardens_point_mini()
 
 
+def test_eval_says_once_that_it_uses_the_copy_beside_the_checkout(tmp_path: Path, monkeypatch, capsys):
+    """`eval gardens_point` loads its three pairs from one folder: the note came three times."""
+    import argparse
+
+    from eval import run
+
+    monkeypatch.setattr(ds, "GP_IMAGES_PER_TRAVERSAL", 2)
+    monkeypatch.setattr(ds, "REPO_ROOT", tmp_path / "repo")
+    monkeypatch.setattr(run, "_said", set())
+    make_gp_layout(tmp_path / "shared" / "data" / "GardensPoint", 2)
+    monkeypatch.delenv(ds.ENV_DATA_ROOT, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    args = argparse.Namespace(dataset="gardens_point", data_root=None, pair=None, tolerance=None, no_download=True,
+                              mini_dir=None, database=None, queries=None, ground_truth=None, unmatched_queries=None)
+    for pair in ("day_left:day_right", "day_right:night_right", "day_left:night_right"):
+        assert len(run.build_dataset(args, pair).queries) == 2
+    assert capsys.readouterr().err.count("using the copy beside the checkout") == 1
+
+
 def test_gardens_point_beside_the_checkout_is_used_only_when_no_data_root_is_named(tmp_path: Path, monkeypatch):
     # a development checkout beside ../shared (as gardens_point_mini is found): the quick start's
     # `eval gardens_point` then runs offline; a named data root or $LANDMARKS_DATA_ROOT never falls back

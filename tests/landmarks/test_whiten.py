@@ -319,6 +319,12 @@ def test_sharded_maps_store_the_whitening_length_and_open_older_padded_ones(fitt
     older = ShardedMap.open(tmp_path / "old", rec)
     assert len(copy) == len(older) == 5 and copy.data_bytes < older.data_bytes / 3
     np.testing.assert_allclose(copy.scores(query)[0], older.scores(query)[0], rtol=0, atol=1e-6)
+    # the same from the command line
+    (tmp_path / "grid.toml").write_text('precision = "fp32"\n[proposals]\nsource = "grid"\nn_landmarks = 12\n')
+    assert main(["db", "shard", str(tmp_path / "old"), str(tmp_path / "cli_copy"), "--shard-size", "2",
+                 "--weights", str(fitted), "--config", str(tmp_path / "grid.toml")]) == 0
+    cli_copy = ShardedMap.open(tmp_path / "cli_copy", rec)
+    assert cli_copy.landmark_dim == 16 and len(cli_copy.shards) == 3 and cli_copy.keys == older.keys
     # a compact batch is not written into the padded layout behind the caller's back
     from landmarks.shards import append_shards
 
