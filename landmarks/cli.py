@@ -498,6 +498,10 @@ def _db_info(args, rec, path: Path) -> int:
             "landmark_dim": header.get("landmark_dim", DESCRIPTOR_DIM), "describing_config": sets[0]}
     if len(sets) > 1:   # its images were described with several (--allow-config-change): the options that vary
         info["mixed_describing_options"] = varying_options(sets)
+    if info["landmarks_whitened"] and info["landmark_dim"] == DESCRIPTOR_DIM:   # the older, zero-padded layout
+        info["note"] = ("whitened landmark descriptors zero-padded to 1,064 values (a map from before this layout); "
+                        + ("`db shard` it into a new folder for a compact copy" if sharded else
+                           "it is saved compact by the next `db add`"))
     info.update(encoder_precisions=header.get("encoder_precisions"),   # null: not recorded (an older map)
                 differs_from_recogniser="; ".join(differences) or None, keys_head=facts["keys_head"])
     if sharded:

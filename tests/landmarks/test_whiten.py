@@ -213,7 +213,7 @@ def test_a_whitened_map_stores_descriptors_of_the_whitening_length(fitted, mini_
     assert "x" not in db and len(db) == 3
 
 
-def test_a_map_from_before_version_3_loads_without_its_zero_padding(fitted, mini_dir, tmp_path):
+def test_a_map_from_before_version_3_loads_without_its_zero_padding(fitted, mini_dir, tmp_path, capsys):
     """Versions 1 and 2 held whitened descriptors zero-padded to 1,064: such a map loads, scores
     exactly as the compact one, and is saved compact."""
     from tests.landmarks.test_database import _rewrite_header
@@ -230,6 +230,8 @@ def test_a_map_from_before_version_3_loads_without_its_zero_padding(fitted, mini
     assert loaded.landmark_dim == 16
     query = rec.describe(sorted((mini_dir / "night").iterdir())[1])
     np.testing.assert_array_equal(loaded.scores(query)[0], compact.scores(query)[0])
+    assert main(["db", "info", str(tmp_path / "old.npz")]) == 0   # any recogniser: it reads the header
+    assert "saved compact by the next `db add`" in capsys.readouterr().out
     loaded.save(tmp_path / "old.npz")
     assert _map_header(tmp_path / "old.npz")[1][2] == 16
     # values past the whitening's dimensions are no padding: refused as corrupt
@@ -277,7 +279,7 @@ def _as_older_sharded_map(folder):
     path.write_text(json.dumps(manifest))
 
 
-def test_sharded_maps_store_the_whitening_length_and_open_older_padded_ones(fitted, mini_dir, tmp_path):
+def test_sharded_maps_store_the_whitening_length_and_open_older_padded_ones(fitted, mini_dir, tmp_path, capsys):
     import json
 
     from landmarks.shards import ShardedMap, write_sharded
@@ -325,6 +327,12 @@ def test_sharded_maps_store_the_whitening_length_and_open_older_padded_ones(fitt
                  "--weights", str(fitted), "--config", str(tmp_path / "grid.toml")]) == 0
     cli_copy = ShardedMap.open(tmp_path / "cli_copy", rec)
     assert cli_copy.landmark_dim == 16 and len(cli_copy.shards) == 3 and cli_copy.keys == older.keys
+    as_built = ["--weights", str(fitted), "--config", str(tmp_path / "grid.toml")]
+    for folder, note in ((tmp_path / "old", "zero-padded to 1,064 values"), (tmp_path / "cli_copy", None)):
+        capsys.readouterr()
+        assert main(["db", "info", str(folder), *as_built]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["landmark_dim"] == (1064 if note else 16) and (note in info["note"] if note else "note" not in info)
     # a compact batch is not written into the padded layout behind the caller's back
     from landmarks.shards import append_shards
 
