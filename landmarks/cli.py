@@ -481,7 +481,7 @@ def _db_info(args, rec, path: Path) -> int:
     recogniser differs from that; --verify checks every array or shard file."""
     from calc_core import DESCRIPTOR_DIM
 
-    from .database import compare_with, inspect_map_file, varying_options
+    from .database import compare_with, inspect_map_file, padded_layout, varying_options
     from .shards import inspect_sharded_map, is_sharded_map
 
     sharded = is_sharded_map(path)
@@ -498,7 +498,7 @@ def _db_info(args, rec, path: Path) -> int:
             "landmark_dim": header.get("landmark_dim", DESCRIPTOR_DIM), "describing_config": sets[0]}
     if len(sets) > 1:   # its images were described with several (--allow-config-change): the options that vary
         info["mixed_describing_options"] = varying_options(sets)
-    if info["landmarks_whitened"] and info["landmark_dim"] == DESCRIPTOR_DIM:   # the older, zero-padded layout
+    if padded_layout(header):
         info["note"] = ("whitened landmark descriptors zero-padded to 1,064 values (a map from before this layout); "
                         + ("`db shard` it into a new folder for a compact copy" if sharded else
                            "it is saved compact by the next `db add`"))

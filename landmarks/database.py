@@ -1067,15 +1067,19 @@ class PlaceDatabase:
         return db
 
 
+def padded_layout(header: dict) -> bool:
+    """Whether a map's header or manifest says it holds the older layout: whitened landmark
+    descriptors zero-padded to 1,064 (this version writes it too, adding to such a map)."""
+    return header.get("landmark_dim", DESCRIPTOR_DIM) == DESCRIPTOR_DIM and header.get("landmarks_whitened") is True
+
+
 def stored_landmark_dim(path, header: dict, recognizer: PlaceRecognizer) -> int:
     """The length of a map's stored landmark descriptors (its header's ``landmark_dim``; 1,064 in
     a map from before version 3), checked against the recogniser's after check_compatible: equal,
     or 1,064 in such an older map of whitened descriptors, which it held zero-padded. Anything
     else is a DatabaseError naming ``path``."""
     dim = header.get("landmark_dim", DESCRIPTOR_DIM)
-    # the older layout: whitened, 1,064 long (this version writes it too, adding to such a map)
-    padded = dim == DESCRIPTOR_DIM and header.get("landmarks_whitened") is True
-    if dim != recognizer.landmark_dim and not padded:
+    if dim != recognizer.landmark_dim and not padded_layout(header):
         raise DatabaseError(f"{path}: landmark descriptors of {dim} values, but the recogniser makes "
                             f"{recognizer.landmark_dim} (corrupt map, or another landmark whitening)")
     return dim

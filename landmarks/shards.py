@@ -538,8 +538,8 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
             check_compatible(folder, manifest, batch.recognizer, allow_config_change)
             if manifest["storage"] != batch.storage:
                 raise DatabaseError(f"{folder}: the map stores {manifest['storage']}, not {batch.storage}")
-            if manifest["shards"] and (dim := manifest_landmark_dim(folder, manifest)) != batch.landmark_dim:
-                raise DatabaseError(f"{folder}: the map stores landmark descriptors of {dim} values, the images "
+            if manifest["shards"] and (stored := manifest_landmark_dim(folder, manifest)) != batch.landmark_dim:
+                raise DatabaseError(f"{folder}: the map stores landmark descriptors of {stored} values, the images "
                                     f"to add {batch.landmark_dim} (ShardedMap.open(...).append fits them to a map "
                                     f"from before version 2, whose whitened ones are zero-padded)")
             if expect_shards is not None and [s["name"] for s in manifest["shards"]] != list(expect_shards):
@@ -561,7 +561,7 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
             _write_manifest(folder, manifest)
         for stale in folder.glob(f".{MANIFEST}.*.tmp"):   # under the lock: nobody is writing them
             stale.unlink(missing_ok=True)
-        pad = manifest["pad"]
+        pad, dim = manifest["pad"], manifest_landmark_dim(folder, manifest)
         if int(snap.counts.max(initial=0)) > pad:
             raise DatabaseError(f"{folder}: images with more than the map's {pad} landmarks per image")
         if expect_shards is None:   # the caller knows nothing of the map: check its keys here
@@ -581,7 +581,7 @@ def _append_shards(folder: str | Path, batch: PlaceDatabase, shard_size: int, ex
         kept = sum(s["n_images"] for s in manifest["shards"])
         for start in range(0, snap.n, shard_size):
             part = snap.rows(np.arange(start, min(start + shard_size, snap.n)))
-            if part.landmarks.shape[-1] != (dim := manifest_landmark_dim(folder, manifest)):   # padded rows, compact map
+            if part.landmarks.shape[-1] != dim:   # an older map's padded rows into a compact one
                 part = replace(part, landmarks=part.landmarks[..., :dim])
             tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=shard_root))
             try:
