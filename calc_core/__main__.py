@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--config", help="for data_dir and the held-out split (default: configs/calc_train.toml "
                                      "where the current folder has it, else the defaults)")
     e.add_argument("--data-root", help="folder holding GardensPoint/, nordland_sw20/, gardens_point_mini/ "
-                                       "(default: $LANDMARKS_DEV_DATA or ../shared/data); a set not there is "
+                                       "(default: $LANDMARKS_DEV_DATA, else $LANDMARKS_DATA_ROOT, else "
+                                       "../shared/data); a set not there is "
                                        "left out, except gardens_point_mini: taken from the data cache, "
                                        "downloaded there on first use")
     e.add_argument("--no-download", action="store_true",

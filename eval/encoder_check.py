@@ -30,7 +30,7 @@ from calc_core.preprocess import prepare, to_gray
 from calc_core.progress import progress
 from landmarks.download import DownloadError
 
-from .datasets import GP_EXTRACT_DIR, GP_MINI_NAME, NORDLAND_SW20_NAME, gardens_point, gardens_point_mini, nordland_sw20
+from .datasets import ENV_DATA_ROOT, GP_EXTRACT_DIR, GP_MINI_NAME, NORDLAND_SW20_NAME, gardens_point, gardens_point_mini, nordland_sw20
 from .metrics import evaluate_scores
 
 ENV_DEV_DATA = "LANDMARKS_DEV_DATA"
@@ -94,11 +94,16 @@ REAL_SET_KEYS = tuple(k for k, *_ in REAL_SETS)
 
 
 def dev_data_root(explicit: str | os.PathLike | None = None) -> Path:
-    """Where the real development sets are: ``explicit``, $LANDMARKS_DEV_DATA, or ../shared/data."""
+    """Where the real development sets are: ``explicit``, else $LANDMARKS_DEV_DATA, else
+    $LANDMARKS_DATA_ROOT (where every other command looks for datasets, so one ``export`` serves
+    both), else ../shared/data beside the repository."""
     if explicit is not None:
         return Path(explicit).expanduser()
-    from_env = os.environ.get(ENV_DEV_DATA, "").strip()
-    return Path(from_env).expanduser() if from_env else DEFAULT_DEV_DATA
+    for name in (ENV_DEV_DATA, ENV_DATA_ROOT):
+        from_env = os.environ.get(name, "").strip()
+        if from_env:
+            return Path(from_env).expanduser()
+    return DEFAULT_DEV_DATA
 
 
 def left_out_line(key: str, folder: str, root: Path, exc: Exception, points_elsewhere: str) -> str:

@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     from landmarks.config import RecognizerConfig
 
     p = argparse.ArgumentParser(prog="python -m eval.landmark_check", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data-root", help="folder holding the real sets (default: $LANDMARKS_DEV_DATA or ../shared/data)")
+    p.add_argument("--data-root", help="folder holding the real sets (default: $LANDMARKS_DEV_DATA, else "
+                   "$LANDMARKS_DATA_ROOT, else ../shared/data)")
     p.add_argument("--sets", default=",".join(REAL_SET_KEYS), help="comma list of real sets")
     p.add_argument("--weights", help="CALC weights for the 'calc' crop descriptor (default: bundled)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")

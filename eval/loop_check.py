@@ -14,12 +14,11 @@ a true closure / revisit frames.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from dataclasses import replace
 
-from .encoder_check import DEFAULT_DEV_DATA, ENV_DEV_DATA
+from .encoder_check import dev_data_root
 
 TOLERANCE = 2
 NEAR = 6
@@ -62,7 +61,8 @@ def main(argv=None) -> int:
     from landmarks.cli import finite_floats
 
     p = argparse.ArgumentParser(prog="python -m eval.loop_check", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data-root", default=os.environ.get(ENV_DEV_DATA, str(DEFAULT_DEV_DATA)))
+    p.add_argument("--data-root", help="folder holding GardensPoint/ (default: $LANDMARKS_DEV_DATA, else "
+                   "$LANDMARKS_DATA_ROOT, else ../shared/data)")
     p.add_argument("--step", type=int, default=1, help="every S-th frame of each traversal (default 1)")
     p.add_argument("--traversals", default="day_left,day_right",
                    help="Gardens Point traversals in stream order, comma-separated (default day_left,day_right)")
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     streams = {}   # traversal -> its image files, in frame order
     try:
         for a, b in zip(traversals[:1] * (len(traversals) - 1), traversals[1:]):
-            ds = datasets.gardens_point(args.data_root, pair=f"{a}:{b}", tolerance=TOLERANCE, download=False)
+            ds = datasets.gardens_point(dev_data_root(args.data_root), pair=f"{a}:{b}", tolerance=TOLERANCE, download=False)
             streams[a], streams[b] = ds.database, ds.queries
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

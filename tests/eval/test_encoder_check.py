@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from calc_core import CalcEncoder
-from eval.encoder_check import (Descriptor, HolisticSet, calc_descriptor, evaluate_descriptor,
-                                hog_descriptor_rows, load_real_sets, pixels_descriptor, real_set_check)
+from eval.encoder_check import (DEFAULT_DEV_DATA, Descriptor, HolisticSet, calc_descriptor, dev_data_root,
+                                evaluate_descriptor, hog_descriptor_rows, load_real_sets, pixels_descriptor,
+                                real_set_check)
 from shared_data import SHARED
 
 DEV_DATA = SHARED / "data"
@@ -63,6 +64,17 @@ def missing_set_lines(root, points_elsewhere="pass --data-root DIR, the folder t
             for key, folder in (("gp_viewpoint", "GardensPoint"), ("gp_day_night", "GardensPoint"),
                                 ("gp_both", "GardensPoint"), ("nordland_sw20", "nordland_sw20"),
                                 ("gp_mini", "gardens_point_mini"))]
+
+
+def test_the_real_sets_are_looked_for_where_the_option_then_the_variables_say(tmp_path, monkeypatch):
+    monkeypatch.delenv("LANDMARKS_DEV_DATA", raising=False)
+    monkeypatch.delenv("LANDMARKS_DATA_ROOT", raising=False)
+    assert dev_data_root() == DEFAULT_DEV_DATA
+    monkeypatch.setenv("LANDMARKS_DATA_ROOT", str(tmp_path / "data"))   # what the README exports
+    assert dev_data_root() == tmp_path / "data"
+    monkeypatch.setenv("LANDMARKS_DEV_DATA", str(tmp_path / "dev"))
+    assert dev_data_root() == tmp_path / "dev"
+    assert dev_data_root(tmp_path / "named") == tmp_path / "named"
 
 
 def test_missing_sets_are_reported_and_left_out(tmp_path, no_shared_data):
