@@ -165,8 +165,8 @@ MAX_TOML_BYTES = 4 * 2**20   # a config is a few hundred bytes; anything near th
 
 
 def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
-    """The parsed TOML file; a missing file, a folder, a FIFO or device, an oversized or non-UTF-8
-    file and bad TOML each raise ConfigError naming it."""
+    """The parsed TOML file; a missing or unreadable file, a folder, a FIFO or device, an oversized
+    or non-UTF-8 file and bad TOML each raise ConfigError naming it."""
     path = Path(path)
     try:
         problem = unreadable_reason(path, MAX_TOML_BYTES)
@@ -184,6 +184,8 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
         raise ConfigError(f"{path}: not UTF-8 text (TOML files are UTF-8)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except OSError as exc:   # an I/O error, a path through a file, a link loop: the file named, not a bare errno
+        raise ConfigError(f"{what} file {path}: cannot read it ({exc.strerror or exc})") from None
 
 
 def load_toml(cls: type[T], path: str | Path, table: str | None = None) -> T:

@@ -120,6 +120,9 @@ class Ablation:
         return [self.config(p, weights, bing_dir, i, allow_download) for i, p in enumerate(self.points())]
 
 
+MAX_GRID_POINTS = 1000   # each point evaluates the whole dataset; the largest shipped grid has 7
+
+
 def expand_grid(grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
     keys = list(grid)
     return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
@@ -245,6 +248,12 @@ def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ab
     def resolved(key: str, value: Any) -> Any:
         return resolve_path_option(*_resolve_option(key), value, folder)
 
+    n_points = 1
+    for values in grid.values():
+        n_points *= len(values)
+    if n_points > MAX_GRID_POINTS:   # each point is a full evaluation: refused before any is built
+        fail(f"[grid] has {n_points:,} points (the product of its list lengths); at most {MAX_GRID_POINTS:,} "
+             f"are run in one ablation")
     base = {k: resolved(k, v) for k, v in base.items()}
     grid = {k: [resolved(k, v) for v in values] for k, values in grid.items()}
     ab = Ablation(name=name, description=description, methods=list(methods), base=base, grid=grid, source=source)

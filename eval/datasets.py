@@ -208,6 +208,9 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
         raise ValueError("folders() needs exactly one of tolerance= (aligned traversals) or "
                          "ground_truth_csv= (query_filename,database_filename rows)")
     database_dir, queries_dir = Path(database_dir), Path(queries_dir)
+    if database_dir.is_dir() and database_dir.resolve() == queries_dir.resolve():
+        raise ValueError(f"{queries_dir}: the queries are the database folder, so every query would find itself; "
+                         f"name two traversals of the places")
     database = _non_empty_images(database_dir, "database")
     queries = _non_empty_images(queries_dir, "query")
     if tolerance is not None:

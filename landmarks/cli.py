@@ -426,6 +426,10 @@ def _db_add(args, rec, path: Path, files: list[Path]) -> int:
           + f"; {len(db)} in {path}")
     for s in skipped:
         print(f"  skipped: {s}")
+    if skipped and not added:   # a script must see that nothing it asked for went in
+        print(f"error: none of the {len(files) - len(present)} new image(s) could be added; {path} is unchanged "
+              f"({len(skipped)} skipped, listed on stdout)", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -668,7 +672,7 @@ def cmd_loops(args) -> int:
         print(f"error: {message}", file=sys.stderr)
         return 2
     if args.out is not None:   # before the stream, not after it: a bad --out must not cost the whole run
-        problem = _loops_out_problem(Path(args.out)) if args.out else "an empty path"
+        problem = _loops_out_problem(Path(args.out), Path(args.source)) if args.out else "an empty path"
         if problem:
             print(f"error: --out {args.out}: {problem}", file=sys.stderr)
             return 2
@@ -713,12 +717,15 @@ def cmd_loops(args) -> int:
 LOOPS_OUTPUTS = ("loops.csv", "score_matrix.png")
 
 
-def _loops_out_problem(folder: Path) -> str | None:
+def _loops_out_problem(folder: Path, source: Path) -> str | None:
     """Why the loops outputs cannot be written into ``folder``, or None; creates nothing. A test
     file is written in the folder, or in the nearest one it would be made in: os.access says yes
-    to root even on /proc or a read-only mount."""
+    to root even on /proc or a read-only mount. The frames' own folder is refused: its picture
+    would be read as a frame by the next run."""
     import tempfile
 
+    if source.is_dir() and folder.resolve() == source.resolve():
+        return "the folder of the frames (score_matrix.png would become a frame); write the results elsewhere"
     problem = _unwritable_folder(folder)
     if problem:
         return problem

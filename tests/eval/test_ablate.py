@@ -84,6 +84,10 @@ def test_weights_grid_wins_over_command_line():
     ('grid_ = 1', ["unknown key", "grid_"]),
     ('[base]\nproposals.seed = 1\n[grid]\n"proposals.seed" = [1, 2]', ["proposals.seed", "both"]),
     ('name = "a/b"', ["'name'"]),
+    # 10 x 10 x 11 = 1,100 points, counted before any is built (10^7 once ran out of memory)
+    ('[grid]\n"proposals.seed" = [%s]\n"proposals.n_landmarks" = [%s]\n"matching.fusion_weight" = [%s]'
+     % (", ".join(map(str, range(10))), ", ".join(map(str, range(10, 20))), ", ".join(str(i / 10) for i in range(11))),
+     ["1,100 points", "at most 1,000"]),
 ])
 def test_bad_files_name_file_and_option(tmp_path, text, expected):
     path = write(tmp_path, text)

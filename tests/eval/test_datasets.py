@@ -241,6 +241,12 @@ def test_folders_needs_exactly_one_ground_truth_source(tmp_path: Path, kwargs):
         folders(tmp_path, tmp_path, **kwargs)
 
 
+def test_folders_refuses_the_database_folder_as_the_queries(tmp_path: Path):
+    write_image(tmp_path / "db" / "0.png")
+    with pytest.raises(ValueError, match="the queries are the database folder"):   # trivially 1.0 otherwise
+        folders(tmp_path / "db", tmp_path / "db" / ".", tolerance=0)
+
+
 def test_folders_rejects_empty_folder(tmp_path: Path):
     (tmp_path / "db").mkdir()
     write_image(tmp_path / "q" / "0.jpg")

@@ -548,10 +548,10 @@ def test_db_add_skips_and_lists_a_truncated_jpeg_with_skip_existing_too(capsys, 
     monkeypatch.setattr(cv2, "imdecode", opencv4_imdecode)
     db_path = tmp_path / "map.npz"
     common = ["--weights", files["weights"], "--config", files["small"]]
-    for extra, said in (([], "added 1 image, skipped 1; 1 in"),
-                        (["--skip-existing"], "added 0 images, skipped 1, 1 already in the map; 1 in")):
+    for extra, said, status in (([], "added 1 image, skipped 1; 1 in", 0),   # nothing new went in: 2
+                                (["--skip-existing"], "added 0 images, skipped 1, 1 already in the map; 1 in", 2)):
         rc, out, err = in_process(capsys, monkeypatch, "db", "add", db_path, folder, *extra, *common)
-        assert rc == 0 and said in out and f"skipped: {folder / 'b.jpg'}" in out, (out, err)
+        assert rc == status and said in out and f"skipped: {folder / 'b.jpg'}" in out, (out, err)
         assert f"warning: skipped {folder / 'b.jpg'}: truncated or damaged JPEG" in err
 
 
@@ -749,15 +749,17 @@ def test_db_add_and_build_of_nothing_make_no_map_and_leave_a_map_untouched(capsy
         assert f"error: no map was {'built' if command == 'build' else 'made'} at {target}: none of the 1 image(s)" in err
         assert f"  skipped: {files['corrupt']}" in out and "added" not in out and "built" not in out
         assert [line for line in err.splitlines() if not line.startswith("warning: skipped")] == [err.splitlines()[-1]]
-    # an existing map that gains nothing is not rewritten (same file, same time), and that is no error
+    # an existing map that gains nothing is not rewritten (same file, same time); that is an error
+    # when an image failed (exit 2), not when every image was already there
     for name, extra in (("map.npz", []), ("map_sharded", ["--sharded"])):
         target = tmp_path / name
         assert in_process(capsys, monkeypatch, "db", "add", target, files["image"], *extra, *common)[0] == 0
         touched = target / "manifest.json" if target.is_dir() else target
         before = touched.stat()
-        for images, flags in (([files["corrupt"]], []), ([files["image"]], ["--skip-existing"])):
+        for images, flags, status in (([files["corrupt"]], [], 2), ([files["image"]], ["--skip-existing"], 0)):
             rc, out, err = in_process(capsys, monkeypatch, "db", "add", target, *images, *flags, *common)
-            assert rc == 0 and "added 0 images" in out and f"; 1 in {target}" in out, (out, err)
+            assert rc == status and "added 0 images" in out and f"; 1 in {target}" in out, (out, err)
+            assert ("could be added" in err) == (status == 2), err
             after = touched.stat()
             assert (after.st_ino, after.st_mtime_ns, after.st_size) == (before.st_ino, before.st_mtime_ns, before.st_size)
 

@@ -441,6 +441,9 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     (tmp_path / "out" / "loops.csv").mkdir(parents=True)
     assert main(["loops", str(tmp_path / "frames"), "--out", str(tmp_path / "out")]) == 2
     assert "a folder is in the way of loops.csv" in capsys.readouterr().err
+    # the frames' own folder: its picture would be a frame of the next run
+    assert main(["loops", str(tmp_path / "frames"), "--out", str(tmp_path / "frames" / ".")]) == 2
+    assert "the folder of the frames" in capsys.readouterr().err and not (tmp_path / "frames" / "loops.csv").exists()
     # no match can be verified: min_inliers > 0 would find nothing, so it is refused up front
     (tmp_path / "nover.toml").write_text("[verification]\nenabled = false\n")
     assert main(["loops", str(tmp_path / "frames"), "--config", str(tmp_path / "nover.toml")]) == 2
