@@ -500,7 +500,7 @@ def run_eval_command(args) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    cfg = RecognizerConfig.from_toml(args.config) if args.config else RecognizerConfig()
+    cfg = RecognizerConfig.from_flag(args.config)
     if args.weights:
         cfg.weights = args.weights
     if args.bing_dir:

@@ -53,7 +53,7 @@ def _recognizer(args):
     for flag in ("weights", "bing_dir"):   # an empty path (an unset shell variable) is not "the default"
         if getattr(args, flag) is not None and not getattr(args, flag).strip():
             raise ConfigError(f"--{flag.replace('_', '-')}: an empty path")
-    cfg = RecognizerConfig.from_toml(args.config) if args.config else RecognizerConfig()
+    cfg = RecognizerConfig.from_flag(args.config)
     if args.weights:
         cfg.weights = args.weights
     if args.bing_dir:
@@ -959,7 +959,7 @@ def cmd_whiten_crops(args) -> int:
                           f"or $LANDMARKS_TRAIN_DIR")
     if not Path(args.data_dir).is_dir():
         raise OSError(f"--data-dir {args.data_dir}: no such folder of training photos")
-    cfg = RecognizerConfig.from_toml(args.config) if args.config else RecognizerConfig()
+    cfg = RecognizerConfig.from_flag(args.config)
     if args.bing_dir:
         cfg.proposals.bing_dir = args.bing_dir
     try:

@@ -190,6 +190,16 @@ class RecognizerConfig:
         return load_toml(cls, path)
 
     @classmethod
+    def from_flag(cls, path: str | None, flag: str = "--config") -> "RecognizerConfig":
+        """The config a command-line flag names: the defaults when it is not given; an empty path
+        (an unset shell variable) is refused rather than taken for "not given"."""
+        if path is None:
+            return cls()
+        if not str(path).strip():
+            raise ConfigError(f"{flag}: an empty path")
+        return cls.from_toml(path)
+
+    @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> "RecognizerConfig":
         return from_dict(cls, data, source)
 

@@ -142,12 +142,12 @@ def test_db_add_refuses_a_map_path_under_a_file(bad_inputs, good_image, capsys):
 # --config of db add: every kind of bad file, and a file that is text but not TOML
 DB_ADD_CONFIG_ERRORS = {"missing": "config file not found", "garbage": "not UTF-8 text", "folder": "is a folder",
                         "fifo": "is not a regular file", "huge": "more than the", "not_toml": "not valid TOML",
-                        "under_a_file": "cannot read it (Not a directory)"}
+                        "under_a_file": "cannot read it (Not a directory)", "empty": "--config: an empty path"}
 
 
 @pytest.mark.parametrize("kind", list(DB_ADD_CONFIG_ERRORS))
 def test_db_add_refuses_a_bad_config(kind, bad_inputs, good_image, tmp_path, capsys):
-    config = bad_inputs["garbage"] / "landmarks.toml" if kind == "under_a_file" else bad_inputs.get(kind)
+    config = {"under_a_file": bad_inputs["garbage"] / "landmarks.toml", "empty": ""}.get(kind, bad_inputs.get(kind))
     if kind == "not_toml":
         config = tmp_path / "broken.toml"
         config.write_text("[matching\nshortlist = 5\n")
