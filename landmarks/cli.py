@@ -95,8 +95,8 @@ def _nearest_existing_parent(path: Path) -> Path | None:
 
 
 def _check_new_map_folder(path: Path) -> None:
-    """``db add`` creates a missing map and its folders; under a file it cannot, and saying so
-    here beats the OSError of a mkdir deep inside the map lock."""
+    """``db add`` and ``db build`` create a missing map and its folders; under a file they cannot,
+    and saying so here beats the OSError of a mkdir deep inside the map lock."""
     parent = _nearest_existing_parent(path)
     if parent is not None and not parent.is_dir():
         raise NotADirectoryError(f"{path}: cannot create the map there: {parent} is a file, not a folder")
@@ -225,12 +225,13 @@ def _unwritten_picture_reason(out: Path, pic) -> str | None:
         known = cv2.haveImageWriter(str(out))
     except cv2.error:
         known = False
-    if not known:
-        return f"OpenCV cannot write {out.suffix or 'a name without an extension'} pictures; use a .png or .jpg name"
-    if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        return f"{out if out.exists() else out.parent} is not writable"
     if out.is_dir():
         return "a folder is in the way"
+    if not known:
+        return (f"OpenCV cannot write {out.suffix} pictures; use a .png or .jpg name" if out.suffix else
+                "a name without an extension: use a .png or .jpg name")
+    if not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        return f"{out if out.exists() else out.parent} is not writable"
     if pic is None:
         return None
     height, width = pic.shape[:2]
@@ -451,6 +452,7 @@ def cmd_db(args) -> int:
         return _db_shard(args, rec, path)
     if args.db_command == "build":
         files = _image_files(args.images)
+        _check_new_map_folder(path)
         with map_lock(path):   # one build or add of this map at a time
             return _db_build(args, rec, path, files)
     if args.db_command == "info":

@@ -334,7 +334,7 @@ def _checked_size(path: Path, record) -> int:
         raise DatabaseError(f"{path}: not listed in the manifest (corrupt map)")
     try:
         size = path.stat().st_size
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):   # gone, or a file where its folder should be
         raise DatabaseError(f"{path}: missing (the map's manifest lists it)") from None
     if size != record["bytes"]:
         raise DatabaseError(f"{path}: {size:,} bytes, the manifest says {record['bytes']:,} (truncated or "

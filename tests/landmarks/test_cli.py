@@ -845,6 +845,10 @@ def test_a_match_out_folder_in_the_way_is_refused_before_describing(capsys, monk
     rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out",
                               tmp_path / "match.png", "--weights", files["weights"])
     assert_clean_failure(rc, err, f"cannot write {tmp_path / 'match.png'}: a folder is in the way")
+    (tmp_path / "pictures").mkdir()   # a folder without an extension: the folder is the reason, not the name
+    rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out",
+                              tmp_path / "pictures", "--weights", files["weights"])
+    assert_clean_failure(rc, err, f"cannot write {tmp_path / 'pictures'}: a folder is in the way")
 
 
 @pytest.mark.parametrize("args, mention", [

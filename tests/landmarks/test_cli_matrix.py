@@ -133,9 +133,10 @@ def test_db_add_refuses_a_map_without_read_permission(good_image, tmp_path, caps
     assert_one_error_line(rc, capsys.readouterr().err, f"{locked}: not a readable database file")
 
 
-def test_db_add_refuses_a_map_path_under_a_file(bad_inputs, good_image, capsys):
-    map_path = bad_inputs["garbage"] / "maps" / "map.npz"
-    rc = run_main(main, ["db", "add", map_path, good_image])
+@pytest.mark.parametrize("command, name", [("add", "map.npz"), ("build", "map")])
+def test_db_add_and_build_refuse_a_map_path_under_a_file(bad_inputs, good_image, capsys, command, name):
+    map_path = bad_inputs["garbage"] / "maps" / name
+    rc = run_main(main, ["db", command, map_path, good_image])
     assert_one_error_line(rc, capsys.readouterr().err, f"{bad_inputs['garbage']} is a file, not a folder")
 
 

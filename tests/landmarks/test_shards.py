@@ -2,6 +2,7 @@
 integrity checks, and a query under a memory limit far below the map's landmark data."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -120,6 +121,15 @@ def test_damaged_shards_are_refused_naming_the_file(rec, tmp_path):
     data[-3] ^= 0xFF                      # same size, other content: only the hash sees it
     holistic.write_bytes(bytes(data))
     with pytest.raises(DatabaseError, match=r"00001/holistic.npy: its SHA-256 differs"):
+        ShardedMap.open(tmp_path / "map", rec)
+
+
+def test_a_file_where_the_shards_folder_should_be_is_a_missing_shard(rec, tmp_path):
+    _maps(rec, tmp_path)
+    shards = tmp_path / "map" / "shards"
+    shutil.rmtree(shards)
+    shards.write_text("not a folder")
+    with pytest.raises(DatabaseError, match=r"shards/00000/.*: missing \(the map's manifest lists it\)"):
         ShardedMap.open(tmp_path / "map", rec)
 
 
