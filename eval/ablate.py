@@ -545,7 +545,7 @@ def preflight(configs: list[RecognizerConfig]) -> None:
         # WeightsError naming it): found now, not at its grid point
         CalcEncoder.from_file(path)
     for d, allow in sorted({(c.proposals.bing_dir or "", c.proposals.allow_download)
-                            for c in configs if c.proposals.source == "bing"}):
+                            for c in configs if c.proposals.source in ("bing", "bing_random")}):
         find_bing_dir(d or None, allow)
 
 

@@ -30,7 +30,8 @@ class ProposalConfig:
     """`[proposals]`: where landmark boxes come from (BING, or grid/random for ablations) and which
     are kept. Each option is explained beside it here and in configs/landmarks.toml."""
 
-    source: Literal["bing", "grid", "random"] = "bing"  # grid/random: does BING matter? (ablation)
+    # grid/random: does BING matter? bing_random: BING's best half, random boxes for the rest (ablations)
+    source: Literal["bing", "grid", "random", "bing_random"] = "bing"
     # folder with ObjNessB2W8*.yml.gz; else LANDMARKS_BING_DIR, cache, download
     bing_dir: str | None = field(default=None, metadata=PATH_OPTION)
     allow_download: bool = True      # fetch the BING model once when found nowhere
@@ -40,7 +41,7 @@ class ProposalConfig:
     max_area: float = 0.8            # boxes covering more of the image are the holistic view, not landmarks
     max_aspect: float = 4.0          # drop boxes more elongated than this
     nms_iou: float = 0.5             # non-maximum suppression overlap (IoU) threshold
-    seed: int = 0                    # for source = "random"
+    seed: int = 0                    # for source = "random" and "bing_random"
 
     def __post_init__(self) -> None:   # a Path is a path too (stored as text, as a TOML file gives it)
         self.bing_dir = _path_text(self.bing_dir)

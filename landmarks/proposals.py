@@ -12,6 +12,7 @@ non-maximum suppression, which is rarely (each gives ~2,000 windows).
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -210,10 +211,25 @@ def propose(image: np.ndarray, cfg: ProposalConfig, bing: BingProposer | None = 
     if cfg.source == "grid":
         return grid_boxes(w, h, cfg.n_landmarks)
     if cfg.source == "random":
-        seed = cfg.seed + (int(np.asarray(image[::17, ::13], np.int64).sum()) % (2**31))  # per image
-        return random_boxes(w, h, cfg.n_landmarks, cfg, np.random.default_rng(seed))
+        return _random_boxes_of(image, cfg.n_landmarks, cfg)
     if bing is None:
-        raise ValueError("proposals.source = 'bing' needs a BingProposer")
+        raise ValueError(f"proposals.source = {cfg.source!r} needs a BingProposer")
+    if cfg.source == "bing_random":   # under night, random boxes recur better than BING's (docs/ablations.md)
+        n_random = cfg.n_landmarks // 2
+        best = best_bing_boxes(image, replace(cfg, n_landmarks=cfg.n_landmarks - n_random), bing)
+        return np.concatenate([best, _random_boxes_of(image, n_random, cfg)])
+    return best_bing_boxes(image, cfg, bing)
+
+
+def _random_boxes_of(image: np.ndarray, n: int, cfg: ProposalConfig) -> np.ndarray:
+    """n random boxes, the same for the same image (seeded by its pixels and ``cfg.seed``)."""
+    h, w = image.shape[:2]
+    seed = cfg.seed + (int(np.asarray(image[::17, ::13], np.int64).sum()) % (2**31))
+    return random_boxes(w, h, n, cfg, np.random.default_rng(seed))
+
+
+def best_bing_boxes(image: np.ndarray, cfg: ProposalConfig, bing: BingProposer) -> np.ndarray:
+    """BING's best ``cfg.n_landmarks`` boxes after size filtering and NMS, full-resolution pixels."""
     small, scale = working_image(as_bgr(image), cfg.working_side)
     small = np.ascontiguousarray(small)
     sh, sw = small.shape[:2]

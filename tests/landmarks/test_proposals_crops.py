@@ -78,6 +78,16 @@ def test_bing_on_real_images(bing_dir, mini_dir):
     assert len(gray) > 0
 
 
+def test_bing_random_is_bings_best_half_then_the_random_boxes_of_the_image(bing_dir, mini_dir):
+    bing = BingProposer(bing_dir)
+    img = cv2.imread(str(mini_dir / "day" / "3.jpg"))
+    mixed = propose(img, ProposalConfig(source="bing_random", n_landmarks=51, seed=4), bing)
+    assert mixed.shape == (51, 4)
+    np.testing.assert_array_equal(mixed[:26], propose(img, ProposalConfig(n_landmarks=26), bing))
+    np.testing.assert_array_equal(mixed[26:], propose(img, ProposalConfig(source="random", n_landmarks=25, seed=4)))
+    assert not np.array_equal(mixed[26:], propose(img, ProposalConfig(source="random", n_landmarks=25, seed=5)))
+
+
 def test_propose_equals_nms_over_all_colour_spaces(bing_dir, mini_dir):
     """Computing the colour spaces lazily (and skipping too-small sizes) changes nothing."""
     bing = BingProposer(bing_dir)
