@@ -182,6 +182,9 @@ class RecognizerConfig:
         self.weights, self.holistic_weights = _path_text(self.weights), _path_text(self.holistic_weights)
 
     def validate(self) -> None:
+        if self.matching.min_landmarks > self.proposals.n_landmarks:   # every pair would be a fallback
+            raise ValueError(f"[matching] min_landmarks = {self.matching.min_landmarks} is more than [proposals] "
+                             f"n_landmarks = {self.proposals.n_landmarks}: no image could be landmark-matched")
         if self.matching.storage == "int8" and self.crops.centre:
             raise ValueError("[matching] storage = 'int8' stores non-negative descriptors only, and centred "
                              "landmarks have negative values: set [crops] centre = false with it")

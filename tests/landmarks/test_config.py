@@ -65,6 +65,8 @@ def test_config_errors_name_the_file_and_the_table(tmp_path: Path, text: str, me
     (lambda: RecognizerConfig(proposals=ProposalConfig(source="BING")), "[proposals] option 'source'"),
     (lambda: RecognizerConfig(proposals=ProposalConfig(n_landmarks=0)), "[proposals] option 'n_landmarks'"),
     (lambda: RecognizerConfig(matching=MatchConfig(fusion_weight=5)), "[matching] option 'fusion_weight'"),
+    (lambda: RecognizerConfig(proposals=ProposalConfig(n_landmarks=4)), "min_landmarks = 5 is more than [proposals] "
+                                                                        "n_landmarks = 4"),
     (lambda: RecognizerConfig(proposals={"n_landmarks": 10}), "option 'proposals' must be a ProposalConfig, got dict"),
 ])
 def test_a_config_built_in_python_is_checked_like_a_file(build, mentions):
