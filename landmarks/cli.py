@@ -46,13 +46,23 @@ def _add_config_change_option(p: argparse.ArgumentParser) -> None:
                         "or whitening are never allowed: they change what every stored descriptor means")
 
 
+def empty_path_flag(args, *names: str) -> str | None:
+    """The error for the first of the path flags ``names`` (argparse dests) given as an empty path, or
+    None: an unset shell variable must not be taken for "the default"."""
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None and not str(value).strip():
+            return f"--{name.replace('_', '-')}: an empty path"
+    return None
+
+
 def _recognizer(args):
     from .config import ConfigError, RecognizerConfig
     from .recognizer import PlaceRecognizer
 
-    for flag in ("weights", "bing_dir"):   # an empty path (an unset shell variable) is not "the default"
-        if getattr(args, flag) is not None and not getattr(args, flag).strip():
-            raise ConfigError(f"--{flag.replace('_', '-')}: an empty path")
+    problem = empty_path_flag(args, "weights", "bing_dir")
+    if problem:
+        raise ConfigError(problem)
     cfg = RecognizerConfig.from_flag(args.config)
     if args.weights:
         cfg.weights = args.weights

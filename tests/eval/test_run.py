@@ -160,6 +160,9 @@ def test_eval_argument_errors_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["eval", "imagenet"])
     assert e.value.code == 2
+    for flag in ("--weights", "--bing-dir", "--out", "--cache-dir"):   # not "the default", not "here"
+        assert main(["eval", "gardens_point_mini", "--mini-dir", str(tmp_path), flag, ""]) == 2
+        assert f"error: {flag}: an empty path" in capsys.readouterr().err
 
 
 def test_parse_methods():
