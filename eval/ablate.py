@@ -54,6 +54,7 @@ import csv
 import dataclasses
 import itertools
 import json
+import math
 import re
 import sys
 import tempfile
@@ -248,9 +249,7 @@ def parse_ablation(data: dict, source: str = "ablation", default_name: str = "ab
     def resolved(key: str, value: Any) -> Any:
         return resolve_path_option(*_resolve_option(key), value, folder)
 
-    n_points = 1
-    for values in grid.values():
-        n_points *= len(values)
+    n_points = math.prod(len(values) for values in grid.values())
     if n_points > MAX_GRID_POINTS:   # each point is a full evaluation: refused before any is built
         fail(f"[grid] has {n_points:,} points (the product of its list lengths); at most {MAX_GRID_POINTS:,} "
              f"are run in one ablation")
@@ -545,7 +544,7 @@ def preflight(configs: list[RecognizerConfig]) -> None:
         # WeightsError naming it): found now, not at its grid point
         CalcEncoder.from_file(path)
     for d, allow in sorted({(c.proposals.bing_dir or "", c.proposals.allow_download)
-                            for c in configs if c.proposals.source in ("bing", "bing_random")}):
+                            for c in configs if c.proposals.uses_bing}):
         find_bing_dir(d or None, allow)
 
 

@@ -493,7 +493,7 @@ def run_eval_command(args) -> int:
     from landmarks.cli import empty_path_flag
 
     try:
-        problem = empty_path_flag(args, "weights", "bing_dir", "out", "cache_dir")
+        problem = empty_path_flag(args, "config", "weights", "bing_dir", "out", "cache_dir")
         if problem:
             raise ValueError(problem)
         methods = parse_methods(args.methods)

@@ -60,7 +60,7 @@ def _recognizer(args):
     from .config import ConfigError, RecognizerConfig
     from .recognizer import PlaceRecognizer
 
-    problem = empty_path_flag(args, "weights", "bing_dir")
+    problem = empty_path_flag(args, "config", "weights", "bing_dir")
     if problem:
         raise ConfigError(problem)
     cfg = RecognizerConfig.from_flag(args.config)
@@ -961,7 +961,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_whiten_crops(args) -> int:
     from calc_core.data import default_train_dir
 
-    from .config import RecognizerConfig
+    from .config import ConfigError, RecognizerConfig
     from .whiten import whiten_crop_weights
 
     if args.data_dir is None:
@@ -971,6 +971,8 @@ def cmd_whiten_crops(args) -> int:
                           f"or $LANDMARKS_TRAIN_DIR")
     if not Path(args.data_dir).is_dir():
         raise OSError(f"--data-dir {args.data_dir}: no such folder of training photos")
+    if problem := empty_path_flag(args, "config"):
+        raise ConfigError(problem)
     cfg = RecognizerConfig.from_flag(args.config)
     if args.bing_dir:
         cfg.proposals.bing_dir = args.bing_dir

@@ -46,6 +46,11 @@ class ProposalConfig:
     def __post_init__(self) -> None:   # a Path is a path too (stored as text, as a TOML file gives it)
         self.bing_dir = _path_text(self.bing_dir)
 
+    @property
+    def uses_bing(self) -> bool:
+        """Whether these boxes need the BING model files."""
+        return self.source in ("bing", "bing_random")
+
     def validate(self) -> None:
         # upper bounds: beyond them a value is a typo that would exhaust memory, not a setting
         if not 1 <= self.n_landmarks <= 10_000:
@@ -194,14 +199,10 @@ class RecognizerConfig:
         return load_toml(cls, path)
 
     @classmethod
-    def from_flag(cls, path: str | None, flag: str = "--config") -> "RecognizerConfig":
-        """The config a command-line flag names: the defaults when it is not given; an empty path
-        (an unset shell variable) is refused rather than taken for "not given"."""
-        if path is None:
-            return cls()
-        if not str(path).strip():
-            raise ConfigError(f"{flag}: an empty path")
-        return cls.from_toml(path)
+    def from_flag(cls, path: str | None) -> "RecognizerConfig":
+        """The config a ``--config`` flag names, or the defaults when it is not given (an empty
+        path is the caller's to refuse: landmarks.cli.empty_path_flag)."""
+        return cls() if path is None else cls.from_toml(path)
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> "RecognizerConfig":

@@ -7,7 +7,7 @@ colour-space models are taken in turn (MAXBGR, HSV, gray), each ranked most obje
 here the next one is computed only while fewer than ``n_landmarks`` boxes survive filtering and
 non-maximum suppression, which is rarely (each gives ~2,000 windows).
 
-``grid`` and ``random`` sources exist for the ablation "does BING matter?".
+``grid``, ``random`` and ``bing_random`` sources exist for the ablation "does BING matter?".
 """
 from __future__ import annotations
 

@@ -122,7 +122,7 @@ class PlaceRecognizer:
         """The BING model, loaded (and if need be fetched) on first use: a recogniser used only
         for holistic descriptors never needs the model files."""
         pc = self.config.proposals
-        if pc.source not in ("bing", "bing_random"):
+        if not pc.uses_bing:
             return None
         with self._bing_lock:
             if self._bing is None:
