@@ -12,6 +12,7 @@ by the number of correct best matches instead, which inflates the AUC; we report
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,9 +106,9 @@ def matched_queries(ground_truth: np.ndarray, has_match: np.ndarray | None = Non
     return has_match
 
 
-def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int, has_match: np.ndarray | None = None) -> float:
-    """Fraction of queries with a true match whose top-k database entries contain one
-    (``has_match``: see :func:`matched_queries`).
+def correct_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int, has_match: np.ndarray | None = None) -> np.ndarray:
+    """Per query with a true match (``has_match``: see :func:`matched_queries`), whether one of
+    its top-k database entries is a true match.
 
     Ties count against the method: a true match's rank is the number of entries scoring above
     it plus the wrong ones scoring the same (one rule with :func:`best_matches`, so R@1 is where
@@ -117,12 +118,44 @@ def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int, has_match:
     if scores.shape != gt.shape:
         raise ValueError(f"scores {scores.shape} and ground truth {gt.shape} differ in shape")
     has_match = matched_queries(gt, has_match)
-    if not has_match.any():
-        return 0.0
-    best_true = np.where(gt, scores, -np.inf).max(axis=1, keepdims=True)
+    best_true = np.where(gt, scores, -np.inf).max(axis=1, keepdims=True) if gt.shape[1] else np.full((len(gt), 1), -np.inf)
     rank = (scores > best_true).sum(axis=1) + ((scores == best_true) & ~gt).sum(axis=1)
     found = (rank < k) & gt.any(axis=1)      # a query whose true match is not among the columns: a miss
-    return float(found[has_match].mean())
+    return found[has_match]
+
+
+def recall_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int, has_match: np.ndarray | None = None) -> float:
+    """Fraction of queries with a true match whose top-k database entries contain one
+    (:func:`correct_at_k`, whose tie rule it shares)."""
+    found = correct_at_k(scores, ground_truth, k, has_match)
+    return float(found.mean()) if found.size else 0.0
+
+
+@dataclass(frozen=True)
+class PairedRecall:
+    """Two methods' R@1 on the same queries, query by query: the queries only one of them gets
+    right decide whether the difference is more than chance."""
+
+    only_this: int     # queries this method gets right and the other misses
+    only_other: int    # the reverse
+    p_value: float     # exact two-sided sign test (McNemar's) on those queries; 1.0 when there are none
+
+
+def sign_test_p(wins: int, losses: int) -> float:
+    """Two-sided exact binomial test of ``wins`` against ``losses`` at even odds (ties dropped)."""
+    n, k = wins + losses, min(wins, losses)
+    if n == 0:
+        return 1.0
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n)
+
+
+def paired_recall(correct_this: np.ndarray, correct_other: np.ndarray) -> PairedRecall:
+    """:class:`PairedRecall` from two methods' per-query correctness (:func:`correct_at_k`)."""
+    a, b = np.asarray(correct_this, dtype=bool), np.asarray(correct_other, dtype=bool)
+    if a.shape != b.shape:
+        raise ValueError(f"the two methods were judged on different queries ({a.size} and {b.size})")
+    wins, losses = int((a & ~b).sum()), int((b & ~a).sum())
+    return PairedRecall(wins, losses, sign_test_p(wins, losses))
 
 
 @dataclass(frozen=True)

@@ -68,6 +68,7 @@ from calc_core.config import ConfigError, read_toml, resolve_path_option
 from landmarks.config import RecognizerConfig
 
 from .methods import ALL_METHODS, OPTIONAL_METHODS
+from .metrics import PairedRecall, correct_at_k, paired_recall
 from .run import DATASET_HELP, DATASETS, add_dataset_options, build_dataset, evaluate
 
 TOP_LEVEL_KEYS = ("name", "description", "methods", "base", "grid")
@@ -278,6 +279,7 @@ class Row:
     reused: bool = False
     config: dict = field(default_factory=dict)
     open_set: dict | None = None         # metrics.OpenSetMetrics as a dict, when some queries have no match
+    correct_at_1: tuple[bool, ...] = ()  # per query with a true match: whether the best match is right
 
 
 def _result_key(method: str, cfg: RecognizerConfig, weights_hash: str) -> str:
@@ -346,7 +348,8 @@ def _run_point(i: int, n_points: int, point: dict, cfg: RecognizerConfig, ablati
                                  "recall_at_5": m.recall_at_5, "recall_at_10": m.recall_at_10,
                                  "extract_ms_per_image": r.extract_ms, "query_ms": r.query_ms},
                                 r.extra.get("holistic_fallback_rate"), False, cfg.to_dict(),
-                                dataclasses.asdict(m.open_set) if m.open_set else None)
+                                dataclasses.asdict(m.open_set) if m.open_set else None,
+                                tuple(correct_at_k(r.scores, run["ground_truth"], 1, run["has_match"]).tolist()))
             done[keys[r.name]] = fresh[r.name]
     for m in ablation.methods:
         if m in fresh:
@@ -409,13 +412,17 @@ def write_csv(path: Path, ablation: Ablation, rows: list[Row]) -> None:
 
 
 def write_json(path: Path, ablation: Ablation, rows: list[Row], dataset, info: dict, args_info: dict) -> None:
+    paired = {id(r): c for r, c in paired_against_first(rows)}
     out = {"ablation": ablation.name, "description": ablation.description, "source": ablation.source,
            "methods": ablation.methods, "base": ablation.base, "grid": ablation.grid,
            "dataset": dataset.name, "pair": dataset.pair, "tolerance": dataset.tolerance, **info, **args_info,
            "recall_convention": "recall = correct accepted / queries with a true match (Schubert et al.; not VPR-Bench)",
            "rows": [{"point": r.point, "params": r.params, "method": r.method, **r.metrics,
                      "holistic_fallback_rate": r.holistic_fallback_rate, "reused": r.reused,
-                     **({"open_set": r.open_set} if r.open_set else {}), "config": r.config}
+                     **({"open_set": r.open_set} if r.open_set else {}),
+                     **({"paired_recall_at_1_vs_first_point": dataclasses.asdict(paired[id(r)])}
+                        if id(r) in paired else {}),
+                     "config": r.config}
                     for r in rows]}
     path.write_text(json.dumps(out, indent=2))
 
@@ -441,6 +448,7 @@ def format_table(ablation: Ablation, rows: list[Row]) -> str:
     if any(r.reused for r in rows):
         lines.append("* result reused: this method cannot depend on what changed since its first evaluation")
     lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
+    lines.extend(paired_lines(rows, cells, widths, head, mw))
     open_set = [(r, c) for r, c in zip(rows, cells) if r.open_set]
     if open_set:
         n = open_set[0][0].open_set["n_unmatched"]
@@ -455,6 +463,30 @@ def format_table(ablation: Ablation, rows: list[Row]) -> str:
             lines.append((params + " " if params else "") + f"{r.method + ('*' if r.reused else ''):{mw}s} "
                          f"{o['unmatched_accepted']:>12d} of {n:<4d} {precision:>9s} {o['recall']:7.3f}")
     return "\n".join(lines)
+
+
+def paired_against_first(rows: list[Row]) -> list[tuple[Row, PairedRecall]]:
+    """Each row after the first point, R@1 query by query against the first point's row of its method."""
+    first = {r.method: r for r in rows if r.point == rows[0].point} if rows else {}
+    return [(r, paired_recall(r.correct_at_1, first[r.method].correct_at_1)) for r in rows
+            if r.point != rows[0].point and r.method in first and r.correct_at_1 and first[r.method].correct_at_1]
+
+
+def paired_lines(rows: list[Row], cells: list[list[str]], widths: list[int], head: str, mw: int) -> list[str]:
+    """The table's paired-comparison block: how far each point's R@1 difference from the first is chance."""
+    paired = paired_against_first(rows)
+    if not paired:
+        return []
+    lines = [f"R@1 query by query against the first point ({point_label(rows[0].params) or 'base'}) of the same "
+             "method: queries only this point gets right / only the first does (exact sign test p; p > 0.05: the "
+             "difference may be chance)",
+             (head + " " if head else "") + f"{'method':{mw}s} {'only here':>9s} {'only first':>10s} {'p':>7s}"]
+    cell_of = {id(r): c for r, c in zip(rows, cells)}
+    for r, c in paired:
+        params = " ".join(v.ljust(w) for v, w in zip(cell_of[id(r)], widths))
+        lines.append((params + " " if params else "") + f"{r.method + ('*' if r.reused else ''):{mw}s} "
+                     f"{c.only_this:>9d} {c.only_other:>10d} {c.p_value:>7.2g}")
+    return lines
 
 
 def _is_number(v: Any) -> bool:

@@ -21,7 +21,7 @@ import numpy as np
 from calc_core.progress import counted
 from landmarks.sequence import PATH_SCORES, parse_velocity_range
 
-from .metrics import evaluate_scores
+from .metrics import correct_at_k, evaluate_scores, paired_recall
 from .methods import ALL_METHODS, OPTIONAL_METHODS, make_method
 
 DATASETS = ("gardens_point", "gardens_point_mini", "folders")
@@ -403,6 +403,11 @@ def results_json(dataset, recognizer, run: dict) -> dict:
                                   **r.extra}
         if m.open_set is not None:
             out["methods"][r.name]["open_set"] = dataclasses.asdict(m.open_set)
+    # every other method query by query against the first (the default's place in the table)
+    correct = [correct_at_k(r.scores, run["ground_truth"], 1, run["has_match"]) for r in run["results"]]
+    for r, c in zip(run["results"][1:], correct[1:]):
+        out["methods"][r.name]["paired_recall_at_1"] = {"against": run["results"][0].name,
+                                                        **dataclasses.asdict(paired_recall(c, correct[0]))}
     return out
 
 
@@ -428,6 +433,13 @@ def format_table(res: dict) -> str:
         lines.append("* descriptors of the database, the queries or both from the cache: their extract ms as measured "
                      "when it was filled (--no-cache to re-time)")
     lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
+    paired = {name: m["paired_recall_at_1"] for name, m in res["methods"].items() if "paired_recall_at_1" in m}
+    if paired:
+        first = next(iter(paired.values()))["against"]
+        lines.append(f"R@1 query by query against {first}: queries only the method gets right / only {first} does "
+                     "(exact sign test p; p > 0.05: the difference may be chance)")
+        lines.append("  " + ", ".join(f"{name} {c['only_this']} / {c['only_other']} (p {c['p_value']:.2g})"
+                                      for name, c in paired.items()))
     v = res["methods"].get("landmarks", {}).get("verification")
     if v:
         def share(x):

@@ -181,6 +181,7 @@ matching.shortlist = 0
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     assert "cross_check" in captured.out and "holistic*" in captured.out
+    assert "R@1 query by query against the first point" in captured.out
 
     with (out / "tiny.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -324,3 +325,25 @@ def test_unmatched_queries_are_reported_in_the_table_csv_and_json(tmp_path, caps
     meta = json.loads((out / "open.json").read_text())["rows"][0]["open_set"]
     assert meta["n_unmatched"] == 2 and int(row["unmatched_accepted"]) == meta["unmatched_accepted"]
     assert float(row["open_set_recall"]) == pytest.approx(meta["recall"]) and meta["recall"] == 1.0
+
+
+def test_each_point_is_compared_with_the_first_query_by_query(tmp_path):
+    """R@1 differences of a few queries are often chance: the table and the JSON count the
+    queries each point wins and loses against the first point of the same method."""
+    metrics = {k: 0.5 for k in ablate.METRICS} | {"extract_ms_per_image": 1.0, "query_ms": 1.0}
+    ab = parse_ablation({"methods": ["landmarks", "fusion"], "grid": {"matching.cross_check": [True, False]}})
+    rows = [ablate.Row(0, {"matching.cross_check": True}, "landmarks", metrics, correct_at_1=(True, True, False, False)),
+            ablate.Row(0, {"matching.cross_check": True}, "fusion", metrics, correct_at_1=(True, True, True, True)),
+            ablate.Row(1, {"matching.cross_check": False}, "landmarks", metrics, correct_at_1=(False, True, True, True)),
+            ablate.Row(1, {"matching.cross_check": False}, "fusion", metrics, correct_at_1=(False, False, False, False))]
+    table = ablate.format_table(ab, rows).splitlines()
+    at = next(i for i, line in enumerate(table) if line.startswith("R@1 query by query against the first point"))
+    assert "cross_check=true" in table[at]
+    assert table[at + 2].split() == ["false", "landmarks", "2", "1", "1"]
+    assert table[at + 3].split() == ["false", "fusion", "0", "4", "0.12"]      # 2 * 0.5^4
+    assert len(table) == at + 4                                                  # point 0 is not compared with itself
+    dataset = type("D", (), {"name": "d", "pair": "a:b", "tolerance": 0})()
+    ablate.write_json(tmp_path / "a.json", ab, rows, dataset, {}, {})
+    written = json.loads((tmp_path / "a.json").read_text())["rows"]
+    assert "paired_recall_at_1_vs_first_point" not in written[0]
+    assert written[3]["paired_recall_at_1_vs_first_point"] == {"only_this": 0, "only_other": 4, "p_value": 0.125}

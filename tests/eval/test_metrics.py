@@ -93,3 +93,34 @@ def test_a_query_whose_true_match_is_missing_counts_as_a_miss_not_as_unmatched()
         evaluate_scores(scores, gt, has_match[:3])
     with pytest.raises(ValueError, match="every query with a true entry"):
         evaluate_scores(scores, gt, np.array([0, 1, 1, 0], bool))
+
+
+def test_correct_at_k_is_per_matched_query_with_ties_against_the_method():
+    from eval.metrics import correct_at_k
+    # SCORES: q0 right, q1 wrong (d2 above its d1), q2 right; q3 has no true match and is left out
+    assert correct_at_k(SCORES, GT, 1).tolist() == [True, False, True]
+    assert correct_at_k(SCORES, GT, 2).tolist() == [True, True, True]
+    tied = np.array([[1.0, 1.0, 0.0]])            # the true d0 ties the wrong d1 at the top
+    assert correct_at_k(tied, np.array([[1, 0, 0]], bool), 1).tolist() == [False]
+    # a query flagged as matched whose true match is not among the columns is a miss
+    assert correct_at_k(SCORES, GT, 3, has_match=np.array([1, 1, 1, 1], bool)).tolist() == [True, True, True, False]
+
+
+def test_sign_test_p_by_hand():
+    from eval.metrics import sign_test_p
+    assert sign_test_p(0, 0) == 1.0
+    assert sign_test_p(6, 0) == pytest.approx(2 / 64)                   # 2 * 0.5^6
+    assert sign_test_p(0, 6) == sign_test_p(6, 0)                       # two-sided
+    assert sign_test_p(2, 1) == 1.0                                     # 2 * (1 + 3) / 8, capped
+    assert sign_test_p(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+
+
+def test_paired_recall_counts_the_queries_only_one_method_gets_right():
+    from eval.metrics import paired_recall
+    this = np.array([1, 1, 0, 0, 1, 1, 1], bool)
+    other = np.array([1, 0, 1, 0, 0, 0, 0], bool)
+    p = paired_recall(this, other)
+    assert (p.only_this, p.only_other) == (4, 1)       # queries 1, 4, 5, 6 against query 2
+    assert p.p_value == pytest.approx(2 * (1 + 5) / 32)
+    with pytest.raises(ValueError, match="different queries"):
+        paired_recall(this, other[:5])

@@ -2,6 +2,7 @@
 import json
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -12,6 +13,7 @@ from calc_core import CalcEncoder
 from calc_core.encoder import BUNDLED_WEIGHTS, pack_weights
 from eval.run import parse_methods
 from landmarks.cli import main
+from landmarks.config import RecognizerConfig
 
 METRIC_KEYS = {"auc", "recall_at_100p", "recall_at_1", "recall_at_5", "recall_at_10", "extract_ms_per_image",
                "query_ms", "threshold_at_100p"}
@@ -51,6 +53,12 @@ def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tm
         gt = z["ground_truth"]
         r1 = gt[np.arange(10), z["holistic"].argmax(1)].mean()
         assert r1 == pytest.approx(res["methods"]["holistic"]["recall_at_1"])
+        # and the paired count: the queries holistic gets right and fusion misses, and the reverse
+        right = {m: gt[np.arange(10), z[m].argmax(1)] for m in ("fusion", "holistic")}
+        paired = res["methods"]["holistic"]["paired_recall_at_1"]
+        assert paired["against"] == "fusion"
+        assert (paired["only_this"], paired["only_other"]) == (int((right["holistic"] & ~right["fusion"]).sum()),
+                                                               int((right["fusion"] & ~right["holistic"]).sum()))
     # a second run reads the descriptor cache and gives the same numbers, however the BING files
     # are found (where they lie and whether downloads are allowed do not change a description)
     rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir) + "/",
@@ -443,3 +451,30 @@ def test_a_killed_runs_temp_file_in_the_cache_is_removed_a_day_later(tmp_path):
     os.utime(entry, (day_ago, day_ago))          # an entry is kept however old
     assert usable_cache_dir(str(tmp_path)) == str(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b.456.tmp.npz", "day_left-x.npz"]
+
+
+def test_the_table_compares_every_method_with_the_first_query_by_query():
+    """Two methods with the same R@1 can still disagree on many queries: the table says how many."""
+    from eval.run import MethodResult, format_table, results_json
+    from eval.metrics import evaluate_scores
+
+    gt = np.eye(8, dtype=bool)
+    first = np.eye(8)
+    first[6:, :] = np.roll(np.eye(8), 1, axis=1)[6:, :]          # right on queries 0-5
+    second = np.roll(np.eye(8), 1, axis=1)
+    second[:4, :] = np.eye(8)[:4, :]                              # right on queries 0-3 only
+    third = first.copy()                                         # the same queries as the first
+    results = [MethodResult(n, s, evaluate_scores(s, gt), 1.0, 1.0, {}, False)
+               for n, s in (("fusion", first), ("holistic", second), ("pixels", third))]
+    dataset = SimpleNamespace(name="d", pair="a:b", tolerance=0)
+    run = {"db": SimpleNamespace(images=[0] * 8), "queries": SimpleNamespace(images=[0] * 8), "skipped": [],
+           "ground_truth": gt, "has_match": gt.any(axis=1), "results": results}
+    recognizer = SimpleNamespace(config=RecognizerConfig(), weights_hash="w")
+    res = results_json(dataset, recognizer, run)
+    assert "paired_recall_at_1" not in res["methods"]["fusion"]
+    assert res["methods"]["holistic"]["paired_recall_at_1"] == {"against": "fusion", "only_this": 0, "only_other": 2,
+                                                                "p_value": 0.5}
+    assert res["methods"]["pixels"]["paired_recall_at_1"]["only_other"] == 0
+    table = format_table(res)
+    assert "R@1 query by query against fusion" in table
+    assert "holistic 0 / 2 (p 0.5), pixels 0 / 0 (p 1)" in table
