@@ -333,6 +333,13 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
         print(f"error: {path} already holds {len(present)} image(s); --resume continues an interrupted build "
               f"of the same images (db add appends others)", file=sys.stderr)
         return 2
+    # a build of other images is not a resumption: the map would end up holding both sets
+    foreign = sorted(present - set(keys))
+    if foreign:
+        print(f"error: {path} holds {counted(len(foreign), 'image')} that are not among the images given, e.g. "
+              f"{foreign[0]!r}; --resume continues an interrupted build of the same images (db add appends "
+              f"others to a map)", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     report = build_map(rec.config, list(zip(keys, files)), path, engine=args.engine, workers=args.workers,
                        shard_size=args.shard_size, address=args.address, recognizer=rec, earlier=earlier,

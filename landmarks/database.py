@@ -543,6 +543,8 @@ def check_description(desc: ImageDescription, key: str, storage: str | None, lan
             raise bad(f"its {name} NaN, infinity or non-numbers")
     if len(norm := off_unit_norms(hol)):
         raise bad(f"its holistic descriptor has L2 norm {norm[0]:.6g}, not 1 (CALC's descriptors are L2-normalised)")
+    if n and (boxes[:, 2:] < boxes[:, :2]).any():   # the shape term of a negative size is NaN or infinite
+        raise bad("a box has a negative width or height (boxes are x0, y0, x1, y1 with x1 >= x0, y1 >= y0)")
     if storage is None:
         limit = np.inf
     else:   # float16 holds up to 65504; an 8-bit scale (max / 255) must stay <= 1, as load checks
@@ -1176,6 +1178,9 @@ def _read_map_file(path: Path, arrays: bool = True) -> _MapFile:
     for name in (name for name in layout if data[name].dtype.kind == "f"):
         if not np.isfinite(data[name]).all():
             raise DatabaseError(f"{path}: {name} contain NaN or infinity (corrupt file)")
+    # as add() refuses them (check_description): the shape term of a negative size is NaN or infinite
+    if n and ((data["sizes"] < 0).any() or (data["boxes"][..., 2:] < data["boxes"][..., :2]).any()):
+        raise DatabaseError(f"{path}: a box of negative width or height (corrupt file)")
     # a scale is max/255 of a descriptor: negative or huge ones are corruption, not data
     if storage == "int8" and n and not (0 <= data["scales"].min() and data["scales"].max() <= 1):
         raise DatabaseError(f"{path}: scales outside [0, 1] (corrupt file)")

@@ -194,6 +194,12 @@ def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, 
                         "--resume")
     assert rc == 0 and "added 0 images" in out and "3 shard(s) kept" in out
     assert len(opened) == 1      # the map is opened (and its files hashed) once, not once more by build_map
+    # resuming with other images would leave a map of both sets: refused, the map untouched
+    before = sorted(p.name for p in (tmp_path / "map").iterdir())
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8,
+                              "--resume")
+    assert rc == 2 and "that are not among the images given" in err and "db add" in err
+    assert sorted(p.name for p in (tmp_path / "map").iterdir()) == before
     (tmp_path / "file").write_text("mine")
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "file", folder / "day")
     assert rc == 2 and "sharded map folder" in err and (tmp_path / "file").read_text() == "mine"

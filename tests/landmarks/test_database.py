@@ -347,6 +347,7 @@ def test_query_mistakes_are_refused_naming_the_argument(recognizer):
     (lambda d: {"boxes": d.boxes[:3]}, "do not fit"),
     (lambda d: {"image_size": (0, 0)}, "image_size must be two positive integers"),
     (lambda d: {"boxes": np.full_like(d.boxes, np.nan)}, "boxes hold NaN"),
+    (lambda d: {"boxes": d.boxes[:, [2, 1, 0, 3]]}, "a box has a negative width"),   # its shape term: NaN
 ])
 def test_a_damaged_query_description_is_refused_before_scoring(recognizer, change, mentions):
     from dataclasses import replace

@@ -623,6 +623,9 @@ def test_load_refuses_inconsistent_contents(tmp_path: Path, grid_rec, saved_db: 
     nan_landmarks[1, 0, 0] = np.nan
     too_many = good["counts"].copy()
     too_many[0] = good["landmarks"].shape[1] + 1
+    negative_size, flipped_box = good["sizes"].copy(), good["boxes"].copy()
+    negative_size[1, 0, 0] = -5.0                       # its shape term would be NaN or infinite
+    flipped_box[1, 0, [0, 2]] = flipped_box[1, 0, [2, 0]]
     cases = {
         "missing-array": ({}, {"holistic": None}),
         "n-images-lies": ({"n_images": 99}, {}),
@@ -638,6 +641,8 @@ def test_load_refuses_inconsistent_contents(tmp_path: Path, grid_rec, saved_db: 
         "empty-key": ({}, {"keys": np.array([""] + [str(k) for k in good["keys"][1:]])}),
         "zero-image-size": ({}, {"image_size": np.zeros_like(good["image_size"])}),
         "image-size-past-int32": ({}, {"image_size": np.full(good["image_size"].shape, 2 ** 32, np.int64)}),
+        "negative-box-size": ({}, {"sizes": negative_size}),
+        "box-with-x1-before-x0": ({}, {"boxes": flipped_box}),
         "whitened-as-text": ({"landmarks_whitened": "false"}, {}),   # "false" is truthy
         "precision-without-crops": ({"encoder_precisions": [{"holistic": "fp32"}]}, {}),
     }
