@@ -82,6 +82,13 @@ def resolve_path_option(cls: type, name: str, value: Any, folder: str | Path | N
     return os.path.abspath(os.path.join(folder, value))
 
 
+def _refuse_empty_path(f: dataclasses.Field, value: Any, option: str) -> None:
+    """An empty path option ("" from an unset variable in a generated file) is refused rather than
+    taken for the default, as the command lines refuse an empty path flag."""
+    if f.metadata.get("path") and isinstance(value, str) and not value.strip():
+        raise ConfigError(f"{option} is an empty path; leave the option out for the default")
+
+
 def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table: str = "",
               folder: str | Path | None = None) -> T:
     """Build dataclass ``cls`` from ``data``; nested dataclasses come from nested tables. Errors
@@ -108,6 +115,7 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "config", table:
             kwargs[name] = from_dict(annotation, value, source, f"{table}.{name}" if table else name, folder)
             continue
         value = _check_value(value, annotation, _option(place, table, name))
+        _refuse_empty_path(fields[name], value, _option(place, table, name))
         if typing.get_origin(annotation) is tuple:
             value = tuple(value)
         kwargs[name] = resolve_path_option(cls, name, value, folder)
@@ -133,6 +141,7 @@ def check(obj: Any, source: str = "config", table: str = "") -> None:
             check(value, source, f"{table}.{f.name}" if table else f.name)
         else:
             plain = _check_value(value, annotation, _option(place, table, f.name))
+            _refuse_empty_path(f, plain, _option(place, table, f.name))
             if plain is not value:   # a numpy scalar: kept as the Python value, as a file gives it
                 setattr(obj, f.name, plain)
     _validate(obj, place, table)

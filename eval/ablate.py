@@ -590,6 +590,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     retain_freed_memory()   # process-wide malloc policy, as the CLI sets it (calc_core/runtime.py)
     try:
+        from landmarks.cli import empty_path_flag
+        if problem := empty_path_flag(args, "weights", "bing_dir", "out", "cache_dir"):
+            raise ValueError(problem)
         ablation = load_ablation(args.ablation)
         allow_download = downloads_allowed(not args.no_download)   # the BING models as well as the data
         preflight(ablation.configs(args.weights, args.bing_dir, allow_download))

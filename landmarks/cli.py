@@ -177,6 +177,9 @@ def cmd_match(args) -> int:
     from .verify import verify_pair
     from .viz import draw_matches
 
+    if problem := empty_path_flag(args, "out"):
+        from .config import ConfigError
+        raise ConfigError(problem)
     rec = _recognizer(args)
     if args.out and (problem := _unwritten_picture_reason(Path(args.out), None)):
         raise OSError(f"cannot write {args.out}: {problem}")   # before describing, not after

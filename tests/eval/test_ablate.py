@@ -108,6 +108,10 @@ def test_command_line_error_exits_2_without_traceback(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     rc = ablate.main([str(tmp_path / "missing.toml"), "--dataset", "gardens_point_mini", "--out", str(tmp_path)])
     assert rc == 2 and "not found" in capsys.readouterr().err
+    for flag in ("--out", "--weights", "--cache-dir"):   # an unset variable: not the current folder or the default
+        argv = [str(path), "--dataset", "gardens_point_mini", "--out", str(tmp_path / "out"), flag, ""]
+        assert ablate.main(argv) == 2 and f"error: {flag}: an empty path" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_shipped_ablations_parse_and_are_exhaustive():

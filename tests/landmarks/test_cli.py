@@ -858,6 +858,7 @@ def test_a_match_out_folder_in_the_way_is_refused_before_describing(capsys, monk
     (["describe", "{image}", "--weights", ""], "--weights: an empty path"),
     (["describe", "{image}", "--bing-dir", " "], "--bing-dir: an empty path"),
     (["describe", "{image}", "--config", ""], "--config: an empty path"),   # not "the defaults"
+    (["match", "{image}", "{image}", "--out", ""], "--out: an empty path"),  # not "no picture"
 ])
 def test_options_that_cannot_apply_are_refused_not_ignored(capsys, monkeypatch, files, tmp_path, args, mention):
     args = [a.format(root=tmp_path, image=files["image"]) for a in args]

@@ -48,6 +48,9 @@ def test_int8_storage_with_centred_landmarks_is_refused_naming_both_options():
     ("[proposalz]\nx = 1\n", "bad.toml: unknown option(s) proposalz"),
     # an option written above its table's header
     ('method = "landmarks"\n[crops]\n', "bad.toml: unknown option(s) method (did you mean [matching] method?)"),
+    # an unset variable in a generated file: not "the default"
+    ('weights = ""\n', "bad.toml: option 'weights' is an empty path; leave the option out for the default"),
+    ('[proposals]\nbing_dir = " "\n', "bad.toml: [proposals] option 'bing_dir' is an empty path"),
 ])
 def test_config_errors_name_the_file_and_the_table(tmp_path: Path, text: str, message: str):
     """As a user reads them: the file, then the TOML table, then the option (not "bad.toml.matching")."""
@@ -68,6 +71,7 @@ def test_config_errors_name_the_file_and_the_table(tmp_path: Path, text: str, me
     (lambda: RecognizerConfig(proposals=ProposalConfig(n_landmarks=4)), "min_landmarks = 5 is more than [proposals] "
                                                                         "n_landmarks = 4"),
     (lambda: RecognizerConfig(proposals={"n_landmarks": 10}), "option 'proposals' must be a ProposalConfig, got dict"),
+    (lambda: RecognizerConfig(holistic_weights=""), "option 'holistic_weights' is an empty path"),
 ])
 def test_a_config_built_in_python_is_checked_like_a_file(build, mentions):
     # a dataclass takes whatever it is given: CropConfig(equalize=True) would silently turn
