@@ -13,6 +13,7 @@ import numpy as np
 from .appearance import apply_changes, to_gray_random
 from .hog import hog_of_prepared
 from .model import INPUT_HEIGHT, INPUT_WIDTH
+from .preprocess import Equalize, equalize_gray
 from .progress import progress
 from .warp import photometric_change, random_warp
 
@@ -127,7 +128,7 @@ def _gray(view: np.ndarray) -> np.ndarray:
     return view if view.ndim == 2 else cv2.cvtColor(view, cv2.COLOR_BGR2GRAY)
 
 
-def sample_pair(image: np.ndarray, rng: np.random.Generator, *, equalize: bool, min_scale: float,
+def sample_pair(image: np.ndarray, rng: np.random.Generator, *, equalize: Equalize, min_scale: float,
                 flip: bool, photometric: float, noise_sigma: float, box_crops: float = 0.0,
                 appearance: tuple[str, ...] = (), appearance_p: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(input view, other view), both 120x160 uint8. The HOG target is taken on the other view.
@@ -148,13 +149,11 @@ def sample_pair(image: np.ndarray, rng: np.random.Generator, *, equalize: bool, 
         a = apply_changes(a, rng, appearance, appearance_p)
     if photometric > 0 or noise_sigma > 0:
         a = photometric_change(a, rng, photometric, noise_sigma)
-    if equalize:
-        a, b = cv2.equalizeHist(a), cv2.equalizeHist(b)
-    return a, b
+    return equalize_gray(a, equalize), equalize_gray(b, equalize)
 
 
 def sample_batch(images: list[np.ndarray], batch_size: int, rng: np.random.Generator, *,
-                 equalize: bool, min_scale: float, flip: bool, photometric: float,
+                 equalize: Equalize, min_scale: float, flip: bool, photometric: float,
                  noise_sigma: float, other_photometric: float = 0.0, box_crops: float = 0.0,
                  appearance: tuple[str, ...] = (), appearance_p: float = 0.0) -> PairBatch:
     idx = rng.integers(0, len(images), batch_size)
@@ -166,8 +165,7 @@ def sample_batch(images: list[np.ndarray], batch_size: int, rng: np.random.Gener
         targets.append(hog_of_prepared(b))  # HOG target from the clean other view
         if other_photometric > 0:
             b = photometric_change(b, rng, other_photometric, noise_sigma)
-            if equalize:
-                b = cv2.equalizeHist(b)
+            b = equalize_gray(b, equalize)
         ins.append(a)
         others.append(b)
     to01 = np.float32(1.0 / 255.0)

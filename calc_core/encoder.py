@@ -14,7 +14,7 @@ from torch.nn import functional as F
 
 from .files import unreadable_reason
 from .model import DESCRIPTOR_DIM, INPUT_HEIGHT, INPUT_WIDTH, CalcEncoder3, init_weights
-from .preprocess import prepare, to_tensor_batch
+from .preprocess import Equalize, check_equalize, prepare, to_tensor_batch
 from .whitening import Whitening
 
 # two shipped files (calc_core/MODEL_CARD.md): one network describes landmark crops, a longer-trained
@@ -87,13 +87,14 @@ def power_normalize(descriptors: np.ndarray, power: float) -> np.ndarray:
 class CalcEncoder:
     """The deployed CALC encoder plus its preprocessing.
 
-    ``equalize`` (histogram equalisation before resizing) is stored with the weights, so an
-    encoder always preprocesses the way it was trained; so are the whole-image descriptor's
+    ``equalize`` (histogram equalisation before resizing: False, True or "clahe", see
+    :data:`calc_core.preprocess.Equalize`) is stored with the weights, so an encoder always
+    preprocesses the way it was trained; so are the whole-image descriptor's
     ``holistic_power`` and optional whitening (see :meth:`holistic`), and the optional
     ``landmark_whitening`` that the landmark pipeline applies to its centred crop descriptors.
     """
 
-    def __init__(self, net: CalcEncoder3, *, equalize: bool, weights_hash: str,
+    def __init__(self, net: CalcEncoder3, *, equalize: Equalize, weights_hash: str,
                  precision: Precision = "auto", device: str | torch.device | None = None,
                  meta: dict | None = None, whitening: "Whitening | None" = None, holistic_power: float = 1.0,
                  landmark_whitening: "Whitening | None" = None):
@@ -102,7 +103,7 @@ class CalcEncoder:
         self.landmark_whitening = landmark_whitening
         self.holistic_power = check_holistic_power(holistic_power, "holistic_power")
         self.net = net.to(self.device).eval()
-        self.equalize = bool(equalize)
+        self.equalize = check_equalize(equalize)
         self.weights_hash = weights_hash
         self.precision = _resolve_precision(precision, self.device)
         self.meta = dict(meta or {})
@@ -111,7 +112,7 @@ class CalcEncoder:
 
     # -- constructors ---------------------------------------------------------------------------
     @classmethod
-    def untrained(cls, seed: int = 0, equalize: bool = True, **kw) -> "CalcEncoder":
+    def untrained(cls, seed: int = 0, equalize: Equalize = True, **kw) -> "CalcEncoder":
         """Randomly initialised encoder: the baseline every trained model must beat."""
         net = CalcEncoder3()
         init_weights(net, seed)
@@ -204,13 +205,13 @@ class CalcEncoder:
         return self.net(x)
 
 
-def pack_weights(net: CalcEncoder3, equalize: bool, meta: dict, whitening: "Whitening | None" = None,
+def pack_weights(net: CalcEncoder3, equalize: Equalize, meta: dict, whitening: "Whitening | None" = None,
                  holistic_power: float = 1.0, landmark_whitening: "Whitening | None" = None) -> dict:
     """The deploy-only weights blob: encoder tensors plus the preprocessing flag and provenance,
     and optionally the holistic power, the holistic whitening and the landmark whitening
     (optional keys: files without them load as power 1, no whitening)."""
     state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
-    blob = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "equalize": bool(equalize),
+    blob = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "equalize": check_equalize(equalize),
             "meta": meta, "state_dict": state}
     if check_holistic_power(holistic_power, "holistic_power") != 1.0:
         blob["holistic_power"] = float(holistic_power)
@@ -306,7 +307,7 @@ def _unpack(blob, path: Path):
         if not torch.is_floating_point(state[k]) or not torch.isfinite(state[k]).all():
             raise WeightsError(f"{path}: tensor '{k}' holds NaN, infinity or non-float values")
     equalize, meta = blob.get("equalize", True), blob.get("meta", {})
-    if not isinstance(equalize, bool) or not isinstance(meta, dict):
-        raise WeightsError(f"{path}: 'equalize' must be true or false and 'meta' a table "
+    if not (isinstance(equalize, bool) or equalize == "clahe") or not isinstance(meta, dict):
+        raise WeightsError(f"{path}: 'equalize' must be true, false or 'clahe' and 'meta' a table "
                            f"(got {type(equalize).__name__} and {type(meta).__name__})")
     return state, equalize, dict(meta)

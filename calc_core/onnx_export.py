@@ -30,6 +30,7 @@ from torch.nn import functional as F
 
 from .encoder import CalcEncoder
 from .model import DESCRIPTOR_DIM, DESCRIPTOR_SHAPE, INPUT_HEIGHT, INPUT_WIDTH, CalcEncoder3
+from .preprocess import CLAHE_CLIP_LIMIT, CLAHE_TILES
 
 OPSET = 17   # stated, not torch's default: a reader older than it refuses the file (onnxruntime >= 1.12)
 INPUT_NAME, OUTPUT_NAME = "image", "descriptor"
@@ -127,7 +128,11 @@ def preprocessing_spec(encoder: CalcEncoder, model_file: str, opset: int = OPSET
             {"step": "gray", "how": "3-channel BGR: cv2.cvtColor(img, cv2.COLOR_BGR2GRAY); 4-channel: "
                                     "cv2.COLOR_BGRA2GRAY (alpha ignored); 1-channel as is",
              "formula": "Y = 0.299 R + 0.587 G + 0.114 B (OpenCV's fixed-point rounding; channels in BGR order)"},
-            {"step": "equalize_histogram", "apply": encoder.equalize,
+            {"step": "clahe", "apply": encoder.equalize == "clahe",
+             "how": f"cv2.createCLAHE(clipLimit={CLAHE_CLIP_LIMIT}, tileGridSize={CLAHE_TILES}).apply(gray) on the "
+                    "full-resolution gray image, before the histogram equalisation"
+                    + ("" if encoder.equalize == "clahe" else " (not done with these weights)")},
+            {"step": "equalize_histogram", "apply": bool(encoder.equalize),
              "how": "cv2.equalizeHist(gray) on the full-resolution gray image, before resizing"
                     + ("" if encoder.equalize else " (not done with these weights)")},
             {"step": "resize", "width": INPUT_WIDTH, "height": INPUT_HEIGHT,

@@ -1,6 +1,8 @@
 """Image preprocessing shared by CALC, the HOG baseline and training: one place, one behaviour."""
 from __future__ import annotations
 
+from typing import Literal, Union
+
 import cv2
 import numpy as np
 
@@ -65,12 +67,34 @@ def resize(gray: np.ndarray, width: int = INPUT_WIDTH, height: int = INPUT_HEIGH
     return cv2.resize(gray, (width, height), interpolation=interp)
 
 
-def prepare(image: np.ndarray, equalize: bool, name: str = "image") -> np.ndarray:
-    """Gray -> optional histogram equalisation (on the full image) -> 120x160 uint8."""
-    gray = to_gray(image, name)
-    if equalize:
-        gray = cv2.equalizeHist(gray)
-    return resize(gray)
+# how an encoder equalises its gray input, stored with its weights: False (not at all), True (global
+# histogram equalisation) or "clahe" (contrast-limited adaptive equalisation over an 8x8 grid of
+# tiles, then the global one: dark and bright parts of one image each get their full contrast)
+Equalize = Union[bool, Literal["clahe"]]
+CLAHE_CLIP_LIMIT, CLAHE_TILES = 2.0, (8, 8)
+
+
+def check_equalize(value, where: str = "equalize") -> Equalize:
+    """``value`` if it is one of the three equalisations, else a ValueError naming ``where``."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if value == "clahe":
+        return "clahe"
+    raise ValueError(f"{where} must be true, false or 'clahe', got {value!r}")
+
+
+def equalize_gray(gray: np.ndarray, equalize: Equalize) -> np.ndarray:
+    """A uint8 gray image equalised as ``equalize`` says (see :data:`Equalize`)."""
+    if not equalize:
+        return gray
+    if equalize == "clahe":   # a fresh object per call: one object's buffers are not safe to share between threads
+        gray = cv2.createCLAHE(clipLimit=CLAHE_CLIP_LIMIT, tileGridSize=CLAHE_TILES).apply(gray)
+    return cv2.equalizeHist(gray)
+
+
+def prepare(image: np.ndarray, equalize: Equalize, name: str = "image") -> np.ndarray:
+    """Gray -> optional equalisation (on the full image) -> 120x160 uint8."""
+    return resize(equalize_gray(to_gray(image, name), equalize))
 
 
 def to_tensor_batch(images_120x160: list[np.ndarray] | np.ndarray) -> np.ndarray:

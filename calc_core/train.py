@@ -27,6 +27,7 @@ from .data import load_gray, sample_batch, split_images
 from .files import unreadable_reason
 from .encoder import CalcEncoder, cpu_has_fast_bf16, pack_weights, save_weights
 from .model import INPUT_WIDTH, CalcAutoencoder, data_dependent_init, init_weights
+from .preprocess import Equalize
 from .synthetic import make_synthetic_set, score_matrix
 
 
@@ -48,6 +49,9 @@ class TrainConfig:
     max_steps: int = 100_000
     max_minutes: float = 60.0         # wall-time budget; training stops at whichever limit comes first
     equalize: bool = True             # histogram equalisation of both views (and at test time)
+    # with equalize: CLAHE (8x8 tiles, clip 2) before the global equalisation, in training and in
+    # the weights' preprocessing (the weights record equalize "clahe")
+    clahe: bool = False
     # whole-image descriptors' power normalisation at test time, stored with the weights (1 = off;
     # training itself is unchanged: it shapes only how the deployed holistic descriptor is compared)
     holistic_power: float = 1.0
@@ -73,9 +77,16 @@ class TrainConfig:
     eval_every: int = 250
     checkpoint_every: int = 250
 
+    @property
+    def equalization(self) -> Equalize:
+        """What the training views and the saved weights' preprocessing do (calc_core.preprocess)."""
+        return "clahe" if self.equalize and self.clahe else self.equalize
+
     def validate(self) -> None:
         if not 0 < self.held_out_fraction < 1:
             raise ValueError("option 'held_out_fraction' must be in (0, 1)")
+        if self.clahe and not self.equalize:
+            raise ValueError("option 'clahe' comes before the global equalisation: it needs equalize = true")
         if not 0 < self.min_scale <= 1:
             raise ValueError("option 'min_scale' must be in (0, 1]")
         if not 0 < self.holistic_power <= 1:
@@ -289,7 +300,7 @@ def standardise_targets(t: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.
 
 
 def _batch(images, cfg: TrainConfig, rng):
-    return sample_batch(images, cfg.batch_size, rng, equalize=cfg.equalize, min_scale=cfg.min_scale,
+    return sample_batch(images, cfg.batch_size, rng, equalize=cfg.equalization, min_scale=cfg.min_scale,
                         flip=cfg.flip, photometric=cfg.photometric, noise_sigma=cfg.noise_sigma,
                         other_photometric=cfg.photometric if cfg.contrastive_weight > 0 else 0.0,
                         box_crops=cfg.box_crops, appearance=cfg.appearance, appearance_p=cfg.appearance_p)
@@ -298,7 +309,7 @@ def _batch(images, cfg: TrainConfig, rng):
 def _training_encoder(net, cfg: "TrainConfig") -> CalcEncoder:
     """The net being trained as an fp32 encoder, on the device it trains on (CalcEncoder moves its
     net to the device it is given, and switches it to eval mode: callers switch it back)."""
-    return CalcEncoder(net, equalize=cfg.equalize, weights_hash="training", precision="fp32",
+    return CalcEncoder(net, equalize=cfg.equalization, weights_hash="training", precision="fp32",
                        device=next(net.parameters()).device, holistic_power=cfg.holistic_power)
 
 
@@ -402,7 +413,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
         tmp.replace(ckpt_path)
         # the encoder so far, usable (and evaluable) while the run goes on or after it is cut off
         partial = {"steps": step, "partial": True, "config": to_dict(cfg)}
-        save_weights(pack_weights(model.encoder, cfg.equalize, partial, holistic_power=cfg.holistic_power),
+        save_weights(pack_weights(model.encoder, cfg.equalization, partial, holistic_power=cfg.holistic_power),
                      out / "calc_encoder.pt")
 
     budget_s = cfg.max_minutes * 60
@@ -470,7 +481,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
             "real_check": real_check_record(model.encoder, cfg, real_check) if real_check else None, "device": str(device), "bf16": use_bf16,
             "n_train_images": len(images), "n_check": len(check.queries), "config": to_dict(cfg)}
     # through a temporary file, as the partial ones: a cut-off final write keeps the last checkpoint's weights
-    save_weights(pack_weights(model.encoder, cfg.equalize, meta, holistic_power=cfg.holistic_power), out / "calc_encoder.pt")
+    save_weights(pack_weights(model.encoder, cfg.equalization, meta, holistic_power=cfg.holistic_power), out / "calc_encoder.pt")
     (out / "summary.json").write_text(json.dumps(meta, indent=2))
     log.write(json.dumps({"final": meta}) + "\n")
     log.close()

@@ -58,7 +58,7 @@ def descriptors(weights: list[Path]):
     encoders = [(str(w), CalcEncoder.from_file(w, precision="fp32")) for w in weights]
     rows = [calc_descriptor(name, enc) for name, enc in encoders]
     # the untrained baseline gets each preprocessing and holistic power the evaluated files use
-    for eq, power in sorted({(enc.equalize, enc.holistic_power) for _, enc in encoders}, reverse=True):
+    for eq, power in sorted({(enc.equalize, enc.holistic_power) for _, enc in encoders}, key=str, reverse=True):
         label = f"equalize={eq}" + (f", holistic power {power:g}" if power != 1 else "")
         rows.append(calc_descriptor(f"untrained (seed 0, {label})",
                                     CalcEncoder.untrained(0, equalize=eq, precision="fp32", holistic_power=power)))

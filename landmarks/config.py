@@ -75,7 +75,9 @@ class CropConfig:
     # "stretch": resize the box to 160x120 whatever its shape; "expand": grow the box to 4:3
     # first (inside the image where possible) so landmarks are not distorted.
     aspect: Literal["stretch", "expand"] = "stretch"
-    equalize: Literal["encoder", "on", "off"] = "encoder"  # equalise the full image before cropping
+    # equalise the full image before cropping: as the crop weights were trained ("encoder": global
+    # histogram equalisation, CLAHE then global, or none), "on" (global) or "off"
+    equalize: Literal["encoder", "on", "off"] = "encoder"
     # subtract the image's mean landmark descriptor from each (then re-normalise): what all of an
     # image's crops share is largely its condition (night, season), not its place
     centre: bool = True

@@ -6,12 +6,11 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from calc_core import DESCRIPTOR_DIM, CalcEncoder, l2_normalize
 from calc_core.config import check as check_config
-from calc_core.preprocess import InvalidImageError, resize, to_gray, to_uint8
+from calc_core.preprocess import Equalize, InvalidImageError, equalize_gray, resize, to_gray, to_uint8
 
 from .config import RecognizerConfig
 from .crops import crop_landmarks
@@ -130,14 +129,16 @@ class PlaceRecognizer:
         return self._bing
 
     @property
-    def equalize(self) -> bool:
+    def equalize(self) -> Equalize:
+        """How crops are equalised: as the crop weights were trained ("encoder"), globally ("on")
+        or not at all ("off")."""
         mode = self.config.crops.equalize
         return self.encoder.equalize if mode == "encoder" else mode == "on"
 
     def equalised(self, gray: np.ndarray) -> np.ndarray:
-        """The gray image that crops and the whole image are cut from: histogram-equalised when
-        the recogniser equalises (:attr:`equalize`)."""
-        return cv2.equalizeHist(gray) if self.equalize else gray
+        """The gray image that crops and the whole image are cut from, equalised as
+        :attr:`equalize` says."""
+        return equalize_gray(gray, self.equalize)
 
     def finish_landmarks(self, landmarks: np.ndarray) -> np.ndarray:
         """Crop descriptors as the network gives them -> as a description holds them: centred per

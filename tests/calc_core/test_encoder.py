@@ -115,3 +115,32 @@ def test_split_into_cpu_passes_changes_nothing():
     assert together.shape == (2 * CPU_PASS + 3, 1064)
     np.testing.assert_allclose(together, one_by_one, atol=1e-5)
     assert enc.encode_prepared(batch[:0]).shape == (0, 1064)
+
+
+def test_clahe_weights_equalise_dark_and_bright_parts_apart(tmp_path, encoder, mini_dir):
+    """Weights that record equalize "clahe" preprocess with CLAHE, then the global equalisation;
+    the record survives a save and a load, and what is not one of the three is refused."""
+    import cv2
+
+    from calc_core.preprocess import check_equalize, equalize_gray, prepare
+
+    night = cv2.imread(str(sorted((mini_dir / "night").iterdir())[0]), cv2.IMREAD_GRAYSCALE)
+    by_hand = cv2.equalizeHist(cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(night))
+    np.testing.assert_array_equal(equalize_gray(night, "clahe"), by_hand)
+    np.testing.assert_array_equal(equalize_gray(night, True), cv2.equalizeHist(night))
+    np.testing.assert_array_equal(equalize_gray(night, False), night)
+    # a night image's dark street and lit shop front: CLAHE gives each tile its own contrast
+    assert np.abs(prepare(night, "clahe").astype(int) - prepare(night, True)).mean() > 5
+    path = tmp_path / "clahe.pt"
+    torch.save(pack_weights(encoder.net, "clahe", {}), path)
+    loaded = CalcEncoder.from_file(path, precision="fp32")
+    assert loaded.equalize == "clahe"
+    np.testing.assert_array_equal(loaded.prepare(night), prepare(night, "clahe"))
+    for bad in ("CLAHE", 1, None):
+        with pytest.raises(ValueError, match="true, false or 'clahe'"):
+            check_equalize(bad)
+    blob = pack_weights(encoder.net, True, {})
+    blob["equalize"] = "hist"
+    torch.save(blob, tmp_path / "hist.pt")
+    with pytest.raises(WeightsError, match="hist.pt: 'equalize' must be true, false or 'clahe'"):
+        CalcEncoder.from_file(tmp_path / "hist.pt")

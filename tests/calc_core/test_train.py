@@ -134,6 +134,10 @@ def test_shipped_recipe_is_v2_color_gray_plus_the_holistic_power_and_old_recipes
     standard = load_config(root / "calc_recipes" / "v2_standard.toml")
     assert replace(v2, appearance=(), appearance_p=standard.appearance_p, max_steps=standard.max_steps,
                    max_minutes=standard.max_minutes, eval_every=standard.eval_every, out_dir=standard.out_dir) == standard
+    # v2_color_gray_clahe is v2_color_gray with CLAHE, over the same steps (budget, threads, folder aside)
+    clahe = load_config(root / "calc_recipes" / "v2_color_gray_clahe.toml")
+    assert clahe.equalization == "clahe"
+    assert replace(clahe, clahe=False, threads=v2.threads, max_minutes=v2.max_minutes, out_dir=v2.out_dir) == v2
     v1 = load_config(root / "calc_recipes" / "contrastive_lr1e-4.toml")   # the landmark-crop encoder's
     assert v1.data_subsets == ("bsds500", "scene15", "sun_hays80") and v1.contrastive_weight == 10.0
 
@@ -446,3 +450,10 @@ def test_a_folder_of_unreadable_photos_says_how_many_files_were_tried(tmp_path):
     with pytest.raises(FileNotFoundError, match=f"no readable training images under {photos}: none of the "
                                                 f"3 image files tried could be read \\(first: {photos / '0.png'}\\)"):
         train(_small(tmp_path, held_out_fraction=0.01), progress=False)   # 0.01: none of the three held out
+
+
+def test_clahe_needs_the_global_equalisation_and_is_what_the_weights_record():
+    with pytest.raises(ConfigError, match="option 'clahe' comes before the global equalisation"):
+        from_dict(TrainConfig, {"clahe": True, "equalize": False})
+    assert from_dict(TrainConfig, {"clahe": True}).equalization == "clahe"
+    assert (TrainConfig().equalization, TrainConfig(equalize=False).equalization) == (True, False)

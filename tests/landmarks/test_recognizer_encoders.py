@@ -121,3 +121,27 @@ def test_describe_takes_any_path_like(tmp_path):
     want = rec.describe(path).holistic
     for given in (str(path).encode(), Located(path)):
         np.testing.assert_array_equal(rec.describe(given).holistic, want)
+
+
+def test_crops_of_clahe_weights_are_cut_from_the_clahe_image(tmp_path, untrained_file, mini_dir):
+    """Crop weights trained on CLAHE images get CLAHE crops ("encoder"); "on" is the global
+    equalisation whatever the weights; the whole image follows its own weights."""
+    from calc_core.preprocess import equalize_gray
+
+    net = CalcEncoder3()
+    init_weights(net, 3)
+    clahe_file = tmp_path / "clahe.pt"
+    torch.save(pack_weights(net, "clahe", {}), clahe_file)
+    night = cv2.imread(str(sorted((mini_dir / "night").iterdir())[0]), cv2.IMREAD_GRAYSCALE)
+    rec = PlaceRecognizer(_config(weights=str(clahe_file), holistic_weights=str(untrained_file),
+                                  crops=CropConfig(centre=False)))
+    assert rec.equalize == "clahe"
+    d = rec.describe(night)
+    by_hand = rec.encoder.encode_prepared(crop_landmarks(equalize_gray(night, "clahe"), d.boxes, "stretch"))
+    np.testing.assert_allclose(d.landmarks, by_hand, atol=1e-5)
+    holistic = CalcEncoder.from_file(untrained_file, precision="fp32")   # global equalisation
+    np.testing.assert_allclose(d.holistic, holistic.encode([night])[0], atol=1e-5)
+    on = PlaceRecognizer(_config(weights=str(clahe_file), crops=CropConfig(centre=False, equalize="on")))
+    assert on.equalize is True
+    global_crops = on.encoder.encode_prepared(crop_landmarks(cv2.equalizeHist(night), d.boxes, "stretch"))
+    np.testing.assert_allclose(on.describe(night).landmarks, global_crops, atol=1e-5)
