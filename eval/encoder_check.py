@@ -194,9 +194,14 @@ def pixels_descriptor() -> Descriptor:
                       lambda s: (method.describe(s.database), method.describe(s.queries)), method.score)
 
 
-def evaluate_descriptor(descriptor: Descriptor, s: HolisticSet) -> dict:
+def descriptor_scores(descriptor: Descriptor, s: HolisticSet) -> np.ndarray:
+    """The (queries, database) similarities of ``descriptor`` on set ``s``."""
     db, q = descriptor.describe(s)
-    m = evaluate_scores(np.asarray(descriptor.score(q, db), np.float64), s.ground_truth)
+    return np.asarray(descriptor.score(q, db), np.float64)
+
+
+def evaluate_descriptor(descriptor: Descriptor, s: HolisticSet, scores: np.ndarray | None = None) -> dict:
+    m = evaluate_scores(descriptor_scores(descriptor, s) if scores is None else scores, s.ground_truth)
     return {"recall_at_1": m.recall_at_1, "auc": m.auc, "recall_at_100p": m.recall_at_100p}
 
 

@@ -10,6 +10,7 @@ held-back synthetic check (a sanity check: it rewards exactly what training simu
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -76,6 +77,20 @@ def markdown_table(results: dict, sets) -> str:
     return "\n".join(lines)
 
 
+def paired_text(results: dict, sets) -> str:
+    """Each row after the first against the first, query by query, per set."""
+    names = list(results)
+    if len(names) < 2:
+        return ""
+    lines = [f"R@1 query by query against {names[0]}: queries only the row gets right / only {names[0]} does "
+             "(exact sign test p; p > 0.05: the difference may be chance)"]
+    for name in names[1:]:
+        cells = [(s.key, results[name][s.key].get("paired_recall_at_1")) for s in sets]
+        lines.append(f"  {name}: " + ", ".join(f"{key} {c['only_this']}/{c['only_other']} (p {c['p_value']:.2g})"
+                                              for key, c in cells if c))
+    return "\n".join(lines)
+
+
 def check_json_out(json_out: Path) -> None:
     """Said before the long run, not after it, with the figures lost: ``--json`` must be a file
     this process can write (it is opened for appending, and removed again if it was not there)."""
@@ -94,7 +109,8 @@ def check_json_out(json_out: Path) -> None:
 
 
 def run_evaluate(args) -> dict:
-    from .encoder_check import evaluate_descriptor, load_real_sets
+    from .encoder_check import descriptor_scores, evaluate_descriptor, load_real_sets
+    from .metrics import correct_at_k, paired_recall
 
     if args.data_root and Path(args.data_root).is_file():
         raise ValueError(f"--data-root {args.data_root}: is a file, not a folder")
@@ -112,8 +128,18 @@ def run_evaluate(args) -> dict:
                                 "GardensPoint/, nordland_sw20/, gardens_point_mini/)"
                                 + (", or drop --no-download to fetch gardens_point_mini" if args.no_download else ""))
     results: dict[str, dict] = {}
+    first_correct: dict[str, np.ndarray] = {}
     for d in rows:
-        results[d.name] = {s.key: evaluate_descriptor(d, s) for s in sets}
+        results[d.name] = {}
+        for s in sets:
+            scores = descriptor_scores(d, s)
+            results[d.name][s.key] = evaluate_descriptor(d, s, scores)
+            correct = correct_at_k(scores, s.ground_truth, 1)
+            if s.key not in first_correct:   # every later row, query by query against the first
+                first_correct[s.key] = correct
+            else:
+                results[d.name][s.key]["paired_recall_at_1"] = dataclasses.asdict(
+                    paired_recall(correct, first_correct[s.key]))
         if not args.markdown:
             print(f"{d.name[:58]:58s} " + "  ".join(
                 f"{s.key} {results[d.name][s.key]['recall_at_1']:.3f}/{results[d.name][s.key]['auc']:.3f}"
@@ -123,6 +149,7 @@ def run_evaluate(args) -> dict:
         print(f"  {s.key}: {s.title}: {s.n_queries} queries, {len(s.database)} database images")
     if args.markdown:
         print(markdown_table(results, sets))
+    print(paired_text(results, sets))
     if args.json:
         Path(args.json).write_text(json.dumps({"sets": {s.key: {"title": s.title, "queries": s.n_queries,
                                                                  "database": len(s.database)} for s in sets},

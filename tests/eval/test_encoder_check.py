@@ -220,6 +220,16 @@ def test_evaluate_command_writes_one_table_with_every_baseline(tmp_path, mini_di
     assert "untrained (seed 0, equalize=True, holistic power 0.5)" in names
     assert {"HOG 3648-D (equalize=True)", "HOG 3648-D (equalize=False)"} <= set(names)
     assert any(n.startswith("raw pixels") for n in names)
+    # every row after the first, query by query against it: the R@1 difference is what the queries
+    # only one of the two gets right add up to
+    assert f"R@1 query by query against {names[0]}" in text
+    first = table["results"][names[0]]["gp_mini"]
+    assert "paired_recall_at_1" not in first
+    for name in names[1:]:
+        row = table["results"][name]["gp_mini"]
+        c = row["paired_recall_at_1"]
+        assert c["only_this"] - c["only_other"] == round((row["recall_at_1"] - first["recall_at_1"]) * 10)
+        assert 0 < c["p_value"] <= 1
 
 
 def test_evaluate_command_names_a_bad_weights_file(tmp_path, capsys):
