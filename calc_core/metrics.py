@@ -118,7 +118,8 @@ def correct_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int, has_match
     if scores.shape != gt.shape:
         raise ValueError(f"scores {scores.shape} and ground truth {gt.shape} differ in shape")
     has_match = matched_queries(gt, has_match)
-    best_true = np.where(gt, scores, -np.inf).max(axis=1, keepdims=True) if gt.shape[1] else np.full((len(gt), 1), -np.inf)
+    # the best true match's score per query (-inf without one; also with no database entries at all)
+    best_true = np.where(gt, scores, -np.inf).max(axis=1, keepdims=True, initial=-np.inf)
     rank = (scores > best_true).sum(axis=1) + ((scores == best_true) & ~gt).sum(axis=1)
     found = (rank < k) & gt.any(axis=1)      # a query whose true match is not among the columns: a miss
     return found[has_match]
