@@ -412,7 +412,7 @@ def write_csv(path: Path, ablation: Ablation, rows: list[Row]) -> None:
 
 
 def write_json(path: Path, ablation: Ablation, rows: list[Row], dataset, info: dict, args_info: dict) -> None:
-    paired = {id(r): c for r, c in paired_against_first(rows)}
+    paired = paired_against_first(rows)
     out = {"ablation": ablation.name, "description": ablation.description, "source": ablation.source,
            "methods": ablation.methods, "base": ablation.base, "grid": ablation.grid,
            "dataset": dataset.name, "pair": dataset.pair, "tolerance": dataset.tolerance, **info, **args_info,
@@ -420,10 +420,10 @@ def write_json(path: Path, ablation: Ablation, rows: list[Row], dataset, info: d
            "rows": [{"point": r.point, "params": r.params, "method": r.method, **r.metrics,
                      "holistic_fallback_rate": r.holistic_fallback_rate, "reused": r.reused,
                      **({"open_set": r.open_set} if r.open_set else {}),
-                     **({"paired_recall_at_1_vs_first_point": dataclasses.asdict(paired[id(r)])}
-                        if id(r) in paired else {}),
+                     **({"paired_recall_at_1_vs_first_point": dataclasses.asdict(paired[i])}
+                        if i in paired else {}),
                      "config": r.config}
-                    for r in rows]}
+                    for i, r in enumerate(rows)]}
     path.write_text(json.dumps(out, indent=2))
 
 
@@ -465,11 +465,12 @@ def format_table(ablation: Ablation, rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def paired_against_first(rows: list[Row]) -> list[tuple[Row, PairedRecall]]:
-    """Each row after the first point, R@1 query by query against the first point's row of its method."""
+def paired_against_first(rows: list[Row]) -> dict[int, PairedRecall]:
+    """{index in rows: R@1 query by query against the first point's row of its method}, for the rows
+    after the first point."""
     first = {r.method: r for r in rows if r.point == rows[0].point} if rows else {}
-    return [(r, paired_recall(r.correct_at_1, first[r.method].correct_at_1)) for r in rows
-            if r.point != rows[0].point and r.method in first and r.correct_at_1 and first[r.method].correct_at_1]
+    return {i: paired_recall(r.correct_at_1, first[r.method].correct_at_1) for i, r in enumerate(rows)
+            if r.point != rows[0].point and r.method in first and r.correct_at_1 and first[r.method].correct_at_1}
 
 
 def paired_lines(rows: list[Row], cells: list[list[str]], widths: list[int], head: str, mw: int) -> list[str]:
@@ -481,10 +482,9 @@ def paired_lines(rows: list[Row], cells: list[list[str]], widths: list[int], hea
              "method: queries only this point gets right / only the first does (exact sign test p; p > 0.05: the "
              "difference may be chance)",
              (head + " " if head else "") + f"{'method':{mw}s} {'only here':>9s} {'only first':>10s} {'p':>7s}"]
-    cell_of = {id(r): c for r, c in zip(rows, cells)}
-    for r, c in paired:
-        params = " ".join(v.ljust(w) for v, w in zip(cell_of[id(r)], widths))
-        lines.append((params + " " if params else "") + f"{r.method + ('*' if r.reused else ''):{mw}s} "
+    for i, c in paired.items():
+        params = " ".join(v.ljust(w) for v, w in zip(cells[i], widths))
+        lines.append((params + " " if params else "") + f"{rows[i].method + ('*' if rows[i].reused else ''):{mw}s} "
                      f"{c.only_this:>9d} {c.only_other:>10d} {c.p_value:>7.2g}")
     return lines
 
@@ -590,9 +590,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     retain_freed_memory()   # process-wide malloc policy, as the CLI sets it (calc_core/runtime.py)
     try:
-        from landmarks.cli import empty_path_flag
-        if problem := empty_path_flag(args, "weights", "bing_dir", "out", "cache_dir"):
-            raise ValueError(problem)
+        from landmarks.cli import refuse_empty_paths
+        refuse_empty_paths(args, "weights", "bing_dir", "out", "cache_dir")
         ablation = load_ablation(args.ablation)
         allow_download = downloads_allowed(not args.no_download)   # the BING models as well as the data
         preflight(ablation.configs(args.weights, args.bing_dir, allow_download))

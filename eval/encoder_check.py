@@ -200,9 +200,14 @@ def descriptor_scores(descriptor: Descriptor, s: HolisticSet) -> np.ndarray:
     return np.asarray(descriptor.score(q, db), np.float64)
 
 
-def evaluate_descriptor(descriptor: Descriptor, s: HolisticSet, scores: np.ndarray | None = None) -> dict:
-    m = evaluate_scores(descriptor_scores(descriptor, s) if scores is None else scores, s.ground_truth)
+def score_metrics(scores: np.ndarray, s: HolisticSet) -> dict:
+    """R@1, PR-AUC and R@100P of a score matrix on set ``s``."""
+    m = evaluate_scores(scores, s.ground_truth)
     return {"recall_at_1": m.recall_at_1, "auc": m.auc, "recall_at_100p": m.recall_at_100p}
+
+
+def evaluate_descriptor(descriptor: Descriptor, s: HolisticSet) -> dict:
+    return score_metrics(descriptor_scores(descriptor, s), s)
 
 
 def check_encoder(encoder, sets: list[HolisticSet]) -> dict[str, dict]:

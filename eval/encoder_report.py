@@ -109,7 +109,7 @@ def check_json_out(json_out: Path) -> None:
 
 
 def run_evaluate(args) -> dict:
-    from .encoder_check import descriptor_scores, evaluate_descriptor, load_real_sets
+    from .encoder_check import descriptor_scores, load_real_sets, score_metrics
     from .metrics import correct_at_k, paired_recall
 
     if args.data_root and Path(args.data_root).is_file():
@@ -133,7 +133,7 @@ def run_evaluate(args) -> dict:
         results[d.name] = {}
         for s in sets:
             scores = descriptor_scores(d, s)
-            results[d.name][s.key] = evaluate_descriptor(d, s, scores)
+            results[d.name][s.key] = score_metrics(scores, s)
             correct = correct_at_k(scores, s.ground_truth, 1)
             if s.key not in first_correct:   # every later row, query by query against the first
                 first_correct[s.key] = correct

@@ -502,12 +502,10 @@ def run_eval_command(args) -> int:
 
     several = args.dataset == "gardens_point" and args.pair is None
     pairs = list(GP_PAIRS) if several else [None]
-    from landmarks.cli import empty_path_flag
+    from landmarks.cli import refuse_empty_paths
 
     try:
-        problem = empty_path_flag(args, "config", "weights", "bing_dir", "out", "cache_dir")
-        if problem:
-            raise ValueError(problem)
+        refuse_empty_paths(args, "config", "weights", "bing_dir", "out", "cache_dir")
         methods = parse_methods(args.methods)
         if args.sequence_length < 1:
             raise ValueError(f"--sequence-length must be >= 1, got {args.sequence_length}")

@@ -46,23 +46,22 @@ def _add_config_change_option(p: argparse.ArgumentParser) -> None:
                         "or whitening are never allowed: they change what every stored descriptor means")
 
 
-def empty_path_flag(args, *names: str) -> str | None:
-    """The error for the first of the path flags ``names`` (argparse dests) given as an empty path, or
-    None: an unset shell variable must not be taken for "the default"."""
+def refuse_empty_paths(args, *names: str) -> None:
+    """A ConfigError (a ValueError) for the first of the path flags ``names`` (argparse dests) given
+    as an empty path: an unset shell variable must not be taken for "the default"."""
+    from .config import ConfigError
+
     for name in names:
         value = getattr(args, name, None)
         if value is not None and not str(value).strip():
-            return f"--{name.replace('_', '-')}: an empty path"
-    return None
+            raise ConfigError(f"--{name.replace('_', '-')}: an empty path")
 
 
 def _recognizer(args):
-    from .config import ConfigError, RecognizerConfig
+    from .config import RecognizerConfig
     from .recognizer import PlaceRecognizer
 
-    problem = empty_path_flag(args, "config", "weights", "bing_dir")
-    if problem:
-        raise ConfigError(problem)
+    refuse_empty_paths(args, "config", "weights", "bing_dir")
     cfg = RecognizerConfig.from_flag(args.config)
     if args.weights:
         cfg.weights = args.weights
@@ -177,9 +176,7 @@ def cmd_match(args) -> int:
     from .verify import verify_pair
     from .viz import draw_matches
 
-    if problem := empty_path_flag(args, "out"):
-        from .config import ConfigError
-        raise ConfigError(problem)
+    refuse_empty_paths(args, "out")
     rec = _recognizer(args)
     if args.out and (problem := _unwritten_picture_reason(Path(args.out), None)):
         raise OSError(f"cannot write {args.out}: {problem}")   # before describing, not after
@@ -971,7 +968,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_whiten_crops(args) -> int:
     from calc_core.data import default_train_dir
 
-    from .config import ConfigError, RecognizerConfig
+    from .config import RecognizerConfig
     from .whiten import whiten_crop_weights
 
     if args.data_dir is None:
@@ -981,8 +978,7 @@ def cmd_whiten_crops(args) -> int:
                           f"or $LANDMARKS_TRAIN_DIR")
     if not Path(args.data_dir).is_dir():
         raise OSError(f"--data-dir {args.data_dir}: no such folder of training photos")
-    if problem := empty_path_flag(args, "config"):
-        raise ConfigError(problem)
+    refuse_empty_paths(args, "config")
     cfg = RecognizerConfig.from_flag(args.config)
     if args.bing_dir:
         cfg.proposals.bing_dir = args.bing_dir

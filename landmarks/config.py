@@ -203,7 +203,7 @@ class RecognizerConfig:
     @classmethod
     def from_flag(cls, path: str | None) -> "RecognizerConfig":
         """The config a ``--config`` flag names, or the defaults when it is not given (an empty
-        path is the caller's to refuse: landmarks.cli.empty_path_flag)."""
+        path is the caller's to refuse: landmarks.cli.refuse_empty_paths)."""
         return cls() if path is None else cls.from_toml(path)
 
     @classmethod
