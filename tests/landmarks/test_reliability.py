@@ -1055,6 +1055,15 @@ def test_config_refuses_non_finite_and_absurd_values(bad):
         RecognizerConfig.from_dict(bad)
 
 
+def test_box_limits_that_leave_no_box_are_refused():
+    from landmarks.config import ConfigError, RecognizerConfig
+    with pytest.raises(ConfigError, match=r"'min_side' = 0.9 and 'max_area' = 0.5 contradict"):
+        RecognizerConfig.from_dict({"proposals": {"min_side": 0.9, "max_area": 0.5}})
+    # the boundary: a square box min_side wide has exactly max_area of a square image, and passes
+    cfg = RecognizerConfig.from_dict({"proposals": {"min_side": 0.5, "max_area": 0.25}})
+    assert (cfg.proposals.min_side, cfg.proposals.max_area) == (0.5, 0.25)
+
+
 def test_weights_with_nan_or_non_tensors_are_refused(tmp_path: Path):
     import torch
     from calc_core import CalcEncoder, WeightsError
