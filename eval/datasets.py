@@ -303,6 +303,13 @@ GP_MINI_FILES = {
 }
 
 
+# what the offline user of gardens_point_mini can do instead of the download, CLI and Python alike
+GP_MINI_BY_HAND = (f"it holds day/ and night/, each with 0.jpg..9.jpg; or pass --mini-dir DIR (Python: root=DIR) "
+                   f"or set {ENV_GP_MINI} for such a folder elsewhere, or --data-root DIR (Python: data_root=DIR) "
+                   f"for a data root holding {GP_MINI_NAME}/; with no BING model files in the user cache, "
+                   f"--bing-dir names the folder of ObjNessB2W8*.yml.gz too")
+
+
 def fetch_gardens_point_mini(dest: Path, url: str | None = None) -> Path:
     """Download the 20 sample images into ``dest/{day,night}/``, each checked against its SHA-256
     (``url`` takes {folder} and {name}; default GP_MINI_URL). They are fetched into a staging
@@ -322,9 +329,8 @@ def fetch_gardens_point_mini(dest: Path, url: str | None = None) -> Path:
                 download(url.format(folder=GP_MINI_SOURCE_FOLDER[folder], name=name), staging / relative,
                          f"sha256:{digest}", progress=False)
             except DownloadError as err:
-                raise DownloadError(f"{GP_MINI_NAME} ({relative})", err.source, dest / relative, err.reason,
-                                    hint=f"or pass --mini-dir / set {ENV_GP_MINI} to a folder holding day/ "
-                                         f"and night/ 0.jpg..9.jpg") from None
+                raise DownloadError(f"{GP_MINI_NAME} ({relative} of its {len(GP_MINI_FILES)} images)", err.source,
+                                    dest, err.reason, hint=GP_MINI_BY_HAND) from None
         os.replace(staging, dest)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -518,7 +524,7 @@ def _download_gp_archive(root: Path) -> Path:
             failures.append(err.reason)
     reason = "; ".join(failures)
     if "are you offline?" in reason:   # said once, not once per mirror
-        reason = reason.replace("; are you offline?", "") + " (are you offline?)"
+        reason = reason.replace(": are you offline?)", ")") + " (are you offline?)"
     raise _gp_unavailable(root, reason)
 
 

@@ -207,7 +207,7 @@ def _describe_failure(url: str, err: BaseException) -> str:
     if isinstance(err, requests.Timeout):
         return f"{url} timed out (are you offline or behind a firewall?)"
     if isinstance(err, requests.ConnectionError):
-        return f"could not reach {url} ({_innermost_words(err)}); are you offline?"
+        return f"could not reach {url} ({_innermost_words(err)}: are you offline?)"
     if isinstance(err, requests.RequestException):  # a body cut short, a URL requests cannot use
         return f"{url}: {_innermost_words(err)}"
     if isinstance(err, ValueError):  # pooch's checksum check; its advice after the figures is not ours

@@ -81,7 +81,7 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
             if not (cache / name).is_file():
                 download(BING_URL.format(name=name), cache / name, f"sha256:{digest}", progress=False)
     except DownloadError as exc:
-        raise BingModelError(f"{exc}; {_where_to_put(cache)}") from None
+        raise BingModelError(f"{exc.failure}; {_where_to_put(cache)}") from None   # where to put all nine, not one
     return cache
 
 

@@ -607,6 +607,23 @@ def test_eval_and_ablate_take_the_mini_set_from_data_root_and_download_it_there(
     assert build_dataset(ablate).queries == first.queries
 
 
+def test_gardens_point_mini_offline_says_where_the_whole_set_goes(monkeypatch, tmp_path: Path):
+    """One line that names the folder for all 20 images (not the one that failed), and every way
+    to point elsewhere, for the CLI and for Python; the BING folder too, needed right after."""
+    monkeypatch.delenv(ds.ENV_GP_MINI, raising=False)
+    monkeypatch.setattr(ds, "GP_MINI_URL", "http://127.0.0.1:9/{folder}/{name}")   # nothing listens
+    monkeypatch.setattr(ds, "gp_mini_candidates", lambda root, data_root: [tmp_path / "root" / "gardens_point_mini"])
+    with pytest.raises(DownloadError) as info:
+        gardens_point_mini(data_root=tmp_path / "root")
+    message = str(info.value)
+    assert "\n" not in message and message.count("are you offline?") == 1
+    assert f"put it by hand at {tmp_path / 'root' / 'gardens_point_mini'}; it holds day/ and night/" in message
+    for way in ("--mini-dir DIR (Python: root=DIR)", ds.ENV_GP_MINI, "--data-root DIR (Python: data_root=DIR)",
+                "--bing-dir"):
+        assert way in message
+    assert not (tmp_path / "root").exists()   # a failed fetch leaves no folder behind
+
+
 def test_gardens_point_mini_is_looked_for_in_the_documented_order(monkeypatch, tmp_path: Path):
     """--mini-dir, $LANDMARKS_GP_MINI, <data root> (--data-root, $LANDMARKS_DATA_ROOT, the user
     cache), then ../shared/data beside the repository."""

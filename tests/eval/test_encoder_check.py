@@ -170,8 +170,8 @@ def test_evaluate_offline_says_so_in_one_line(tmp_path, no_shared_data, monkeypa
     config.write_text(f'data_dir = "{tmp_path / "no_photos"}"\n')
     assert main(["evaluate", "--config", str(config)]) == 2
     mini_line = [line for line in capsys.readouterr().out.splitlines() if line.startswith("real set gp_mini")]
-    assert len(mini_line) == 1 and "left out: could not fetch gardens_point_mini (day/0.jpg)" in mini_line[0]
-    assert mini_line[0].endswith("are you offline? (pass --data-root DIR, the folder that holds it)")
+    assert len(mini_line) == 1 and "left out: could not fetch gardens_point_mini (day/0.jpg of its 20 images)" in mini_line[0]
+    assert mini_line[0].endswith("are you offline?) (pass --data-root DIR, the folder that holds it)")
     assert not (tmp_path / "xdg" / "landmarks" / "gardens_point_mini").exists()
 
 

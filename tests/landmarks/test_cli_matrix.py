@@ -436,11 +436,13 @@ def test_download_error_is_one_line_with_the_manual_path_and_hint():
                         "put it by hand at /cache/m.bin; or pass --model-dir")
 
 
-FETCH_FAILURES = {   # what cannot be fetched -> (module attribute with the URL, its replacement's file name, arguments)
-    "BING models": ("landmarks.proposals.BING_URL", "{name}", lambda img, tmp: ["describe", img]),
+FETCH_FAILURES = {   # what cannot be fetched -> (module attribute with the URL, its replacement's file name,
+    # arguments, where the message says the files go: all nine BING files in one folder, not the one that failed)
+    "BING models": ("landmarks.proposals.BING_URL", "{name}", lambda img, tmp: ["describe", img],
+                    "Put them in a folder and pass --bing-dir FOLDER"),
     "gardens_point_mini": ("eval.datasets.GP_MINI_URL", "{folder}/{name}",
                            lambda img, tmp: ["eval", "gardens_point_mini", "--data-root", tmp / "data",
-                                             "--methods", "pixels", "--no-cache"]),
+                                             "--methods", "pixels", "--no-cache"], "put it by hand at"),
 }
 
 
@@ -451,14 +453,14 @@ def test_a_failed_fetch_prints_exactly_one_error_line(what, good_image, tmp_path
     monkeypatch.delenv("LANDMARKS_BING_DIR", raising=False)
     monkeypatch.delenv("LANDMARKS_GP_MINI", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    attribute, name, arguments = FETCH_FAILURES[what]
+    attribute, name, arguments, where = FETCH_FAILURES[what]
     monkeypatch.setattr(attribute, (tmp_path / "empty-mirror").as_uri() + "/" + name)
     # not found anywhere (../shared holds a copy), so it is fetched into the data root
     monkeypatch.setattr("eval.datasets.gp_mini_candidates", lambda root, data_root: [Path(data_root) / "gp_mini"])
     rc = run_main(main, arguments(good_image, tmp_path))
     err = capsys.readouterr().err
-    assert_one_error_line(rc, err, "could not fetch", "empty-mirror", "put it by hand at")
-    assert len(err.strip().splitlines()) == 1, err
+    assert_one_error_line(rc, err, "could not fetch", "empty-mirror", where)
+    assert len(err.strip().splitlines()) == 1 and "put it by hand at" not in err.replace(where, ""), err
 
 
 # -- --no-download / $LANDMARKS_NO_DOWNLOAD also forbid the BING model fetch ----------------------
