@@ -39,7 +39,8 @@ def add_dataset_options(p: argparse.ArgumentParser, pair_default: str | None = N
     default = pair_default or f"the three pairs {', '.join(GP_PAIRS)} in one table"
     p.add_argument("--pair", help=f"gardens_point traversals database:query (default: {default})")
     p.add_argument("--tolerance", type=int, help="frames either side that count as the same place "
-                   "(gardens_point default 2; folders: natural filename order)")
+                   "(gardens_point default 2; for folders, query i matches database i give or take N, both "
+                   "in natural filename order; or use --ground-truth)")
     p.add_argument("--data-root", help="where datasets live (default $LANDMARKS_DATA_ROOT, else the user cache, "
                    "$XDG_CACHE_HOME/landmarks or ~/.cache/landmarks; a dataset missing there is taken from "
                    "../shared/data beside the repository if it is there)")
@@ -432,7 +433,9 @@ def format_table(res: dict) -> str:
     if any(m.get("extract_ms_from_cache") for m in res["methods"].values()):
         lines.append("* descriptors of the database, the queries or both from the cache: their extract ms as measured "
                      "when it was filled (--no-cache to re-time)")
-    lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)")
+    lines.append("recall = correct accepted / queries with a true match (curve ends at R@1)"
+                 + (f"; precision counts each of the {unmatched} queries without one that is accepted as a "
+                    "false match" if unmatched > 0 else ""))
     paired = {name: m["paired_recall_at_1"] for name, m in res["methods"].items() if "paired_recall_at_1" in m}
     if paired:
         first = next(iter(paired.values()))["against"]
@@ -452,7 +455,7 @@ def format_table(res: dict) -> str:
     if open_set:
         n = next(iter(open_set.values()))["n_unmatched"]
         lines.append(f"open set: {n} queries without a true match; threshold = lowest with 100 % precision "
-                     "on the matched queries")
+                     "on the matched queries (none: no threshold gives it)")
         lines.append(f"{'method':10s} {'threshold':>10s} {'unmatched accepted':>19s} {'precision':>9s} {'recall':>7s}")
         for name, o in open_set.items():
             t = "none" if o["threshold"] is None else f"{o['threshold']:.4f}"

@@ -192,7 +192,7 @@ def cmd_match(args) -> int:
     checked = (f"verified {verified:.4f} ({int(keep.sum())} spatially consistent)" if rec.config.verification.enabled
                else f"verification off ({int(keep.sum())} would be spatially consistent)")
     holistic = float(da.holistic @ db.holistic)
-    print(f"landmark score {score:.4f} ({n} matched pairs of {da.n_landmarks} x {db.n_landmarks} landmarks); "
+    print(f"landmark score {score:.4f} ({n} mutual matches of {da.n_landmarks} x {db.n_landmarks} landmarks); "
           f"{checked}; holistic cosine {holistic:.4f}")
     if args.out:
         pic = draw_matches(a, b, da, db, cfg, verify=rec.config.verification, pair=pair,
@@ -942,7 +942,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "1 = each frame alone)")
     p.add_argument("--sequence-velocity", metavar="MIN:MAX",
                    help="candidate frames per frame that sequence paths may take (default 0.8:1.25)")
-    p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20)")
+    p.add_argument("--exclude-recent", type=int, help="the last N frames are never candidates (default 20); "
+                   "a frame closes no loop before it has 10 candidates (LoopConfig.min_candidates), so the first "
+                   "closure comes at frame N + 10 at the earliest")
     p.add_argument("--consecutive", type=int, help="frames in a row that must match (default 3)")
     p.add_argument("--min-inliers", type=int, help="spatially consistent landmark matches needed (default 4); "
                    "--method holistic and [verification] enabled = false verify no match, so they need 0")

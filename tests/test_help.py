@@ -49,3 +49,10 @@ def _calc_core(argv):
 ])
 def test_help_explains_every_argument(main, argv, says, capsys):
     assert says in _help(main, argv, capsys)
+
+
+def test_loops_help_states_the_candidate_minimum_it_applies(capsys):
+    from landmarks.loops import LoopConfig
+    n = LoopConfig.min_candidates
+    assert (f"before it has {n} candidates (LoopConfig.min_candidates), so the first closure comes at frame N + {n}"
+            in _help(_landmarks, ["loops"], capsys))

@@ -92,6 +92,7 @@ def test_eval_with_sequences_and_unmatched_queries(mini_dir, tmp_path, untrained
     assert main(common + ["--sequence-length", "3", "--sequence-score", "mean", "--out", str(tmp_path / "mean")]) == 0
     printed = capsys.readouterr().out
     assert "sequence length 3 (stouffer)" in printed and "sequence length 3 (mean)" in printed
+    assert "precision counts" not in printed   # said only where some queries have no true match
     one, seq, mean = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "seq", "mean"))
     assert seq["sequence_length"] == 3 and one["sequence_length"] == 1
     assert seq["sequence_score"] == "stouffer" and mean["sequence_score"] == "mean"
@@ -105,6 +106,7 @@ def test_eval_with_sequences_and_unmatched_queries(mini_dir, tmp_path, untrained
     printed = capsys.readouterr().out
     assert "open set: 2 queries without a true match" in printed
     assert "queries 8 (2 without a true match)  database" in printed     # the table's metrics include them
+    assert "precision counts each of the 2 queries without one that is accepted as a false match" in printed
     res = json.loads((tmp_path / "open" / "results.json").read_text())
     assert res["n_queries"] == 8 and res["methods"]["pixels"]["open_set"]["n_unmatched"] == 2
     # with sequences the unmatched queries are a run of their own: no path starts among the matched

@@ -224,7 +224,7 @@ def test_the_default_counts_a_tenth_of_the_inconsistent_matches_and_match_prints
     assert main(["match", str(a), str(b)]) == 0
     printed = capsys.readouterr().out
     assert f"verified {soft.verified_score:.4f} ({soft.inliers} spatially consistent)" in printed
-    assert f"landmark score {every.score:.4f} ({every.n_mutual} matched pairs" in printed
+    assert f"landmark score {every.score:.4f} ({every.n_mutual} mutual matches" in printed
     off = tmp_path / "off.toml"
     off.write_text("[verification]\nenabled = false\n")
     assert main(["match", str(a), str(b), "--config", str(off)]) == 0
