@@ -180,6 +180,12 @@ def cmd_match(args) -> int:
     rec = _recognizer(args)
     if args.out and (problem := _unwritten_picture_reason(Path(args.out), None)):
         raise OSError(f"cannot write {args.out}: {problem}")   # before describing, not after
+    if args.out and str(args.out).endswith(("/", os.sep)):
+        from .config import ConfigError
+        raise ConfigError(f"--out {args.out}: names a folder; give the picture's file, e.g. {Path(args.out) / 'match.png'}")
+    if args.out and (same := next((p for p in (args.image_a, args.image_b) if _same_file(args.out, p)), None)):
+        from .config import ConfigError
+        raise ConfigError(f"--out {args.out}: is the input image {same}; the picture would replace it")
     a, b = load_image(args.image_a), load_image(args.image_b)
     da, db = rec.describe(a), rec.describe(b)
     cfg = rec.config.matching
@@ -222,6 +228,14 @@ def _write_picture(out: Path, pic) -> None:
         raise OSError(f"cannot write {out}: {_unwritten_picture_reason(out, pic)}")
     target = resolved_path(out) if out.is_symlink() else out
     replace_atomically(target, lambda f: f.write(encoded.tobytes()), kept_mode(target), f"cannot write {out}")
+
+
+def _same_file(a, b) -> bool:
+    """Whether two paths name one existing file (through links and relative parts)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:   # either does not exist (yet): not the same file
+        return False
 
 
 def _unwritten_picture_reason(out: Path, pic) -> str | None:

@@ -235,7 +235,9 @@ def list_images(directory: str | os.PathLike) -> list[Path]:
     order of a camera's frames, used by ``db add``, ``loops`` and every evaluation set.
 
     Hidden files are skipped: archives made on macOS carry "._name.jpg" metadata files that
-    would otherwise shift every index by one.
+    would otherwise shift every index by one. Every other entry with an image suffix but a folder
+    is listed, a dangling link too: reading it then fails and names it, and the frames after it
+    keep their places.
     """
     directory = Path(directory)
     if not directory.is_dir():
@@ -243,7 +245,7 @@ def list_images(directory: str | os.PathLike) -> list[Path]:
             raise NotADirectoryError(f"expected a folder of images, but {directory} is a file")
         raise FileNotFoundError(f"image folder {directory} does not exist")
     images = [p for p in directory.iterdir()
-              if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
+              if not p.is_dir() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
     return sorted(images, key=lambda p: natural_key(p.name))
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -849,6 +850,25 @@ def test_a_match_out_folder_in_the_way_is_refused_before_describing(capsys, monk
     rc, out, err = in_process(capsys, monkeypatch, "match", files["image"], files["image"], "--out",
                               tmp_path / "pictures", "--weights", files["weights"])
     assert_clean_failure(rc, err, f"cannot write {tmp_path / 'pictures'}: a folder is in the way")
+
+
+def test_match_out_never_replaces_an_input_image(capsys, monkeypatch, files, tmp_path: Path):
+    import landmarks.recognizer as recognizer
+
+    monkeypatch.setattr(recognizer.PlaceRecognizer, "describe", lambda *a, **k: pytest.fail("described"))
+    photo = tmp_path / "photo.jpg"
+    shutil.copy(files["image"], photo)
+    before = photo.read_bytes()
+    link = tmp_path / "link.jpg"
+    link.symlink_to(photo)
+    for out in (photo, link, tmp_path / "." / "photo.jpg"):   # the same file by another name too
+        rc, _, err = in_process(capsys, monkeypatch, "match", files["image"], photo, "--out", out,
+                                "--weights", files["weights"])
+        assert_clean_failure(rc, err, f"--out {out}: is the input image {photo}; the picture would replace it")
+    rc, _, err = in_process(capsys, monkeypatch, "match", files["image"], photo, "--out", f"{tmp_path}/pic.jpg/",
+                            "--weights", files["weights"])
+    assert_clean_failure(rc, err, "pic.jpg/: names a folder; give the picture's file")
+    assert photo.read_bytes() == before and not (tmp_path / "pic.jpg").exists()
 
 
 @pytest.mark.parametrize("args, mention", [

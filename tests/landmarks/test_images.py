@@ -1,4 +1,5 @@
 """Image folders in frame order (landmarks.images.list_images, natural_key)."""
+import re
 from pathlib import Path
 
 import cv2
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 
 from image_headers import bmp_declaring, tiff_declaring, webp_declaring
+from calc_core.preprocess import InvalidImageError
 from landmarks.images import list_images, natural_key
 
 
@@ -28,6 +30,22 @@ def test_list_images_filters_and_sorts_naturally(tmp_path: Path):
     (tmp_path / "._2.jpg").write_bytes(b"macOS metadata")
     (tmp_path / "sub.jpg").mkdir()
     assert [p.name for p in list_images(tmp_path)] == ["1.jpeg", "2.PNG", "3.tif", "4.webp", "10.jpg"]
+
+
+def test_a_dangling_link_keeps_its_frame_slot_and_fails_by_name(tmp_path: Path):
+    """Dropped from the listing, a broken link would shift every later frame by one and with it
+    any frame-aligned ground truth; listed, it is read, refused by name, and skipped in place."""
+    from landmarks.images import load_image
+
+    for name in ["1.jpg", "3.jpg"]:
+        assert cv2.imwrite(str(tmp_path / name), np.full((8, 8), 128, np.uint8))
+    (tmp_path / "2.jpg").symlink_to(tmp_path / "gone" / "2.jpg")
+    (tmp_path / "4.jpg").symlink_to(tmp_path / "5.jpg")      # a loop of links
+    (tmp_path / "5.jpg").symlink_to(tmp_path / "4.jpg")
+    assert [p.name for p in list_images(tmp_path)] == ["1.jpg", "2.jpg", "3.jpg", "4.jpg", "5.jpg"]
+    for name in ["2.jpg", "4.jpg"]:
+        with pytest.raises(InvalidImageError, match=re.escape(str(tmp_path / name))):
+            load_image(tmp_path / name)
 
 
 def test_list_images_names_a_missing_folder_and_a_file(tmp_path: Path):

@@ -320,8 +320,9 @@ def test_query_without_proposals_falls_back_to_holistic(bing_rec, method: str):
 @needs_bing
 @needs_real_image
 def test_min_side_that_rejects_every_box_falls_back_to_holistic(encoder):
-    # sides >= 99 % of the shorter image side, yet at most 30 % of the area: no box can pass
-    cfg = ProposalConfig(bing_dir=str(BING_DIR), min_side=0.99, max_area=0.3)
+    # square boxes with sides >= 99 % of the 540-pixel shorter side: BING proposes none on this frame
+    # (limits no box of any image could pass are refused: test_box_limits_that_leave_no_box_are_refused)
+    cfg = ProposalConfig(bing_dir=str(BING_DIR), min_side=0.99, max_area=0.99, max_aspect=1.0)
     rec = PlaceRecognizer(RecognizerConfig(proposals=cfg), encoder=encoder)
     d = rec.describe(REAL_IMAGE)
     assert d.n_landmarks == 0 and d.landmarks.shape == (0, D)
