@@ -181,8 +181,8 @@ def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
         problem = unreadable_reason(path, MAX_TOML_BYTES)
         if problem:
             raise ConfigError(f"{what} file {path} is {problem}")
-        with path.open("rb") as f:
-            return tomllib.load(f)
+        # utf-8-sig: Windows Notepad starts a UTF-8 file with a byte-order mark, which tomllib refuses
+        return tomllib.loads(path.read_bytes().decode("utf-8-sig"))
     except FileNotFoundError:
         # `--config configs/realtime.toml` from outside the checkout: name the shipped file
         shipped = REPO_ROOT / path

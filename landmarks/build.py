@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Callable, Iterator, Literal, Sequence
 
 from .config import RecognizerConfig
-from .database import PlaceDatabase
+from .database import DatabaseError, PlaceDatabase
 from .recognizer import ImageDescription, PlaceRecognizer
 from .shards import DEFAULT_SHARD_SIZE, ShardedMap, append_shards, is_sharded_map
 
@@ -139,7 +139,14 @@ def earlier_build(folder: str | Path, recognizer: PlaceRecognizer) -> EarlierBui
     there is none; its descriptors are not kept."""
     if not is_sharded_map(folder):
         return EarlierBuild([], [])
-    opened = ShardedMap.open(folder, recognizer)
+    try:
+        opened = ShardedMap.open(folder, recognizer)
+    except DatabaseError as exc:
+        if "--allow-config-change" not in str(exc):
+            raise
+        # that advice is db add's: a build never mixes describing options
+        raise DatabaseError(f"{exc}; db build has no such option: continue the build with the config it began "
+                            f"with") from None
     return EarlierBuild(list(opened.keys), [s["name"] for s in opened.shards], opened.landmark_dim)
 
 

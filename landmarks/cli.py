@@ -285,6 +285,13 @@ def _keys_for(files: list[Path], mode: str, existing_keys: list[str], where: Pat
             print(f"error: {where} holds keys of several styles ({', '.join(styles)}), so --key auto cannot tell "
                   f"how its images were keyed; say it with --key name, --key folder or --key path", file=sys.stderr)
             return None
+    first_named: dict[Path, Path] = {}
+    for f in files:
+        if (real := f.resolve()) in first_named:   # no key style can tell one file from itself
+            print(f"error: the image {f} is given twice (as {first_named[real]} too); name each image once",
+                  file=sys.stderr)
+            return None
+        first_named[real] = f
     keys = [_image_key(f, mode) for f in files]
     seen: set[str] = set()
     clash = sorted({k for k in keys if k in seen or seen.add(k)})
@@ -355,9 +362,14 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
               f"others to a map)", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    report = build_map(rec.config, list(zip(keys, files)), path, engine=args.engine, workers=args.workers,
-                       shard_size=args.shard_size, address=args.address, recognizer=rec, earlier=earlier,
-                       progress=lambda it, total: progress(it, f"building {path.name}", total=total, unit="shard"))
+    try:
+        report = build_map(rec.config, list(zip(keys, files)), path, engine=args.engine, workers=args.workers,
+                           shard_size=args.shard_size, address=args.address, recognizer=rec, earlier=earlier,
+                           progress=lambda it, total: progress(it, f"building {path.name}", total=total, unit="shard"))
+    except KeyboardInterrupt:   # every shard is written whole, so what was built so far is a map to go on from
+        print(f"interrupted: the shards written so far stay in {path}; the same command with --resume continues "
+              f"the build", file=sys.stderr)
+        return 130
     for item, why in report.skipped:
         print(f"warning: skipped {why}", file=sys.stderr)
     if not report.added and not is_sharded_map(path):   # nothing described, nothing written: no map to speak of
@@ -1032,6 +1044,7 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"eval": run_eval_command, "describe": cmd_describe, "match": cmd_match, "db": cmd_db,
                 "relocalise": cmd_relocalise, "loops": cmd_loops,
                 "whiten-crops": cmd_whiten_crops}
+    terminated = _stop_on_sigterm_as_on_ctrl_c()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
@@ -1047,7 +1060,7 @@ def main(argv: list[str] | None = None) -> int:
             warnings.showwarning = say   # restored by catch_warnings
             rc = handlers[args.command](args)
             sys.stdout.flush()   # here, where a reader that went away is caught, not at exit
-            return rc
+            return 143 if rc == 130 and terminated() else rc
     except BrokenPipeError:   # the reader went away (`... | head`): nothing more to say, to nobody
         try:   # so the interpreter's last flush does not fail again
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -1060,7 +1073,45 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return 143 if terminated() else 130
+    finally:
+        terminated.restore()
+
+
+class _SigtermWatch:
+    """Callable: whether SIGTERM arrived; ``restore()`` puts the previous handler back."""
+
+    def __init__(self, previous=None):
+        self.previous, self.seen = previous, False
+
+    def __call__(self) -> bool:
+        return self.seen
+
+    def restore(self) -> None:
+        if self.previous is not None:
+            import signal
+            signal.signal(signal.SIGTERM, self.previous)
+            self.previous = None
+
+
+def _stop_on_sigterm_as_on_ctrl_c() -> _SigtermWatch:
+    """SIGTERM (a container or service stop) raises KeyboardInterrupt as Ctrl-C does, so db add
+    saves what it described and db build says how to resume, instead of dying with nothing said.
+    Only where SIGTERM has its default action and this is the main thread: an application that
+    runs main() keeps its own handler."""
+    import signal
+    import threading
+
+    watch = _SigtermWatch()
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        return watch
+
+    def stop(signum, frame):
+        watch.seen = True
+        raise KeyboardInterrupt
+
+    watch.previous = signal.signal(signal.SIGTERM, stop)
+    return watch
 
 
 if __name__ == "__main__":

@@ -55,7 +55,8 @@ def find_bing_dir(explicit: str | None = None, allow_download: bool = True) -> P
         folder = Path(explicit).expanduser()
         where = "from --bing-dir, or the config's proposals.bing_dir, relative to the config file"
         if not folder.is_dir():
-            raise BingModelError(f"BING model folder {folder} ({where}): no such folder")
+            raise BingModelError(f"BING model folder {folder} ({where}): "
+                                 + ("a file, not a folder" if folder.exists() else "no such folder"))
         if not _has_models(folder):
             missing = [n for n in BING_MODEL_FILES if not (folder / n).is_file()]
             raise BingModelError(f"BING model folder {folder} ({where}) lacks {', '.join(missing)}")

@@ -200,6 +200,14 @@ def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, 
                               "--resume")
     assert rc == 2 and "that are not among the images given" in err and "db add" in err
     assert sorted(p.name for p in (tmp_path / "map").iterdir()) == before
+    # resuming with other describing options: refused without pointing at a flag db build lacks
+    other = tmp_path / "n20.toml"
+    other.write_text("[proposals]\nn_landmarks = 20\n")
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night",
+                              "--shard-size", 8, "--resume", "--config", other)
+    assert rc == 2 and "other describing options" in err, err
+    assert err.strip().endswith("db build has no such option: continue the build with the config it began with")
+    assert sorted(p.name for p in (tmp_path / "map").iterdir()) == before
     (tmp_path / "file").write_text("mine")
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "file", folder / "day")
     assert rc == 2 and "sharded map folder" in err and (tmp_path / "file").read_text() == "mine"

@@ -227,6 +227,10 @@ def test_bad_bing_dir(capsys, monkeypatch, files, tmp_path: Path):
     rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"],
                               "--bing-dir", tmp_path / "models" / "bing")
     assert_clean_failure(rc, err, f"{tmp_path / 'models' / 'bing'}", "no such folder")
+    (tmp_path / "bing.toml").write_text("")   # a file where the folder should be: said as such
+    rc, out, err = in_process(capsys, monkeypatch, "describe", files["image"], "--weights", files["weights"],
+                              "--bing-dir", tmp_path / "bing.toml")
+    assert_clean_failure(rc, err, f"{tmp_path / 'bing.toml'}", "a file, not a folder")
 
 
 @needs_bing
@@ -467,6 +471,14 @@ def test_db_add_keys_images_of_several_folders_by_folder(capsys, monkeypatch, fi
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "other.npz", tmp_path / "night",
                               tmp_path / "day", "--key", "name", *common)
     assert rc == 2 and "'0.png'" in err and "--key path" in err and not (tmp_path / "other.npz").exists()
+    # one file named twice (here through a link): no key style helps, so none is suggested
+    (tmp_path / "alias.png").symlink_to(tmp_path / "night" / "0.png")
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "other.npz", tmp_path / "night" / "0.png",
+                              tmp_path / "alias.png", "--key", "path", *common)
+    assert_clean_failure(rc, err, f"the image {tmp_path / 'alias.png'} is given twice (as "
+                                  f"{tmp_path / 'night' / '0.png'} too); name each image once")
+    assert "--key" not in err and not (tmp_path / "other.npz").exists()
+    (tmp_path / "alias.png").unlink()
     # files listed one by one from one folder keep their plain names, as from the folder itself
     shutil.copy(files["image"], tmp_path / "night" / "1.png")
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "list.npz", tmp_path / "night" / "0.png",
@@ -500,6 +512,46 @@ def test_interrupted_db_add_saves_what_was_described(capsys, monkeypatch, files,
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", db_path, "--weights", files["weights"],
                               "--config", files["small"])
     assert '"n_images": 1' in out
+
+
+def test_sigterm_stops_db_add_as_ctrl_c_does_and_db_build_says_how_to_resume(capsys, monkeypatch, files,
+                                                                              tmp_path: Path):
+    """A container or service stop sends SIGTERM: db add keeps what it described (exit 143, the
+    shell's code for it), db build says how to go on, and the handler is put back afterwards."""
+    import signal
+
+    from landmarks.recognizer import PlaceRecognizer
+
+    real = PlaceRecognizer.describe_many
+    calls = []
+
+    def terminate_on_third(self, items, on_error=None):   # as above: place0 described, then the stop
+        calls.append(items)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(self, items, on_error=on_error)
+
+    monkeypatch.setattr(PlaceRecognizer, "describe_many", terminate_on_third)
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "db.npz", files["images"],
+                              "--weights", files["weights"], "--config", files["small"])
+    assert rc == 143 and "interrupted: saved the 1 image(s) described so far" in err, err
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    import landmarks.build as build
+
+    real_chunk, chunks = build.describe_chunk, []
+
+    def terminate_on_second_chunk(recognizer, chunk):
+        chunks.append(chunk)
+        if len(chunks) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_chunk(recognizer, chunk)
+
+    monkeypatch.setattr(build, "describe_chunk", terminate_on_second_chunk)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "built", files["images"],
+                              "--weights", files["weights"], "--config", files["small"], "--shard-size", 1)
+    assert rc == 143 and "the same command with --resume continues the build" in err, err
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
 
 
 def test_non_utf8_file_names_print_under_a_strict_utf8_stdout(tmp_path: Path):

@@ -96,6 +96,16 @@ def test_path_options_take_a_path_and_keep_it_as_text(tmp_path):
     PlaceRecognizer(cfg)    # and checked as text: a Path is not refused as "expected str"
 
 
+def test_a_toml_file_with_a_byte_order_mark_is_read(tmp_path: Path):
+    """Windows Notepad starts UTF-8 files with a BOM; the options after it count as without."""
+    path = tmp_path / "notepad.toml"
+    path.write_bytes("\ufeff[proposals]\nn_landmarks = 20\n".encode("utf-8"))
+    assert RecognizerConfig.from_toml(path).proposals.n_landmarks == 20
+    path.write_bytes("[proposals]\nn_landmarks = 20\n".encode("utf-16"))   # another encoding stays refused
+    with pytest.raises(ConfigError, match="not UTF-8 text"):
+        RecognizerConfig.from_toml(path)
+
+
 def test_relative_paths_in_a_toml_file_are_read_from_its_folder(tmp_path: Path, monkeypatch):
     folder = tmp_path / "site"
     folder.mkdir()
