@@ -18,7 +18,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +76,8 @@ class Dataset:
     # which run of consecutive frames each query belongs to (sequence matching never crosses
     # from one to the next), e.g. 0 for the queries and 1 for a folder of unmatched ones; None: one
     query_runs: np.ndarray | None = None
+    # what the user should know about how the ground truth was read (said before the results)
+    notes: list[str] = field(default_factory=list)
 
     def __post_init__(self):
         self.ground_truth = np.asarray(self.ground_truth, dtype=bool)
@@ -213,10 +215,16 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
                          f"name two traversals of the places")
     database = _non_empty_images(database_dir, "database")
     queries = _non_empty_images(queries_dir, "query")
+    notes = []
     if tolerance is not None:
         gt = tolerance_ground_truth(len(queries), len(database), tolerance)
     else:
         gt = csv_ground_truth(ground_truth_csv, queries, database)
+        on_a_row = {q for _, q, _ in read_match_rows(ground_truth_csv)}
+        if missing := [p.name for p in queries if p.name not in on_a_row]:   # a forgotten row looks like a declared one
+            notes.append(f"{ground_truth_csv}: {len(missing)} of the {len(queries)} queries have no row "
+                         f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); they count as queries "
+                         f"without a true match, as a row with an empty database cell declares one")
     if unmatched_dir is not None:
         unmatched = _non_empty_images(Path(unmatched_dir), "unmatched query")
         clash = sorted({p.name for p in unmatched} & {p.name for p in queries})
@@ -230,7 +238,25 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
         runs = None
     return Dataset(name=name or "folders", database=database,
                    queries=queries, ground_truth=gt, pair=f"{database_dir.name}:{queries_dir.name}",
-                   tolerance=tolerance, query_runs=runs)
+                   tolerance=tolerance, query_runs=runs, notes=notes)
+
+
+def ground_truth_notes(dataset: Dataset, sequence_length: int = 1) -> list[str]:
+    """The dataset's own notes, then what makes its metrics mean little: queries whose every
+    database image is a true match (a tolerance as long as the map), and sequences longer than
+    the runs of queries they slide over."""
+    notes = list(dataset.notes)
+    gt = dataset.ground_truth
+    if gt.shape[1] > 1 and (n_all := int(gt.all(axis=1).sum())):
+        why = f" (tolerance {dataset.tolerance}, {gt.shape[1]} database images)" if dataset.tolerance is not None else ""
+        notes.append(f"{n_all} of the {gt.shape[0]} queries count every database image as a true match{why}: "
+                     f"every metric of theirs is 1")
+    runs = dataset.query_runs if dataset.query_runs is not None else np.zeros(len(dataset.queries), np.int64)
+    longest = int(np.bincount(runs).max(initial=0)) if len(runs) else 0
+    if sequence_length > longest > 0:
+        notes.append(f"sequence length {sequence_length} is longer than the {longest} queries of the longest run: "
+                     f"no path has more than {longest} frames")
+    return notes
 
 
 # ----------------------------------------------------------------------------------------------

@@ -501,7 +501,7 @@ def run_eval_command(args) -> int:
     from landmarks.config import RecognizerConfig
     from landmarks.recognizer import PlaceRecognizer
 
-    from .datasets import downloads_allowed
+    from .datasets import downloads_allowed, ground_truth_notes
 
     several = args.dataset == "gardens_point" and args.pair is None
     pairs = list(GP_PAIRS) if several else [None]
@@ -539,6 +539,8 @@ def run_eval_command(args) -> int:
     cache_dir = usable_cache_dir(cache_dir)
     results = []
     for dataset in datasets:
+        for note in ground_truth_notes(dataset, args.sequence_length):
+            print(f"warning: {note}", file=sys.stderr)
         try:
             run = evaluate(dataset, recognizer, methods, cache_dir, args.sequence_length, path_velocities,
                            args.sequence_score)

@@ -235,6 +235,29 @@ def test_folders_with_csv(tmp_path: Path):
     np.testing.assert_array_equal(dataset.ground_truth, [[False, True]])
 
 
+def test_ground_truth_notes_say_what_makes_metrics_mean_little(tmp_path: Path):
+    from eval.datasets import ground_truth_notes
+
+    for name in ("a.jpg", "b.jpg", "c.jpg"):
+        write_image(tmp_path / "db" / name)
+    for name in ("x.jpg", "y.jpg", "z.jpg"):
+        write_image(tmp_path / "q" / name)
+    declared = folders(tmp_path / "db", tmp_path / "q",
+                       ground_truth_csv=write_csv(tmp_path, "x.jpg,b.jpg\ny.jpg,\nz.jpg,c.jpg\n"))
+    assert ground_truth_notes(declared) == [] and ground_truth_notes(declared, 3) == []
+    forgotten = folders(tmp_path / "db", tmp_path / "q", ground_truth_csv=write_csv(tmp_path, "x.jpg,b.jpg\n"))
+    assert ground_truth_notes(forgotten) == [
+        f"{tmp_path / 'gt.csv'}: 2 of the 3 queries have no row (y.jpg, z.jpg); they count as queries without a "
+        f"true match, as a row with an empty database cell declares one"]
+    assert forgotten.ground_truth[1:].sum() == 0   # counted as said
+    wide = folders(tmp_path / "db", tmp_path / "q", tolerance=2)   # query 1 is within 2 of every one of 3 images
+    assert ground_truth_notes(wide, 4) == [
+        "3 of the 3 queries count every database image as a true match (tolerance 2, 3 database images): "
+        "every metric of theirs is 1",
+        "sequence length 4 is longer than the 3 queries of the longest run: no path has more than 3 frames"]
+    assert ground_truth_notes(folders(tmp_path / "db", tmp_path / "q", tolerance=0), 3) == []
+
+
 @pytest.mark.parametrize("kwargs", [{}, {"tolerance": 1, "ground_truth_csv": "gt.csv"}])
 def test_folders_needs_exactly_one_ground_truth_source(tmp_path: Path, kwargs):
     with pytest.raises(ValueError, match="exactly one"):

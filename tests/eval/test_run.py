@@ -117,6 +117,9 @@ def test_eval_with_sequences_and_unmatched_queries(mini_dir, tmp_path, untrained
         np.testing.assert_allclose(b["pixels"][6:], sequence_scores(a["pixels"][6:], 3))
     assert main(["eval", "gardens_point_mini", "--unmatched-queries", str(other)]) == 2
     assert "--unmatched-queries is for eval folders" in capsys.readouterr().err
+    assert main(common + ["--sequence-length", "9"]) == 0   # a path cannot be longer than the queries: said
+    assert ("warning: sequence length 9 is longer than the 6 queries of the longest run: no path has more than "
+            "6 frames") in capsys.readouterr().err
 
 
 def test_eval_folders_with_csv_ground_truth_skips_bad_files(mini_dir, tmp_path, untrained_weights, capsys):
