@@ -617,6 +617,7 @@ def score_against(score: float, threshold: float) -> str:
 def cmd_relocalise(args) -> int:
     rec = _recognizer(args)
     db = _open_map(Path(args.database), rec, args.allow_config_change)
+    _warn_unreachable_fusion_threshold(rec.config.matching, args.method, len(db), args.threshold)
     query = rec.describe(args.image)
     m, best = db.relocalise_with_best(query, args.threshold, method=args.method)
     if m is None:   # say how far off the best was: the threshold may not fit this map's scale
@@ -626,6 +627,24 @@ def cmd_relocalise(args) -> int:
         return 1
     print(f"{shown_key(m.key)}  score {score_against(m.score, args.threshold)}  ({match_text(m)})")
     return 0
+
+
+def _warn_unreachable_fusion_threshold(matching, method: str | None, n_images: int, threshold: float) -> None:
+    """Fusion scores are z-scores over the images a query scores (the map, or its shortlist): on
+    a small map a threshold calibrated on a larger one may lie above every score it can give."""
+    from .database import fusion_score_ceiling
+
+    if (method or matching.method) != "fusion" or matching.fusion_rule == "raw" or n_images == 0:
+        return
+    scored = min(n_images, matching.shortlist) if matching.shortlist > 0 else n_images
+    ceiling = fusion_score_ceiling(scored)
+    if scored <= 2:
+        print(f"warning: fusion scores over {scored} image(s) say only which is closer, not how close: the best "
+              f"scores {ceiling:.0f} whatever the query; use --method landmarks on so small a map", file=sys.stderr)
+    elif threshold > ceiling:
+        print(f"warning: fusion scores are z-scores over {scored} image(s) here, so none exceeds "
+              f"sqrt({scored} - 1) = {ceiling:.3f}: threshold {threshold} cannot be reached; calibrate it on "
+              f"this map, or use --method landmarks", file=sys.stderr)
 
 
 def _frames(source: str):

@@ -134,6 +134,13 @@ def zscore(scores: np.ndarray) -> np.ndarray:
     return (scores - scores.mean()) / std if std > 0 else np.zeros_like(scores)
 
 
+def fusion_score_ceiling(n_images: int) -> float:
+    """The highest fusion score a query can reach over ``n_images`` scored images: a z-score
+    (population deviation) over n values never exceeds sqrt(n - 1), nor does a weighted mean or
+    the larger of two of them."""
+    return float(np.sqrt(max(n_images - 1, 0)))
+
+
 def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg) -> np.ndarray:
     """One query's scores from its landmark-scale and holistic scores over the same images.
 

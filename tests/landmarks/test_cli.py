@@ -322,7 +322,7 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     assert rc == 0 and '"n_images": 3' in out and '"storage": "float16"' in out and '"file_mib"' in out
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
                               *common)
-    assert rc == 0 and out.startswith("place0.png")
+    assert rc == 0 and out.startswith("place0.png") and "warning" not in err
     scorings = []   # a miss scores the query once, not again to report the best
     score_images = PlaceDatabase.score_images
     monkeypatch.setattr(PlaceDatabase, "score_images", lambda *a, **kw: scorings.append(1) or score_images(*a, **kw))
@@ -330,6 +330,8 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
                               *common)
     assert rc == 1 and re.fullmatch(r"no match at threshold 99.0 \(best: place0.png, score [0-9.]+\)\n", out)
     assert len(scorings) == 1
+    # fusion z-scores over 3 images never exceed sqrt(2): a threshold above it is said to be out of reach
+    assert "over 3 image(s) here, so none exceeds sqrt(3 - 1) = 1.414: threshold 99.0 cannot be reached" in err
     best = float(re.search(r"score ([0-9.]+)", out).group(1))
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
                               *common)

@@ -554,3 +554,14 @@ def test_saving_a_map_whose_name_is_a_glob_pattern_leaves_other_maps_temp_files(
     stale.write_bytes(b"x")
     db.save(tmp_path / "m[1].npz")
     assert not stale.exists()
+
+
+def test_fusion_score_ceiling_is_the_largest_z_score_of_n_values():
+    from landmarks.database import fusion_score_ceiling, zscore
+
+    for n in (2, 4, 10):   # one image apart from n - 1 equal ones: (1 - 1/n) / sqrt((1/n)(1 - 1/n)) = sqrt(n - 1)
+        one_out = np.r_[1.0, np.zeros(n - 1)]
+        assert zscore(one_out).max() == pytest.approx(fusion_score_ceiling(n)) == pytest.approx(np.sqrt(n - 1))
+        spread = np.random.default_rng(n).normal(size=n)
+        assert zscore(spread).max() <= fusion_score_ceiling(n) + 1e-12
+    assert fusion_score_ceiling(1) == fusion_score_ceiling(0) == 0.0
