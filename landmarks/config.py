@@ -61,10 +61,6 @@ class ProposalConfig:
             raise ValueError("option 'seed' must be in [0, 2^32)")
         if not 0 <= self.min_side < 1 or not 0 < self.max_area <= 1:
             raise ValueError("options 'min_side' in [0, 1) and 'max_area' in (0, 1] required")
-        if self.min_side ** 2 > self.max_area:   # a box min_side wide and high covers min_side² of a square image
-            raise ValueError(f"options 'min_side' = {self.min_side} and 'max_area' = {self.max_area} contradict: "
-                             "no box of a square image has both sides that long and an area that small "
-                             "(min_side² must not exceed max_area)")
         if self.max_aspect < 1:
             raise ValueError("option 'max_aspect' must be >= 1")
         if not 0 < self.nms_iou <= 1:

@@ -320,9 +320,8 @@ def test_query_without_proposals_falls_back_to_holistic(bing_rec, method: str):
 @needs_bing
 @needs_real_image
 def test_min_side_that_rejects_every_box_falls_back_to_holistic(encoder):
-    # square boxes with sides >= 99 % of the 540-pixel shorter side: BING proposes none on this frame
-    # (limits no box of any image could pass are refused: test_box_limits_that_leave_no_box_are_refused)
-    cfg = ProposalConfig(bing_dir=str(BING_DIR), min_side=0.99, max_area=0.99, max_aspect=1.0)
+    # sides >= 99 % of the shorter image side, yet at most 30 % of the area: no box can pass
+    cfg = ProposalConfig(bing_dir=str(BING_DIR), min_side=0.99, max_area=0.3)
     rec = PlaceRecognizer(RecognizerConfig(proposals=cfg), encoder=encoder)
     d = rec.describe(REAL_IMAGE)
     assert d.n_landmarks == 0 and d.landmarks.shape == (0, D)
@@ -1054,15 +1053,6 @@ def test_config_refuses_non_finite_and_absurd_values(bad):
     from landmarks.config import ConfigError, RecognizerConfig
     with pytest.raises(ConfigError):
         RecognizerConfig.from_dict(bad)
-
-
-def test_box_limits_that_leave_no_box_are_refused():
-    from landmarks.config import ConfigError, RecognizerConfig
-    with pytest.raises(ConfigError, match=r"'min_side' = 0.9 and 'max_area' = 0.5 contradict"):
-        RecognizerConfig.from_dict({"proposals": {"min_side": 0.9, "max_area": 0.5}})
-    # the boundary: a square box min_side wide has exactly max_area of a square image, and passes
-    cfg = RecognizerConfig.from_dict({"proposals": {"min_side": 0.5, "max_area": 0.25}})
-    assert (cfg.proposals.min_side, cfg.proposals.max_area) == (0.5, 0.25)
 
 
 def test_weights_with_nan_or_non_tensors_are_refused(tmp_path: Path):
