@@ -152,20 +152,22 @@ def read_match_rows(path: str | os.PathLike) -> list[tuple[int, str, str]]:
 
 
 def csv_ground_truth(path: str | os.PathLike, query_names: Sequence[str | os.PathLike],
-                     db_names: Sequence[str | os.PathLike]) -> np.ndarray:
+                     db_names: Sequence[str | os.PathLike],
+                     rows: list[tuple[int, str, str]] | None = None) -> np.ndarray:
     """Ground-truth matrix from a CSV of ``query_filename,database_filename`` rows.
 
     A query may appear on several rows (several true matches), on a row with an empty database
     cell (declared without a true match: its place is not in the database) or on none (also no
     true match). The metrics count a query without a match as one that cannot be answered
     correctly, and report how a calibrated relocaliser treats such queries (metrics.open_set_metrics).
-    Names are file names, so paths may be passed too.
+    Names are file names, so paths may be passed too. ``rows``: :func:`read_match_rows` of
+    ``path`` when the caller has read them (a pipe can be read once).
     """
     q_index = {name: i for i, name in enumerate(_file_names(query_names))}
     d_index = {name: j for j, name in enumerate(_file_names(db_names))}
     gt = np.zeros((len(q_index), len(d_index)), dtype=bool)
     declared_unmatched: dict[str, int] = {}
-    for line, q_name, d_name in read_match_rows(path):
+    for line, q_name, d_name in read_match_rows(path) if rows is None else rows:
         if q_name not in q_index:
             raise ValueError(f"{path}, line {line}: unknown query filename {q_name!r} "
                              f"(not among the {len(q_index)} query images)")
@@ -219,8 +221,9 @@ def folders(database_dir: str | os.PathLike, queries_dir: str | os.PathLike,
     if tolerance is not None:
         gt = tolerance_ground_truth(len(queries), len(database), tolerance)
     else:
-        gt = csv_ground_truth(ground_truth_csv, queries, database)
-        on_a_row = {q for _, q, _ in read_match_rows(ground_truth_csv)}
+        rows = read_match_rows(ground_truth_csv)
+        gt = csv_ground_truth(ground_truth_csv, queries, database, rows)
+        on_a_row = {q for _, q, _ in rows}
         if missing := [p.name for p in queries if p.name not in on_a_row]:   # a forgotten row looks like a declared one
             notes.append(f"{ground_truth_csv}: {len(missing)} of the {len(queries)} queries have no row "
                          f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); they count as queries "
@@ -252,7 +255,7 @@ def ground_truth_notes(dataset: Dataset, sequence_length: int = 1) -> list[str]:
         notes.append(f"{n_all} of the {gt.shape[0]} queries count every database image as a true match{why}: "
                      f"every metric of theirs is 1")
     runs = dataset.query_runs if dataset.query_runs is not None else np.zeros(len(dataset.queries), np.int64)
-    longest = int(np.bincount(runs).max(initial=0)) if len(runs) else 0
+    longest = int(np.bincount(runs).max(initial=0))
     if sequence_length > longest > 0:
         notes.append(f"sequence length {sequence_length} is longer than the {longest} queries of the longest run: "
                      f"no path has more than {longest} frames")

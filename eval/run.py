@@ -575,7 +575,8 @@ def check_out_folder(out: str | None, datasets, note_stale_summary: bool = True)
         return
     out_dir = Path(out).resolve()
     for dataset in datasets:
-        for folder in {Path(p).resolve().parent for p in [*dataset.database, *dataset.queries]}:
+        # the folders listed (a link loop among the images cannot be resolved, its folder can)
+        for folder in {Path(p).parent.resolve() for p in [*dataset.database, *dataset.queries]}:
             if out_dir == folder or folder in out_dir.parents:
                 raise ValueError(f"--out {out}: inside the image folder {folder}; write the results elsewhere")
     try:

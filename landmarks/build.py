@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Callable, Iterator, Literal, Sequence
 
 from .config import RecognizerConfig
-from .database import DatabaseError, PlaceDatabase
+from .database import ConfigChangeError, PlaceDatabase
 from .recognizer import ImageDescription, PlaceRecognizer
 from .shards import DEFAULT_SHARD_SIZE, ShardedMap, append_shards, is_sharded_map
 
@@ -141,12 +141,9 @@ def earlier_build(folder: str | Path, recognizer: PlaceRecognizer) -> EarlierBui
         return EarlierBuild([], [])
     try:
         opened = ShardedMap.open(folder, recognizer)
-    except DatabaseError as exc:
-        if "--allow-config-change" not in str(exc):
-            raise
-        # that advice is db add's: a build never mixes describing options
-        raise DatabaseError(f"{exc}; db build has no such option: continue the build with the config it began "
-                            f"with") from None
+    except ConfigChangeError as exc:   # its advice, --allow-config-change, is db add's: a build keeps one config
+        raise ConfigChangeError(f"{exc}; db build has no such option: continue the build with the config it began "
+                                f"with") from None
     return EarlierBuild(list(opened.keys), [s["name"] for s in opened.shards], opened.landmark_dim)
 
 

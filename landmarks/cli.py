@@ -275,6 +275,21 @@ def _open_map(path: Path, rec, allow_config_change: bool):
     return PlaceDatabase.load(path, rec, allow_config_change)
 
 
+def _one_file_named_twice(files: list[Path]) -> tuple[Path, Path] | None:
+    """Two of ``files`` that are one file (the same path twice, or through a link), or None;
+    a file that cannot be read is left for describing to skip by name."""
+    first: dict[tuple[int, int], Path] = {}
+    for f in files:
+        try:
+            st = os.stat(f)
+        except OSError:
+            continue
+        if (identity := (st.st_dev, st.st_ino)) in first:
+            return first[identity], f
+        first[identity] = f
+    return None
+
+
 def _keys_for(files: list[Path], mode: str, existing_keys: list[str], where: Path) -> tuple[list[str], str] | None:
     """The key of each image (``--key``) and the mode that made them; None, said on stderr, when
     two images would share one, or when ``--key auto`` cannot tell the style of the map's keys."""
@@ -285,16 +300,13 @@ def _keys_for(files: list[Path], mode: str, existing_keys: list[str], where: Pat
             print(f"error: {where} holds keys of several styles ({', '.join(styles)}), so --key auto cannot tell "
                   f"how its images were keyed; say it with --key name, --key folder or --key path", file=sys.stderr)
             return None
-    first_named: dict[Path, Path] = {}
-    for f in files:
-        if (real := f.resolve()) in first_named:   # no key style can tell one file from itself
-            print(f"error: the image {f} is given twice (as {first_named[real]} too); name each image once",
-                  file=sys.stderr)
-            return None
-        first_named[real] = f
     keys = [_image_key(f, mode) for f in files]
     seen: set[str] = set()
     clash = sorted({k for k in keys if k in seen or seen.add(k)})
+    if clash and (twice := _one_file_named_twice([f for f, k in zip(files, keys) if k == clash[0]])):
+        print(f"error: the image {twice[1]} is given twice (as {twice[0]} too); name each image once",
+              file=sys.stderr)   # no key style can tell one file from itself
+        return None
     if clash:
         print(f"error: several images would get the key(s) {', '.join(map(repr, clash[:5]))}; "
               f"use --key path (or --key folder)", file=sys.stderr)
@@ -367,7 +379,7 @@ def _db_build(args, rec, path: Path, files: list[Path]) -> int:
                            shard_size=args.shard_size, address=args.address, recognizer=rec, earlier=earlier,
                            progress=lambda it, total: progress(it, f"building {path.name}", total=total, unit="shard"))
     except KeyboardInterrupt:   # every shard is written whole, so what was built so far is a map to go on from
-        print(f"interrupted: the shards written so far stay in {path}; the same command with --resume continues "
+        print(f"interrupted: any shards written so far stay in {path}; the same command with --resume continues "
               f"the build", file=sys.stderr)
         return 130
     for item, why in report.skipped:
@@ -617,8 +629,8 @@ def score_against(score: float, threshold: float) -> str:
 def cmd_relocalise(args) -> int:
     rec = _recognizer(args)
     db = _open_map(Path(args.database), rec, args.allow_config_change)
-    _warn_unreachable_fusion_threshold(rec.config.matching, args.method, len(db), args.threshold)
     query = rec.describe(args.image)
+    _warn_unreachable_threshold(rec.config.matching, args.method, len(db), query.n_landmarks, args.threshold)
     m, best = db.relocalise_with_best(query, args.threshold, method=args.method)
     if m is None:   # say how far off the best was: the threshold may not fit this map's scale
         print(f"no match at threshold {args.threshold}"
@@ -629,22 +641,26 @@ def cmd_relocalise(args) -> int:
     return 0
 
 
-def _warn_unreachable_fusion_threshold(matching, method: str | None, n_images: int, threshold: float) -> None:
-    """Fusion scores are z-scores over the images a query scores (the map, or its shortlist): on
-    a small map a threshold calibrated on a larger one may lie above every score it can give."""
-    from .database import fusion_score_ceiling
+def _warn_unreachable_threshold(matching, method: str | None, n_images: int, query_landmarks: int,
+                                threshold: float) -> None:
+    """Fusion scores are z-scores over the images a query is compared with (the map, or its
+    shortlist): on a small map a threshold calibrated on a larger one may lie above every score
+    it can give, and over two images a z-score only says which of them is closer."""
+    from .database import n_images_scored, scores_in_deviations, zscore_ceiling
 
-    if (method or matching.method) != "fusion" or matching.fusion_rule == "raw" or n_images == 0:
+    method = method or matching.method
+    if not scores_in_deviations(method, matching) or n_images == 0:
         return
-    scored = min(n_images, matching.shortlist) if matching.shortlist > 0 else n_images
-    ceiling = fusion_score_ceiling(scored)
+    scored = n_images_scored(method, matching, n_images, query_landmarks)
+    ceiling = zscore_ceiling(scored)
     if scored <= 2:
-        print(f"warning: fusion scores over {scored} image(s) say only which is closer, not how close: the best "
-              f"scores {ceiling:.0f} whatever the query; use --method landmarks on so small a map", file=sys.stderr)
+        print(f"warning: {method} scores are z-scores over the {scored} image(s) this query is compared with: "
+              f"they rank them and say nothing of how close the best is (they are {ceiling:.0f} at most); use "
+              f"--method landmarks on so small a map", file=sys.stderr)
     elif threshold > ceiling:
-        print(f"warning: fusion scores are z-scores over {scored} image(s) here, so none exceeds "
-              f"sqrt({scored} - 1) = {ceiling:.3f}: threshold {threshold} cannot be reached; calibrate it on "
-              f"this map, or use --method landmarks", file=sys.stderr)
+        print(f"warning: {method} scores are z-scores over the {scored} images this query is compared with, so "
+              f"none exceeds sqrt({scored} - 1) = {ceiling:.3f}: threshold {threshold} cannot be reached; "
+              f"calibrate it on this map, or use --method landmarks", file=sys.stderr)
 
 
 def _frames(source: str):
@@ -1100,17 +1116,18 @@ def main(argv: list[str] | None = None) -> int:
 class _SigtermWatch:
     """Callable: whether SIGTERM arrived; ``restore()`` puts the previous handler back."""
 
-    def __init__(self, previous=None):
-        self.previous, self.seen = previous, False
+    def __init__(self):
+        self.previous, self.ours, self.seen = None, None, False
 
     def __call__(self) -> bool:
         return self.seen
 
     def restore(self) -> None:
-        if self.previous is not None:
-            import signal
+        import signal
+
+        if self.ours is not None and signal.getsignal(signal.SIGTERM) is self.ours:   # not one set meanwhile
             signal.signal(signal.SIGTERM, self.previous)
-            self.previous = None
+        self.ours = None
 
 
 def _stop_on_sigterm_as_on_ctrl_c() -> _SigtermWatch:
@@ -1129,7 +1146,7 @@ def _stop_on_sigterm_as_on_ctrl_c() -> _SigtermWatch:
         watch.seen = True
         raise KeyboardInterrupt
 
-    watch.previous = signal.signal(signal.SIGTERM, stop)
+    watch.previous, watch.ours = signal.signal(signal.SIGTERM, stop), stop
     return watch
 
 

@@ -61,6 +61,11 @@ class DatabaseError(ValueError):
     """A database file is unreadable, truncated, of another version or from other encoder weights."""
 
 
+class ConfigChangeError(DatabaseError):
+    """A map described with other proposal/crop options than the recogniser's: refused unless
+    the change is allowed (``allow_config_change``)."""
+
+
 class MapWriteError(OSError):
     """A map file or folder could not be written; the message names it and says why (callers
     need not wrap it again)."""
@@ -134,11 +139,25 @@ def zscore(scores: np.ndarray) -> np.ndarray:
     return (scores - scores.mean()) / std if std > 0 else np.zeros_like(scores)
 
 
-def fusion_score_ceiling(n_images: int) -> float:
-    """The highest fusion score a query can reach over ``n_images`` scored images: a z-score
-    (population deviation) over n values never exceeds sqrt(n - 1), nor does a weighted mean or
-    the larger of two of them."""
+def zscore_ceiling(n_images: int) -> float:
+    """The highest per-query z-score over ``n_images`` scored images: with the population
+    deviation no value of n exceeds sqrt(n - 1), nor does a weighted mean or the larger of two
+    such z-scores (fusion)."""
     return float(np.sqrt(max(n_images - 1, 0)))
+
+
+def scores_in_deviations(method: str, cfg) -> bool:
+    """Whether ``method``'s scores are per-query z-scores (fusion's rules but "raw", or any
+    method with ``query_norm = "zscore"``), so bounded by :func:`zscore_ceiling`."""
+    return (method == "fusion" and cfg.fusion_rule != "raw") or cfg.query_norm == "zscore"
+
+
+def n_images_scored(method: str, cfg, n_images: int, query_landmarks: int) -> int:
+    """Over how many of a map's ``n_images`` a query's scores are compared: the holistic
+    shortlist when the two-stage query uses one (a landmark method, a query with enough
+    landmarks, a map larger than the shortlist), else every image (as :meth:`PlaceDatabase.score_images`)."""
+    two_stage = method != "holistic" and 0 < cfg.shortlist < n_images and query_landmarks >= max(cfg.min_landmarks, 1)
+    return cfg.shortlist if two_stage else n_images
 
 
 def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg) -> np.ndarray:
@@ -384,12 +403,12 @@ def check_compatible(path, header: dict, recognizer: PlaceRecognizer, allow_conf
                             f"not cover this)")
     if c.mixed and not allow_config_change:
         listed = f" ({c.options_text()})" if c.options else ""
-        raise DatabaseError(f"{path}: the map mixes images described with {len(c.describing_sets)} different sets "
-                            f"of describing options{listed}, whose scores are not comparable: rebuild it with one "
-                            f"config, or allow the mix explicitly (--allow-config-change)")
+        raise ConfigChangeError(f"{path}: the map mixes images described with {len(c.describing_sets)} different "
+                                f"sets of describing options{listed}, whose scores are not comparable: rebuild it "
+                                f"with one config, or allow the mix explicitly (--allow-config-change)")
     if c.options and not allow_config_change:
-        raise DatabaseError(f"{path}: the map was built with other describing options ({c.options_text()}): use its "
-                            f"config, or allow the change explicitly (--allow-config-change)")
+        raise ConfigChangeError(f"{path}: the map was built with other describing options ({c.options_text()}): use "
+                                f"its config, or allow the change explicitly (--allow-config-change)")
     warn_precision(path, c, recognizer, n_images)
     return c.describing_sets[0]
 
@@ -860,8 +879,7 @@ class PlaceDatabase:
         check_description(query, "query", None, self.landmark_dim, action="score")   # shapes, NaN, the holistic norm
         snap = self._snapshot()
         # when the code below shortlists (a landmark method, a query with landmarks, a large map)
-        two_stage = method != "holistic" and 0 < cfg.shortlist < snap.n \
-            and query.n_landmarks >= max(cfg.min_landmarks, 1)
+        two_stage = n_images_scored(method, cfg, snap.n, query.n_landmarks) < snap.n
         if shortlist_only and two_stage and cfg.shortlist_index != "numpy":
             pick = self._shortlist_index(snap).search(query.holistic, cfg.shortlist)
             if len(pick) == cfg.shortlist:   # HNSW may find fewer: then every image is ranked

@@ -2,6 +2,7 @@
 at a closed local port (or a local file:// archive) for every test."""
 from __future__ import annotations
 
+import os
 import shutil
 import zipfile
 from pathlib import Path
@@ -250,6 +251,13 @@ def test_ground_truth_notes_say_what_makes_metrics_mean_little(tmp_path: Path):
         f"{tmp_path / 'gt.csv'}: 2 of the 3 queries have no row (y.jpg, z.jpg); they count as queries without a "
         f"true match, as a row with an empty database cell declares one"]
     assert forgotten.ground_truth[1:].sum() == 0   # counted as said
+    read, write = os.pipe()   # a CSV from a pipe (--ground-truth <(grep ...)) is read once, so once is enough
+    os.write(write, b"x.jpg,b.jpg\n")
+    os.close(write)
+    piped = folders(tmp_path / "db", tmp_path / "q", ground_truth_csv=f"/dev/fd/{read}")
+    os.close(read)
+    np.testing.assert_array_equal(piped.ground_truth, forgotten.ground_truth)
+    assert "2 of the 3 queries have no row" in ground_truth_notes(piped)[0]
     wide = folders(tmp_path / "db", tmp_path / "q", tolerance=2)   # query 1 is within 2 of every one of 3 images
     assert ground_truth_notes(wide, 4) == [
         "3 of the 3 queries count every database image as a true match (tolerance 2, 3 database images): "

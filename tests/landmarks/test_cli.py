@@ -331,7 +331,7 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     assert rc == 1 and re.fullmatch(r"no match at threshold 99.0 \(best: place0.png, score [0-9.]+\)\n", out)
     assert len(scorings) == 1
     # fusion z-scores over 3 images never exceed sqrt(2): a threshold above it is said to be out of reach
-    assert "over 3 image(s) here, so none exceeds sqrt(3 - 1) = 1.414: threshold 99.0 cannot be reached" in err
+    assert "over the 3 images this query is compared with, so none exceeds sqrt(3 - 1) = 1.414: threshold 99.0 cannot be reached" in err
     best = float(re.search(r"score ([0-9.]+)", out).group(1))
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
                               *common)
@@ -473,14 +473,15 @@ def test_db_add_keys_images_of_several_folders_by_folder(capsys, monkeypatch, fi
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "other.npz", tmp_path / "night",
                               tmp_path / "day", "--key", "name", *common)
     assert rc == 2 and "'0.png'" in err and "--key path" in err and not (tmp_path / "other.npz").exists()
-    # one file named twice (here through a link): no key style helps, so none is suggested
-    (tmp_path / "alias.png").symlink_to(tmp_path / "night" / "0.png")
+    # one file named twice, the second time through a link with its name: no key style helps, none is suggested
+    (tmp_path / "alias").mkdir()
+    (tmp_path / "alias" / "0.png").symlink_to(tmp_path / "night" / "0.png")
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "other.npz", tmp_path / "night" / "0.png",
-                              tmp_path / "alias.png", "--key", "path", *common)
-    assert_clean_failure(rc, err, f"the image {tmp_path / 'alias.png'} is given twice (as "
+                              tmp_path / "alias" / "0.png", "--key", "name", *common)
+    assert_clean_failure(rc, err, f"the image {tmp_path / 'alias' / '0.png'} is given twice (as "
                                   f"{tmp_path / 'night' / '0.png'} too); name each image once")
     assert "--key" not in err and not (tmp_path / "other.npz").exists()
-    (tmp_path / "alias.png").unlink()
+    shutil.rmtree(tmp_path / "alias")
     # files listed one by one from one folder keep their plain names, as from the folder itself
     shutil.copy(files["image"], tmp_path / "night" / "1.png")
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "list.npz", tmp_path / "night" / "0.png",
@@ -488,6 +489,29 @@ def test_db_add_keys_images_of_several_folders_by_folder(capsys, monkeypatch, fi
     assert rc == 0
     rc, out, err = in_process(capsys, monkeypatch, "db", "info", tmp_path / "list.npz", *common)
     assert '"0.png"' in out and '"1.png"' in out
+
+
+def test_a_link_loop_among_the_images_is_skipped_by_name(capsys, monkeypatch, files, tmp_path: Path):
+    """Listed (so later frames keep their places), then refused when read, like any bad file:
+    not a traceback from resolving it while keying the images."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    shutil.copy(files["image"], folder / "1.png")
+    (folder / "2.png").symlink_to(folder / "3.png")
+    (folder / "3.png").symlink_to(folder / "2.png")
+    common = ["--weights", files["weights"], "--config", files["small"]]
+    for key in ("auto", "path"):
+        rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / f"{key}.npz", folder, "--key", key,
+                                  *common)
+        assert rc == 0 and "added 1 image, skipped 2" in out and "Traceback" not in err, err
+        assert f"{folder / '2.png'}: cannot read file (Too many levels of symbolic links)" in err
+    queries = tmp_path / "queries"
+    queries.mkdir()
+    for i in (1, 2, 3):
+        shutil.copy(files["image"], queries / f"{i}.png")
+    rc, out, err = in_process(capsys, monkeypatch, "eval", "folders", "--database", folder, "--queries", queries,
+                              "--tolerance", "0", "--methods", "pixels", "--no-cache", "--out", tmp_path / "results")
+    assert rc == 0 and "skipped 2" in out and "Traceback" not in err, err
 
 
 @needs_bing
@@ -534,7 +558,8 @@ def test_sigterm_stops_db_add_as_ctrl_c_does_and_db_build_says_how_to_resume(cap
         return real(self, items, on_error=on_error)
 
     monkeypatch.setattr(PlaceRecognizer, "describe_many", terminate_on_third)
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    if signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        pytest.skip("the test runner handles SIGTERM itself")
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "db.npz", files["images"],
                               "--weights", files["weights"], "--config", files["small"])
     assert rc == 143 and "interrupted: saved the 1 image(s) described so far" in err, err
@@ -554,6 +579,23 @@ def test_sigterm_stops_db_add_as_ctrl_c_does_and_db_build_says_how_to_resume(cap
                               "--weights", files["weights"], "--config", files["small"], "--shard-size", 1)
     assert rc == 143 and "the same command with --resume continues the build" in err, err
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    # an application that runs main() with a SIGTERM handler of its own keeps it, during and after
+    def own(signum, frame):
+        own.called = True
+
+    own.called = False
+    monkeypatch.setattr(build, "describe_chunk", real_chunk)
+    during = []
+    monkeypatch.setattr(PlaceRecognizer, "describe_many",
+                        lambda self, items, on_error=None: during.append(signal.getsignal(signal.SIGTERM))
+                        or real(self, items, on_error=on_error))
+    signal.signal(signal.SIGTERM, own)
+    try:
+        rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "app.npz", files["images"],
+                                  "--weights", files["weights"], "--config", files["small"])
+        assert rc == 0 and during and all(h is own for h in during) and signal.getsignal(signal.SIGTERM) is own
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def test_non_utf8_file_names_print_under_a_strict_utf8_stdout(tmp_path: Path):

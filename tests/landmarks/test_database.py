@@ -556,12 +556,29 @@ def test_saving_a_map_whose_name_is_a_glob_pattern_leaves_other_maps_temp_files(
     assert not stale.exists()
 
 
-def test_fusion_score_ceiling_is_the_largest_z_score_of_n_values():
-    from landmarks.database import fusion_score_ceiling, zscore
+def test_z_scores_never_exceed_the_ceiling_over_the_images_compared(recognizer):
+    """relocalise warns when a threshold lies above zscore_ceiling(n_images_scored(...)): the bound
+    must hold for the scores a map really gives, shortlist or not, with or without landmarks."""
+    from landmarks.database import n_images_scored, scores_in_deviations, zscore, zscore_ceiling
 
-    for n in (2, 4, 10):   # one image apart from n - 1 equal ones: (1 - 1/n) / sqrt((1/n)(1 - 1/n)) = sqrt(n - 1)
-        one_out = np.r_[1.0, np.zeros(n - 1)]
-        assert zscore(one_out).max() == pytest.approx(fusion_score_ceiling(n)) == pytest.approx(np.sqrt(n - 1))
-        spread = np.random.default_rng(n).normal(size=n)
-        assert zscore(spread).max() <= fusion_score_ceiling(n) + 1e-12
-    assert fusion_score_ceiling(1) == fusion_score_ceiling(0) == 0.0
+    for n in (2, 4, 10):   # one value apart from n - 1 equal ones reaches the bound: sqrt(n - 1)
+        assert zscore(np.r_[1.0, np.zeros(n - 1)]).max() == pytest.approx(zscore_ceiling(n)) == pytest.approx(np.sqrt(n - 1))
+    assert zscore_ceiling(1) == zscore_ceiling(0) == 0.0
+    rng = np.random.default_rng(5)
+    descs = [_desc(rng, 8) for _ in range(30)]
+    db = _database(recognizer, descs)
+    cfg = recognizer.config.matching
+    cfg.shortlist = 5
+    bare = _desc(rng, 0)   # no landmarks: compared with every image, not the shortlist
+    for method in ("fusion", "landmarks"):
+        for norm in ("none", "zscore"):
+            cfg.query_norm = norm
+            assert scores_in_deviations(method, cfg) == (method == "fusion" or norm == "zscore")
+            for q in (descs[3], bare, descs[7]):
+                n = n_images_scored(method, cfg, len(db), q.n_landmarks)
+                assert n == (5 if q.n_landmarks else 30)
+                if scores_in_deviations(method, cfg):
+                    best = db.scores(q, method)[0].max()
+                    assert best <= zscore_ceiling(n) + 1e-9
+    cfg.query_norm = "none"
+    assert db.scores(bare, "fusion")[0].max() > zscore_ceiling(5)   # so the shortlist's bound would be wrong here
