@@ -540,8 +540,19 @@ def test_interrupted_db_add_saves_what_was_described(capsys, monkeypatch, files,
     assert '"n_images": 1' in out
 
 
+@pytest.fixture
+def default_sigterm():
+    """SIGTERM at its default action for the test, whatever an earlier test (Ray, say) left in
+    this process: main() handles SIGTERM only then. The handler found is put back after."""
+    import signal
+
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    yield
+    signal.signal(signal.SIGTERM, before)
+
+
 def test_sigterm_stops_db_add_as_ctrl_c_does_and_db_build_says_how_to_resume(capsys, monkeypatch, files,
-                                                                              tmp_path: Path):
+                                                                              tmp_path: Path, default_sigterm):
     """A container or service stop sends SIGTERM: db add keeps what it described (exit 143, the
     shell's code for it), db build says how to go on, and the handler is put back afterwards."""
     import signal
@@ -558,8 +569,7 @@ def test_sigterm_stops_db_add_as_ctrl_c_does_and_db_build_says_how_to_resume(cap
         return real(self, items, on_error=on_error)
 
     monkeypatch.setattr(PlaceRecognizer, "describe_many", terminate_on_third)
-    if signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
-        pytest.skip("the test runner handles SIGTERM itself")
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL   # default_sigterm's doing
     rc, out, err = in_process(capsys, monkeypatch, "db", "add", tmp_path / "db.npz", files["images"],
                               "--weights", files["weights"], "--config", files["small"])
     assert rc == 143 and "interrupted: saved the 1 image(s) described so far" in err, err
@@ -595,7 +605,7 @@ def test_sigterm_stops_db_add_as_ctrl_c_does_and_db_build_says_how_to_resume(cap
                                   "--weights", files["weights"], "--config", files["small"])
         assert rc == 0 and during and all(h is own for h in during) and signal.getsignal(signal.SIGTERM) is own
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)   # default_sigterm puts back what the process had
 
 
 def test_non_utf8_file_names_print_under_a_strict_utf8_stdout(tmp_path: Path):
