@@ -178,14 +178,16 @@ def cmd_match(args) -> int:
 
     refuse_empty_paths(args, "out")
     rec = _recognizer(args)
-    if args.out and (problem := _unwritten_picture_reason(Path(args.out), None)):
-        raise OSError(f"cannot write {args.out}: {problem}")   # before describing, not after
-    if args.out and str(args.out).endswith(("/", os.sep)):
+    if args.out:   # said before describing, not after
         from .config import ConfigError
-        raise ConfigError(f"--out {args.out}: names a folder; give the picture's file, e.g. {Path(args.out) / 'match.png'}")
-    if args.out and (same := next((p for p in (args.image_a, args.image_b) if _same_file(args.out, p)), None)):
-        from .config import ConfigError
-        raise ConfigError(f"--out {args.out}: is the input image {same}; the picture would replace it")
+
+        if problem := _unwritten_picture_reason(Path(args.out), None):
+            raise OSError(f"cannot write {args.out}: {problem}")
+        if str(args.out).endswith(("/", os.sep)):
+            raise ConfigError(f"--out {args.out}: names a folder; give the picture's file, e.g. "
+                              f"{Path(args.out) / 'match.png'}")
+        if same := next((p for p in (args.image_a, args.image_b) if _same_file(args.out, p)), None):
+            raise ConfigError(f"--out {args.out}: is the input image {same}; the picture would replace it")
     a, b = load_image(args.image_a), load_image(args.image_b)
     da, db = rec.describe(a), rec.describe(b)
     cfg = rec.config.matching
