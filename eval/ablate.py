@@ -584,7 +584,7 @@ def main(argv: list[str] | None = None) -> int:
     from calc_core import WeightsError, retain_freed_memory
     from landmarks.download import DownloadError
 
-    from .datasets import downloads_allowed
+    from .datasets import downloads_allowed, ground_truth_notes
     from .run import _default_cache_dir, check_out_folder, usable_cache_dir, write_or_remove
 
     args = build_parser().parse_args(argv)
@@ -596,6 +596,8 @@ def main(argv: list[str] | None = None) -> int:
         allow_download = downloads_allowed(not args.no_download)   # the BING models as well as the data
         preflight(ablation.configs(args.weights, args.bing_dir, allow_download))
         dataset = build_dataset(args)
+        for note in ground_truth_notes(dataset):   # as `eval` warns, before hours of grid points
+            print(f"warning: {note}", file=sys.stderr)
         out_dir = Path(args.out)
         if out_dir.exists() and not out_dir.is_dir():   # found now, not after the last grid point
             raise NotADirectoryError(f"--out {out_dir} is a file, not a folder")

@@ -351,3 +351,15 @@ def test_each_point_is_compared_with_the_first_query_by_query(tmp_path):
     written = json.loads((tmp_path / "a.json").read_text())["rows"]
     assert "paired_recall_at_1_vs_first_point" not in written[0]
     assert written[3]["paired_recall_at_1_vs_first_point"] == {"only_this": 0, "only_other": 4, "p_value": 0.125}
+
+
+def test_ground_truth_warnings_are_printed_as_eval_prints_them(tmp_path, capsys):
+    """A tolerance as long as the map makes every database image a true match: R@1 is then 1
+    whatever the descriptor, and the ablation says so before its first point, as `eval` does."""
+    path = write(tmp_path, PIXELS, name="wide.toml")
+    args = tiny_folders(tmp_path / "data")
+    args[args.index("--tolerance") + 1] = "2"
+    rc = ablate.main([str(path), *args, "--out", str(tmp_path / "out"), "--no-cache"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "warning: 3 of the 3 queries count every database image as a true match" in err
