@@ -118,6 +118,8 @@ class TrainConfig:
                 raise ValueError(f"option '{name}' must be >= 0")
         if self.threads < 0:
             raise ValueError("option 'threads' must be >= 0 (0 = torch's default, all cores)")
+        if self.photometric > 2:   # contrast 1 ± 0.5·strength: above 2 it can turn negative, a photo negative
+            raise ValueError(f"option 'photometric' must be <= 2 (1 spans gamma 0.4-2.5), got {self.photometric}")
         if self.max_side < INPUT_WIDTH:   # every view is resized to 160x120: smaller photos are only blown up
             raise ValueError(f"option 'max_side' must be >= {INPUT_WIDTH}, the encoder's input width")
         for name in ("data_dir", "out_dir"):   # "" is the current folder: every image under it, or its files

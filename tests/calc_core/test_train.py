@@ -428,7 +428,7 @@ def test_a_nan_loss_stops_training_before_its_step_and_keeps_the_last_checkpoint
 
 @pytest.mark.parametrize("option, value", [
     ("max_minutes", 0), ("max_minutes", -1.0), ("contrastive_temperature", 0.0), ("lr", -1.0), ("lr", 0.0),
-    ("momentum", -1.0), ("momentum", 1.0), ("weight_decay", -1.0), ("noise_sigma", -0.5), ("photometric", -0.5),
+    ("momentum", -1.0), ("momentum", 1.0), ("weight_decay", -1.0), ("noise_sigma", -0.5), ("photometric", -0.5), ("photometric", 2.5),
     ("contrastive_weight", -1.0), ("threads", -3), ("seed", -1), ("max_side", 1), ("data_dir", ""), ("out_dir", ""),
 ])
 def test_config_refuses_values_that_cannot_mean_anything_naming_the_option(option, value):
