@@ -334,7 +334,7 @@ GP_MINI_FILES = {
 
 # what the offline user of gardens_point_mini can do instead of the download, CLI and Python alike
 GP_MINI_BY_HAND = (f"it holds day/ and night/, each with 0.jpg..9.jpg; or pass --mini-dir DIR (Python: root=DIR) "
-                   f"or set {ENV_GP_MINI} for such a folder elsewhere, or --data-root DIR (Python: data_root=DIR) "
+                   f"or set ${ENV_GP_MINI} for such a folder elsewhere, or --data-root DIR (Python: data_root=DIR) "
                    f"for a data root holding {GP_MINI_NAME}/; with no BING model files in the user cache, "
                    f"--bing-dir names the folder of ObjNessB2W8*.yml.gz too")
 
@@ -402,8 +402,7 @@ def gardens_point_mini(root: str | os.PathLike | None = None, download: bool = T
                                     f"must hold night/ and day/ image folders (0.jpg..9.jpg)")
         raise FileNotFoundError(
             f"{GP_MINI_NAME} not found in {' or '.join(map(str, candidates))} and downloading is off "
-            f"({veto}): pass --mini-dir DIR (or set ${ENV_GP_MINI}) for a folder holding night/ and day/, "
-            f"or --data-root DIR for a data root holding {GP_MINI_NAME}/")
+            f"({veto}): put it by hand at {candidates[0]}; {GP_MINI_BY_HAND}")   # as a failed download says
     database = _non_empty_images(found / "night", "database")
     queries = _non_empty_images(found / "day", "query")
     if [p.stem for p in database] != [p.stem for p in queries]:

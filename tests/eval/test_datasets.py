@@ -692,8 +692,11 @@ def test_a_mini_set_found_outside_the_named_data_root_says_where_in_one_line(mon
 
 
 MINI_OFFLINE = ("gardens_point_mini not found in {root}/gardens_point_mini or {repo}/shared/data/gardens_point_mini "
-                "and downloading is off ({cause}): pass --mini-dir DIR (or set $LANDMARKS_GP_MINI) for a folder "
-                "holding night/ and day/, or --data-root DIR for a data root holding gardens_point_mini/")
+                "and downloading is off ({cause}): put it by hand at {root}/gardens_point_mini; it holds day/ and "
+                "night/, each with 0.jpg..9.jpg; or pass --mini-dir DIR (Python: root=DIR) or set $LANDMARKS_GP_MINI "
+                "for such a folder elsewhere, or --data-root DIR (Python: data_root=DIR) for a data root holding "
+                "gardens_point_mini/; with no BING model files in the user cache, --bing-dir names the folder of "
+                "ObjNessB2W8*.yml.gz too")
 
 
 @pytest.mark.parametrize("flag, env, cause", [(True, None, "--no-download"),
