@@ -230,7 +230,22 @@ def check_weights_out(out: str | Path) -> Path:
     if not out.parent.is_dir():
         problem = "is a file, not a folder" if out.parent.exists() else "does not exist"
         raise WeightsError(f"cannot write weights to {out}: {out.parent} {problem}")
+    if out.is_file() and out.stat().st_size and not _is_torch_file(out):   # a photo, a map, a config: not ours
+        raise WeightsError(f"cannot write weights to {out}: it exists and is not a weights file, so it is left "
+                           f"as it is; name a new file or remove that one first")
     return out
+
+
+def _is_torch_file(path: Path) -> bool:
+    """Whether ``path`` is a file torch.save wrote (a zip archive holding data.pkl), as every
+    weights file this code writes is."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(name == "data.pkl" or name.endswith("/data.pkl") for name in z.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
 
 
 def save_weights(blob: dict, out: str | Path) -> None:

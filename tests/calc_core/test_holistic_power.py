@@ -101,6 +101,15 @@ def test_power_command_refuses_a_bad_out_in_one_line_and_never_half_writes(tmp_p
         assert main(["power", str(src), "--power", "0.5", "--out", str(out)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith(f"error: cannot write weights to {out}") and why in err[0]
+    # an --out that names a photo (a slip of the tab key) leaves the photo as it was
+    photo = tmp_path / "photo.jpg"
+    photo.write_bytes(b"\xff\xd8\xff\xe0 not weights")
+    assert main(["power", str(src), "--power", "0.5", "--out", str(photo)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: cannot write weights to {photo}: it exists and is not a weights file, so it is "
+                   f"left as it is; name a new file or remove that one first"]
+    assert photo.read_bytes() == b"\xff\xd8\xff\xe0 not weights"
+    photo.unlink()
     # writing onto the source goes through a temporary file: the result is whole and loads
     assert main(["power", str(src), "--power", "0.5", "--out", str(src)]) == 0
     assert src.read_bytes() != before and CalcEncoder.from_file(src).holistic_power == 0.5

@@ -325,6 +325,10 @@ CALC_CORE_CASES = {
                                 lambda f: [f"cannot read CALC weights {f['missing.pt']}"]),
     "whiten, --out under a file": (lambda f: ["whiten", BUNDLED, "--out", f["under a file"], "--config", f["config"]],
                                    lambda f: [f"cannot write weights to {f['under a file']}", "is a file"]),
+    "whiten, --out a file that is not weights": (lambda f: ["whiten", BUNDLED, "--out", f["garbage"],
+                                                          "--config", f["config"]],
+                                                 lambda f: [f"cannot write weights to {f['garbage']}: it exists "
+                                                            "and is not a weights file"]),
     "power, missing weights": (lambda f: ["power", f["missing.pt"], "--power", "0.5", "--out", f["folder"] / "w.pt"],
                                lambda f: [f"cannot read CALC weights {f['missing.pt']}"]),
     "power, --out under a file": (lambda f: ["power", BUNDLED, "--power", "0.5", "--out", f["under a file"]],
