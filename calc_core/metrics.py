@@ -117,6 +117,10 @@ def correct_at_k(scores: np.ndarray, ground_truth: np.ndarray, k: int, has_match
     gt = np.asarray(ground_truth, dtype=bool)
     if scores.shape != gt.shape:
         raise ValueError(f"scores {scores.shape} and ground truth {gt.shape} differ in shape")
+    if np.isnan(scores).any():   # nothing compares above NaN: a NaN true match would rank first
+        raise ValueError("scores contain NaN")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a whole number >= 1, got {k!r}")
     has_match = matched_queries(gt, has_match)
     # the best true match's score per query (-inf without one; also with no database entries at all)
     best_true = np.where(gt, scores, -np.inf).max(axis=1, keepdims=True, initial=-np.inf)
@@ -144,6 +148,8 @@ class PairedRecall:
 
 def sign_test_p(wins: int, losses: int) -> float:
     """Two-sided exact binomial test of ``wins`` against ``losses`` at even odds (ties dropped)."""
+    if min(wins, losses) < 0:
+        raise ValueError(f"wins and losses are counts of queries, got {wins} and {losses}")
     n, k = wins + losses, min(wins, losses)
     if n == 0:
         return 1.0

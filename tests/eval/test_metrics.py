@@ -111,8 +111,23 @@ def test_sign_test_p_by_hand():
     assert sign_test_p(0, 0) == 1.0
     assert sign_test_p(6, 0) == pytest.approx(2 / 64)                   # 2 * 0.5^6
     assert sign_test_p(0, 6) == sign_test_p(6, 0)                       # two-sided
-    assert sign_test_p(2, 1) == 1.0                                     # 2 * (1 + 3) / 8, capped
+    assert sign_test_p(2, 1) == 1.0                                     # 2 * (1 + 3) / 8
+    assert sign_test_p(1, 1) == 1.0 and sign_test_p(3, 3) == 1.0         # 2 * 3/4 and 2 * 42/64, capped
     assert sign_test_p(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    with pytest.raises(ValueError, match="counts of queries"):
+        sign_test_p(-1, 3)
+
+
+def test_correct_at_k_refuses_nan_scores_and_a_k_that_is_not_a_whole_number():
+    from eval.metrics import correct_at_k
+    gt = np.array([[True, False]])
+    # nothing compares above NaN: a NaN true match would otherwise rank first and count as found
+    with pytest.raises(ValueError, match="NaN"):
+        correct_at_k(np.array([[np.nan, 0.9]]), gt, 1)
+    for k in (0, 1.5, True):
+        with pytest.raises(ValueError, match="k must be a whole number"):
+            correct_at_k(np.array([[0.1, 0.9]]), gt, k)
+    assert correct_at_k(np.array([[0.1, 0.9]]), gt, np.int64(2)).tolist() == [True]
 
 
 def test_paired_recall_counts_the_queries_only_one_method_gets_right():

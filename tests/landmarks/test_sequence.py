@@ -152,3 +152,29 @@ def test_sequence_arguments_of_the_wrong_type_are_named():
     with pytest.raises(ValueError, match="path velocities must be numbers"):
         sequence_scores(s, 2, path_velocities=["a"])
     np.testing.assert_allclose(sequence_scores(s, np.int64(2)), 0.0)
+
+
+def test_a_step_of_exactly_half_a_frame_rounds_away_from_zero():
+    """v = 1.25 at step 2 is 2.5 frames back: 3 (half away from 0), not 2 (numpy's half to even)."""
+    s = np.zeros((3, 5))
+    s[2, 4], s[1, 3], s[0, 1] = 1.0, 1.0, 1.0          # steps (2, 4), (1, 4 - 1), (0, 4 - 3)
+    got = sequence_scores(s, 3, path_velocities=[1.25], normalise=False, path_score="mean")
+    assert got[2, 4] == pytest.approx(1.0)
+    mirrored = sequence_scores(s[:, ::-1], 3, [-1.25], normalise=False, path_score="mean")
+    assert mirrored[2, 0] == pytest.approx(1.0)            # (2, 0), (1, 1), (0, 3): away from 0 both ways
+
+
+def test_a_backward_path_past_the_database_end_scores_the_row_mean_there():
+    s = np.arange(12, dtype=float).reshape(4, 3)     # s[q, d] = 3q + d; row q's mean is 3q + 1
+    got = sequence_scores(s, 4, path_velocities=[-1.0], normalise=False, path_score="mean")
+    # from (3, 1) backwards: (3, 1), (2, 2), then (1, 3) and (0, 4) lie past the end: the rows' means
+    assert got[3, 1] == pytest.approx((10 + 8 + 4 + 1) / 4)
+
+
+def test_scoring_some_queries_gives_their_rows_of_the_whole():
+    """``queries`` (the loop detector scores the newest frame only) changes no score."""
+    s = np.random.default_rng(2).random((7, 9))
+    whole = sequence_scores(s, 4)
+    np.testing.assert_allclose(sequence_scores(s, 4, queries=[1, 6]), whole[[1, 6]])
+    with pytest.raises(ValueError, match="row indices"):
+        sequence_scores(s, 4, queries=[7])
