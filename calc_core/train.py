@@ -341,6 +341,17 @@ def evaluation_record(step: int, net, cfg: "TrainConfig", check, real_check: Rea
     return rec
 
 
+def finished_summary(out: Path, step: int, elapsed_s: float, cfg: TrainConfig) -> dict | None:
+    """The summary of a run whose checkpoint is its end (step or time budget spent), or None."""
+    if step < cfg.max_steps and elapsed_s < cfg.max_minutes * 60:
+        return None
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):   # killed before the summary was written: the resume writes it
+        return None
+    return summary if isinstance(summary, dict) and summary.get("steps") == step else None
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_check: RealCheck | None = None) -> dict:
     """Train (or resume) per ``cfg``; ``real_check`` (an encoder's metrics on real data, from
     eval.encoder_check.real_set_check, which ``python -m calc_core train`` builds from
@@ -356,6 +367,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     if resume:   # all said before the photos load (minutes for the full set)
         ck = read_checkpoint(ckpt_path)
         check_resumable(ck["config"], cfg, ckpt_path)
+        finished = finished_summary(out, ck["step"], ck["elapsed_s"], cfg)
+        if finished is not None:   # else the photos load, the checks rerun and the summary loses its loss
+            print(f"{out}: the run finished at step {ck['step']} ({ck['elapsed_s'] / 60:.1f} min); nothing to "
+                  f"resume (raise max_steps or max_minutes to train on)")
+            return finished
         dropped = cut_log(log_path, ck["step"])
     torch.manual_seed(cfg.seed)
     if cfg.threads > 0:

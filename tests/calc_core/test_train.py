@@ -296,6 +296,21 @@ def test_a_resume_after_a_kill_logs_each_step_once_and_keeps_the_earlier_records
     assert "final" in lines[-1] and sum("final" in r for r in lines) == 1
 
 
+def test_resuming_a_finished_run_changes_nothing_and_says_so(first_run, tmp_path, monkeypatch, capsys):
+    run, cfg = first_run
+    copy = _copy_run(run, tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in copy.iterdir()}
+    _no_photos_loaded(monkeypatch)   # minutes for the full set, for nothing
+    meta = train(replace(cfg, out_dir=str(copy)), resume=True, progress=False)
+    assert f"{copy}: the run finished at step 2" in capsys.readouterr().out
+    assert meta["steps"] == 2 and meta["final_loss"] is not None
+    assert {p.name: p.read_bytes() for p in copy.iterdir()} == before
+    monkeypatch.undo()
+    # a larger budget trains on from the checkpoint
+    more = train(replace(cfg, out_dir=str(copy), max_steps=3), resume=True, progress=False)
+    assert more["steps"] == 3
+
+
 def test_resume_without_a_checkpoint_is_refused_and_the_log_kept(tmp_path):
     _photo_folder(tmp_path / "photos")
     run = tmp_path / "run"
