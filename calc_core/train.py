@@ -341,9 +341,15 @@ def evaluation_record(step: int, net, cfg: "TrainConfig", check, real_check: Rea
     return rec
 
 
+def run_fraction(step: int, elapsed_s: float, cfg: TrainConfig) -> float:
+    """How much of the run is spent: of its steps or of its time budget, whichever is further
+    (the cosine schedule follows it; at 1 the run ends)."""
+    return max(step / cfg.max_steps, elapsed_s / (cfg.max_minutes * 60))
+
+
 def finished_summary(out: Path, step: int, elapsed_s: float, cfg: TrainConfig) -> dict | None:
     """The summary of a run whose checkpoint is its end (step or time budget spent), or None."""
-    if step < cfg.max_steps and elapsed_s < cfg.max_minutes * 60:
+    if run_fraction(step, elapsed_s, cfg) < 1.0:
         return None
     try:
         summary = json.loads((out / "summary.json").read_text())
@@ -434,7 +440,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
         save_weights(pack_weights(model.encoder, cfg.equalization, partial, holistic_power=cfg.holistic_power),
                      out / "calc_encoder.pt")
 
-    budget_s = cfg.max_minutes * 60
     t0 = time.time()
     log = log_path.open("a")
     bar = tqdm(total=cfg.max_steps, initial=step, disable=not progress, dynamic_ncols=True)
@@ -443,8 +448,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, real_ch
     if ck is None:  # where training starts from, for the log and the model card
         log.write(json.dumps(evaluation_record(0, model.encoder, cfg, check, real_check)) + "\n")
     while step < cfg.max_steps:
-        elapsed = elapsed_before + time.time() - t0
-        frac = max(step / cfg.max_steps, elapsed / budget_s)
+        frac = run_fraction(step, elapsed_before + time.time() - t0, cfg)
         if frac >= 1.0:
             break
         lr = cfg.lr * (0.5 * (1 + math.cos(math.pi * frac)) if cfg.lr_schedule == "cosine" else 1.0)
