@@ -718,10 +718,10 @@ def _frames(source: str):
 def _loop_thresholds(cfg) -> str:
     """The threshold(s) a loop detector applies, as the summary line says them."""
     if cfg.sequence_length > 1:
-        return f"{cfg.score_threshold} on {cfg.sequence_length}-frame sequences"
+        return f"{cfg.score_threshold:g} on {cfg.sequence_length}-frame sequences"
     if cfg.method != "auto":
-        return f"{cfg.score_threshold}"
-    return (f"{cfg.score_threshold} on fusion frames, {cfg.threshold_for('landmarks')} on landmark frames "
+        return f"{cfg.score_threshold:g}"
+    return (f"{cfg.score_threshold:g} on fusion frames, {cfg.threshold_for('landmarks'):g} on landmark frames "
             f"before {cfg.fusion_min_candidates} candidates")
 
 
@@ -994,7 +994,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=finite_float, help="score a match needs (default, with 10-frame sequences: "
-                   "8.5 for auto and fusion, 14 for landmarks; with --sequence-length 1: 0.15 for landmarks "
+                   "9 for auto and fusion, 14 for landmarks; with --sequence-length 1: 0.15 for landmarks "
                    "(0.25 unwhitened), 3.75 for fusion z-scores and auto's fusion frames; required for holistic "
                    "and for other sequence lengths)")
     p.add_argument("--landmark-threshold", type=finite_float,

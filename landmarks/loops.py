@@ -37,8 +37,10 @@ UNWHITENED_LANDMARK_THRESHOLD = 0.25
 
 
 # sequence scores (sum of z-scores / sqrt(frames)), by (method, sequence length), measured the
-# same way: the lowest swept threshold with no false closure on the two day streams
-DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10): 8.5, ("fusion", 10): 8.5, ("landmarks", 10): 14.0}
+# same way: the lowest swept threshold with no false closure on the two day streams with the
+# encoders at either precision (bf16 allowed 8.5 for auto and fusion, fp32 has a false closure
+# there: docs/runs/loop_check_bf16.txt, docs/runs/loop_check.txt)
+DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10): 9.0, ("fusion", 10): 9.0, ("landmarks", 10): 14.0}
 
 
 # below this a path threshold is taken for a single-frame one (landmarks 0.15, fusion 3.75): on a

@@ -53,7 +53,7 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     assert rc == 0, out
     assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1
     # LoopConfig's default, 10-frame sequences, swept on their own scale
-    assert "; sequences of 10 frames" in out and re.search(r"^auto +8\.500 .*\(default\)$", out, re.M)
+    assert "; sequences of 10 frames" in out and re.search(r"^auto +9\.000 .*\(default\)$", out, re.M)
     rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path),
                "--sequence-length", "1", "--methods", "auto"])
     out = capsys.readouterr().out

@@ -164,7 +164,7 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
         == [(3.75, 0.15), (3.75, 0.25)]
     # sequences: every frame's scores are z-scores, whitened or not, fused with holistic ones; landmark
     # paths alone were measured with whitened crops only
-    assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 8.5
+    assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 9.0
     assert LoopDetector(whitened, LoopConfig(method="landmarks")).config.threshold == 14.0
     with pytest.raises(ValueError, match="no measured default threshold for unwhitened landmark descriptors"):
         LoopDetector(plain, LoopConfig(method="landmarks"))
@@ -197,9 +197,9 @@ def test_thresholds_default_per_method():
 def test_sequence_thresholds_default_per_method_and_length():
     # the default scores candidates by 10-frame paths, at the thresholds eval.loop_check measured
     assert LoopConfig().sequence_length == 10
-    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [8.5, 8.5, 14.0]
+    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [9.0, 9.0, 14.0]
     # one scale for every frame: auto's landmark frames have no threshold of their own
-    assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 8.5
+    assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 9.0
     with pytest.raises(ValueError, match="'landmark_threshold' does not apply with 'sequence_length' > 1"):
         LoopConfig(landmark_threshold=0.2).validate()
     with pytest.raises(ValueError, match="'sequence_length' 5 has no measured default threshold.*set 'threshold'"):
@@ -348,7 +348,7 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
         rows = list(csv.DictReader(f))
     assert rows and printed.count("loop: ") == len(rows)
     assert {row["method"] for row in rows} == {"sequence"}     # path scores, whatever scored the frames
-    assert "threshold 8.5 on 10-frame sequences" in printed
+    assert "threshold 9 on 10-frame sequences" in printed
     for row in rows:
         q_side, q_frame = row["query"][4:-4].rsplit("_", 1)
         m_side, m_frame = row["match"][4:-4].rsplit("_", 1)
@@ -394,7 +394,7 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     assert main(["loops", str(tmp_path), "--sequence-length", "5"]) == 2
-    assert "--sequence-length 5 has no measured default threshold (measured: auto 8.5 at length 10, fusion 8.5 at " \
+    assert "--sequence-length 5 has no measured default threshold (measured: auto 9 at length 10, fusion 9 at " \
            "length 10, landmarks 14 at length 10): set --threshold" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--threshold", "3.75"]) == 2     # the single-frame default before
     assert "--threshold = 3.75 is on a single-frame scale" in capsys.readouterr().err
