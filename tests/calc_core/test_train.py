@@ -403,6 +403,12 @@ def test_the_recipes_that_resume_another_change_only_what_a_resume_may_change():
     assert (longer.max_minutes, longer.out_dir) == (295, "runs/v2/longer")
     check_resumable(to_dict(long), longer, "runs/v2/longer/checkpoint.pt")
     check_resumable(to_dict(standard), long, "runs/v2/long/checkpoint.pt")   # and v2_long v2_standard's
+    # v2_color_gray_long resumes a v2_color_gray run with a step budget and powered whole images
+    color_gray, color_gray_long = (load_config(root / f"{name}.toml") for name in ("v2_color_gray", "v2_color_gray_long"))
+    check_resumable(to_dict(color_gray), color_gray_long, "runs/v2/color_gray_long/checkpoint.pt")
+    assert (color_gray_long.max_steps, color_gray_long.holistic_power) == (13_187, 0.5)   # v2_long's steps
+    assert replace(color_gray_long, max_steps=color_gray.max_steps, max_minutes=color_gray.max_minutes,
+                   out_dir=color_gray.out_dir, holistic_power=1.0) == color_gray
 
 
 @pytest.mark.parametrize("kind", ["empty", "text", "truncated", "a calc_encoder.pt renamed"])
