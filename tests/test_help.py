@@ -61,10 +61,12 @@ def test_loops_help_states_the_candidate_minimum_it_applies(capsys):
 def test_loops_help_states_the_default_thresholds_it_applies(capsys):
     # the help repeats the measured defaults as text (the parser does not import the detector), so a
     # change of a default must change the help with it
-    from landmarks.loops import DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS, UNWHITENED_LANDMARK_THRESHOLD
-    fusion, landmarks = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", 10)], DEFAULT_SEQUENCE_THRESHOLDS[("landmarks", 10)]
-    assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", 10)] == fusion   # the help gives one value for the two
-    says = (f"with 10-frame sequences: {fusion:g} for auto and fusion, {landmarks:g} for landmarks; "
+    from landmarks.loops import (DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS, UNWHITENED_LANDMARK_THRESHOLD,
+                                 LoopConfig)
+    n = LoopConfig.sequence_length
+    fusion, landmarks = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n)], DEFAULT_SEQUENCE_THRESHOLDS[("landmarks", n)]
+    assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n)] == fusion   # the help gives one value for the two
+    says = (f"with {n}-frame sequences: {fusion:g} for auto and fusion, {landmarks:g} for landmarks; "
             f"with --sequence-length 1: {DEFAULT_THRESHOLDS['landmarks']:g} for landmarks "
             f"({UNWHITENED_LANDMARK_THRESHOLD:g} unwhitened), {DEFAULT_THRESHOLDS['fusion']:g} for fusion z-scores")
     assert says in _help(_landmarks, ["loops"], capsys)
