@@ -41,6 +41,9 @@ class ProposalConfig:
     max_area: float = 0.8            # boxes covering more of the image are the holistic view, not landmarks
     max_aspect: float = 4.0          # drop boxes more elongated than this
     nms_iou: float = 0.5             # non-maximum suppression overlap (IoU) threshold
+    # BING's input: as it is ("off"), its luminance histogram-equalised ("luma": so that night's
+    # weak edges weigh as day's do), or the equalised gray image in all three channels ("gray")
+    equalize: Literal["off", "luma", "gray"] = "off"
     seed: int = 0                    # for source = "random" and "bing_random"
 
     def __post_init__(self) -> None:   # a Path is a path too (stored as text, as a TOML file gives it)

@@ -206,6 +206,18 @@ def as_bgr(image: np.ndarray) -> np.ndarray:
     return image
 
 
+def equalized_bgr(bgr: np.ndarray, mode: str) -> np.ndarray:
+    """BING's input with its contrast normalised: "luma" equalises the luminance histogram and keeps
+    the colour, "gray" gives the equalised gray image in all three channels; "off" is the identity."""
+    if mode == "off":
+        return bgr
+    if mode == "gray":
+        return cv2.cvtColor(cv2.equalizeHist(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)), cv2.COLOR_GRAY2BGR)
+    ycrcb = cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb)
+    ycrcb[..., 0] = cv2.equalizeHist(np.ascontiguousarray(ycrcb[..., 0]))
+    return cv2.cvtColor(ycrcb, cv2.COLOR_YCrCb2BGR)
+
+
 def propose(image: np.ndarray, cfg: ProposalConfig, bing: BingProposer | None = None) -> np.ndarray:
     """Up to ``cfg.n_landmarks`` boxes (float32 (N, 4), full-resolution pixels), best first."""
     h, w = image.shape[:2]
@@ -232,7 +244,7 @@ def _random_boxes_of(image: np.ndarray, n: int, cfg: ProposalConfig) -> np.ndarr
 def best_bing_boxes(image: np.ndarray, cfg: ProposalConfig, bing: BingProposer) -> np.ndarray:
     """BING's best ``cfg.n_landmarks`` boxes after size filtering and NMS, full-resolution pixels."""
     small, scale = working_image(as_bgr(image), cfg.working_side)
-    small = np.ascontiguousarray(small)
+    small = np.ascontiguousarray(equalized_bgr(small, cfg.equalize))
     sh, sw = small.shape[:2]
     candidates = np.zeros((0, 4), np.float32)
     kept = candidates

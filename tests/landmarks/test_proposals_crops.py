@@ -5,7 +5,7 @@ import pytest
 from landmarks.bing import COLOUR_SPACES
 from landmarks.config import ProposalConfig
 from landmarks.crops import crop_landmarks, expand_to_aspect, integer_boxes
-from landmarks.proposals import (BingModelError, BingProposer, filter_boxes, find_bing_dir, grid_boxes, iou_matrix,
+from landmarks.proposals import (BingModelError, BingProposer, equalized_bgr, filter_boxes, find_bing_dir, grid_boxes, iou_matrix,
                                  non_maximum_suppression, propose, random_boxes, working_image)
 
 
@@ -160,3 +160,30 @@ def test_bing_is_found_beside_the_checkout_before_a_download(bing_dir, tmp_path,
     monkeypatch.setenv("LANDMARKS_BING_DIR", str(tmp_path / "nowhere"))  # a named place still wins
     with pytest.raises(BingModelError, match="LANDMARKS_BING_DIR"):
         find_bing_dir(None, allow_download=False)
+
+
+@pytest.mark.parametrize("mode", ["luma", "gray"])
+def test_equalised_bing_boxes_ignore_a_monotonic_change_of_light(bing_dir, mini_dir, mode):
+    """Histogram equalisation maps v and 2v to the same levels, so BING on an equalised input
+    proposes the same boxes for a dim image and a brighter one; on the raw input it does not."""
+    bing = BingProposer(bing_dir)
+    gray = cv2.cvtColor(cv2.imread(str(mini_dir / "day" / "0.jpg")), cv2.COLOR_BGR2GRAY)
+    dim = cv2.resize(gray, (320, 180), interpolation=cv2.INTER_AREA) // 2   # no resize inside propose
+    bright = dim * 2                                                          # values 0..254, none merged
+    equalised = ProposalConfig(equalize=mode)
+    np.testing.assert_array_equal(propose(dim, equalised, bing), propose(bright, equalised, bing))
+    assert not np.array_equal(propose(dim, ProposalConfig(), bing), propose(bright, ProposalConfig(), bing))
+
+
+def test_equalized_bgr_keeps_the_colour_in_luma_mode():
+    bgr = np.zeros((8, 8, 3), np.uint8)
+    bgr[:4] = (10, 20, 60)      # a dim red-brown half
+    bgr[4:] = (30, 30, 30)      # a dim gray half
+    assert equalized_bgr(bgr, "off") is bgr
+    gray = equalized_bgr(bgr, "gray")
+    assert (gray[..., 0] == gray[..., 1]).all() and (gray[..., 1] == gray[..., 2]).all()
+    assert gray.max() == 255                  # the brighter half takes the top level
+    luma = equalized_bgr(bgr, "luma")
+    assert luma[0, 0, 2] > luma[0, 0, 1] > luma[0, 0, 0]     # still reddest in red
+    assert abs(int(luma[7, 0, 0]) - int(luma[7, 0, 2])) <= 2  # the gray half stays gray
+    assert luma.mean() > 3 * bgr.mean()
