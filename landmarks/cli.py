@@ -629,6 +629,22 @@ def score_against(score: float, threshold: float) -> str:
 
 
 def cmd_relocalise(args) -> int:
+    if args.sequence_length < 1:
+        print(f"error: --sequence-length must be >= 1, got {args.sequence_length}", file=sys.stderr)
+        return 2
+    from .sequence import parse_velocity_range
+
+    try:
+        paths = parse_velocity_range(args.sequence_velocity)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if Path(args.image).is_dir() or (Path(args.image).is_file() and not _is_image_file(args.image)):
+        return _relocalise_stream(args, paths)
+    if args.sequence_length > 1:
+        print(f"error: --sequence-length {args.sequence_length} needs frames: {args.image} is one image "
+              f"(give a folder of frames or a video file)", file=sys.stderr)
+        return 2
     rec = _recognizer(args)
     db = _open_map(Path(args.database), rec, args.allow_config_change)
     query = rec.describe(args.image)
@@ -641,6 +657,42 @@ def cmd_relocalise(args) -> int:
         return 1
     print(f"{shown_key(m.key)}  score {score_against(m.score, args.threshold)}  ({match_text(m)})")
     return 0
+
+
+def _is_image_file(path: str) -> bool:
+    from calc_core.data import IMAGE_SUFFIXES
+
+    return Path(path).suffix.lower() in IMAGE_SUFFIXES
+
+
+def _relocalise_stream(args, paths) -> int:
+    """``relocalise MAP FRAMES``: each frame of a folder or video in turn, one line per frame."""
+    from .sequence import SequenceRelocaliser
+
+    rec = _recognizer(args)
+    db = _open_map(Path(args.database), rec, args.allow_config_change)
+    relocaliser = SequenceRelocaliser(db, args.threshold, args.sequence_length, paths, args.method)
+    how = f"{args.sequence_length}-frame sequences" if args.sequence_length > 1 else "single frames"
+    n = found = 0
+    # a frame that cannot be read breaks the stream: no path joins the frames on either side of it
+    for key, image in _frames(args.image, on_skip=relocaliser.reset):
+        m, best = relocaliser.step(image)
+        n += 1
+        if m is None:
+            print(f"{shown_key(key)}: no match" + (f" (best: {shown_key(best.key)}, score "
+                                                   f"{score_against(best.score, args.threshold)})" if best else
+                                                   " (the map is empty)"), flush=True)
+        else:
+            found += 1
+            print(f"{shown_key(key)} -> {shown_key(m.key)}  score {score_against(m.score, args.threshold)}  "
+                  f"({match_text(m)})", flush=True)
+    if n == 0:
+        from .images import subfolder_note
+
+        print(f"error: {args.image}: no frames{subfolder_note(args.image)}", file=sys.stderr)
+        return 2
+    print(f"{counted(n, 'frame')}, {found} relocalised at threshold {args.threshold} ({how})")
+    return 0 if found else 1
 
 
 def _warn_unreachable_threshold(matching, method: str | None, n_images: int, query_landmarks: int,
@@ -665,8 +717,9 @@ def _warn_unreachable_threshold(matching, method: str | None, n_images: int, que
               f"calibrate it on this map, or use --method landmarks", file=sys.stderr)
 
 
-def _frames(source: str):
-    """(key, image) of every frame of a video file or an image folder (natural file-name order)."""
+def _frames(source: str, on_skip=None):
+    """(key, image) of every frame of a video file or an image folder (natural file-name order);
+    ``on_skip()`` is called where a frame of the folder could not be read."""
     import cv2
 
     from .images import load_image
@@ -682,6 +735,8 @@ def _frames(source: str):
                 image = load_image(f)
             except InvalidImageError as exc:   # one bad frame must not end the stream
                 print(f"warning: skipped {exc}", file=sys.stderr)
+                if on_skip is not None:
+                    on_skip()
                 continue
             yield f.name, image
         return
@@ -982,11 +1037,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _add_command(sub, "relocalise", help="high-precision mode: a match only above a threshold")
     p.add_argument("database", help="database file (.npz) or sharded map folder")
-    p.add_argument("image", help="query image")
+    p.add_argument("image", help="query image, or a folder of frames in natural name order or a video file, "
+                   "each frame relocalised in turn")
     p.add_argument("--threshold", type=finite_float, required=True,
                    help="the score a match must reach, on the method's scale: calibrate it on labelled "
-                        "queries (calibrate_threshold, or threshold_at_100p in eval's results.json)")
+                        "queries (calibrate_threshold, or threshold_at_100p in eval's results.json, run with the "
+                        "same --sequence-length)")
     p.add_argument("--method", choices=["landmarks", "holistic", "fusion"], help=METHOD_HELP)
+    p.add_argument("--sequence-length", type=int, default=1, metavar="L",
+                   help="frames of a folder or video: score each map image by its best constant-velocity path "
+                        "through the last L frames, as eval --sequence-length does (the map's images in route "
+                        "order); 1 = each frame alone (default)")
+    p.add_argument("--sequence-velocity", default="0.8:1.25", metavar="MIN:MAX",
+                   help="map images per frame that sequence paths may take (default 0.8:1.25)")
     _add_recognizer_options(p)
     _add_config_change_option(p)
 

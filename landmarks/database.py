@@ -198,6 +198,15 @@ def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, c
 _NOT_DESCRIBING = {"proposals.bing_dir", "proposals.allow_download", "crops.whiten"}
 
 
+def check_threshold(threshold) -> None:
+    """Refuse (ValueError) a relocalisation threshold that is not a finite number."""
+    # any real number (numpy's integers and floats too) but a bool, which is no score
+    if not isinstance(threshold, numbers.Real) or isinstance(threshold, (bool, np.bool_)) \
+            or not np.isfinite(float(threshold)):
+        raise ValueError(f"relocalise needs a finite threshold, got {threshold!r} (calibrate_threshold "
+                         f"returns None when no threshold gives 100 % precision on its queries)")
+
+
 def describing_options(config: dict | None) -> dict:
     """The flat proposal and crop options of a config dict (as saved in a map's header)."""
     out = {}
@@ -977,11 +986,7 @@ class PlaceDatabase:
                              ) -> tuple[Match | None, Match | None]:
         """(what :meth:`relocalise` gives, the best match whatever its score or None for an empty
         map), from one scoring: a miss can say how far off the best was without scoring again."""
-        # any real number (numpy's integers and floats too) but a bool, which is no score
-        if not isinstance(threshold, numbers.Real) or isinstance(threshold, (bool, np.bool_)) \
-                or not np.isfinite(float(threshold)):
-            raise ValueError(f"relocalise needs a finite threshold, got {threshold!r} (calibrate_threshold "
-                             f"returns None when no threshold gives 100 % precision on its queries)")
+        check_threshold(threshold)
         best = self.query(image, k=1, method=method)
         best = best[0] if best else None
         return (best if best is not None and best.score >= threshold else None), best

@@ -124,3 +124,67 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
         frames = np.minimum(qs + 1, length)[:, None]   # query frames a path spans
         best = np.maximum(best, total / (np.sqrt(frames) if path_score == "stouffer" else frames))
     return best
+
+
+class SequenceRelocaliser:
+    """Relocalise a stream of frames, in order, against a map whose images were added in route
+    order (as ``db build`` adds a folder of frames): ``process(image)`` gives a :class:`Match` or
+    None per frame.
+
+    Each frame is scored against the map as :meth:`PlaceDatabase.relocalise` scores an image;
+    then every map image scores by its best constant-velocity path through the last ``length``
+    frames' scores (:func:`sequence_scores`), exactly as ``eval --sequence-length`` scores a
+    query, so a threshold calibrated there (``threshold_at_100p`` in its results.json) holds
+    here. ``length`` 1 is ``relocalise`` frame by frame, on its single-frame scale. Call
+    :meth:`reset` at a break in the stream (a skipped frame, a jump): no path then joins the
+    frames on either side. A map that grows between frames starts the paths afresh too."""
+
+    def __init__(self, database: "PlaceDatabase", threshold: float, length: int = 10, path_velocities=None,
+                 method: str | None = None, path_score: str = "stouffer"):
+        from collections import deque
+
+        from .database import check_threshold
+
+        check_threshold(threshold)
+        if not is_positive_int(length):
+            raise ValueError(f"sequence length must be an integer >= 1, got {length!r}")
+        if path_score not in PATH_SCORES:
+            raise ValueError(f"path_score must be one of {', '.join(PATH_SCORES)}; got {path_score!r}")
+        self.database, self.threshold, self.length = database, float(threshold), length
+        self.path_velocities = velocities() if path_velocities is None else np.asarray(path_velocities, np.float64)
+        self.method = method or database.recognizer.config.matching.method
+        self.path_score = path_score
+        self._rows: deque[np.ndarray] = deque(maxlen=length)   # the last frames' scores, oldest first
+
+    def reset(self) -> None:
+        """Forget the frames so far: the next frame starts a new run."""
+        self._rows.clear()
+
+    def process(self, image) -> "Match | None":
+        return self.step(image)[0]
+
+    def step(self, image) -> "tuple[Match | None, Match | None]":
+        """(what :meth:`process` gives, the best match whatever its score; None for an empty map)."""
+        from .database import Match
+        from .recognizer import ImageDescription
+
+        if self.length == 1:
+            return self.database.relocalise_with_best(image, self.threshold, self.method)
+        desc = image if isinstance(image, ImageDescription) else self.database.recognizer.describe(image)
+        s = self.database.score_images(desc, self.method)
+        if len(s.scores) == 0:
+            self.reset()
+            return None, None
+        if self._rows and len(self._rows[-1]) != len(s.scores):   # images were added: old rows do not line up
+            self.reset()
+        row = s.scores.astype(np.float64)
+        if self.method != "holistic":   # shortlist filler is not a score: paths count it as the row's mean
+            row[np.isnan(s.landmark)] = np.nan
+        self._rows.append(row)
+        rows = np.stack(self._rows)
+        path = sequence_scores(rows, len(rows), self.path_velocities, path_score=self.path_score,
+                               queries=[len(rows) - 1])[0]
+        i = int(np.argmax(path))
+        best = Match(s.keys[i], float(path[i]), str(s.used[i]), int(s.n_mutual[i]), int(s.inliers[i]),
+                     float(s.landmark[i]) if s.verified[i] else None)
+        return (best if best.score >= self.threshold else None), best

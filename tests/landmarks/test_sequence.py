@@ -1,8 +1,18 @@
-"""Sequence matching over score matrices: hand-computed paths, then its effect on a noisy diagonal."""
+"""Sequence matching over score matrices: hand-computed paths, then its effect on a noisy diagonal;
+then relocalising a stream of frames against a map with it."""
+import re
+import shutil
+
 import numpy as np
 import pytest
 
-from landmarks.sequence import row_zscores, sequence_scores, velocities
+from calc_core import CalcEncoder
+from landmarks.cli import main
+from landmarks.config import RecognizerConfig
+from landmarks.database import PlaceDatabase
+from landmarks.recognizer import ImageDescription, PlaceRecognizer
+from landmarks.sequence import SequenceRelocaliser, row_zscores, sequence_scores, velocities
+from shared_data import SHARED, needs_bing
 
 
 def test_velocities():
@@ -178,3 +188,132 @@ def test_scoring_some_queries_gives_their_rows_of_the_whole():
     np.testing.assert_allclose(sequence_scores(s, 4, queries=[1, 6]), whole[[1, 6]])
     with pytest.raises(ValueError, match="row indices"):
         sequence_scores(s, 4, queries=[7])
+
+
+# -- SequenceRelocaliser: a stream of frames against a map -------------------------------------
+def _description(rng, n=12):
+    lm = rng.random((n, 1064)).astype(np.float32)
+    xy = rng.uniform(0, 500, (n, 2))
+    boxes = np.concatenate([xy, xy + rng.uniform(30, 120, (n, 2))], 1).astype(np.float32)
+    return ImageDescription(boxes=boxes, landmarks=lm / np.linalg.norm(lm, axis=1, keepdims=True),
+                            holistic=_unit(rng.random(1064)), image_size=(640, 640))
+
+
+def _unit(v):
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v)
+
+
+def _seen_again(desc, rng, noise=0.6):
+    """The place of ``desc`` seen again: every descriptor moved by noise."""
+    lm = desc.landmarks + noise * rng.random(desc.landmarks.shape).astype(np.float32) / 32
+    return ImageDescription(boxes=desc.boxes, landmarks=lm / np.linalg.norm(lm, axis=1, keepdims=True),
+                            holistic=_unit(desc.holistic + noise * rng.random(1064) / 32), image_size=desc.image_size)
+
+
+@pytest.fixture
+def route_map():
+    """A map of 16 places in route order, shortlist 6 (so most of each row is filler), and a
+    stream that sees places 4-11 again."""
+    rng = np.random.default_rng(5)
+    cfg = RecognizerConfig()
+    cfg.matching.shortlist = 6
+    db = PlaceDatabase(PlaceRecognizer(cfg, encoder=CalcEncoder.untrained(0, precision="fp32")))
+    places = [_description(rng) for _ in range(16)]
+    for k, d in enumerate(places):
+        db.add(f"p{k:02d}", d)
+    return db, [_seen_again(places[i], rng) for i in range(4, 12)]
+
+
+def test_the_relocaliser_scores_each_frame_as_eval_scores_the_whole_stream(route_map):
+    db, stream = route_map
+    rows = []
+    for d in stream:   # the stream's score matrix, filler marked as eval marks it
+        s = db.score_images(d)
+        rows.append(np.where(np.isnan(s.landmark), np.nan, s.scores))
+    expected = sequence_scores(np.array(rows), 4)
+    assert np.isnan(np.array(rows)).sum(axis=1).min() == 10     # 6 of 16 scored per frame
+    reloc = SequenceRelocaliser(db, threshold=2.0, length=4)
+    for q, d in enumerate(stream):
+        match, best = reloc.step(d)
+        assert best.key == f"p{int(np.argmax(expected[q])):02d}"
+        assert best.score == pytest.approx(expected[q].max(), abs=1e-9)
+        assert (match is best) == (best.score >= 2.0)
+    assert best.key == "p11" and best.inliers > 0 and best.verified_score is not None
+
+
+def test_a_reset_or_a_grown_map_starts_the_paths_afresh(route_map):
+    db, stream = route_map
+    reloc = SequenceRelocaliser(db, threshold=0.0, length=4)
+    for d in stream[:3]:
+        reloc.step(d)
+    def one_frame_path(d):
+        s = db.score_images(d)
+        return sequence_scores(np.where(np.isnan(s.landmark), np.nan, s.scores)[None], 4).max()
+    reloc.reset()
+    assert reloc.step(stream[3])[1].score == pytest.approx(one_frame_path(stream[3]), abs=1e-9)
+    db.add("new", stream[0])    # 17 images: the earlier rows no longer line up with the map
+    assert reloc.step(stream[4])[1].score == pytest.approx(one_frame_path(stream[4]), abs=1e-9)
+
+
+def test_length_one_is_relocalise_frame_by_frame(route_map):
+    db, stream = route_map
+    reloc = SequenceRelocaliser(db, threshold=3.0, length=1)
+    for d in stream[:3]:
+        assert reloc.step(d) == db.relocalise_with_best(d, 3.0)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"threshold": float("nan")}, "finite threshold"),
+    ({"threshold": 1.0, "length": 0}, "sequence length must be an integer >= 1"),
+    ({"threshold": 1.0, "path_score": "max"}, "path_score must be one of stouffer, mean"),
+])
+def test_the_relocaliser_refuses_bad_arguments(route_map, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        SequenceRelocaliser(route_map[0], **kwargs)
+
+
+@needs_bing
+def test_relocalise_cli_follows_a_real_stream_along_the_map(bing_dir, tmp_path, capsys):
+    """Gardens Point day_left frames 0-19 as the map, day_right frames 6-13 as the stream (the
+    same stretch from the other side of the path), one unreadable frame in it."""
+    root = SHARED / "data" / "GardensPoint"
+    if not (root / "day_right").is_dir():
+        pytest.skip(f"Gardens Point not found at {root}")
+    (tmp_path / "map").mkdir()
+    (tmp_path / "stream").mkdir()
+    for i in range(20):
+        shutil.copy(root / "day_left" / f"Image{i:03d}.jpg", tmp_path / "map")
+    for i in range(6, 14):
+        shutil.copy(root / "day_right" / f"Image{i:03d}.jpg", tmp_path / "stream")
+    (tmp_path / "stream" / "Image009b.jpg").write_bytes(b"not a jpeg")
+    common = ["--bing-dir", str(bing_dir)]
+    assert main(["db", "add", str(tmp_path / "map.npz"), str(tmp_path / "map")] + common) == 0
+    capsys.readouterr()
+    rc = main(["relocalise", str(tmp_path / "map.npz"), str(tmp_path / "stream"), "--threshold", "2.5",
+               "--sequence-length", "3"] + common)
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    assert rc == 0 and "Image009b.jpg" in captured.err
+    assert lines[-1].startswith("8 frames, ") and lines[-1].endswith("at threshold 2.5 (3-frame sequences)")
+    found = [re.fullmatch(r"Image(\d+)\.jpg -> Image(\d+)\.jpg  score ([0-9.]+)  \(fusion, .*\)", line)
+             for line in lines[:-1]]
+    hits = [m for m in found if m]
+    assert hits and all(abs(int(m[1]) - int(m[2])) <= 2 for m in hits)   # Gardens Point's tolerance
+    assert all(float(m[3]) >= 2.5 for m in hits)
+    misses = [line for line, m in zip(lines[:-1], found) if not m]
+    assert all(re.fullmatch(r"Image\d+\.jpg: no match \(best: Image\d+\.jpg, score [0-9.]+\)", line) for line in misses)
+    assert f"{len(hits)} relocalised" in lines[-1]
+    # one image is no stream
+    assert main(["relocalise", str(tmp_path / "map.npz"), str(tmp_path / "stream" / "Image006.jpg"),
+                 "--threshold", "2.5", "--sequence-length", "3"] + common) == 2
+    assert "needs frames" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--sequence-length", "0"], "error: --sequence-length must be >= 1, got 0"),
+    (["--sequence-length", "3", "--sequence-velocity", "2:1"], "error: --sequence-velocity: expected MIN:MAX"),
+])
+def test_relocalise_cli_refuses_bad_sequence_flags_before_any_work(tmp_path, capsys, flags, message):
+    rc = main(["relocalise", str(tmp_path / "no-such-map.npz"), str(tmp_path), "--threshold", "3"] + flags)
+    assert rc == 2 and capsys.readouterr().err.startswith(message)
