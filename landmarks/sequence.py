@@ -25,9 +25,12 @@ the z-scores are taken over the scored pairs, and an unscored one counts as the 
 """
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
-from .database import is_positive_int, zscore
+from .database import Match, PlaceDatabase, check_threshold, is_positive_int, zscore
+from .recognizer import ImageDescription
 
 
 def velocities(min_velocity: float = 0.8, max_velocity: float = 1.25, n: int = 5) -> np.ndarray:
@@ -128,23 +131,19 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
 
 class SequenceRelocaliser:
     """Relocalise a stream of frames, in order, against a map whose images were added in route
-    order (as ``db build`` adds a folder of frames): ``process(image)`` gives a :class:`Match` or
+    order (as ``db add`` adds a folder of frames): ``process(image)`` gives a :class:`Match` or
     None per frame.
 
     Each frame is scored against the map as :meth:`PlaceDatabase.relocalise` scores an image;
     then every map image scores by its best constant-velocity path through the last ``length``
     frames' scores (:func:`sequence_scores`), exactly as ``eval --sequence-length`` scores a
-    query, so a threshold calibrated there (``threshold_at_100p`` in its results.json) holds
+    query, so a threshold calibrated there (``threshold_at_100p`` in its results.json) applies
     here. ``length`` 1 is ``relocalise`` frame by frame, on its single-frame scale. Call
     :meth:`reset` at a break in the stream (a skipped frame, a jump): no path then joins the
     frames on either side. A map that grows between frames starts the paths afresh too."""
 
-    def __init__(self, database: "PlaceDatabase", threshold: float, length: int = 10, path_velocities=None,
+    def __init__(self, database: PlaceDatabase, threshold: float, length: int = 10, path_velocities=None,
                  method: str | None = None, path_score: str = "stouffer"):
-        from collections import deque
-
-        from .database import check_threshold
-
         check_threshold(threshold)
         if not is_positive_int(length):
             raise ValueError(f"sequence length must be an integer >= 1, got {length!r}")
@@ -153,6 +152,8 @@ class SequenceRelocaliser:
         self.database, self.threshold, self.length = database, float(threshold), length
         self.path_velocities = velocities() if path_velocities is None else np.asarray(path_velocities, np.float64)
         self.method = method or database.recognizer.config.matching.method
+        if self.method not in ("landmarks", "holistic", "fusion"):
+            raise ValueError(f"unknown method {self.method!r}; accepted: 'landmarks', 'holistic', 'fusion'")
         self.path_score = path_score
         self._rows: deque[np.ndarray] = deque(maxlen=length)   # the last frames' scores, oldest first
 
@@ -160,14 +161,11 @@ class SequenceRelocaliser:
         """Forget the frames so far: the next frame starts a new run."""
         self._rows.clear()
 
-    def process(self, image) -> "Match | None":
+    def process(self, image) -> Match | None:
         return self.step(image)[0]
 
-    def step(self, image) -> "tuple[Match | None, Match | None]":
+    def step(self, image) -> tuple[Match | None, Match | None]:
         """(what :meth:`process` gives, the best match whatever its score; None for an empty map)."""
-        from .database import Match
-        from .recognizer import ImageDescription
-
         if self.length == 1:
             return self.database.relocalise_with_best(image, self.threshold, self.method)
         desc = image if isinstance(image, ImageDescription) else self.database.recognizer.describe(image)

@@ -267,6 +267,7 @@ def test_length_one_is_relocalise_frame_by_frame(route_map):
     ({"threshold": float("nan")}, "finite threshold"),
     ({"threshold": 1.0, "length": 0}, "sequence length must be an integer >= 1"),
     ({"threshold": 1.0, "path_score": "max"}, "path_score must be one of stouffer, mean"),
+    ({"threshold": 1.0, "method": "hog"}, "unknown method 'hog'"),
 ])
 def test_the_relocaliser_refuses_bad_arguments(route_map, kwargs, message):
     with pytest.raises(ValueError, match=message):
