@@ -742,9 +742,7 @@ def _frames(source: str, on_skip=None):
         return
     if not path.is_file():
         raise OSError(f"{source}: no such folder or video file")
-    from calc_core.data import IMAGE_SUFFIXES
-
-    if path.suffix.lower() in IMAGE_SUFFIXES:   # one frame of the folder, given for the folder
+    if _is_image_file(source):   # one frame of the folder, given for the folder
         raise OSError(f"{source}: an image; loops takes a folder of frames or a video file "
                       f"(its folder: {path.parent})")
     # FFmpeg's own complaints about a file it cannot decode go to stderr; our one line says it

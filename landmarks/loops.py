@@ -26,7 +26,7 @@ from calc_core.config import check as check_config
 
 from .database import PlaceDatabase, zscore
 from .recognizer import ImageDescription, PlaceRecognizer
-from .sequence import row_zscores, sequence_scores, velocities
+from .sequence import row_zscores, scored_row, sequence_scores, velocities
 
 
 # thresholds with no false closure on the Gardens Point revisit of eval.loop_check (docs/runs/loop_check.txt)
@@ -381,9 +381,7 @@ class LoopDetector:
         """This frame's candidates scored by their best path through the last frames' scores. A
         shortlist's filler (images it left out: no landmark score) is not a score: NaN, which
         sequence matching counts as the row's mean."""
-        row = scored.scores.astype(np.float64)
-        if scale != "holistic":
-            row[np.isnan(scored.landmark)] = np.nan
+        row = scored_row(scored, scale)
         self._rows.append(row_zscores(row[None])[0])   # a frame's z-scores never change: taken once
         rows = np.zeros((len(self._rows), len(row)))     # earlier frames had fewer candidates: 0, their mean
         for i, r in enumerate(self._rows):

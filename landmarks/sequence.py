@@ -129,6 +129,16 @@ def sequence_scores(scores: np.ndarray, length: int, path_velocities=None, norma
     return best
 
 
+def scored_row(scored, method: str) -> np.ndarray:
+    """One frame's scores (:class:`ScoredImages`) as sequence matching takes them: float64, with
+    the shortlist's filler (images a landmark method did not score) NaN, which paths count as the
+    row's mean; a holistic row is scored throughout."""
+    row = scored.scores.astype(np.float64)
+    if method != "holistic":
+        row[np.isnan(scored.landmark)] = np.nan
+    return row
+
+
 class SequenceRelocaliser:
     """Relocalise a stream of frames, in order, against a map whose images were added in route
     order (as ``db add`` adds a folder of frames): ``process(image)`` gives a :class:`Match` or
@@ -175,10 +185,7 @@ class SequenceRelocaliser:
             return None, None
         if self._rows and len(self._rows[-1]) != len(s.scores):   # images were added: old rows do not line up
             self.reset()
-        row = s.scores.astype(np.float64)
-        if self.method != "holistic":   # shortlist filler is not a score: paths count it as the row's mean
-            row[np.isnan(s.landmark)] = np.nan
-        self._rows.append(row)
+        self._rows.append(scored_row(s, self.method))
         rows = np.stack(self._rows)
         path = sequence_scores(rows, len(rows), self.path_velocities, path_score=self.path_score,
                                queries=[len(rows) - 1])[0]
