@@ -13,20 +13,12 @@ from landmarks.config import ConfigError, RecognizerConfig
 from landmarks.loops import LoopConfig, LoopDetector
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
 from shared_data import SHARED, needs_bing
+from synthetic import random_place as _place
 
 
 @pytest.fixture
 def recognizer():
     return PlaceRecognizer(RecognizerConfig(), encoder=CalcEncoder.untrained(0, precision="fp32"))
-
-
-def _place(rng, n=12):
-    lm = rng.random((n, 1064)).astype(np.float32)
-    lm /= np.linalg.norm(lm, axis=1, keepdims=True)
-    xy = rng.uniform(0, 500, (n, 2))
-    boxes = np.concatenate([xy, xy + rng.uniform(30, 120, (n, 2))], 1).astype(np.float32)
-    h = rng.random(1064).astype(np.float32)
-    return ImageDescription(boxes=boxes, landmarks=lm, holistic=h / np.linalg.norm(h), image_size=(640, 640))
 
 
 def _stream(places, order):

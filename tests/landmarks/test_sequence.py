@@ -13,6 +13,7 @@ from landmarks.database import PlaceDatabase
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
 from landmarks.sequence import SequenceRelocaliser, row_zscores, sequence_scores, velocities
 from shared_data import SHARED, needs_bing
+from synthetic import random_place, unit
 
 
 def test_velocities():
@@ -191,24 +192,11 @@ def test_scoring_some_queries_gives_their_rows_of_the_whole():
 
 
 # -- SequenceRelocaliser: a stream of frames against a map -------------------------------------
-def _description(rng, n=12):
-    lm = rng.random((n, 1064)).astype(np.float32)
-    xy = rng.uniform(0, 500, (n, 2))
-    boxes = np.concatenate([xy, xy + rng.uniform(30, 120, (n, 2))], 1).astype(np.float32)
-    return ImageDescription(boxes=boxes, landmarks=lm / np.linalg.norm(lm, axis=1, keepdims=True),
-                            holistic=_unit(rng.random(1064)), image_size=(640, 640))
-
-
-def _unit(v):
-    v = np.asarray(v, np.float32)
-    return v / np.linalg.norm(v)
-
-
 def _seen_again(desc, rng, noise=0.6):
     """The place of ``desc`` seen again: every descriptor moved by noise."""
     lm = desc.landmarks + noise * rng.random(desc.landmarks.shape).astype(np.float32) / 32
     return ImageDescription(boxes=desc.boxes, landmarks=lm / np.linalg.norm(lm, axis=1, keepdims=True),
-                            holistic=_unit(desc.holistic + noise * rng.random(1064) / 32), image_size=desc.image_size)
+                            holistic=unit(desc.holistic + noise * rng.random(1064) / 32), image_size=desc.image_size)
 
 
 @pytest.fixture
@@ -219,7 +207,7 @@ def route_map():
     cfg = RecognizerConfig()
     cfg.matching.shortlist = 6
     db = PlaceDatabase(PlaceRecognizer(cfg, encoder=CalcEncoder.untrained(0, precision="fp32")))
-    places = [_description(rng) for _ in range(16)]
+    places = [random_place(rng) for _ in range(16)]
     for k, d in enumerate(places):
         db.add(f"p{k:02d}", d)
     return db, [_seen_again(places[i], rng) for i in range(4, 12)]
