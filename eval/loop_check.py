@@ -1,7 +1,7 @@
 """How often does online loop closure close, and how often falsely, on a real revisit?
 
 ``python -m eval.loop_check [--data-root DIR] [--step S] [--traversals A,B,...] [--thresholds T,...]
-[--reverse] [--sequence-length L] [--cache-dir DIR]`` builds a stream from Gardens Point:
+[--reverse] [--sequence-length L] [--cache-dir DIR] [--config FILE]`` builds a stream from Gardens Point:
 day_left frames 0, S, 2S, ... (one traversal), then day_right over the same frames (a revisit
 from the other side of the path; with ``--reverse`` in reverse order, a loop driven the other
 way), or the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
@@ -26,8 +26,8 @@ NEAR = 6
 SWEPT_THRESHOLDS = {"landmarks": (0.1, 0.15, 0.2, 0.25), "fusion": (3.0, 3.5, 3.75, 4.0),
                     "auto": (3.0, 3.5, 3.75, 4.0)}
 # with --sequence-length > 1, paths of z-scores (landmark z-scores run higher: their rows are sparse)
-SWEPT_SEQUENCE_THRESHOLDS = {"landmarks": (10.0, 12.0, 13.0, 14.0, 16.0), "fusion": (7.0, 8.0, 8.5, 9.0, 10.0),
-                             "auto": (7.0, 8.0, 8.5, 9.0, 10.0)}
+SWEPT_SEQUENCE_THRESHOLDS = {"landmarks": (10.0, 12.0, 13.0, 14.0, 16.0),
+                             "fusion": (8.0, 9.0, 10.0, 10.5, 11.0, 12.0), "auto": (8.0, 9.0, 10.0, 10.5, 11.0, 12.0)}
 
 
 def replay(history, cfg, labels) -> dict:
@@ -74,6 +74,8 @@ def main(argv=None) -> int:
                    help="score candidates by their best path through the last L frames (default: LoopConfig's, "
                         "10; 1 = each frame alone)")
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
+    p.add_argument("--config", metavar="FILE", help="recogniser TOML (default: the defaults), e.g. "
+                   "configs/loops.toml: thresholds are measured for the config that describes the frames")
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
@@ -95,9 +97,15 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
-    from landmarks.config import RecognizerConfig
+    from landmarks.config import ConfigError, RecognizerConfig
     from landmarks.loops import LoopConfig, LoopDetector, default_threshold
     from landmarks.recognizer import PlaceRecognizer
+
+    try:   # before any frame is read
+        config = RecognizerConfig.from_flag(args.config)
+    except (ConfigError, OSError) as exc:
+        print(f"error: --config: {exc}", file=sys.stderr)
+        return 2
 
     if args.sequence_length is None:
         args.sequence_length = LoopConfig().sequence_length
@@ -114,7 +122,7 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    recognizer = PlaceRecognizer(RecognizerConfig())
+    recognizer = PlaceRecognizer(config)
     method = make_method("landmarks", recognizer)
     frames = range(0, len(streams[traversals[0]]), args.step)
     described = {}   # traversal -> {frame: description}, only the frames of the stream
@@ -146,7 +154,8 @@ def main(argv=None) -> int:
         sequences = args.sequence_length > 1
         for t in thresholds or (SWEPT_SEQUENCE_THRESHOLDS if sequences else SWEPT_THRESHOLDS)[name]:
             r = replay(det.history, replace(base, threshold=t), labels)
-            mark = " (default)" if t == default_threshold(name, sequence_length=args.sequence_length) else ""
+            mark = " (default)" if t == default_threshold(name, sequence_length=args.sequence_length,
+                                                          n_landmarks=config.proposals.n_landmarks) else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")

@@ -24,6 +24,7 @@ import numpy as np
 
 from calc_core.config import check as check_config
 
+from .config import ProposalConfig
 from .database import PlaceDatabase, zscore
 from .recognizer import ImageDescription, PlaceRecognizer
 from .sequence import row_zscores, scored_row, sequence_scores, velocities
@@ -36,11 +37,14 @@ DEFAULT_THRESHOLDS = {"landmarks": 0.15, "fusion": 3.75}
 UNWHITENED_LANDMARK_THRESHOLD = 0.25
 
 
-# sequence scores (sum of z-scores / sqrt(frames)), by (method, sequence length), measured the
-# same way: the lowest swept threshold with no false closure on the two day streams with the
-# encoders at either precision (bf16 allowed 8.5 for auto and fusion, fp32 has a false closure
-# there: docs/runs/loop_check_bf16.txt, docs/runs/loop_check.txt)
-DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10): 9.0, ("fusion", 10): 9.0, ("landmarks", 10): 14.0}
+# sequence scores (sum of z-scores / sqrt(frames)), by (method, sequence length, landmarks per
+# image), measured the same way: the lowest swept threshold with no false closure on the two day
+# streams. With 50 landmarks (the default until 2026-12-18, configs/loops.toml) at either encoder
+# precision (bf16 allowed 8.5 for auto and fusion, fp32 has a false closure there:
+# docs/runs/loop_check_bf16.txt); with 200 (the default) in fp32 (docs/runs/loop_check.txt): more
+# landmarks make neighbouring frames' paths score alike, and near misses need a higher threshold
+DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 9.0, ("fusion", 10, 50): 9.0, ("landmarks", 10, 50): 14.0,
+                               ("auto", 10, 200): 12.0, ("fusion", 10, 200): 12.0, ("landmarks", 10, 200): 14.0}
 
 
 # below this a path threshold is taken for a single-frame one (landmarks 0.15, fusion 3.75): on a
@@ -51,14 +55,18 @@ MIN_SEQUENCE_THRESHOLD = 5.0
 MEASURED_VELOCITIES = (0.8, 1.25)
 
 
-def default_threshold(method: str, whitened_landmarks: bool = True, sequence_length: int = 1) -> float | None:
+def default_threshold(method: str, whitened_landmarks: bool = True, sequence_length: int = 1,
+                      n_landmarks: int | None = None) -> float | None:
     """The measured default threshold of ``method`` ("auto": of its fusion frames) for a
     recogniser that does (or does not) whiten its landmark descriptors; with sequences, of that
-    method and length (at the default velocities). None where none was measured."""
+    method and length (at the default velocities) for a recogniser keeping ``n_landmarks`` boxes
+    per image (None: the default's). None where none was measured. Single-frame thresholds were
+    measured alike at 50 and 200 landmarks."""
     if sequence_length > 1:   # measured with whitened crops; landmark paths alone differ without
         if method == "landmarks" and not whitened_landmarks:
             return None
-        return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length))
+        n = ProposalConfig().n_landmarks if n_landmarks is None else n_landmarks
+        return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length, n))
     if method == "landmarks" and not whitened_landmarks:
         return UNWHITENED_LANDMARK_THRESHOLD
     return DEFAULT_THRESHOLDS.get("fusion" if method == "auto" else method)
@@ -73,8 +81,9 @@ class LoopConfig:
     # landmarks before. Landmark scores (spatially verified) keep one scale however many frames
     # are candidates; fusion's z-scores do not (with n candidates none can exceed sqrt(n - 1)),
     # until the two-stage query takes them over a full shortlist (100 images by default). On the
-    # Gardens Point revisits auto closes as many frames as fusion or more, and never fewer than
-    # landmarks, at no false closure (docs/high_precision.md).
+    # Gardens Point revisits, with 50 landmarks per image (configs/loops.toml), auto closes as many
+    # frames as fusion or more, and never fewer than landmarks, at no false closure; with the
+    # default's 200, landmarks alone close more (docs/high_precision.md).
     method: str = "auto"
     # the score a match must reach: with sequences a path's score, whatever the method; with
     # sequence_length 1 on the scale of `method` (auto: of its fusion frames). None = the measured
@@ -105,11 +114,12 @@ class LoopConfig:
         descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
         return self.measured_threshold() if self.threshold is None else self.threshold
 
-    def measured_threshold(self, whitened_landmarks: bool = True) -> float:
+    def measured_threshold(self, whitened_landmarks: bool = True, n_landmarks: int | None = None) -> float:
         """The measured default threshold of this method and sequence setting for a recogniser
-        that does (or does not) whiten its landmark descriptors; ValueError where none was measured."""
+        that does (or does not) whiten its landmark descriptors and keeps ``n_landmarks`` boxes
+        per image (None: the default's); ValueError where none was measured."""
         sequences = self.sequence_length > 1
-        default = default_threshold(self.method, whitened_landmarks, self.sequence_length)
+        default = default_threshold(self.method, whitened_landmarks, self.sequence_length, n_landmarks)
         if default is not None and (not sequences or self._velocities() == MEASURED_VELOCITIES):
             return default
         if not sequences:
@@ -118,7 +128,8 @@ class LoopConfig:
             why = (" for unwhitened landmark descriptors ([crops] whiten = false, or weights without a landmark "
                    "whitening)")
         else:
-            why = f" (measured: {_measured()})"
+            n = ProposalConfig().n_landmarks if n_landmarks is None else n_landmarks
+            why = f" with {n} landmarks per image (measured: {_measured()})"
         raise ValueError(f"{self._setting()} has no measured default threshold{why}: set 'threshold'")
 
     def _velocities(self) -> tuple[float, float]:
@@ -183,7 +194,7 @@ class LoopConfig:
 
 
 def _measured() -> str:
-    return ", ".join(f"{m} {t:g} at length {n}" for (m, n), t in DEFAULT_SEQUENCE_THRESHOLDS.items())
+    return ", ".join(f"{m} {t:g} at length {n} with {k} landmarks" for (m, n, k), t in DEFAULT_SEQUENCE_THRESHOLDS.items())
 
 
 @dataclass(frozen=True)
@@ -307,7 +318,7 @@ class LoopDetector:
         whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
         if self.config.threshold is None:
             try:
-                default = self.config.measured_threshold(whitened)
+                default = self.config.measured_threshold(whitened, recognizer.config.proposals.n_landmarks)
             except ValueError as exc:   # said as check_config says the others
                 raise ValueError(f"LoopConfig: {exc}") from None
             self.config = replace(self.config, threshold=default)

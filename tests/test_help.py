@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import pytest
 
+from shared_data import REPO
+
 
 def _help(main, argv: list[str], capsys) -> str:
     with pytest.raises(SystemExit) as done:
@@ -63,10 +65,16 @@ def test_loops_help_states_the_default_thresholds_it_applies(capsys):
     # change of a default must change the help with it
     from landmarks.loops import (DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS, UNWHITENED_LANDMARK_THRESHOLD,
                                  LoopConfig)
-    n = LoopConfig.sequence_length
-    fusion, landmarks = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n)], DEFAULT_SEQUENCE_THRESHOLDS[("landmarks", n)]
-    assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n)] == fusion   # the help gives one value for the two
+    from landmarks.config import ProposalConfig, RecognizerConfig
+    n, k = LoopConfig.sequence_length, ProposalConfig().n_landmarks
+    fusion, landmarks = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n, k)], DEFAULT_SEQUENCE_THRESHOLDS[("landmarks", n, k)]
+    assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n, k)] == fusion   # the help gives one value for the two
+    loops_preset = RecognizerConfig.from_toml(REPO / "configs" / "loops.toml").proposals.n_landmarks
+    preset_fusion = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n, loops_preset)]
+    assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n, loops_preset)] == preset_fusion
     says = (f"with {n}-frame sequences: {fusion:g} for auto and fusion, {landmarks:g} for landmarks; "
+            f"with {loops_preset} landmarks per image (--config configs/loops.toml: more closures, faster) "
+            f"{preset_fusion:g} for auto and fusion; "
             f"with --sequence-length 1: {DEFAULT_THRESHOLDS['landmarks']:g} for landmarks "
             f"({UNWHITENED_LANDMARK_THRESHOLD:g} unwhitened), {DEFAULT_THRESHOLDS['fusion']:g} for fusion z-scores")
     assert says in _help(_landmarks, ["loops"], capsys)

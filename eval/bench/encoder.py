@@ -18,6 +18,7 @@ from eval.datasets import REPO_ROOT
 from landmarks import ImageDescription, PlaceRecognizer
 from landmarks.crops import crop_landmarks
 
+from .params import IMAGE_BATCH
 from .timing import interleaved_median_ms
 
 
@@ -58,8 +59,8 @@ def bench_encoder(encoder: CalcEncoder, per_image_batches: Sequence[np.ndarray],
                   warmup: int, repeats: int) -> dict:
     """crops/s of the optimised vs the plain encoder at each batch size, same crops for both.
 
-    Batch 51 (50 landmarks + the whole image) is one image's batch as describe() runs it; other
-    sizes take crops in order across images.
+    Batch IMAGE_BATCH (the default's landmarks + the whole image) is one image's batch as describe()
+    runs it; other sizes take crops in order across images.
     """
     plain = plain_fp32_twin(encoder)
     pool = np.concatenate(per_image_batches, axis=0)
@@ -103,7 +104,7 @@ print(json.dumps({"retained": retained, "ms": statistics.median(times[2:])}))
 """
 
 
-def bench_fresh_process_malloc(batch: int = 51, repeats: int = 9, rounds: int = 2) -> dict:
+def bench_fresh_process_malloc(batch: int = IMAGE_BATCH, repeats: int = 9, rounds: int = 2) -> dict:
     """Encoder ms per batch in fresh processes, with calc_core.retain_freed_memory and without.
 
     In a fresh process glibc's adaptive malloc thresholds are still low, so freed activations go

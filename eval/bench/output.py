@@ -51,6 +51,12 @@ def describe_rows(r: dict) -> Iterator[Row]:
            f"median of {r['describe_runs']}")
     for k, v in r["describe_ms_by_stage"].items():
         yield f"  stage {k}", f"{v:.1f} ms", "median per stage"
+    if "describe_fewer_ms" in r:
+        n = r["describe_fewer_n_landmarks"]
+        yield (f"describe {w}x{h}, {n} landmarks", f"{r['describe_fewer_ms']:.1f} ms",
+               f"in turn with the default ({r['describe_default_ms_beside_fewer']:.1f} ms): default "
+               f"x{r['describe_default_over_fewer']:.2f}; boxes found {r['describe_fewer_boxes_found']} / "
+               f"{r['describe_default_boxes_found']}")
 
 
 def query_rows(r: dict) -> Iterator[Row]:

@@ -3,16 +3,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from landmarks.config import ProposalConfig
+
+# one image's encoder batch as describe() runs it: the default's landmarks and the whole image
+IMAGE_BATCH = ProposalConfig().n_landmarks + 1
+
 
 @dataclass
 class BenchParams:
     """Sizes and repeat counts; ``full()`` and ``quick()`` are the two presets."""
 
-    encoder_batches: tuple[int, ...] = (256, 51)   # the first is the headline batch
+    encoder_batches: tuple[int, ...] = (256, IMAGE_BATCH)   # the first is the headline batch
     encoder_warmup: int = 2
     encoder_repeats: int = 5
     describe_warmup: int = 2
     describe_runs: int = 15
+    fewer_landmarks: int = 50                       # describe timed beside the default (configs/realtime.toml's)
     n_pairs: int = 10                               # gardens_point_mini day/night pairs used
     n_train_images: int = 36                        # extra real images (variety of the databases)
     db_sizes: tuple[int, ...] = (100, 1_000, 10_000, 30_000)
@@ -53,9 +59,9 @@ class BenchParams:
 
     @classmethod
     def quick(cls) -> "BenchParams":
-        # batch 51 only: the plain fp32 port needs ~10 s per batch of 256 on a busy 2-core box
+        # one image's batch only: the plain fp32 port needs ~10 s per batch of 256 on a busy 2-core box
         # describe needs no warm-up there: 20+ images have been described before it is timed
-        return cls(encoder_batches=(51,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
+        return cls(encoder_batches=(IMAGE_BATCH,), encoder_warmup=1, encoder_repeats=4, describe_warmup=0,
                    describe_runs=3, n_train_images=4, db_sizes=(100, 1_000), exhaustive_max=1_000,
                    query_repeats=3, fresh_process_rounds=1, shortlist_sweep=(200,), recall_distractors=100,
                    recall_shortlist_sweep=(25,), heldout_places=20, reference_rounds=3,

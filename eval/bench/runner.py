@@ -15,12 +15,12 @@ from landmarks import PlaceDatabase, PlaceRecognizer, RecognizerConfig
 from landmarks.images import load_image
 
 from .build import bench_ray_build
-from .describe import bench_describe
+from .describe import bench_describe, bench_describe_fewer_landmarks
 from .encoder import bench_encoder, bench_fresh_process_malloc, real_crops
 from .inputs import describe_all, load_encoder, machine_info, make_recognizer, train_image_sample, train_images_dir
 from .memory import bench_float16, peak_rss_mb, storage_bytes_per_image
 from .onnx import bench_onnx_runtimes
-from .params import BenchParams
+from .params import IMAGE_BATCH, BenchParams
 from .queries import bench_queries, bench_whitened_landmarks
 from .recall import recall_headline, recall_sets
 from .reference import reference_speed_section
@@ -67,8 +67,10 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
     log("describe 640x480 ...")
     img640 = cv2.resize(day_img[0], (640, 480), interpolation=cv2.INTER_AREA)
     res.update(bench_describe(recognizer, img640, p.describe_warmup, p.describe_runs))
+    res.update(bench_describe_fewer_landmarks(recognizer, img640, p.fewer_landmarks, p.describe_warmup,
+                                              p.describe_runs))
 
-    port_batch = next((b for b in batches if len(b) == 51), batches[0])
+    port_batch = next((b for b in batches if len(b) == IMAGE_BATCH), batches[0])
     log("encoder beside onnxruntime / OpenVINO ...")
     res.update(bench_onnx_runtimes(encoder, port_batch, p.encoder_warmup, p.encoder_repeats))
 

@@ -53,7 +53,7 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     assert rc == 0, out
     assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1
     # LoopConfig's default, 10-frame sequences, swept on their own scale
-    assert "; sequences of 10 frames" in out and re.search(r"^auto +9\.000 .*\(default\)$", out, re.M)
+    assert "; sequences of 10 frames" in out and re.search(r"^auto +12\.000 .*\(default\)$", out, re.M)
     rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path),
                "--sequence-length", "1", "--methods", "auto"])
     out = capsys.readouterr().out
@@ -65,6 +65,16 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     assert "--sequence-length must be >= 1, got 0" in capsys.readouterr().err
     assert main(["--data-root", str(SHARED / "data"), "--traversals", "day_left"]) == 2
     assert "--traversals: at least two different traversals" in capsys.readouterr().err
+
+
+def test_a_bad_config_is_named_before_any_frame_is_read(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[proposals]\nn_landmark = 50\n")
+    assert main(["--config", str(bad), "--data-root", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and f"error: --config: {bad}" in err and "n_landmark" in err
+    assert main(["--config", str(tmp_path / "missing.toml"), "--data-root", str(tmp_path)]) == 2
+    assert "missing.toml" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("thresholds", ["0.2,nan", "inf", "0.2,,0.3", "high"])

@@ -25,13 +25,20 @@ def test_landmarks_toml_holds_every_default():
     assert RecognizerConfig.from_toml(CONFIGS / "landmarks.toml").to_dict() == RecognizerConfig().to_dict()
 
 
-def test_realtime_preset_changes_only_the_storage_and_what_it_needs():
+def test_realtime_preset_changes_only_the_storage_the_landmark_count_and_what_they_need():
     preset = flat(RecognizerConfig.from_toml(CONFIGS / "realtime.toml").to_dict())
     default = flat(RecognizerConfig().to_dict())
     assert {k for k in default if preset[k] != default[k]} == {"matching.storage", "crops.centre",
-                                                               "verification.enabled"}
+                                                               "verification.enabled", "proposals.n_landmarks"}
     assert preset["matching.storage"] == "int8" and preset["crops.centre"] is False
     assert preset["verification.enabled"] is False
+    assert preset["proposals.n_landmarks"] == 50 < default["proposals.n_landmarks"] == 200
+
+
+def test_loops_preset_changes_only_the_landmark_count():
+    preset = flat(RecognizerConfig.from_toml(CONFIGS / "loops.toml").to_dict())
+    default = flat(RecognizerConfig().to_dict())
+    assert {k: preset[k] for k in default if preset[k] != default[k]} == {"proposals.n_landmarks": 50}
 
 
 def test_int8_storage_with_centred_landmarks_is_refused_naming_both_options():

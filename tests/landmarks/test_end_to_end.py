@@ -19,7 +19,7 @@ def test_describe_real_image(recognizer, mini_dir):
     d = recognizer.describe(mini_dir / "day" / "0.jpg")
     assert d.image_size == (960, 540)
     # the bundled crop weights whiten landmark descriptors to 128 values; whole images keep 1,064
-    assert 10 <= d.n_landmarks <= 50 and d.landmarks.shape == (d.n_landmarks, 128) == (d.n_landmarks, recognizer.landmark_dim)
+    assert 10 <= d.n_landmarks <= recognizer.config.proposals.n_landmarks and d.landmarks.shape == (d.n_landmarks, 128) == (d.n_landmarks, recognizer.landmark_dim)
     np.testing.assert_allclose(np.linalg.norm(d.landmarks, axis=1), 1, atol=1e-4)
     assert d.holistic.shape == (1064,) and np.isfinite(d.landmarks).all()
     assert set(d.timings_ms) >= {"proposals", "crops", "encode", "total"}

@@ -12,7 +12,7 @@ from landmarks.cli import main
 from landmarks.config import ConfigError, RecognizerConfig
 from landmarks.loops import LoopConfig, LoopDetector
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
-from shared_data import SHARED, needs_bing
+from shared_data import REPO, SHARED, needs_bing
 from synthetic import random_place as _place
 
 
@@ -156,13 +156,31 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
         == [(3.75, 0.15), (3.75, 0.25)]
     # sequences: every frame's scores are z-scores, whitened or not, fused with holistic ones; landmark
     # paths alone were measured with whitened crops only
-    assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 9.0
+    assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 12.0
     assert LoopDetector(whitened, LoopConfig(method="landmarks")).config.threshold == 14.0
     with pytest.raises(ValueError, match="no measured default threshold for unwhitened landmark descriptors"):
         LoopDetector(plain, LoopConfig(method="landmarks"))
     assert LoopDetector(plain, LoopConfig(method="landmarks", threshold=15.0)).config.threshold == 15.0
     mine = single(method="landmarks", threshold=0.3)
     assert LoopDetector(plain, mine).config.threshold == 0.3 and mine.threshold == 0.3
+
+
+def test_sequence_defaults_follow_the_recognisers_landmark_count():
+    """Path thresholds were measured at 50 landmarks per image (configs/loops.toml) and at the
+    default 200; another count has none, and the error says which were measured."""
+    from landmarks.config import ProposalConfig
+
+    def detector(n, **options):
+        cfg = RecognizerConfig(precision="fp32", proposals=ProposalConfig(n_landmarks=n))
+        return LoopDetector(PlaceRecognizer(cfg), LoopConfig(**options))
+
+    assert detector(50).config.threshold == 9.0 and detector(200).config.threshold == 12.0
+    assert detector(50, method="landmarks").config.threshold == 14.0
+    assert detector(100, threshold=11.0).config.threshold == 11.0
+    with pytest.raises(ValueError, match=r"no measured default threshold with 100 landmarks per image \(measured: "
+                                         r"auto 9 at length 10 with 50 landmarks"):
+        detector(100)
+    assert detector(100, sequence_length=1).config.threshold == 3.75   # single frames: alike at 50 and 200
 
 
 def test_thresholds_default_per_method():
@@ -189,9 +207,9 @@ def test_thresholds_default_per_method():
 def test_sequence_thresholds_default_per_method_and_length():
     # the default scores candidates by 10-frame paths, at the thresholds eval.loop_check measured
     assert LoopConfig().sequence_length == 10
-    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [9.0, 9.0, 14.0]
+    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [12.0, 12.0, 14.0]
     # one scale for every frame: auto's landmark frames have no threshold of their own
-    assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 9.0
+    assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 12.0
     with pytest.raises(ValueError, match="'landmark_threshold' does not apply with 'sequence_length' > 1"):
         LoopConfig(landmark_threshold=0.2).validate()
     with pytest.raises(ValueError, match="'sequence_length' 5 has no measured default threshold.*set 'threshold'"):
@@ -330,9 +348,10 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
     for k, (side, i) in enumerate(frames):
         shutil.copy(root / side / f"Image{i:03d}.jpg", stream / f"{k:03d}_{side}_{i:03d}.jpg")
     (stream / "030_broken.jpg").write_bytes(b"not a jpeg")      # one bad frame is skipped, not fatal
-    # the measured velocities given explicitly keep the measured default threshold
+    # the loop preset (50 landmarks, its own measured threshold); the measured velocities given
+    # explicitly keep the measured default threshold
     assert main(["loops", str(stream), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir),
-                 "--sequence-velocity", "0.8:1.25"]) == 0
+                 "--config", str(REPO / "configs" / "loops.toml"), "--sequence-velocity", "0.8:1.25"]) == 0
     captured = capsys.readouterr()
     printed = captured.out
     assert "030_broken.jpg" in captured.err
@@ -386,8 +405,9 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     assert main(["loops", str(tmp_path), "--sequence-length", "5"]) == 2
-    assert "--sequence-length 5 has no measured default threshold (measured: auto 9 at length 10, fusion 9 at " \
-           "length 10, landmarks 14 at length 10): set --threshold" in capsys.readouterr().err
+    assert "--sequence-length 5 has no measured default threshold with 200 landmarks per image (measured: auto 9 " \
+           "at length 10 with 50 landmarks, fusion 9 at length 10 with 50 landmarks, landmarks 14 at length 10 with " \
+           "50 landmarks, auto 12 at length 10 with 200 landmarks" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--threshold", "3.75"]) == 2     # the single-frame default before
     assert "--threshold = 3.75 is on a single-frame scale" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--sequence-length", "1", "--sequence-velocity", "3:9"]) == 2

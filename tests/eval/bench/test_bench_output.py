@@ -21,6 +21,8 @@ def test_table_formats_every_field(tiny_run):
     assert "two-stage recall@1: largest net drop" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert "exhaustive landmark scoring, 10 images, float16" in table
+    fewer_row = table.split("describe 640x480, 50 landmarks")[1].split("\n")[0]
+    assert f"x{res['describe_default_over_fewer']:.2f}" in fewer_row and "in turn with the default" in fewer_row
     assert "beside the plain port" not in table                           # no 1k database in this run
     unmeasured = dict(res, **recall_headline({"gardens_point_mini": sets["gardens_point_mini"]}))
     # the mini set alone cannot show a loss here: the headline row says so instead of a 0.0
