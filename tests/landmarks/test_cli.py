@@ -374,7 +374,8 @@ def test_db_info_shows_how_a_map_was_built_whatever_the_recogniser(capsys, monke
         assert info["differs_from_recogniser"].split("; ")[:5] == [
             f"CALC weights {map_hash} in the map, {default_hash} now", "[crops] centre = false in the map, true now",
             "landmark whitening off in the map, on now",   # the bundled crop weights carry one
-            "proposals.source = 'grid' in the map, 'bing' now", "proposals.n_landmarks = 8 in the map, 50 now"]
+            "proposals.source = 'grid' in the map, 'bing' now",
+            f"proposals.n_landmarks = 8 in the map, {ProposalConfig().n_landmarks} now"]
         rc, out, err = in_process(capsys, monkeypatch, "db", "info", path, *as_built)
         assert rc == 0 and json.loads(out)["differs_from_recogniser"] is None, err
 
