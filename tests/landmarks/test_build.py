@@ -42,7 +42,8 @@ def _kill_at_third_chunk(monkeypatch):
 
 
 def _config() -> RecognizerConfig:
-    return RecognizerConfig(proposals=ProposalConfig(bing_dir=str(BING_DIR), allow_download=False))
+    # building is what is tested, not the landmark count: 50 boxes (not the default's 200) keep it quick
+    return RecognizerConfig(proposals=ProposalConfig(bing_dir=str(BING_DIR), allow_download=False, n_landmarks=50))
 
 
 def _tree(folder: Path) -> dict[str, bytes]:
@@ -116,7 +117,7 @@ def test_ray_missing_is_one_clear_error(tmp_path, monkeypatch):
 
 def _grid_config(tmp_path: Path) -> Path:
     path = tmp_path / "grid.toml"
-    path.write_text('[proposals]\nsource = "grid"\n')
+    path.write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')   # quick: the count is not tested
     return path
 
 
