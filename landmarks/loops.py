@@ -56,17 +56,16 @@ MEASURED_VELOCITIES = (0.8, 1.25)
 
 
 def default_threshold(method: str, whitened_landmarks: bool = True, sequence_length: int = 1,
-                      n_landmarks: int | None = None) -> float | None:
+                      n_landmarks: int = ProposalConfig.n_landmarks) -> float | None:
     """The measured default threshold of ``method`` ("auto": of its fusion frames) for a
     recogniser that does (or does not) whiten its landmark descriptors; with sequences, of that
     method and length (at the default velocities) for a recogniser keeping ``n_landmarks`` boxes
-    per image (None: the default's). None where none was measured. Single-frame thresholds were
+    per image. None where none was measured. Single-frame thresholds were
     measured alike at 50 and 200 landmarks."""
     if sequence_length > 1:   # measured with whitened crops; landmark paths alone differ without
         if method == "landmarks" and not whitened_landmarks:
             return None
-        n = ProposalConfig().n_landmarks if n_landmarks is None else n_landmarks
-        return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length, n))
+        return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length, n_landmarks))
     if method == "landmarks" and not whitened_landmarks:
         return UNWHITENED_LANDMARK_THRESHOLD
     return DEFAULT_THRESHOLDS.get("fusion" if method == "auto" else method)
@@ -114,10 +113,11 @@ class LoopConfig:
         descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
         return self.measured_threshold() if self.threshold is None else self.threshold
 
-    def measured_threshold(self, whitened_landmarks: bool = True, n_landmarks: int | None = None) -> float:
+    def measured_threshold(self, whitened_landmarks: bool = True,
+                           n_landmarks: int = ProposalConfig.n_landmarks) -> float:
         """The measured default threshold of this method and sequence setting for a recogniser
         that does (or does not) whiten its landmark descriptors and keeps ``n_landmarks`` boxes
-        per image (None: the default's); ValueError where none was measured."""
+        per image; ValueError where none was measured."""
         sequences = self.sequence_length > 1
         default = default_threshold(self.method, whitened_landmarks, self.sequence_length, n_landmarks)
         if default is not None and (not sequences or self._velocities() == MEASURED_VELOCITIES):
@@ -128,8 +128,7 @@ class LoopConfig:
             why = (" for unwhitened landmark descriptors ([crops] whiten = false, or weights without a landmark "
                    "whitening)")
         else:
-            n = ProposalConfig().n_landmarks if n_landmarks is None else n_landmarks
-            why = f" with {n} landmarks per image (measured: {_measured()})"
+            why = f" with {n_landmarks} landmarks per image (measured: {_measured()})"
         raise ValueError(f"{self._setting()} has no measured default threshold{why}: set 'threshold'")
 
     def _velocities(self) -> tuple[float, float]:
