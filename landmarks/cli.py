@@ -700,20 +700,21 @@ def _warn_unreachable_threshold(matching, method: str | None, n_images: int, que
     """Fusion scores are z-scores over the images a query is compared with (the map, or its
     shortlist): on a small map a threshold calibrated on a larger one may lie above every score
     it can give, and over two images a z-score only says which of them is closer."""
-    from .database import n_images_scored, scores_in_deviations, zscore_ceiling
+    from .database import n_images_scored, score_ceiling, scores_in_deviations
 
     method = method or matching.method
     if not scores_in_deviations(method, matching) or n_images == 0:
         return
     scored = n_images_scored(method, matching, n_images, query_landmarks)
-    ceiling = zscore_ceiling(scored)
+    ceiling = score_ceiling(method, matching, n_images, query_landmarks)
     if scored <= 2:
         print(f"warning: {method} scores are z-scores over the {scored} image(s) this query is compared with: "
-              f"they rank them and say nothing of how close the best is (they are {ceiling:.0f} at most); use "
+              f"they rank them and say nothing of how close the best is (they are {ceiling:.3g} at most); use "
               f"--method landmarks on so small a map", file=sys.stderr)
     elif threshold > ceiling:
-        print(f"warning: {method} scores are z-scores over the {scored} images this query is compared with, so "
-              f"none exceeds sqrt({scored} - 1) = {ceiling:.3f}: threshold {threshold} cannot be reached; "
+        of_map = f" (of the map's {n_images})" if scored < n_images else ""
+        print(f"warning: {method} scores are z-scores over the {scored} images this query is compared with{of_map}, "
+              f"so none exceeds {ceiling:.3f}: threshold {threshold} cannot be reached; "
               f"calibrate it on this map, or use --method landmarks", file=sys.stderr)
 
 

@@ -109,6 +109,10 @@ class MatchConfig:
     # weighted sum of raw scores
     fusion_rule: Literal["zmax", "zscore", "raw"] = "zscore"
     fusion_weight: float = 0.5
+    # over which images fusion takes the holistic cue's mean and deviation: "scored" = the images
+    # landmark-scored (the shortlist when there is one), "map" = every stored image, so that a
+    # shortlist (the holistic top K, a truncated tail) does not inflate the holistic z-scores
+    fusion_moments: Literal["scored", "map"] = "scored"
     # per-query normalisation, so that thresholds mean the same for every query: "zscore" turns
     # a query's scores into standard deviations above its mean over the database
     query_norm: Literal["none", "zscore"] = "none"

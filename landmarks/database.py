@@ -39,7 +39,7 @@ from calc_core.files import unreadable_reason
 
 from .recognizer import ImageDescription, PlaceRecognizer
 from .score import Quantized, code_sums, holistic_scores, landmark_matches, normaliser, quantize_8bit
-from .shortlist import HolisticIndex, IndexSettings, top_k
+from .shortlist import CosineMoments, HolisticIndex, IndexSettings, top_k
 from .verify import verified_scores
 
 FORMAT_NAME = "landmarks-place-database"
@@ -133,10 +133,11 @@ def is_positive_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
 
 
-def zscore(scores: np.ndarray) -> np.ndarray:
-    """(s - mean) / std over one query's database scores; a constant row becomes zeros."""
-    std = scores.std()
-    return (scores - scores.mean()) / std if std > 0 else np.zeros_like(scores)
+def zscore(scores: np.ndarray, moments: tuple[float, float] | None = None) -> np.ndarray:
+    """(s - mean) / std over one query's database scores (or with the given ``moments``, (mean,
+    std) taken over more images than these); a constant row becomes zeros."""
+    mean, std = moments if moments is not None else (scores.mean(), scores.std())
+    return (scores - mean) / std if std > 0 else np.zeros_like(scores)
 
 
 def zscore_ceiling(n_images: int) -> float:
@@ -152,6 +153,20 @@ def scores_in_deviations(method: str, cfg) -> bool:
     return (method == "fusion" and cfg.fusion_rule != "raw") or cfg.query_norm == "zscore"
 
 
+def score_ceiling(method: str, cfg, n_images: int, query_landmarks: int) -> float:
+    """The highest score ``method`` can give a query over a map of ``n_images`` when its scores
+    are in deviations (:func:`scores_in_deviations`): each z-score's :func:`zscore_ceiling` over
+    the images it is taken over, the holistic one over the whole map with ``fusion_moments = "map"``."""
+    scored = n_images_scored(method, cfg, n_images, query_landmarks)
+    if cfg.query_norm == "zscore" or method != "fusion":
+        return zscore_ceiling(scored)
+    landmark = zscore_ceiling(scored)
+    holistic = zscore_ceiling(n_images if cfg.fusion_moments == "map" else scored)
+    if cfg.fusion_rule == "zmax":
+        return max(landmark, holistic)
+    return cfg.fusion_weight * landmark + (1 - cfg.fusion_weight) * holistic
+
+
 def n_images_scored(method: str, cfg, n_images: int, query_landmarks: int) -> int:
     """Over how many of a map's ``n_images`` a query's scores are compared: the holistic
     shortlist when the two-stage query uses one (a landmark method, a query with enough
@@ -160,7 +175,8 @@ def n_images_scored(method: str, cfg, n_images: int, query_landmarks: int) -> in
     return cfg.shortlist if two_stage else n_images
 
 
-def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg) -> np.ndarray:
+def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg,
+                   holistic_moments: tuple[float, float] | None = None) -> np.ndarray:
     """One query's scores from its landmark-scale and holistic scores over the same images.
 
     The raw scales differ (landmark scores spread over a few hundredths, holistic cosines over
@@ -168,13 +184,15 @@ def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg)
     images (per-query z-scores). ``fusion_rule = "zscore"`` (the default) mixes the two z-scores
     with ``fusion_weight`` (equal weights by default: neither cue wins everywhere, landmarks
     under viewpoint change, the whole image under season change). ``"zmax"`` keeps, per image,
-    the larger of the two; ``"raw"`` mixes the raw scores.
+    the larger of the two; ``"raw"`` mixes the raw scores. ``holistic_moments``: the holistic
+    cosines' (mean, deviation) over the whole map (``fusion_moments = "map"``), when these images
+    are only its shortlist.
     """
     if method == "landmarks":
         return landmark
     if cfg.fusion_rule == "raw":
         return cfg.fusion_weight * landmark + (1 - cfg.fusion_weight) * holistic
-    zl, zh = zscore(landmark), zscore(holistic)
+    zl, zh = zscore(landmark), zscore(holistic, holistic_moments)
     if cfg.fusion_rule == "zmax":
         return np.maximum(zl, zh)
     return cfg.fusion_weight * zl + (1 - cfg.fusion_weight) * zh
@@ -740,6 +758,7 @@ class PlaceDatabase:
         self._alloc(capacity=16, pad=recognizer.config.proposals.n_landmarks)
         self._holistic_index: HolisticIndex | None = None   # of the first _holistic_index.n images
         self._index_build = threading.Lock()
+        self._cosine_moments: CosineMoments | None = None   # of the first _cosine_moments.n images
 
     # -- storage ----------------------------------------------------------------------------
     def _alloc(self, capacity: int, pad: int) -> None:
@@ -889,13 +908,19 @@ class PlaceDatabase:
         snap = self._snapshot()
         # when the code below shortlists (a landmark method, a query with landmarks, a large map)
         two_stage = n_images_scored(method, cfg, snap.n, query.n_landmarks) < snap.n
+        map_moments = method == "fusion" and cfg.fusion_moments == "map"
+        moments = None   # the holistic cosines' (mean, deviation) over the whole map, when fusion asks
         if shortlist_only and two_stage and cfg.shortlist_index != "numpy":
             pick = self._shortlist_index(snap).search(query.holistic, cfg.shortlist)
             if len(pick) == cfg.shortlist:   # HNSW may find fewer: then every image is ranked
+                if map_moments:   # of every image, from sums over the map: none of the others is scored
+                    moments = self._map_moments(snap).mean_std(query.holistic)
                 # these rows only, in storage order as below; as many as the shortlist, they are
                 # scored exhaustively, which is how they are scored among all
                 snap = snap.rows(np.sort(pick))
         hol = holistic_scores(query.holistic, snap.holistic)
+        if map_moments and moments is None:
+            moments = (float(hol.mean()), float(hol.std())) if snap.n else None
         used = np.full(snap.n, "holistic", dtype=object)
         n_mutual = np.zeros(snap.n, np.int64)
         inliers = np.zeros(snap.n, np.int64)
@@ -933,7 +958,7 @@ class PlaceDatabase:
                 scored = every_match
             lm[pick] = np.where(ok[pick], scored, lm[pick])
         scores = np.empty(snap.n)
-        scores[in_list] = combine_scores(lm[in_list], hol[in_list], method, cfg)
+        scores[in_list] = combine_scores(lm[in_list], hol[in_list], method, cfg, moments)
         if cfg.query_norm == "zscore":   # over the scored images only, not the filler below
             scores[in_list] = zscore(scores[in_list])
         # images outside the shortlist rank below every shortlisted one, in holistic order
@@ -964,6 +989,19 @@ class PlaceDatabase:
                 if self._n == index.n:
                     self._holistic_index = index
         return index
+
+    def _map_moments(self, snap: _Snapshot) -> CosineMoments:
+        """The :class:`CosineMoments` of the snapshot's holistic descriptors, extended by the rows
+        added since they were last summed (rows only ever append) and kept for later queries."""
+        kept = self._cosine_moments
+        if kept is None or kept.n > snap.n:
+            kept = CosineMoments.empty(snap.holistic.shape[1])
+        if kept.n < snap.n:
+            kept = kept.extended(snap.holistic[kept.n:snap.n])
+            with self._lock:
+                if self._cosine_moments is None or self._cosine_moments.n < kept.n:
+                    self._cosine_moments = kept
+        return kept
 
     def query(self, image, k: int = 5, method: Method | None = None) -> list[Match]:
         """The k best matches, best first. An empty database gives an empty list."""

@@ -54,6 +54,41 @@ def shortlist(query_holistic: np.ndarray, db_holistic: np.ndarray, k: int) -> np
 
 
 @dataclass(frozen=True)
+class CosineMoments:
+    """The mean and deviation of any query's cosine over ``n`` stored holistic descriptors
+    without scoring them (fusion's holistic z-scores over a whole map, when a FAISS shortlist
+    scores only a few of its images): the mean cosine is linear in the query (the descriptors'
+    sum, ``total``), its mean square quadratic (the sum of their outer products, ``outer``)."""
+
+    n: int
+    total: np.ndarray    # (d,) float64
+    outer: np.ndarray    # (d, d) float64
+
+    @classmethod
+    def empty(cls, dim: int) -> "CosineMoments":
+        return cls(0, np.zeros(dim), np.zeros((dim, dim)))
+
+    def extended(self, rows: np.ndarray, chunk: int = 8192) -> "CosineMoments":
+        """These moments with ``rows`` added, summed in float64 a chunk at a time (a float64
+        copy of a large map would not fit in memory)."""
+        total, outer = self.total.copy(), self.outer.copy()
+        for start in range(0, len(rows), chunk):
+            part = np.asarray(rows[start:start + chunk], np.float64)
+            total += part.sum(axis=0)
+            outer += part.T @ part
+        return CosineMoments(self.n + len(rows), total, outer)
+
+    def mean_std(self, query_holistic: np.ndarray) -> tuple[float, float]:
+        """(mean, population deviation) of the query's cosine over the n descriptors."""
+        if self.n == 0:
+            return 0.0, 0.0
+        q = np.asarray(query_holistic, np.float64)
+        mean = float(self.total @ q) / self.n
+        square = float(q @ self.outer @ q) / self.n
+        return mean, float(np.sqrt(max(square - mean * mean, 0.0)))
+
+
+@dataclass(frozen=True)
 class IndexSettings:
     """What a FAISS index is built with (``matching.shortlist_index``, ``hnsw_m``, ``hnsw_ef_search``)."""
 

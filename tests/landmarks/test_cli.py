@@ -331,7 +331,7 @@ def test_happy_path_query_info_relocalise(capsys, monkeypatch, files, tmp_path: 
     assert rc == 1 and re.fullmatch(r"no match at threshold 99.0 \(best: place0.png, score [0-9.]+\)\n", out)
     assert len(scorings) == 1
     # fusion z-scores over 3 images never exceed sqrt(2): a threshold above it is said to be out of reach
-    assert "over the 3 images this query is compared with, so none exceeds sqrt(3 - 1) = 1.414: threshold 99.0 cannot be reached" in err
+    assert "over the 3 images this query is compared with, so none exceeds 1.414: threshold 99.0 cannot be reached" in err
     best = float(re.search(r"score ([0-9.]+)", out).group(1))
     rc, out, err = in_process(capsys, monkeypatch, "relocalise", db_path, files["image"], "--threshold", "0.5",
                               *common)

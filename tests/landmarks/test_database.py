@@ -173,6 +173,29 @@ def test_fusion_rules_on_per_query_z_scores(recognizer):
     np.testing.assert_allclose(got, [-0.78656, -0.43301, -0.07946, 1.29904], atol=1e-5)
 
 
+@pytest.mark.parametrize("moments", ["scored", "map"])
+def test_fusion_takes_the_holistic_z_scores_over_the_shortlist_or_the_whole_map(recognizer, moments):
+    """With a shortlist (5 of 30 images), "scored" standardises the holistic cosines over the five
+    shortlisted images, "map" over all thirty; the landmark cue is standardised over the five."""
+    rng = np.random.default_rng(12)
+    db = _database(recognizer, [_desc(rng, 8) for _ in range(30)])
+    cfg = recognizer.config.matching
+    cfg.shortlist, cfg.fusion_moments = 5, moments
+    q = _desc(rng, 8)
+    s = db.score_images(q, "fusion")
+    listed = ~np.isnan(s.landmark)
+    hol = db.scores(q, "holistic")[0]
+    assert listed.sum() == 5 and set(np.flatnonzero(listed)) == set(np.argsort(-hol)[:5])
+    z = lambda x, over: (x - over.mean()) / over.std()
+    over = hol if moments == "map" else hol[listed]
+    want = 0.5 * z(s.landmark[listed], s.landmark[listed]) + 0.5 * z(hol[listed], over)
+    np.testing.assert_allclose(s.scores[listed], want, rtol=1e-6, atol=1e-9)
+    cfg.shortlist = 0   # exhaustive: every image is scored, and the two are one
+    hol_all, lm_all = hol, db.score_images(q, "landmarks").scores
+    np.testing.assert_allclose(db.scores(q, "fusion")[0], 0.5 * z(lm_all, lm_all) + 0.5 * z(hol_all, hol_all),
+                               rtol=1e-6, atol=1e-9)
+
+
 def test_calibrate_threshold_by_hand():
     scores = [0.9, 0.8, 0.7, 0.6, 0.5]
     assert calibrate_threshold(scores, [True, True, False, True, True]) == 0.8
@@ -557,9 +580,10 @@ def test_saving_a_map_whose_name_is_a_glob_pattern_leaves_other_maps_temp_files(
 
 
 def test_z_scores_never_exceed_the_ceiling_over_the_images_compared(recognizer):
-    """relocalise warns when a threshold lies above zscore_ceiling(n_images_scored(...)): the bound
-    must hold for the scores a map really gives, shortlist or not, with or without landmarks."""
-    from landmarks.database import n_images_scored, scores_in_deviations, zscore, zscore_ceiling
+    """relocalise warns when a threshold lies above score_ceiling(...): the bound must hold for the
+    scores a map really gives, shortlist or not, with or without landmarks, the holistic z-scores
+    over the shortlist or the whole map."""
+    from landmarks.database import n_images_scored, score_ceiling, scores_in_deviations, zscore, zscore_ceiling
 
     for n in (2, 4, 10):   # one value apart from n - 1 equal ones reaches the bound: sqrt(n - 1)
         assert zscore(np.r_[1.0, np.zeros(n - 1)]).max() == pytest.approx(zscore_ceiling(n)) == pytest.approx(np.sqrt(n - 1))
@@ -570,15 +594,21 @@ def test_z_scores_never_exceed_the_ceiling_over_the_images_compared(recognizer):
     cfg = recognizer.config.matching
     cfg.shortlist = 5
     bare = _desc(rng, 0)   # no landmarks: compared with every image, not the shortlist
-    for method in ("fusion", "landmarks"):
-        for norm in ("none", "zscore"):
-            cfg.query_norm = norm
-            assert scores_in_deviations(method, cfg) == (method == "fusion" or norm == "zscore")
-            for q in (descs[3], bare, descs[7]):
-                n = n_images_scored(method, cfg, len(db), q.n_landmarks)
-                assert n == (5 if q.n_landmarks else 30)
-                if scores_in_deviations(method, cfg):
-                    best = db.scores(q, method)[0].max()
-                    assert best <= zscore_ceiling(n) + 1e-9
+    for moments in ("scored", "map"):
+        cfg.fusion_moments = moments
+        for method in ("fusion", "landmarks"):
+            for norm in ("none", "zscore"):
+                cfg.query_norm = norm
+                assert scores_in_deviations(method, cfg) == (method == "fusion" or norm == "zscore")
+                for q in (descs[3], bare, descs[7]):
+                    n = n_images_scored(method, cfg, len(db), q.n_landmarks)
+                    assert n == (5 if q.n_landmarks else 30)
+                    if scores_in_deviations(method, cfg):
+                        best = db.scores(q, method)[0].max()
+                        assert best <= score_ceiling(method, cfg, len(db), q.n_landmarks) + 1e-9
     cfg.query_norm = "none"
     assert db.scores(bare, "fusion")[0].max() > zscore_ceiling(5)   # so the shortlist's bound would be wrong here
+    # by hand: the mean of sqrt(5 - 1) (landmarks over the shortlist) and sqrt(30 - 1) (holistic over the map)
+    assert score_ceiling("fusion", cfg, 30, 8) == pytest.approx(0.5 * 2 + 0.5 * np.sqrt(29))
+    cfg.fusion_moments = "scored"
+    assert score_ceiling("fusion", cfg, 30, 8) == pytest.approx(2.0) and score_ceiling("fusion", cfg, 30, 0) == pytest.approx(np.sqrt(29))

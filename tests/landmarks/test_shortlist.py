@@ -13,7 +13,7 @@ from calc_core import CalcEncoder
 from eval.bench.shortlist_scale import recall, synthetic_holistic
 from landmarks import ConfigError, PlaceDatabase, PlaceRecognizer, RecognizerConfig
 from landmarks.config import CropConfig, MatchConfig, ProposalConfig
-from landmarks.shortlist import HolisticIndex, IndexSettings, shortlist, top_k
+from landmarks.shortlist import CosineMoments, HolisticIndex, IndexSettings, shortlist, top_k
 from test_database import _database, _desc
 
 pytest.importorskip("faiss")   # in the test extra, so CI runs these
@@ -60,6 +60,23 @@ def test_hnsw_finds_at_least_95_percent_of_the_exact_shortlist():
     assert recall(exact, exact) == 1.0 and recall([f[:50] for f in exact], exact) == 0.5
 
 
+def test_cosine_moments_give_the_mean_and_deviation_of_every_cosine():
+    e = np.eye(3)
+    db = np.stack([e[0], e[1], (e[0] + e[1]) / np.sqrt(2)])   # cosines with e0: 1, 0, 0.707
+    mean, std = CosineMoments.empty(3).extended(db).mean_std(e[0])
+    want = np.array([1.0, 0.0, 1 / np.sqrt(2)])
+    assert mean == pytest.approx(want.mean()) and std == pytest.approx(want.std())
+    rng = np.random.default_rng(1)
+    rows, q = unit_rows(rng, 500), unit_rows(rng, 1)[0]
+    whole = CosineMoments.empty(1064).extended(rows)
+    parts = CosineMoments.empty(1064).extended(rows[:123], chunk=50).extended(rows[123:], chunk=64)
+    cos = rows.astype(np.float64) @ q
+    for m in (whole, parts):   # in one go or added in parts, in any chunking: the same sums
+        assert m.n == 500
+        np.testing.assert_allclose(m.mean_std(q), (cos.mean(), cos.std()), rtol=1e-9)
+    assert CosineMoments.empty(4).mean_std(np.ones(4)) == (0.0, 0.0)
+
+
 def test_an_unknown_index_kind_is_refused():
     with pytest.raises(ValueError, match="faiss_flat"):
         HolisticIndex(np.eye(3, dtype=np.float32), IndexSettings("annoy"))
@@ -76,13 +93,15 @@ def ranked(db: PlaceDatabase, query, k: int = 5) -> list[tuple[str, float, str, 
     return [(m.key, m.score, m.method, m.n_mutual) for m in db.query(query, k=k)]
 
 
-@pytest.mark.parametrize("method", ["fusion", "landmarks"])
-def test_the_database_gives_the_same_results_with_either_exact_index(recognizer, method):
+@pytest.mark.parametrize("method, moments", [("fusion", "scored"), ("fusion", "map"), ("landmarks", "map")])
+def test_the_database_gives_the_same_results_with_either_exact_index(recognizer, method, moments):
+    """FAISS scores the shortlist's rows alone: fusion's map-wide holistic moments then come from
+    the map's sums (CosineMoments), and give the scores ranking every image gives."""
     rng = np.random.default_rng(3)
     descs = [_desc(rng, 8) for _ in range(60)]
     db = _database(recognizer, descs)
     cfg = recognizer.config.matching
-    cfg.method = method
+    cfg.method, cfg.fusion_moments = method, moments
     queries = [descs[7], descs[31], _desc(rng, 8)]
     by_numpy = [ranked(db, q) for q in queries]
     full = [db.score_images(q) for q in queries]
@@ -96,6 +115,23 @@ def test_the_database_gives_the_same_results_with_either_exact_index(recognizer,
         np.testing.assert_allclose([g[1] for g in got], [w[1] for w in want], rtol=1e-5, atol=tol)
         np.testing.assert_array_equal(db.score_images(q).scores, every.scores)   # ranking all: the same path
     assert ranked(db, descs[7], k=1)[0][0] == "7"
+
+
+def test_the_map_moments_follow_additions(recognizer):
+    rng = np.random.default_rng(6)
+    db = _database(recognizer, [_desc(rng, 8) for _ in range(30)])
+    cfg = recognizer.config.matching
+    cfg.method, cfg.fusion_moments, cfg.shortlist_index = "fusion", "map", "faiss_flat"
+    q = _desc(rng, 8)
+    db.query(q)
+    assert db._cosine_moments.n == 30
+    db.add("new", _desc(rng, 8))
+    got = ranked(db, q)
+    assert db._cosine_moments.n == 31                # the new row summed in, not the map again
+    cfg.shortlist_index = "numpy"
+    want = ranked(db, q)
+    assert [g[0] for g in got] == [w[0] for w in want]
+    np.testing.assert_allclose([g[1] for g in got], [w[1] for w in want], rtol=1e-5, atol=1e-4)
 
 
 def test_a_faiss_query_takes_the_holistic_cosine_of_the_shortlist_only(recognizer, monkeypatch):
