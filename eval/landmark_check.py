@@ -1,6 +1,6 @@
 """Do proposals or descriptors limit landmark matching under condition change?
 
-``python -m eval.landmark_check [--data-root DIR] [--sets k1,k2] [--weights W]`` takes the same
+``python -m eval.landmark_check [--data-root DIR] [--sets k1,k2] [--weights W] [--config FILE]`` takes the same
 BING boxes of every image of the real development sets (:mod:`eval.encoder_check`) and describes
 the crops three ways: with the recogniser's CALC encoder, with the untrained encoder, and with
 CALC's 3,648-D HOG (each centred per image when the recogniser centres its landmarks). Each is scored by the library's Sünderhauf matcher (exhaustive, default
@@ -84,7 +84,7 @@ def check_set(s: HolisticSet, recognizer: PlaceRecognizer, encoders: dict[str, C
 
 
 def main(argv: list[str] | None = None) -> int:
-    from landmarks.config import RecognizerConfig
+    from landmarks.config import ConfigError, RecognizerConfig
 
     p = argparse.ArgumentParser(prog="python -m eval.landmark_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--data-root", help="folder holding the real sets (default: $LANDMARKS_DEV_DATA, else "
@@ -92,12 +92,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sets", default=",".join(REAL_SET_KEYS), help="comma list of real sets")
     p.add_argument("--weights", help="CALC weights for the 'calc' crop descriptor (default: bundled)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
+    p.add_argument("--config", metavar="FILE", help="recogniser TOML whose proposals, crops and matching options "
+                   "are checked (default: the defaults), e.g. configs/realtime.toml")
     args = p.parse_args(argv)
     from calc_core.runtime import retain_freed_memory
 
     retain_freed_memory()
-    cfg = RecognizerConfig(weights=args.weights)
-    cfg.proposals.bing_dir = args.bing_dir
+    try:
+        cfg = RecognizerConfig.from_flag(args.config)
+    except (ConfigError, OSError) as exc:
+        print(f"error: --config: {exc}", file=sys.stderr)
+        return 2
+    if args.weights:
+        cfg.weights = args.weights
+    if args.bing_dir:
+        cfg.proposals.bing_dir = args.bing_dir
     try:
         recognizer = PlaceRecognizer(cfg)
         sets = load_real_sets(args.data_root, keys=tuple(k.strip() for k in args.sets.split(",") if k.strip()))

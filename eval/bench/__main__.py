@@ -60,10 +60,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-dir", metavar="DIR", help="training photos for the databases and recall sets "
                     "(default $LANDMARKS_TRAIN_DIR, else ../shared/data/train_images; sections without them "
                     "are skipped, each with one line)")
+    ap.add_argument("--n-landmarks", metavar="N", type=int,
+                    help="landmarks per image of every description (default: the default config's, "
+                         f"{BenchParams.n_landmarks}; configs/realtime.toml keeps 50)")
     ap.add_argument("--shortlist-sizes", metavar="N,N,...", type=_sizes,
                     help="map sizes of the holistic shortlist section (default 10000,100000,1000000; "
                          "--quick: 10000,100000); 1,000,000 needs about 9 GB and a 20-minute HNSW build on 2 cores")
     args = ap.parse_args(argv)
+    if args.n_landmarks is not None and args.n_landmarks < 1:
+        ap.error(f"--n-landmarks must be >= 1, got {args.n_landmarks}")
     if args.threads is not None and args.threads < 1:
         ap.error(f"--threads must be >= 1, got {args.threads}")
     for flag, value, want in (("--data-root", args.data_root, "folder"), ("--train-dir", args.train_dir, "folder"),
@@ -78,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     p = BenchParams.quick() if args.quick else BenchParams.full()
     if args.shortlist_sizes:
         p.shortlist_scale_sizes = args.shortlist_sizes
+    if args.n_landmarks:   # one image's encoder batch follows its landmark count
+        p.encoder_batches = tuple(args.n_landmarks + 1 if b == p.n_landmarks + 1 else b for b in p.encoder_batches)
+        p.n_landmarks = args.n_landmarks
     try:
         res = run(p, mini_root=args.mini_dir, train_root=args.train_dir, data_root=args.data_root,
                   log=lambda s: print(s, file=sys.stderr, flush=True))

@@ -74,19 +74,22 @@ def whole_image_encoder(crops: CalcEncoder) -> CalcEncoder:
         return crops
 
 
-def proposal_config(bing_dir: str | Path | None = None) -> ProposalConfig:
+def proposal_config(bing_dir: str | Path | None = None, n_landmarks: int = ProposalConfig.n_landmarks
+                    ) -> ProposalConfig:
     """BING from ``bing_dir``, else $LANDMARKS_BING_DIR, else ../shared/models/bing where it exists."""
+    if bing_dir is None and not os.environ.get("LANDMARKS_BING_DIR") and DEFAULT_BING_DIR.is_dir():
+        bing_dir = DEFAULT_BING_DIR
     if bing_dir is not None:
-        return ProposalConfig(bing_dir=str(bing_dir), allow_download=False)
-    if not os.environ.get("LANDMARKS_BING_DIR") and DEFAULT_BING_DIR.is_dir():
-        return ProposalConfig(bing_dir=str(DEFAULT_BING_DIR), allow_download=False)
-    return ProposalConfig(allow_download=False)
+        return ProposalConfig(n_landmarks=n_landmarks, bing_dir=str(bing_dir), allow_download=False)
+    return ProposalConfig(n_landmarks=n_landmarks, allow_download=False)
 
 
-def make_recognizer(encoder: CalcEncoder, bing_dir: str | Path | None = None) -> PlaceRecognizer:
+def make_recognizer(encoder: CalcEncoder, bing_dir: str | Path | None = None,
+                    n_landmarks: int = ProposalConfig.n_landmarks) -> PlaceRecognizer:
     """The default recogniser around ``encoder`` (crops; whole images as :func:`whole_image_encoder`),
     with uncentred landmarks: the bench compares float16 with int8 storage, whose codes are unsigned."""
-    return PlaceRecognizer(RecognizerConfig(proposals=proposal_config(bing_dir), crops=CropConfig(centre=False)),
+    return PlaceRecognizer(RecognizerConfig(proposals=proposal_config(bing_dir, n_landmarks),
+                                            crops=CropConfig(centre=False)),
                            encoder=encoder, holistic_encoder=whole_image_encoder(encoder))
 
 

@@ -54,8 +54,8 @@ def describe_rows(r: dict) -> Iterator[Row]:
     if "describe_fewer_ms" in r:
         n = r["describe_fewer_n_landmarks"]
         yield (f"describe {w}x{h}, {n} landmarks", f"{r['describe_fewer_ms']:.1f} ms",
-               f"in turn with the default ({r['describe_default_ms_beside_fewer']:.1f} ms): default "
-               f"x{r['describe_default_over_fewer']:.2f}; boxes found {r['describe_fewer_boxes_found']} / "
+               f"in turn with {r['describe_n_landmarks']} ({r['describe_default_ms_beside_fewer']:.1f} ms): "
+               f"x{r['describe_default_over_fewer']:.2f} with more; boxes found {r['describe_fewer_boxes_found']} / "
                f"{r['describe_default_boxes_found']}")
 
 

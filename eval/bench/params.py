@@ -18,7 +18,9 @@ class BenchParams:
     encoder_repeats: int = 5
     describe_warmup: int = 2
     describe_runs: int = 15
-    fewer_landmarks: int = 50                       # describe timed beside the default (configs/realtime.toml's)
+    # landmarks per image of every description (the default config's; the tests bench fewer)
+    n_landmarks: int = ProposalConfig().n_landmarks
+    fewer_landmarks: int = 50                       # describe timed beside n_landmarks (configs/realtime.toml's)
     n_pairs: int = 10                               # gardens_point_mini day/night pairs used
     n_train_images: int = 36                        # extra real images (variety of the databases)
     db_sizes: tuple[int, ...] = (100, 1_000, 10_000, 30_000)

@@ -20,7 +20,7 @@ from .encoder import bench_encoder, bench_fresh_process_malloc, real_crops
 from .inputs import describe_all, load_encoder, machine_info, make_recognizer, train_image_sample, train_images_dir
 from .memory import bench_float16, peak_rss_mb, storage_bytes_per_image
 from .onnx import bench_onnx_runtimes
-from .params import IMAGE_BATCH, BenchParams
+from .params import BenchParams
 from .queries import bench_queries, bench_whitened_landmarks
 from .recall import recall_headline, recall_sets
 from .reference import reference_speed_section
@@ -40,7 +40,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
     _log = log
     log = lambda s: _log(f"[{time.perf_counter() - t_start:6.1f} s] {s}")  # noqa: E731
     encoder, weights = load_encoder()
-    recognizer = make_recognizer(encoder, bing_dir)
+    recognizer = make_recognizer(encoder, bing_dir, p.n_landmarks)
     res: dict = {"params": asdict(p), "weights": weights, "machine": machine_info(encoder)}
 
     ds = gardens_point_mini(mini_root, data_root=data_root, log=log)
@@ -62,7 +62,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
 
     if p.fresh_process_rounds:
         log("encoder in fresh processes, freed memory retained or not ...")
-        res.update(bench_fresh_process_malloc(repeats=p.encoder_repeats + 4, rounds=p.fresh_process_rounds))
+        res.update(bench_fresh_process_malloc(batch=p.n_landmarks + 1, repeats=p.encoder_repeats + 4, rounds=p.fresh_process_rounds))
 
     log("describe 640x480 ...")
     img640 = cv2.resize(day_img[0], (640, 480), interpolation=cv2.INTER_AREA)
@@ -70,7 +70,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
     res.update(bench_describe_fewer_landmarks(recognizer, img640, p.fewer_landmarks, p.describe_warmup,
                                               p.describe_runs))
 
-    port_batch = next((b for b in batches if len(b) == IMAGE_BATCH), batches[0])
+    port_batch = next((b for b in batches if len(b) == p.n_landmarks + 1), batches[0])   # one image's batch
     log("encoder beside onnxruntime / OpenVINO ...")
     res.update(bench_onnx_runtimes(encoder, port_batch, p.encoder_warmup, p.encoder_repeats))
 

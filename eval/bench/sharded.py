@@ -86,7 +86,8 @@ def bench_sharded(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
                 times.append((time.perf_counter() - t) * 1000)
         log(f"sharded map: {p.sharded_images} images, {data / MIB:.0f} MiB on disk; querying it from a fresh process ...")
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-        run = subprocess.run([sys.executable, "-m", "eval.bench.sharded", str(folder), str(qfile), str(p.shortlist)],
+        run = subprocess.run([sys.executable, "-m", "eval.bench.sharded", str(folder), str(qfile), str(p.shortlist),
+                              str(p.n_landmarks)],
                              capture_output=True, text=True, env=env, timeout=1800)
         if run.returncode != 0:
             return {"sharded_query_peak_rss_mib": None, "sharded_data_mib": data / MIB,
@@ -102,11 +103,11 @@ def bench_sharded(recognizer: PlaceRecognizer, bases: Sequence[ImageDescription]
             "sharded_shortlist": p.shortlist}
 
 
-def _child(folder: str, queries_file: str, shortlist: int) -> None:
+def _child(folder: str, queries_file: str, shortlist: int, n_landmarks: int) -> None:
     from .inputs import load_encoder, make_recognizer
     from landmarks.shards import ShardedMap
 
-    recognizer = make_recognizer(load_encoder()[0])
+    recognizer = make_recognizer(load_encoder()[0], n_landmarks=n_landmarks)   # the map's own config
     recognizer.config.matching.shortlist = shortlist
     queries = _load_queries(Path(queries_file))
     before = _peak_rss_mib()
@@ -122,4 +123,4 @@ def _child(folder: str, queries_file: str, shortlist: int) -> None:
 
 
 if __name__ == "__main__":
-    _child(sys.argv[1], sys.argv[2], int(sys.argv[3]))
+    _child(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))

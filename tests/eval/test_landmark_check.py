@@ -36,9 +36,13 @@ def test_command_on_the_mini_set_prints_every_crop_descriptor(tmp_path, mini_dir
     from shared_data import BING_DIR
 
     (tmp_path / "gardens_point_mini").symlink_to(mini_dir)
-    assert main(["--data-root", str(tmp_path), "--sets", "gp_mini", "--bing-dir", str(BING_DIR)]) == 0
+    config = tmp_path / "few.toml"   # 25 boxes an image, not the default's 200: the same code, an eighth of the crops
+    config.write_text("[proposals]\nn_landmarks = 25\n")
+    assert main(["--data-root", str(tmp_path), "--sets", "gp_mini", "--bing-dir", str(BING_DIR),
+                 "--config", str(config)]) == 0
     rows = [l for l in capsys.readouterr().out.splitlines() if l.startswith("gp_mini")]
     assert [r.split(" | ")[1] for r in rows] == list(CROP_DESCRIPTORS)
+    assert all("25 boxes/image" in r for r in rows)
     for r in rows:
         r1, auc, true_pairs, all_pairs = (float(x) for x in r.split(" | ")[2:])
         assert 0 <= r1 <= 1 and 0 <= auc <= 1 and true_pairs >= 0 and all_pairs >= 0
@@ -47,3 +51,13 @@ def test_command_on_the_mini_set_prints_every_crop_descriptor(tmp_path, mini_dir
 def test_command_names_an_unknown_set(capsys):
     assert main(["--sets", "gp_everything"]) == 2
     assert "unknown real set" in capsys.readouterr().err
+
+
+def test_command_names_a_bad_config(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[proposals]\nn_landmarks = -3\n")
+    assert main(["--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --config:") and "n_landmarks" in err and "Traceback" not in err
+    assert main(["--config", str(tmp_path / "missing.toml")]) == 2
+    assert "missing.toml" in capsys.readouterr().err

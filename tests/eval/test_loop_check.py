@@ -6,7 +6,7 @@ import pytest
 
 from eval.loop_check import main, replay
 from landmarks.loops import FrameResult, LoopConfig
-from shared_data import BING_DIR, SHARED, needs_bing
+from shared_data import BING_DIR, REPO, SHARED, needs_bing
 
 
 def frame(index, best, score, inliers=10):
@@ -48,18 +48,19 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     # every 40th frame: 5 per traversal, too few candidates to close, but the whole command runs
     # (its record-everything detector once tripped the config check with threshold -inf)
     monkeypatch.setenv("LANDMARKS_BING_DIR", str(BING_DIR))   # the command has no --bing-dir
-    rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path)])
+    # the loop preset (50 landmarks): a quarter of the default's crops to describe
+    common = ["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path),
+              "--config", str(REPO / "configs" / "loops.toml")]
+    rc = main(common)
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "10 frames" in out and out.count("landmarks ") >= 1 and out.count("fusion ") >= 1
-    # LoopConfig's default, 10-frame sequences, swept on their own scale
-    assert "; sequences of 10 frames" in out and re.search(r"^auto +12\.000 .*\(default\)$", out, re.M)
-    rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path),
-               "--sequence-length", "1", "--methods", "auto"])
+    # LoopConfig's default, 10-frame sequences, swept on their own scale: the threshold measured at 50
+    assert "; sequences of 10 frames" in out and re.search(r"^auto +9\.000 .*\(default\)$", out, re.M)
+    rc = main(common + ["--sequence-length", "1", "--methods", "auto"])
     out = capsys.readouterr().out
     assert rc == 0 and "sequences of" not in out and re.search(r"^auto +3\.750 .*\(default\)$", out, re.M)
-    rc = main(["--data-root", str(SHARED / "data"), "--step", "40", "--cache-dir", str(tmp_path), "--reverse",
-               "--methods", "auto"])
+    rc = main(common + ["--reverse", "--methods", "auto"])
     assert rc == 0 and "; revisits in reverse" in capsys.readouterr().out
     assert main(["--sequence-length", "0", "--data-root", str(tmp_path)]) == 2
     assert "--sequence-length must be >= 1, got 0" in capsys.readouterr().err

@@ -29,8 +29,10 @@ def untrained_weights(tmp_path_factory):
 @pytest.mark.skipif(not BUNDLED_WEIGHTS.exists(), reason="bundled weights not built yet")
 def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tmp_path, capsys):
     out = tmp_path / "out"
+    few = tmp_path / "few.toml"   # 50 landmarks an image: the same outputs, a quarter of the crops to describe
+    few.write_text("[proposals]\nn_landmarks = 50\n")
     rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir),
-               "--out", str(out), "--cache-dir", str(tmp_path / "cache")])
+               "--out", str(out), "--cache-dir", str(tmp_path / "cache"), "--config", str(few)])
     assert rc == 0
     table = capsys.readouterr().out
     assert "landmarks" in table and "bow" in table and "tolerance 0" in table
@@ -63,7 +65,7 @@ def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tm
     # are found (where they lie and whether downloads are allowed do not change a description)
     rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir) + "/",
                "--no-download", "--methods", "landmarks,holistic", "--out", str(tmp_path / "again"),
-               "--cache-dir", str(tmp_path / "cache")])
+               "--cache-dir", str(tmp_path / "cache"), "--config", str(few)])
     again = json.loads((tmp_path / "again" / "results.json").read_text())
     assert rc == 0 and again["methods"]["landmarks"]["auc"] == res["methods"]["landmarks"]["auc"]
     assert again["methods"]["landmarks"]["extract_ms_from_cache"] is True

@@ -907,7 +907,7 @@ def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path):
 
     image = tmp_path / "frame.png"
     cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (120, 160), np.uint8))
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')   # no BING needed
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')   # no BING needed
     proc = subprocess.Popen([sys.executable, "-m", "landmarks", "describe", str(image), "--config",
                              str(tmp_path / "grid.toml")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             cwd=Path(__file__).resolve().parents[2])

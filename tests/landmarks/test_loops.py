@@ -374,7 +374,7 @@ def test_loops_cli_says_when_a_stream_is_too_short_to_close_a_loop(tmp_path, cap
     frames.mkdir()
     for k in range(4):
         cv2.imwrite(str(frames / f"{k}.png"), np.random.default_rng(k).integers(0, 255, (60, 80), np.uint8))
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')   # no BING needed
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')   # no BING needed
     args = ["loops", str(frames), "--config", str(tmp_path / "grid.toml")]
     assert main(args + ["--exclude-recent", "2"]) == 0       # 4 frames: at most 1 candidate, 10 needed
     assert "note: with 4 frames none could close a loop" in capsys.readouterr().out
@@ -472,7 +472,7 @@ def test_loops_cli_interrupted_writes_the_closures_found_so_far(tmp_path, capsys
     for k in range(24):   # frames 12-23 revisit 0-11 (grid proposals: no BING needed)
         image = np.random.default_rng(k % 12).integers(0, 255, (120, 160), np.uint8)
         cv2.imwrite(str(frames / f"{k:02d}.png"), image)
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')
     out = tmp_path / "out"
     out.mkdir()
     (out / "loops.csv").write_text("query,match,score,inliers\nOLD,OLD,1,1\n")
@@ -512,7 +512,8 @@ def test_loops_reads_a_video_file_frame_by_frame(bing_dir, tmp_path, capsys):
     for i in range(6):
         writer.write(cv2.imread(str(root / f"{i}.jpg")))
     writer.release()
-    assert main(["loops", str(video), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir)]) == 0
+    assert main(["loops", str(video), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir),
+                 "--config", str(REPO / "configs" / "loops.toml")]) == 0   # the loop preset: 50 landmarks
     assert "6 frames" in capsys.readouterr().out
     with open(tmp_path / "out" / "loops.csv") as f:
         assert next(csv.reader(f)) == ["query", "match", "score", "inliers", "method"]
@@ -526,7 +527,7 @@ def test_a_truncated_video_says_it_ended_early(tmp_path, capsys):
     writer.release()
     whole = video.read_bytes()
     video.write_bytes(whole[:len(whole) // 2])     # the header still declares 12 frames
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\n')
+    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')
     assert main(["loops", str(video), "--config", str(tmp_path / "grid.toml")]) == 0
     captured = capsys.readouterr()
     read = int(re.search(r"(\d+) frames, ", captured.out).group(1))

@@ -276,7 +276,8 @@ def test_relocalise_cli_follows_a_real_stream_along_the_map(bing_dir, tmp_path, 
     for i in range(6, 14):
         shutil.copy(root / "day_right" / f"Image{i:03d}.jpg", tmp_path / "stream")
     (tmp_path / "stream" / "Image009b.jpg").write_bytes(b"not a jpeg")
-    common = ["--bing-dir", str(bing_dir)]
+    (tmp_path / "few.toml").write_text("[proposals]\nn_landmarks = 50\n")   # a quarter of the default's crops
+    common = ["--bing-dir", str(bing_dir), "--config", str(tmp_path / "few.toml")]
     assert main(["db", "add", str(tmp_path / "map.npz"), str(tmp_path / "map")] + common) == 0
     capsys.readouterr()
     rc = main(["relocalise", str(tmp_path / "map.npz"), str(tmp_path / "stream"), "--threshold", "2.5",

@@ -21,8 +21,9 @@ def grid_recognizer():
 @pytest.fixture(scope="session")
 def tiny_run(mini_dir, bing_dir, train_dir) -> dict:
     """The whole benchmark on real data at tiny sizes: its results dict, as ``--json`` would write it."""
+    # 25 landmarks per image, not the default's 200: the bench's code paths, at an eighth of the describing
     p = BenchParams(encoder_batches=(8,), encoder_warmup=0, encoder_repeats=1, describe_warmup=0,
-                    describe_runs=1, n_pairs=1, n_train_images=1, db_sizes=(10, 30), exhaustive_max=10,
+                    describe_runs=1, n_landmarks=25, fewer_landmarks=10, n_pairs=1, n_train_images=1, db_sizes=(10, 30), exhaustive_max=10,
                     shortlist=5, query_warmup=0, query_repeats=1, fresh_process_rounds=0,
                     shortlist_sweep=(8,), recall_distractors=4, recall_shortlist_sweep=(2, 8), heldout_places=3,
                     synthetic_sets=(("mild", 0.5, 0.0), ("harsh", 1.5, 0.05)),

@@ -4,6 +4,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from eval.bench.__main__ import main
 from shared_data import REPO
 
@@ -59,3 +61,22 @@ def test_shortlist_sizes_reach_the_run_and_bad_ones_are_refused(monkeypatch, cap
         except SystemExit as exc:
             assert exc.code == 2
         assert "--shortlist-sizes" in capsys.readouterr().err
+
+
+def test_n_landmarks_reaches_the_run_with_its_image_batch_and_bad_ones_are_refused(monkeypatch, capsys):
+    import eval.bench.__main__ as bench_main
+
+    seen = {}
+
+    def fake_run(p, **kw):
+        seen["params"] = p
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(bench_main, "run", fake_run)
+    assert main(["--n-landmarks", "50"]) == 2
+    p = seen["params"]
+    # one image's encoder batch (its landmarks and the whole image) follows; the headline 256 stays
+    assert p.n_landmarks == 50 and p.encoder_batches == (256, 51)
+    with pytest.raises(SystemExit) as exc:
+        main(["--n-landmarks", "0"])
+    assert exc.value.code == 2 and "--n-landmarks must be >= 1, got 0" in capsys.readouterr().err

@@ -21,8 +21,8 @@ def test_table_formats_every_field(tiny_run):
     assert "two-stage recall@1: largest net drop" in table
     assert "crops/s" in table and "query, 30 images [two-stage (5)]" in table and "points" in table
     assert "exhaustive landmark scoring, 10 images, float16" in table
-    fewer_row = table.split("describe 640x480, 50 landmarks")[1].split("\n")[0]
-    assert f"x{res['describe_default_over_fewer']:.2f}" in fewer_row and "in turn with the default" in fewer_row
+    fewer_row = table.split("describe 640x480, 10 landmarks")[1].split("\n")[0]   # beside the run's 25
+    assert f"x{res['describe_default_over_fewer']:.2f}" in fewer_row and "in turn with 25 (" in fewer_row
     assert "beside the plain port" not in table                           # no 1k database in this run
     unmeasured = dict(res, **recall_headline({"gardens_point_mini": sets["gardens_point_mini"]}))
     # the mini set alone cannot show a loss here: the headline row says so instead of a 0.0
@@ -60,7 +60,7 @@ def test_whitened_landmarks_are_timed_and_sized_beside_uncentred_ones(tiny_run):
     stores (1064 - 128) float16 values fewer per landmark slot than the uncentred one."""
     r = tiny_run
     assert r["whitened_landmark_dim"] == 128 and r["whitened_db_size"] == 10
-    pad = RecognizerConfig().proposals.n_landmarks        # both maps allocate the config's width
+    pad = r["params"]["n_landmarks"]        # both maps allocate the config's width
     assert r["whitened_bytes_per_image_unwhitened"] - r["whitened_bytes_per_image"] == pad * (1064 - 128) * 2
     assert r["whitened_query_ms_exhaustive"] > 0 and r["whitened_query_ms_exhaustive_unwhitened"] > 0
     table = format_table(r)

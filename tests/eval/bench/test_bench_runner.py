@@ -13,9 +13,9 @@ def test_run_gives_every_measurement(tiny_run):
         assert key in res, key
     assert res["describe_image_size"] == [640, 480]
     assert set(res["describe_ms_by_stage"]) >= {"proposals", "crops", "encode"}
-    # the same image at 50 landmarks, in turn with the default's 200: fewer boxes, the same BING ranking
-    assert res["describe_fewer_n_landmarks"] == 50 and res["describe_n_landmarks"] == 200
-    assert res["describe_fewer_boxes_found"] == min(50, res["describe_default_boxes_found"])
+    # the same image at 10 landmarks, in turn with the run's 25: fewer boxes, the same BING ranking
+    assert res["describe_fewer_n_landmarks"] == 10 and res["describe_n_landmarks"] == 25
+    assert res["describe_fewer_boxes_found"] == min(10, res["describe_default_boxes_found"])
     assert res["describe_default_over_fewer"] == res["describe_default_ms_beside_fewer"] / res["describe_fewer_ms"]
     assert set(res["query_ms"]) == {10, 30} and 30 not in res["query_ms_exhaustive"]
     assert res["scoring_float16_vs_float32_copy_max_abs_diff"] < 1e-5   # the same numbers, widened or not
