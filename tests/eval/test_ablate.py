@@ -124,6 +124,8 @@ def test_shipped_ablations_parse_and_are_exhaustive():
         shortlists = [c.matching.shortlist for c in ab.configs()]
         if ab.name == "shortlist":     # the one that varies it, against exhaustive (0) as its baseline
             assert shortlists[0] == 0 and shortlists == sorted(set(shortlists)) and len(shortlists) > 2
+        elif ab.name == "fusion_moments":   # what fusion's z-scores cost the default two-stage query
+            assert shortlists == [0, 0, 100, 100]
         else:
             assert set(shortlists) == {0}
 

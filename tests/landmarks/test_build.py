@@ -180,11 +180,15 @@ def test_cli_build_refuses_an_address_nothing_answers_at(capsys, tmp_path, monke
 def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, monkeypatch):
     _files(tmp_path)
     folder = tmp_path / "images"
-    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8)
+    few = tmp_path / "n50.toml"   # 50 landmarks an image: a quarter of the default's crops to describe
+    few.write_text("[proposals]\nn_landmarks = 50\n")
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night",
+                              "--shard-size", 8, "--config", few)
     assert rc == 0, err
     assert "added 20 images in 3 shard(s)" in out and "skipped 1" in out and "zz_broken.jpg" in out
     assert "warning: skipped" in err
-    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8)
+    rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8,
+                              "--config", few)
     assert rc == 2 and "--resume" in err
     import landmarks.build as build
 
@@ -192,13 +196,13 @@ def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, 
     real_open = build.ShardedMap.open
     monkeypatch.setattr(build.ShardedMap, "open", lambda *a, **kw: opened.append(a[0]) or real_open(*a, **kw))
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night", "--shard-size", 8,
-                        "--resume")
+                              "--resume", "--config", few)
     assert rc == 0 and "added 0 images" in out and "3 shard(s) kept" in out
     assert len(opened) == 1      # the map is opened (and its files hashed) once, not once more by build_map
     # resuming with other images would leave a map of both sets: refused, the map untouched
     before = sorted(p.name for p in (tmp_path / "map").iterdir())
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", "--shard-size", 8,
-                              "--resume")
+                              "--resume", "--config", few)
     assert rc == 2 and "that are not among the images given" in err and "db add" in err
     assert sorted(p.name for p in (tmp_path / "map").iterdir()) == before
     # resuming with other describing options: refused without pointing at a flag db build lacks
