@@ -887,7 +887,8 @@ class PlaceDatabase:
         pair's score counts its spatially consistent matches in full and the others at
         ``verification.inconsistent_weight`` (verify.py). Fusion z-scores
         are taken over the shortlisted images, so with a shortlist shorter than the map they
-        depend on the shortlist.
+        depend on the shortlist; with ``fusion_moments = "map"`` the holistic one is taken over
+        the whole map.
 
         Ranking every image takes every holistic cosine, so the shortlist is picked exactly from
         them whatever ``matching.shortlist_index`` says. ``shortlist_only`` (what :meth:`query`
