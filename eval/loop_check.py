@@ -27,7 +27,8 @@ SWEPT_THRESHOLDS = {"landmarks": (0.1, 0.15, 0.2, 0.25), "fusion": (3.0, 3.5, 3.
                     "auto": (3.0, 3.5, 3.75, 4.0)}
 # with --sequence-length > 1, paths of z-scores (landmark z-scores run higher: their rows are sparse)
 SWEPT_SEQUENCE_THRESHOLDS = {"landmarks": (10.0, 12.0, 13.0, 14.0, 16.0),
-                             "fusion": (8.0, 9.0, 10.0, 10.5, 11.0, 12.0), "auto": (8.0, 9.0, 10.0, 10.5, 11.0, 12.0)}
+                             "fusion": (8.0, 9.0, 10.0, 10.5, 11.0, 12.0, 13.0, 14.0),
+                             "auto": (8.0, 9.0, 10.0, 10.5, 11.0, 12.0, 13.0, 14.0)}
 
 
 def replay(history, cfg, labels) -> dict:

@@ -1056,7 +1056,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=finite_float, help="score a match needs (default, with 10-frame sequences: "
-                   "12 for auto and fusion, 14 for landmarks; with 50 landmarks per image (--config "
+                   "13 for auto and fusion, 13 for landmarks; with 50 landmarks per image (--config "
                    "configs/loops.toml: more closures, faster) 9 for auto and fusion; with --sequence-length 1: 0.15 for landmarks "
                    "(0.25 unwhitened), 3.75 for fusion z-scores and auto's fusion frames; required for holistic "
                    "and for other sequence lengths)")

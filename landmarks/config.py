@@ -36,7 +36,7 @@ class ProposalConfig:
     bing_dir: str | None = field(default=None, metadata=PATH_OPTION)
     allow_download: bool = True      # fetch the BING model once when found nowhere
     working_side: int = 320          # BING runs on the image shrunk so its longer side is this (speed)
-    n_landmarks: int = 200           # boxes kept per image, best BING rank first (ablation: n_landmarks)
+    n_landmarks: int = 400           # boxes kept per image, best BING rank first (ablation: n_landmarks)
     min_side: float = 0.1            # box sides at least this fraction of the image's shorter side
     max_area: float = 0.8            # boxes covering more of the image are the holistic view, not landmarks
     max_aspect: float = 4.0          # drop boxes more elongated than this

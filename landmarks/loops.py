@@ -41,10 +41,12 @@ UNWHITENED_LANDMARK_THRESHOLD = 0.25
 # image), measured the same way: the lowest swept threshold with no false closure on the two day
 # streams. With 50 landmarks (the default until 2026-12-18, configs/loops.toml) at either encoder
 # precision (bf16 allowed 8.5 for auto and fusion, fp32 has a false closure there:
-# docs/runs/loop_check_bf16.txt); with 200 (the default) in fp32 (docs/runs/loop_check.txt): more
-# landmarks make neighbouring frames' paths score alike, and near misses need a higher threshold
+# docs/runs/loop_check_bf16.txt); with 200 and 400 (the default) in fp32 (docs/runs/loop_check.txt,
+# loop_check_n400.txt): more landmarks make neighbouring frames' paths score alike, and near
+# misses need a higher threshold
 DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 9.0, ("fusion", 10, 50): 9.0, ("landmarks", 10, 50): 14.0,
-                               ("auto", 10, 200): 12.0, ("fusion", 10, 200): 12.0, ("landmarks", 10, 200): 14.0}
+                               ("auto", 10, 200): 12.0, ("fusion", 10, 200): 12.0, ("landmarks", 10, 200): 14.0,
+                               ("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 13.0}
 
 
 # below this a path threshold is taken for a single-frame one (landmarks 0.15, fusion 3.75): on a
@@ -61,7 +63,7 @@ def default_threshold(method: str, whitened_landmarks: bool = True, sequence_len
     recogniser that does (or does not) whiten its landmark descriptors; with sequences, of that
     method and length (at the default velocities) for a recogniser keeping ``n_landmarks`` boxes
     per image. None where none was measured. Single-frame thresholds were
-    measured alike at 50 and 200 landmarks."""
+    measured alike at 50, 200 and 400 landmarks."""
     if sequence_length > 1:   # measured with whitened crops; landmark paths alone differ without
         if method == "landmarks" and not whitened_landmarks:
             return None

@@ -9,7 +9,7 @@ alike and the ratios stay meaningful:
    channels_last and the convolution LRN where the CPU has native bf16) against the plain fp32
    port (``CalcEncoder3(fast_lrn=False)``, NCHW, same weights) on the same batch of real crops
    cut at BING boxes of gardens_point_mini, plus the lowest cosine between the two descriptors;
-2. ``PlaceRecognizer.describe`` of a 640x480 real image (the default's 200 landmarks), total and per stage, and
+2. ``PlaceRecognizer.describe`` of a 640x480 real image (the default's landmark count), total and per stage, and
    in turn with the same at 50 landmarks (configs/realtime.toml's);
 3. query time against databases of 100 / 1k / 10k / 30k images, exhaustive and two-stage
    (holistic shortlist of 100, then landmark re-ranking), the databases made of real

@@ -32,7 +32,7 @@ def test_realtime_preset_changes_only_the_storage_the_landmark_count_and_what_th
                                                                "verification.enabled", "proposals.n_landmarks"}
     assert preset["matching.storage"] == "int8" and preset["crops.centre"] is False
     assert preset["verification.enabled"] is False
-    assert preset["proposals.n_landmarks"] == 50 < default["proposals.n_landmarks"] == 200
+    assert preset["proposals.n_landmarks"] == 50 < default["proposals.n_landmarks"] == 400
 
 
 def test_loops_preset_changes_only_the_landmark_count():

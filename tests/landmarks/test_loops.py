@@ -156,8 +156,8 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
         == [(3.75, 0.15), (3.75, 0.25)]
     # sequences: every frame's scores are z-scores, whitened or not, fused with holistic ones; landmark
     # paths alone were measured with whitened crops only
-    assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 12.0
-    assert LoopDetector(whitened, LoopConfig(method="landmarks")).config.threshold == 14.0
+    assert LoopDetector(plain).config.threshold == LoopDetector(whitened).config.threshold == 13.0
+    assert LoopDetector(whitened, LoopConfig(method="landmarks")).config.threshold == 13.0
     with pytest.raises(ValueError, match="no measured default threshold for unwhitened landmark descriptors"):
         LoopDetector(plain, LoopConfig(method="landmarks"))
     assert LoopDetector(plain, LoopConfig(method="landmarks", threshold=15.0)).config.threshold == 15.0
@@ -166,8 +166,8 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
 
 
 def test_sequence_defaults_follow_the_recognisers_landmark_count():
-    """Path thresholds were measured at 50 landmarks per image (configs/loops.toml) and at the
-    default 200; another count has none, and the error says which were measured."""
+    """Path thresholds were measured at 50 landmarks per image (configs/loops.toml), at 200 and at
+    the default 400; another count has none, and the error says which were measured."""
     from landmarks.config import ProposalConfig
 
     def detector(n, **options):
@@ -175,12 +175,13 @@ def test_sequence_defaults_follow_the_recognisers_landmark_count():
         return LoopDetector(PlaceRecognizer(cfg), LoopConfig(**options))
 
     assert detector(50).config.threshold == 9.0 and detector(200).config.threshold == 12.0
+    assert detector(400).config.threshold == 13.0
     assert detector(50, method="landmarks").config.threshold == 14.0
     assert detector(100, threshold=11.0).config.threshold == 11.0
     with pytest.raises(ValueError, match=r"no measured default threshold with 100 landmarks per image \(measured: "
                                          r"auto 9 at length 10 with 50 landmarks"):
         detector(100)
-    assert detector(100, sequence_length=1).config.threshold == 3.75   # single frames: alike at 50 and 200
+    assert detector(100, sequence_length=1).config.threshold == 3.75   # single frames: alike at 50, 200 and 400
 
 
 def test_thresholds_default_per_method():
@@ -207,9 +208,9 @@ def test_thresholds_default_per_method():
 def test_sequence_thresholds_default_per_method_and_length():
     # the default scores candidates by 10-frame paths, at the thresholds eval.loop_check measured
     assert LoopConfig().sequence_length == 10
-    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [12.0, 12.0, 14.0]
+    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [13.0, 13.0, 13.0]
     # one scale for every frame: auto's landmark frames have no threshold of their own
-    assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 12.0
+    assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 13.0
     with pytest.raises(ValueError, match="'landmark_threshold' does not apply with 'sequence_length' > 1"):
         LoopConfig(landmark_threshold=0.2).validate()
     with pytest.raises(ValueError, match="'sequence_length' 5 has no measured default threshold.*set 'threshold'"):
@@ -405,7 +406,7 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     assert main(["loops", str(tmp_path), "--sequence-length", "5"]) == 2
-    assert "--sequence-length 5 has no measured default threshold with 200 landmarks per image (measured: auto 9 " \
+    assert "--sequence-length 5 has no measured default threshold with 400 landmarks per image (measured: auto 9 " \
            "at length 10 with 50 landmarks, fusion 9 at length 10 with 50 landmarks, landmarks 14 at length 10 with " \
            "50 landmarks, auto 12 at length 10 with 200 landmarks" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--threshold", "3.75"]) == 2     # the single-frame default before
