@@ -15,6 +15,12 @@ def recognizer(bing_dir):
     return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(bing_dir=str(bing_dir))))
 
 
+@pytest.fixture(scope="module")
+def recognizer50(bing_dir):
+    """50 landmarks an image (configs/realtime.toml's): the same pipeline, an eighth of the default's crops."""
+    return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(bing_dir=str(bing_dir), n_landmarks=50)))
+
+
 def test_describe_real_image(recognizer, mini_dir):
     d = recognizer.describe(mini_dir / "day" / "0.jpg")
     assert d.image_size == (960, 540)
@@ -25,7 +31,8 @@ def test_describe_real_image(recognizer, mini_dir):
     assert set(d.timings_ms) >= {"proposals", "crops", "encode", "total"}
 
 
-def test_gardens_point_mini_recall(recognizer, mini_dir):
+def test_gardens_point_mini_recall(recognizer50, mini_dir):
+    recognizer = recognizer50
     db = PlaceDatabase(recognizer)
     for i in range(10):
         db.add(str(i), mini_dir / "night" / f"{i}.jpg")

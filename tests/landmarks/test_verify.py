@@ -1,5 +1,6 @@
 """Spatial verification: hand-made box layouts with known consistent matches, then real images."""
 import math
+import re
 
 import numpy as np
 import pytest
@@ -196,7 +197,8 @@ def test_the_default_counts_a_tenth_of_the_inconsistent_matches_and_match_prints
                                                                                      tmp_path):
     """A real true pair (Gardens Point frame 100 from both sides of the path) has inconsistent
     matches: its default verified score lies a tenth of the way from the hard one to the
-    unverified one, and ``match A B`` prints the database's verified score."""
+    unverified one, and ``match A B`` prints the pair's scores as the database gives them (it scores
+    the float32 descriptions, the map its float16 copy: a near-tie may flip a match or two)."""
     from landmarks.cli import main
     from landmarks.database import PlaceDatabase
     from landmarks.images import load_image
@@ -223,8 +225,12 @@ def test_the_default_counts_a_tenth_of_the_inconsistent_matches_and_match_prints
     monkeypatch.setenv("LANDMARKS_BING_DIR", str(bing_dir))
     assert main(["match", str(a), str(b)]) == 0
     printed = capsys.readouterr().out
-    assert f"verified {soft.verified_score:.4f} ({soft.inliers} spatially consistent)" in printed
-    assert f"landmark score {every.score:.4f} ({every.n_mutual} mutual matches" in printed
+    got = re.fullmatch(r"landmark score ([0-9.]+) \((\d+) mutual matches of \d+ x \d+ landmarks\); verified ([0-9.]+) "
+                       r"\((\d+) spatially consistent\); holistic cosine [0-9.]+\n", printed)
+    assert got, printed
+    score, mutual, verified, consistent = float(got[1]), int(got[2]), float(got[3]), int(got[4])
+    assert score == pytest.approx(every.score, abs=1e-3) and abs(mutual - every.n_mutual) <= 2
+    assert verified == pytest.approx(soft.verified_score, abs=1e-3) and abs(consistent - soft.inliers) <= 2
     off = tmp_path / "off.toml"
     off.write_text("[verification]\nenabled = false\n")
     assert main(["match", str(a), str(b), "--config", str(off)]) == 0
