@@ -84,8 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.shortlist_sizes:
         p.shortlist_scale_sizes = args.shortlist_sizes
     if args.n_landmarks:   # one image's encoder batch follows its landmark count
-        p.encoder_batches = tuple(args.n_landmarks + 1 if b == p.n_landmarks + 1 else b for b in p.encoder_batches)
+        default_batch = p.image_batch
         p.n_landmarks = args.n_landmarks
+        p.encoder_batches = tuple(p.image_batch if b == default_batch else b for b in p.encoder_batches)
     try:
         res = run(p, mini_root=args.mini_dir, train_root=args.train_dir, data_root=args.data_root,
                   log=lambda s: print(s, file=sys.stderr, flush=True))

@@ -55,6 +55,11 @@ class BenchParams:
     build_workers: int = 2
     seed: int = 0
 
+    @property
+    def image_batch(self) -> int:
+        """One image's encoder batch as describe() runs it: its landmarks and the whole image."""
+        return self.n_landmarks + 1
+
     @classmethod
     def full(cls) -> "BenchParams":
         return cls()

@@ -62,7 +62,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
 
     if p.fresh_process_rounds:
         log("encoder in fresh processes, freed memory retained or not ...")
-        res.update(bench_fresh_process_malloc(batch=p.n_landmarks + 1, repeats=p.encoder_repeats + 4, rounds=p.fresh_process_rounds))
+        res.update(bench_fresh_process_malloc(batch=p.image_batch, repeats=p.encoder_repeats + 4, rounds=p.fresh_process_rounds))
 
     log("describe 640x480 ...")
     img640 = cv2.resize(day_img[0], (640, 480), interpolation=cv2.INTER_AREA)
@@ -70,7 +70,7 @@ def run(p: BenchParams, mini_root: str | Path | None = None, train_root: Path | 
     res.update(bench_describe_fewer_landmarks(recognizer, img640, p.fewer_landmarks, p.describe_warmup,
                                               p.describe_runs))
 
-    port_batch = next((b for b in batches if len(b) == p.n_landmarks + 1), batches[0])   # one image's batch
+    port_batch = next((b for b in batches if len(b) == p.image_batch), batches[0])
     log("encoder beside onnxruntime / OpenVINO ...")
     res.update(bench_onnx_runtimes(encoder, port_batch, p.encoder_warmup, p.encoder_repeats))
 
