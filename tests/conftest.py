@@ -52,6 +52,23 @@ def train_dir() -> Path:
     return TRAIN_IMAGES
 
 
+@pytest.fixture(scope="session")
+def fifty_landmarks(tmp_path_factory) -> Path:
+    """A config keeping 50 landmarks an image: the default's pipeline with an eighth of its crops
+    to describe, for the real-image tests whose landmark count is not what they test."""
+    path = tmp_path_factory.mktemp("configs") / "fifty_landmarks.toml"
+    path.write_text("[proposals]\nn_landmarks = 50\n")
+    return path
+
+
+@pytest.fixture(scope="session")
+def grid_fifty(tmp_path_factory) -> Path:
+    """Grid proposals (no BING files needed), 50 an image: a count with measured loop thresholds."""
+    path = tmp_path_factory.mktemp("configs") / "grid_fifty.toml"
+    path.write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')
+    return path
+
+
 @pytest.fixture(autouse=True)
 def no_bing_beside_the_checkout(monkeypatch, tmp_path_factory):
     """Tests find BING only where they say (a folder, $LANDMARKS_BING_DIR, a cache they set up):

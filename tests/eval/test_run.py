@@ -27,10 +27,9 @@ def untrained_weights(tmp_path_factory):
 
 
 @pytest.mark.skipif(not BUNDLED_WEIGHTS.exists(), reason="bundled weights not built yet")
-def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tmp_path, capsys):
+def test_eval_gardens_point_mini_writes_results_and_plots(mini_dir, bing_dir, tmp_path, capsys, fifty_landmarks):
     out = tmp_path / "out"
-    few = tmp_path / "few.toml"   # 50 landmarks an image: the same outputs, a quarter of the crops to describe
-    few.write_text("[proposals]\nn_landmarks = 50\n")
+    few = fifty_landmarks
     rc = main(["eval", "gardens_point_mini", "--mini-dir", str(mini_dir), "--bing-dir", str(bing_dir),
                "--out", str(out), "--cache-dir", str(tmp_path / "cache"), "--config", str(few)])
     assert rc == 0

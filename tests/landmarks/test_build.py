@@ -115,12 +115,6 @@ def test_ray_missing_is_one_clear_error(tmp_path, monkeypatch):
     assert not (tmp_path / "m").exists()
 
 
-def _grid_config(tmp_path: Path) -> Path:
-    path = tmp_path / "grid.toml"
-    path.write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')   # quick: the count is not tested
-    return path
-
-
 def _free_port() -> int:
     import socket
 
@@ -165,23 +159,22 @@ def test_an_address_with_an_impossible_port_is_refused_in_one_line(port):
 
 
 @pytest.mark.parametrize("address", ["127.0.0.1:{port}", "ray://127.0.0.1:{port}"])
-def test_cli_build_refuses_an_address_nothing_answers_at(capsys, tmp_path, monkeypatch, address):
+def test_cli_build_refuses_an_address_nothing_answers_at(capsys, tmp_path, monkeypatch, address, grid_fifty):
     pytest.importorskip("ray")
     from test_cli import assert_clean_failure
 
     _files(tmp_path)
     address = address.format(port=_free_port())
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", tmp_path / "images" / "day",
-                              "--engine", "ray", "--address", address, "--config", _grid_config(tmp_path))
+                              "--engine", "ray", "--address", address, "--config", grid_fifty)
     assert_clean_failure(rc, err, address, "no Ray cluster answers there")
     assert not (tmp_path / "map").exists()      # nothing described, nothing written
 
 @needs_bing
-def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, monkeypatch):
+def test_cli_build_lists_skips_refuses_a_used_map_and_resumes(capsys, tmp_path, monkeypatch, fifty_landmarks):
     _files(tmp_path)
     folder = tmp_path / "images"
-    few = tmp_path / "n50.toml"   # 50 landmarks an image: a quarter of the default's crops to describe
-    few.write_text("[proposals]\nn_landmarks = 50\n")
+    few = fifty_landmarks
     rc, out, err = in_process(capsys, monkeypatch, "db", "build", tmp_path / "map", folder / "day", folder / "night",
                               "--shard-size", 8, "--config", few)
     assert rc == 0, err

@@ -900,16 +900,16 @@ def test_match_out_that_opencv_fails_to_write_says_why(capsys, monkeypatch, file
         assert_clean_failure(rc, err, f"cannot write {tmp_path / name}: {said}")
 
 
-def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path):
+def test_a_reader_that_goes_away_ends_the_command_quietly(tmp_path, grid_fifty):
     """`describe IMG | head -1`: the pipe closes before the output is written."""
     import subprocess
     import sys
 
     image = tmp_path / "frame.png"
     cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (120, 160), np.uint8))
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')   # no BING needed
+    # grid proposals: no BING needed
     proc = subprocess.Popen([sys.executable, "-m", "landmarks", "describe", str(image), "--config",
-                             str(tmp_path / "grid.toml")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             str(grid_fifty)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             cwd=Path(__file__).resolve().parents[2])
     proc.stdout.close()                       # the reader is gone before anything is written
     err = proc.stderr.read().decode()

@@ -370,13 +370,12 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
     assert "60 frames" in printed and "frames/s" in printed and "none could close" not in printed
 
 
-def test_loops_cli_says_when_a_stream_is_too_short_to_close_a_loop(tmp_path, capsys):
+def test_loops_cli_says_when_a_stream_is_too_short_to_close_a_loop(tmp_path, capsys, grid_fifty):
     frames = tmp_path / "frames"
     frames.mkdir()
     for k in range(4):
         cv2.imwrite(str(frames / f"{k}.png"), np.random.default_rng(k).integers(0, 255, (60, 80), np.uint8))
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')   # no BING needed
-    args = ["loops", str(frames), "--config", str(tmp_path / "grid.toml")]
+    args = ["loops", str(frames), "--config", str(grid_fifty)]   # no BING needed
     assert main(args + ["--exclude-recent", "2"]) == 0       # 4 frames: at most 1 candidate, 10 needed
     assert "note: with 4 frames none could close a loop" in capsys.readouterr().out
     # 2 excluded + 10 candidates: frame 12 is the first that can match, 3 in a row end at frame 14
@@ -463,7 +462,7 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert "spatial verification is off" in capsys.readouterr().err
 
 
-def test_loops_cli_interrupted_writes_the_closures_found_so_far(tmp_path, capsys, monkeypatch):
+def test_loops_cli_interrupted_writes_the_closures_found_so_far(tmp_path, capsys, monkeypatch, grid_fifty):
     """Ctrl-C after 12 frames of a stream that revisits itself: the closures printed so far are
     in loops.csv (not the last run's), with the picture beside it, and the exit code is 130."""
     from landmarks import loops
@@ -473,7 +472,6 @@ def test_loops_cli_interrupted_writes_the_closures_found_so_far(tmp_path, capsys
     for k in range(24):   # frames 12-23 revisit 0-11 (grid proposals: no BING needed)
         image = np.random.default_rng(k % 12).integers(0, 255, (120, 160), np.uint8)
         cv2.imwrite(str(frames / f"{k:02d}.png"), image)
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')
     out = tmp_path / "out"
     out.mkdir()
     (out / "loops.csv").write_text("query,match,score,inliers\nOLD,OLD,1,1\n")
@@ -486,7 +484,7 @@ def test_loops_cli_interrupted_writes_the_closures_found_so_far(tmp_path, capsys
         return real(self, image, key)
 
     monkeypatch.setattr(loops.LoopDetector, "process", process_then_ctrl_c)
-    args = ["loops", str(frames), "--config", str(tmp_path / "grid.toml"), "--exclude-recent", "2",
+    args = ["loops", str(frames), "--config", str(grid_fifty), "--exclude-recent", "2",
             "--method", "landmarks", "--sequence-length", "1", "--out", str(out)]
     assert main(args) == 130
     captured = capsys.readouterr()
@@ -520,7 +518,7 @@ def test_loops_reads_a_video_file_frame_by_frame(bing_dir, tmp_path, capsys):
         assert next(csv.reader(f)) == ["query", "match", "score", "inliers", "method"]
 
 
-def test_a_truncated_video_says_it_ended_early(tmp_path, capsys):
+def test_a_truncated_video_says_it_ended_early(tmp_path, capsys, grid_fifty):
     video = tmp_path / "walk.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (160, 120))
     for k in range(12):
@@ -528,8 +526,7 @@ def test_a_truncated_video_says_it_ended_early(tmp_path, capsys):
     writer.release()
     whole = video.read_bytes()
     video.write_bytes(whole[:len(whole) // 2])     # the header still declares 12 frames
-    (tmp_path / "grid.toml").write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')
-    assert main(["loops", str(video), "--config", str(tmp_path / "grid.toml")]) == 0
+    assert main(["loops", str(video), "--config", str(grid_fifty)]) == 0
     captured = capsys.readouterr()
     read = int(re.search(r"(\d+) frames, ", captured.out).group(1))
     assert 0 < read < 12 and f"OpenCV read {read} of the 12 frames it declares" in captured.err

@@ -263,7 +263,7 @@ def test_the_relocaliser_refuses_bad_arguments(route_map, kwargs, message):
 
 
 @needs_bing
-def test_relocalise_cli_follows_a_real_stream_along_the_map(bing_dir, tmp_path, capsys):
+def test_relocalise_cli_follows_a_real_stream_along_the_map(bing_dir, tmp_path, capsys, fifty_landmarks):
     """Gardens Point day_left frames 0-19 as the map, day_right frames 6-13 as the stream (the
     same stretch from the other side of the path), one unreadable frame in it."""
     root = SHARED / "data" / "GardensPoint"
@@ -276,8 +276,7 @@ def test_relocalise_cli_follows_a_real_stream_along_the_map(bing_dir, tmp_path, 
     for i in range(6, 14):
         shutil.copy(root / "day_right" / f"Image{i:03d}.jpg", tmp_path / "stream")
     (tmp_path / "stream" / "Image009b.jpg").write_bytes(b"not a jpeg")
-    (tmp_path / "few.toml").write_text("[proposals]\nn_landmarks = 50\n")   # a quarter of the default's crops
-    common = ["--bing-dir", str(bing_dir), "--config", str(tmp_path / "few.toml")]
+    common = ["--bing-dir", str(bing_dir), "--config", str(fifty_landmarks)]
     assert main(["db", "add", str(tmp_path / "map.npz"), str(tmp_path / "map")] + common) == 0
     capsys.readouterr()
     rc = main(["relocalise", str(tmp_path / "map.npz"), str(tmp_path / "stream"), "--threshold", "2.5",
