@@ -105,9 +105,10 @@ class MatchConfig:
     shape_term: bool = True          # Sünderhauf's box-shape penalty on the cosine distance
     normalization: Literal["sqrt", "query", "none"] = "sqrt"  # 1/sqrt(na nb), 1/na, or raw sum
     # method "fusion" on per-query z-scores of both cues: "zscore" = fusion_weight * landmarks +
-    # (1 - fusion_weight) * holistic; "zmax" = per image the larger of the two; "raw" = the
-    # weighted sum of raw scores
-    fusion_rule: Literal["zmax", "zscore", "raw"] = "zscore"
+    # (1 - fusion_weight) * holistic; "confidence" = each cue weighted, per query, by how far its
+    # best image stands out (its top z-score), so the cue sure of this query leads (fusion_weight
+    # unused); "zmax" = per image the larger of the two; "raw" = the weighted sum of raw scores
+    fusion_rule: Literal["zmax", "zscore", "confidence", "raw"] = "zscore"
     fusion_weight: float = 0.5
     # over which images fusion takes the holistic cue's mean and deviation: "scored" = the images
     # landmark-scored (the shortlist when there is one), "map" = every stored image, so that a

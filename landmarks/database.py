@@ -162,7 +162,7 @@ def score_ceiling(method: str, cfg, n_images: int, query_landmarks: int) -> floa
         return zscore_ceiling(scored)
     landmark = zscore_ceiling(scored)
     holistic = zscore_ceiling(n_images if cfg.fusion_moments == "map" else scored)
-    if cfg.fusion_rule == "zmax":
+    if cfg.fusion_rule in ("zmax", "confidence"):   # the larger, or a convex mix, of the two
         return max(landmark, holistic)
     return cfg.fusion_weight * landmark + (1 - cfg.fusion_weight) * holistic
 
@@ -183,8 +183,9 @@ def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg,
     tenths), so "fusion" first turns each cue into standard deviations above its mean over these
     images (per-query z-scores). ``fusion_rule = "zscore"`` (the default) mixes the two z-scores
     with ``fusion_weight`` (equal weights by default: neither cue wins everywhere, landmarks
-    under viewpoint change, the whole image under season change). ``"zmax"`` keeps, per image,
-    the larger of the two; ``"raw"`` mixes the raw scores. ``holistic_moments``: the holistic
+    under viewpoint change, the whole image under season change). ``"confidence"`` mixes them
+    with per-query weights (:func:`confidence_weighted`); ``"zmax"`` keeps, per image, the larger
+    of the two; ``"raw"`` mixes the raw scores. ``holistic_moments``: the holistic
     cosines' (mean, deviation) over the whole map (``fusion_moments = "map"``), when these images
     are only its shortlist.
     """
@@ -195,7 +196,23 @@ def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg,
     zl, zh = zscore(landmark), zscore(holistic, holistic_moments)
     if cfg.fusion_rule == "zmax":
         return np.maximum(zl, zh)
+    if cfg.fusion_rule == "confidence":
+        return confidence_weighted(zl, zh)
     return cfg.fusion_weight * zl + (1 - cfg.fusion_weight) * zh
+
+
+def confidence_weighted(z_landmark: np.ndarray, z_holistic: np.ndarray) -> np.ndarray:
+    """One query's two z-score vectors mixed with weights proportional to each one's maximum.
+
+    A cue whose best image stands far above the rest is sure of this query, one with a flat
+    profile is not: under viewpoint change the landmark cue's best is the outlier and leads, under
+    season change often the holistic one. The weights sum to 1, so the result stays in deviations
+    (no higher than the larger z-score). Both cues flat (all z-scores 0) give zeros."""
+    w_landmark, w_holistic = (float(z.max(initial=0.0)) for z in (z_landmark, z_holistic))   # never below 0
+    total = w_landmark + w_holistic
+    if total == 0:
+        return np.zeros_like(z_landmark)
+    return (w_landmark * z_landmark + w_holistic * z_holistic) / total
 
 
 def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, cfg) -> np.ndarray:

@@ -171,6 +171,25 @@ def test_fusion_rules_on_per_query_z_scores(recognizer):
     np.testing.assert_allclose(got, [-0.99578, -0.28868, 0.41843, 0.86603], atol=1e-5)
     got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig(fusion_rule="zscore", fusion_weight=0.25))
     np.testing.assert_allclose(got, [-0.78656, -0.43301, -0.07946, 1.29904], atol=1e-5)
+    # "confidence": weights 1.41421 and 1.73205 (each cue's top z-score), so (sqrt2 zl + sqrt3 zh) / 3.14626:
+    # -(2 + 1) / 3.14626, -1 / 3.14626, (2 - 1) / 3.14626, 3 / 3.14626
+    got = combine_scores(lm_hand, hol_hand, "fusion", MatchConfig(fusion_rule="confidence"))
+    np.testing.assert_allclose(got, [-0.95351, -0.31784, 0.31784, 0.95351], atol=1e-5)
+
+
+def test_confidence_weighted_follows_the_cue_whose_best_stands_out():
+    from landmarks.database import confidence_weighted
+    peaked, flat = np.array([3.0, -1, -1, -1]), np.zeros(4)
+    np.testing.assert_array_equal(confidence_weighted(peaked, flat), peaked)   # a flat cue has no say
+    np.testing.assert_array_equal(confidence_weighted(flat, peaked), peaked)
+    np.testing.assert_array_equal(confidence_weighted(flat, flat), flat)
+    mild = np.array([-1.0, 1, -1, 1])   # top z-score 1 against 3: the peaked cue weighs three times as much
+    np.testing.assert_allclose(confidence_weighted(peaked, mild), (3 * peaked + mild) / 4)
+    # a convex mix: never above the larger of the two (the relocalise ceiling relies on it)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a, b = rng.normal(size=(2, 9))
+        assert (confidence_weighted(a, b) <= np.maximum(a, b) + 1e-12).all()
 
 
 @pytest.mark.parametrize("moments", ["scored", "map"])
@@ -594,8 +613,8 @@ def test_z_scores_never_exceed_the_ceiling_over_the_images_compared(recognizer):
     cfg = recognizer.config.matching
     cfg.shortlist = 5
     bare = _desc(rng, 0)   # no landmarks: compared with every image, not the shortlist
-    for moments in ("scored", "map"):
-        cfg.fusion_moments = moments
+    for moments, rule in (("scored", "zscore"), ("map", "zscore"), ("map", "confidence")):
+        cfg.fusion_moments, cfg.fusion_rule = moments, rule
         for method in ("fusion", "landmarks"):
             for norm in ("none", "zscore"):
                 cfg.query_norm = norm
@@ -606,7 +625,9 @@ def test_z_scores_never_exceed_the_ceiling_over_the_images_compared(recognizer):
                     if scores_in_deviations(method, cfg):
                         best = db.scores(q, method)[0].max()
                         assert best <= score_ceiling(method, cfg, len(db), q.n_landmarks) + 1e-9
-    cfg.query_norm = "none"
+    cfg.query_norm, cfg.fusion_rule = "none", "confidence"
+    assert score_ceiling("fusion", cfg, 30, 8) == pytest.approx(np.sqrt(29))   # the larger of the two ceilings
+    cfg.fusion_rule = "zscore"
     assert db.scores(bare, "fusion")[0].max() > zscore_ceiling(5)   # so the shortlist's bound would be wrong here
     # by hand: the mean of sqrt(5 - 1) (landmarks over the shortlist) and sqrt(30 - 1) (holistic over the map)
     assert score_ceiling("fusion", cfg, 30, 8) == pytest.approx(0.5 * 2 + 0.5 * np.sqrt(29))
