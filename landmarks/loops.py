@@ -84,7 +84,7 @@ class LoopConfig:
     # until the two-stage query takes them over a full shortlist (100 images by default). On the
     # Gardens Point revisits, with 50 landmarks per image (configs/loops.toml), auto closes as many
     # frames as fusion or more, and never fewer than landmarks, at no false closure; with the
-    # default's 200, landmarks alone close more (docs/high_precision.md).
+    # 200 or 400 of the default, landmarks alone close more (docs/high_precision.md).
     method: str = "auto"
     # the score a match must reach: with sequences a path's score, whatever the method; with
     # sequence_length 1 on the scale of `method` (auto: of its fusion frames). None = the measured
