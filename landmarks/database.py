@@ -204,10 +204,10 @@ def combine_scores(landmark: np.ndarray, holistic: np.ndarray, method: str, cfg,
 def confidence_weighted(z_landmark: np.ndarray, z_holistic: np.ndarray) -> np.ndarray:
     """One query's two z-score vectors mixed with weights proportional to each one's maximum.
 
-    A cue whose best image stands far above the rest is sure of this query, one with a flat
-    profile is not: under viewpoint change the landmark cue's best is the outlier and leads, under
-    season change often the holistic one. The weights sum to 1, so the result stays in deviations
-    (no higher than the larger z-score). Both cues flat (all z-scores 0) give zeros."""
+    A cue whose best image stands far above the rest is taken to be sure of this query, one with
+    a flat profile not (under viewpoint change the landmark cue's best is the outlier and leads;
+    measured in docs/ablations.md, `fusion_confidence`). The weights sum to 1, so the result stays
+    in deviations (no higher than the larger z-score). Both cues flat (all z-scores 0) give zeros."""
     w_landmark, w_holistic = (float(z.max(initial=0.0)) for z in (z_landmark, z_holistic))   # never below 0
     total = w_landmark + w_holistic
     if total == 0:
