@@ -17,8 +17,8 @@ from calc_core.config import finite_number, whole_number_at_least
 from calc_core.progress import counted
 
 
-def _add_recognizer_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="recogniser TOML (see configs/landmarks.toml)")
+def _add_recognizer_options(p: argparse.ArgumentParser, config_default: str = "") -> None:
+    p.add_argument("--config", help="recogniser TOML (see configs/landmarks.toml)" + config_default)
     p.add_argument("--weights", help="CALC weights file for crops and whole images (default: the bundled "
                    "crop and holistic weights)")
     p.add_argument("--bing-dir", help="folder holding the BING model files")
@@ -57,12 +57,14 @@ def refuse_empty_paths(args, *names: str) -> None:
             raise ConfigError(f"--{name.replace('_', '-')}: an empty path")
 
 
-def _recognizer(args):
+def _recognizer(args, default=None):
+    """The recogniser the flags ask for; ``default`` (a RecognizerConfig) in place of the library
+    defaults when no --config is given."""
     from .config import RecognizerConfig
     from .recognizer import PlaceRecognizer
 
     refuse_empty_paths(args, "config", "weights", "bing_dir")
-    cfg = RecognizerConfig.from_flag(args.config)
+    cfg = default if args.config is None and default is not None else RecognizerConfig.from_flag(args.config)
     if args.weights:
         cfg.weights = args.weights
     if args.bing_dir:
@@ -782,9 +784,12 @@ def _loop_thresholds(cfg) -> str:
 def cmd_loops(args) -> int:
     import time
 
-    from .loops import LoopConfig, LoopDetector
+    from .loops import LoopConfig, LoopDetector, loop_preset
 
-    rec = _recognizer(args)
+    rec = _recognizer(args, default=loop_preset())
+    if args.config is None:   # say which recogniser: a map or eval run with the same frames uses another
+        print(f"recogniser: the loop preset, {rec.config.proposals.n_landmarks} landmarks per image "
+              "(configs/loops.toml); --config FILE for others", file=sys.stderr)
     cfg = LoopConfig()
     options = ("method", "threshold", "landmark_threshold", "exclude_recent", "consecutive", "min_inliers",
                "sequence_length")
@@ -1056,8 +1061,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", help="video file (read with OpenCV) or folder of frames in natural name order")
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=finite_float, help="score a match needs (default, with 10-frame sequences: "
-                   "13 for auto and fusion, 13 for landmarks; with 50 landmarks per image (--config "
-                   "configs/loops.toml: more closures, faster) 9 for auto and fusion; with --sequence-length 1: 0.15 for landmarks "
+                   "with the loop preset's 50 landmarks per image 9 for auto and fusion, 14 for landmarks; with "
+                   "200 or 400 (--config) 12 or 13 for auto and fusion, 14 or 13 for landmarks; with --sequence-length 1: 0.15 for landmarks "
                    "(0.25 unwhitened), 3.75 for fusion z-scores and auto's fusion frames; required for holistic "
                    "and for other sequence lengths)")
     p.add_argument("--landmark-threshold", type=finite_float,
@@ -1076,7 +1081,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "--method holistic and [verification] enabled = false verify no match, so they need 0")
     p.add_argument("--method", choices=["auto", "landmarks", "holistic", "fusion"],
                    help="(default auto: fusion once a frame has 100 candidate frames, landmarks before)")
-    _add_recognizer_options(p)
+    _add_recognizer_options(p, "; default here: the loop preset, configs/loops.toml (50 landmarks per image), "
+                                "built in; a file replaces it, its missing options at the library defaults")
 
     p = _add_command(sub, "whiten-crops", help="learn the landmark whitening of a crop weights file on training photos")
     p.add_argument("weights", help="CALC crop weights file (e.g. calc_core/weights/calc_encoder.pt)")

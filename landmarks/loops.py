@@ -24,7 +24,7 @@ import numpy as np
 
 from calc_core.config import check as check_config
 
-from .config import ProposalConfig
+from .config import ProposalConfig, RecognizerConfig
 from .database import PlaceDatabase, zscore
 from .recognizer import ImageDescription, PlaceRecognizer
 from .sequence import row_zscores, scored_row, sequence_scores, velocities
@@ -47,6 +47,19 @@ UNWHITENED_LANDMARK_THRESHOLD = 0.25
 DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 9.0, ("fusion", 10, 50): 9.0, ("landmarks", 10, 50): 14.0,
                                ("auto", 10, 200): 12.0, ("fusion", 10, 200): 12.0, ("landmarks", 10, 200): 14.0,
                                ("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 13.0}
+
+
+# The recogniser options for loop closure (configs/loops.toml holds the same; a test keeps the two
+# equal), which `python -m landmarks loops` uses when no --config is given: on the Gardens Point
+# revisit streams 50 landmarks per image close the most frames with no false closure, at about a
+# seventh of the default 400's describing time (docs/high_precision.md).
+LOOP_PRESET = {"proposals": {"n_landmarks": 50}}
+
+
+def loop_preset() -> RecognizerConfig:
+    """The recogniser config for loop closure: the defaults with :data:`LOOP_PRESET` applied."""
+    return RecognizerConfig.from_dict({section: dict(options) for section, options in LOOP_PRESET.items()},
+                                      "the loop preset")
 
 
 # below this a path threshold is taken for a single-frame one (landmarks 0.15, fusion 3.75): on a

@@ -64,17 +64,18 @@ def test_loops_help_states_the_default_thresholds_it_applies(capsys):
     # the help repeats the measured defaults as text (the parser does not import the detector), so a
     # change of a default must change the help with it
     from landmarks.loops import (DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS, UNWHITENED_LANDMARK_THRESHOLD,
-                                 LoopConfig)
-    from landmarks.config import ProposalConfig, RecognizerConfig
-    n, k = LoopConfig.sequence_length, ProposalConfig().n_landmarks
-    fusion, landmarks = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n, k)], DEFAULT_SEQUENCE_THRESHOLDS[("landmarks", n, k)]
-    assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n, k)] == fusion   # the help gives one value for the two
-    loops_preset = RecognizerConfig.from_toml(REPO / "configs" / "loops.toml").proposals.n_landmarks
-    preset_fusion = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n, loops_preset)]
-    assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n, loops_preset)] == preset_fusion
-    says = (f"with {n}-frame sequences: {fusion:g} for auto and fusion, {landmarks:g} for landmarks; "
-            f"with {loops_preset} landmarks per image (--config configs/loops.toml: more closures, faster) "
-            f"{preset_fusion:g} for auto and fusion; "
+                                 LoopConfig, loop_preset)
+    n, preset = LoopConfig.sequence_length, loop_preset().proposals.n_landmarks
+
+    def thresholds(k):
+        fusion, landmarks = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n, k)], DEFAULT_SEQUENCE_THRESHOLDS[("landmarks", n, k)]
+        assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n, k)] == fusion   # the help gives one value for the two
+        return fusion, landmarks
+
+    (pf, pl), (f200, l200), (f400, l400) = thresholds(preset), thresholds(200), thresholds(400)
+    says = (f"with {n}-frame sequences: with the loop preset's {preset} landmarks per image {pf:g} for auto and "
+            f"fusion, {pl:g} for landmarks; with 200 or 400 (--config) {f200:g} or {f400:g} for auto and fusion, "
+            f"{l200:g} or {l400:g} for landmarks; "
             f"with --sequence-length 1: {DEFAULT_THRESHOLDS['landmarks']:g} for landmarks "
             f"({UNWHITENED_LANDMARK_THRESHOLD:g} unwhitened), {DEFAULT_THRESHOLDS['fusion']:g} for fusion z-scores")
     assert says in _help(_landmarks, ["loops"], capsys)

@@ -41,6 +41,15 @@ def test_loops_preset_changes_only_the_landmark_count():
     assert {k: preset[k] for k in default if preset[k] != default[k]} == {"proposals.n_landmarks": 50}
 
 
+def test_the_built_in_loop_preset_is_the_loops_toml_file():
+    # `loops` without --config uses the built-in one; the file is the same preset for LoopDetector
+    # users and eval.loop_check
+    from landmarks.loops import loop_preset
+
+    assert loop_preset().to_dict() == RecognizerConfig.from_toml(CONFIGS / "loops.toml").to_dict()
+    assert loop_preset() is not loop_preset() and loop_preset().proposals is not loop_preset().proposals
+
+
 def test_int8_storage_with_centred_landmarks_is_refused_naming_both_options():
     from landmarks.config import ConfigError
 

@@ -349,13 +349,14 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
     for k, (side, i) in enumerate(frames):
         shutil.copy(root / side / f"Image{i:03d}.jpg", stream / f"{k:03d}_{side}_{i:03d}.jpg")
     (stream / "030_broken.jpg").write_bytes(b"not a jpeg")      # one bad frame is skipped, not fatal
-    # the loop preset (50 landmarks, its own measured threshold); the measured velocities given
-    # explicitly keep the measured default threshold
+    # no --config: the built-in loop preset (50 landmarks, its own measured threshold); the
+    # measured velocities given explicitly keep the measured default threshold
     assert main(["loops", str(stream), "--out", str(tmp_path / "out"), "--bing-dir", str(bing_dir),
-                 "--config", str(REPO / "configs" / "loops.toml"), "--sequence-velocity", "0.8:1.25"]) == 0
+                 "--sequence-velocity", "0.8:1.25"]) == 0
     captured = capsys.readouterr()
     printed = captured.out
     assert "030_broken.jpg" in captured.err
+    assert "recogniser: the loop preset, 50 landmarks per image" in captured.err
     with open(tmp_path / "out" / "loops.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and printed.count("loop: ") == len(rows)
@@ -368,6 +369,21 @@ def test_loops_cli_on_a_real_revisit_finds_closures_and_no_false_one(bing_dir, t
         assert abs(int(q_frame) - int(m_frame)) <= 2, row
     assert (tmp_path / "out" / "score_matrix.png").stat().st_size > 0
     assert "60 frames" in printed and "frames/s" in printed and "none could close" not in printed
+
+
+def test_a_loops_config_file_replaces_the_built_in_preset(tmp_path, capsys):
+    # the file's 30 landmarks, not the preset's 50: a count without measured sequence thresholds
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "0.png"), np.random.default_rng(0).integers(0, 255, (60, 80), np.uint8))
+    config = tmp_path / "grid30.toml"
+    config.write_text('[proposals]\nsource = "grid"\nn_landmarks = 30\n')
+    assert main(["loops", str(frames), "--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert "no measured default threshold with 30 landmarks per image" in err and "set --threshold" in err
+    assert "loop preset" not in err
+    assert main(["loops", str(frames), "--config", str(config), "--threshold", "9"]) == 0
+    assert "loop preset" not in capsys.readouterr().err
 
 
 def test_loops_cli_says_when_a_stream_is_too_short_to_close_a_loop(tmp_path, capsys, grid_fifty):
