@@ -2,8 +2,10 @@
 
 ``python -m eval.landmark_check [--data-root DIR] [--sets k1,k2] [--weights W] [--config FILE]`` takes the same
 BING boxes of every image of the real development sets (:mod:`eval.encoder_check`) and describes
-the crops three ways: with the recogniser's CALC encoder, with the untrained encoder, and with
-CALC's 3,648-D HOG (each centred per image when the recogniser centres its landmarks). Each is scored by the library's Sünderhauf matcher (exhaustive, default
+the crops four ways: with the recogniser's CALC encoder, with the untrained encoder, with
+CALC's 3,648-D HOG (each centred per image when the recogniser centres its landmarks), and as
+the recogniser describes them (``recogniser``: CALC, centred, then the crop weights' landmark
+whitening when the recogniser applies it). Each is scored by the library's Sünderhauf matcher (exhaustive, default
 options). Per set and crop descriptor it prints recall@1 / PR-AUC and how many mutual landmark
 matches a true image pair keeps against the mean over all pairs: if true pairs keep no more
 matches than false ones whatever describes the crops, the boxes themselves do not recur across
@@ -23,13 +25,13 @@ from calc_core.preprocess import to_gray, to_uint8
 from landmarks.crops import crop_landmarks
 from landmarks.images import load_image
 from landmarks.proposals import box_sizes, propose
-from landmarks.recognizer import PlaceRecognizer, centre_landmarks
+from landmarks.recognizer import PlaceRecognizer, centre_landmarks, whiten_landmarks
 from landmarks.score import landmark_scores, pad_landmarks
 
 from .encoder_check import REAL_SET_KEYS, HolisticSet, load_real_sets
 from .metrics import evaluate_scores
 
-CROP_DESCRIPTORS = ("calc", "untrained", "hog")
+CROP_DESCRIPTORS = ("calc", "untrained", "hog", "recogniser")
 
 
 @dataclass
@@ -47,14 +49,17 @@ def image_landmarks(recognizer: PlaceRecognizer, path) -> Landmarks:
     return Landmarks(box_sizes(boxes), crop_landmarks(equalised, boxes, recognizer.config.crops.aspect))
 
 
-def describe_crops(kind: str, crops: np.ndarray, encoder: CalcEncoder, centre: bool = False) -> np.ndarray:
-    """One image's crop descriptors, centred on their mean like the recogniser's when ``centre``."""
+def describe_crops(kind: str, crops: np.ndarray, encoder: CalcEncoder, centre: bool = False,
+                   whitening=None) -> np.ndarray:
+    """One image's crop descriptors, centred on their mean like the recogniser's when ``centre``,
+    then whitened with ``whitening`` (a landmark whitening) when it is given."""
     if kind == "hog":
         d = l2_normalize(np.stack([hog_of_prepared(c) for c in crops]) if len(crops)
                          else np.zeros((0, 3648), np.float32))
     else:
         d = encoder.encode_prepared(crops)
-    return centre_landmarks(d) if centre and len(d) else d
+    d = centre_landmarks(d) if centre and len(d) else d
+    return d if whitening is None else whiten_landmarks(d, whitening)
 
 
 def score_matrices(q_desc, q_sizes, db_desc, db_sizes, cfg) -> tuple[np.ndarray, np.ndarray]:
@@ -69,10 +74,12 @@ def check_set(s: HolisticSet, recognizer: PlaceRecognizer, encoders: dict[str, C
     db_lm = [image_landmarks(recognizer, p) for p in s.paths[0]]
     q_lm = [image_landmarks(recognizer, p) for p in s.paths[1]]
     out = {}
+    as_recognised = recognizer.encoder.landmark_whitening if recognizer.whitens_landmarks else None
     for kind in CROP_DESCRIPTORS:
         enc = encoders.get(kind, encoders["calc"])
         centre = recognizer.config.crops.centre
-        describe = lambda lms: [describe_crops(kind, lm.crops, enc, centre) for lm in lms]
+        whitening = as_recognised if kind == "recogniser" else None
+        describe = lambda lms: [describe_crops(kind, lm.crops, enc, centre, whitening) for lm in lms]
         scores, mutual = score_matrices(describe(q_lm), [l.sizes for l in q_lm], describe(db_lm),
                                         [l.sizes for l in db_lm], cfg)
         m = evaluate_scores(scores, s.ground_truth)

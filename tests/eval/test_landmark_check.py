@@ -61,3 +61,26 @@ def test_command_names_a_bad_config(tmp_path, capsys):
     assert err.startswith("error: --config:") and "n_landmarks" in err and "Traceback" not in err
     assert main(["--config", str(tmp_path / "missing.toml")]) == 2
     assert "missing.toml" in capsys.readouterr().err
+
+
+@needs_bing
+def test_recogniser_crop_descriptors_are_those_describe_stores(mini_dir):
+    # the "recogniser" row must check what the pipeline matches: centred, then whitened
+    from shared_data import BING_DIR
+
+    from eval.landmark_check import image_landmarks
+    from landmarks import PlaceRecognizer, ProposalConfig, RecognizerConfig
+    from landmarks.images import load_image
+
+    recognizer = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(n_landmarks=25, bing_dir=str(BING_DIR))))
+    assert recognizer.whitens_landmarks   # the bundled crop weights carry a landmark whitening
+    path = mini_dir / "night" / "3.jpg"
+    lm = image_landmarks(recognizer, path)
+    got = describe_crops("recogniser", lm.crops, recognizer.encoder, recognizer.config.crops.centre,
+                         recognizer.encoder.landmark_whitening)
+    want = recognizer.describe(load_image(path)).landmarks
+    assert got.shape == want.shape == (25, recognizer.landmark_dim)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    # without the whitening they are the 'calc' row's 1,064-D descriptors, which describe does not store
+    plain = describe_crops("calc", lm.crops, recognizer.encoder, recognizer.config.crops.centre)
+    assert plain.shape == (25, 1064)
