@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -49,17 +50,30 @@ def image_landmarks(recognizer: PlaceRecognizer, path) -> Landmarks:
     return Landmarks(box_sizes(boxes), crop_landmarks(equalised, boxes, recognizer.config.crops.aspect))
 
 
-def describe_crops(kind: str, crops: np.ndarray, encoder: CalcEncoder, centre: bool = False,
-                   whitening=None) -> np.ndarray:
-    """One image's crop descriptors, centred on their mean like the recogniser's when ``centre``,
-    then whitened with ``whitening`` (a landmark whitening) when it is given."""
+def describe_crops(kind: str, crops: np.ndarray, encoder: CalcEncoder, centre: bool = False) -> np.ndarray:
+    """One image's crop descriptors, centred on their mean like the recogniser's when ``centre``."""
     if kind == "hog":
         d = l2_normalize(np.stack([hog_of_prepared(c) for c in crops]) if len(crops)
                          else np.zeros((0, 3648), np.float32))
     else:
         d = encoder.encode_prepared(crops)
-    d = centre_landmarks(d) if centre and len(d) else d
-    return d if whitening is None else whiten_landmarks(d, whitening)
+    return centre_landmarks(d) if centre and len(d) else d
+
+
+def crop_descriptors(lms: list[Landmarks], encoders: dict[str, CalcEncoder], centre: bool,
+                     whitening=None) -> Iterator[tuple[str, list[np.ndarray]]]:
+    """Each crop descriptor of :data:`CROP_DESCRIPTORS`, in order, with every image's rows. The
+    ``recogniser`` rows are the ``calc`` ones with ``whitening`` (the recogniser's landmark
+    whitening, or None when it applies none), not a second CALC pass."""
+    calc = None
+    for kind in CROP_DESCRIPTORS:
+        if kind == "recogniser":
+            yield kind, calc if whitening is None else [whiten_landmarks(d, whitening) for d in calc]
+            continue
+        described = [describe_crops(kind, lm.crops, encoders.get(kind, encoders["calc"]), centre) for lm in lms]
+        if kind == "calc":
+            calc = described
+        yield kind, described
 
 
 def score_matrices(q_desc, q_sizes, db_desc, db_sizes, cfg) -> tuple[np.ndarray, np.ndarray]:
@@ -74,14 +88,11 @@ def check_set(s: HolisticSet, recognizer: PlaceRecognizer, encoders: dict[str, C
     db_lm = [image_landmarks(recognizer, p) for p in s.paths[0]]
     q_lm = [image_landmarks(recognizer, p) for p in s.paths[1]]
     out = {}
-    as_recognised = recognizer.encoder.landmark_whitening if recognizer.whitens_landmarks else None
-    for kind in CROP_DESCRIPTORS:
-        enc = encoders.get(kind, encoders["calc"])
-        centre = recognizer.config.crops.centre
-        whitening = as_recognised if kind == "recogniser" else None
-        describe = lambda lms: [describe_crops(kind, lm.crops, enc, centre, whitening) for lm in lms]
-        scores, mutual = score_matrices(describe(q_lm), [l.sizes for l in q_lm], describe(db_lm),
-                                        [l.sizes for l in db_lm], cfg)
+    centre = recognizer.config.crops.centre
+    whitening = recognizer.encoder.landmark_whitening if recognizer.whitens_landmarks else None
+    for (kind, q_desc), (_, db_desc) in zip(crop_descriptors(q_lm, encoders, centre, whitening),
+                                            crop_descriptors(db_lm, encoders, centre, whitening)):
+        scores, mutual = score_matrices(q_desc, [l.sizes for l in q_lm], db_desc, [l.sizes for l in db_lm], cfg)
         m = evaluate_scores(scores, s.ground_truth)
         out[kind] = {"recall_at_1": m.recall_at_1, "auc": m.auc,
                      "mutual_true_pairs": float(mutual[s.ground_truth].mean()),

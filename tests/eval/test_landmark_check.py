@@ -68,7 +68,8 @@ def test_recogniser_crop_descriptors_are_those_describe_stores(mini_dir):
     # the "recogniser" row must check what the pipeline matches: centred, then whitened
     from shared_data import BING_DIR
 
-    from eval.landmark_check import image_landmarks
+    from calc_core import CalcEncoder
+    from eval.landmark_check import crop_descriptors, image_landmarks
     from landmarks import PlaceRecognizer, ProposalConfig, RecognizerConfig
     from landmarks.images import load_image
 
@@ -76,11 +77,14 @@ def test_recogniser_crop_descriptors_are_those_describe_stores(mini_dir):
     assert recognizer.whitens_landmarks   # the bundled crop weights carry a landmark whitening
     path = mini_dir / "night" / "3.jpg"
     lm = image_landmarks(recognizer, path)
-    got = describe_crops("recogniser", lm.crops, recognizer.encoder, recognizer.config.crops.centre,
-                         recognizer.encoder.landmark_whitening)
+    encoders = {"calc": recognizer.encoder, "untrained": CalcEncoder.untrained(0, precision="fp32")}
+    rows = dict(crop_descriptors([lm], encoders, recognizer.config.crops.centre,
+                                 recognizer.encoder.landmark_whitening))
+    assert list(rows) == list(CROP_DESCRIPTORS)
+    got = rows["recogniser"][0]
     want = recognizer.describe(load_image(path)).landmarks
     assert got.shape == want.shape == (25, recognizer.landmark_dim)
     np.testing.assert_allclose(got, want, atol=1e-5)
     # without the whitening they are the 'calc' row's 1,064-D descriptors, which describe does not store
-    plain = describe_crops("calc", lm.crops, recognizer.encoder, recognizer.config.crops.centre)
+    plain = rows["calc"][0]
     assert plain.shape == (25, 1064)
