@@ -219,12 +219,14 @@ def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, c
     """Landmark-scale scores of image pairs that cannot be landmark-matched.
 
     The two whole images count as one matched landmark pair whose term is their holistic cosine,
-    normalised like any landmark score by the two landmark counts (each at least 1). A raw
-    cosine (~0.45 for unrelated CALC images) would outrank every landmark score (~0.15), so a
-    1x1 image in the map would beat every true match and pass any landmark threshold.
+    normalised as a pair in which each side has as many landmarks as the larger of the two (at
+    least 1): one match among that many, as low as a single landmark match scores. A raw cosine
+    (~0.45 for unrelated CALC images) would outrank every landmark score (~0.15 with 50 landmarks,
+    ~0.02 with 400), and so would a pair normalised by the small side's own count (an 8x8 image
+    against a query with 400 landmarks: cosine / 20, about twice a true match's score).
     """
-    counts = np.maximum(np.asarray(db_counts, np.float64), 1.0)
-    return holistic * normaliser(max(int(n_query), 1), counts, cfg.normalization)
+    counts = np.maximum(np.maximum(np.asarray(db_counts, np.float64), int(n_query)), 1.0)
+    return holistic * normaliser(counts, counts, cfg.normalization)
 
 
 # options that change what a stored description holds (where the BING files lie does not).

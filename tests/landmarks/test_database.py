@@ -330,18 +330,23 @@ def test_fallback_scores_share_the_landmark_scale(recognizer):
     q.landmarks, q.holistic, q.boxes = true.landmarks.copy(), true.holistic.copy(), true.boxes.copy()
     best, second = db.query(q, k=2)
     assert (best.key, best.method) == ("true", "landmarks") and best.score == pytest.approx(1.0, abs=1e-3)
-    # the pair counts as one matched pair of cosine 1 among sqrt(8 * 2): 1 / 4 by hand
+    # the pair counts as one matched pair of cosine 1 among 8 landmarks a side: 1 / 8 by hand
     assert (second.key, second.method) == ("poor", "holistic")
-    assert second.score == pytest.approx(1.0 / 4.0, abs=1e-5)
+    assert second.score == pytest.approx(1.0 / 8.0, abs=1e-5)
 
 
 def test_fallback_scores_by_hand():
     from landmarks.config import MatchConfig
     from landmarks.database import fallback_scores
 
+    # each side counted with the larger side's landmarks (at least 1): 4, 4 and 9 here
     got = fallback_scores(np.array([0.5, 0.9, 0.2]), 4, np.array([0, 1, 9]), MatchConfig())
-    np.testing.assert_allclose(got, [0.5 / 2, 0.9 / 2, 0.2 / 6])
+    np.testing.assert_allclose(got, [0.5 / 4, 0.9 / 4, 0.2 / 9])
+    got = fallback_scores(np.array([0.5, 0.9]), 4, np.array([0, 9]), MatchConfig(normalization="query"))
+    np.testing.assert_allclose(got, [0.5 / 4, 0.9 / 9])
     got = fallback_scores(np.array([0.6]), 0, np.array([0]), MatchConfig(normalization="query"))
+    np.testing.assert_allclose(got, [0.6])
+    got = fallback_scores(np.array([0.6]), 3, np.array([2]), MatchConfig(normalization="none"))
     np.testing.assert_allclose(got, [0.6])
 
 

@@ -307,14 +307,35 @@ def test_query_without_proposals_falls_back_to_holistic(bing_rec, method: str):
     matches = db.query(tiny, k=3, method=method)
     assert len(matches) == 3
     assert all(m.method == "holistic" and m.n_mutual == 0 and np.isfinite(m.score) for m in matches)
-    # the fallback is the holistic cosine as one matched pair, normalised by 1/sqrt(1 * n_stored)
+    # the fallback is the holistic cosine as one matched pair among as many landmarks as the
+    # stored image has (the query has none): cosine / n_stored by hand
     keys = [m.key for m in matches]
     cos = np.array([float(db.description(k).holistic @ tiny.holistic) for k in keys])
-    on_landmark_scale = cos / np.sqrt([db.description(k).n_landmarks for k in keys])
+    on_landmark_scale = cos / np.array([db.description(k).n_landmarks for k in keys], np.float64)
     z = lambda x: (x - x.mean()) / x.std()
     expected = on_landmark_scale if method == "landmarks" else np.maximum(z(on_landmark_scale), z(cos))
     # z-scores magnify float32 rounding of near-equal cosines: compare to 1e-3 of a standard deviation
     np.testing.assert_allclose([m.score for m in matches], expected, atol=1e-5 if method == "landmarks" else 1e-3)
+
+
+@needs_bing
+@pytest.mark.skipif(not (GP_MINI / "night" / "3.jpg").is_file(), reason=f"{GP_MINI} not found")
+def test_an_image_without_landmarks_never_outranks_real_matches_with_the_shipped_defaults():
+    """The issue's failure on real images: with the default 400 landmarks a true match scores
+    ~0.02, and a blank 8x8 image in the map, normalised by its own single 'landmark', scored
+    cosine / 20 ~ 0.035 and came first for every query, under landmarks and fusion alike."""
+    rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(bing_dir=str(BING_DIR))))
+    db = PlaceDatabase(rec)
+    for i in range(4):
+        db.add(f"night{i}", GP_MINI / "night" / f"{i}.jpg")
+    db.add("blank", np.full((8, 8), 100, np.uint8))
+    assert db.description("blank").n_landmarks == 0
+    query = rec.describe(GP_MINI / "day" / "0.jpg")
+    for method in ("landmarks", "fusion"):
+        ranked = db.query(query, k=5, method=method)
+        assert ranked[-1].key == "blank", (method, [m.key for m in ranked])
+    lm = {m.key: m.score for m in db.query(query, k=5, method="landmarks")}
+    assert lm["blank"] < min(v for k, v in lm.items() if k != "blank")
 
 
 @needs_bing
