@@ -156,7 +156,8 @@ def main(argv=None) -> int:
         for t in thresholds or (SWEPT_SEQUENCE_THRESHOLDS if sequences else SWEPT_THRESHOLDS)[name]:
             r = replay(det.history, replace(base, threshold=t), labels)
             mark = " (default)" if t == default_threshold(name, sequence_length=args.sequence_length,
-                                                          n_landmarks=config.proposals.n_landmarks) else ""
+                                                          n_landmarks=config.proposals.n_landmarks,
+                                                          match_baseline=config.matching.match_baseline) else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")

@@ -1062,9 +1062,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write loops.csv and score_matrix.png (closures marked) here")
     p.add_argument("--threshold", type=finite_float, help="score a match needs (default, with 10-frame sequences: "
                    "with the loop preset's 50 landmarks per image 9 for auto and fusion, 14 for landmarks; with "
-                   "200 or 400 (--config) 12 or 13 for auto and fusion, 14 or 13 for landmarks; with --sequence-length 1: 0.15 for landmarks "
-                   "(0.25 unwhitened), 3.75 for fusion z-scores and auto's fusion frames; required for holistic "
-                   "and for other sequence lengths)")
+                   "the library defaults' 400 (--config) 13 for auto and fusion, 14 for landmarks; with 200 or 400 "
+                   "and match_baseline \"none\" 12 or 13 for auto and fusion, 14 or 13 for landmarks; with "
+                   "--sequence-length 1: 0.15 for landmarks (0.25 unwhitened), 3.75 for fusion z-scores and auto's "
+                   "fusion frames, with match_baseline \"mean\" 0.1 and 3.5; required for holistic and for other "
+                   "sequence lengths)")
     p.add_argument("--landmark-threshold", type=finite_float,
                    help="auto with --sequence-length 1: the score its frames scored by landmarks need (default as "
                         "--method landmarks)")

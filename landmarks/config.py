@@ -117,6 +117,11 @@ class MatchConfig:
     # per-query normalisation, so that thresholds mean the same for every query: "zscore" turns
     # a query's scores into standard deviations above its mean over the database
     query_norm: Literal["none", "zscore"] = "none"
+    # what a mutual match counts: its score term less the query landmark's mean term over the
+    # other images scored (the shortlist, or the map), not below 0 ("mean"), so a landmark that
+    # matches every image alike (sky, road) counts little; or the term as it is ("none", before
+    # 2026-12-18; ablation match_baseline, docs/ablations.md)
+    match_baseline: Literal["none", "mean"] = "mean"
     min_landmarks: int = 5           # fewer proposals than this -> holistic fallback
     # two-stage query for large maps: landmark-score only the top `shortlist` images by holistic
     # cosine (0 = always exhaustive). Databases up to this size are scored exhaustively anyway.

@@ -24,7 +24,7 @@ import numpy as np
 
 from calc_core.config import check as check_config
 
-from .config import ProposalConfig, RecognizerConfig
+from .config import MatchConfig, ProposalConfig, RecognizerConfig
 from .database import PlaceDatabase, zscore
 from .recognizer import ImageDescription, PlaceRecognizer
 from .sequence import row_zscores, scored_row, sequence_scores, velocities
@@ -49,11 +49,20 @@ DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 9.0, ("fusion", 10, 50): 9.0, (
                                ("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 13.0}
 
 
+# The same two tables for recognisers whose match terms lose each landmark's chance term
+# (`[matching] match_baseline = "mean"`, the default since 2026-12-18), measured at the default 400
+# landmarks only (docs/runs/loop_check_match_baseline.txt); the thresholds above are for "none".
+# Single frames: 0.1 is the lowest landmark threshold swept (none lower was tried)
+BASELINE_THRESHOLDS = {"landmarks": 0.1, "fusion": 3.5}
+BASELINE_SEQUENCE_THRESHOLDS = {("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 14.0}
+
+
 # The recogniser options for loop closure (configs/loops.toml holds the same; a test keeps the two
 # equal), which `python -m landmarks loops` uses when no --config is given: on the Gardens Point
 # revisit streams 50 landmarks per image close the most frames with no false closure, at about a
-# seventh of the default 400's describing time (docs/high_precision.md).
-LOOP_PRESET = {"proposals": {"n_landmarks": 50}}
+# seventh of the default 400's describing time (docs/high_precision.md); match terms as they are
+# ("none"), as those thresholds were measured.
+LOOP_PRESET = {"proposals": {"n_landmarks": 50}, "matching": {"match_baseline": "none"}}
 
 
 def loop_preset() -> RecognizerConfig:
@@ -70,20 +79,28 @@ MIN_SEQUENCE_THRESHOLD = 5.0
 MEASURED_VELOCITIES = (0.8, 1.25)
 
 
+def sequence_thresholds(match_baseline: str) -> dict[tuple[str, int, int], float]:
+    """The measured sequence thresholds for recognisers with this ``[matching] match_baseline``."""
+    return BASELINE_SEQUENCE_THRESHOLDS if match_baseline == "mean" else DEFAULT_SEQUENCE_THRESHOLDS
+
+
 def default_threshold(method: str, whitened_landmarks: bool = True, sequence_length: int = 1,
-                      n_landmarks: int = ProposalConfig.n_landmarks) -> float | None:
+                      n_landmarks: int = ProposalConfig.n_landmarks,
+                      match_baseline: str = MatchConfig.match_baseline) -> float | None:
     """The measured default threshold of ``method`` ("auto": of its fusion frames) for a
     recogniser that does (or does not) whiten its landmark descriptors; with sequences, of that
     method and length (at the default velocities) for a recogniser keeping ``n_landmarks`` boxes
-    per image. None where none was measured. Single-frame thresholds were
-    measured alike at 50, 200 and 400 landmarks."""
+    per image with that ``match_baseline``. None where none was measured. Single-frame thresholds
+    with terms as they are ("none") were measured alike at 50, 200 and 400 landmarks; with "mean"
+    at 400."""
     if sequence_length > 1:   # measured with whitened crops; landmark paths alone differ without
         if method == "landmarks" and not whitened_landmarks:
             return None
-        return DEFAULT_SEQUENCE_THRESHOLDS.get((method, sequence_length, n_landmarks))
-    if method == "landmarks" and not whitened_landmarks:
-        return UNWHITENED_LANDMARK_THRESHOLD
-    return DEFAULT_THRESHOLDS.get("fusion" if method == "auto" else method)
+        return sequence_thresholds(match_baseline).get((method, sequence_length, n_landmarks))
+    single_frame = BASELINE_THRESHOLDS if match_baseline == "mean" else DEFAULT_THRESHOLDS
+    if method == "landmarks" and not whitened_landmarks:   # measured with terms as they are only
+        return UNWHITENED_LANDMARK_THRESHOLD if match_baseline == "none" else None
+    return single_frame.get("fusion" if method == "auto" else method)
 
 
 METHODS = ("auto", "landmarks", "fusion", "holistic")
@@ -128,22 +145,24 @@ class LoopConfig:
         descriptors; ``LoopDetector`` sets the default that fits its recogniser)."""
         return self.measured_threshold() if self.threshold is None else self.threshold
 
-    def measured_threshold(self, whitened_landmarks: bool = True,
-                           n_landmarks: int = ProposalConfig.n_landmarks) -> float:
+    def measured_threshold(self, whitened_landmarks: bool = True, n_landmarks: int = ProposalConfig.n_landmarks,
+                           match_baseline: str = MatchConfig.match_baseline) -> float:
         """The measured default threshold of this method and sequence setting for a recogniser
         that does (or does not) whiten its landmark descriptors and keeps ``n_landmarks`` boxes
         per image; ValueError where none was measured."""
         sequences = self.sequence_length > 1
-        default = default_threshold(self.method, whitened_landmarks, self.sequence_length, n_landmarks)
+        default = default_threshold(self.method, whitened_landmarks, self.sequence_length, n_landmarks,
+                                    match_baseline)
         if default is not None and (not sequences or self._velocities() == MEASURED_VELOCITIES):
             return default
         if not sequences:
-            why = ""
+            why = "" if match_baseline == "none" else f" with [matching] match_baseline {match_baseline!r}"
         elif self.method == "landmarks" and not whitened_landmarks:
             why = (" for unwhitened landmark descriptors ([crops] whiten = false, or weights without a landmark "
                    "whitening)")
         else:
-            why = f" with {n_landmarks} landmarks per image (measured: {_measured()})"
+            why = (f" with {n_landmarks} landmarks per image and [matching] match_baseline {match_baseline!r} "
+                   f"(measured: {_measured()})")
         raise ValueError(f"{self._setting()} has no measured default threshold{why}: set 'threshold'")
 
     def _velocities(self) -> tuple[float, float]:
@@ -208,7 +227,9 @@ class LoopConfig:
 
 
 def _measured() -> str:
-    return ", ".join(f"{m} {t:g} at length {n} with {k} landmarks" for (m, n, k), t in DEFAULT_SEQUENCE_THRESHOLDS.items())
+    return "; ".join(f"match_baseline {baseline!r}: " + ", ".join(
+        f"{m} {t:g} at length {n} with {k} landmarks" for (m, n, k), t in sequence_thresholds(baseline).items())
+        for baseline in ("none", "mean"))
 
 
 @dataclass(frozen=True)
@@ -327,17 +348,24 @@ class LoopDetector:
         self.record_scores = record_scores
         # raw and z-scored rows (zscore_rows False / True), filled as frames arrive
         self._pooled = None if pooled_side is None else {z: PooledScoreMatrix(pooled_side, z) for z in (False, True)}
-        self.config = config or LoopConfig()
-        check_config(self.config, "LoopConfig")
+        config = config or LoopConfig()
+        # every option checked, the threshold aside: without one, the default is the one measured for
+        # this recogniser (its landmark count and match baseline), not for the library defaults
+        # that LoopConfig.validate() alone assumes
+        checked = config if config.threshold is not None else replace(config, threshold=-1.0)
+        check_config(checked, "LoopConfig")
+        self.config = checked if config.threshold is not None else replace(checked, threshold=None)
         whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
         if self.config.threshold is None:
             try:
-                default = self.config.measured_threshold(whitened, recognizer.config.proposals.n_landmarks)
+                default = self.config.measured_threshold(whitened, recognizer.config.proposals.n_landmarks,
+                                                         recognizer.config.matching.match_baseline)
             except ValueError as exc:   # said as check_config says the others
                 raise ValueError(f"LoopConfig: {exc}") from None
             self.config = replace(self.config, threshold=default)
         if self.config.method == "auto" and self.config.landmark_threshold is None and self.config.sequence_length == 1:
-            self.config = replace(self.config, landmark_threshold=default_threshold("landmarks", whitened))
+            self.config = replace(self.config, landmark_threshold=default_threshold(
+                "landmarks", whitened, match_baseline=recognizer.config.matching.match_baseline))
         # no match can be verified (verification off, or whole-image scores): with min_inliers > 0
         # no frame could ever close a loop, so say so now rather than find nothing
         if self.config.min_inliers > 0 and (not recognizer.config.verification.enabled

@@ -5,7 +5,10 @@ For images a and b with n_a and n_b landmarks:
     S(a, b) = 1/sqrt(n_a n_b) * sum over mutual pairs (i, j) of (1 - d_ij * s_ij)
 
 with d_ij = 1 - cos(x_i, y_j) and s_ij the shape penalty (match.shape_penalty). Each term lies in
-[1 - 2e, 1]; with ReLU descriptors (cosine >= 0) in [1 - e, 1].
+[1 - 2e, 1]; with ReLU descriptors (cosine >= 0) in [1 - e, 1]. With ``match_baseline = "mean"``
+(the default) a database query takes each term less the query landmark's mean term over the
+other images it scores, not below 0 (:func:`chance_terms`); the pairwise reference (``pair_score``,
+``match_terms``) scores a pair alone, so with the terms as they are (as a map of one image does).
 
 ``landmark_scores`` scores one query against a whole padded database in a few array operations
 per block of images: one similarity matmul over the block's stored landmarks, then per-image
@@ -54,7 +57,8 @@ def match_terms(sim: np.ndarray, wh_a: np.ndarray, wh_b: np.ndarray, cfg: MatchC
 
 def pair_score(desc_a: np.ndarray, wh_a: np.ndarray, desc_b: np.ndarray, wh_b: np.ndarray,
                cfg: MatchConfig) -> tuple[float, int]:
-    """Reference (unvectorised) landmark score of two images and its number of matched pairs."""
+    """Reference (unvectorised) landmark score of two images and its number of matched pairs, with
+    the match terms as they are (``match_baseline`` needs the other images of a query)."""
     sim = cosine_similarity(desc_a, desc_b)
     _, _, terms = match_terms(sim, np.asarray(wh_a, np.float32), np.asarray(wh_b, np.float32), cfg)
     return float(terms.sum() * normaliser(len(desc_a), len(desc_b), cfg.normalization)), int(len(terms))
@@ -215,7 +219,8 @@ def landmark_matches(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.n
 
     query_desc (n, D), query_wh (n, 2); db_desc (B, P, D) padded to P landmarks per image
     (float32, float16, or 8-bit ``Quantized``), db_wh (B, P, 2), db_counts (B,) how
-    many of the P are real. Equal to ``match_terms`` image by image for float storage.
+    many of the P are real. Equal to ``match_terms`` image by image for float storage with
+    ``match_baseline = "none"``; with "mean", each term less :func:`chance_terms`, not below 0.
 
     Blocks of ``chunk`` images are scored in turn, each reduced (best database landmark per
     query landmark, best query landmark per database landmark) while it is in cache.
@@ -263,8 +268,24 @@ def landmark_matches(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.n
             s = torch.exp(0.5 * rel.sum(-1)).T.double()                             # (n, B)
         else:
             s = 1.0
-        terms = torch.where(matched, 1.0 - d * s, torch.zeros((), dtype=torch.float64))
+        terms = 1.0 - d * s
+        if cfg.match_baseline == "mean" and int((counts > 0).sum()) > 1:   # one image: nothing to compare with
+            terms = (terms - chance_terms(best_sim, s, counts > 0)).clamp_(min=0.0)
+        terms = torch.where(matched, terms, torch.zeros((), dtype=torch.float64))
         return LandmarkMatches(matched.numpy(), best_j.numpy(), terms.numpy())
+
+
+def chance_terms(best_sim: torch.Tensor, s, has_landmarks: torch.Tensor) -> torch.Tensor:
+    """What each query landmark scores by chance beside image b: its mean score term with its
+    nearest neighbour in the *other* images that have landmarks (best_sim (n, B), s (n, B) or
+    1.0, has_landmarks (B,); (n, B) float64). Leaving b out keeps a true match from lowering its
+    own baseline in a small map; with no other image the baseline is 0 (and a map of one image
+    keeps its terms as they are, unclipped: ``landmark_matches``)."""
+    d = 1.0 - best_sim.double().clamp(-1.0, 1.0)
+    nearest = torch.where(has_landmarks[None, :], 1.0 - d * s, torch.zeros((), dtype=torch.float64))
+    others = int(has_landmarks.sum()) - has_landmarks.double()                  # (B,) other images
+    mean = (nearest.sum(dim=1, keepdim=True) - nearest) / others.clamp(min=1.0)
+    return torch.where(others > 0, mean, torch.zeros((), dtype=torch.float64))
 
 
 def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.ndarray | Quantized,
@@ -273,7 +294,7 @@ def landmark_scores(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.nd
     """Scores of one query against B database images at once (arguments as ``landmark_matches``).
 
     Returns (B,) float64 scores and (B,) int matched-pair counts, equal to ``pair_score`` image by
-    image for float storage.
+    image for float storage with ``match_baseline = "none"``.
     """
     m = landmark_matches(query_desc, query_wh, db_desc, db_wh, db_counts, cfg, chunk)
     scores = m.terms.sum(axis=0) * normaliser(len(query_desc), db_counts, cfg.normalization)

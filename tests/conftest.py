@@ -63,9 +63,10 @@ def fifty_landmarks(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def grid_fifty(tmp_path_factory) -> Path:
-    """Grid proposals (no BING files needed), 50 an image: a count with measured loop thresholds."""
+    """Grid proposals (no BING files needed), 50 an image with match terms as they are: the loop
+    preset's setting, which has measured loop thresholds."""
     path = tmp_path_factory.mktemp("configs") / "grid_fifty.toml"
-    path.write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n')
+    path.write_text('[proposals]\nsource = "grid"\nn_landmarks = 50\n[matching]\nmatch_baseline = "none"\n')
     return path
 
 

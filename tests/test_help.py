@@ -63,19 +63,24 @@ def test_loops_help_states_the_candidate_minimum_it_applies(capsys):
 def test_loops_help_states_the_default_thresholds_it_applies(capsys):
     # the help repeats the measured defaults as text (the parser does not import the detector), so a
     # change of a default must change the help with it
-    from landmarks.loops import (DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS, UNWHITENED_LANDMARK_THRESHOLD,
-                                 LoopConfig, loop_preset)
+    from landmarks.loops import (BASELINE_SEQUENCE_THRESHOLDS, BASELINE_THRESHOLDS, DEFAULT_SEQUENCE_THRESHOLDS,
+                                 DEFAULT_THRESHOLDS, UNWHITENED_LANDMARK_THRESHOLD, LoopConfig, loop_preset)
     n, preset = LoopConfig.sequence_length, loop_preset().proposals.n_landmarks
+    assert loop_preset().matching.match_baseline == "none"
 
-    def thresholds(k):
-        fusion, landmarks = DEFAULT_SEQUENCE_THRESHOLDS[("fusion", n, k)], DEFAULT_SEQUENCE_THRESHOLDS[("landmarks", n, k)]
-        assert DEFAULT_SEQUENCE_THRESHOLDS[("auto", n, k)] == fusion   # the help gives one value for the two
+    def thresholds(k, table=DEFAULT_SEQUENCE_THRESHOLDS):
+        fusion, landmarks = table[("fusion", n, k)], table[("landmarks", n, k)]
+        assert table[("auto", n, k)] == fusion   # the help gives one value for the two
         return fusion, landmarks
 
     (pf, pl), (f200, l200), (f400, l400) = thresholds(preset), thresholds(200), thresholds(400)
+    mf, ml = thresholds(400, BASELINE_SEQUENCE_THRESHOLDS)
     says = (f"with {n}-frame sequences: with the loop preset's {preset} landmarks per image {pf:g} for auto and "
-            f"fusion, {pl:g} for landmarks; with 200 or 400 (--config) {f200:g} or {f400:g} for auto and fusion, "
-            f"{l200:g} or {l400:g} for landmarks; "
+            f"fusion, {pl:g} for landmarks; with the library defaults' 400 (--config) {mf:g} for auto and fusion, "
+            f"{ml:g} for landmarks; with 200 or 400 and match_baseline \"none\" {f200:g} or {f400:g} for auto and "
+            f"fusion, {l200:g} or {l400:g} for landmarks; "
             f"with --sequence-length 1: {DEFAULT_THRESHOLDS['landmarks']:g} for landmarks "
-            f"({UNWHITENED_LANDMARK_THRESHOLD:g} unwhitened), {DEFAULT_THRESHOLDS['fusion']:g} for fusion z-scores")
+            f"({UNWHITENED_LANDMARK_THRESHOLD:g} unwhitened), {DEFAULT_THRESHOLDS['fusion']:g} for fusion z-scores and "
+            f"auto's fusion frames, with match_baseline \"mean\" {BASELINE_THRESHOLDS['landmarks']:g} and "
+            f"{BASELINE_THRESHOLDS['fusion']:g}")
     assert says in _help(_landmarks, ["loops"], capsys)

@@ -15,7 +15,7 @@ def test_score_matrices_equal_the_reference_pair_score_image_by_image():
     db = [unit(4), unit(6), unit(2)]
     size = lambda n: rng.uniform(10, 100, (n, 2)).astype(np.float32)
     qs, dbs = [size(5), size(3)], [size(4), size(6), size(2)]
-    cfg = MatchConfig(shortlist=0)
+    cfg = MatchConfig(shortlist=0, match_baseline="none")   # the pairwise reference scores a pair alone
     scores, mutual = score_matrices(q, qs, db, dbs, cfg)
     for i in range(2):
         for j in range(3):

@@ -35,10 +35,11 @@ def test_realtime_preset_changes_only_the_storage_the_landmark_count_and_what_th
     assert preset["proposals.n_landmarks"] == 50 < default["proposals.n_landmarks"] == 400
 
 
-def test_loops_preset_changes_only_the_landmark_count():
+def test_loops_preset_changes_only_the_landmark_count_and_keeps_match_terms_as_measured():
     preset = flat(RecognizerConfig.from_toml(CONFIGS / "loops.toml").to_dict())
     default = flat(RecognizerConfig().to_dict())
-    assert {k: preset[k] for k in default if preset[k] != default[k]} == {"proposals.n_landmarks": 50}
+    assert {k: preset[k] for k in default if preset[k] != default[k]} == {"proposals.n_landmarks": 50,
+                                                                         "matching.match_baseline": "none"}
 
 
 def test_the_built_in_loop_preset_is_the_loops_toml_file():

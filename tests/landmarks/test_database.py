@@ -4,7 +4,7 @@ import pytest
 from calc_core import CalcEncoder
 from landmarks import (DatabaseError, ImageDescription, PlaceDatabase, PlaceRecognizer, RecognizerConfig,
                        calibrate_threshold)
-from landmarks.config import CropConfig, MatchConfig, ProposalConfig
+from landmarks.config import CropConfig, MatchConfig, ProposalConfig, VerifyConfig
 
 
 def _desc(rng, n, image_size=(640, 480)):
@@ -28,9 +28,11 @@ def _database(recognizer, descs):
 @pytest.fixture
 def recognizer():
     # landmark scoring itself is tested here, so the method is landmarks rather than the default fusion
-    # (and uncentred, as int8 storage needs)
+    # (and uncentred, as int8 storage needs), with the match terms as they are, so that scores can be
+    # worked out pair by pair (the default baseline: test_match_baseline_is_taken_over_the_images_scored)
     return PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8),
-                                            crops=CropConfig(centre=False), matching=MatchConfig(method="landmarks")),
+                                            crops=CropConfig(centre=False),
+                                            matching=MatchConfig(method="landmarks", match_baseline="none")),
                            encoder=CalcEncoder.untrained(0, precision="fp32"))
 
 
@@ -46,6 +48,35 @@ def test_query_ranks_the_same_place_first(recognizer):
     assert matches[0].method == "landmarks" and matches[0].n_mutual == 8
     assert matches[0].score == pytest.approx(1.0, abs=1e-3)  # float16 storage
     assert matches[0].score >= matches[1].score >= matches[2].score
+
+
+def test_match_baseline_is_taken_over_the_images_scored():
+    """With the default match_baseline "mean" a query's landmark scores are landmark_scores over
+    the images it scores: the whole map exhaustively, the holistic shortlist in a two-stage query
+    (so the same stored image scores otherwise in a larger list)."""
+    from landmarks.score import landmark_scores, pad_landmarks
+
+    rng = np.random.default_rng(3)
+    descs = [_desc(rng, 8) for _ in range(6)]
+    q = _desc(rng, 8)
+    for shortlist in (0, 3):
+        matching = MatchConfig(method="landmarks", shortlist=shortlist)
+        assert matching.match_baseline == "mean"
+        rec = PlaceRecognizer(RecognizerConfig(proposals=ProposalConfig(source="grid", n_landmarks=8),
+                                               crops=CropConfig(centre=False), matching=matching,
+                                               verification=VerifyConfig(enabled=False)),
+                              encoder=CalcEncoder.untrained(0, precision="fp32"))
+        db = _database(rec, descs)
+        got = {m.key: m.score for m in db.query(q, k=6) if m.method == "landmarks"}
+        scored = sorted(got, key=int) if shortlist else [str(k) for k in range(6)]
+        assert len(got) == (3 if shortlist else 6)
+        stored = [descs[int(k)] for k in scored]
+        lm, wh, counts = pad_landmarks([d.landmarks.astype(np.float16).astype(np.float32) for d in stored],
+                                       [d.box_sizes for d in stored])
+        want, _ = landmark_scores(q.landmarks, q.box_sizes, lm, wh, counts, matching)
+        np.testing.assert_allclose([got[k] for k in scored], want, atol=1e-6)
+        plain, _ = landmark_scores(q.landmarks, q.box_sizes, lm, wh, counts, MatchConfig(match_baseline="none"))
+        assert (want < plain).all()    # every image's terms lose their landmarks' means
 
 
 def test_fallback_to_holistic_when_few_landmarks(recognizer):

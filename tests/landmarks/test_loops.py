@@ -9,7 +9,7 @@ import pytest
 
 from calc_core import CalcEncoder
 from landmarks.cli import main
-from landmarks.config import ConfigError, RecognizerConfig
+from landmarks.config import ConfigError, MatchConfig, RecognizerConfig
 from landmarks.loops import LoopConfig, LoopDetector
 from landmarks.recognizer import ImageDescription, PlaceRecognizer
 from shared_data import REPO, SHARED, needs_bing
@@ -18,7 +18,11 @@ from synthetic import random_place as _place
 
 @pytest.fixture
 def recognizer():
-    return PlaceRecognizer(RecognizerConfig(), encoder=CalcEncoder.untrained(0, precision="fp32"))
+    # match terms as they are, so that a revisited frame scores 1 by hand (the default baseline
+    # takes each landmark's term in the other frames off); the detector applies the thresholds
+    # measured for this setting
+    return PlaceRecognizer(RecognizerConfig(matching=MatchConfig(match_baseline="none")),
+                           encoder=CalcEncoder.untrained(0, precision="fp32"))
 
 
 def _stream(places, order):
@@ -143,8 +147,10 @@ def test_without_verification_a_match_needs_min_inliers_zero(recognizer):
 def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     from landmarks.config import CropConfig
 
-    whitened = PlaceRecognizer(RecognizerConfig(precision="fp32"))          # the bundled crop file has one
-    plain = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False)), encoder=whitened.encoder)
+    as_measured = MatchConfig(match_baseline="none")     # what these thresholds were measured with
+    whitened = PlaceRecognizer(RecognizerConfig(precision="fp32", matching=as_measured))   # the bundled crop file has one
+    plain = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False), matching=as_measured),
+                            encoder=whitened.encoder)
     assert whitened.whitens_landmarks and not plain.whitens_landmarks
     landmarks = single(method="landmarks")
     assert LoopDetector(whitened, landmarks).config.threshold == 0.15
@@ -163,32 +169,50 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     assert LoopDetector(plain, LoopConfig(method="landmarks", threshold=15.0)).config.threshold == 15.0
     mine = single(method="landmarks", threshold=0.3)
     assert LoopDetector(plain, mine).config.threshold == 0.3 and mine.threshold == 0.3
+    # with the default match baseline unwhitened landmark scores were not measured
+    unwhitened_mean = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False)),
+                                      encoder=whitened.encoder)
+    with pytest.raises(ValueError, match="method 'landmarks' has no measured default threshold with "
+                                         r"\[matching\] match_baseline 'mean'"):
+        LoopDetector(unwhitened_mean, landmarks)
 
 
 def test_sequence_defaults_follow_the_recognisers_landmark_count():
-    """Path thresholds were measured at 50 landmarks per image (configs/loops.toml), at 200 and at
-    the default 400; another count has none, and the error says which were measured."""
+    """Path thresholds were measured with match terms as they are at 50 landmarks per image
+    (configs/loops.toml), 200 and 400, and with the default match baseline at the default 400;
+    another setting has none, and the error says which were measured."""
     from landmarks.config import ProposalConfig
 
-    def detector(n, **options):
-        cfg = RecognizerConfig(precision="fp32", proposals=ProposalConfig(n_landmarks=n))
+    def detector(n, baseline="none", **options):
+        cfg = RecognizerConfig(precision="fp32", proposals=ProposalConfig(n_landmarks=n),
+                               matching=MatchConfig(match_baseline=baseline))
         return LoopDetector(PlaceRecognizer(cfg), LoopConfig(**options))
 
     assert detector(50).config.threshold == 9.0 and detector(200).config.threshold == 12.0
     assert detector(400).config.threshold == 13.0
     assert detector(50, method="landmarks").config.threshold == 14.0
+    assert detector(400, "mean").config.threshold == 13.0 and detector(400, "mean", method="landmarks").config.threshold == 14.0
+    assert LoopDetector(PlaceRecognizer(RecognizerConfig(precision="fp32"))).config.threshold == 13.0   # the defaults
     assert detector(100, threshold=11.0).config.threshold == 11.0
-    with pytest.raises(ValueError, match=r"no measured default threshold with 100 landmarks per image \(measured: "
+    with pytest.raises(ValueError, match=r"no measured default threshold with 100 landmarks per image and "
+                                         r"\[matching\] match_baseline 'none' \(measured: match_baseline 'none': "
                                          r"auto 9 at length 10 with 50 landmarks"):
         detector(100)
+    with pytest.raises(ValueError, match=r"with 50 landmarks per image and \[matching\] match_baseline 'mean'"):
+        detector(50, "mean")
     assert detector(100, sequence_length=1).config.threshold == 3.75   # single frames: alike at 50, 200 and 400
+    assert detector(400, "mean", sequence_length=1).config.threshold == 3.5
+    assert detector(400, "mean", sequence_length=1, method="landmarks").config.threshold == 0.1
 
 
 def test_thresholds_default_per_method():
-    assert single(method="landmarks").score_threshold == 0.15 and single(method="fusion").score_threshold == 3.75
-    assert single(method="landmarks", threshold=0.1).score_threshold == 0.1
-    auto = single()      # single frames: fusion frames at 3.75, landmark frames at 0.15, switching at 100
-    assert auto.method == "auto" and (auto.threshold_for("fusion"), auto.threshold_for("landmarks")) == (3.75, 0.15)
+    # a LoopConfig alone assumes the library's recogniser (match_baseline "mean"); LoopDetector
+    # applies those of its own recogniser (tests above)
+    assert single(method="landmarks").score_threshold == 0.1 and single(method="fusion").score_threshold == 3.5
+    assert single(method="landmarks", threshold=0.2).score_threshold == 0.2
+    assert single(method="fusion").measured_threshold(match_baseline="none") == 3.75
+    auto = single()      # single frames: fusion frames at 3.5, landmark frames at 0.1, switching at 100
+    assert auto.method == "auto" and (auto.threshold_for("fusion"), auto.threshold_for("landmarks")) == (3.5, 0.1)
     assert (auto.scale_for(99), auto.scale_for(100)) == ("landmarks", "fusion")
     assert single(landmark_threshold=0.3).threshold_for("landmarks") == 0.3
     with pytest.raises(ValueError, match="'landmark_threshold' is for method 'auto'"):
@@ -208,7 +232,9 @@ def test_thresholds_default_per_method():
 def test_sequence_thresholds_default_per_method_and_length():
     # the default scores candidates by 10-frame paths, at the thresholds eval.loop_check measured
     assert LoopConfig().sequence_length == 10
-    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [13.0, 13.0, 13.0]
+    assert [LoopConfig(method=m).score_threshold for m in ("auto", "fusion", "landmarks")] == [13.0, 13.0, 14.0]
+    assert [LoopConfig(method=m).measured_threshold(match_baseline="none") for m in ("auto", "fusion", "landmarks")] \
+        == [13.0, 13.0, 13.0]
     # one scale for every frame: auto's landmark frames have no threshold of their own
     assert LoopConfig().threshold_for("landmarks") == LoopConfig().threshold_for("fusion") == 13.0
     with pytest.raises(ValueError, match="'landmark_threshold' does not apply with 'sequence_length' > 1"):
@@ -421,9 +447,11 @@ def test_loops_cli_errors_name_the_source(tmp_path, capsys):
     assert main(["loops", str(tmp_path), "--consecutive", "0"]) == 2
     assert "--consecutive must be >= 1" in capsys.readouterr().err           # the flag, not the field
     assert main(["loops", str(tmp_path), "--sequence-length", "5"]) == 2
-    assert "--sequence-length 5 has no measured default threshold with 400 landmarks per image (measured: auto 9 " \
-           "at length 10 with 50 landmarks, fusion 9 at length 10 with 50 landmarks, landmarks 14 at length 10 with " \
-           "50 landmarks, auto 12 at length 10 with 200 landmarks" in capsys.readouterr().err
+    # the error names the recogniser's setting (the loop preset's), not the library defaults
+    assert "--sequence-length 5 has no measured default threshold with 50 landmarks per image and [matching] " \
+           "match_baseline 'none' (measured: match_baseline 'none': auto 9 at length 10 with 50 landmarks, fusion 9 " \
+           "at length 10 with 50 landmarks, landmarks 14 at length 10 with 50 landmarks, auto 12 at length 10 with " \
+           "200 landmarks" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--threshold", "3.75"]) == 2     # the single-frame default before
     assert "--threshold = 3.75 is on a single-frame scale" in capsys.readouterr().err
     assert main(["loops", str(tmp_path), "--sequence-length", "1", "--sequence-velocity", "3:9"]) == 2

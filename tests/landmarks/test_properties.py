@@ -70,8 +70,10 @@ def generic(seed: int, n: int, dim: int, signed: bool) -> tuple[np.ndarray, np.n
     return desc, wh
 
 
+# match terms as they are: the pairwise reference scores a pair alone (the default baseline, "mean",
+# takes each landmark's mean over the images scored: test_the_mean_baseline_equals_its_definition)
 CONFIGS = st.builds(MatchConfig, cross_check=st.booleans(), shape_term=st.booleans(),
-                    normalization=st.sampled_from(["sqrt", "query", "none"]))
+                    normalization=st.sampled_from(["sqrt", "query", "none"]), match_baseline=st.just("none"))
 
 
 def term_bounds(signed: bool) -> tuple[float, float]:
@@ -185,6 +187,46 @@ def test_vectorised_scores_equal_pair_score(seed, n_query, counts, extra_pad, di
     for k, (ref_score, ref_n) in enumerate(refs):
         assert n_matched[k] == ref_n
         assert scores[k] == pytest.approx(ref_score, rel=1e-5, abs=1e-6)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), n_query=st.integers(0, 8),
+       counts=st.lists(st.integers(0, 7), min_size=0, max_size=5), dim=GENERIC_DIMS, signed=st.booleans(),
+       cfg=CONFIGS)
+def test_the_mean_baseline_equals_its_definition(seed, n_query, counts, dim, signed, cfg):
+    """match_baseline "mean", from the pairwise pieces: each mutual match's term less its query
+    landmark's mean nearest-neighbour term over the other images that have landmarks (0 when
+    there is none), not below 0."""
+    from dataclasses import replace
+    from landmarks.score import match_terms, normaliser
+
+    q, wq = generic(seed, n_query, dim, signed)
+    B, P = len(counts), max(max(counts, default=0), 1)
+    db_desc, db_wh = np.zeros((B, P, dim), np.float32), np.zeros((B, P, 2), np.float32)
+    images = []
+    for k, c in enumerate(counts):
+        d, wh = generic(seed + 100 + k, c, dim, signed)
+        db_desc[k, :c], db_wh[k, :c] = d, wh
+        images.append((d, wh))
+    nearest = {}   # per image with landmarks: each query landmark's term with its nearest neighbour
+    for k, (d, wh) in enumerate(images):
+        if len(d) and n_query:
+            sim = cosine_similarity(q, d)
+            j = sim.argmax(axis=1)
+            s = shape_penalty(wq, wh[j]) if cfg.shape_term else 1.0
+            nearest[k] = 1.0 - (1.0 - np.clip(sim[np.arange(n_query), j].astype(np.float64), -1, 1)) * s
+    want = []
+    for k, (d, wh) in enumerate(images):
+        if not len(d) or not n_query:
+            want.append(0.0)
+            continue
+        others = [v for b, v in nearest.items() if b != k]
+        chance = np.mean(others, axis=0) if others else np.zeros(n_query)
+        i, _, terms = match_terms(cosine_similarity(q, d), wq, wh, cfg)
+        want.append(float(np.maximum(terms - chance[i], 0.0).sum() * normaliser(n_query, len(d), cfg.normalization)))
+    got, _ = landmark_scores(q, wq, db_desc, db_wh, np.asarray(counts, np.int64), replace(cfg, match_baseline="mean"))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert (got >= 0).all()
 
 
 @SETTINGS

@@ -32,6 +32,40 @@ def test_score_by_hand():
     assert s_none == pytest.approx(term1 + term2, rel=1e-5)
 
 
+def test_match_baseline_subtracts_each_query_landmarks_mean_term_elsewhere_by_hand():
+    # query a0 = e0, a1 = e1; image 0 holds e0, image 1 one landmark at cosines 0.6 (a0) and 0.8
+    # (a1), image 2 none (never counted). Mutual matches: a0-image 0 (term 1), a1-image 1 (0.8).
+    # Each term loses its landmark's mean nearest-neighbour term in the *other* images with
+    # landmarks: a0 in image 1 (0.6), a1 in image 0 (0).
+    q = _unit([[1, 0, 0], [0, 1, 0]])
+    db = np.zeros((3, 1, 3), np.float32)
+    db[0, 0], db[1, 0] = [1, 0, 0], [0.6, 0.8, 0.0]
+    wh = np.ones((3, 1, 2), np.float32)
+    counts = np.array([1, 1, 0])
+    qwh = np.ones((2, 2), np.float32)
+    plain, n = landmark_scores(q, qwh, db, wh, counts, MatchConfig(shape_term=False, match_baseline="none"))
+    based, n_based = landmark_scores(q, qwh, db, wh, counts, MatchConfig(shape_term=False, match_baseline="mean"))
+    np.testing.assert_allclose(plain, [1 / math.sqrt(2), 0.8 / math.sqrt(2), 0], atol=1e-6)
+    np.testing.assert_allclose(based, [0.4 / math.sqrt(2), 0.8 / math.sqrt(2), 0], atol=1e-6)
+    assert n.tolist() == n_based.tolist() == [1, 1, 0]   # the same mutual matches, other terms
+    # a map of one image has no other image: its terms stay as they are
+    alone, _ = landmark_scores(q, qwh, db[:1], wh[:1], counts[:1], MatchConfig(shape_term=False))
+    np.testing.assert_allclose(alone, plain[:1], atol=1e-9)
+    # a term below its landmark's chance counts 0, never less: a0 = e0 is nearest to image 0's
+    # landmark (cosine 1/sqrt 2) but that one's mutual match is a1; a0's mutual match in image 1
+    # has cosine 0.3 / sqrt(1.09), below a0's term in image 0. a1's term elsewhere (image 1) is
+    # negative, so its match in image 0 gains.
+    q2 = _unit([[1, 0, 0], [1, 1, 0]])
+    db2 = np.zeros((2, 1, 3), np.float32)
+    db2[0, 0], db2[1, 0] = _unit([1, 1, 0]), _unit([0.3, -1, 0])
+    c0, c1 = 1 / math.sqrt(2), 0.3 / math.sqrt(1.09)            # a0's cosines with images 0 and 1
+    d1 = (0.3 - 1) / math.sqrt(2) / math.sqrt(1.09)             # a1's cosine with image 1
+    based2, n2 = landmark_scores(q2, qwh, db2, wh[:2], np.array([1, 1]),
+                                 MatchConfig(shape_term=False, match_baseline="mean"))
+    assert n2.tolist() == [1, 1] and c1 < c0 and d1 < 0
+    np.testing.assert_allclose(based2, [(1 - d1) / math.sqrt(2), 0.0], atol=1e-6)
+
+
 def test_cross_check_off_counts_every_query_landmark():
     a = _unit([[1, 0], [0.9, 0.1]])   # both prefer b0; only a0 is mutual
     b = _unit([[1, 0], [0, 1]])
@@ -65,8 +99,15 @@ def test_symmetry():
     assert pair_score(a, wa, b, wb, MatchConfig())[0] == pytest.approx(pair_score(b, wb, a, wa, MatchConfig())[0])
 
 
-@pytest.mark.parametrize("cfg", [MatchConfig(), MatchConfig(cross_check=False), MatchConfig(shape_term=False),
-                                 MatchConfig(normalization="query"), MatchConfig(normalization="none")])
+# the pairwise reference scores a pair alone, so with match terms as they are: the default
+# match_baseline "mean" takes each landmark's mean over the images scored together
+# (test_match_baseline_subtracts_each_query_landmarks_mean_term_by_hand)
+PLAIN = dict(match_baseline="none")
+
+
+@pytest.mark.parametrize("cfg", [MatchConfig(**PLAIN), MatchConfig(cross_check=False, **PLAIN),
+                                 MatchConfig(shape_term=False, **PLAIN), MatchConfig(normalization="query", **PLAIN),
+                                 MatchConfig(normalization="none", **PLAIN)])
 def test_vectorised_database_scores_equal_the_pairwise_reference(cfg):
     rng = np.random.default_rng(2)
     P, D = 6, 12
@@ -97,7 +138,7 @@ def test_vectorised_scores_equal_the_reference_with_exact_ties(cross_check):
     """Duplicated and one-hot landmarks tie exactly (cosines 1 and 0 everywhere): the first of the
     tied neighbours must win in both directions, as in the reference, whatever the block size."""
     rng = np.random.default_rng(7)
-    cfg = MatchConfig(cross_check=cross_check)
+    cfg = MatchConfig(cross_check=cross_check, **PLAIN)
     P, D = 5, 4
     eye = np.eye(D, dtype=np.float32)
     for trial in range(30):

@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from landmarks.config import RecognizerConfig, VerifyConfig
+from landmarks.config import MatchConfig, RecognizerConfig, VerifyConfig
 from landmarks.score import LandmarkMatches
 from landmarks.verify import consistent_matches, verification_factors, normalised_geometry, verified_scores
 from shared_data import SHARED, needs_bing
@@ -116,7 +116,10 @@ def recognizer():
     from calc_core import CalcEncoder
     from landmarks.recognizer import PlaceRecognizer
 
-    return PlaceRecognizer(RecognizerConfig(), encoder=CalcEncoder.untrained(0, precision="fp32"))
+    # match terms as they are: these tests work out verified scores by hand (the default baseline
+    # would take each landmark's term in the other image off, ~1 for these copied descriptors)
+    return PlaceRecognizer(RecognizerConfig(matching=MatchConfig(match_baseline="none")),
+                           encoder=CalcEncoder.untrained(0, precision="fp32"))
 
 
 def _description(rng, boxes, size=SIZE):
