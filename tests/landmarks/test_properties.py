@@ -221,12 +221,14 @@ def test_the_mean_baseline_equals_its_definition(seed, n_query, counts, dim, sig
             want.append(0.0)
             continue
         others = [v for b, v in nearest.items() if b != k]
-        chance = np.mean(others, axis=0) if others else np.zeros(n_query)
         i, _, terms = match_terms(cosine_similarity(q, d), wq, wh, cfg)
-        want.append(float(np.maximum(terms - chance[i], 0.0).sum() * normaliser(n_query, len(d), cfg.normalization)))
+        if others:   # a map with one image keeps its terms as they are, as the pairwise reference
+            terms = np.maximum(terms - np.mean(others, axis=0)[i], 0.0)
+        want.append(float(terms.sum() * normaliser(n_query, len(d), cfg.normalization)))
     got, _ = landmark_scores(q, wq, db_desc, db_wh, np.asarray(counts, np.int64), replace(cfg, match_baseline="mean"))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-    assert (got >= 0).all()
+    if len(nearest) > 1:
+        assert (got >= 0).all()
 
 
 @SETTINGS
