@@ -126,7 +126,7 @@ def test_shipped_ablations_parse_and_are_exhaustive():
             assert shortlists[0] == 0 and shortlists == sorted(set(shortlists)) and len(shortlists) > 2
         elif ab.name == "fusion_moments":   # what fusion's z-scores cost the default two-stage query
             assert shortlists == [0, 0, 100, 100]
-        elif ab.name in ("fusion_confidence", "match_baseline_two_stage"):   # as the default two-stage query runs
+        elif ab.name in ("fusion_confidence", "fusion_confidence_mean", "match_baseline_two_stage"):   # two-stage, as the default
             assert set(shortlists) == {100}
         else:
             assert set(shortlists) == {0}
