@@ -221,9 +221,10 @@ def fallback_scores(holistic: np.ndarray, n_query: int, db_counts: np.ndarray, c
     The two whole images count as one matched landmark pair whose term is their holistic cosine,
     normalised as a pair in which each side has as many landmarks as the larger of the two (at
     least 1): one match among that many, as low as a single landmark match scores. A raw cosine
-    (~0.45 for unrelated CALC images) would outrank every landmark score (~0.15 with 50 landmarks,
-    ~0.02 with 400), and so would a pair normalised by the small side's own count (an 8x8 image
-    against a query with 400 landmarks: cosine / 20, about twice a true match's score).
+    (~0.45 for unrelated CALC images) would outrank every landmark score (true matches ~0.15 with
+    50 landmarks, ~0.02 with 400, with or without match_baseline), and so would a pair normalised
+    by the small side's own count (an 8x8 image against a query with 400 landmarks: cosine / 20,
+    about twice a true match's score).
     """
     counts = np.maximum(np.maximum(np.asarray(db_counts, np.float64), int(n_query)), 1.0)
     return holistic * normaliser(counts, counts, cfg.normalization)

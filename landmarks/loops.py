@@ -41,9 +41,9 @@ UNWHITENED_LANDMARK_THRESHOLD = 0.25
 # image), measured the same way: the lowest swept threshold with no false closure on the two day
 # streams. With 50 landmarks (the default until 2026-12-18, configs/loops.toml) at either encoder
 # precision (bf16 allowed 8.5 for auto and fusion, fp32 has a false closure there:
-# docs/runs/loop_check_bf16.txt); with 200 and 400 (the default) in fp32 (docs/runs/loop_check.txt,
+# docs/runs/loop_check_bf16.txt); with 200 and 400 in fp32 (docs/runs/loop_check.txt,
 # loop_check_n400.txt): more landmarks make neighbouring frames' paths score alike, and near
-# misses need a higher threshold
+# misses need a higher threshold. All with match terms as they are (match_baseline "none")
 DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 9.0, ("fusion", 10, 50): 9.0, ("landmarks", 10, 50): 14.0,
                                ("auto", 10, 200): 12.0, ("fusion", 10, 200): 12.0, ("landmarks", 10, 200): 14.0,
                                ("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 13.0}
@@ -54,6 +54,7 @@ DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 9.0, ("fusion", 10, 50): 9.0, (
 # landmarks only (docs/runs/loop_check_match_baseline.txt); the thresholds above are for "none".
 # Single frames: 0.1 is the lowest landmark threshold swept (none lower was tried)
 BASELINE_THRESHOLDS = {"landmarks": 0.1, "fusion": 3.5}
+BASELINE_LANDMARK_COUNTS = (400,)   # the counts the single-frame ones were measured at
 BASELINE_SEQUENCE_THRESHOLDS = {("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 14.0}
 
 
@@ -97,10 +98,13 @@ def default_threshold(method: str, whitened_landmarks: bool = True, sequence_len
         if method == "landmarks" and not whitened_landmarks:
             return None
         return sequence_thresholds(match_baseline).get((method, sequence_length, n_landmarks))
-    single_frame = BASELINE_THRESHOLDS if match_baseline == "mean" else DEFAULT_THRESHOLDS
-    if method == "landmarks" and not whitened_landmarks:   # measured with terms as they are only
-        return UNWHITENED_LANDMARK_THRESHOLD if match_baseline == "none" else None
-    return single_frame.get("fusion" if method == "auto" else method)
+    if match_baseline == "mean":   # measured at 400 landmarks, with whitened crops, only
+        if n_landmarks not in BASELINE_LANDMARK_COUNTS or (method == "landmarks" and not whitened_landmarks):
+            return None
+        return BASELINE_THRESHOLDS.get("fusion" if method == "auto" else method)
+    if method == "landmarks" and not whitened_landmarks:
+        return UNWHITENED_LANDMARK_THRESHOLD
+    return DEFAULT_THRESHOLDS.get("fusion" if method == "auto" else method)
 
 
 METHODS = ("auto", "landmarks", "fusion", "holistic")
@@ -118,8 +122,9 @@ class LoopConfig:
     method: str = "auto"
     # the score a match must reach: with sequences a path's score, whatever the method; with
     # sequence_length 1 on the scale of `method` (auto: of its fusion frames). None = the measured
-    # default (DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS; python -m eval.loop_check measures
-    # closures and false closures against it)
+    # default (DEFAULT_SEQUENCE_THRESHOLDS, DEFAULT_THRESHOLDS, or the BASELINE_ ones for a
+    # recogniser with match_baseline "mean"; python -m eval.loop_check measures closures and false
+    # closures against it)
     threshold: float | None = None
     # sequence_length 1, auto: its landmark frames' threshold; None = the landmark default
     landmark_threshold: float | None = None
@@ -156,7 +161,10 @@ class LoopConfig:
         if default is not None and (not sequences or self._velocities() == MEASURED_VELOCITIES):
             return default
         if not sequences:
-            why = "" if match_baseline == "none" else f" with [matching] match_baseline {match_baseline!r}"
+            why = "" if match_baseline == "none" or self.method == "holistic" else (
+                f" for {n_landmarks} landmarks per image, [matching] match_baseline {match_baseline!r} and "
+                f"{'whitened' if whitened_landmarks else 'unwhitened'} landmark descriptors (measured with it: "
+                f"{', '.join(map(str, BASELINE_LANDMARK_COUNTS))} landmarks, whitened)")
         elif self.method == "landmarks" and not whitened_landmarks:
             why = (" for unwhitened landmark descriptors ([crops] whiten = false, or weights without a landmark "
                    "whitening)")
@@ -212,7 +220,7 @@ class LoopConfig:
             if self.method == "auto" and self.threshold is not None and 0 <= self.threshold <= 1:
                 # landmark scores lie in [0, 1]: such a value was meant for them (landmarks was the default)
                 raise ValueError(f"option 'threshold' = {self.threshold} is on the landmark scale, but method 'auto' "
-                                 f"applies it to fusion's z-scores (default 3.75): set 'landmark_threshold' for "
+                                 f"applies it to fusion's z-scores (default {default_threshold('fusion'):g}): set 'landmark_threshold' for "
                                  f"its landmark frames, or method 'landmarks'")
             return
         if self.landmark_threshold is not None:
@@ -224,6 +232,12 @@ class LoopConfig:
                              f"'sequence_length' {self.sequence_length} it applies to path scores, which chance "
                              f"paths reach (measured defaults: {_measured()}): set 'sequence_length' 1 for "
                              f"single frames, or a path threshold of at least {MIN_SEQUENCE_THRESHOLD:g}")
+
+
+def _setting_text(recognizer: PlaceRecognizer, whitened: bool) -> str:
+    cfg = recognizer.config
+    return (f"{cfg.proposals.n_landmarks} landmarks per image, [matching] match_baseline "
+            f"{cfg.matching.match_baseline!r}, {'whitened' if whitened else 'unwhitened'} landmark descriptors")
 
 
 def _measured() -> str:
@@ -364,8 +378,13 @@ class LoopDetector:
                 raise ValueError(f"LoopConfig: {exc}") from None
             self.config = replace(self.config, threshold=default)
         if self.config.method == "auto" and self.config.landmark_threshold is None and self.config.sequence_length == 1:
-            self.config = replace(self.config, landmark_threshold=default_threshold(
-                "landmarks", whitened, match_baseline=recognizer.config.matching.match_baseline))
+            landmark_default = default_threshold("landmarks", whitened, 1, recognizer.config.proposals.n_landmarks,
+                                                 recognizer.config.matching.match_baseline)
+            if landmark_default is None:   # not the whitened default in its place: unwhitened scores run higher
+                raise ValueError(f"LoopConfig: method 'auto' has no measured default threshold for its landmark "
+                                 f"frames with this recogniser ({_setting_text(recognizer, whitened)}): set "
+                                 f"'landmark_threshold'")
+            self.config = replace(self.config, landmark_threshold=landmark_default)
         # no match can be verified (verification off, or whole-image scores): with min_inliers > 0
         # no frame could ever close a loop, so say so now rather than find nothing
         if self.config.min_inliers > 0 and (not recognizer.config.verification.enabled

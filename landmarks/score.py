@@ -204,7 +204,8 @@ class LandmarkMatches:
 
     matched: np.ndarray   # (n, B) bool: query landmark i has a (mutual) match in image b
     j: np.ndarray         # (n, B) int64: which landmark of image b (meaningful where matched)
-    terms: np.ndarray     # (n, B) float64: the pair's score term 1 - d * s (0 where unmatched)
+    terms: np.ndarray     # (n, B) float64: the pair's score term 1 - d * s, less its chance term with
+                          # match_baseline "mean" (0 where unmatched)
 
     def pairs(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Image b's matches: query indices i, database indices j, terms; ascending i."""
@@ -278,9 +279,11 @@ def landmark_matches(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.n
 def chance_terms(best_sim: torch.Tensor, s, has_landmarks: torch.Tensor) -> torch.Tensor:
     """What each query landmark scores by chance beside image b: its mean score term with its
     nearest neighbour in the *other* images that have landmarks (best_sim (n, B), s (n, B) or
-    1.0, has_landmarks (B,); (n, B) float64). Leaving b out keeps a true match from lowering its
-    own baseline in a small map; with no other image the baseline is 0 (and a map of one image
-    keeps its terms as they are, unclipped: ``landmark_matches``)."""
+    1.0, has_landmarks (B,); (n, B) float64). Leaving b out only rescales a matched term's excess
+    by B/(B-1) (its term is its nearest-neighbour term), so rankings are those of the mean over
+    all B; it matters for a map of one image, which keeps its terms as they are, unclipped
+    (``landmark_matches``). Images with a few landmarks, fewer than ``min_landmarks``, count here
+    though the fallback scores them."""
     d = 1.0 - best_sim.double().clamp(-1.0, 1.0)
     nearest = torch.where(has_landmarks[None, :], 1.0 - d * s, torch.zeros((), dtype=torch.float64))
     others = int(has_landmarks.sum()) - has_landmarks.double()                  # (B,) other images

@@ -172,9 +172,15 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     # with the default match baseline unwhitened landmark scores were not measured
     unwhitened_mean = PlaceRecognizer(RecognizerConfig(precision="fp32", crops=CropConfig(whiten=False)),
                                       encoder=whitened.encoder)
-    with pytest.raises(ValueError, match="method 'landmarks' has no measured default threshold with "
-                                         r"\[matching\] match_baseline 'mean'"):
+    with pytest.raises(ValueError, match="method 'landmarks' has no measured default threshold for 400 landmarks "
+                                         r"per image, \[matching\] match_baseline 'mean' and unwhitened"):
         LoopDetector(unwhitened_mean, landmarks)
+    # auto's landmark frames do not borrow the whitened default either
+    with pytest.raises(ValueError, match="method 'auto' has no measured default threshold for its landmark frames "
+                                         r"with this recogniser \(400 landmarks per image, \[matching\] "
+                                         "match_baseline 'mean', unwhitened"):
+        LoopDetector(unwhitened_mean, single())
+    assert LoopDetector(unwhitened_mean, single(landmark_threshold=0.2)).config.landmark_threshold == 0.2
 
 
 def test_sequence_defaults_follow_the_recognisers_landmark_count():
@@ -203,6 +209,8 @@ def test_sequence_defaults_follow_the_recognisers_landmark_count():
     assert detector(100, sequence_length=1).config.threshold == 3.75   # single frames: alike at 50, 200 and 400
     assert detector(400, "mean", sequence_length=1).config.threshold == 3.5
     assert detector(400, "mean", sequence_length=1, method="landmarks").config.threshold == 0.1
+    with pytest.raises(ValueError, match=r"for 50 landmarks per image, \[matching\] match_baseline 'mean'"):
+        detector(50, "mean", sequence_length=1)    # single frames with "mean": measured at 400 only
 
 
 def test_thresholds_default_per_method():

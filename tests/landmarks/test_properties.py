@@ -232,8 +232,11 @@ def test_the_mean_baseline_equals_its_definition(seed, n_query, counts, dim, sig
 
 
 @SETTINGS
-@given(data=st.data(), signed=st.booleans(), cfg=CONFIGS)
-def test_vectorised_scores_stay_finite_on_adversarial_input(data, signed, cfg):
+@given(data=st.data(), signed=st.booleans(), cfg=CONFIGS, baseline=st.sampled_from(["none", "mean"]))
+def test_vectorised_scores_stay_finite_on_adversarial_input(data, signed, cfg, baseline):
+    from dataclasses import replace
+
+    cfg = replace(cfg, match_baseline=baseline)
     dim = data.draw(DIMS)
     q = data.draw(adversarial_descriptors(dim=dim, signed=signed))
     counts = data.draw(st.lists(st.integers(0, 5), max_size=4))

@@ -101,7 +101,7 @@ def test_symmetry():
 
 # the pairwise reference scores a pair alone, so with match terms as they are: the default
 # match_baseline "mean" takes each landmark's mean over the images scored together
-# (test_match_baseline_subtracts_each_query_landmarks_mean_term_by_hand)
+# (test_match_baseline_subtracts_each_query_landmarks_mean_term_elsewhere_by_hand)
 PLAIN = dict(match_baseline="none")
 
 
