@@ -73,7 +73,9 @@ def consistent_matches(boxes_a: np.ndarray, size_a, boxes_b: np.ndarray, size_b,
     """Which of m matches agree on the best shift-and-scale model; (m,) bool.
 
     boxes_a[k] of image a was matched to boxes_b[k] of image b with weight weights[k] (its
-    score term). Ties between models go to the first proposing match. No match: an empty mask.
+    score term). Ties between models go to the first proposing match. No match: an empty mask;
+    no match with a positive weight (every term at or below its chance term, say): no model, so
+    none is consistent.
     """
     weights = np.asarray(weights, np.float64).reshape(-1)
     if len(weights) == 0:
@@ -92,7 +94,8 @@ def consistent_matches(boxes_a: np.ndarray, size_a, boxes_b: np.ndarray, size_b,
     alike = np.abs(log_scale[None, :] - log_scale[:, None]) <= scale_limit(cfg)
     agree = near & alike                                           # (models, matches)
     support = agree.astype(np.float64) @ np.maximum(weights, 0.0)
-    return agree[int(np.argmax(support))]
+    best = int(np.argmax(support))
+    return agree[best] if support[best] > 0 else np.zeros(len(weights), bool)
 
 
 def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, db_image_sizes: np.ndarray,
@@ -143,7 +146,9 @@ def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, d
         agree = near & alike & valid[:, None, :]                                # (b, models, matches)
         support = np.einsum("bhk,bk->bh", agree.astype(np.float64), np.maximum(terms, 0.0))   # as the reference
         support[~valid] = -np.inf                                               # no model from padding
-        keep = agree[np.arange(stop - start), np.argmax(support, axis=1)] & valid
+        best = np.argmax(support, axis=1)
+        # no match with a positive term supports a model: none is consistent (as the reference)
+        keep = agree[np.arange(stop - start), best] & valid & (support[np.arange(stop - start), best] > 0)[:, None]
         weights = np.where(valid, verification_factors(keep, cfg), 0.0)
         scores[start:stop] = (terms * weights).sum(axis=1) * normalisers[start:stop]
         inliers[start:stop] = keep.sum(axis=1)

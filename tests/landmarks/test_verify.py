@@ -68,6 +68,10 @@ def test_the_heavier_placement_wins():
 
 def test_no_matches_and_mismatched_inputs():
     assert consistent_matches(np.zeros((0, 4)), SIZE, np.zeros((0, 4)), SIZE, np.zeros(0), CFG).shape == (0,)
+    # matches that carry nothing (terms at or below 0) support no placement: none is consistent,
+    # though all four agree on one (the first model used to win the tie)
+    assert not consistent_matches(A, SIZE, A.copy(), SIZE, np.zeros(4), CFG).any()
+    assert not consistent_matches(A, SIZE, A.copy(), SIZE, [-0.2, 0.0, -0.1, 0.0], CFG).any()
     with pytest.raises(ValueError, match="disagree"):
         consistent_matches(A, SIZE, A[:3], SIZE, np.ones(4), CFG)
 
@@ -259,6 +263,8 @@ def test_batched_verification_equals_the_per_pair_reference():
     j[:3, 2] = np.arange(3)
     matched[:3, 2] = True
     terms = np.where(matched, np.round(rng.uniform(0.2, 1.0, (n, B)), 1), 0.0)   # rounded: ties happen
+    matched[:4, 6] = True
+    terms[:, 6] = 0.0                               # matches whose terms are all 0 (match_baseline "mean")
     m = LandmarkMatches(matched, j, terms)
     # junk in the unmatched entries (their terms are 0 by contract): padding must count for nothing
     junk = LandmarkMatches(matched, j, np.where(matched, terms, rng.uniform(0.2, 1.0, (n, B))))
@@ -272,7 +278,7 @@ def test_batched_verification_equals_the_per_pair_reference():
             assert inliers[b] == keep.sum()
             weighted = t[keep].sum() + cfg.inconsistent_weight * t[~keep].sum()
             assert scores[b] == pytest.approx(weighted * norm[b])
-    assert inliers[5] == 0 and inliers[2] >= 3
+    assert inliers[5] == 0 and inliers[2] >= 3 and inliers[6] == 0 and m.matched[:, 6].sum() >= 4
 
 
 def test_a_size_ratio_of_exactly_the_tolerance_is_out_in_both_implementations():
