@@ -259,8 +259,10 @@ def landmark_matches(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.n
         if cfg.cross_check:
             back = torch.gather(best_i, 1, best_j.T).T                              # (n, B)
             matched &= back == torch.arange(n)[:, None]
-        # float32 cosines of identical descriptors can exceed 1 by a few ulps; a term must not
-        d = 1.0 - torch.where(matched, best_sim, torch.ones(())).double().clamp_(-1.0, 1.0)
+        # each query landmark's distance to its nearest neighbour in every image (an image of
+        # padding only has -inf there, clamped finite and never matched); float32 cosines of
+        # identical descriptors can exceed 1 by a few ulps, and a term must not
+        d = 1.0 - best_sim.double().clamp_(-1.0, 1.0)
         if cfg.shape_term:
             wh_db = torch.from_numpy(np.asarray(db_wh, np.float32))                 # (B, P, 2)
             wh_j = torch.gather(wh_db, 1, best_j.T[:, :, None].expand(B, n, 2))     # (B, n, 2)
@@ -269,23 +271,24 @@ def landmark_matches(query_desc: np.ndarray, query_wh: np.ndarray, db_desc: np.n
             s = torch.exp(0.5 * rel.sum(-1)).T.double()                             # (n, B)
         else:
             s = 1.0
-        terms = 1.0 - d * s
-        if cfg.match_baseline == "mean" and int((counts > 0).sum()) > 1:   # one image: nothing to compare with
-            terms = (terms - chance_terms(best_sim, s, counts > 0)).clamp_(min=0.0)
+        terms = 1.0 - d * s                          # (n, B): the nearest neighbour's term, matched or not
+        has_landmarks = counts > 0
+        if cfg.match_baseline == "mean" and int(has_landmarks.sum()) > 1:   # one image: nothing to compare with
+            terms = (terms - chance_terms(terms, has_landmarks)).clamp_(min=0.0)
         terms = torch.where(matched, terms, torch.zeros((), dtype=torch.float64))
         return LandmarkMatches(matched.numpy(), best_j.numpy(), terms.numpy())
 
 
-def chance_terms(best_sim: torch.Tensor, s, has_landmarks: torch.Tensor) -> torch.Tensor:
+def chance_terms(nearest: torch.Tensor, has_landmarks: torch.Tensor) -> torch.Tensor:
     """What each query landmark scores by chance beside image b: its mean score term with its
-    nearest neighbour in the *other* images that have landmarks (best_sim (n, B), s (n, B) or
-    1.0, has_landmarks (B,); (n, B) float64). Leaving b out only rescales a matched term's excess
+    nearest neighbour in the *other* images that have landmarks (nearest (n, B) float64, each
+    query landmark's term with its nearest neighbour in each image; has_landmarks (B,); (n, B)
+    float64). Leaving b out only rescales a matched term's excess
     by B/(B-1) (its term is its nearest-neighbour term), so rankings are those of the mean over
     all B; it matters for a map of one image, which keeps its terms as they are, unclipped
     (``landmark_matches``). Images with a few landmarks, fewer than ``min_landmarks``, count here
     though the fallback scores them."""
-    d = 1.0 - best_sim.double().clamp(-1.0, 1.0)
-    nearest = torch.where(has_landmarks[None, :], 1.0 - d * s, torch.zeros((), dtype=torch.float64))
+    nearest = torch.where(has_landmarks[None, :], nearest, torch.zeros((), dtype=torch.float64))
     others = int(has_landmarks.sum()) - has_landmarks.double()                  # (B,) other images
     mean = (nearest.sum(dim=1, keepdim=True) - nearest) / others.clamp(min=1.0)
     return torch.where(others > 0, mean, torch.zeros((), dtype=torch.float64))

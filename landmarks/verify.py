@@ -146,9 +146,9 @@ def verified_scores(query_boxes: np.ndarray, query_size, db_boxes: np.ndarray, d
         agree = near & alike & valid[:, None, :]                                # (b, models, matches)
         support = np.einsum("bhk,bk->bh", agree.astype(np.float64), np.maximum(terms, 0.0))   # as the reference
         support[~valid] = -np.inf                                               # no model from padding
-        best = np.argmax(support, axis=1)
+        rows, best = np.arange(stop - start), np.argmax(support, axis=1)
         # no match with a positive term supports a model: none is consistent (as the reference)
-        keep = agree[np.arange(stop - start), best] & valid & (support[np.arange(stop - start), best] > 0)[:, None]
+        keep = agree[rows, best] & valid & (support[rows, best] > 0)[:, None]
         weights = np.where(valid, verification_factors(keep, cfg), 0.0)
         scores[start:stop] = (terms * weights).sum(axis=1) * normalisers[start:stop]
         inliers[start:stop] = keep.sum(axis=1)
