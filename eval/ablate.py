@@ -44,8 +44,9 @@ Reuse. All points share one descriptor cache (``--cache-dir``, default
 temporary folder for this run only), whose key covers the proposals and crops options and the
 weights, so points differing only in matching options describe the images once. Beyond that, a
 method whose result cannot depend on the varied options (``holistic`` and the baselines under a
-matching-option grid; ``landmarks`` when only ``matching.fusion_weight`` changes) is evaluated
-once and its row repeated, marked ``reused = true`` (timings are those of the first evaluation).
+matching-option grid; ``landmarks`` when only ``matching.fusion_weight`` or ``fusion_rule``
+changes) is evaluated once and its row repeated, marked ``reused = true`` (timings are those of
+the first evaluation).
 """
 from __future__ import annotations
 
