@@ -125,7 +125,11 @@ class MatchConfig:
     min_landmarks: int = 5           # fewer proposals than this -> holistic fallback
     # two-stage query for large maps: landmark-score only the top `shortlist` images by holistic
     # cosine (0 = always exhaustive). Databases up to this size are scored exhaustively anyway.
-    shortlist: int = 100
+    # 500 since 2026-12-18 (100 before; ablation shortlist_mean, docs/ablations.md): with 400
+    # landmarks scoring every image of a 200-image map took 1.5-1.9x the time of 100, far less than
+    # describing the query, and the chance baseline and z-scores over a short list of look-alikes
+    # cost recall across night. configs/realtime.toml keeps 100 for speed on large maps.
+    shortlist: int = 500
     # how query() finds that shortlist (landmarks/shortlist.py): "numpy" = exact, every stored
     # image's holistic cosine; "faiss_flat" = the same inside FAISS; "faiss_hnsw" = an approximate
     # graph index whose time barely grows with the map (for maps of ~100k images and more). The

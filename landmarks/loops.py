@@ -115,7 +115,7 @@ class LoopConfig:
     # how frames are scored. "auto": fusion once a frame has `fusion_min_candidates` candidates,
     # landmarks before. Landmark scores (spatially verified) keep one scale however many frames
     # are candidates; fusion's z-scores do not (with n candidates none can exceed sqrt(n - 1)),
-    # until the two-stage query takes them over a full shortlist (100 images by default). On the
+    # until the two-stage query takes them over a full shortlist (`shortlist`, 100). On the
     # Gardens Point revisits, with 50 landmarks per image (configs/loops.toml), auto closes as many
     # frames as fusion or more, and never fewer than landmarks, at no false closure; with the
     # 200 or 400 of the default, landmarks alone close more (docs/high_precision.md).
@@ -129,6 +129,11 @@ class LoopConfig:
     # sequence_length 1, auto: its landmark frames' threshold; None = the landmark default
     landmark_threshold: float | None = None
     fusion_min_candidates: int = 100          # auto: fusion from this many candidate frames on
+    # candidates landmark-scored per frame: the holistic top K (0 = every candidate), the loop
+    # detector's own whatever the recogniser's `[matching] shortlist` (500 there since 2026-12-18):
+    # past K candidates fusion's z-scores keep one scale as the map grows, and every measured
+    # threshold above was measured with 100
+    shortlist: int = 100
     exclude_recent: int = 20      # the last N frames are never candidates
     consecutive: int = 3          # frames in a row that must match before a closure is reported
     max_jump: int = 3             # consecutive matches may advance by at most this many frames
@@ -199,7 +204,7 @@ class LoopConfig:
         if self.method not in METHODS:
             raise ValueError(f"option 'method' must be one of {', '.join(map(repr, METHODS))}, got {self.method!r}")
         for name in ("exclude_recent", "consecutive", "max_jump", "min_inliers", "min_candidates",
-                     "fusion_min_candidates", "sequence_length"):
+                     "fusion_min_candidates", "shortlist", "sequence_length"):
             least = 1 if name in ("consecutive", "sequence_length") else 0
             if getattr(self, name) < least:
                 raise ValueError(f"option {name!r} must be >= {least}, got {getattr(self, name)}")
@@ -394,7 +399,10 @@ class LoopDetector:
             raise ValueError(f"LoopConfig: {why}, so no match has inliers and option 'min_inliers' "
                              f"({self.config.min_inliers}) lets no frame close a loop; set it to 0 to accept "
                              "unverified closures")
-        self.database = PlaceDatabase(recognizer)   # frames old enough to be candidates
+        # frames old enough to be candidates, scored with the loop detector's own shortlist
+        scoring = recognizer if recognizer.config.matching.shortlist == self.config.shortlist \
+            else recognizer.with_matching(shortlist=self.config.shortlist)
+        self.database = PlaceDatabase(scoring)
         self._recent: deque[tuple[str, ImageDescription]] = deque()
         self._keys: list[str] = []
         self._seen: set[str] = set()

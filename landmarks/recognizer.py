@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -116,6 +116,15 @@ class PlaceRecognizer:
         bf16 on CPUs with fast bf16 and fp32 elsewhere): what a map records of its descriptors."""
         return {"crops": getattr(self.encoder, "precision", None),
                 "holistic": getattr(self.holistic_encoder, "precision", None)}
+
+    def with_matching(self, **options) -> "PlaceRecognizer":
+        """A recogniser that describes exactly as this one does (the same encoders, describing
+        options and BING model) and scores with these ``[matching]`` options changed; its
+        descriptions and maps are interchangeable with this one's."""
+        config = replace(self.config, matching=replace(self.config.matching, **options))
+        view = PlaceRecognizer(config, self.encoder, self.holistic_encoder)
+        view._bing = self._bing   # a BING model already loaded is reused
+        return view
 
     def bing(self) -> BingProposer | None:
         """The BING model, loaded (and if need be fetched) on first use: a recogniser used only

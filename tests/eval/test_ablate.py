@@ -126,6 +126,8 @@ def test_shipped_ablations_parse_and_are_exhaustive():
             assert shortlists[0] == 0 and shortlists == sorted(set(shortlists)) and len(shortlists) > 2
         elif ab.name == "fusion_moments":   # what fusion's z-scores cost the default two-stage query
             assert shortlists == [0, 0, 100, 100]
+        elif ab.name == "shortlist_mean":   # K 100 against 500, crossed with the fusion rule
+            assert shortlists == [100, 100, 500, 500]
         elif ab.name in ("fusion_confidence", "fusion_confidence_mean", "match_baseline_two_stage"):   # two-stage, as the default
             assert set(shortlists) == {100}
         else:

@@ -29,10 +29,12 @@ def test_realtime_preset_changes_only_the_storage_the_landmark_count_and_what_th
     preset = flat(RecognizerConfig.from_toml(CONFIGS / "realtime.toml").to_dict())
     default = flat(RecognizerConfig().to_dict())
     assert {k for k in default if preset[k] != default[k]} == {"matching.storage", "crops.centre",
-                                                               "verification.enabled", "proposals.n_landmarks"}
+                                                               "verification.enabled", "proposals.n_landmarks",
+                                                               "matching.shortlist"}
     assert preset["matching.storage"] == "int8" and preset["crops.centre"] is False
     assert preset["verification.enabled"] is False
     assert preset["proposals.n_landmarks"] == 50 < default["proposals.n_landmarks"] == 400
+    assert preset["matching.shortlist"] == 100 < default["matching.shortlist"] == 500   # large maps: speed
 
 
 def test_loops_preset_changes_only_the_landmark_count_and_keeps_match_terms_as_measured():

@@ -183,6 +183,32 @@ def test_the_landmark_default_follows_whether_the_recogniser_whitens():
     assert LoopDetector(unwhitened_mean, single(landmark_threshold=0.2)).config.landmark_threshold == 0.2
 
 
+def test_the_detector_scores_candidates_with_its_own_shortlist_whatever_the_recognisers():
+    """Fusion's z-scores keep one scale only over a fixed number of landmark-scored candidates,
+    and the thresholds were measured with 100, so the recogniser's shortlist (500 by default)
+    does not reach the detector; the recogniser itself is left as it was."""
+    rng = np.random.default_rng(9)
+    places = [_place(rng) for _ in range(12)]
+    plain = PlaceRecognizer(RecognizerConfig(matching=MatchConfig(match_baseline="none", shortlist=500)),
+                            encoder=CalcEncoder.untrained(0, precision="fp32"))
+    det = LoopDetector(plain, single(exclude_recent=3, consecutive=3, min_candidates=2, shortlist=4))
+    for k, d in enumerate(places):
+        det.process(d, f"f{k}")
+    assert len(det.database) == 9 and plain.config.matching.shortlist == 500
+    scored = det.database.score_images(places[0], "fusion")
+    assert np.isfinite(scored.landmark).sum() == 4          # the holistic top 4 only
+    # the same candidates in a map of the recogniser's own: every one landmark-scored
+    from landmarks.database import PlaceDatabase
+
+    own = PlaceDatabase(plain)
+    for key in det.database.keys:
+        own.add(key, det.database.description(key))
+    assert np.isfinite(own.score_images(places[0], "fusion").landmark).sum() == 9
+    assert LoopConfig().shortlist == 100
+    with pytest.raises(ValueError, match="option 'shortlist' must be >= 0"):
+        LoopDetector(plain, single(shortlist=-1))
+
+
 def test_sequence_defaults_follow_the_recognisers_landmark_count():
     """Path thresholds were measured with match terms as they are at 50 landmarks per image
     (configs/loops.toml), 200 and 400, and with the default match baseline at the default 400;

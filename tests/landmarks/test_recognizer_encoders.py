@@ -145,3 +145,21 @@ def test_crops_of_clahe_weights_are_cut_from_the_clahe_image(tmp_path, untrained
     assert on.equalize is True
     global_crops = on.encoder.encode_prepared(crop_landmarks(cv2.equalizeHist(night), d.boxes, "stretch"))
     np.testing.assert_allclose(on.describe(night).landmarks, global_crops, atol=1e-5)
+
+
+def test_with_matching_scores_otherwise_and_describes_as_the_original():
+    base = PlaceRecognizer(_config(), encoder=CalcEncoder.untrained(0, precision="fp32"))
+    view = base.with_matching(shortlist=7, match_baseline="none")
+    assert (view.config.matching.shortlist, view.config.matching.match_baseline) == (7, "none")
+    assert (base.config.matching.shortlist, base.config.matching.match_baseline) == (500, "mean")
+    assert view.encoder is base.encoder and view.holistic_encoder is base.holistic_encoder
+    assert view.weights_hash == base.weights_hash
+    assert view.config.proposals == base.config.proposals and view.config.crops == base.config.crops
+    a, b = base.describe(_image(1)), view.describe(_image(1))
+    np.testing.assert_array_equal(a.landmarks, b.landmarks)
+    np.testing.assert_array_equal(a.holistic, b.holistic)
+    db = PlaceDatabase(view)            # the original's descriptions are the view's
+    db.add("a", a)
+    assert db.keys == ["a"]
+    with pytest.raises(ValueError, match="shortlist"):
+        base.with_matching(shortlist=-1)

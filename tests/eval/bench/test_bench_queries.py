@@ -10,11 +10,12 @@ def test_queries_at_every_size_with_their_int8_twin(grid_recognizer):
     bases = [description(s) for s in range(4)]
     queries = [description(s + 100) for s in range(2)]
     p = BenchParams(db_sizes=(5, 20), exhaustive_max=20, shortlist=4, query_warmup=0, query_repeats=1)
+    before = grid_recognizer.config.matching.shortlist
     q, db = bench_queries(grid_recognizer, bases, queries, p)
     assert len(db) == 20
     assert set(q["query_ms_exhaustive"]) == {5, 20} and set(q["query_ms_two_stage"]) == {5, 20}
     assert q["query_ms"][5] == q["query_ms_exhaustive"][5]
-    assert grid_recognizer.config.matching.shortlist == 100   # restored after timing
+    assert grid_recognizer.config.matching.shortlist == before != 4   # restored after timing with 4
     # int8 twin: 1-byte codes plus a float32 scale and an int32 code sum per landmark
     pad = 12
     assert q["bytes_per_image_int8"] == pad * D + pad * 4 + pad * 4 + pad * 2 * 4 + pad * 4 * 4 + 4 + D * 4 + 2 * 4
