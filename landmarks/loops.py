@@ -399,10 +399,10 @@ class LoopDetector:
             raise ValueError(f"LoopConfig: {why}, so no match has inliers and option 'min_inliers' "
                              f"({self.config.min_inliers}) lets no frame close a loop; set it to 0 to accept "
                              "unverified closures")
-        # frames old enough to be candidates, scored with the loop detector's own shortlist
-        scoring = recognizer if recognizer.config.matching.shortlist == self.config.shortlist \
-            else recognizer.with_matching(shortlist=self.config.shortlist)
-        self.database = PlaceDatabase(scoring)
+        # frames old enough to be candidates, scored with the recogniser's matching options as they
+        # are now (a snapshot: later changes to recognizer.config do not reach it) but the loop
+        # detector's own shortlist
+        self.database = PlaceDatabase(recognizer.with_matching(shortlist=self.config.shortlist))
         self._recent: deque[tuple[str, ImageDescription]] = deque()
         self._keys: list[str] = []
         self._seen: set[str] = set()

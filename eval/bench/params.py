@@ -25,7 +25,7 @@ class BenchParams:
     n_train_images: int = 36                        # extra real images (variety of the databases)
     db_sizes: tuple[int, ...] = (100, 1_000, 10_000, 30_000)
     exhaustive_max: int = 10_000                    # exhaustive query timed up to this size
-    shortlist: int = 100
+    shortlist: int = 100   # the two-stage K timed: configs/realtime.toml's (the recogniser default is 500)
     query_warmup: int = 1
     query_repeats: int = 5
     descriptor_noise: float = 0.01                  # per-element sd before ReLU + renormalising

@@ -189,21 +189,25 @@ def test_the_detector_scores_candidates_with_its_own_shortlist_whatever_the_reco
     does not reach the detector; the recogniser itself is left as it was."""
     rng = np.random.default_rng(9)
     places = [_place(rng) for _ in range(12)]
-    plain = PlaceRecognizer(RecognizerConfig(matching=MatchConfig(match_baseline="none", shortlist=500)),
+    plain = PlaceRecognizer(RecognizerConfig(matching=MatchConfig(match_baseline="none", shortlist=7)),
                             encoder=CalcEncoder.untrained(0, precision="fp32"))
     det = LoopDetector(plain, single(exclude_recent=3, consecutive=3, min_candidates=2, shortlist=4))
     for k, d in enumerate(places):
         det.process(d, f"f{k}")
-    assert len(det.database) == 9 and plain.config.matching.shortlist == 500
+    assert len(det.database) == 9 and plain.config.matching.shortlist == 7
     scored = det.database.score_images(places[0], "fusion")
     assert np.isfinite(scored.landmark).sum() == 4          # the holistic top 4 only
+    # and so along the stream: of the last frame's 8 candidates, the 4 outside its shortlist rank
+    # below it by the filler's step of at least 1 (a landmark score lies in [0, 1])
+    ranked = np.sort(det.history[-1].candidate_scores)[::-1]
+    assert len(ranked) == 8 and ranked[3] - ranked[4] >= 1.0 and ranked[0] - ranked[3] < 1.0
     # the same candidates in a map of the recogniser's own: every one landmark-scored
     from landmarks.database import PlaceDatabase
 
     own = PlaceDatabase(plain)
     for key in det.database.keys:
         own.add(key, det.database.description(key))
-    assert np.isfinite(own.score_images(places[0], "fusion").landmark).sum() == 9
+    assert np.isfinite(own.score_images(places[0], "fusion").landmark).sum() == 7
     assert LoopConfig().shortlist == 100
     with pytest.raises(ValueError, match="option 'shortlist' must be >= 0"):
         LoopDetector(plain, single(shortlist=-1))
