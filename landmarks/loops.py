@@ -51,11 +51,13 @@ DEFAULT_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 9.0, ("fusion", 10, 50): 9.0, (
 
 # The same two tables for recognisers whose match terms lose each landmark's chance term
 # (`[matching] match_baseline = "mean"`, the default since 2026-12-18), measured at the default 400
-# landmarks only (docs/runs/loop_check_match_baseline.txt); the thresholds above are for "none".
+# landmarks (docs/runs/loop_check_match_baseline.txt) and, sequences only, at 50
+# (docs/runs/loop_check_mean50.txt); the thresholds above are for "none".
 # Single frames: 0.1 is the lowest landmark threshold swept (none lower was tried)
 BASELINE_THRESHOLDS = {"landmarks": 0.1, "fusion": 3.5}
 BASELINE_LANDMARK_COUNTS = (400,)   # the counts the single-frame ones were measured at
-BASELINE_SEQUENCE_THRESHOLDS = {("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 14.0}
+BASELINE_SEQUENCE_THRESHOLDS = {("auto", 10, 50): 10.0, ("fusion", 10, 50): 10.0, ("landmarks", 10, 50): 12.0,
+                                ("auto", 10, 400): 13.0, ("fusion", 10, 400): 13.0, ("landmarks", 10, 400): 14.0}
 
 
 # The recogniser options for loop closure (configs/loops.toml holds the same; a test keeps the two

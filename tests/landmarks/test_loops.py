@@ -215,8 +215,8 @@ def test_the_detector_scores_candidates_with_its_own_shortlist_whatever_the_reco
 
 def test_sequence_defaults_follow_the_recognisers_landmark_count():
     """Path thresholds were measured with match terms as they are at 50 landmarks per image
-    (configs/loops.toml), 200 and 400, and with the default match baseline at the default 400;
-    another setting has none, and the error says which were measured."""
+    (configs/loops.toml), 200 and 400, and with the default match baseline at 50 and the default
+    400; another setting has none, and the error says which were measured."""
     from landmarks.config import ProposalConfig
 
     def detector(n, baseline="none", **options):
@@ -234,8 +234,9 @@ def test_sequence_defaults_follow_the_recognisers_landmark_count():
                                          r"\[matching\] match_baseline 'none' \(measured: match_baseline 'none': "
                                          r"auto 9 at length 10 with 50 landmarks"):
         detector(100)
-    with pytest.raises(ValueError, match=r"with 50 landmarks per image and \[matching\] match_baseline 'mean'"):
-        detector(50, "mean")
+    assert detector(50, "mean").config.threshold == 10.0 and detector(50, "mean", method="landmarks").config.threshold == 12.0
+    with pytest.raises(ValueError, match=r"with 200 landmarks per image and \[matching\] match_baseline 'mean'"):
+        detector(200, "mean")
     assert detector(100, sequence_length=1).config.threshold == 3.75   # single frames: alike at 50, 200 and 400
     assert detector(400, "mean", sequence_length=1).config.threshold == 3.5
     assert detector(400, "mean", sequence_length=1, method="landmarks").config.threshold == 0.1
