@@ -1,7 +1,7 @@
 """How often does online loop closure close, and how often falsely, on a real revisit?
 
 ``python -m eval.loop_check [--data-root DIR] [--step S] [--traversals A,B,...] [--thresholds T,...]
-[--reverse] [--sequence-length L] [--cache-dir DIR] [--config FILE]`` builds a stream from Gardens Point:
+[--reverse] [--sequence-length L] [--cache-dir DIR] [--config FILE] [--list-false]`` builds a stream from Gardens Point:
 day_left frames 0, S, 2S, ... (one traversal), then day_right over the same frames (a revisit
 from the other side of the path; with ``--reverse`` in reverse order, a loop driven the other
 way), or the traversals named, in that order (``day_left,day_right,night_right``: a second revisit, at
@@ -9,7 +9,7 @@ night). It runs ``LoopDetector`` over it once per method and replays the detecto
 each threshold (the other options at their defaults). A closure is *true* when a revisit frame
 closes on an earlier traversal within Gardens Point's 2-frame tolerance; every other closure is
 false, and those within 6 frames are counted apart as near misses. Recall = revisit frames with
-a true closure / revisit frames.
+a true closure / revisit frames. ``--list-false`` prints each false closure under its row.
 """
 from __future__ import annotations
 
@@ -43,6 +43,7 @@ def replay(history, cfg, labels) -> dict:
     first = labels[0][0] if labels else None
     revisits = {i for i, (side, _) in enumerate(labels) if side != first}
     closed = set()
+    false_closures = []   # (query label, match label, score, inliers)
     for r in history:
         if not run.update(r.best_index, is_match(r, cfg)):
             continue
@@ -54,8 +55,9 @@ def replay(history, cfg, labels) -> dict:
         else:
             false += 1
             near += q_side != m_side and gap <= NEAR
+            false_closures.append((labels[r.index], labels[r.best_index], r.score, r.inliers))
     return {"closures": true + false, "true": true, "false": false, "near_misses": near,
-            "recall": len(closed) / max(len(revisits), 1)}
+            "recall": len(closed) / max(len(revisits), 1), "false_closures": false_closures}
 
 
 def main(argv=None) -> int:
@@ -77,6 +79,7 @@ def main(argv=None) -> int:
     p.add_argument("--cache-dir", help="descriptor cache shared with eval (default: none)")
     p.add_argument("--config", metavar="FILE", help="recogniser TOML (default: the defaults), e.g. "
                    "configs/loops.toml: thresholds are measured for the config that describes the frames")
+    p.add_argument("--list-false", action="store_true", help="print each false closure (frames, score, inliers)")
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
@@ -160,6 +163,9 @@ def main(argv=None) -> int:
                                                           match_baseline=config.matching.match_baseline) else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
+            for (q_side, q_frame), (m_side, m_frame), score, inliers in r["false_closures"] if args.list_false else ():
+                print(f"  false: {q_side} frame {q_frame} -> {m_side} frame {m_frame} ({abs(q_frame - m_frame)} "
+                      f"frames apart), score {score:.2f}, {inliers} consistent matches")
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")
     return 0
 

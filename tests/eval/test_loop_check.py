@@ -27,6 +27,7 @@ def test_replay_counts_true_false_and_near_closures():
     assert r["closures"] == 6
     assert r["true"] == 5 and r["false"] == 1 and r["near_misses"] == 0     # right 9 -> left 0 is far
     assert r["recall"] == 5 / 10
+    assert r["false_closures"] == [(("day_right", 9), ("day_left", 0), 0.5, 10)]   # what --list-false prints
     assert replay(history, LoopConfig(threshold=0.6, consecutive=3, min_candidates=1), labels)["closures"] == 0
 
 
@@ -60,8 +61,9 @@ def test_the_command_runs_on_a_real_revisit(tmp_path, capsys, monkeypatch):
     rc = main(common + ["--sequence-length", "1", "--methods", "auto"])
     out = capsys.readouterr().out
     assert rc == 0 and "sequences of" not in out and re.search(r"^auto +3\.750 .*\(default\)$", out, re.M)
-    rc = main(common + ["--reverse", "--methods", "auto"])
-    assert rc == 0 and "; revisits in reverse" in capsys.readouterr().out
+    rc = main(common + ["--reverse", "--methods", "auto", "--list-false"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "; revisits in reverse" in out and "  false:" not in out   # too few frames to close
     assert main(["--sequence-length", "0", "--data-root", str(tmp_path)]) == 2
     assert "--sequence-length must be >= 1, got 0" in capsys.readouterr().err
     assert main(["--data-root", str(SHARED / "data"), "--traversals", "day_left"]) == 2
