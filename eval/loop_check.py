@@ -60,6 +60,13 @@ def replay(history, cfg, labels) -> dict:
             "recall": len(closed) / max(len(revisits), 1), "false_closures": false_closures}
 
 
+def false_closure_lines(false_closures) -> list[str]:
+    """What ``--list-false`` prints for each of ``replay``'s false closures."""
+    return [f"  false: {q_side} frame {q_frame} -> {m_side} frame {m_frame} ({abs(q_frame - m_frame)} frames "
+            f"apart), score {score:.2f}, {inliers} consistent matches"
+            for (q_side, q_frame), (m_side, m_frame), score, inliers in false_closures]
+
+
 def main(argv=None) -> int:
     from landmarks.cli import finite_floats
 
@@ -163,9 +170,8 @@ def main(argv=None) -> int:
                                                           match_baseline=config.matching.match_baseline) else ""
             print(f"{name:10s} {t:9.3f} {r['closures']:8d} {r['true']:5d} {r['false']:5d} "
                   f"{r['near_misses']:6d} {r['recall']:6.3f}{mark}")
-            for (q_side, q_frame), (m_side, m_frame), score, inliers in r["false_closures"] if args.list_false else ():
-                print(f"  false: {q_side} frame {q_frame} -> {m_side} frame {m_frame} ({abs(q_frame - m_frame)} "
-                      f"frames apart), score {score:.2f}, {inliers} consistent matches")
+            for line in false_closure_lines(r["false_closures"]) if args.list_false else ():
+                print(line)
         print(f"{name:10s} matching alone: {rate:.1f} frames/s (describing excluded)")
     return 0
 

@@ -401,9 +401,9 @@ class LoopDetector:
             raise ValueError(f"LoopConfig: {why}, so no match has inliers and option 'min_inliers' "
                              f"({self.config.min_inliers}) lets no frame close a loop; set it to 0 to accept "
                              "unverified closures")
-        # frames old enough to be candidates, scored with the recogniser's matching options as they
-        # are now (a snapshot: later changes to recognizer.config do not reach it) but the loop
-        # detector's own shortlist
+        # frames old enough to be candidates, scored with the recogniser's [matching] options as they
+        # are now (copied: later changes to recognizer.config.matching do not reach it) but the
+        # loop detector's own shortlist
         self.database = PlaceDatabase(recognizer.with_matching(shortlist=self.config.shortlist))
         self._recent: deque[tuple[str, ImageDescription]] = deque()
         self._keys: list[str] = []

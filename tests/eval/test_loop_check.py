@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 
-from eval.loop_check import main, replay
+from eval.loop_check import false_closure_lines, main, replay
 from landmarks.loops import FrameResult, LoopConfig
 from shared_data import BING_DIR, REPO, SHARED, needs_bing
 
@@ -27,7 +27,9 @@ def test_replay_counts_true_false_and_near_closures():
     assert r["closures"] == 6
     assert r["true"] == 5 and r["false"] == 1 and r["near_misses"] == 0     # right 9 -> left 0 is far
     assert r["recall"] == 5 / 10
-    assert r["false_closures"] == [(("day_right", 9), ("day_left", 0), 0.5, 10)]   # what --list-false prints
+    assert r["false_closures"] == [(("day_right", 9), ("day_left", 0), 0.5, 10)]
+    assert false_closure_lines(r["false_closures"]) == [       # what --list-false prints
+        "  false: day_right frame 9 -> day_left frame 0 (9 frames apart), score 0.50, 10 consistent matches"]
     assert replay(history, LoopConfig(threshold=0.6, consecutive=3, min_candidates=1), labels)["closures"] == 0
 
 

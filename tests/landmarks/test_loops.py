@@ -208,6 +208,15 @@ def test_the_detector_scores_candidates_with_its_own_shortlist_whatever_the_reco
     for key in det.database.keys:
         own.add(key, det.database.description(key))
     assert np.isfinite(own.score_images(places[0], "fusion").landmark).sum() == 7
+    # a recogniser whose shortlist is the detector's: its matching options are copied too, so a
+    # later change to the recogniser does not reach the candidates' scoring
+    same = PlaceRecognizer(RecognizerConfig(matching=MatchConfig(match_baseline="none", shortlist=4)),
+                           encoder=plain.encoder)
+    det = LoopDetector(same, single(exclude_recent=3, consecutive=3, min_candidates=2, shortlist=4))
+    for k, d in enumerate(places):
+        det.process(d, f"f{k}")
+    same.config.matching.shortlist = 0
+    assert np.isfinite(det.database.score_images(places[0], "fusion").landmark).sum() == 4
     assert LoopConfig().shortlist == 100
     with pytest.raises(ValueError, match="option 'shortlist' must be >= 0"):
         LoopDetector(plain, single(shortlist=-1))
