@@ -241,10 +241,9 @@ class LoopConfig:
                              f"single frames, or a path threshold of at least {MIN_SEQUENCE_THRESHOLD:g}")
 
 
-def _setting_text(recognizer: PlaceRecognizer, whitened: bool) -> str:
-    cfg = recognizer.config
-    return (f"{cfg.proposals.n_landmarks} landmarks per image, [matching] match_baseline "
-            f"{cfg.matching.match_baseline!r}, {'whitened' if whitened else 'unwhitened'} landmark descriptors")
+def _setting_text(n_landmarks: int, match_baseline: str, whitened: bool) -> str:
+    return (f"{n_landmarks} landmarks per image, [matching] match_baseline {match_baseline!r}, "
+            f"{'whitened' if whitened else 'unwhitened'} landmark descriptors")
 
 
 def _measured() -> str:
@@ -376,20 +375,20 @@ class LoopDetector:
         checked = config if config.threshold is not None else replace(config, threshold=-1.0)
         check_config(checked, "LoopConfig")
         self.config = checked if config.threshold is not None else replace(checked, threshold=None)
-        whitened = recognizer.whitens_landmarks   # the measured defaults for this recogniser's descriptors
+        # the measured defaults for this recogniser's descriptors and scoring
+        whitened = recognizer.whitens_landmarks
+        n_landmarks, baseline = recognizer.config.proposals.n_landmarks, recognizer.config.matching.match_baseline
         if self.config.threshold is None:
             try:
-                default = self.config.measured_threshold(whitened, recognizer.config.proposals.n_landmarks,
-                                                         recognizer.config.matching.match_baseline)
+                default = self.config.measured_threshold(whitened, n_landmarks, baseline)
             except ValueError as exc:   # said as check_config says the others
                 raise ValueError(f"LoopConfig: {exc}") from None
             self.config = replace(self.config, threshold=default)
         if self.config.method == "auto" and self.config.landmark_threshold is None and self.config.sequence_length == 1:
-            landmark_default = default_threshold("landmarks", whitened, 1, recognizer.config.proposals.n_landmarks,
-                                                 recognizer.config.matching.match_baseline)
+            landmark_default = default_threshold("landmarks", whitened, 1, n_landmarks, baseline)
             if landmark_default is None:   # not the whitened default in its place: unwhitened scores run higher
                 raise ValueError(f"LoopConfig: method 'auto' has no measured default threshold for its landmark "
-                                 f"frames with this recogniser ({_setting_text(recognizer, whitened)}): set "
+                                 f"frames with this recogniser ({_setting_text(n_landmarks, baseline, whitened)}): set "
                                  f"'landmark_threshold'")
             self.config = replace(self.config, landmark_threshold=landmark_default)
         # no match can be verified (verification off, or whole-image scores): with min_inliers > 0
