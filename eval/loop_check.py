@@ -39,7 +39,7 @@ def replay(history, cfg, labels) -> dict:
     from landmarks.loops import ClosureRun, is_match
 
     run = ClosureRun(cfg)
-    true = false = near = 0
+    true = near = 0
     first = labels[0][0] if labels else None
     revisits = {i for i, (side, _) in enumerate(labels) if side != first}
     closed = set()
@@ -53,9 +53,9 @@ def replay(history, cfg, labels) -> dict:
             true += 1
             closed.add(r.index)
         else:
-            false += 1
             near += q_side != m_side and gap <= NEAR
             false_closures.append((labels[r.index], labels[r.best_index], r.score, r.inliers))
+    false = len(false_closures)
     return {"closures": true + false, "true": true, "false": false, "near_misses": near,
             "recall": len(closed) / max(len(revisits), 1), "false_closures": false_closures}
 
